@@ -1,0 +1,44 @@
+//! One module per subcommand.
+
+pub mod check;
+pub mod plan;
+pub mod report;
+pub mod sim;
+
+use crate::cli::{ConstraintsArg, ObjectiveArg, RunArgs, ScenarioArgs};
+use crate::error::CliError;
+use mlcd_common::formation::Formation;
+use mlcd_common::scenario::{self, ConstraintMode, Objective, Scenario};
+
+/// Loads the scenario named on the command line (or the embedded one) and applies the
+/// command-line overrides; every problem is a [`CliError::BadInput`] naming the file.
+pub fn load_scenario(args: &ScenarioArgs, duration: Option<f64>) -> Result<(Scenario, Formation), CliError> {
+    let (mut sc, _) = scenario::load(args.scenario.as_deref())?;
+    if let Some(o) = args.objective {
+        sc.planner.objective = match o {
+            ObjectiveArg::Paper => Objective::Paper,
+            ObjectiveArg::Centroid => Objective::Centroid,
+        };
+    }
+    if let Some(c) = args.constraints {
+        sc.planner.constraints = match c {
+            ConstraintsArg::Paper => ConstraintMode::Paper,
+            ConstraintsArg::Certified => ConstraintMode::Certified,
+        };
+    }
+    if let Some(d) = duration {
+        if !d.is_finite() || d <= 0.0 {
+            return Err(CliError::bad(anyhow::anyhow!("--duration must be a positive number of seconds, got {d}")));
+        }
+        sc.scenario.duration = d;
+    }
+    // Re-validate after overrides, so an override can never smuggle in a bad value.
+    sc.validate()?;
+    let f = Formation::new(&sc)?;
+    Ok((sc, f))
+}
+
+/// Loads the scenario of a run-type command.
+pub fn load_run(args: &RunArgs) -> Result<(Scenario, Formation), CliError> {
+    load_scenario(&args.scenario, args.duration)
+}

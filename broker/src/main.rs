@@ -1,0 +1,30 @@
+//! `mlcd`: parse the command line, run the command, print the error chain once, exit 0/1/2.
+
+use clap::Parser;
+use mlcd_broker::cli::{Cli, Command};
+use mlcd_broker::command;
+use mlcd_broker::exit_codes;
+
+fn main() {
+    let cli = match Cli::try_parse() {
+        Ok(c) => c,
+        Err(e) => {
+            let code = if e.use_stderr() { exit_codes::BAD_INPUT } else { exit_codes::SUCCESS };
+            let _ = e.print();
+            std::process::exit(code);
+        }
+    };
+    let result = match &cli.command {
+        Command::Check(a) => command::check::run(a),
+        Command::Plan(a) => command::plan::run(a),
+        Command::Sim(a) => command::sim::run(a),
+        Command::Report(a) => command::report::run(a),
+    };
+    match result {
+        Ok(code) => std::process::exit(code),
+        Err(e) => {
+            eprintln!("mlcd: {e}");
+            std::process::exit(e.exit_code());
+        }
+    }
+}

@@ -1,0 +1,20 @@
+//! # mlcd-common: the math and the wire
+//!
+//! Everything here is deterministic, process-free code shared by the node programs
+//! (`mlcd-agents`) and the `mlcd` command (`mlcd-broker`):
+//!
+//! - [`scenario`]: the TOML schema, loading and validation;
+//! - [`formation`]: layers, β composition, triangle cells, Δ, `p = Δα + s`;
+//! - [`trajectory`]: the desired trajectories `s(t)` with derivatives to snap;
+//! - [`jet`]: position…snap jets, the unit of everything that flows to the vehicles;
+//!
+//! Layering rule: this crate depends on no other mlcd crate; nothing here spawns processes
+//! or touches the file system except [`scenario::load`].
+#![allow(confusable_idents, mixed_script_confusables, uncommon_codepoints)]
+#![warn(missing_docs)]
+
+pub mod formation;
+pub mod jet;
+pub mod quad;
+pub mod scenario;
+pub mod trajectory;
