@@ -7,6 +7,7 @@
 //! - [`formation`]: layers, β composition, triangle cells, Δ, `p = Δα + s`;
 //! - [`trajectory`]: the desired trajectories `s(t)` with derivatives to snap;
 //! - [`jet`]: position…snap jets, the unit of everything that flows to the vehicles;
+//! - [`wire`]: the `#[repr(C)]` iceoryx2 payloads; [`naming`]: service names and the per-run namespace;
 //!
 //! Layering rule: this crate depends on no other mlcd crate; nothing here spawns processes
 //! or touches the file system except [`scenario::load`].
@@ -15,6 +16,8 @@
 
 pub mod formation;
 pub mod jet;
+pub mod naming;
 pub mod quad;
 pub mod scenario;
 pub mod trajectory;
+pub mod wire;
