@@ -9,7 +9,7 @@
 //!
 //! ```text
 //! p_i(t) = Σ_l w_il (α_l(t) a_l0 + s(t)) = Σ_l w_il α_l a_l0 + s(t)
-//! p(t)   = (1/N_p) Σ_i p_i(t) = Δ α(t) + s(t),   Δ[:, l] = a_l0 · (1/N_p) Σ_i w_il   (eqs. 13–15)
+//! p(t)   = (1/N_p) Σ_i p_i(t) = Δ α(t) + s(t),   Δ[:, l] = a_l0 · (1/N_p) Σ_i w_il   (eqs. 6, 12–17)
 //! ```
 //!
 //! Triangle cell j is (core, boundary l, boundary l+1) with the boundary leaders taken in
@@ -71,7 +71,7 @@ pub struct Formation {
     pub rows: Vec<Row>,
     /// Composed barycentric weights on W1, one row of `n_pl` per agent.
     pub bary: Vec<Vec<f64>>,
-    /// Δ as columns: `delta[l]` is the 3-vector multiplying α_l (eq. 15).
+    /// Δ as columns: `delta[l]` is the 3-vector multiplying α_l (eqs. 12–14).
     pub delta: Vec<[f64; 3]>,
     /// The triangle cells.
     pub triangles: Vec<Triangle>,
@@ -139,32 +139,7 @@ impl Formation {
                 }
                 reference[i] = r;
                 bary[i][l] = 1.0;
-                continue;
             }
-            let leaders: Vec<usize> = a.leaders.iter().map(|l| index[l]).collect();
-            let mut r = [0.0; 3];
-            let mut w = vec![0.0; n_pl];
-            for (&j, &b) in leaders.iter().zip(&a.weights) {
-                for c in 0..3 {
-                    r[c] += b * reference[j][c];
-                }
-                for (wl, bl) in w.iter_mut().zip(&bary[j]) {
-                    *wl += b * bl;
-                }
-            }
-            if let Some(given) = a.reference {
-                let off = dist(given, r);
-                if off > 1e-6 * (1.0 + norm(r)) {
-                    return Err(sc.invalid(format!(
-                        "agent {}: reference {given:?} is not the β-combination of its leaders' references \
-                         ({:.6}, {:.6}, {:.6}); it is {off:.3e} m away, so the agent would sit outside its cell",
-                        a.id, r[0], r[1], r[2]
-                    )));
-                }
-            }
-            reference[i] = r;
-            bary[i] = w;
-            rows[i] = Row { leaders, weights: a.weights.clone() };
         }
 
         // Triangle cells (core, l, l+1), cyclic over the boundary leaders.
@@ -199,6 +174,36 @@ impl Formation {
             let theta = (dot(al, am) / (norm(al) * norm(am))).clamp(-1.0, 1.0).acos();
             let kappa = 1.0 / (theta / 2.0).tan();
             triangles.push(Triangle { l, m, members: vec![], p_min: f64::INFINITY, p_min_pair: (0, 0), theta, kappa });
+        }
+
+        for (i, a) in specs.iter().enumerate() {
+            if alpha_index[i].is_some() {
+                continue;
+            }
+            let leaders: Vec<usize> = a.leaders.iter().map(|l| index[l]).collect();
+            let mut r = [0.0; 3];
+            let mut w = vec![0.0; n_pl];
+            for (&j, &b) in leaders.iter().zip(&a.weights) {
+                for c in 0..3 {
+                    r[c] += b * reference[j][c];
+                }
+                for (wl, bl) in w.iter_mut().zip(&bary[j]) {
+                    *wl += b * bl;
+                }
+            }
+            if let Some(given) = a.reference {
+                let off = dist(given, r);
+                if off > 1e-6 * (1.0 + norm(r)) {
+                    return Err(sc.invalid(format!(
+                        "agent {}: reference {given:?} is not the β-combination of its leaders' references \
+                         ({:.6}, {:.6}, {:.6}); it is {off:.3e} m away, so the agent would sit outside its cell",
+                        a.id, r[0], r[1], r[2]
+                    )));
+                }
+            }
+            reference[i] = r;
+            bary[i] = w;
+            rows[i] = Row { leaders, weights: a.weights.clone() };
         }
 
         let mut cells_of = vec![Vec::new(); n];
@@ -246,7 +251,7 @@ impl Formation {
             }
         }
 
-        // Δ (eq. 15): N_p = |W_p| = every agent (the layer sets are cumulative).
+        // Δ (eqs. 12–14): N_p = |W_p| = every agent (the layer sets are cumulative).
         let np = n as f64;
         let mut delta = vec![[0.0; 3]; n_pl];
         for (l, col) in delta.iter_mut().enumerate() {
@@ -292,7 +297,7 @@ impl Formation {
         self.primary[..self.n_pl() - 1].iter().map(|&i| norm(self.reference[i])).fold(0.0, f64::max)
     }
 
-    /// Nominal position `p = Δα + s` (eq. 16–18).
+    /// Nominal position `p = Δα + s` (eqs. 15–17).
     pub fn nominal(&self, alpha: &[f64], s: [f64; 3]) -> [f64; 3] {
         let mut p = s;
         for (col, a) in self.delta.iter().zip(alpha) {

@@ -74,11 +74,11 @@ pub struct Safety {
     /// a_max: radius of the containment ball (m), paper §4.2.
     pub a_max: f64,
     /// Explicit lower bound on every boundary α. Default: the paper's
-    /// `α_min = max_j 2(δ+ε)/p_min,j` (eq. 26).
+    /// `α_min = max_j 2(δ+ε)/p_min,j` (eq. 30).
     #[serde(default)]
     pub alpha_min: Option<f64>,
     /// Explicit upper bound on every boundary α. Default: the paper's
-    /// `α_max = (a_max − 2(δ+ε))/a_0` (eq. 27) with `a_0 = max_l ‖a_l0‖`.
+    /// `α_max = (a_max − 2(δ+ε))/a_0` (eq. 31) with `a_0 = max_l ‖a_l0‖`.
     #[serde(default)]
     pub alpha_max: Option<f64>,
 }
@@ -87,7 +87,7 @@ pub struct Safety {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum Objective {
-    /// The QP exactly as printed (eqs. 19–28); it minimises `‖Δα − s‖² + ζ‖X‖²`, i.e. it
+    /// The QP exactly as printed (eqs. 18–25); it minimises `‖Δα − s‖² + ζ‖X‖²`, i.e. it
     /// drives the nominal position toward 2·s(t).
     #[default]
     Paper,
@@ -99,7 +99,7 @@ pub enum Objective {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum ConstraintMode {
-    /// The paper's box `α_min ≤ α_l ≤ α_max` (eqs. 21–22).
+    /// The paper's box `α_min ≤ α_l ≤ α_max` (eqs. 19a, 20–21).
     #[default]
     Paper,
     /// The box plus linear rows that really guarantee `σ_min(Q_j) ≥ λ_j` in every triangle
@@ -134,7 +134,7 @@ pub struct PlannerConfig {
     /// Planning rate (Hz): one QP per tick.
     #[serde(default = "default_rate")]
     pub rate_hz: f64,
-    /// ζ > 0: the regulariser of eq. 27 (H = ζI + …).
+    /// ζ > 0: the regulariser of eq. 24 (H = ζI + …).
     #[serde(default = "default_zeta")]
     pub zeta: f64,
     /// The objective.
