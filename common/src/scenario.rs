@@ -190,7 +190,7 @@ pub struct RuntimeConfig {
 }
 
 fn default_log_hz() -> f64 {
-    1.0
+    0.5
 }
 fn default_buffer() -> usize {
     4
@@ -381,6 +381,14 @@ impl Scenario {
             }
         }
         self.vehicle.validate().map_err(|what| self.invalid(what))?;
+        let period = self.planner_period();
+        let steps = self.steps_per_tick() as f64;
+        if (steps * self.vehicle.step - period).abs() > 1e-9 * period {
+            return Err(self.invalid(format!(
+                "field `vehicle.step` ({} s) must divide the planner period 1/planner.rate_hz ({period} s) into whole steps",
+                self.vehicle.step
+            )));
+        }
         for a in &self.agents {
             if let Some(r) = a.reference {
                 if r.iter().any(|x| !x.is_finite()) {

@@ -142,8 +142,9 @@ fn empty_alpha_box_is_rejected() {
 fn non_positive_duration_and_rates_are_rejected() {
     rejects(&helix_with("duration = 1000.0", "duration = 0.0"), &["scenario.duration", "> 0"]);
     rejects(&helix_with("rate_hz = 10.0", "rate_hz = -1.0"), &["planner.rate_hz", "> 0"]);
-    rejects(&helix_with("log_hz = 1.0", "log_hz = 0.0"), &["runtime.log_hz", "> 0"]);
+    rejects(&helix_with("log_hz = 0.5", "log_hz = 0.0"), &["runtime.log_hz", "> 0"]);
     rejects(&helix_with("step = 0.01", "step = 0.0"), &["vehicle.step", "> 0"]);
+    rejects(&helix_with("step = 0.01", "step = 0.03"), &["vehicle.step", "must divide"]);
 }
 
 #[test]

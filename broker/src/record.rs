@@ -1,0 +1,250 @@
+//! The recorder of a run: `tracking.csv`, `agents.csv` and the vehicle half of
+//! `summary.json`. `mlcd sim` feeds it in-process, `mlcd run` from the physics node's
+//! telemetry; the same code writes both, so a lockstep run's files equal the reference's.
+//!
+//! Files are written as `<name>.tmp` and renamed when the run finishes, so a crash never
+//! leaves a half-written file that looks complete.
+
+use mlcd_common::formation::{dist, Formation};
+use mlcd_common::jet::Jet3;
+use mlcd_common::scenario::Scenario;
+use mlcd_common::telemetry::TickRecord;
+use serde_json::{json, Value};
+use std::collections::BTreeSet;
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+/// Why a run's files could not be written.
+#[derive(Debug, thiserror::Error)]
+pub enum RecordError {
+    /// An output file could not be created or written.
+    #[error("unable to write {path}: {source}")]
+    Io {
+        /// The file.
+        path: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+}
+
+/// A CSV file written to `<name>.tmp` and renamed into place by [`Staged::commit`].
+pub struct Staged {
+    tmp: PathBuf,
+    path: PathBuf,
+    out: BufWriter<File>,
+}
+
+impl Staged {
+    /// Creates `dir/name.tmp`.
+    pub fn create(dir: &Path, name: &str) -> Result<Self, RecordError> {
+        let path = dir.join(name);
+        let tmp = dir.join(format!("{name}.tmp"));
+        let f = File::create(&tmp).map_err(|source| RecordError::Io { path: tmp.clone(), source })?;
+        Ok(Self { tmp, path, out: BufWriter::with_capacity(1 << 16, f) })
+    }
+
+    /// Appends one line (the newline is added).
+    pub fn line(&mut self, args: std::fmt::Arguments<'_>) -> Result<(), RecordError> {
+        self.out
+            .write_fmt(args)
+            .and_then(|_| self.out.write_all(b"\n"))
+            .map_err(|source| RecordError::Io { path: self.tmp.clone(), source })
+    }
+
+    /// Flushes and renames into place.
+    pub fn commit(mut self) -> Result<PathBuf, RecordError> {
+        self.out.flush().map_err(|source| RecordError::Io { path: self.tmp.clone(), source })?;
+        std::fs::rename(&self.tmp, &self.path).map_err(|source| RecordError::Io { path: self.path.clone(), source })?;
+        Ok(self.path)
+    }
+}
+
+/// Writes `text` to `dir/name` through a temporary file.
+pub fn write_atomic(dir: &Path, name: &str, text: &str) -> Result<PathBuf, RecordError> {
+    let path = dir.join(name);
+    let tmp = dir.join(format!("{name}.tmp"));
+    std::fs::write(&tmp, text).map_err(|source| RecordError::Io { path: tmp.clone(), source })?;
+    std::fs::rename(&tmp, &path).map_err(|source| RecordError::Io { path: path.clone(), source })?;
+    Ok(path)
+}
+
+/// `{min, max}` accumulator.
+#[derive(Debug, Clone, Copy)]
+struct Range {
+    min: f64,
+    max: f64,
+}
+
+impl Range {
+    fn new() -> Self {
+        Self { min: f64::INFINITY, max: f64::NEG_INFINITY }
+    }
+    fn add(&mut self, x: f64) {
+        self.min = self.min.min(x);
+        self.max = self.max.max(x);
+    }
+    fn json(&self) -> Value {
+        json!({ "min": self.min, "max": self.max })
+    }
+}
+
+/// Records the vehicles of a run.
+pub struct VehicleRecorder {
+    ids: Vec<u32>,
+    layers: Vec<u32>,
+    tracking: Staged,
+    agents: Staged,
+    log_every: u64,
+    collision_distance: f64,
+    a_max: f64,
+    errors: Vec<f64>,
+    per_agent_max: Vec<f64>,
+    min_distance: f64,
+    min_pair: (u32, u32),
+    min_distance_t: f64,
+    collisions: BTreeSet<(u32, u32)>,
+    containment_violations: u64,
+    thrust: Range,
+    rotor: Range,
+    faults: u64,
+    ticks: u64,
+}
+
+impl VehicleRecorder {
+    /// Opens `tracking.csv` and `agents.csv` in `dir`.
+    pub fn create(dir: &Path, sc: &Scenario, f: &Formation, log_hz: f64) -> Result<Self, RecordError> {
+        let mut tracking = Staged::create(dir, "tracking.csv")?;
+        tracking.line(format_args!("t,err_max,err_mean,min_distance"))?;
+        let mut agents = Staged::create(dir, "agents.csv")?;
+        agents.line(format_args!("t,agent,layer,des_x,des_y,des_z,x,y,z,error,w1,w2,w3,w4,thrust"))?;
+        let log_every = (sc.planner.rate_hz / log_hz).round().max(1.0) as u64;
+        Ok(Self {
+            ids: f.ids.clone(),
+            layers: f.layer.clone(),
+            tracking,
+            agents,
+            log_every,
+            collision_distance: 2.0 * sc.safety.epsilon,
+            a_max: sc.safety.a_max,
+            errors: Vec::new(),
+            per_agent_max: vec![0.0; f.len()],
+            min_distance: f64::INFINITY,
+            min_pair: (0, 0),
+            min_distance_t: 0.0,
+            collisions: BTreeSet::new(),
+            containment_violations: 0,
+            thrust: Range::new(),
+            rotor: Range::new(),
+            faults: 0,
+            ticks: 0,
+        })
+    }
+
+    /// Records one tick; `s` is the team's desired centre s(t_k) (the containment ball's centre).
+    pub fn record(&mut self, r: &TickRecord, s: &Jet3) -> Result<(), RecordError> {
+        self.ticks += 1;
+        self.tracking.line(format_args!("{},{:e},{:e},{}", r.t, r.err_max, r.err_mean, r.min_distance))?;
+        if r.min_distance < self.min_distance {
+            self.min_distance = r.min_distance;
+            self.min_pair = (self.ids[r.min_pair.0 as usize], self.ids[r.min_pair.1 as usize]);
+            self.min_distance_t = r.t;
+        }
+        if r.min_distance < self.collision_distance {
+            let v = &r.vehicles;
+            for a in 0..v.len() {
+                for b in a + 1..v.len() {
+                    if dist(v[a].pos, v[b].pos) < self.collision_distance {
+                        self.collisions.insert((self.ids[a], self.ids[b]));
+                    }
+                }
+            }
+        }
+        let log = r.k % self.log_every == 0;
+        for (i, v) in r.vehicles.iter().enumerate() {
+            self.errors.push(v.err);
+            self.per_agent_max[i] = self.per_agent_max[i].max(v.err);
+            self.thrust.add(v.thrust);
+            for w in v.rotors {
+                self.rotor.add(w);
+            }
+            self.faults += u64::from(v.faults);
+            if dist(v.pos, s.pos()) > self.a_max {
+                self.containment_violations += 1;
+            }
+            if log {
+                self.agents.line(format_args!(
+                    "{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.3e},{:.4},{:.4},{:.4},{:.4},{:.6}",
+                    r.t,
+                    self.ids[i],
+                    self.layers[i],
+                    v.des[0],
+                    v.des[1],
+                    v.des[2],
+                    v.pos[0],
+                    v.pos[1],
+                    v.pos[2],
+                    v.err,
+                    v.rotors[0],
+                    v.rotors[1],
+                    v.rotors[2],
+                    v.rotors[3],
+                    v.thrust
+                ))?;
+            }
+        }
+        Ok(())
+    }
+
+    /// Commits the CSVs and returns the vehicle half of `summary.json`.
+    pub fn finish(mut self) -> Result<Value, RecordError> {
+        self.tracking.commit()?;
+        self.agents.commit()?;
+        let n = self.errors.len();
+        let p99 = if n == 0 {
+            0.0
+        } else {
+            let idx = ((n as f64) * 0.99).ceil() as usize;
+            let idx = idx.clamp(1, n) - 1;
+            let (_, v, _) = self.errors.select_nth_unstable_by(idx, f64::total_cmp);
+            *v
+        };
+        let max = self.per_agent_max.iter().copied().fold(0.0, f64::max);
+        let per_agent: serde_json::Map<String, Value> =
+            self.ids.iter().zip(&self.per_agent_max).map(|(id, e)| (id.to_string(), json!(e))).collect();
+        Ok(json!({
+            "tracking_error": { "max": max, "p99": p99, "per_agent_max": per_agent },
+            "min_distance": self.min_distance,
+            "min_distance_pair": [self.min_pair.0, self.min_pair.1],
+            "min_distance_t": self.min_distance_t,
+            "collision_distance": self.collision_distance,
+            "collisions": self.collisions.len(),
+            "collision_pairs": self.collisions.iter().take(50).map(|p| [p.0, p.1]).collect::<Vec<_>>(),
+            "containment_violations": self.containment_violations,
+            "thrust": self.thrust.json(),
+            "rotor_speed": self.rotor.json(),
+            "controller_faults": self.faults,
+            "vehicle_ticks": self.ticks,
+        }))
+    }
+}
+
+/// The formation as the figures want it: agents with layer, reference and leaders; triangles
+/// as `[core, l, m]` agent ids.
+pub fn formation_json(f: &Formation) -> Value {
+    let agents: Vec<Value> = (0..f.len())
+        .map(|i| {
+            json!({
+                "id": f.ids[i],
+                "layer": f.layer[i],
+                "reference": f.reference[i],
+                "leaders": f.rows[i].leaders.iter().map(|&j| f.ids[j]).collect::<Vec<_>>(),
+                "weights": f.rows[i].weights,
+            })
+        })
+        .collect();
+    let core = f.ids[f.primary[f.n_pl() - 1]];
+    let triangles: Vec<Value> =
+        f.triangles.iter().map(|t| json!([core, f.ids[f.primary[t.l]], f.ids[f.primary[t.m]]])).collect();
+    json!({ "agents": agents, "triangles": triangles })
+}
