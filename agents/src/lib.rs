@@ -1,1 +1,29 @@
-//! agents
+//! # mlcd-agents: the swarm's node programs
+//!
+//! One `run` function per node kind — [`agent`] (primary leader, interior leader or
+//! follower, decided by the scenario), [`planner`], [`physics`] — each runnable as an OS
+//! process (the hidden `mlcd node …` subcommand) or as a thread, with its own iceoryx2 node
+//! either way, so the two modes share every line that matters. [`run_node`] dispatches.
+//!
+//! Layering rule: this crate uses `mlcd-common` only; the broker uses it.
+#![allow(confusable_idents, mixed_script_confusables, uncommon_codepoints)]
+#![warn(missing_docs)]
+
+pub mod agent;
+pub mod ipc;
+pub mod physics;
+pub mod planner;
+pub mod spec;
+pub mod stand_in;
+
+pub use ipc::{NodeError, Profile, StopFlag};
+pub use spec::{Clock, NodeKind, RunSpec, Topology};
+
+/// Runs one node to its end: the same call in a process and in a thread.
+pub fn run_node(spec: &RunSpec, kind: NodeKind, stop: &StopFlag) -> Result<Profile, NodeError> {
+    match kind {
+        NodeKind::Planner => planner::run(spec, stop),
+        NodeKind::Physics => physics::run(spec, stop),
+        NodeKind::Agent(id) => agent::run(spec, id, stop),
+    }
+}

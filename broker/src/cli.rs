@@ -29,9 +29,130 @@ pub enum Command {
     /// process, deterministic; writes summary.json, CSVs and figures.
     #[command(display_order = 3)]
     Sim(SimArgs),
+    /// The distributed swarm: planner, physics and one node per agent, as OS processes or
+    /// threads, over zero-copy iceoryx2; records the same files as `mlcd sim` plus latency.
+    #[command(display_order = 4)]
+    Run(RunCmdArgs),
     /// Re-render every figure of a run directory from its files.
     #[command(display_order = 5)]
     Report(ReportArgs),
+    /// Benchmarks (`mlcd bench latency`).
+    #[command(display_order = 6, subcommand)]
+    Bench(BenchCommand),
+    /// Internal: run one node of a swarm (the broker re-executes itself with this).
+    #[command(hide = true)]
+    Node(NodeArgs),
+}
+
+/// `--mode`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ModeArg {
+    /// One OS process per node (N + 2 processes).
+    Process,
+    /// One thread per node inside the broker.
+    Thread,
+}
+
+/// `--clock`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum ClockArg {
+    /// Deterministic, as fast as possible; results equal `mlcd sim`.
+    Lockstep,
+    /// Paced by the wall clock at the planner rate; nodes use the newest data.
+    Realtime,
+}
+
+/// `mlcd run`.
+#[derive(Debug, Args)]
+pub struct RunCmdArgs {
+    /// Scenario, duration, output.
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// Processes or threads.
+    #[arg(long, value_enum, default_value = "process")]
+    pub mode: ModeArg,
+    /// lockstep (deterministic) or realtime (wall clock).
+    #[arg(long, value_enum, default_value = "lockstep")]
+    pub clock: ClockArg,
+    /// Busy-poll instead of sleeping on iceoryx2 events (burns every core; for benchmarks).
+    #[arg(long)]
+    pub poll: bool,
+    /// Override the planner rate (Hz), e.g. `--rate 100` for the realtime latency benchmark.
+    #[arg(long, value_name = "HZ")]
+    pub rate: Option<f64>,
+    /// Rate (Hz) at which agents.csv is written (overrides `runtime.log_hz`).
+    #[arg(long, value_name = "HZ")]
+    pub log_hz: Option<f64>,
+    /// The agent whose desired vs actual trajectory, rotors and thrust are plotted.
+    #[arg(long, default_value_t = 67)]
+    pub agent: u32,
+    /// Skip rendering figures.
+    #[arg(long)]
+    pub no_figures: bool,
+}
+
+/// `mlcd bench …`.
+#[derive(Debug, Subcommand)]
+pub enum BenchCommand {
+    /// Raw iceoryx2 hop vs the swarm's per-layer and end-to-end latency, process and thread
+    /// mode, event-driven and polling, side by side; prints a table and writes JSON.
+    Latency(BenchLatencyArgs),
+}
+
+/// `mlcd bench latency`.
+#[derive(Debug, Args)]
+pub struct BenchLatencyArgs {
+    /// The scenario.
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    /// Planner rate of the swarm runs (Hz).
+    #[arg(long, default_value_t = 100.0)]
+    pub rate: f64,
+    /// Simulated (= wall) seconds of each swarm run.
+    #[arg(long, default_value_t = 10.0)]
+    pub duration: f64,
+    /// Messages of the raw hop measurement.
+    #[arg(long, default_value_t = 2000)]
+    pub samples: u64,
+    /// Where to write bench-latency.json and the runs.
+    #[arg(long, value_name = "DIR", default_value = "mlcd-bench")]
+    pub out: PathBuf,
+    /// Skip the polling variants (they keep both cores busy).
+    #[arg(long)]
+    pub no_poll: bool,
+}
+
+/// `mlcd node` (hidden).
+#[derive(Debug, Args)]
+pub struct NodeArgs {
+    /// The run spec written by the broker.
+    #[arg(long, value_name = "FILE")]
+    pub spec: PathBuf,
+    /// Where to write this node's profile (JSON).
+    #[arg(long, value_name = "FILE")]
+    pub profile: Option<PathBuf>,
+    /// Which node.
+    #[command(subcommand)]
+    pub kind: NodeKindArg,
+}
+
+/// The node kinds.
+#[derive(Debug, Clone, Subcommand)]
+pub enum NodeKindArg {
+    /// The planner.
+    Planner,
+    /// Physics.
+    Physics,
+    /// One agent.
+    Agent {
+        /// Its id.
+        id: u32,
+    },
+    /// Raw hop probe: echo or measure one-hop latency (bench).
+    Probe {
+        /// 0 = the echoing side.
+        role: u32,
+    },
 }
 
 /// Arguments every command that reads a scenario takes.

@@ -11,3 +11,5 @@ pub mod cli;
 pub mod command;
 pub mod error;
 pub mod exit_codes;
+pub mod launch;
+pub mod record;

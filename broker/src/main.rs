@@ -19,6 +19,9 @@ fn main() {
         Command::Plan(a) => command::plan::run(a),
         Command::Sim(a) => command::sim::run(a),
         Command::Report(a) => command::report::run(a),
+        Command::Run(a) => command::run::run(a),
+        Command::Bench(crate_bench) => command::bench::run(crate_bench),
+        Command::Node(a) => command::node::run(a),
     };
     match result {
         Ok(code) => std::process::exit(code),

@@ -19,5 +19,6 @@ pub mod jet;
 pub mod naming;
 pub mod quad;
 pub mod scenario;
+pub mod telemetry;
 pub mod trajectory;
 pub mod wire;

@@ -1,8 +1,11 @@
 //! One module per subcommand.
 
+pub mod bench;
 pub mod check;
+pub mod node;
 pub mod plan;
 pub mod report;
+pub mod run;
 pub mod sim;
 
 use crate::cli::{ConstraintsArg, ObjectiveArg, RunArgs, ScenarioArgs};

@@ -1,0 +1,351 @@
+//! The iceoryx2 plumbing every node shares: node creation inside the run's namespace, typed
+//! inboxes that detect lost samples, the control channel, the wait loop and the profile.
+
+use crate::spec::{NodeKind, RunSpec};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use mlcd_common::naming::topics;
+use mlcd_common::wire::{control, ControlMsg, JetMsg, PlanMsg};
+use std::collections::VecDeque;
+use std::fmt::Debug;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::Duration;
+
+/// The iceoryx2 service variant of every node (processes and threads alike).
+pub type Svc = ipc::Service;
+
+/// Event ids used on the wake-up services.
+pub mod events {
+    /// New data: inputs of a tick (agents, physics), telemetry (broker), an ack (planner).
+    pub const DATA: usize = 0;
+    /// A node has opened every port (broker's wake service).
+    pub const READY: usize = 1;
+    /// A notifier's node died and was cleaned up (iceoryx2's `notifier_dead_event`).
+    pub const NOTIFIER_DEAD: usize = 2;
+    /// Control message.
+    pub const CONTROL: usize = 3;
+}
+
+/// Safety-net wake-up of every wait loop: even a thread whose signal went to another
+/// thread sees a termination request within this time.
+pub const SAFETY_INTERVAL: Duration = Duration::from_millis(500);
+
+/// What can go wrong in a node. Messages name the node, the operation and why.
+#[derive(Debug, thiserror::Error)]
+pub enum NodeError {
+    /// An iceoryx2 operation failed.
+    #[error("{node}: unable to {what}: {reason}")]
+    Ipc {
+        /// The node.
+        node: String,
+        /// The operation (names the service).
+        what: String,
+        /// iceoryx2's error.
+        reason: String,
+    },
+    /// Lockstep: a sample was lost (the tick numbers of an input are not consecutive).
+    #[error(
+        "{node}: lost samples from {from}: expected tick {expected}, received tick {got} \
+         (subscriber buffer too small for the lockstep window?)"
+    )]
+    SampleLost {
+        /// The node.
+        node: String,
+        /// The input.
+        from: String,
+        /// The tick that should have come.
+        expected: u64,
+        /// The tick that came.
+        got: u64,
+    },
+    /// The scenario or run spec is unusable.
+    #[error("{node}: {what}")]
+    Setup {
+        /// The node.
+        node: String,
+        /// What.
+        what: String,
+    },
+}
+
+/// Maps an iceoryx2 error to [`NodeError::Ipc`].
+pub fn ipc_err<E: Debug>(node: &str, what: impl std::fmt::Display) -> impl FnOnce(E) -> NodeError + '_ {
+    let what = what.to_string();
+    move |e| NodeError::Ipc { node: node.to_string(), what, reason: format!("{e:?}") }
+}
+
+/// A stop request from the broker in thread mode (process mode uses SIGTERM/SIGINT, which
+/// iceoryx2's wait calls report).
+#[derive(Debug, Clone, Default)]
+pub struct StopFlag(Arc<AtomicBool>);
+
+impl StopFlag {
+    /// A flag that is not set.
+    pub fn new() -> Self {
+        Self::default()
+    }
+    /// Sets it.
+    pub fn set(&self) {
+        self.0.store(true, Ordering::SeqCst);
+    }
+    /// Whether it is set.
+    pub fn is_set(&self) -> bool {
+        self.0.load(Ordering::SeqCst)
+    }
+}
+
+/// Where a node's time went.
+#[derive(Debug, Clone, Default, serde::Serialize, serde::Deserialize)]
+pub struct Profile {
+    /// The node.
+    pub node: String,
+    /// Returns from the WaitSet (wake-ups).
+    pub wakeups: u64,
+    /// Ticks processed.
+    pub ticks: u64,
+    /// Wall time spent blocked in the WaitSet (ns).
+    pub wait_ns: u64,
+    /// Wall time spent computing and publishing (ns).
+    pub compute_ns: u64,
+    /// CPU time of the node's thread (ns).
+    pub cpu_ns: u64,
+    /// Realtime: samples lost or skipped (newest data wins).
+    pub skipped: u64,
+    /// Realtime: ticks published with a late (extrapolated) input.
+    pub stale: u64,
+    /// How the node ended: "done", "stopped", "terminated".
+    pub end: String,
+}
+
+/// CPU time of the calling thread (ns).
+pub fn thread_cpu_ns() -> u64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: valid out-pointer; CLOCK_THREAD_CPUTIME_ID exists on Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+/// Creates the node's iceoryx2 node inside the run's namespace. First it installs the run's
+/// config as the process-global one (a no-op after the first node of a process), so that no
+/// iceoryx2 fallback can ever touch the global namespace.
+pub fn create_node(spec: &RunSpec, kind: NodeKind) -> Result<Node<Svc>, NodeError> {
+    let name = kind.node_name();
+    let setup = |what: String| NodeError::Setup { node: name.clone(), what };
+    spec.namespace.install_global().map_err(|e| setup(e.to_string()))?;
+    let cfg = spec.namespace.config(&spec.limits).map_err(|e| setup(e.to_string()))?;
+    let node_name = NodeName::new(&name).map_err(ipc_err(&name, "name the node"))?;
+    NodeBuilder::new().name(&node_name).config(&cfg).create::<Svc>().map_err(ipc_err(&name, "create the iceoryx2 node"))
+}
+
+/// A message with a tick number.
+pub trait Ticked: Copy + Debug + ZeroCopySend + 'static {
+    /// The tick.
+    fn tick(&self) -> u64;
+}
+impl Ticked for JetMsg {
+    fn tick(&self) -> u64 {
+        self.tick
+    }
+}
+impl Ticked for PlanMsg {
+    fn tick(&self) -> u64 {
+        self.tick
+    }
+}
+
+/// One subscribed input: its queue of received messages and the next tick it must bring.
+pub struct Inbox<T: Ticked> {
+    /// Human name of the source (for messages).
+    pub from: String,
+    sub: Subscriber<Svc, T, ()>,
+    next: u64,
+    /// Received, not yet consumed, in tick order.
+    pub queue: VecDeque<T>,
+    /// The newest message seen (realtime).
+    pub newest: Option<T>,
+    /// Realtime: messages skipped over.
+    pub skipped: u64,
+}
+
+impl<T: Ticked> Inbox<T> {
+    /// Subscribes to `service` (opened, never created: the broker creates every service).
+    pub fn open(node: &Node<Svc>, service: &ServiceName, from: String, buffer: usize) -> Result<Self, NodeError> {
+        let me = node.name().as_str().to_string();
+        let port = node
+            .service_builder(service)
+            .publish_subscribe::<T>()
+            .open()
+            .map_err(ipc_err(&me, format_args!("open service {}", service.as_str())))?;
+        let pname = PortName::new(&me).map_err(ipc_err(&me, "name the port"))?;
+        let sub = port
+            .subscriber_builder()
+            .buffer_size(buffer)
+            .name(&pname)
+            .create()
+            .map_err(ipc_err(&me, format_args!("subscribe to {}", service.as_str())))?;
+        Ok(Self { from, sub, next: 0, queue: VecDeque::new(), newest: None, skipped: 0 })
+    }
+
+    /// Receives everything available. Lockstep (`strict`): every tick must follow the last
+    /// one, or the samples in between were lost and this is an error. Realtime: gaps are
+    /// counted and only the newest message matters.
+    pub fn drain(&mut self, node: &str, strict: bool) -> Result<usize, NodeError> {
+        let mut n = 0;
+        loop {
+            let sample = self.sub.receive().map_err(ipc_err(node, format_args!("receive from {}", self.from)))?;
+            let Some(sample) = sample else { break };
+            let m = *sample.payload();
+            drop(sample);
+            n += 1;
+            if m.tick() != self.next {
+                if strict || m.tick() < self.next {
+                    return Err(NodeError::SampleLost {
+                        node: node.to_string(),
+                        from: self.from.clone(),
+                        expected: self.next,
+                        got: m.tick(),
+                    });
+                }
+                self.skipped += m.tick() - self.next;
+            }
+            self.next = m.tick() + 1;
+            self.newest = Some(m);
+            if strict {
+                self.queue.push_back(m);
+            }
+        }
+        Ok(n)
+    }
+
+    /// The tick of the oldest unconsumed message (lockstep).
+    pub fn front_tick(&self) -> Option<u64> {
+        self.queue.front().map(|m| m.tick())
+    }
+}
+
+/// The broker → node control channel.
+pub struct Control {
+    sub: Subscriber<Svc, ControlMsg, ()>,
+    /// Set when STOP arrived.
+    pub stop: bool,
+    /// Set when START arrived.
+    pub started: bool,
+    /// Agents announced dead (issue 5 hook).
+    pub dead: Vec<u32>,
+}
+
+impl Control {
+    /// Opens the control channel. Open it *last*: the broker counts control subscribers to
+    /// know that a node has opened every port. Returns the channel and the listener the
+    /// WaitSet attaches (woken for start, stop and faults).
+    pub fn open(node: &Node<Svc>) -> Result<(Self, Listener<Svc>), NodeError> {
+        let me = node.name().as_str().to_string();
+        let svc = topics::control();
+        let ev = node.service_builder(&svc).event().open().map_err(ipc_err(&me, "open the control event"))?;
+        let listener = ev.listener_builder().create().map_err(ipc_err(&me, "listen to control"))?;
+        let ps = node
+            .service_builder(&svc)
+            .publish_subscribe::<ControlMsg>()
+            .open()
+            .map_err(ipc_err(&me, "open the control service"))?;
+        let pname = PortName::new(&me).map_err(ipc_err(&me, "name the port"))?;
+        let sub = ps.subscriber_builder().name(&pname).create().map_err(ipc_err(&me, "subscribe to control"))?;
+        Ok((Self { sub, stop: false, started: false, dead: Vec::new() }, listener))
+    }
+
+    /// Drains the listener and the messages.
+    pub fn poll(&mut self, listener: &Listener<Svc>, node: &str) -> Result<(), NodeError> {
+        listener.try_wait(|_| {}).map_err(ipc_err(node, "drain the control listener"))?;
+        while let Some(s) = self.sub.receive().map_err(ipc_err(node, "receive control"))? {
+            let m = *s.payload();
+            match m.kind {
+                control::START => self.started = true,
+                control::STOP => self.stop = true,
+                control::AGENT_DEAD => self.dead.push(m.target),
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+}
+
+/// Opens a notifier on `service` (an event service the broker created).
+pub fn notifier(node: &Node<Svc>, service: &ServiceName) -> Result<Notifier<Svc>, NodeError> {
+    let me = node.name().as_str().to_string();
+    let ev = node
+        .service_builder(service)
+        .event()
+        .open()
+        .map_err(ipc_err(&me, format_args!("open event {}", service.as_str())))?;
+    ev.notifier_builder().create().map_err(ipc_err(&me, format_args!("notify {}", service.as_str())))
+}
+
+/// Opens the listener of `service` (an event service the broker created).
+pub fn listener(node: &Node<Svc>, service: &ServiceName) -> Result<Listener<Svc>, NodeError> {
+    let me = node.name().as_str().to_string();
+    let ev = node
+        .service_builder(service)
+        .event()
+        .open()
+        .map_err(ipc_err(&me, format_args!("open event {}", service.as_str())))?;
+    ev.listener_builder().create().map_err(ipc_err(&me, format_args!("listen to {}", service.as_str())))
+}
+
+/// Tells the broker this node has opened every port.
+pub fn announce_ready(node: &Node<Svc>) -> Result<(), NodeError> {
+    let me = node.name().as_str().to_string();
+    let n = notifier(node, &topics::broker_wake())?;
+    n.notify_with_custom_event_id(EventId::new(events::READY)).map_err(ipc_err(&me, "announce readiness"))?;
+    Ok(())
+}
+
+/// Why a wait ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Woke {
+    /// Something may have arrived (or a deadline/interval fired): look.
+    Look,
+    /// SIGINT/SIGTERM (process mode) or the thread-mode stop flag.
+    Terminate,
+}
+
+/// One wait of a node's loop: blocks on the WaitSet (or, with `poll`, only checks it), and
+/// maps iceoryx2's termination request and the stop flag to [`Woke::Terminate`].
+pub fn wait_once(
+    node: &Node<Svc>,
+    ws: &WaitSet<Svc>,
+    poll: bool,
+    timeout: Option<Duration>,
+    stop: &StopFlag,
+    prof: &mut Profile,
+) -> Result<Woke, NodeError> {
+    if stop.is_set() {
+        return Ok(Woke::Terminate);
+    }
+    let t0 = mlcd_common::wire::monotonic_ns();
+    let timeout = if poll { Duration::ZERO } else { timeout.unwrap_or(Duration::MAX) };
+    let r = ws
+        .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
+        .map_err(ipc_err(node.name().as_str(), "wait on the WaitSet"))?;
+    prof.wait_ns += mlcd_common::wire::monotonic_ns() - t0;
+    prof.wakeups += 1;
+    if stop.is_set() {
+        return Ok(Woke::Terminate);
+    }
+    match r {
+        WaitSetRunResult::TerminationRequest => Ok(Woke::Terminate),
+        WaitSetRunResult::Interrupt => {
+            // EINTR: a termination signal, or an unrelated one. iceoryx2 tells which.
+            if node.wait(Duration::ZERO).is_err() {
+                Ok(Woke::Terminate)
+            } else {
+                Ok(Woke::Look)
+            }
+        }
+        _ => Ok(Woke::Look),
+    }
+}
+
+pub use iceoryx2::waitset::WaitSetRunResult;

@@ -1,0 +1,189 @@
+//! The physics node: hosts every vehicle (plant + onboard controller), steps them with the
+//! agents' desired jets and publishes their states and tracking errors.
+//!
+//! lockstep: tick k is stepped once every agent's jet of tick k is in, with exactly those
+//! jets, through the same [`World::advance`] as the reference simulation. realtime: tick k is
+//! stepped when every jet of tick k is in or the deadline after the first one passed; a late
+//! agent's newest jet is extrapolated to t_k (its vehicle keeps flying its last command).
+
+use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc, Woke};
+use crate::spec::{Clock, NodeKind, RunSpec};
+use crate::stand_in::World;
+use iceoryx2::prelude::*;
+use mlcd_common::formation::Formation;
+use mlcd_common::jet::Jet3;
+use mlcd_common::naming::topics;
+use mlcd_common::wire::{monotonic_ns, JetMsg, TelemetryHeader, VehicleWire};
+use std::time::Duration;
+
+/// Runs physics until the broker stops the run (or a termination request arrives).
+pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
+    let kind = NodeKind::Physics;
+    let me = kind.node_name();
+    let setup = |what: String| NodeError::Setup { node: me.clone(), what };
+    let f = Formation::new(&spec.scenario).map_err(|e| setup(e.to_string()))?;
+    let n = f.len();
+    let node = ipc::create_node(spec, kind)?;
+    let lockstep = spec.clock == Clock::Lockstep;
+
+    let mut inputs: Vec<Inbox<JetMsg>> = Vec::with_capacity(n);
+    for &id in &f.ids {
+        inputs.push(Inbox::open(&node, &topics::desired(id), format!("agent {id}"), spec.limits.buffer)?);
+    }
+    let tel = node
+        .service_builder(&topics::telemetry())
+        .publish_subscribe::<[VehicleWire]>()
+        .user_header::<TelemetryHeader>()
+        .open()
+        .map_err(ipc::ipc_err(&me, "open the telemetry service"))?;
+    let publisher = tel
+        .publisher_builder()
+        .initial_max_slice_len(n)
+        .create()
+        .map_err(ipc::ipc_err(&me, "publish telemetry"))?;
+    let to_broker = ipc::notifier(&node, &topics::broker_wake())?;
+    let wake = ipc::listener(&node, &topics::physics_wake())?;
+    let (mut ctl, ctl_listener) = Control::open(&node)?;
+    let ws = WaitSetBuilder::new().create::<Svc>().map_err(ipc::ipc_err(&me, "create the WaitSet"))?;
+    let deadline = Duration::from_nanos(spec.deadline_ns());
+    let _g1 = if lockstep { ws.attach_notification(&wake) } else { ws.attach_deadline(&wake, deadline) }
+        .map_err(ipc::ipc_err(&me, "attach my listener"))?;
+    let _g2 = ws.attach_notification(&ctl_listener).map_err(ipc::ipc_err(&me, "attach the control listener"))?;
+    let _g3 = ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?;
+    ipc::announce_ready(&node)?;
+
+    let mut world: Option<World> = None;
+    let mut desired = vec![Jet3::default(); n];
+    let mut used = vec![(0u64, 0u64); n]; // (jet tick, publish ns) per vehicle
+    let mut prof = Profile { node: me.clone(), ..Profile::default() };
+    let cpu0 = ipc::thread_cpu_ns();
+    let mut next: u64 = 0;
+    let mut wakeups_this_tick = 0u32;
+    let mut first_seen_ns: Option<u64> = None;
+    let end = loop {
+        if ipc::wait_once(&node, &ws, spec.poll, None, stop, &mut prof)? == Woke::Terminate {
+            break "terminated";
+        }
+        wakeups_this_tick += 1;
+        wake.try_wait(|_| {}).map_err(ipc::ipc_err(&me, "drain my listener"))?;
+        ctl.poll(&ctl_listener, &me)?;
+        if ctl.stop {
+            break if next >= spec.ticks { "done" } else { "stopped" };
+        }
+        let t0 = monotonic_ns();
+        for inbox in inputs.iter_mut() {
+            inbox.drain(&me, lockstep)?;
+        }
+        loop {
+            if next >= spec.ticks {
+                break;
+            }
+            let mut stale = 0u32;
+            let (origin_ns, t_k);
+            if lockstep {
+                if !inputs.iter().all(|b| b.front_tick() == Some(next)) {
+                    if let Some(b) = inputs.iter().find(|b| b.front_tick().is_some_and(|k| k < next)) {
+                        return Err(NodeError::SampleLost {
+                            node: me.clone(),
+                            from: b.from.clone(),
+                            expected: next,
+                            got: b.front_tick().unwrap_or(0),
+                        });
+                    }
+                    break;
+                }
+                let mut o = 0;
+                let mut t = 0.0;
+                for (i, b) in inputs.iter_mut().enumerate() {
+                    let Some(m) = b.queue.pop_front() else { unreachable!("checked above") };
+                    desired[i] = m.jet3();
+                    used[i] = (m.tick, m.publish_ns);
+                    o = m.origin_ns;
+                    t = m.t;
+                }
+                origin_ns = o;
+                t_k = t;
+            } else {
+                // realtime: newest data; all of tick `next`, or the deadline passed.
+                let newest: Vec<Option<JetMsg>> = inputs.iter().map(|b| b.newest).collect();
+                let Some(lead) = newest.iter().flatten().filter(|m| m.tick >= next).min_by_key(|m| m.tick).copied()
+                else {
+                    break;
+                };
+                let now = monotonic_ns();
+                let seen = *first_seen_ns.get_or_insert(now);
+                let complete = newest.iter().all(|m| m.is_some_and(|m| m.tick >= next));
+                let all_present = newest.iter().all(|m| m.is_some());
+                // Vehicles start on the trajectory of tick 0: wait for all of it.
+                let late_ok = next > 0 && all_present && now.saturating_sub(seen) >= spec.deadline_ns();
+                if !(complete || late_ok) {
+                    break;
+                }
+                let t = next as f64 / spec.scenario.planner.rate_hz;
+                for (i, m) in newest.iter().enumerate() {
+                    let Some(m) = m else { unreachable!("all present") };
+                    if m.tick == next {
+                        desired[i] = m.jet3();
+                    } else {
+                        desired[i] = m.jet3().taylor(t - m.t);
+                        stale += 1;
+                    }
+                    used[i] = (m.tick, m.publish_ns);
+                }
+                origin_ns = if lead.tick == next { lead.origin_ns } else { 0 };
+                t_k = t;
+                first_seen_ns = None;
+            }
+            let received_ns = monotonic_ns();
+            if world.is_none() {
+                world = Some(World::new(&spec.scenario, &f, &desired).map_err(|e| setup(e.to_string()))?);
+            }
+            let Some(w) = world.as_mut() else { unreachable!("just created") };
+            let rec = w.advance(next, &desired).map_err(|e| setup(e.to_string()))?;
+            let header = TelemetryHeader {
+                tick: next,
+                t: t_k,
+                origin_ns,
+                received_ns,
+                done_ns: monotonic_ns(),
+                err_max: rec.err_max,
+                err_mean: rec.err_mean,
+                min_distance: rec.min_distance,
+                n: n as u32,
+                wakeups: wakeups_this_tick,
+                stale,
+                reserved: rec.min_pair.0 << 16 | (rec.min_pair.1 & 0xffff),
+            };
+            let mut sample =
+                publisher.loan_slice_uninit(n).map_err(ipc::ipc_err(&me, "loan a telemetry sample"))?;
+            *sample.user_header_mut() = header;
+            let sample = sample.write_from_fn(|i| {
+                let v = &rec.vehicles[i];
+                VehicleWire {
+                    des: v.des,
+                    pos: v.pos,
+                    err: v.err,
+                    rotors: v.rotors,
+                    thrust: v.thrust,
+                    published_ns: used[i].1,
+                    jet_tick: used[i].0,
+                    fault: v.faults,
+                    agent: f.ids[i],
+                }
+            });
+            sample.send().map_err(ipc::ipc_err(&me, "publish telemetry"))?;
+            to_broker
+                .notify_with_custom_event_id(EventId::new(events::DATA))
+                .map_err(ipc::ipc_err(&me, "notify the broker"))?;
+            prof.ticks += 1;
+            prof.stale += u64::from(stale);
+            wakeups_this_tick = 0;
+            next += 1;
+        }
+        prof.compute_ns += monotonic_ns() - t0;
+    };
+    prof.skipped = inputs.iter().map(|b| b.skipped).sum();
+    prof.cpu_ns = ipc::thread_cpu_ns() - cpu0;
+    prof.end = end.into();
+    Ok(prof)
+}

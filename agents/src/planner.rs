@@ -1,0 +1,134 @@
+//! The planner node: solves the QP each tick and publishes the α and s jets.
+//!
+//! lockstep: tick k is published once the broker has recorded tick k − window (flow
+//! control, so that no subscriber queue can overflow and the run stays deterministic);
+//! realtime: tick k is published at `start + k / rate` on the wall clock.
+
+use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Svc, Woke};
+use crate::spec::{Clock, NodeKind, RunSpec};
+use crate::stand_in::Planner;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::prelude::*;
+use mlcd_common::formation::Formation;
+use mlcd_common::jet::JET_ORDERS;
+use mlcd_common::naming::topics;
+use mlcd_common::wire::{monotonic_ns, AckMsg, PlanMsg, MAX_PRIMARY};
+use std::time::Duration;
+
+/// Runs the planner until the broker stops the run (or a termination request arrives).
+pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
+    let kind = NodeKind::Planner;
+    let me = kind.node_name();
+    let setup = |what: String| NodeError::Setup { node: me.clone(), what };
+    let f = Formation::new(&spec.scenario).map_err(|e| setup(e.to_string()))?;
+    if f.n_pl() > MAX_PRIMARY {
+        return Err(setup(format!("{} primary leaders, the wire carries at most {MAX_PRIMARY}", f.n_pl())));
+    }
+    let mut planner = Planner::new(&spec.scenario, &f).map_err(|e| setup(e.to_string()))?;
+    let node = ipc::create_node(spec, kind)?;
+    let lockstep = spec.clock == Clock::Lockstep;
+
+    let plan = node
+        .service_builder(&topics::plan())
+        .publish_subscribe::<PlanMsg>()
+        .open()
+        .map_err(ipc::ipc_err(&me, "open the plan service"))?;
+    let publisher = plan.publisher_builder().create().map_err(ipc::ipc_err(&me, "publish the plan"))?;
+    let mut notify: Vec<Notifier<Svc>> = Vec::new();
+    if !spec.poll {
+        for &p in &f.primary {
+            notify.push(ipc::notifier(&node, &topics::agent_wake(f.ids[p]))?);
+        }
+    }
+    let acks = node
+        .service_builder(&topics::ack())
+        .publish_subscribe::<AckMsg>()
+        .open()
+        .map_err(ipc::ipc_err(&me, "open the ack service"))?;
+    let ack_sub = acks.subscriber_builder().create().map_err(ipc::ipc_err(&me, "subscribe to acks"))?;
+    let wake = ipc::listener(&node, &topics::planner_wake())?;
+    let (mut ctl, ctl_listener) = Control::open(&node)?;
+    let ws = WaitSetBuilder::new().create::<Svc>().map_err(ipc::ipc_err(&me, "create the WaitSet"))?;
+    let _g1 = ws.attach_notification(&wake).map_err(ipc::ipc_err(&me, "attach my listener"))?;
+    let _g2 = ws.attach_notification(&ctl_listener).map_err(ipc::ipc_err(&me, "attach the control listener"))?;
+    let _g3 = ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?;
+    ipc::announce_ready(&node)?;
+
+    let mut prof = Profile { node: me.clone(), ..Profile::default() };
+    let cpu0 = ipc::thread_cpu_ns();
+    let period = spec.period_ns();
+    let mut next: u64 = 0;
+    let mut acked: Option<u64> = None;
+    let mut start_ns = 0u64;
+    let end = loop {
+        // How long may we sleep? realtime: until the next tick is due.
+        let timeout = if !lockstep && ctl.started && next < spec.ticks {
+            let due = start_ns + next * period;
+            Some(Duration::from_nanos(due.saturating_sub(monotonic_ns())))
+        } else {
+            None
+        };
+        if timeout != Some(Duration::ZERO) && ipc::wait_once(&node, &ws, spec.poll, timeout, stop, &mut prof)? == Woke::Terminate {
+            break "terminated";
+        }
+        wake.try_wait(|_| {}).map_err(ipc::ipc_err(&me, "drain my listener"))?;
+        let was_started = ctl.started;
+        ctl.poll(&ctl_listener, &me)?;
+        if ctl.stop {
+            break if next >= spec.ticks { "done" } else { "stopped" };
+        }
+        if !ctl.started {
+            continue;
+        }
+        if !was_started {
+            start_ns = monotonic_ns();
+        }
+        while let Some(a) = ack_sub.receive().map_err(ipc::ipc_err(&me, "receive acks"))? {
+            acked = Some(a.payload().tick);
+        }
+        let t0 = monotonic_ns();
+        loop {
+            if next >= spec.ticks {
+                break;
+            }
+            let may = if lockstep {
+                // Tick k may go once tick k − window is recorded.
+                next < spec.window || acked.is_some_and(|a| a + spec.window >= next)
+            } else {
+                monotonic_ns() >= start_ns + next * period
+            };
+            if !may {
+                break;
+            }
+            let p = planner.tick(next).map_err(|e| NodeError::Setup { node: me.clone(), what: e.to_string() })?;
+            let mut msg = PlanMsg {
+                tick: next,
+                t: p.t,
+                origin_ns: 0,
+                n_pl: p.alpha.len() as u32,
+                flags: 0,
+                solve_us: p.solve_us,
+                s: p.s.d,
+                alpha: [[0.0; JET_ORDERS]; MAX_PRIMARY],
+                alpha_qp: [0.0; MAX_PRIMARY],
+            };
+            msg.alpha[..p.alpha.len()].copy_from_slice(&p.alpha);
+            msg.alpha_qp[..p.alpha_qp.len()].copy_from_slice(&p.alpha_qp);
+            msg.origin_ns = monotonic_ns();
+            publisher.send_copy(msg).map_err(ipc::ipc_err(&me, "publish the plan"))?;
+            for n in &notify {
+                n.notify_with_custom_event_id(EventId::new(events::DATA))
+                    .map_err(ipc::ipc_err(&me, "notify a primary leader"))?;
+            }
+            next += 1;
+            prof.ticks += 1;
+            if !lockstep {
+                break; // one tick per due time
+            }
+        }
+        prof.compute_ns += monotonic_ns() - t0;
+    };
+    prof.cpu_ns = ipc::thread_cpu_ns() - cpu0;
+    prof.end = end.into();
+    Ok(prof)
+}

@@ -1,0 +1,220 @@
+//! What every node of a run is told: the run spec (scenario, namespace, clock) and the
+//! wake-up topology derived from the formation.
+
+use mlcd_common::formation::Formation;
+use mlcd_common::naming::{RunNamespace, ServiceLimits};
+use mlcd_common::scenario::Scenario;
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// How time advances in a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Clock {
+    /// Deterministic and as fast as possible: every node waits for all its inputs of tick k,
+    /// the planner waits (with a window) for tick k to be recorded.
+    Lockstep,
+    /// Paced by the wall clock at the planner rate; nodes use the newest data.
+    Realtime,
+}
+
+impl Clock {
+    /// The name used in files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Clock::Lockstep => "lockstep",
+            Clock::Realtime => "realtime",
+        }
+    }
+}
+
+/// Which node a process or thread runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+pub enum NodeKind {
+    /// The QP planner.
+    Planner,
+    /// The vehicles.
+    Physics,
+    /// One agent, by id.
+    Agent(u32),
+}
+
+impl NodeKind {
+    /// The iceoryx2 node name.
+    pub fn node_name(self) -> String {
+        use mlcd_common::naming::node_names;
+        match self {
+            NodeKind::Planner => node_names::PLANNER.into(),
+            NodeKind::Physics => node_names::PHYSICS.into(),
+            NodeKind::Agent(id) => node_names::agent(id),
+        }
+    }
+}
+
+/// Everything a node needs to join a run. Written by the broker as JSON next to the run's
+/// iceoryx2 config (process mode) or handed over in memory (thread mode).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct RunSpec {
+    /// The effective scenario (after command-line overrides).
+    pub scenario: Scenario,
+    /// The run's iceoryx2 namespace.
+    pub namespace: RunNamespace,
+    /// The limits every service was created with.
+    pub limits: ServiceLimits,
+    /// lockstep or realtime.
+    pub clock: Clock,
+    /// Busy-poll instead of sleeping on events.
+    pub poll: bool,
+    /// Number of planner ticks.
+    pub ticks: u64,
+    /// Lockstep: how many ticks the planner may run ahead of the last recorded tick.
+    pub window: u64,
+    /// The run's output directory (nodes write `profile/<node>.json` there).
+    pub out: std::path::PathBuf,
+}
+
+/// Why a spec file could not be read or written.
+#[derive(Debug, thiserror::Error)]
+pub enum SpecError {
+    /// I/O.
+    #[error("unable to {what} the run spec {path}: {reason}")]
+    File {
+        /// read / write.
+        what: &'static str,
+        /// The file.
+        path: String,
+        /// Why.
+        reason: String,
+    },
+}
+
+impl RunSpec {
+    /// The spec file of a namespace.
+    pub fn file(ns: &RunNamespace) -> std::path::PathBuf {
+        ns.base.join(format!("{}.spec.json", ns.run_id))
+    }
+
+    /// Writes the spec as JSON (f64 values round-trip exactly).
+    pub fn write(&self, path: &Path) -> Result<(), SpecError> {
+        let err = |reason: String| SpecError::File { what: "write", path: path.display().to_string(), reason };
+        let text = serde_json::to_string(self).map_err(|e| err(e.to_string()))?;
+        std::fs::write(path, text).map_err(|e| err(e.to_string()))
+    }
+
+    /// Reads a spec written by [`RunSpec::write`].
+    pub fn read(path: &Path) -> Result<Self, SpecError> {
+        let err = |reason: String| SpecError::File { what: "read", path: path.display().to_string(), reason };
+        let text = std::fs::read_to_string(path).map_err(|e| err(e.to_string()))?;
+        serde_json::from_str(&text).map_err(|e| err(e.to_string()))
+    }
+
+    /// Planner period in ns.
+    pub fn period_ns(&self) -> u64 {
+        (1e9 / self.scenario.planner.rate_hz).round() as u64
+    }
+
+    /// The realtime input deadline in ns (`runtime.deadline_periods` planner periods).
+    pub fn deadline_ns(&self) -> u64 {
+        (self.scenario.runtime.deadline_periods * 1e9 / self.scenario.planner.rate_hz).round() as u64
+    }
+}
+
+/// Who wakes whom: the event fan-out of one tick, derived from the β graph.
+///
+/// An agent needs a wake-up only when *all* its inputs of a tick are there. In lockstep,
+/// leader `m` publishes tick k only after all of its own (transitive) leaders have, and a
+/// published sample sits in every subscriber's queue before `send` returns. So among an
+/// agent's leaders only those that are not an ancestor of another of its leaders need to
+/// notify it (`wakers`): when the last of them notifies, everything is in. In helix67 every
+/// follower has exactly one waker (its interior leader), so it wakes once per tick; interior
+/// leaders have their three primary leaders; primary leaders are woken by the planner.
+/// Physics is notified only by the agents that lead nobody (the leaves).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Topology {
+    /// Dense agent → the dense leaders that notify it (empty for primary leaders).
+    pub wakers: Vec<Vec<usize>>,
+    /// Dense agent → the dense agents it notifies.
+    pub wakees: Vec<Vec<usize>>,
+    /// Dense agent → the dense agents that subscribe to it.
+    pub followers: Vec<Vec<usize>>,
+    /// Dense agents that notify physics.
+    pub physics_wakers: Vec<usize>,
+}
+
+impl Topology {
+    /// Derives the topology of a formation.
+    pub fn new(f: &Formation) -> Self {
+        let n = f.len();
+        // ancestors[i][j]: j is a transitive leader of i. Dense order puts leaders first.
+        let mut ancestors = vec![vec![false; n]; n];
+        for i in 0..n {
+            for &l in &f.rows[i].leaders {
+                ancestors[i][l] = true;
+                let (head, tail) = ancestors.split_at_mut(i);
+                for (a, &b) in tail[0].iter_mut().zip(&head[l]) {
+                    *a |= b;
+                }
+            }
+        }
+        let mut wakers = vec![Vec::new(); n];
+        let mut wakees = vec![Vec::new(); n];
+        let mut followers = vec![Vec::new(); n];
+        for i in 0..n {
+            let leaders = &f.rows[i].leaders;
+            for &l in leaders {
+                followers[l].push(i);
+                let implied = leaders.iter().any(|&m| m != l && ancestors[m][l]);
+                if !implied {
+                    wakers[i].push(l);
+                    wakees[l].push(i);
+                }
+            }
+        }
+        let physics_wakers = (0..n).filter(|&j| followers[j].is_empty()).collect();
+        Self { wakers, wakees, followers, physics_wakers }
+    }
+
+    /// The most subscribers any agent's desired-jet service has (followers + physics).
+    pub fn max_fan_out(&self) -> usize {
+        self.followers.iter().map(|v| v.len()).max().unwrap_or(0) + 1
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_helix67_follower_is_woken_by_exactly_its_interior_leader() {
+        let (_, f) = mlcd_common::scenario::load(None).unwrap();
+        let t = Topology::new(&f);
+        for i in 0..f.len() {
+            match f.layer[i] {
+                1 => assert!(t.wakers[i].is_empty()),
+                2 => assert_eq!(t.wakers[i].len(), 3, "interior leader {} has no ordering among its leaders", f.ids[i]),
+                _ => {
+                    assert_eq!(t.wakers[i].len(), 1, "follower {}", f.ids[i]);
+                    assert_eq!(f.layer[t.wakers[i][0]], 2);
+                }
+            }
+        }
+        // Physics is woken by the leaves only: the 54 followers.
+        assert_eq!(t.physics_wakers.len(), 54);
+        assert!(t.physics_wakers.iter().all(|&j| f.layer[j] == 3));
+    }
+
+    #[test]
+    fn wakers_are_leaders_and_list_their_wakees() {
+        let (_, f) = mlcd_common::scenario::load(None).unwrap();
+        let t = Topology::new(&f);
+        for i in 0..f.len() {
+            for &w in &t.wakers[i] {
+                assert!(f.rows[i].leaders.contains(&w));
+                assert!(t.wakees[w].contains(&i));
+            }
+            for &l in &f.rows[i].leaders {
+                assert!(t.followers[l].contains(&i));
+            }
+        }
+    }
+}

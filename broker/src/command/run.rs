@@ -1,0 +1,631 @@
+//! `mlcd run`: the distributed swarm.
+//!
+//! 1. clean what crashed runs left (iceoryx2 dead-node cleanup, live runs untouched);
+//! 2. create the run's namespace (per-run root path + prefix), its config and every service,
+//!    sized from the scenario;
+//! 3. start planner, physics and one node per agent (process mode: N + 2 OS processes);
+//! 4. wait until every node has opened every port, record the service graph, start the clock;
+//! 5. record every tick from what arrives over iceoryx2 (the planner's α/s and the physics
+//!    telemetry) through the same recorder as `mlcd sim`, acknowledging each tick in lockstep;
+//! 6. stop every node, write the run directory, remove the namespace.
+//!
+//! Ctrl-C (SIGINT/SIGTERM) stops every node, writes what was gathered and exits 1.
+
+use crate::cli::{ClockArg, ModeArg, RunCmdArgs};
+use crate::error::{CliError, CmdResult};
+use crate::launch::namespace::{self, Namespace};
+use crate::launch::nodes::{self, Fleet, Mode};
+use crate::launch::services::{self, Services};
+use crate::record::{write_atomic, Staged, VehicleRecorder};
+use anyhow::anyhow;
+use hdrhistogram::Histogram;
+use iceoryx2::prelude::*;
+use mlcd_agents::ipc::{self, Profile, Svc, Woke};
+use mlcd_agents::{Clock, RunSpec, StopFlag, Topology};
+use mlcd_common::formation::Formation;
+use mlcd_common::naming::node_names;
+use mlcd_common::scenario::Scenario;
+use mlcd_common::telemetry::{TickRecord, VehicleSample};
+use mlcd_common::wire::{control, monotonic_ns, AckMsg, ControlMsg, PlanMsg};
+use serde_json::{json, Value};
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+/// Lockstep: ticks the planner may run ahead of the last recorded tick. Two keeps the
+/// planner, the agents and physics busy in parallel on two cores; the subscriber buffers are
+/// sized to hold it (`runtime.subscriber_buffer` is raised to `window + 1` if smaller).
+pub const LOCKSTEP_WINDOW: u64 = 2;
+
+/// Everything `run` needs, independent of clap (bench uses it too).
+#[derive(Debug, Clone)]
+pub struct RunOptions {
+    /// processes or threads.
+    pub mode: Mode,
+    /// lockstep or realtime.
+    pub clock: Clock,
+    /// Busy-poll.
+    pub poll: bool,
+    /// Output directory.
+    pub out: PathBuf,
+    /// agents.csv rate.
+    pub log_hz: f64,
+    /// Show a progress bar.
+    pub progress: bool,
+}
+
+/// Runs `mlcd run`.
+pub fn run(args: &RunCmdArgs) -> CmdResult {
+    let (mut sc, f) = super::load_run(&args.run)?;
+    if let Some(r) = args.rate {
+        if !r.is_finite() || r <= 0.0 {
+            return Err(CliError::bad(anyhow!("--rate must be a positive number of Hz, got {r}")));
+        }
+        sc.planner.rate_hz = r;
+        sc.validate()?;
+    }
+    if let Some(h) = args.log_hz {
+        if !h.is_finite() || h <= 0.0 {
+            return Err(CliError::bad(anyhow!("--log-hz must be a positive number, got {h}")));
+        }
+    }
+    let opts = RunOptions {
+        mode: match args.mode {
+            ModeArg::Process => Mode::Process,
+            ModeArg::Thread => Mode::Thread,
+        },
+        clock: match args.clock {
+            ClockArg::Lockstep => Clock::Lockstep,
+            ClockArg::Realtime => Clock::Realtime,
+        },
+        poll: args.poll,
+        out: args.run.out.clone(),
+        log_hz: args.log_hz.unwrap_or(sc.runtime.log_hz),
+        progress: true,
+    };
+    let outcome = run_swarm(&sc, &f, &opts)?;
+    if outcome.interrupted {
+        eprintln!("mlcd: run interrupted after {} of {} ticks; what was gathered is in {}", outcome.ticks, outcome.planned, opts.out.display());
+        return Ok(crate::exit_codes::RUN_FAILED);
+    }
+    eprintln!(
+        "mlcd: {} ticks in {:.2} s wall ({} mode, {} clock, {} processes); results in {}",
+        outcome.ticks,
+        outcome.wall_s,
+        opts.mode.name(),
+        opts.clock.name(),
+        outcome.processes,
+        opts.out.display()
+    );
+    Ok(crate::exit_codes::SUCCESS)
+}
+
+/// What a swarm run did.
+#[derive(Debug, Clone)]
+pub struct Outcome {
+    /// Ticks recorded.
+    pub ticks: u64,
+    /// Ticks planned.
+    pub planned: u64,
+    /// Ctrl-C / SIGTERM.
+    pub interrupted: bool,
+    /// Wall time of the clock (start → last tick recorded), s.
+    pub wall_s: f64,
+    /// OS processes of the run (broker included).
+    pub processes: usize,
+    /// The summary written.
+    pub summary: Value,
+}
+
+/// Per-tick latency statistics (ns histograms, reported in µs).
+struct Latency {
+    layers: Vec<Histogram<u64>>,
+    hops: Vec<Histogram<u64>>,
+    e2e: Histogram<u64>,
+    wakeups: Histogram<u64>,
+}
+
+fn hist() -> Histogram<u64> {
+    // 1 ns … 1000 s at 3 significant digits; the bounds are constants, so this cannot fail.
+    match Histogram::new_with_bounds(1, 1_000_000_000_000, 3) {
+        Ok(h) => h,
+        Err(e) => unreachable!("constant histogram bounds: {e}"),
+    }
+}
+
+fn hist_json(h: &Histogram<u64>) -> Value {
+    if h.is_empty() {
+        return json!({ "count": 0 });
+    }
+    let us = |v: u64| v as f64 / 1000.0;
+    json!({
+        "p50": us(h.value_at_quantile(0.5)),
+        "p90": us(h.value_at_quantile(0.9)),
+        "p99": us(h.value_at_quantile(0.99)),
+        "p999": us(h.value_at_quantile(0.999)),
+        "max": us(h.max()),
+        "mean": h.mean() / 1000.0,
+        "count": h.len(),
+    })
+}
+
+fn count_json(h: &Histogram<u64>) -> Value {
+    if h.is_empty() {
+        return json!({ "count": 0 });
+    }
+    json!({
+        "p50": h.value_at_quantile(0.5),
+        "p99": h.value_at_quantile(0.99),
+        "max": h.max(),
+        "mean": h.mean(),
+        "count": h.len(),
+    })
+}
+
+impl Latency {
+    fn new(n_layers: u32) -> Self {
+        Self {
+            layers: (0..n_layers).map(|_| hist()).collect(),
+            hops: (0..n_layers).map(|_| hist()).collect(),
+            e2e: hist(),
+            wakeups: hist(),
+        }
+    }
+
+    /// Planner publish → layer L's last agent published; per agent: its publish − its last
+    /// input's publish (a hop); planner publish → physics had every jet.
+    fn add(&mut self, f: &Formation, tick: u64, origin: u64, received: u64, pubs: &[(u64, u64)], wakeups: u32) {
+        if origin == 0 {
+            return;
+        }
+        let mut layer_max = vec![0u64; self.layers.len()];
+        for i in 0..f.len() {
+            let (jt, p) = pubs[i];
+            if jt != tick {
+                continue;
+            }
+            let l = (f.layer[i] - 1) as usize;
+            layer_max[l] = layer_max[l].max(p.saturating_sub(origin));
+            let input = if f.rows[i].leaders.is_empty() {
+                origin
+            } else {
+                f.rows[i].leaders.iter().map(|&j| pubs[j].1).max().unwrap_or(origin)
+            };
+            let _ = self.hops[l].record(p.saturating_sub(input).max(1));
+        }
+        for (h, v) in self.layers.iter_mut().zip(layer_max) {
+            let _ = h.record(v.max(1));
+        }
+        let _ = self.e2e.record(received.saturating_sub(origin).max(1));
+        let _ = self.wakeups.record(u64::from(wakeups).max(1));
+    }
+
+    fn json(&self) -> Value {
+        let layers: serde_json::Map<String, Value> =
+            self.layers.iter().enumerate().map(|(l, h)| ((l + 1).to_string(), hist_json(h))).collect();
+        let hops: serde_json::Map<String, Value> =
+            self.hops.iter().enumerate().map(|(l, h)| ((l + 1).to_string(), hist_json(h))).collect();
+        json!({ "layers": layers, "hop": hops, "end_to_end": hist_json(&self.e2e) })
+    }
+}
+
+/// The α/s half of the records: alpha.csv and plan.csv (temporary writer until the
+/// reference's planner recorder is on main; same columns as `mlcd plan`).
+struct PlanRecorder {
+    alpha: Staged,
+    solve_us: Histogram<u64>,
+}
+
+impl PlanRecorder {
+    fn create(dir: &Path, n_pl: usize) -> Result<Self, CliError> {
+        let mut alpha = Staged::create(dir, "alpha.csv").map_err(CliError::failed)?;
+        let mut head = String::from("t");
+        for l in 1..=n_pl {
+            head.push_str(&format!(",alpha_qp_{l}"));
+        }
+        for l in 1..=n_pl {
+            head.push_str(&format!(",alpha_{l}"));
+        }
+        alpha.line(format_args!("{head}")).map_err(CliError::failed)?;
+        Ok(Self { alpha, solve_us: hist() })
+    }
+
+    fn record(&mut self, p: &PlanMsg) -> Result<(), CliError> {
+        let mut row = format!("{}", p.t);
+        for a in p.alpha_qp() {
+            row.push_str(&format!(",{a}"));
+        }
+        for a in p.alpha() {
+            row.push_str(&format!(",{}", a[0]));
+        }
+        self.alpha.line(format_args!("{row}")).map_err(CliError::failed)?;
+        let _ = self.solve_us.record(((p.solve_us * 1000.0) as u64).max(1));
+        Ok(())
+    }
+}
+
+/// Runs one swarm and writes its run directory. Used by `mlcd run` and `mlcd bench latency`.
+pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outcome, CliError> {
+    let out = &opts.out;
+    for d in [out.clone(), out.join("logs"), out.join("profile")] {
+        std::fs::create_dir_all(&d).map_err(|e| CliError::bad(anyhow!("unable to create {}: {e}", d.display())))?;
+    }
+    let base = mlcd_common::naming::RunNamespace::base_dir();
+    let cleaned = namespace::clean_stale(&base);
+    let nsp = Namespace::create().map_err(CliError::failed)?;
+    let topo = Topology::new(f);
+    let limits = services::limits(sc, f, &topo, LOCKSTEP_WINDOW);
+    let cfg = nsp.ns.config(&limits).map_err(CliError::failed)?;
+    nsp.ns.write_config(&cfg).map_err(CliError::failed)?;
+    let spec = RunSpec {
+        scenario: sc.clone(),
+        namespace: nsp.ns.clone(),
+        limits,
+        clock: opts.clock,
+        poll: opts.poll,
+        ticks: sc.ticks(),
+        window: LOCKSTEP_WINDOW,
+        out: out.clone(),
+    };
+    let spec_file = RunSpec::file(&nsp.ns);
+    spec.write(&spec_file).map_err(CliError::failed)?;
+    // The broker is a node of the run like any other: the run's config goes global first.
+    nsp.ns.install_global().map_err(CliError::failed)?;
+
+    let result = fly(sc, f, &topo, &spec, &spec_file, opts, &cleaned);
+    let alive = nsp.remove();
+    if alive > 0 {
+        eprintln!("mlcd: warning: {alive} iceoryx2 nodes of the run were still alive at the end; namespace kept");
+    }
+    result
+}
+
+#[allow(clippy::too_many_arguments)]
+fn fly(
+    sc: &Scenario,
+    f: &Formation,
+    topo: &Topology,
+    spec: &RunSpec,
+    spec_file: &Path,
+    opts: &RunOptions,
+    cleaned: &namespace::CleanReport,
+) -> Result<Outcome, CliError> {
+    let out = &opts.out;
+    let node_name = NodeName::new(node_names::BROKER).map_err(|e| CliError::failed(anyhow!("{e:?}")))?;
+    let node = NodeBuilder::new()
+        .name(&node_name)
+        .config(&spec.namespace.config(&spec.limits).map_err(CliError::failed)?)
+        .create::<Svc>()
+        .map_err(|e| CliError::failed(anyhow!("unable to create the broker's iceoryx2 node: {e:?}")))?;
+    let svc = Services::create(&node, spec, f, topo).map_err(CliError::failed)?;
+    let ws = WaitSetBuilder::new().create::<Svc>().map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
+    let _g = ws.attach_notification(&svc.wake).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
+    let _gi = ws
+        .attach_interval(Duration::from_millis(100))
+        .map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
+
+    let kinds = nodes::kinds(&f.ids);
+    let t_launch = Instant::now();
+    let mut fleet = Fleet::start(opts.mode, spec, spec_file, &out.join("logs"), &kinds).map_err(CliError::failed)?;
+    let expected = kinds.len();
+    let never = StopFlag::new();
+    let mut prof = Profile::default();
+    let mut interrupted = false;
+    let mut failure: Option<String> = None;
+
+    // Wait until every node has opened every port.
+    let ready_guard = Duration::from_secs_f64(60.0 + 0.5 * expected as f64);
+    while svc.ready_nodes() < expected {
+        if ipc::wait_once(&node, &ws, false, None, &never, &mut prof).map_err(CliError::failed)? == Woke::Terminate {
+            interrupted = true;
+            break;
+        }
+        let _ = svc.wake.try_wait(|_| {});
+        if let Some(why) = fleet.poll() {
+            failure = Some(format!("while starting: {why}"));
+            break;
+        }
+        if t_launch.elapsed() > ready_guard {
+            failure = Some(format!(
+                "only {} of {expected} nodes opened their ports within {:.0} s",
+                svc.ready_nodes(),
+                ready_guard.as_secs_f64()
+            ));
+            break;
+        }
+    }
+    let startup_s = t_launch.elapsed().as_secs_f64();
+    let graph = svc.graph(f);
+    let pids = fleet.pids();
+    // OS processes that run nodes: N + 2 children in process mode, the broker in thread mode.
+    let processes = if opts.mode == Mode::Process { pids.len() } else { 1 };
+    let _ = write_atomic(
+        out,
+        "services.json",
+        &serde_json::to_string_pretty(&json!({
+            "run_id": spec.namespace.run_id,
+            "mode": opts.mode.name(),
+            "broker_pid": std::process::id(),
+            "pids": kinds.iter().zip(pids.iter()).map(|(k, p)| json!({"node": k.node_name(), "pid": p})).collect::<Vec<_>>(),
+            "graph": graph,
+        }))
+        .unwrap_or_default(),
+    );
+
+    let mut vrec = VehicleRecorder::create(out, sc, f, opts.log_hz).map_err(CliError::failed)?;
+    let mut prec = PlanRecorder::create(out, f.n_pl())?;
+    let mut lat = Latency::new(f.n_layers);
+    let planned = spec.ticks;
+    let mut recorded: u64 = 0;
+    let mut plans: VecDeque<PlanMsg> = VecDeque::new();
+    let mut rec = TickRecord { vehicles: vec![VehicleSample::default(); f.len()], ..TickRecord::default() };
+    let mut pubs = vec![(0u64, 0u64); f.len()];
+    let mut stale_total = 0u64;
+    let mut dropped_telemetry = 0u64;
+    let bar = if opts.progress && failure.is_none() && !interrupted {
+        let b = indicatif::ProgressBar::new(planned);
+        b.set_style(
+            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} ticks {per_sec} eta {eta}")
+                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+        );
+        Some(b)
+    } else {
+        None
+    };
+    let t_start = Instant::now();
+    let mut last_poll = Instant::now();
+    let lockstep = spec.clock == Clock::Lockstep;
+    if failure.is_none() && !interrupted {
+        svc.send_control(ControlMsg { kind: control::START, target: 0, tick: 0, ns: monotonic_ns() })
+            .map_err(CliError::failed)?;
+        // Deadlock guard only: no tick for this long means something is wrong.
+        let stall_guard = Duration::from_secs(120);
+        let mut last_progress = Instant::now();
+        'run: while recorded < planned {
+            if ipc::wait_once(&node, &ws, false, None, &never, &mut prof).map_err(CliError::failed)? == Woke::Terminate {
+                interrupted = true;
+                break;
+            }
+            let _ = svc.wake.try_wait(|_| {});
+            while let Some(p) = svc.plan_sub.receive().map_err(|e| CliError::failed(anyhow!("receive plan: {e:?}")))? {
+                plans.push_back(*p.payload());
+            }
+            while let Some(s) = svc
+                .telemetry_sub
+                .receive()
+                .map_err(|e| CliError::failed(anyhow!("receive telemetry: {e:?}")))?
+            {
+                let h = *s.user_header();
+                if h.tick != recorded {
+                    if lockstep || h.tick < recorded {
+                        failure = Some(format!("telemetry lost: expected tick {recorded}, received {}", h.tick));
+                        break 'run;
+                    }
+                    dropped_telemetry += h.tick - recorded;
+                }
+                // The plan of this tick arrived before its telemetry (causality); skip older.
+                while plans.front().is_some_and(|p| p.tick < h.tick) {
+                    plans.pop_front();
+                }
+                let Some(plan) = plans.pop_front().filter(|p| p.tick == h.tick) else {
+                    failure = Some(format!("no plan message for tick {} (plan samples lost?)", h.tick));
+                    break 'run;
+                };
+                rec.k = h.tick;
+                rec.t = h.t;
+                rec.err_max = h.err_max;
+                rec.err_mean = h.err_mean;
+                rec.min_distance = h.min_distance;
+                rec.min_pair = (h.reserved >> 16, h.reserved & 0xffff);
+                for (i, v) in s.payload().iter().enumerate().take(f.len()) {
+                    rec.vehicles[i] =
+                        VehicleSample { des: v.des, pos: v.pos, err: v.err, rotors: v.rotors, thrust: v.thrust, faults: v.fault, _pad: 0 };
+                    pubs[i] = (v.jet_tick, v.published_ns);
+                }
+                drop(s);
+                stale_total += u64::from(h.stale);
+                prec.record(&plan)?;
+                vrec.record(&rec, &plan.s()).map_err(CliError::failed)?;
+                if h.tick > 0 {
+                    lat.add(f, h.tick, h.origin_ns, h.received_ns, &pubs, h.wakeups);
+                }
+                recorded = h.tick + 1;
+                if lockstep {
+                    svc.ack_pub
+                        .send_copy(AckMsg { tick: h.tick, ns: monotonic_ns() })
+                        .map_err(|e| CliError::failed(anyhow!("send ack: {e:?}")))?;
+                    svc.planner_notify.notify().map_err(|e| CliError::failed(anyhow!("notify planner: {e:?}")))?;
+                }
+                last_progress = Instant::now();
+            }
+            if let Some(b) = &bar {
+                b.set_position(recorded);
+            }
+            if last_poll.elapsed() > Duration::from_millis(100) {
+                last_poll = Instant::now();
+                if let Some(why) = fleet.poll() {
+                    failure = Some(why);
+                    break;
+                }
+                if last_progress.elapsed() > stall_guard {
+                    failure = Some(format!("no tick recorded for {} s (stuck at tick {recorded})", stall_guard.as_secs()));
+                    break;
+                }
+            }
+        }
+    }
+    let wall_s = t_start.elapsed().as_secs_f64();
+    if let Some(b) = &bar {
+        b.finish_and_clear();
+    }
+    // Stop every node and wait for them (control STOP; SIGTERM / SIGKILL only as fallback).
+    let _ = svc.send_control(ControlMsg { kind: control::STOP, target: 0, tick: recorded, ns: monotonic_ns() });
+    if opts.mode == Mode::Thread && interrupted {
+        fleet.stop_threads();
+    }
+    let t_stop = Instant::now();
+    fleet.wait_all(Duration::from_secs(5));
+    let shutdown_s = t_stop.elapsed().as_secs_f64();
+    if failure.is_none() && !interrupted {
+        if let Some(why) = fleet.poll() {
+            failure = Some(why);
+        }
+    }
+
+    let vehicles = vrec.finish().map_err(CliError::failed)?;
+    prec.alpha.commit().map_err(CliError::failed)?;
+    let profiles = collect_profiles(out, &fleet);
+    let summary = summary_json(SummaryParts {
+        sc,
+        f,
+        opts,
+        vehicles,
+        latency: lat.json(),
+        wakeups: count_json(&lat.wakeups),
+        solve_us: hist_json(&prec.solve_us),
+        recorded,
+        planned,
+        interrupted,
+        failure: failure.clone(),
+        wall_s,
+        startup_s,
+        shutdown_s,
+        processes,
+        profiles,
+        stale: stale_total,
+        dropped_telemetry,
+        cleaned,
+        run_id: &spec.namespace.run_id,
+    });
+    write_atomic(out, "summary.json", &serde_json::to_string_pretty(&summary).unwrap_or_default())
+        .map_err(CliError::failed)?;
+    if let Some(why) = failure {
+        return Err(CliError::failed(anyhow!("the run failed after {recorded} of {planned} ticks: {why}")));
+    }
+    Ok(Outcome { ticks: recorded, planned, interrupted, wall_s, processes, summary })
+}
+
+fn collect_profiles(out: &Path, fleet: &Fleet) -> Vec<Profile> {
+    let mut v = fleet.profiles.clone();
+    if let Ok(rd) = std::fs::read_dir(out.join("profile")) {
+        for e in rd.flatten() {
+            if let Some(p) = std::fs::read_to_string(e.path()).ok().and_then(|t| serde_json::from_str::<Profile>(&t).ok()) {
+                v.push(p);
+            }
+            let _ = std::fs::remove_file(e.path());
+        }
+    }
+    let _ = std::fs::remove_dir(out.join("profile"));
+    v
+}
+
+struct SummaryParts<'a> {
+    sc: &'a Scenario,
+    f: &'a Formation,
+    opts: &'a RunOptions,
+    vehicles: Value,
+    latency: Value,
+    wakeups: Value,
+    solve_us: Value,
+    recorded: u64,
+    planned: u64,
+    interrupted: bool,
+    failure: Option<String>,
+    wall_s: f64,
+    startup_s: f64,
+    shutdown_s: f64,
+    processes: usize,
+    profiles: Vec<Profile>,
+    stale: u64,
+    dropped_telemetry: u64,
+    cleaned: &'a namespace::CleanReport,
+    run_id: &'a str,
+}
+
+/// Where the time went, summed over node kinds.
+fn profile_json(f: &Formation, profiles: &[Profile]) -> Value {
+    let mut groups: std::collections::BTreeMap<String, (usize, Profile)> = Default::default();
+    for p in profiles {
+        let key = if let Some(id) = p.node.strip_prefix("agent-").and_then(|s| s.parse::<u32>().ok()) {
+            let layer = f.index.get(&id).map(|&i| f.layer[i]).unwrap_or(0);
+            format!("agents_layer_{layer}")
+        } else {
+            p.node.clone()
+        };
+        let e = groups.entry(key).or_default();
+        e.0 += 1;
+        e.1.wakeups += p.wakeups;
+        e.1.ticks = e.1.ticks.max(p.ticks);
+        e.1.wait_ns += p.wait_ns;
+        e.1.compute_ns += p.compute_ns;
+        e.1.cpu_ns += p.cpu_ns;
+        e.1.stale += p.stale;
+        e.1.skipped += p.skipped;
+    }
+    let m: serde_json::Map<String, Value> = groups
+        .into_iter()
+        .map(|(k, (n, p))| {
+            let ticks = p.ticks.max(1) as f64;
+            (
+                k,
+                json!({
+                    "nodes": n,
+                    "ticks": p.ticks,
+                    "wakeups": p.wakeups,
+                    "wakeups_per_tick_per_node": p.wakeups as f64 / ticks / n as f64,
+                    "cpu_s": p.cpu_ns as f64 * 1e-9,
+                    "cpu_us_per_tick_per_node": p.cpu_ns as f64 * 1e-3 / ticks / n as f64,
+                    "compute_us_per_tick_per_node": p.compute_ns as f64 * 1e-3 / ticks / n as f64,
+                    "wait_s": p.wait_ns as f64 * 1e-9,
+                    "stale": p.stale,
+                    "skipped": p.skipped,
+                }),
+            )
+        })
+        .collect();
+    Value::Object(m)
+}
+
+fn summary_json(p: SummaryParts<'_>) -> Value {
+    let mut v = json!({
+        "scenario": p.sc.scenario.name,
+        "origin": p.sc.origin,
+        "n_agents": p.f.len(),
+        "layers": p.f.n_layers,
+        "planner_rate_hz": p.sc.planner.rate_hz,
+        "vehicle_step": p.sc.vehicle.step,
+        "objective": p.sc.planner.objective.name(),
+        "constraints": p.sc.planner.constraints.name(),
+        "duration": p.sc.scenario.duration,
+        "ticks": p.recorded,
+        "ticks_planned": p.planned,
+        "complete": p.recorded == p.planned && p.failure.is_none() && !p.interrupted,
+    });
+    if let (Value::Object(m), Value::Object(veh)) = (&mut v, p.vehicles) {
+        m.extend(veh);
+        m.insert("mode".into(), json!(p.opts.mode.name()));
+        m.insert("clock".into(), json!(p.opts.clock.name()));
+        m.insert("poll".into(), json!(p.opts.poll));
+        m.insert("processes".into(), json!(p.processes));
+        m.insert("interrupted".into(), json!(p.interrupted));
+        m.insert("failure".into(), json!(p.failure));
+        m.insert("run_id".into(), json!(p.run_id));
+        m.insert("latency_us".into(), p.latency);
+        m.insert("physics_wakeups_per_tick".into(), p.wakeups);
+        m.insert("solve_us".into(), p.solve_us);
+        m.insert(
+            "timing".into(),
+            json!({
+                "wall_s": p.wall_s,
+                "startup_s": p.startup_s,
+                "shutdown_s": p.shutdown_s,
+                "real_time_factor": if p.wall_s > 0.0 { p.recorded as f64 / p.sc.planner.rate_hz / p.wall_s } else { 0.0 },
+            }),
+        );
+        m.insert("profile".into(), profile_json(p.f, &p.profiles));
+        m.insert("stale_inputs".into(), json!(p.stale));
+        m.insert("telemetry_dropped".into(), json!(p.dropped_telemetry));
+        m.insert("cleaned_stale_runs".into(), json!(p.cleaned.removed));
+    }
+    v
+}

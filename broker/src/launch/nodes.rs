@@ -1,0 +1,232 @@
+//! Starting the nodes of a run as OS processes (the `mlcd` binary re-executed as the hidden
+//! `mlcd node …`) or as threads of the broker, and supervising them.
+//!
+//! Children get `PR_SET_PDEATHSIG = SIGTERM`: if the broker dies, even by SIGKILL, the
+//! kernel asks every child to terminate; iceoryx2 reports it in their wait loops and they
+//! drop their ports cleanly. A child whose parent is already gone at start exits at once.
+
+use mlcd_agents::{run_node, NodeKind, Profile, RunSpec, StopFlag};
+use std::fs::File;
+use std::os::unix::process::CommandExt;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::thread::JoinHandle;
+
+/// How the nodes run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mode {
+    /// One OS process per node.
+    Process,
+    /// One thread per node, inside the broker.
+    Thread,
+}
+
+impl Mode {
+    /// The name used in files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Mode::Process => "process",
+            Mode::Thread => "thread",
+        }
+    }
+}
+
+/// Why nodes could not be started.
+#[derive(Debug, thiserror::Error)]
+pub enum LaunchError {
+    /// `current_exe` failed.
+    #[error("unable to find the mlcd executable to re-execute: {0}")]
+    Exe(std::io::Error),
+    /// Spawning failed.
+    #[error("unable to start node {node}: {source}")]
+    Spawn {
+        /// The node.
+        node: String,
+        /// Why.
+        source: std::io::Error,
+    },
+}
+
+enum Handle {
+    Process(Child),
+    Thread(Option<JoinHandle<Result<Profile, mlcd_agents::NodeError>>>),
+}
+
+/// One started node.
+pub struct Started {
+    /// What it runs.
+    pub kind: NodeKind,
+    handle: Handle,
+    /// Its log file (process mode).
+    pub log: Option<PathBuf>,
+    /// How it ended, once it has.
+    pub exit: Option<Result<(), String>>,
+}
+
+/// Every node of a run.
+pub struct Fleet {
+    /// The nodes, planner and physics first.
+    pub nodes: Vec<Started>,
+    stop: StopFlag,
+    /// Profiles returned by thread-mode nodes.
+    pub profiles: Vec<Profile>,
+}
+
+/// The node list of a run: planner, physics, then every agent in dense order.
+pub fn kinds(ids: &[u32]) -> Vec<NodeKind> {
+    let mut v = vec![NodeKind::Planner, NodeKind::Physics];
+    v.extend(ids.iter().map(|&id| NodeKind::Agent(id)));
+    v
+}
+
+/// The `mlcd node` arguments of a kind.
+pub fn node_args(kind: NodeKind) -> Vec<String> {
+    match kind {
+        NodeKind::Planner => vec!["planner".into()],
+        NodeKind::Physics => vec!["physics".into()],
+        NodeKind::Agent(id) => vec!["agent".into(), id.to_string()],
+    }
+}
+
+impl Fleet {
+    /// Starts every node. Process mode: `exe node --spec FILE <kind>` with stderr to
+    /// `<logs>/<node>.log`.
+    pub fn start(mode: Mode, spec: &RunSpec, spec_file: &Path, logs: &Path, kinds: &[NodeKind]) -> Result<Self, LaunchError> {
+        let stop = StopFlag::new();
+        let mut nodes = Vec::with_capacity(kinds.len());
+        let exe = if mode == Mode::Process { Some(std::env::current_exe().map_err(LaunchError::Exe)?) } else { None };
+        // SAFETY: getpid has no preconditions.
+        let broker_pid = unsafe { libc::getpid() };
+        for &kind in kinds {
+            let name = kind.node_name();
+            let started = match mode {
+                Mode::Process => {
+                    let log = logs.join(format!("{name}.log"));
+                    let err = File::create(&log).map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
+                    let mut cmd = Command::new(exe.as_ref().map(|p| p.as_os_str()).unwrap_or_default());
+                    cmd.arg("node").arg("--spec").arg(spec_file).args(node_args(kind));
+                    cmd.stdin(Stdio::null()).stdout(Stdio::null()).stderr(err);
+                    // SAFETY: prctl, getppid and _exit are async-signal-safe.
+                    unsafe {
+                        cmd.pre_exec(move || {
+                            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong, 0, 0, 0);
+                            if libc::getppid() != broker_pid {
+                                libc::_exit(3);
+                            }
+                            Ok(())
+                        });
+                    }
+                    let child = cmd.spawn().map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
+                    Started { kind, handle: Handle::Process(child), log: Some(log), exit: None }
+                }
+                Mode::Thread => {
+                    let spec = spec.clone();
+                    let stop = stop.clone();
+                    let h = std::thread::Builder::new()
+                        .name(name.clone())
+                        .spawn(move || run_node(&spec, kind, &stop))
+                        .map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
+                    Started { kind, handle: Handle::Thread(Some(h)), log: None, exit: None }
+                }
+            };
+            nodes.push(started);
+        }
+        Ok(Self { nodes, stop, profiles: Vec::new() })
+    }
+
+    /// OS process ids of the children (empty in thread mode).
+    pub fn pids(&self) -> Vec<u32> {
+        self.nodes
+            .iter()
+            .filter_map(|n| match &n.handle {
+                Handle::Process(c) => Some(c.id()),
+                Handle::Thread(_) => None,
+            })
+            .collect()
+    }
+
+    /// Collects the nodes that have ended; returns the first failure among them (a node that
+    /// ended with an error, or was killed, before being asked to stop).
+    pub fn poll(&mut self) -> Option<String> {
+        let mut failure = None;
+        for n in &mut self.nodes {
+            if n.exit.is_some() {
+                continue;
+            }
+            let ended: Option<Result<(), String>> = match &mut n.handle {
+                Handle::Process(c) => match c.try_wait() {
+                    Ok(Some(st)) if st.success() => Some(Ok(())),
+                    Ok(Some(st)) => Some(Err(format!("exited with {st}"))),
+                    Ok(None) => None,
+                    Err(e) => Some(Err(format!("cannot be waited for: {e}"))),
+                },
+                Handle::Thread(h) => {
+                    if h.as_ref().is_some_and(|h| h.is_finished()) {
+                        let Some(h) = h.take() else { unreachable!("checked") };
+                        Some(match h.join() {
+                            Ok(Ok(p)) => {
+                                self.profiles.push(p);
+                                Ok(())
+                            }
+                            Ok(Err(e)) => Err(e.to_string()),
+                            Err(_) => Err("panicked".into()),
+                        })
+                    } else {
+                        None
+                    }
+                }
+            };
+            if let Some(r) = ended {
+                if let Err(why) = &r {
+                    if failure.is_none() {
+                        let hint = n.log.as_ref().map(|l| format!(" (its stderr is in {})", l.display())).unwrap_or_default();
+                        failure = Some(format!("node {} {why}{hint}", n.kind.node_name()));
+                    }
+                }
+                n.exit = Some(r);
+            }
+        }
+        failure
+    }
+
+    /// Number of nodes still running.
+    pub fn running(&self) -> usize {
+        self.nodes.iter().filter(|n| n.exit.is_none()).count()
+    }
+
+    /// Thread mode: sets the stop flag every node checks at each wake-up.
+    pub fn stop_threads(&self) {
+        self.stop.set();
+    }
+
+    /// Process mode: sends `sig` to every child still running.
+    pub fn signal(&self, sig: libc::c_int) {
+        for n in &self.nodes {
+            if let (Handle::Process(c), None) = (&n.handle, &n.exit) {
+                // SAFETY: kill with a pid we spawned and have not yet reaped.
+                unsafe { libc::kill(c.id() as libc::pid_t, sig) };
+            }
+        }
+    }
+
+    /// Waits until every node has ended: control STOP was already sent; after `grace` the
+    /// stragglers get SIGTERM (and the thread stop flag), after `2·grace` SIGKILL.
+    pub fn wait_all(&mut self, grace: std::time::Duration) {
+        let t0 = std::time::Instant::now();
+        let mut termed = false;
+        let mut killed = false;
+        while self.running() > 0 {
+            self.poll();
+            if !termed && t0.elapsed() > grace {
+                self.stop_threads();
+                self.signal(libc::SIGTERM);
+                termed = true;
+            }
+            if !killed && t0.elapsed() > 2 * grace {
+                self.signal(libc::SIGKILL);
+                killed = true;
+            }
+            std::thread::sleep(std::time::Duration::from_millis(5));
+        }
+    }
+}

@@ -1,0 +1,244 @@
+//! The broker creates every service of a run, sized from the scenario's real fan-out;
+//! nodes only open them, so a wrong payload type or capacity fails at start-up.
+
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::{event, publish_subscribe};
+use mlcd_agents::ipc::{events, Svc};
+use mlcd_agents::{RunSpec, Topology};
+use mlcd_common::formation::Formation;
+use mlcd_common::naming::{topics, ServiceLimits};
+use mlcd_common::scenario::Scenario;
+use mlcd_common::wire::{AckMsg, ControlMsg, JetMsg, PlanMsg, TelemetryHeader, VehicleWire};
+
+/// Spare subscribers/notifiers/listeners per service: room for a restarted node (issue 5)
+/// and for introspection tools, at no cost (sparse shared memory).
+pub const SPARE: usize = 2;
+
+/// Telemetry samples the broker buffers (it may fall behind physics briefly in realtime).
+pub const TELEMETRY_BUFFER: usize = 64;
+
+/// The service limits of a run: the largest fan-out, the node count, the buffer.
+pub fn limits(sc: &Scenario, f: &Formation, topo: &Topology, window: u64) -> ServiceLimits {
+    let n = f.len();
+    let buffer = sc.runtime.subscriber_buffer.max(window as usize + 1);
+    ServiceLimits {
+        // control has N + 2 subscribers; the biggest agent fan-out is far below.
+        max_subscribers: (n + 2).max(topo.max_fan_out()).max(f.n_pl() + 1) + SPARE,
+        max_publishers: 1 + SPARE,
+        max_nodes: n + 3 + SPARE,
+        max_listeners: n + 2 + SPARE,
+        max_notifiers: n + 2 + SPARE,
+        buffer,
+        creation_timeout_s: sc.runtime.creation_timeout_s,
+    }
+}
+
+/// Error of creating the run's services.
+#[derive(Debug, thiserror::Error)]
+#[error("unable to {what}: {reason}")]
+pub struct ServiceError {
+    what: String,
+    reason: String,
+}
+
+fn err<E: std::fmt::Debug>(what: impl std::fmt::Display) -> impl FnOnce(E) -> ServiceError {
+    let what = what.to_string();
+    move |e| ServiceError { what, reason: format!("{e:?}") }
+}
+
+/// Every service of the run, held open by the broker, and the broker's own ports.
+pub struct Services {
+    /// Agent desired-jet services (dense order).
+    pub desired: Vec<publish_subscribe::PortFactory<Svc, JetMsg, ()>>,
+    /// Agent wake-up events (dense order).
+    pub agent_wake: Vec<event::PortFactory<Svc>>,
+    /// The plan.
+    pub plan: publish_subscribe::PortFactory<Svc, PlanMsg, ()>,
+    /// Physics telemetry.
+    pub telemetry: publish_subscribe::PortFactory<Svc, [VehicleWire], TelemetryHeader>,
+    /// Acks.
+    pub ack: publish_subscribe::PortFactory<Svc, AckMsg, ()>,
+    /// Control messages.
+    pub control: publish_subscribe::PortFactory<Svc, ControlMsg, ()>,
+    /// Other events: planner, physics, broker wake-ups and control.
+    pub events: Vec<event::PortFactory<Svc>>,
+    /// Broker: plan subscriber.
+    pub plan_sub: Subscriber<Svc, PlanMsg, ()>,
+    /// Broker: telemetry subscriber.
+    pub telemetry_sub: Subscriber<Svc, [VehicleWire], TelemetryHeader>,
+    /// Broker: ack publisher.
+    pub ack_pub: Publisher<Svc, AckMsg, ()>,
+    /// Broker: notifies the planner of acks.
+    pub planner_notify: Notifier<Svc>,
+    /// Broker: control publisher.
+    pub control_pub: Publisher<Svc, ControlMsg, ()>,
+    /// Broker: wakes every node for a control message.
+    pub control_notify: Notifier<Svc>,
+    /// Broker: its wake-up listener (telemetry and readiness).
+    pub wake: Listener<Svc>,
+}
+
+impl Services {
+    /// Creates every service of the run with the limits of `spec`.
+    pub fn create(node: &Node<Svc>, spec: &RunSpec, f: &Formation, topo: &Topology) -> Result<Self, ServiceError> {
+        let l = &spec.limits;
+        let n = f.len();
+        let buf = spec.scenario.runtime.subscriber_buffer.max(spec.window as usize + 1);
+        let dead = EventId::new(events::NOTIFIER_DEAD);
+        let mut desired = Vec::with_capacity(n);
+        let mut agent_wake = Vec::with_capacity(n);
+        for i in 0..n {
+            let id = f.ids[i];
+            let subs = topo.followers[i].len() + 1 + SPARE;
+            desired.push(
+                node.service_builder(&topics::desired(id))
+                    .publish_subscribe::<JetMsg>()
+                    .max_publishers(1 + SPARE)
+                    .max_subscribers(subs)
+                    .max_nodes(subs + 2 + SPARE)
+                    .subscriber_max_buffer_size(buf)
+                    .subscriber_max_borrowed_samples(2)
+                    .history_size(0)
+                    .create()
+                    .map_err(err(format_args!("create service {}", topics::desired(id).as_str())))?,
+            );
+            let notifiers = topo.wakers[i].len().max(1) + SPARE;
+            agent_wake.push(
+                node.service_builder(&topics::agent_wake(id))
+                    .event()
+                    .max_listeners(1 + SPARE)
+                    .max_notifiers(notifiers)
+                    .max_nodes(notifiers + 2 + SPARE)
+                    .notifier_dead_event(dead)
+                    .create()
+                    .map_err(err(format_args!("create event {}", topics::agent_wake(id).as_str())))?,
+            );
+        }
+        let plan = node
+            .service_builder(&topics::plan())
+            .publish_subscribe::<PlanMsg>()
+            .max_publishers(1 + SPARE)
+            .max_subscribers(f.n_pl() + 1 + SPARE)
+            .max_nodes(f.n_pl() + 3 + SPARE)
+            .subscriber_max_buffer_size(l.buffer)
+            .subscriber_max_borrowed_samples(2)
+            .create()
+            .map_err(err("create the plan service"))?;
+        let telemetry = node
+            .service_builder(&topics::telemetry())
+            .publish_subscribe::<[VehicleWire]>()
+            .user_header::<TelemetryHeader>()
+            .max_publishers(1 + SPARE)
+            .max_subscribers(1 + SPARE)
+            .max_nodes(2 + SPARE)
+            .subscriber_max_buffer_size(TELEMETRY_BUFFER)
+            .subscriber_max_borrowed_samples(2)
+            .create()
+            .map_err(err("create the telemetry service"))?;
+        let ack = node
+            .service_builder(&topics::ack())
+            .publish_subscribe::<AckMsg>()
+            .max_publishers(1 + SPARE)
+            .max_subscribers(1 + SPARE)
+            .max_nodes(2 + SPARE)
+            .subscriber_max_buffer_size(l.buffer)
+            .create()
+            .map_err(err("create the ack service"))?;
+        let control = node
+            .service_builder(&topics::control())
+            .publish_subscribe::<ControlMsg>()
+            .max_publishers(1 + SPARE)
+            .max_subscribers(n + 2 + SPARE)
+            .max_nodes(n + 3 + SPARE)
+            .subscriber_max_buffer_size(l.buffer)
+            .create()
+            .map_err(err("create the control service"))?;
+        let mut events_v = Vec::new();
+        let mk = |name: ServiceName, listeners: usize, notifiers: usize| {
+            node.service_builder(&name)
+                .event()
+                .max_listeners(listeners)
+                .max_notifiers(notifiers)
+                .max_nodes(listeners + notifiers + 1)
+                .notifier_dead_event(dead)
+                .create()
+                .map_err(err(format_args!("create event {}", name.as_str())))
+        };
+        let control_ev = mk(topics::control(), n + 2 + SPARE, 1 + SPARE)?;
+        let planner_wake = mk(topics::planner_wake(), 1 + SPARE, 1 + SPARE)?;
+        let physics_wake = mk(topics::physics_wake(), 1 + SPARE, topo.physics_wakers.len() + SPARE)?;
+        let broker_wake = mk(topics::broker_wake(), 1 + SPARE, n + 2 + SPARE)?;
+
+        let plan_sub = plan.subscriber_builder().buffer_size(l.buffer).create().map_err(err("subscribe to the plan"))?;
+        let telemetry_sub = telemetry
+            .subscriber_builder()
+            .buffer_size(TELEMETRY_BUFFER)
+            .create()
+            .map_err(err("subscribe to telemetry"))?;
+        let ack_pub = ack.publisher_builder().create().map_err(err("publish acks"))?;
+        let planner_notify = planner_wake.notifier_builder().create().map_err(err("notify the planner"))?;
+        let control_pub = control.publisher_builder().create().map_err(err("publish control"))?;
+        let control_notify = control_ev.notifier_builder().create().map_err(err("notify control"))?;
+        let wake = broker_wake.listener_builder().create().map_err(err("listen to my wake-ups"))?;
+        events_v.extend([control_ev, planner_wake, physics_wake, broker_wake]);
+        Ok(Self {
+            desired,
+            agent_wake,
+            plan,
+            telemetry,
+            ack,
+            control,
+            events: events_v,
+            plan_sub,
+            telemetry_sub,
+            ack_pub,
+            planner_notify,
+            control_pub,
+            control_notify,
+            wake,
+        })
+    }
+
+    /// Number of nodes that have opened every port (each opens its control subscriber last).
+    pub fn ready_nodes(&self) -> usize {
+        self.control.dynamic_config().number_of_subscribers()
+    }
+
+    /// Sends a control message to every node and wakes them.
+    pub fn send_control(&self, msg: ControlMsg) -> Result<(), ServiceError> {
+        self.control_pub.send_copy(msg).map_err(err("send a control message"))?;
+        self.control_notify.notify_with_custom_event_id(EventId::new(events::CONTROL)).map_err(err("notify control"))?;
+        Ok(())
+    }
+
+    /// The service graph as iceoryx2 reports it: for every agent, the node names
+    /// subscribed to its desired jet (the port names are the node names).
+    pub fn graph(&self, f: &Formation) -> serde_json::Value {
+        let mut out = serde_json::Map::new();
+        for (i, svc) in self.desired.iter().enumerate() {
+            let mut subs = Vec::new();
+            svc.dynamic_config().list_subscribers(|d| {
+                subs.push(d.subscriber_name.as_str().to_string());
+                CallbackProgression::Continue
+            });
+            let mut pubs = 0usize;
+            svc.dynamic_config().list_publishers(|_| {
+                pubs += 1;
+                CallbackProgression::Continue
+            });
+            subs.sort();
+            out.insert(f.ids[i].to_string(), serde_json::json!({ "subscribers": subs, "publishers": pubs }));
+        }
+        let mut plan_subs = Vec::new();
+        self.plan.dynamic_config().list_subscribers(|d| {
+            plan_subs.push(d.subscriber_name.as_str().to_string());
+            CallbackProgression::Continue
+        });
+        plan_subs.sort();
+        serde_json::json!({ "desired": out, "plan": { "subscribers": plan_subs } })
+    }
+}
