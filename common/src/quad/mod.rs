@@ -1,8 +1,94 @@
 //! The quadcopter: parameters, plant, input–output feedback-linearizing controller, RK4.
 //!
-//! See `shared/docs/quadcopter.md` for the model this implements and its sanity values.
+//! See `shared/docs/quadcopter.md` for the model this implements and its sanity values; section
+//! numbers (§n) below are that document's. The paper (Uppaluru & Rastgoftar) gives no vehicle
+//! equation: it only names a feedback-linearizing low-level controller.
+//!
+//! - [`model`]: the 14-state plant (§2–§3): r, ṙ, η = (φ, θ, ψ), ω, thrust p and ṗ;
+//! - [`mixer`]: rotor mixing and its inverse (§3);
+//! - [`controller`]: the input–output linearization with outputs x, y, z, ψ (§4);
+//! - [`Vehicle`]: plant + controller in closed loop, RK4 with the controller at every stage (§7),
+//!   flat or hover initialisation (§5).
+//!
+//! ```
+//! use mlcd_common::quad::{Vehicle, VehicleConfig};
+//! use mlcd_common::trajectory::Trajectory;
+//! let (cfg, helix) = (VehicleConfig::default(), Trajectory::default());
+//! let mut quad = Vehicle::new(&cfg, &helix.jet(0.0))?;
+//! let desired = |t: f64| helix.jet(t);
+//! for n in 0..100 {
+//!     quad.step(n as f64 * cfg.step, cfg.step, &desired)?;
+//! }
+//! let e = helix.jet(1.0).pos()[1] - quad.position()[1];
+//! assert!(e.abs() < 1e-9);
+//! # Ok::<(), mlcd_common::quad::ControllerFault>(())
+//! ```
+
+pub mod controller;
+pub mod mixer;
+pub mod model;
+mod vehicle;
+
+pub use controller::Command;
+pub use model::State;
+pub use vehicle::Vehicle;
 
 use serde::{Deserialize, Serialize};
+
+/// Why the controller cannot produce (or the rotors cannot realise) the command.
+///
+/// Faults found during [`Vehicle::step`] leave the step taken with the command saturated
+/// (see there), except `NonFinite` and `InvalidStep`, which leave the state unchanged.
+#[derive(Debug, Clone, Copy, PartialEq, thiserror::Error)]
+pub enum ControllerFault {
+    /// The thrust state p fell below `min_thrust`: the inversion divides by p and det Δ ∝ p²
+    /// (§4 step 3), so the decoupling matrix is near singular. The bound is used in its place.
+    #[error("thrust {thrust} N is below the minimum {min} N: the decoupling matrix (det ∝ p²) is near singular")]
+    ThrustTooLow {
+        /// p (N).
+        thrust: f64,
+        /// `min_thrust` (N).
+        min: f64,
+    },
+    /// Roll or pitch beyond `max_tilt_deg`: the yaw row divides by cos φ and cos θ, and
+    /// det Δ ∝ cos φ / cos θ (§4 step 3) is near singular at 90°.
+    #[error("tilt (roll {roll_deg}°, pitch {pitch_deg}°) exceeds the bound {max_deg}°: the decoupling matrix is near singular at 90°")]
+    TiltTooLarge {
+        /// φ (deg).
+        roll_deg: f64,
+        /// θ (deg).
+        pitch_deg: f64,
+        /// `max_tilt_deg`.
+        max_deg: f64,
+    },
+    /// The inverse mixer (§3) asks rotor `rotor` (1…4) for ω² < 0 (no real speed) or for a
+    /// speed outside [`omega_min`, `omega_max`]; the rotor is saturated into the bounds.
+    #[error("rotor {rotor} would need ω = {omega} rad/s (ω² = {omega_sq} rad²/s²), outside [{min}, {max}] rad/s")]
+    RotorSpeedOutOfBounds {
+        /// Rotor number, 1…4 (§3 layout).
+        rotor: usize,
+        /// The speed asked for, signed: −√(−ω²) when ω² < 0 (rad/s).
+        omega: f64,
+        /// ω² asked for (rad²/s²).
+        omega_sq: f64,
+        /// `omega_min` (rad/s).
+        min: f64,
+        /// `omega_max` (rad/s).
+        max: f64,
+    },
+    /// A NaN or ∞ in the desired jet, the state, or the command; the state is left unchanged.
+    #[error("non-finite value in the desired jet, the vehicle state or the command")]
+    NonFinite,
+    /// The RK4 step h is not a finite positive number.
+    #[error("integration step h = {h} s is not a finite positive number")]
+    InvalidStep {
+        /// h (s).
+        h: f64,
+    },
+    /// The [`VehicleConfig`] does not pass [`VehicleConfig::validate`] (which names the field).
+    #[error("the vehicle configuration is invalid (VehicleConfig::validate names the field)")]
+    InvalidConfig,
+}
 
 /// How each vehicle starts.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
@@ -110,6 +196,14 @@ impl VehicleConfig {
             return Err(format!(
                 "field `vehicle.omega_min` ({}) must be below `vehicle.omega_max` ({})",
                 self.omega_min, self.omega_max
+            ));
+        }
+        // Routh–Hurwitz for s⁴ + k₃s³ + k₂s² + k₁s + k₀ (all k > 0 checked above).
+        let [k3, k2, k1, k0] = self.gains;
+        if !(k3 * k2 > k1 && k3 * k2 * k1 > k1 * k1 + k3 * k3 * k0) {
+            return Err(format!(
+                "field `vehicle.gains` = {:?} does not make s⁴ + k₃s³ + k₂s² + k₁s + k₀ Hurwitz (need k₃k₂ > k₁ and k₃k₂k₁ > k₁² + k₃²k₀)",
+                self.gains
             ));
         }
         if self.max_tilt_deg >= 90.0 {
