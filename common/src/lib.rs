@@ -7,14 +7,19 @@
 //! - [`formation`]: layers, β composition, triangle cells, Δ, `p = Δα + s`;
 //! - [`trajectory`]: the desired trajectories `s(t)` with derivatives to snap;
 //! - [`jet`]: position…snap jets, the unit of everything that flows to the vehicles;
+//! - [`quad`]: the quadcopter plant and its feedback-linearizing controller;
+//! - [`engine`]: the world of vehicles stepped over planner ticks (sim and physics node);
+//! - [`telemetry`]: what the vehicles report each tick;
 //!
 //! Layering rule: this crate depends on no other mlcd crate; nothing here spawns processes
 //! or touches the file system except [`scenario::load`].
 #![allow(confusable_idents, mixed_script_confusables, uncommon_codepoints)]
 #![warn(missing_docs)]
 
+pub mod engine;
 pub mod formation;
 pub mod jet;
 pub mod quad;
 pub mod scenario;
+pub mod telemetry;
 pub mod trajectory;
