@@ -109,7 +109,8 @@ proptest! {
         // The torques are differences of ω_i² ~ p/4k, so their error scales with p, not with τ.
         let scale = [0.225 * p, 0.225 * p, 1.140e-7 / 2.980e-6 * p];
         for c in 0..3 {
-            prop_assert!((tau2[c] - tau[c]).abs() <= 1e-10 * scale[c].max(tau[c].abs()), "axis {} {} vs {}", c, tau2[c], tau[c]);
+            let tol = 1e-10 * scale[c].max(tau[c].abs());
+            prop_assert!((tau2[c] - tau[c]).abs() <= tol, "axis {} {} vs {}", c, tau2[c], tau[c]);
         }
     }
 }
@@ -198,7 +199,8 @@ fn unit_step_settles_without_overshoot_within_rotor_and_tilt_bands() {
         assert!(v.decoupling_det() > 0.0);
     }
     println!(
-        "step: overshoot {overshoot:e} m, 1 % settled at {settled_at:.2} s, rotors {rotor:?} rad/s, thrust {thrust:?} N, tilt {tilt:.3}°"
+        "step: overshoot {overshoot:e} m, 1 % settled at {settled_at:.2} s, rotors {rotor:?} rad/s, \
+         thrust {thrust:?} N, tilt {tilt:.3}°"
     );
     assert!(overshoot < 1e-6, "overshoot {overshoot}");
     assert!(settled_at <= 6.5, "1 % settling at {settled_at} s");

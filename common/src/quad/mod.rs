@@ -52,7 +52,10 @@ pub enum ControllerFault {
     },
     /// Roll or pitch beyond `max_tilt_deg`: the yaw row divides by cos φ and cos θ, and
     /// det Δ ∝ cos φ / cos θ (§4 step 3) is near singular at 90°.
-    #[error("tilt (roll {roll_deg}°, pitch {pitch_deg}°) exceeds the bound {max_deg}°: the decoupling matrix is near singular at 90°")]
+    #[error(
+        "tilt (roll {roll_deg}°, pitch {pitch_deg}°) exceeds the bound {max_deg}°: \
+         the decoupling matrix is near singular at 90°"
+    )]
     TiltTooLarge {
         /// φ (deg).
         roll_deg: f64,
@@ -119,23 +122,26 @@ pub struct VehicleConfig {
     pub inertia: [f64; 3],
     /// A = diag(Ax, Ay, Az), linear aerodynamic drag (kg/s): F = −A ṙ.
     pub drag: [f64; 3],
-    /// Whether the controller models the drag (it should: see quadcopter.md §4).
+    /// Whether the controller models the drag A (it should: without it the helix error settles
+    /// near 1.5 cm, quadcopter.md §4 "Drag consistency"). The plant always has it.
     pub drag_in_controller: bool,
     /// Position gains k₃, k₂, k₁, k₀ of `e⁽⁴⁾ + k₃e⁽³⁾ + k₂ë + k₁ė + k₀e = 0`.
     pub gains: [f64; 4],
     /// Yaw gains k_ψ1, k_ψ0.
     pub yaw_gains: [f64; 2],
-    /// RK4 step h (s).
+    /// RK4 step h (s); 0.01 s has a 20–30× stability margin with the default gains (§7).
     pub step: f64,
     /// Lower bound on rotor speed (rad/s); leaving it is a controller fault.
     pub omega_min: f64,
-    /// Upper bound on rotor speed (rad/s); leaving it is a controller fault.
+    /// Upper bound on rotor speed (rad/s); leaving it is a controller fault. Luukkonen gives no
+    /// ω_max: the default 1500 rad/s (≈ 2.4× hover speed) is an assumption (quadcopter.md §1, §10).
     pub omega_max: f64,
     /// Largest roll or pitch (deg) before the controller reports approaching its singularity.
     pub max_tilt_deg: f64,
     /// Smallest thrust (N) before the controller reports approaching its singularity.
     pub min_thrust: f64,
-    /// `flat` or `hover`.
+    /// `flat` (zero tracking error from t = 0, §5) or `hover` (level and at rest at the desired
+    /// position at t = 0).
     pub start: StartMode,
 }
 
@@ -202,7 +208,8 @@ impl VehicleConfig {
         let [k3, k2, k1, k0] = self.gains;
         if !(k3 * k2 > k1 && k3 * k2 * k1 > k1 * k1 + k3 * k3 * k0) {
             return Err(format!(
-                "field `vehicle.gains` = {:?} does not make s⁴ + k₃s³ + k₂s² + k₁s + k₀ Hurwitz (need k₃k₂ > k₁ and k₃k₂k₁ > k₁² + k₃²k₀)",
+                "field `vehicle.gains` = {:?} does not make s⁴ + k₃s³ + k₂s² + k₁s + k₀ Hurwitz \
+                 (need k₃k₂ > k₁ and k₃k₂k₁ > k₁² + k₃²k₀)",
                 self.gains
             ));
         }

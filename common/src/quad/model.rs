@@ -260,8 +260,8 @@ mod tests {
         let (sphi, cphi, st, ct, sp, cp) =
             (0.3f64.sin(), 0.3f64.cos(), (-0.7f64).sin(), (-0.7f64).cos(), 2.1f64.sin(), 2.1f64.cos());
         let b3 = [cp * st * cphi + sp * sphi, sp * st * cphi - cp * sphi, ct * cphi];
-        for c in 0..3 {
-            assert!((k.b3()[c] - b3[c]).abs() < 1e-15);
+        for (got, want) in k.b3().iter().zip(b3) {
+            assert!((got - want).abs() < 1e-15);
         }
         let back = k.rotate_back(&k.rotate(&[1.0, -2.0, 0.5]));
         assert!((back[0] - 1.0).abs() < 1e-15 && (back[1] + 2.0).abs() < 1e-15 && (back[2] - 0.5).abs() < 1e-15);
@@ -287,9 +287,9 @@ mod tests {
             ei[i] = 1.0;
             let wxe = [w[1] * ei[2] - w[2] * ei[1], w[2] * ei[0] - w[0] * ei[2], w[0] * ei[1] - w[1] * ei[0]];
             let want = k.rotate(&wxe);
-            for r in 0..3 {
+            for (r, want) in want.iter().enumerate() {
                 let fd = (kp.rot[r][i] - km.rot[r][i]) / (2.0 * h);
-                assert!((fd - want[r]).abs() < 1e-8, "Ṙ[{r}][{i}]: fd {fd} vs {}", want[r]);
+                assert!((fd - want).abs() < 1e-8, "Ṙ[{r}][{i}]: fd {fd} vs {want}");
             }
         }
     }
