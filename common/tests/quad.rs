@@ -135,12 +135,12 @@ fn decoupling_determinant_at_hover_is_205_63() {
     assert!((det - 205.63).abs() < 5e-3, "det {det}");
 }
 
-/// e(t) of e⁽⁴⁾ + k₃e⁽³⁾ + k₂ë + k₁ė + k₀e = 0, e(0) = 1, ė = ë = e⁽³⁾ = 0, by RK4 with a tiny step:
-/// the independent reference for the exact-linearisation check.
-fn scalar_error(gains: [f64; 4], t_end: f64) -> f64 {
+/// e(t_end) of e⁽⁴⁾ + k₃e⁽³⁾ + k₂ë + k₁ė + k₀e = 0 from `y0` = (e, ė, ë, e⁽³⁾)(0), by RK4 with a tiny
+/// step: the independent reference for the exact-linearisation checks.
+fn linear_error(gains: [f64; 4], y0: [f64; 4], t_end: f64) -> f64 {
     let [k3, k2, k1, k0] = gains;
     let f = |y: [f64; 4]| [y[1], y[2], y[3], -k3 * y[3] - k2 * y[2] - k1 * y[1] - k0 * y[0]];
-    let (mut y, h) = ([1.0, 0.0, 0.0, 0.0], 1e-4);
+    let (mut y, h) = (y0, 1e-4);
     for _ in 0..(t_end / h).round() as usize {
         let a = f(y);
         let b = f(std::array::from_fn(|i| y[i] + 0.5 * h * a[i]));
@@ -149,6 +149,10 @@ fn scalar_error(gains: [f64; 4], t_end: f64) -> f64 {
         y = std::array::from_fn(|i| y[i] + h / 6.0 * (a[i] + 2.0 * b[i] + 2.0 * c[i] + d[i]));
     }
     y[0]
+}
+
+fn scalar_error(gains: [f64; 4], t_end: f64) -> f64 {
+    linear_error(gains, [1.0, 0.0, 0.0, 0.0], t_end)
 }
 
 #[test]
@@ -447,4 +451,72 @@ fn saturated_rotors_recover_once_the_command_is_feasible() {
     assert!(faults > 0, "the command was expected to saturate the rotors");
     assert!(max_w <= 650.0);
     assert!(e < 1e-3, "did not recover: |e| = {e}");
+}
+
+#[test]
+fn yaw_error_follows_its_second_order_ode_while_position_steps() {
+    // ψ(0) = 0.5 with ψ_d ≡ 0 and (s+2)²: ψ(t) = 0.5 (1 + 2t) e^{−2t}; the position step runs
+    // through R with ψ ≠ 0 and must still follow the quartic error ODE on every axis.
+    let cfg = VehicleConfig::default();
+    let goal = Jet3::at_rest([1.0, 1.0, 1.0]);
+    let mut s = State::hover(&cfg, [0.0; 3]);
+    s.eta[2] = 0.5;
+    let mut v = Vehicle::with_state(&cfg, s, &goal).unwrap();
+    for k in 0..300 {
+        v.step(k as f64 * 0.01, 0.01, &|_| goal).unwrap();
+    }
+    let psi_want = 0.5 * 7.0 * (-6.0f64).exp();
+    let psi = v.attitude()[2];
+    println!("ψ(3) = {psi:.9} (ODE {psi_want:.9}); r(3) − 1 = {:?}", v.position().map(|c| c - 1.0));
+    assert!((psi - psi_want).abs() < 1e-8, "ψ(3) = {psi}, want {psi_want}");
+    for c in v.position() {
+        assert!((c - 1.0 + 0.184763).abs() < 1e-5, "{c}");
+    }
+}
+
+#[test]
+fn error_from_an_arbitrary_state_follows_the_linear_ode() {
+    // Tilted, rotating, off-hover thrust: the output derivatives at t = 0 come from the model
+    // (quadcopter.md §4 step 1), re-derived here from §2–§3 independently of the crate.
+    let cfg = VehicleConfig::default();
+    let (m, g, a) = (cfg.mass, cfg.gravity, cfg.drag);
+    let s = State {
+        r: [0.0; 3],
+        v: [0.1, -0.2, 0.05],
+        eta: [0.1, -0.15, 0.4],
+        omega: [0.2, -0.1, 0.3],
+        p: 5.0,
+        p_dot: 0.3,
+    };
+    let goal = Jet3::at_rest([0.5, -0.5, 0.2]);
+    let [phi, theta, psi] = s.eta;
+    let (sf, cf, st, ct, sp, cp) = (phi.sin(), phi.cos(), theta.sin(), theta.cos(), psi.sin(), psi.cos());
+    // Columns of R = R_z R_y R_x: b₁, b₂, b₃.
+    let b1 = [cp * ct, sp * ct, -st];
+    let b2 = [cp * st * sf - sp * cf, sp * st * sf + cp * cf, ct * sf];
+    let b3 = [cp * st * cf + sp * sf, sp * st * cf - cp * sf, ct * cf];
+    let [wx, wy, _] = s.omega;
+    let mut y0 = [[0.0; 4]; 3];
+    for c in 0..3 {
+        let acc = (s.p * b3[c] - if c == 2 { m * g } else { 0.0 } - a[c] * s.v[c]) / m;
+        let b3dot = wy * b1[c] - wx * b2[c]; // R (ω × e₃)
+        let jerk = (s.p_dot * b3[c] + s.p * b3dot - a[c] * acc) / m;
+        y0[c] = [goal.pos()[c] - s.r[c], -s.v[c], -acc, -jerk];
+    }
+    let psi_dot = (sf * s.omega[1] + cf * s.omega[2]) / ct;
+    let mut v = Vehicle::with_state(&cfg, s, &goal).unwrap();
+    for k in 0..300 {
+        v.step(k as f64 * 0.01, 0.01, &|_| goal).unwrap();
+    }
+    for c in 0..3 {
+        let e = goal.pos()[c] - v.position()[c];
+        let want = linear_error(cfg.gains, y0[c], 3.0);
+        println!("axis {c}: e(3) = {e:.10}, ODE {want:.10}");
+        assert!((e - want).abs() < 1e-7, "axis {c}: e(3) = {e}, ODE {want}");
+    }
+    // Yaw: ë + 4ė + 4e = 0 with e(0) = −ψ, ė(0) = −ψ̇: e(t) = (e₀ + (ė₀ + 2e₀) t) e^{−2t}.
+    let (e0, ed0) = (-psi, -psi_dot);
+    let want = (e0 + (ed0 + 2.0 * e0) * 3.0) * (-6.0f64).exp();
+    let e = -v.attitude()[2];
+    assert!((e - want).abs() < 1e-8, "yaw error {e}, ODE {want}");
 }
