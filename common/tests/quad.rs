@@ -508,9 +508,9 @@ fn error_from_an_arbitrary_state_follows_the_linear_ode() {
     for k in 0..300 {
         v.step(k as f64 * 0.01, 0.01, &|_| goal).unwrap();
     }
-    for c in 0..3 {
+    for (c, y0c) in y0.iter().enumerate() {
         let e = goal.pos()[c] - v.position()[c];
-        let want = linear_error(cfg.gains, y0[c], 3.0);
+        let want = linear_error(cfg.gains, *y0c, 3.0);
         println!("axis {c}: e(3) = {e:.10}, ODE {want:.10}");
         assert!((e - want).abs() < 1e-7, "axis {c}: e(3) = {e}, ODE {want}");
     }
