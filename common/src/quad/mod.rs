@@ -219,3 +219,30 @@ impl VehicleConfig {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn vehicle_section_fills_defaults_and_rejects_unknown_fields() {
+        let cfg: VehicleConfig = toml::from_str("step = 0.02\nstart = \"hover\"\ndrag_in_controller = false").unwrap();
+        assert_eq!(cfg.step, 0.02);
+        assert_eq!(cfg.start, StartMode::Hover);
+        assert!(!cfg.drag_in_controller);
+        assert_eq!(cfg.mass, VehicleConfig::default().mass);
+        assert!(cfg.validate().is_ok());
+        assert!(toml::from_str::<VehicleConfig>("stepp = 0.02").is_err());
+        assert!(toml::from_str::<VehicleConfig>("start = \"sideways\"").is_err());
+    }
+
+    #[test]
+    fn validate_names_the_offending_field() {
+        let bad = VehicleConfig { omega_min: 2000.0, ..VehicleConfig::default() };
+        assert!(bad.validate().unwrap_err().contains("vehicle.omega_min"));
+        let bad = VehicleConfig { max_tilt_deg: 95.0, ..VehicleConfig::default() };
+        assert!(bad.validate().unwrap_err().contains("vehicle.max_tilt_deg"));
+        let bad = VehicleConfig { inertia: [1e-3, f64::NAN, 1e-3], ..VehicleConfig::default() };
+        assert!(bad.validate().unwrap_err().contains("vehicle.inertia"));
+    }
+}
