@@ -160,7 +160,7 @@ impl VehicleRecorder {
                 }
             }
         }
-        let log = r.k % self.log_every == 0;
+        let log = r.k.is_multiple_of(self.log_every);
         for (i, v) in r.vehicles.iter().enumerate() {
             self.errors.push(v.err);
             self.per_agent_max[i] = self.per_agent_max[i].max(v.err);

@@ -51,9 +51,9 @@ impl Jet3 {
     /// `p_l⁽ᵏ⁾ = α_l⁽ᵏ⁾ a_l0 + s⁽ᵏ⁾` for k = 0…4.
     pub fn leader(alpha: &Jet1, a0: [f64; 3], s: &Jet3) -> Self {
         let mut j = *s;
-        for k in 0..JET_ORDERS {
+        for (row, (a, srow)) in j.d.iter_mut().zip(alpha.iter().zip(&s.d)) {
             for c in 0..3 {
-                j.d[k][c] = alpha[k] * a0[c] + s.d[k][c];
+                row[c] = a * a0[c] + srow[c];
             }
         }
         j
