@@ -248,3 +248,57 @@ pub fn formation_json(f: &Formation) -> Value {
         f.triangles.iter().map(|t| json!([core, f.ids[f.primary[t.l]], f.ids[f.primary[t.m]]])).collect();
     json!({ "agents": agents, "triangles": triangles })
 }
+
+/// Everything a run writes: the planner's files (`alpha.csv`, `plan.csv`, `plan.json`) and the
+/// vehicles' (`tracking.csv`, `agents.csv`), and finally `summary.json`.
+pub struct RunRecorder {
+    plan: crate::plan_record::PlanRecorder,
+    vehicles: VehicleRecorder,
+    dir: PathBuf,
+    formation: Value,
+}
+
+impl RunRecorder {
+    /// Opens every file of a run in `dir` (which must exist).
+    pub fn create(
+        dir: &Path,
+        sc: &Scenario,
+        f: &Formation,
+        bounds: &mlcd_common::safety::AlphaBounds,
+        log_hz: f64,
+    ) -> Result<Self, RecordError> {
+        let plan = crate::plan_record::PlanRecorder::create(dir, sc, f, bounds)
+            .map_err(|e| RecordError::Io { path: PathBuf::from(&e.path), source: e.source })?;
+        let vehicles = VehicleRecorder::create(dir, sc, f, log_hz)?;
+        Ok(Self { plan, vehicles, dir: dir.to_path_buf(), formation: formation_json(f) })
+    }
+
+    /// Records planner tick k and the vehicles at t_k.
+    pub fn record(&mut self, plan: &mlcd_common::planner::PlanTick, tick: &TickRecord) -> Result<(), RecordError> {
+        self.plan.record(plan).map_err(|e| RecordError::Io { path: PathBuf::from(&e.path), source: e.source })?;
+        self.vehicles.record(tick, &plan.s)
+    }
+
+    /// Commits every file and writes `summary.json` = `head` (mode, timing, …) + the planner's
+    /// figures + the vehicles' figures. Returns the summary.
+    pub fn finish(self, head: Value) -> Result<Value, RecordError> {
+        let plan = self.plan.finish().map_err(|e| RecordError::Io { path: PathBuf::from(&e.path), source: e.source })?;
+        let vehicles = self.vehicles.finish()?;
+        let mut summary = match head {
+            Value::Object(m) => m,
+            _ => serde_json::Map::new(),
+        };
+        if let Value::Object(v) = vehicles {
+            summary.extend(v);
+        }
+        let plan_json = serde_json::to_value(&plan).unwrap_or(Value::Null);
+        summary.insert("lambda".into(), json!(plan.lambda));
+        summary.insert("safety_violations".into(), json!(plan.safety_violations));
+        summary.insert("plan".into(), plan_json);
+        summary.insert("formation".into(), self.formation);
+        let summary = Value::Object(summary);
+        let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
+        write_atomic(&self.dir, "summary.json", &text)?;
+        Ok(summary)
+    }
+}

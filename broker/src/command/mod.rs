@@ -42,3 +42,9 @@ pub fn load_scenario(args: &ScenarioArgs, duration: Option<f64>) -> Result<(Scen
 pub fn load_run(args: &RunArgs) -> Result<(Scenario, Formation), CliError> {
     load_scenario(&args.scenario, args.duration)
 }
+
+/// Creates the output directory (bad input if impossible).
+pub fn create_out_dir(out: &std::path::Path) -> Result<(), CliError> {
+    std::fs::create_dir_all(out)
+        .map_err(|e| CliError::bad(anyhow::anyhow!("unable to create the output directory {}: {e}", out.display())))
+}

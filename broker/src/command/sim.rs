@@ -1,8 +1,147 @@
-//! `mlcd sim`.
+//! `mlcd sim`: the single-process reference simulation.
+//!
+//! Planner, formation and every vehicle in one process, deterministic. Per planner tick k:
+//! `Planner::tick(k)` (QP + C⁴ prefilter) → every agent's desired jet with
+//! `Formation::agent_jet` in layer order → `World::advance` (record at t_k, then every vehicle
+//! follows its jet's Taylor extrapolation to t_{k+1}) → the recorder. The distributed swarm
+//! runs exactly these functions in the same order, so its lockstep results equal these.
 
 use crate::error::{CliError, CmdResult};
+use crate::exit_codes;
+use crate::record::RunRecorder;
+use mlcd_common::engine::World;
+use mlcd_common::formation::Formation;
+use mlcd_common::jet::Jet3;
+use mlcd_common::planner::{PlanError, Planner};
+use mlcd_common::safety;
+use mlcd_common::scenario::Scenario;
+use serde_json::{json, Value};
+use std::path::Path;
+use std::time::Instant;
 
 /// Runs `mlcd sim`.
-pub fn run(_args: &crate::cli::SimArgs) -> CmdResult {
-    Err(CliError::failed(anyhow::anyhow!("mlcd sim is not implemented yet")))
+pub fn run(args: &crate::cli::SimArgs) -> CmdResult {
+    let (sc, f) = super::load_run(&args.run)?;
+    let log_hz = match args.log_hz {
+        Some(h) if !(h.is_finite() && h > 0.0) => {
+            return Err(CliError::bad(anyhow::anyhow!("--log-hz must be a positive rate in Hz, got {h}")));
+        }
+        Some(h) => h,
+        None => sc.runtime.log_hz,
+    };
+    if !f.index.contains_key(&args.agent) {
+        return Err(CliError::bad(anyhow::anyhow!("--agent {}: no such agent in {}", args.agent, sc.origin)));
+    }
+    let out = &args.run.out;
+    super::create_out_dir(out)?;
+    let summary = simulate(&sc, &f, out, log_hz, true)?;
+    if !args.no_figures {
+        crate::figures::render_all(out, args.agent).map_err(CliError::failed)?;
+    }
+    print_summary(&summary, out);
+    Ok(verdict(&summary))
+}
+
+/// Exit code of a finished run: 1 if vehicles collided, left containment or faulted.
+pub fn verdict(summary: &Value) -> i32 {
+    let n = |k: &str| summary.get(k).and_then(Value::as_u64).unwrap_or(0);
+    if n("collisions") > 0 || n("containment_violations") > 0 || n("controller_faults") > 0 {
+        exit_codes::RUN_FAILED
+    } else {
+        exit_codes::SUCCESS
+    }
+}
+
+/// One-screen summary of a run.
+pub fn print_summary(s: &Value, out: &Path) {
+    let g = |p: &str| s.pointer(p).and_then(Value::as_f64).unwrap_or(f64::NAN);
+    let u = |p: &str| s.pointer(p).and_then(Value::as_u64).unwrap_or(0);
+    println!(
+        "mlcd {}: {} agents, {} s simulated in {:.2} s wall (RTF {:.0}) → {}",
+        s.get("mode").and_then(Value::as_str).unwrap_or("?"),
+        u("/agents"),
+        g("/duration_s"),
+        g("/wall_s"),
+        g("/rtf"),
+        out.display()
+    );
+    println!("  tracking error: max {:.3e} m, p99 {:.3e} m", g("/tracking_error/max"), g("/tracking_error/p99"));
+    println!(
+        "  min distance {:.4} m (collision below {:.3} m): {} colliding pairs, {} containment violations",
+        g("/min_distance"),
+        g("/collision_distance"),
+        u("/collisions"),
+        u("/containment_violations")
+    );
+    println!(
+        "  thrust {:.4}–{:.4} N, rotor speed {:.2}–{:.2} rad/s, controller faults {}",
+        g("/thrust/min"),
+        g("/thrust/max"),
+        g("/rotor_speed/min"),
+        g("/rotor_speed/max"),
+        u("/controller_faults")
+    );
+    println!(
+        "  planner: σ_min < λ in {} ticks; solve p50 {:.1} µs",
+        u("/safety_violations"),
+        g("/plan/solve_us/p50")
+    );
+}
+
+/// Runs the whole scenario in this process and writes the run directory `out`. Returns the
+/// summary that was written to `summary.json`.
+pub fn simulate(sc: &Scenario, f: &Formation, out: &Path, log_hz: f64, progress: bool) -> Result<Value, CliError> {
+    safety::check_bounds(sc, f)?;
+    let started = Instant::now();
+    let mut planner = Planner::new(sc, f).map_err(|e| match e {
+        PlanError::Bounds(_) => CliError::bad(anyhow::anyhow!("{}: {e}", sc.origin)),
+        _ => CliError::failed(e),
+    })?;
+    let mut rec = RunRecorder::create(out, sc, f, planner.bounds(), log_hz).map_err(CliError::failed)?;
+    let ticks = sc.ticks();
+    let pb = if progress { super::plan::progress(ticks, "sim") } else { indicatif::ProgressBar::hidden() };
+    let mut desired = vec![Jet3::default(); f.len()];
+    let mut world: Option<World> = None;
+    for k in 0..ticks {
+        let tick = planner.tick(k).map_err(CliError::failed)?;
+        f.desired_jets(&tick.alpha, &tick.s, &mut desired);
+        let w = match world.as_mut() {
+            Some(w) => w,
+            None => world.insert(World::new(sc, f, &desired).map_err(CliError::failed)?),
+        };
+        let record = w.advance(k, &desired).map_err(CliError::failed)?;
+        rec.record(tick, record).map_err(CliError::failed)?;
+        if k % 100 == 0 {
+            pb.set_position(k);
+            let wall = started.elapsed().as_secs_f64();
+            if wall > 0.0 {
+                pb.set_message(format!("sim t = {:.0} s, RTF {:.0}", tick.t, tick.t / wall));
+            }
+        }
+    }
+    pb.finish_and_clear();
+    let wall = started.elapsed().as_secs_f64();
+    let duration = ticks as f64 / sc.planner.rate_hz;
+    let fault_events: Vec<Value> = world
+        .as_ref()
+        .map(|w| {
+            w.fault_events.iter().map(|e| json!({"tick": e.k, "agent": e.agent, "fault": e.fault.to_string()})).collect()
+        })
+        .unwrap_or_default();
+    let head = json!({
+        "mode": "sim",
+        "scenario": sc.scenario.name,
+        "agents": f.len(),
+        "duration_s": duration,
+        "ticks": ticks,
+        "rate_hz": sc.planner.rate_hz,
+        "vehicle_step_s": sc.vehicle.step,
+        "objective": sc.planner.objective.name(),
+        "constraints": sc.planner.constraints.name(),
+        "wall_s": wall,
+        "rtf": if wall > 0.0 { duration / wall } else { 0.0 },
+        "controller_fault_events": fault_events,
+        "faults": [],
+    });
+    rec.finish(head).map_err(CliError::failed)
 }
