@@ -6,6 +6,8 @@
 //! - [`scenario`]: the TOML schema, loading and validation;
 //! - [`formation`]: layers, β composition, triangle cells, Δ, `p = Δα + s`;
 //! - [`trajectory`]: the desired trajectories `s(t)` with derivatives to snap;
+//! - [`planner`]: the α QP (paper eqs. 18–25) on clarabel and the C⁴ smoothing of α;
+//! - [`safety`]: α bounds, per-triangle σ_min, the certificate, the distance monitor;
 //! - [`jet`]: position…snap jets, the unit of everything that flows to the vehicles;
 //!
 //! Layering rule: this crate depends on no other mlcd crate; nothing here spawns processes
@@ -15,6 +17,8 @@
 
 pub mod formation;
 pub mod jet;
+pub mod planner;
 pub mod quad;
+pub mod safety;
 pub mod scenario;
 pub mod trajectory;

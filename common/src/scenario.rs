@@ -297,6 +297,7 @@ pub fn load(path: Option<&Path>) -> Result<(Scenario, crate::formation::Formatio
     };
     sc.validate()?;
     let f = crate::formation::Formation::new(&sc)?;
+    crate::safety::check_bounds(&sc, &f)?;
     Ok((sc, f))
 }
 

@@ -1,0 +1,170 @@
+//! The MLCD planner: one QP per tick (paper eqs. 18–25, [`qp`]) and the C⁴ smoothing of its
+//! output ([`smoothing`]).
+//!
+//! Tick k is at `t_k = k / rate_hz`. It solves the QP with `s = s(t_k)` (objective and
+//! constraints from `[planner]`, bounds from [`crate::safety::AlphaBounds`]), reports the
+//! prefilter state at `t_k` as the α jets the primary leaders use, then advances the prefilter
+//! over `[t_k, t_{k+1})` with the new QP output held. The first tick initialises every filter at
+//! rest on its QP solution. Everything is deterministic; only `solve_us` measures wall time.
+//!
+//! The core leader's α is pinned to 0 by `A_eq` (eq. 22) and its reference is 0, so its jet is
+//! reported as exactly zero.
+
+pub mod qp;
+pub mod smoothing;
+
+use crate::formation::Formation;
+use crate::jet::{Jet1, Jet3, JET_ORDERS};
+use crate::safety::{AlphaBounds, BoundsError};
+use crate::scenario::Scenario;
+use crate::trajectory::Trajectory;
+pub use qp::{AlphaQp, QpError};
+use serde::{Deserialize, Serialize};
+pub use smoothing::Prefilter;
+use std::time::Instant;
+
+/// Why the planner cannot be built or a tick cannot be planned.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum PlanError {
+    /// The α constraints of the scenario are empty.
+    #[error("the α constraints are infeasible: {0}")]
+    Bounds(String),
+    /// The QP of a tick failed (infeasible, solver failure, non-finite result).
+    #[error("planner tick {k} (t = {t} s): {source}")]
+    Qp {
+        /// Tick.
+        k: u64,
+        /// Its time (s).
+        t: f64,
+        /// What clarabel said.
+        source: QpError,
+    },
+    /// The QP could not be set up.
+    #[error("unable to set up the planner QP: {0}")]
+    Setup(QpError),
+    /// Ticks must be consecutive after the first.
+    #[error("planner ticks must be consecutive: expected tick {expected}, got {got}")]
+    OutOfOrder {
+        /// The tick that was due.
+        expected: u64,
+        /// The tick asked for.
+        got: u64,
+    },
+}
+
+impl From<BoundsError> for PlanError {
+    fn from(e: BoundsError) -> Self {
+        PlanError::Bounds(e.0)
+    }
+}
+
+/// What one planner tick produced.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanTick {
+    /// Tick number.
+    pub k: u64,
+    /// `t_k = k / rate_hz` (s).
+    pub t: f64,
+    /// The QP solution α at t_k (α order; core 0).
+    pub alpha_qp: Vec<f64>,
+    /// The smoothed α jet of each primary leader at t_k (α order; the core's is all zeros).
+    pub alpha: Vec<Jet1>,
+    /// `s(t_k)` with derivatives.
+    pub s: Jet3,
+    /// Wall time of the QP solve (µs); the only non-deterministic field.
+    pub solve_us: f64,
+}
+
+/// The planner: one clarabel solver set up once, one prefilter state per primary leader.
+#[derive(Debug)]
+pub struct Planner {
+    qp: AlphaQp,
+    bounds: AlphaBounds,
+    filter: Prefilter,
+    trajectory: Trajectory,
+    rate_hz: f64,
+    next_k: Option<u64>,
+    core: usize,
+    /// Prefilter state x(t_k) of each primary leader for the next tick.
+    state: Vec<Jet1>,
+    out: PlanTick,
+}
+
+impl Planner {
+    /// Builds the planner of a scenario: the α bounds of its constraint mode, the QP with its
+    /// objective, the prefilter of bandwidth `planner.smoothing_bandwidth` at the planner period.
+    pub fn new(sc: &Scenario, f: &Formation) -> Result<Planner, PlanError> {
+        let bounds = AlphaBounds::new(sc, f)?;
+        let qp = AlphaQp::new(f, sc.planner.zeta, sc.planner.objective, &bounds).map_err(PlanError::Setup)?;
+        let n_pl = f.n_pl();
+        Ok(Planner {
+            qp,
+            bounds,
+            filter: Prefilter::new(sc.planner.smoothing_bandwidth, 1.0 / sc.planner.rate_hz),
+            trajectory: sc.trajectory.clone(),
+            rate_hz: sc.planner.rate_hz,
+            next_k: None,
+            core: n_pl - 1,
+            state: vec![[0.0; JET_ORDERS]; n_pl],
+            out: PlanTick {
+                k: 0,
+                t: 0.0,
+                alpha_qp: vec![0.0; n_pl],
+                alpha: vec![[0.0; JET_ORDERS]; n_pl],
+                s: Jet3::default(),
+                solve_us: 0.0,
+            },
+        })
+    }
+
+    /// Solve the QP at t_k = k / rate_hz (s = trajectory.jet(t_k)), advance the prefilter;
+    /// ticks are called k = 0, 1, 2 … (the first call may be any k: the filters start at rest
+    /// on that tick's solution; later calls must be consecutive).
+    pub fn tick(&mut self, k: u64) -> Result<&PlanTick, PlanError> {
+        if let Some(expected) = self.next_k {
+            if k != expected {
+                return Err(PlanError::OutOfOrder { expected, got: k });
+            }
+        }
+        let t = k as f64 / self.rate_hz;
+        let s = self.trajectory.jet(t);
+        let start = Instant::now();
+        let res = self.qp.solve(s.pos(), &mut self.out.alpha_qp);
+        let solve_us = start.elapsed().as_secs_f64() * 1e6;
+        res.map_err(|source| PlanError::Qp { k, t, source })?;
+        self.out.alpha_qp[self.core] = 0.0;
+        if self.next_k.is_none() {
+            for (x, &u) in self.state.iter_mut().zip(&self.out.alpha_qp) {
+                *x = Prefilter::at_rest(u);
+            }
+        }
+        // Report x(t_k), then carry x(t_{k+1}) = Φ x(t_k) + Γ u_k to the next tick.
+        self.out.alpha.copy_from_slice(&self.state);
+        for (l, (x, &u)) in self.state.iter_mut().zip(&self.out.alpha_qp).enumerate() {
+            if l != self.core {
+                self.filter.step(x, u);
+            }
+        }
+        self.out.k = k;
+        self.out.t = t;
+        self.out.s = s;
+        self.out.solve_us = solve_us;
+        self.next_k = Some(k + 1);
+        Ok(&self.out)
+    }
+
+    /// The active α constraints.
+    pub fn bounds(&self) -> &AlphaBounds {
+        &self.bounds
+    }
+
+    /// The prefilter.
+    pub fn prefilter(&self) -> &Prefilter {
+        &self.filter
+    }
+
+    /// The QP (for inspecting the last solve: X, duals, slacks).
+    pub fn qp(&self) -> &AlphaQp {
+        &self.qp
+    }
+}

@@ -1,0 +1,241 @@
+//! The planner's QP (paper eqs. 18–25) and its clarabel wrapper.
+//!
+//! Decision vector `X = [α_1 … α_{n_pl}, s_x, s_y, s_z]` (eq. 15–17), nominal position
+//! `p = R X` with `R = [Δ I₃]` (rows R_X, R_Y, R_Z of eqs. 15–17). The QP is
+//!
+//! ```text
+//! minimise ½ XᵀHX + kᵀX                                    (18)
+//! s.t.     A_ineq X ≤ B_ineq                               (19a, 20, 21)
+//!          A_eq X = B_eq(t) = [0; s(t)]                     (19b, 22, 23)
+//! H  = ζI + R_XᵀR_X + R_YᵀR_Y + R_ZᵀR_Z                     (24)
+//! kᵀ = −c (s_x R_X + s_y R_Y + s_z R_Z)                      (25, c = 2 as printed)
+//! ```
+//!
+//! With c = 2 (objective `paper`) this is the QP exactly as printed, and
+//! `½XᵀHX + kᵀX = ½‖p − 2s‖² + ½ζ‖X‖² − 2‖s‖²`: it drives `p` toward `2s`. With c = 1
+//! (objective `centroid`) it is `½‖p − s‖² + ½ζ‖X‖² − ½‖s‖²`, i.e. `‖Δα‖² + ζ‖α‖²` once s is
+//! pinned: α is constant. Only `k` and `B_eq` change with t, so one clarabel solver is set up
+//! once and updated in place each tick (`update_q`, `update_b`; presolve is off so the
+//! updates are allowed).
+//!
+//! Clarabel's form is `min ½xᵀPx + qᵀx, Ax + s_c = b, s_c ∈ K`: P = H (upper triangle),
+//! q = k, A = [A_eq; A_ineq], K = {0}⁴ × ℝ₊^m.
+
+use crate::formation::Formation;
+use crate::safety::{AlphaBounds, BoundsError};
+use crate::scenario::Objective;
+use clarabel::algebra::CscMatrix;
+use clarabel::solver::{DefaultSettings, DefaultSolver, IPSolver, SolverStatus, SupportedConeT};
+
+/// What went wrong in a QP solve.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum QpError {
+    /// Clarabel refused the problem data or settings.
+    #[error("clarabel rejected the QP at setup: {0}")]
+    Setup(String),
+    /// Clarabel refused an in-place data update.
+    #[error("clarabel refused the in-place data update: {0}")]
+    Update(String),
+    /// The constraints have no solution.
+    #[error("the QP is infeasible (clarabel status {status:?}): the α constraints are empty")]
+    Infeasible {
+        /// Clarabel's status.
+        status: String,
+    },
+    /// The solver stopped without a solution.
+    #[error("clarabel failed: status {status:?} after {iterations} iterations")]
+    Failed {
+        /// Clarabel's status.
+        status: String,
+        /// Iterations run.
+        iterations: u32,
+    },
+    /// The solver claimed success but the result is not finite.
+    #[error("clarabel returned a non-finite solution")]
+    NonFinite,
+}
+
+/// `R_c = [Δ_c, e_c]`, c ∈ {x, y, z}: the rows of eqs. 15–17, length n_pl + 3.
+pub fn r_rows(f: &Formation) -> [Vec<f64>; 3] {
+    let n_pl = f.n_pl();
+    let mut r = [vec![0.0; n_pl + 3], vec![0.0; n_pl + 3], vec![0.0; n_pl + 3]];
+    for (c, row) in r.iter_mut().enumerate() {
+        for (l, col) in f.delta.iter().enumerate() {
+            row[l] = col[c];
+        }
+        row[n_pl + c] = 1.0;
+    }
+    r
+}
+
+/// H of eq. 24 as a dense row-major (n_pl+3)² matrix.
+pub fn hessian(f: &Formation, zeta: f64) -> Vec<Vec<f64>> {
+    let n = f.n_pl() + 3;
+    let r = r_rows(f);
+    let mut h = vec![vec![0.0; n]; n];
+    for (i, hi) in h.iter_mut().enumerate() {
+        for (j, hij) in hi.iter_mut().enumerate() {
+            *hij = r.iter().map(|rc| rc[i] * rc[j]).sum::<f64>() + if i == j { zeta } else { 0.0 };
+        }
+    }
+    h
+}
+
+/// The factor c of `k = −c Σ s_c R_cᵀ`: 2 as printed (eq. 25), 1 for the centroid objective.
+pub fn k_factor(objective: Objective) -> f64 {
+    match objective {
+        Objective::Paper => 2.0,
+        Objective::Centroid => 1.0,
+    }
+}
+
+/// k of eq. 25 into `out` (length n_pl + 3).
+pub fn linear_term_into(r: &[Vec<f64>; 3], s: [f64; 3], objective: Objective, out: &mut [f64]) {
+    let c = k_factor(objective);
+    for (i, o) in out.iter_mut().enumerate() {
+        *o = -c * (s[0] * r[0][i] + s[1] * r[1][i] + s[2] * r[2][i]);
+    }
+}
+
+/// One clarabel solver for the α QP, set up once and updated in place.
+pub struct AlphaQp {
+    solver: DefaultSolver<f64>,
+    r: [Vec<f64>; 3],
+    q: Vec<f64>,
+    b: Vec<f64>,
+    objective: Objective,
+    n_pl: usize,
+    /// Number of equality rows (4) then inequality rows.
+    m_ineq: usize,
+}
+
+impl std::fmt::Debug for AlphaQp {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("AlphaQp").field("n_pl", &self.n_pl).field("m_ineq", &self.m_ineq).finish()
+    }
+}
+
+/// Solver settings: quiet, presolve off (so `update_q`/`update_b` are allowed), tighter
+/// tolerances than the defaults so the α constraints hold to ~1e-10.
+fn settings() -> Result<DefaultSettings<f64>, QpError> {
+    let mut s = DefaultSettings::<f64>::default();
+    s.verbose = false;
+    s.presolve_enable = false;
+    s.input_sparse_dropzeros = false;
+    s.tol_gap_abs = 1e-10;
+    s.tol_gap_rel = 1e-10;
+    s.tol_feas = 1e-10;
+    s.max_iter = 100;
+    Ok(s)
+}
+
+impl AlphaQp {
+    /// Sets up the QP for `bounds`' rows, with ζ and the objective.
+    pub fn new(f: &Formation, zeta: f64, objective: Objective, bounds: &AlphaBounds) -> Result<Self, QpError> {
+        let n_pl = f.n_pl();
+        let n = n_pl + 3;
+        let h = hessian(f, zeta);
+        // Upper triangle of H, column by column.
+        let (mut pi, mut pj, mut pv) = (Vec::new(), Vec::new(), Vec::new());
+        for (j, _) in h.iter().enumerate() {
+            for (i, hi) in h.iter().enumerate().take(j + 1) {
+                if hi[j] != 0.0 || i == j {
+                    pi.push(i);
+                    pj.push(j);
+                    pv.push(hi[j]);
+                }
+            }
+        }
+        let p = CscMatrix::new_from_triplets(n, n, pi, pj, pv);
+        // A = [A_eq (eq. 22); A_ineq (eq. 20 + certified rows)].
+        let m_ineq = bounds.rows.len();
+        let m = 4 + m_ineq;
+        let (mut ai, mut aj, mut av) = (Vec::new(), Vec::new(), Vec::new());
+        for e in 0..4 {
+            ai.push(e);
+            aj.push(n_pl - 1 + e);
+            av.push(1.0);
+        }
+        for (r, row) in bounds.rows.iter().enumerate() {
+            for (l, &c) in row.coeffs.iter().enumerate() {
+                if c != 0.0 {
+                    ai.push(4 + r);
+                    aj.push(l);
+                    av.push(c);
+                }
+            }
+        }
+        let a = CscMatrix::new_from_triplets(m, n, ai, aj, av);
+        let mut b = vec![0.0; m];
+        for (r, row) in bounds.rows.iter().enumerate() {
+            b[4 + r] = row.rhs;
+        }
+        let q = vec![0.0; n];
+        let cones = [SupportedConeT::ZeroConeT(4), SupportedConeT::NonnegativeConeT(m_ineq)];
+        let solver =
+            DefaultSolver::new(&p, &q, &a, &b, &cones, settings()?).map_err(|e| QpError::Setup(e.to_string()))?;
+        if !solver.is_data_update_allowed() {
+            return Err(QpError::Setup("clarabel does not allow in-place updates of this problem".into()));
+        }
+        Ok(Self { solver, r: r_rows(f), q, b, objective, n_pl, m_ineq })
+    }
+
+    /// Solves for `s` (`B_eq = [0; s]`, k from s), writing α (length n_pl) into `alpha`.
+    /// Allocation-free apart from what clarabel does inside `solve`.
+    pub fn solve(&mut self, s: [f64; 3], alpha: &mut [f64]) -> Result<(), QpError> {
+        linear_term_into(&self.r, s, self.objective, &mut self.q);
+        self.b[1..4].copy_from_slice(&s);
+        self.solver.update_q(&self.q).map_err(|e| QpError::Update(e.to_string()))?;
+        self.solver.update_b(&self.b).map_err(|e| QpError::Update(e.to_string()))?;
+        self.solver.solve();
+        let sol = &self.solver.solution;
+        match sol.status {
+            SolverStatus::Solved | SolverStatus::AlmostSolved => {}
+            SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
+                return Err(QpError::Infeasible { status: format!("{:?}", sol.status) })
+            }
+            st => return Err(QpError::Failed { status: format!("{st:?}"), iterations: sol.iterations }),
+        }
+        if sol.x.iter().any(|x| !x.is_finite()) {
+            return Err(QpError::NonFinite);
+        }
+        alpha.copy_from_slice(&sol.x[..self.n_pl]);
+        Ok(())
+    }
+
+    /// The full primal solution X of the last solve.
+    pub fn x(&self) -> &[f64] {
+        &self.solver.solution.x
+    }
+    /// Clarabel's duals z of the last solve (4 equality rows, then the inequality rows).
+    pub fn z(&self) -> &[f64] {
+        &self.solver.solution.z
+    }
+    /// Clarabel's slacks s_c of the last solve.
+    pub fn slacks(&self) -> &[f64] {
+        &self.solver.solution.s
+    }
+    /// The current q (= k) and b.
+    pub fn q_b(&self) -> (&[f64], &[f64]) {
+        (&self.q, &self.b)
+    }
+    /// Number of inequality rows.
+    pub fn m_ineq(&self) -> usize {
+        self.m_ineq
+    }
+}
+
+/// A point of the α constraint set (the centroid QP's minimiser at s = 0), or why there is none.
+pub fn feasible_point(f: &Formation, bounds: &AlphaBounds) -> Result<Vec<f64>, BoundsError> {
+    let mut qp = AlphaQp::new(f, 1e-3, Objective::Centroid, bounds).map_err(|e| BoundsError(e.to_string()))?;
+    let mut alpha = vec![0.0; f.n_pl()];
+    match qp.solve([0.0; 3], &mut alpha) {
+        Ok(()) => Ok(alpha),
+        Err(QpError::Infeasible { .. }) => Err(BoundsError(
+            "the certified rows of the triangles are jointly infeasible together with the α box and containment \
+             (each triangle alone is feasible, but neighbouring triangles share a leader and no α satisfies all)"
+                .into(),
+        )),
+        Err(e) => Err(BoundsError(e.to_string())),
+    }
+}

@@ -1,0 +1,708 @@
+//! Safety: the α bounds, per-triangle singular values, the certificate and the distance
+//! monitor (paper §4; the corrections of `docs/math.md`).
+//!
+//! Inside triangle cell j = (core, boundary l, boundary m) the desired positions are an
+//! affine image of the reference ones, `p_i = Q_j a_i0 + b_j` (paper eq. 27). `Q_j` maps
+//! `a_l0 → α_l a_l0`, `a_m0 → α_m a_m0` and the cell normal `n → ᾱ n` (ᾱ = (α_l+α_m)/2; the
+//! normal is free because every agent of the cell lies in its plane). The paper asks for
+//! `σ_min(Q_j) ≥ λ_j = 2(δ+ε)/p_min,j` (eq. 29) and claims that `α_l ≥ α_min = max_j λ_j`
+//! (eq. 30) gives it. It does not when α_l ≠ α_m and θ_j ≠ 90°; the closed form is
+//!
+//! ```text
+//! F = 2ᾱ² + h²(κ² + κ⁻²),  h = (α_m − α_l)/2,  κ_j = cot(θ_j/2)
+//! σ_min² = (F − √(F² − 4α_l²α_m²)) / 2
+//! ```
+//!
+//! Two linear sufficient conditions are guarantees (proofs in `docs/math.md`):
+//! - **Weyl rows**: `(1+κ)α_l + (1−κ)α_m ≥ 2λ` and `(1−κ)α_l + (1+κ)α_m ≥ 2λ`
+//!   (from `σ_min(ᾱI + hM) ≥ ᾱ − κ|h|`);
+//! - **box rule**: `α_l, α_m ≥ λ / sin θ` (from `σ_min ≥ min(α_l, α_m) sin θ`).
+//!
+//! The `certified` constraint mode picks, per triangle, the rule that keeps more of the α box
+//! (see [`AlphaBounds::new`]) and adds the per-leader containment bounds
+//! `α_l ≤ (a_max − 2(δ+ε))/‖a_l0‖`.
+//!
+//! The worst case of σ_min over a box `[a₀,a₁]×[b₀,b₁]` (0 < a₀, b₀) is attained at a corner
+//! (σ_min is 1-homogeneous, and along an edge it increases up to α_l = α_m and decreases
+//! after; proof in `docs/math.md`), so [`worst_sigma_box`] is exact.
+
+use crate::formation::{norm, Formation};
+use crate::scenario::{ConstraintMode, Scenario, ScenarioError};
+use nalgebra::Matrix3;
+use serde::{Deserialize, Serialize};
+
+/// Relative tolerance below which σ_min < λ is attributed to rounding / solver tolerance and
+/// not reported as a violation: a violation is `σ_min < λ (1 − SIGMA_RTOL)`.
+pub const SIGMA_RTOL: f64 = 1e-6;
+
+/// The smallest singular value of `Q_j` from the closed form (module docs), for
+/// `α_l, α_m > 0` and `κ_j = cot(θ_j/2)`.
+///
+/// Evaluated as `σ_min² = 2α_l²α_m² / (F + √(F² − 4α_l²α_m²))` (the product of the two roots is
+/// `α_l²α_m²`), which has no cancellation.
+pub fn sigma_min_closed_form(alpha_l: f64, alpha_m: f64, kappa: f64) -> f64 {
+    let abar = 0.5 * (alpha_l + alpha_m);
+    let h = 0.5 * (alpha_m - alpha_l);
+    let f = 2.0 * abar * abar + h * h * (kappa * kappa + 1.0 / (kappa * kappa));
+    let p = alpha_l * alpha_m;
+    let disc = (f * f - 4.0 * p * p).max(0.0);
+    let den = f + disc.sqrt();
+    if den <= 0.0 {
+        return 0.0;
+    }
+    (2.0 * p * p / den).sqrt()
+}
+
+/// `Q_j` built from the real geometry: `Q a_l0 = α_l a_l0`, `Q a_m0 = α_m a_m0`,
+/// `Q n = ᾱ n` with `n = a_l0 × a_m0` (paper eq. 27, the Jacobian of the cell's affine map).
+/// `None` when `a_l0`, `a_m0` are collinear.
+pub fn triangle_q(alpha_l: f64, alpha_m: f64, a_l0: [f64; 3], a_m0: [f64; 3]) -> Option<Matrix3<f64>> {
+    let al = nalgebra::Vector3::from(a_l0);
+    let am = nalgebra::Vector3::from(a_m0);
+    let n = al.cross(&am);
+    let c = Matrix3::from_columns(&[al, am, n]);
+    let img = Matrix3::from_columns(&[al * alpha_l, am * alpha_m, n * (0.5 * (alpha_l + alpha_m))]);
+    c.try_inverse().map(|ci| img * ci)
+}
+
+/// σ_min of [`triangle_q`] by SVD (nalgebra); NaN for collinear references.
+pub fn sigma_min_svd(alpha_l: f64, alpha_m: f64, a_l0: [f64; 3], a_m0: [f64; 3]) -> f64 {
+    match triangle_q(alpha_l, alpha_m, a_l0, a_m0) {
+        Some(q) => q.singular_values().min(),
+        None => f64::NAN,
+    }
+}
+
+/// σ_min of every triangle for the α vector `alpha` (α order, length n_pl), into `out`
+/// (length = number of triangles). Closed form; no allocation.
+pub fn triangle_sigmas_into(f: &Formation, alpha: &[f64], out: &mut [f64]) {
+    for (o, t) in out.iter_mut().zip(&f.triangles) {
+        *o = sigma_min_closed_form(alpha[t.l], alpha[t.m], t.kappa);
+    }
+}
+
+/// σ_min of every triangle for the α vector `alpha` (see [`triangle_sigmas_into`]).
+pub fn triangle_sigmas(f: &Formation, alpha: &[f64]) -> Vec<f64> {
+    let mut out = vec![0.0; f.triangles.len()];
+    triangle_sigmas_into(f, alpha, &mut out);
+    out
+}
+
+/// `λ_j = 2(δ+ε)/p_min,j` for every triangle (paper eq. 29).
+pub fn lambdas(sc: &Scenario, f: &Formation) -> Vec<f64> {
+    let r = 2.0 * (sc.safety.delta + sc.safety.epsilon);
+    f.triangles.iter().map(|t| r / t.p_min).collect()
+}
+
+/// The distance monitor: the smallest pairwise distance between `points` and the pair
+/// `(i, j)`, `i < j`, at which it occurs (first pair in index order on ties).
+/// Fewer than two points give `(∞, 0, 0)`.
+pub fn min_distance(points: &[[f64; 3]]) -> (f64, usize, usize) {
+    let mut best = (f64::INFINITY, 0, 0);
+    let mut best_sq = f64::INFINITY;
+    for i in 0..points.len() {
+        let a = points[i];
+        for (j, b) in points.iter().enumerate().skip(i + 1) {
+            let d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
+            let sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
+            if sq < best_sq {
+                best_sq = sq;
+                best = (0.0, i, j);
+            }
+        }
+    }
+    if best_sq.is_finite() {
+        best.0 = best_sq.sqrt();
+    }
+    best
+}
+
+/// Exact worst case (minimum) of σ_min over the box `[a0,a1]×[b0,b1]` (all > 0): the
+/// minimum over the corners (module docs). Returns `(σ, [α_l, α_m])`.
+pub fn worst_sigma_box(a: [f64; 2], b: [f64; 2], kappa: f64) -> (f64, [f64; 2]) {
+    let mut best = (f64::INFINITY, [a[0], b[0]]);
+    for &x in &a {
+        for &y in &b {
+            let s = sigma_min_closed_form(x, y, kappa);
+            if s < best.0 {
+                best = (s, [x, y]);
+            }
+        }
+    }
+    best
+}
+
+/// Minimum of σ_min over a convex polygon in the (α_l, α_m) plane, by dense sampling of its
+/// edges refined by golden-section search (by 1-homogeneity the minimum lies on the
+/// boundary). Numerical, used for reporting; a certified polygon is safe by construction.
+pub fn worst_sigma_polygon(poly: &[[f64; 2]], kappa: f64) -> (f64, [f64; 2]) {
+    let mut best = (f64::INFINITY, [f64::NAN, f64::NAN]);
+    let n = poly.len();
+    for e in 0..n {
+        let (p, q) = (poly[e], poly[(e + 1) % n]);
+        let at = |u: f64| [p[0] + u * (q[0] - p[0]), p[1] + u * (q[1] - p[1])];
+        let val = |u: f64| {
+            let x = at(u);
+            sigma_min_closed_form(x[0], x[1], kappa)
+        };
+        const SAMPLES: usize = 256;
+        let (mut bu, mut bv) = (0.0, val(0.0));
+        for k in 1..=SAMPLES {
+            let u = k as f64 / SAMPLES as f64;
+            let v = val(u);
+            if v < bv {
+                (bu, bv) = (u, v);
+            }
+        }
+        // Golden section on the bracket around the best sample.
+        let h = 1.0 / SAMPLES as f64;
+        let (mut lo, mut hi) = ((bu - h).max(0.0), (bu + h).min(1.0));
+        let g = 0.5 * (5f64.sqrt() - 1.0);
+        for _ in 0..60 {
+            let (x1, x2) = (hi - g * (hi - lo), lo + g * (hi - lo));
+            if val(x1) < val(x2) {
+                hi = x2;
+            } else {
+                lo = x1;
+            }
+        }
+        let um = 0.5 * (lo + hi);
+        let vm = val(um);
+        if vm < bv {
+            (bu, bv) = (um, vm);
+        }
+        if bv < best.0 {
+            best = (bv, at(bu));
+        }
+    }
+    best
+}
+
+/// Clips a convex polygon to the half-plane `c[0] x + c[1] y ≤ c[2]` (Sutherland–Hodgman).
+fn clip(poly: &[[f64; 2]], c: [f64; 3]) -> Vec<[f64; 2]> {
+    let inside = |p: [f64; 2]| c[0] * p[0] + c[1] * p[1] - c[2];
+    let mut out = Vec::with_capacity(poly.len() + 1);
+    for i in 0..poly.len() {
+        let (p, q) = (poly[i], poly[(i + 1) % poly.len()]);
+        let (fp, fq) = (inside(p), inside(q));
+        if fp <= 0.0 {
+            out.push(p);
+        }
+        if (fp < 0.0 && fq > 0.0) || (fp > 0.0 && fq < 0.0) {
+            let u = fp / (fp - fq);
+            out.push([p[0] + u * (q[0] - p[0]), p[1] + u * (q[1] - p[1])]);
+        }
+    }
+    out
+}
+
+/// Area of a polygon (shoelace).
+fn area(poly: &[[f64; 2]]) -> f64 {
+    let n = poly.len();
+    if n < 3 {
+        return 0.0;
+    }
+    let mut s = 0.0;
+    for i in 0..n {
+        let (p, q) = (poly[i], poly[(i + 1) % n]);
+        s += p[0] * q[1] - q[0] * p[1];
+    }
+    0.5 * s.abs()
+}
+
+fn rect(a: [f64; 2], b: [f64; 2]) -> Vec<[f64; 2]> {
+    vec![[a[0], b[0]], [a[1], b[0]], [a[1], b[1]], [a[0], b[1]]]
+}
+
+/// The two Weyl rows of a triangle as half-planes `c·(α_l, α_m) ≤ rhs` (module docs).
+fn weyl_halfplanes(kappa: f64, lambda: f64) -> [[f64; 3]; 2] {
+    [[-(1.0 + kappa), -(1.0 - kappa), -2.0 * lambda], [-(1.0 - kappa), -(1.0 + kappa), -2.0 * lambda]]
+}
+
+/// Which sufficient condition certifies a triangle in `certified` mode.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SafetyRule {
+    /// `(1±κ)α_l + (1∓κ)α_m ≥ 2λ`.
+    Weyl,
+    /// `α_l, α_m ≥ λ / sin θ`.
+    BoxRule,
+}
+
+/// What a row of the α constraints is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RowKind {
+    /// `−α_l ≤ −α_min` (paper eqs. 20–21, upper half).
+    BoxLower,
+    /// `α_l ≤ α_max` (paper eqs. 20–21, lower half).
+    BoxUpper,
+    /// A Weyl row of a triangle.
+    Weyl,
+    /// A box-rule row `−α_l ≤ −λ/sin θ` of a triangle.
+    BoxRule,
+    /// `α_l ≤ (a_max − 2(δ+ε))/‖a_l0‖`.
+    Containment,
+}
+
+/// One linear inequality on α: `Σ_l coeffs[l] α_l ≤ rhs` (α order, length n_pl).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AlphaRow {
+    /// Coefficients over the α vector (α order; the core's is always 0).
+    pub coeffs: Vec<f64>,
+    /// Right-hand side.
+    pub rhs: f64,
+    /// What the row is.
+    pub kind: RowKind,
+    /// The triangle (0-based) a safety row belongs to.
+    pub triangle: Option<usize>,
+    /// The α index a box or containment row bounds.
+    pub leader: Option<usize>,
+}
+
+/// The active α constraints of a planner, serialisable: every row of `A_ineq α ≤ B_ineq`
+/// restricted to α (the s columns of eq. 20 are zero), plus how they were derived.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct AlphaBounds {
+    /// The constraint mode these bounds implement.
+    pub mode: ConstraintMode,
+    /// Effective α_min.
+    pub alpha_min: f64,
+    /// `"safety.alpha_min"` or `"eq. 30"`.
+    pub alpha_min_source: String,
+    /// Effective α_max.
+    pub alpha_max: f64,
+    /// `"safety.alpha_max"` or `"eq. 31"`.
+    pub alpha_max_source: String,
+    /// λ_j per triangle.
+    pub lambda: Vec<f64>,
+    /// The rule used per triangle (certified mode; `None` in paper mode).
+    pub rules: Vec<Option<SafetyRule>>,
+    /// Per boundary leader (α index): `(a_max − 2(δ+ε))/‖a_l0‖`.
+    pub containment: Vec<f64>,
+    /// Per α index: the tightest simple lower bound the rows imply (core: 0).
+    pub lower: Vec<f64>,
+    /// Per α index: the tightest simple upper bound the rows imply (core: 0).
+    pub upper: Vec<f64>,
+    /// Every inequality row, box rows first in the order of eq. 20.
+    pub rows: Vec<AlphaRow>,
+}
+
+/// Why the α bounds of a scenario are empty or make the QP infeasible.
+#[derive(Debug, Clone, thiserror::Error)]
+#[error("{0}")]
+pub struct BoundsError(pub String);
+
+fn triangle_name(f: &Formation, j: usize) -> String {
+    let t = &f.triangles[j];
+    let core = f.ids[f.primary[f.n_pl() - 1]];
+    format!("triangle {} (core {core}, leaders {}, {})", j + 1, f.ids[f.primary[t.l]], f.ids[f.primary[t.m]])
+}
+
+impl AlphaBounds {
+    /// Derives the α constraints of `sc.planner.constraints`.
+    ///
+    /// - α_min = `safety.alpha_min`, else eq. 30: `max_j λ_j`;
+    /// - α_max = `safety.alpha_max`, else eq. 31: `(a_max − 2(δ+ε))/a_0`, `a_0 = max_l ‖a_l0‖`;
+    /// - `paper`: the box rows of eqs. 20–21 only;
+    /// - `certified`: the box, then per triangle the rule (Weyl or box rule) whose safe set keeps
+    ///   the larger area of the triangle's box `[α_min, u_l]×[α_min, u_m]`,
+    ///   `u_l = min(α_max, containment_l)`, then the containment rows.
+    ///
+    /// Errors name the binding bound and triangle when the constraint set is empty in a way
+    /// visible per leader or per triangle (the joint check is [`check_bounds`]).
+    pub fn new(sc: &Scenario, f: &Formation) -> Result<Self, BoundsError> {
+        Self::with_mode(sc, f, sc.planner.constraints)
+    }
+
+    /// [`AlphaBounds::new`] for an explicit mode.
+    pub fn with_mode(sc: &Scenario, f: &Formation, mode: ConstraintMode) -> Result<Self, BoundsError> {
+        let n_pl = f.n_pl();
+        let nb = n_pl - 1;
+        let margin = 2.0 * (sc.safety.delta + sc.safety.epsilon);
+        let lambda = lambdas(sc, f);
+        let (alpha_min, alpha_min_source) = match sc.safety.alpha_min {
+            Some(v) => (v, "safety.alpha_min".to_string()),
+            None => (lambda.iter().copied().fold(0.0, f64::max), "eq. 30".to_string()),
+        };
+        let (alpha_max, alpha_max_source) = match sc.safety.alpha_max {
+            Some(v) => (v, "safety.alpha_max".to_string()),
+            None => ((sc.safety.a_max - margin) / f.a0(), "eq. 31".to_string()),
+        };
+        if !(alpha_min.is_finite() && alpha_max.is_finite()) {
+            return Err(BoundsError(format!("the α bounds are not finite (α_min = {alpha_min}, α_max = {alpha_max})")));
+        }
+        if alpha_min > alpha_max {
+            return Err(BoundsError(format!(
+                "α_min = {alpha_min:.4} ({alpha_min_source}) is greater than α_max = {alpha_max:.4} ({alpha_max_source}): \
+                 the α box is empty"
+            )));
+        }
+        if alpha_max <= 0.0 {
+            return Err(BoundsError(format!(
+                "α_max = {alpha_max:.4} ({alpha_max_source}) is not positive: a_max = {} leaves no room for \
+                 2(δ+ε) = {margin}",
+                sc.safety.a_max
+            )));
+        }
+        let containment: Vec<f64> =
+            (0..nb).map(|l| (sc.safety.a_max - margin) / norm(f.reference[f.primary[l]])).collect();
+
+        let unit = |l: usize, c: f64| {
+            let mut v = vec![0.0; n_pl];
+            v[l] = c;
+            v
+        };
+        let mut rows = Vec::new();
+        for l in 0..nb {
+            rows.push(AlphaRow {
+                coeffs: unit(l, -1.0),
+                rhs: -alpha_min,
+                kind: RowKind::BoxLower,
+                triangle: None,
+                leader: Some(l),
+            });
+        }
+        for l in 0..nb {
+            rows.push(AlphaRow {
+                coeffs: unit(l, 1.0),
+                rhs: alpha_max,
+                kind: RowKind::BoxUpper,
+                triangle: None,
+                leader: Some(l),
+            });
+        }
+        let mut lower = vec![alpha_min; n_pl];
+        let mut upper = vec![alpha_max; n_pl];
+        lower[nb] = 0.0;
+        upper[nb] = 0.0;
+        let mut rules = vec![None; f.triangles.len()];
+
+        if mode == ConstraintMode::Certified {
+            let leader_id = |l: usize| f.ids[f.primary[l]];
+            for l in 0..nb {
+                if containment[l] < upper[l] {
+                    upper[l] = containment[l];
+                }
+                if upper[l] < alpha_min {
+                    return Err(BoundsError(format!(
+                        "containment allows α_{} ≤ {:.4} ((a_max − 2(δ+ε))/‖a_l0‖ = ({} − {margin})/{:.4}) but \
+                         α_min = {alpha_min:.4} ({alpha_min_source})",
+                        leader_id(l),
+                        containment[l],
+                        sc.safety.a_max,
+                        norm(f.reference[f.primary[l]])
+                    )));
+                }
+            }
+            let base_upper = upper.clone();
+            for (j, t) in f.triangles.iter().enumerate() {
+                let (ul, um) = (base_upper[t.l], base_upper[t.m]);
+                let r = lambda[j] / t.theta.sin();
+                let box_area = (ul - r.max(alpha_min)).max(0.0) * (um - r.max(alpha_min)).max(0.0);
+                let mut poly = rect([alpha_min, ul], [alpha_min, um]);
+                for hp in weyl_halfplanes(t.kappa, lambda[j]) {
+                    poly = clip(&poly, hp);
+                }
+                let weyl_area = area(&poly);
+                if box_area <= 0.0 && weyl_area <= 0.0 {
+                    let binding = if ul <= um { t.l } else { t.m };
+                    let why = if base_upper[binding] < alpha_max { "containment" } else { "α_max" };
+                    return Err(BoundsError(format!(
+                        "{} needs α ≥ {r:.4} by the box rule (λ/sin θ = {:.4}/sin {:.1}°) and the Weyl rows \
+                         (1±κ)α_l + (1∓κ)α_m ≥ 2λ (κ = {:.3}) cannot hold either, but {why} allows α_{} ≤ {:.4}",
+                        triangle_name(f, j),
+                        lambda[j],
+                        t.theta.to_degrees(),
+                        t.kappa,
+                        leader_id(binding),
+                        base_upper[binding]
+                    )));
+                }
+                if box_area >= weyl_area {
+                    rules[j] = Some(SafetyRule::BoxRule);
+                    for l in [t.l, t.m] {
+                        rows.push(AlphaRow {
+                            coeffs: unit(l, -1.0),
+                            rhs: -r,
+                            kind: RowKind::BoxRule,
+                            triangle: Some(j),
+                            leader: Some(l),
+                        });
+                        lower[l] = lower[l].max(r);
+                    }
+                } else {
+                    rules[j] = Some(SafetyRule::Weyl);
+                    for hp in weyl_halfplanes(t.kappa, lambda[j]) {
+                        let mut c = vec![0.0; n_pl];
+                        c[t.l] = hp[0];
+                        c[t.m] = hp[1];
+                        rows.push(AlphaRow { coeffs: c, rhs: hp[2], kind: RowKind::Weyl, triangle: Some(j), leader: None });
+                    }
+                }
+            }
+            for (l, &c) in containment.iter().enumerate() {
+                rows.push(AlphaRow {
+                    coeffs: unit(l, 1.0),
+                    rhs: c,
+                    kind: RowKind::Containment,
+                    triangle: None,
+                    leader: Some(l),
+                });
+            }
+            // A box rule is only chosen when its area is positive, i.e. λ/sin θ < u_l, u_m, so every
+            // leader's interval [lower, upper] is non-empty here.
+        }
+        Ok(Self { mode, alpha_min, alpha_min_source, alpha_max, alpha_max_source, lambda, rules, containment, lower, upper, rows })
+    }
+
+    /// True when `alpha` (α order) satisfies every row within `tol` (absolute, on each row).
+    pub fn contains(&self, alpha: &[f64], tol: f64) -> bool {
+        self.rows.iter().all(|r| r.coeffs.iter().zip(alpha).map(|(c, a)| c * a).sum::<f64>() <= r.rhs + tol)
+    }
+
+    /// The largest row violation `max(0, coeffs·α − rhs)`.
+    pub fn max_violation(&self, alpha: &[f64]) -> f64 {
+        self.rows
+            .iter()
+            .map(|r| r.coeffs.iter().zip(alpha).map(|(c, a)| c * a).sum::<f64>() - r.rhs)
+            .fold(0.0, f64::max)
+    }
+}
+
+/// The bound-feasibility check [`crate::scenario::load`] runs: the α constraints of the
+/// scenario's constraint mode must be non-empty (per leader, per triangle, and jointly, the
+/// last by solving the planner's QP once at t = 0).
+pub fn check_bounds(sc: &Scenario, f: &Formation) -> Result<(), ScenarioError> {
+    let b = AlphaBounds::new(sc, f).map_err(|e| sc.invalid(format!("α bounds: {e}")))?;
+    if b.mode == ConstraintMode::Certified {
+        crate::planner::qp::feasible_point(f, &b).map_err(|e| sc.invalid(format!("α bounds: {e}")))?;
+    }
+    Ok(())
+}
+
+/// The certificate of one triangle cell.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct TriangleCertificate {
+    /// 1-based triangle number.
+    pub triangle: usize,
+    /// Id of the core leader.
+    pub core: u32,
+    /// Ids of the two boundary leaders (l, m).
+    pub leaders: [u32; 2],
+    /// Number of agents in the cell.
+    pub agents: usize,
+    /// `p_min,j` (m) and the agent pair at it.
+    pub p_min: f64,
+    /// The agent ids at `p_min`.
+    pub p_min_pair: [u32; 2],
+    /// `λ_j = 2(δ+ε)/p_min,j`.
+    pub lambda: f64,
+    /// θ_j (degrees).
+    pub theta_deg: f64,
+    /// κ_j = cot(θ_j/2).
+    pub kappa: f64,
+    /// The paper box for (α_l, α_m): `[α_min, α_max]` each.
+    pub box_alpha: [f64; 2],
+    /// Exact worst σ_min over the paper box and where (α_l, α_m).
+    pub box_worst_sigma: f64,
+    /// (α_l, α_m) at the worst case.
+    pub box_worst_at: [f64; 2],
+    /// True when the paper box guarantees σ_min ≥ λ_j.
+    pub box_safe: bool,
+    /// The box rule's bound λ_j / sin θ_j.
+    pub box_rule_bound: f64,
+    /// Certified mode: the rule used.
+    pub certified_rule: Option<SafetyRule>,
+    /// Certified mode: worst σ_min over the certified set projected on (α_l, α_m).
+    pub certified_worst_sigma: Option<f64>,
+    /// (α_l, α_m) at that worst case.
+    pub certified_worst_at: Option<[f64; 2]>,
+}
+
+/// Containment of one boundary leader.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct LeaderContainment {
+    /// Agent id.
+    pub id: u32,
+    /// ‖a_l0‖ (m).
+    pub reference_norm: f64,
+    /// `(a_max − 2(δ+ε))/‖a_l0‖`.
+    pub bound: f64,
+    /// True when the paper box's α_max respects it.
+    pub box_contained: bool,
+}
+
+/// The safety certificate of a scenario (`mlcd check`).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Certificate {
+    /// Scenario name.
+    pub scenario: String,
+    /// The constraint mode judged.
+    pub mode: ConstraintMode,
+    /// δ (m).
+    pub delta: f64,
+    /// ε (m).
+    pub epsilon: f64,
+    /// a_max (m).
+    pub a_max: f64,
+    /// a_0 = max ‖a_l0‖ (m).
+    pub a0: f64,
+    /// Effective α_min and where it comes from.
+    pub alpha_min: f64,
+    /// Source of α_min.
+    pub alpha_min_source: String,
+    /// Effective α_max.
+    pub alpha_max: f64,
+    /// Source of α_max.
+    pub alpha_max_source: String,
+    /// Per triangle.
+    pub triangles: Vec<TriangleCertificate>,
+    /// Per boundary leader.
+    pub containment: Vec<LeaderContainment>,
+    /// The active constraints of the judged mode.
+    pub bounds: AlphaBounds,
+    /// The verdict: the configured mode provably keeps agents apart and contained.
+    pub provably_safe: bool,
+    /// Why not, one line per failure.
+    pub reasons: Vec<String>,
+}
+
+impl Certificate {
+    /// Builds the certificate of `sc` in its configured constraint mode.
+    pub fn new(sc: &Scenario, f: &Formation) -> Result<Self, BoundsError> {
+        let bounds = AlphaBounds::new(sc, f)?;
+        let paper = AlphaBounds::with_mode(sc, f, ConstraintMode::Paper)?;
+        let core = f.ids[f.primary[f.n_pl() - 1]];
+        let mut reasons = Vec::new();
+        let mut triangles = Vec::new();
+        let tol = |lam: f64| lam * (1.0 - SIGMA_RTOL);
+        for (j, t) in f.triangles.iter().enumerate() {
+            let lam = bounds.lambda[j];
+            let bx = [paper.alpha_min, paper.alpha_max];
+            let (ws, at) = worst_sigma_box(bx, bx, t.kappa);
+            let box_safe = ws >= tol(lam);
+            let (idl, idm) = (f.ids[f.primary[t.l]], f.ids[f.primary[t.m]]);
+            if bounds.mode == ConstraintMode::Paper && !box_safe {
+                reasons.push(format!(
+                    "triangle {}: α_{idl} = {}, α_{idm} = {} gives σ_min = {ws:.3} < λ = {lam:.3}",
+                    j + 1,
+                    at[0],
+                    at[1]
+                ));
+            }
+            let (mut cw, mut ca) = (None, None);
+            if let Some(rule) = bounds.rules[j] {
+                let (la, ua) = ([bounds.lower[t.l], bounds.upper[t.l]], [bounds.lower[t.m], bounds.upper[t.m]]);
+                let (s, x) = match rule {
+                    SafetyRule::BoxRule => worst_sigma_box(la, ua, t.kappa),
+                    SafetyRule::Weyl => {
+                        let mut poly = rect(la, ua);
+                        for hp in weyl_halfplanes(t.kappa, lam) {
+                            poly = clip(&poly, hp);
+                        }
+                        worst_sigma_polygon(&poly, t.kappa)
+                    }
+                };
+                if s < tol(lam) {
+                    reasons.push(format!(
+                        "triangle {}: the certified set still reaches α_{idl} = {:.4}, α_{idm} = {:.4} with σ_min = \
+                         {s:.4} < λ = {lam:.4}",
+                        j + 1,
+                        x[0],
+                        x[1]
+                    ));
+                }
+                cw = Some(s);
+                ca = Some(x);
+            }
+            triangles.push(TriangleCertificate {
+                triangle: j + 1,
+                core,
+                leaders: [idl, idm],
+                agents: t.members.len(),
+                p_min: t.p_min,
+                p_min_pair: [t.p_min_pair.0, t.p_min_pair.1],
+                lambda: lam,
+                theta_deg: t.theta.to_degrees(),
+                kappa: t.kappa,
+                box_alpha: bx,
+                box_worst_sigma: ws,
+                box_worst_at: at,
+                box_safe,
+                box_rule_bound: lam / t.theta.sin(),
+                certified_rule: bounds.rules[j],
+                certified_worst_sigma: cw,
+                certified_worst_at: ca,
+            });
+        }
+        let mut containment = Vec::new();
+        for l in 0..f.n_pl() - 1 {
+            let id = f.ids[f.primary[l]];
+            let c = bounds.containment[l];
+            let box_contained = paper.alpha_max <= c * (1.0 + 1e-12);
+            if bounds.mode == ConstraintMode::Paper && !box_contained {
+                reasons.push(format!(
+                    "leader {id}: α_max = {} puts it {:.3} m from s(t), beyond a_max − 2(δ+ε) = {:.3} m (containment needs \
+                     α_{id} ≤ {c:.4})",
+                    paper.alpha_max,
+                    paper.alpha_max * norm(f.reference[f.primary[l]]),
+                    sc.safety.a_max - 2.0 * (sc.safety.delta + sc.safety.epsilon)
+                ));
+            }
+            containment.push(LeaderContainment {
+                id,
+                reference_norm: norm(f.reference[f.primary[l]]),
+                bound: c,
+                box_contained,
+            });
+        }
+        Ok(Self {
+            scenario: sc.scenario.name.clone(),
+            mode: bounds.mode,
+            delta: sc.safety.delta,
+            epsilon: sc.safety.epsilon,
+            a_max: sc.safety.a_max,
+            a0: f.a0(),
+            alpha_min: bounds.alpha_min,
+            alpha_min_source: bounds.alpha_min_source.clone(),
+            alpha_max: bounds.alpha_max,
+            alpha_max_source: bounds.alpha_max_source.clone(),
+            triangles,
+            containment,
+            bounds,
+            provably_safe: reasons.is_empty(),
+            reasons,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn clip_and_area_of_a_unit_square_cut_on_its_diagonal() {
+        let sq = rect([0.0, 1.0], [0.0, 1.0]);
+        assert!((area(&sq) - 1.0).abs() < 1e-15);
+        let half = clip(&sq, [1.0, 1.0, 1.0]);
+        assert!((area(&half) - 0.5).abs() < 1e-15);
+        assert!(clip(&sq, [1.0, 1.0, -1.0]).len() < 3);
+    }
+
+    #[test]
+    fn min_distance_finds_the_closest_pair() {
+        let p = [[0.0, 0.0, 0.0], [3.0, 0.0, 0.0], [3.0, 0.5, 0.0], [10.0, 0.0, 0.0]];
+        let (d, i, j) = min_distance(&p);
+        assert!((d - 0.5).abs() < 1e-15);
+        assert_eq!((i, j), (1, 2));
+        assert_eq!(min_distance(&p[..1]).0, f64::INFINITY);
+    }
+
+    #[test]
+    fn equal_alphas_give_sigma_alpha() {
+        for &k in &[0.5, 1.0, 2.385] {
+            assert!((sigma_min_closed_form(1.7, 1.7, k) - 1.7).abs() < 1e-14);
+        }
+    }
+}
