@@ -1,8 +1,123 @@
-//! `mlcd check`.
+//! `mlcd check`: the safety certificate of a scenario, as a table or JSON.
+//!
+//! Exit 0 when the scenario as configured (its constraint mode) provably keeps every pair of
+//! agents in a cell apart (σ_min(Q_j) ≥ λ_j, paper eq. 29) and every agent contained; exit 1
+//! with the reasons when it does not; exit 2 for bad input.
 
 use crate::error::{CliError, CmdResult};
+use crate::exit_codes;
+use mlcd_common::safety::{self, Certificate, SafetyRule};
+use std::fmt::Write as _;
 
 /// Runs `mlcd check`.
-pub fn run(_args: &crate::cli::CheckArgs) -> CmdResult {
-    Err(CliError::failed(anyhow::anyhow!("mlcd check is not implemented yet")))
+pub fn run(args: &crate::cli::CheckArgs) -> CmdResult {
+    let (sc, f) = super::load_scenario(&args.scenario, None)?;
+    // The override may have changed the constraint mode: re-check the bounds for it.
+    safety::check_bounds(&sc, &f)?;
+    let cert = Certificate::new(&sc, &f).map_err(|e| CliError::bad(anyhow::anyhow!("{}: α bounds: {e}", sc.origin)))?;
+    if args.json {
+        let text = serde_json::to_string_pretty(&cert).map_err(|e| CliError::failed(anyhow::anyhow!(e)))?;
+        println!("{text}");
+        for r in &cert.reasons {
+            eprintln!("mlcd: not provably safe: {r}");
+        }
+    } else {
+        print!("{}", render(&cert));
+    }
+    Ok(if cert.provably_safe { exit_codes::SUCCESS } else { exit_codes::RUN_FAILED })
+}
+
+fn fmt_pair(p: [f64; 2]) -> String {
+    format!("({:.4}, {:.4})", p[0], p[1])
+}
+
+/// The human-readable certificate.
+pub fn render(c: &Certificate) -> String {
+    let mut o = String::new();
+    let _ = writeln!(o, "mlcd check: {} (constraints: {})", c.scenario, c.mode.name());
+    let _ = writeln!(
+        o,
+        "  δ = {} m, ε = {} m, 2(δ+ε) = {} m, a_max = {} m, a_0 = max‖a_l0‖ = {:.4} m",
+        c.delta,
+        c.epsilon,
+        2.0 * (c.delta + c.epsilon),
+        c.a_max,
+        c.a0
+    );
+    let _ = writeln!(
+        o,
+        "  α_min = {} ({}), α_max = {} ({})",
+        c.alpha_min, c.alpha_min_source, c.alpha_max, c.alpha_max_source
+    );
+    let _ = writeln!(o);
+    let _ = writeln!(o, "  collision avoidance per triangle cell (need σ_min(Q_j) ≥ λ_j = 2(δ+ε)/p_min,j, eq. 29):");
+    let _ = writeln!(
+        o,
+        "  {:>3}  {:>10}  {:>6}  {:>7}  {:>7}  {:>7}  {:>6}  {:>26}  {:>4}  {:>9}  {:>28}",
+        "tri",
+        "core: l,m",
+        "agents",
+        "p_min",
+        "λ",
+        "θ (°)",
+        "κ",
+        "worst σ_min on box (α_l,α_m)",
+        "safe",
+        "cert rule",
+        "worst σ_min certified"
+    );
+    for t in &c.triangles {
+        let rule = match t.certified_rule {
+            Some(SafetyRule::BoxRule) => format!("α≥{:.4}", t.box_rule_bound),
+            Some(SafetyRule::Weyl) => "Weyl".to_string(),
+            None => "-".to_string(),
+        };
+        let cert = match (t.certified_worst_sigma, t.certified_worst_at) {
+            (Some(s), Some(a)) => format!("{s:.4} at {}", fmt_pair(a)),
+            _ => "-".to_string(),
+        };
+        let _ = writeln!(
+            o,
+            "  {:>3}  {:>10}  {:>6}  {:>7.4}  {:>7.4}  {:>7.2}  {:>6.3}  {:>26}  {:>4}  {:>9}  {:>28}",
+            t.triangle,
+            format!("{}: {},{}", t.core, t.leaders[0], t.leaders[1]),
+            t.agents,
+            t.p_min,
+            t.lambda,
+            t.theta_deg,
+            t.kappa,
+            format!("{:.4} at {}", t.box_worst_sigma, fmt_pair(t.box_worst_at)),
+            if t.box_safe { "yes" } else { "NO" },
+            rule,
+            cert
+        );
+    }
+    let _ = writeln!(o);
+    let _ = writeln!(o, "  containment (α_l ≤ (a_max − 2(δ+ε))/‖a_l0‖):");
+    let _ = writeln!(o, "  {:>6}  {:>9}  {:>9}  {:>12}", "leader", "‖a_l0‖", "α bound", "α_max fits");
+    for l in &c.containment {
+        let _ = writeln!(
+            o,
+            "  {:>6}  {:>9.4}  {:>9.4}  {:>12}",
+            l.id,
+            l.reference_norm,
+            l.bound,
+            if l.box_contained { "yes" } else { "NO" }
+        );
+    }
+    let _ = writeln!(o);
+    let active = c.bounds.rows.len();
+    let _ = writeln!(o, "  active constraints ({}): {active} rows on α", c.mode.name());
+    if c.provably_safe {
+        let _ = writeln!(o, "verdict: provably safe with constraints = {}", c.mode.name());
+    } else {
+        let _ = writeln!(o, "verdict: NOT provably safe with constraints = {}:", c.mode.name());
+        for r in &c.reasons {
+            let _ = writeln!(o, "  {r}");
+        }
+        if c.mode == mlcd_common::scenario::ConstraintMode::Paper {
+            let _ = writeln!(o, "  (hint: `--constraints certified` adds rows that guarantee σ_min ≥ λ_j and containment)");
+        }
+    }
+    o
 }

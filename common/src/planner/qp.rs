@@ -105,8 +105,10 @@ pub struct AlphaQp {
     b: Vec<f64>,
     objective: Objective,
     n_pl: usize,
-    /// Number of equality rows (4) then inequality rows.
+    /// Number of inequality rows.
     m_ineq: usize,
+    /// The inequality rows `coeffs · α ≤ rhs` the solver holds (after merging).
+    rows: Vec<(Vec<f64>, f64)>,
 }
 
 impl std::fmt::Debug for AlphaQp {
@@ -115,16 +117,20 @@ impl std::fmt::Debug for AlphaQp {
     }
 }
 
-/// Solver settings: quiet, presolve off (so `update_q`/`update_b` are allowed), tighter
-/// tolerances than the defaults so the α constraints hold to ~1e-10.
+/// Solver settings: quiet, presolve off (so `update_q`/`update_b` are allowed), tolerances
+/// 1e-9 (defaults 1e-8), no iterative refinement (measured in `benches/planner.rs`).
 fn settings() -> Result<DefaultSettings<f64>, QpError> {
     let mut s = DefaultSettings::<f64>::default();
     s.verbose = false;
     s.presolve_enable = false;
     s.input_sparse_dropzeros = false;
-    s.tol_gap_abs = 1e-10;
-    s.tol_gap_rel = 1e-10;
-    s.tol_feas = 1e-10;
+    s.tol_gap_abs = 1e-9;
+    s.tol_gap_rel = 1e-9;
+    s.tol_feas = 1e-9;
+    // Iterative refinement costs ~30 % of a solve on this 10-variable problem; clarabel's
+    // termination test uses the true residuals, so a `Solved` status still means the
+    // tolerances above hold (the KKT tests check it).
+    s.iterative_refinement_enable = false;
     s.max_iter = 100;
     Ok(s)
 }
@@ -147,8 +153,10 @@ impl AlphaQp {
             }
         }
         let p = CscMatrix::new_from_triplets(n, n, pi, pj, pv);
-        // A = [A_eq (eq. 22); A_ineq (eq. 20 + certified rows)].
-        let m_ineq = bounds.rows.len();
+        // A = [A_eq (eq. 22); A_ineq (eq. 20 + certified rows)]. Rows with identical coefficients
+        // are merged (the smallest right-hand side wins): the set is the same, the KKT system smaller.
+        let rows = merge_parallel_rows(bounds);
+        let m_ineq = rows.len();
         let m = 4 + m_ineq;
         let (mut ai, mut aj, mut av) = (Vec::new(), Vec::new(), Vec::new());
         for e in 0..4 {
@@ -156,8 +164,8 @@ impl AlphaQp {
             aj.push(n_pl - 1 + e);
             av.push(1.0);
         }
-        for (r, row) in bounds.rows.iter().enumerate() {
-            for (l, &c) in row.coeffs.iter().enumerate() {
+        for (r, (coeffs, _)) in rows.iter().enumerate() {
+            for (l, &c) in coeffs.iter().enumerate() {
                 if c != 0.0 {
                     ai.push(4 + r);
                     aj.push(l);
@@ -167,8 +175,8 @@ impl AlphaQp {
         }
         let a = CscMatrix::new_from_triplets(m, n, ai, aj, av);
         let mut b = vec![0.0; m];
-        for (r, row) in bounds.rows.iter().enumerate() {
-            b[4 + r] = row.rhs;
+        for (r, (_, rhs)) in rows.iter().enumerate() {
+            b[4 + r] = *rhs;
         }
         let q = vec![0.0; n];
         let cones = [SupportedConeT::ZeroConeT(4), SupportedConeT::NonnegativeConeT(m_ineq)];
@@ -177,7 +185,7 @@ impl AlphaQp {
         if !solver.is_data_update_allowed() {
             return Err(QpError::Setup("clarabel does not allow in-place updates of this problem".into()));
         }
-        Ok(Self { solver, r: r_rows(f), q, b, objective, n_pl, m_ineq })
+        Ok(Self { solver, r: r_rows(f), q, b, objective, n_pl, m_ineq, rows })
     }
 
     /// Solves for `s` (`B_eq = [0; s]`, k from s), writing α (length n_pl) into `alpha`.
@@ -219,10 +227,32 @@ impl AlphaQp {
     pub fn q_b(&self) -> (&[f64], &[f64]) {
         (&self.q, &self.b)
     }
+    /// Clarabel's iteration count of the last solve.
+    pub fn iterations(&self) -> u32 {
+        self.solver.solution.iterations
+    }
+    /// The inequality rows `coeffs · α ≤ rhs` in the solver, in the order of its duals
+    /// `z[4..]` (rows of [`AlphaBounds`] with identical coefficients merged).
+    pub fn rows(&self) -> &[(Vec<f64>, f64)] {
+        &self.rows
+    }
     /// Number of inequality rows.
     pub fn m_ineq(&self) -> usize {
         self.m_ineq
     }
+}
+
+/// The rows of `bounds` with rows of identical coefficients merged into the tightest one,
+/// in first-appearance order.
+pub fn merge_parallel_rows(bounds: &AlphaBounds) -> Vec<(Vec<f64>, f64)> {
+    let mut out: Vec<(Vec<f64>, f64)> = Vec::with_capacity(bounds.rows.len());
+    for r in &bounds.rows {
+        match out.iter_mut().find(|(c, _)| *c == r.coeffs) {
+            Some((_, rhs)) => *rhs = rhs.min(r.rhs),
+            None => out.push((r.coeffs.clone(), r.rhs)),
+        }
+    }
+    out
 }
 
 /// A point of the α constraint set (the centroid QP's minimiser at s = 0), or why there is none.

@@ -1,0 +1,305 @@
+//! The planner's record of a run: `alpha.csv`, `plan.csv` and `plan.json`, written by
+//! `mlcd plan`, `mlcd sim` and `mlcd run` alike.
+//!
+//! - `alpha.csv`: `t,alpha_1,…,alpha_{n_pl}`, the smoothed α (what the leaders fly) per tick;
+//! - `plan.csv`: `t,p_x,p_y,p_z,s_x,s_y,s_z,sigma_1..sigma_T,min_distance`: the nominal position
+//!   `p = Δα + s` (eq. 6/15, the mean of every desired position), s(t), σ_min(Q_j) of the
+//!   smoothed α per triangle, and the smallest pairwise distance of all desired positions;
+//! - `plan.json`: [`PlanSummary`].
+//!
+//! Files are written as `NAME.tmp` and renamed when [`PlanRecorder::finish`] succeeds, so a
+//! failed run never leaves a truncated file under the final name (the `.tmp` files of a failed
+//! run are removed when the recorder is dropped).
+
+use mlcd_common::formation::Formation;
+use mlcd_common::jet::Jet3;
+use mlcd_common::planner::PlanTick;
+use mlcd_common::safety::{self, AlphaBounds, SIGMA_RTOL};
+use mlcd_common::scenario::Scenario;
+use serde::{Deserialize, Serialize};
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::{Path, PathBuf};
+
+/// A file of the record could not be written.
+#[derive(Debug, thiserror::Error)]
+#[error("unable to write {path}: {source}")]
+pub struct RecordError {
+    /// The file.
+    pub path: String,
+    /// Why.
+    pub source: std::io::Error,
+}
+
+fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RecordError + '_ {
+    move |source| RecordError { path: path.display().to_string(), source }
+}
+
+/// Percentiles of the solve times (µs).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct SolveStats {
+    /// Median.
+    pub p50: f64,
+    /// 99th percentile.
+    pub p99: f64,
+    /// Largest.
+    pub max: f64,
+    /// Mean.
+    pub mean: f64,
+}
+
+/// The smallest pairwise distance of the desired positions over the run.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+pub struct MinDistance {
+    /// Distance (m).
+    pub value: f64,
+    /// When (s).
+    pub t: f64,
+    /// The agent ids.
+    pub agents: [u32; 2],
+}
+
+/// `plan.json`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct PlanSummary {
+    /// Scenario name.
+    pub scenario: String,
+    /// The objective (`paper` / `centroid`).
+    pub objective: String,
+    /// The constraint mode (`paper` / `certified`).
+    pub constraints: String,
+    /// Planner rate (Hz).
+    pub rate_hz: f64,
+    /// Ticks recorded.
+    pub ticks: u64,
+    /// QP solve time (µs).
+    pub solve_us: SolveStats,
+    /// Ids of the primary leaders in α order (core last).
+    pub leader_ids: Vec<u32>,
+    /// Per leader: the smallest smoothed α over the run.
+    pub alpha_min: Vec<f64>,
+    /// Per leader: the largest smoothed α over the run.
+    pub alpha_max: Vec<f64>,
+    /// Per triangle: the smallest σ_min over the run.
+    pub sigma_min: Vec<f64>,
+    /// Per triangle: λ_j.
+    pub lambda: Vec<f64>,
+    /// Smallest pairwise distance of desired positions.
+    pub min_distance: MinDistance,
+    /// Ticks where some triangle's σ_min < λ_j (1 − 1e-6).
+    pub safety_violations: u64,
+    /// `safety_violations / ticks`.
+    pub violation_fraction: f64,
+    /// Per triangle: ticks where its σ_min < λ_j.
+    pub violations_per_triangle: Vec<u64>,
+    /// Time of the first violating tick (s), if any.
+    pub first_violation_t: Option<f64>,
+    /// The active α constraints.
+    pub bounds: AlphaBounds,
+}
+
+/// What [`PlanRecorder::record`] measured at one tick.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct TickSafety {
+    /// Smallest pairwise desired distance (m).
+    pub min_distance: f64,
+    /// The dense agent indices at it.
+    pub pair: (usize, usize),
+    /// True when some triangle's σ_min < λ_j.
+    pub violated: bool,
+}
+
+struct Pending {
+    tmp: PathBuf,
+    path: PathBuf,
+    w: Option<BufWriter<File>>,
+}
+
+impl Pending {
+    fn create(dir: &Path, name: &str) -> Result<Self, RecordError> {
+        let path = dir.join(name);
+        let tmp = dir.join(format!("{name}.tmp"));
+        if path.exists() {
+            std::fs::remove_file(&path).map_err(io_err(&path))?;
+        }
+        let f = File::create(&tmp).map_err(io_err(&tmp))?;
+        Ok(Self { tmp, path, w: Some(BufWriter::new(f)) })
+    }
+    fn line(&mut self, line: &str) -> Result<(), RecordError> {
+        match self.w.as_mut() {
+            Some(w) => writeln!(w, "{line}").map_err(io_err(&self.tmp)),
+            None => Err(RecordError {
+                path: self.path.display().to_string(),
+                source: std::io::Error::other("the file was already completed"),
+            }),
+        }
+    }
+    fn commit(&mut self) -> Result<(), RecordError> {
+        if let Some(w) = self.w.take() {
+            let f = w.into_inner().map_err(|e| RecordError { path: self.tmp.display().to_string(), source: e.into_error() })?;
+            f.sync_all().map_err(io_err(&self.tmp))?;
+        }
+        std::fs::rename(&self.tmp, &self.path).map_err(io_err(&self.path))
+    }
+}
+
+impl Drop for Pending {
+    fn drop(&mut self) {
+        if self.tmp.exists() {
+            let _ = std::fs::remove_file(&self.tmp);
+        }
+    }
+}
+
+/// Writes the planner record of a run, tick by tick, and aggregates `plan.json`.
+pub struct PlanRecorder {
+    f: Formation,
+    dir: PathBuf,
+    alpha_csv: Pending,
+    plan_csv: Pending,
+    summary: PlanSummary,
+    jets: Vec<Jet3>,
+    pos: Vec<[f64; 3]>,
+    alpha0: Vec<f64>,
+    sigma: Vec<f64>,
+    solve_us: Vec<f64>,
+}
+
+impl PlanRecorder {
+    /// Creates `dir` if needed and opens the CSVs (as `.tmp`), writing their headers.
+    pub fn create(dir: &Path, sc: &Scenario, f: &Formation, bounds: &AlphaBounds) -> Result<Self, RecordError> {
+        std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+        let n_pl = f.n_pl();
+        let nt = f.triangles.len();
+        let mut alpha_csv = Pending::create(dir, "alpha.csv")?;
+        let mut plan_csv = Pending::create(dir, "plan.csv")?;
+        let mut h = String::from("t");
+        for l in 1..=n_pl {
+            h.push_str(&format!(",alpha_{l}"));
+        }
+        alpha_csv.line(&h)?;
+        let mut h = String::from("t,p_x,p_y,p_z,s_x,s_y,s_z");
+        for j in 1..=nt {
+            h.push_str(&format!(",sigma_{j}"));
+        }
+        h.push_str(",min_distance");
+        plan_csv.line(&h)?;
+        let summary = PlanSummary {
+            scenario: sc.scenario.name.clone(),
+            objective: sc.planner.objective.name().to_string(),
+            constraints: sc.planner.constraints.name().to_string(),
+            rate_hz: sc.planner.rate_hz,
+            ticks: 0,
+            solve_us: SolveStats::default(),
+            leader_ids: f.primary.iter().map(|&i| f.ids[i]).collect(),
+            alpha_min: vec![f64::INFINITY; n_pl],
+            alpha_max: vec![f64::NEG_INFINITY; n_pl],
+            sigma_min: vec![f64::INFINITY; nt],
+            lambda: safety::lambdas(sc, f),
+            min_distance: MinDistance { value: f64::INFINITY, t: 0.0, agents: [0, 0] },
+            safety_violations: 0,
+            violation_fraction: 0.0,
+            violations_per_triangle: vec![0; nt],
+            first_violation_t: None,
+            bounds: bounds.clone(),
+        };
+        Ok(Self {
+            f: f.clone(),
+            dir: dir.to_path_buf(),
+            alpha_csv,
+            plan_csv,
+            summary,
+            jets: vec![Jet3::default(); f.len()],
+            pos: vec![[0.0; 3]; f.len()],
+            alpha0: vec![0.0; n_pl],
+            sigma: vec![0.0; nt],
+            solve_us: Vec::new(),
+        })
+    }
+
+    /// Records one tick: a row of each CSV, and the aggregates.
+    pub fn record(&mut self, tick: &PlanTick) -> Result<TickSafety, RecordError> {
+        let f = &self.f;
+        for (a, j) in self.alpha0.iter_mut().zip(&tick.alpha) {
+            *a = j[0];
+        }
+        f.desired_jets(&tick.alpha, &tick.s, &mut self.jets);
+        for (p, j) in self.pos.iter_mut().zip(&self.jets) {
+            *p = j.pos();
+        }
+        let (d, i, j) = safety::min_distance(&self.pos);
+        safety::triangle_sigmas_into(f, &self.alpha0, &mut self.sigma);
+        let p = f.nominal(&self.alpha0, tick.s.pos());
+        let s = tick.s.pos();
+
+        let mut line = format!("{}", tick.t);
+        for a in &self.alpha0 {
+            line.push_str(&format!(",{a}"));
+        }
+        self.alpha_csv.line(&line)?;
+        let mut line = format!("{},{},{},{},{},{},{}", tick.t, p[0], p[1], p[2], s[0], s[1], s[2]);
+        for x in &self.sigma {
+            line.push_str(&format!(",{x}"));
+        }
+        line.push_str(&format!(",{d}"));
+        self.plan_csv.line(&line)?;
+
+        let sm = &mut self.summary;
+        sm.ticks += 1;
+        for (l, &a) in self.alpha0.iter().enumerate() {
+            sm.alpha_min[l] = sm.alpha_min[l].min(a);
+            sm.alpha_max[l] = sm.alpha_max[l].max(a);
+        }
+        let mut violated = false;
+        for (jt, &x) in self.sigma.iter().enumerate() {
+            sm.sigma_min[jt] = sm.sigma_min[jt].min(x);
+            if x < sm.lambda[jt] * (1.0 - SIGMA_RTOL) {
+                violated = true;
+                sm.violations_per_triangle[jt] += 1;
+            }
+        }
+        if violated {
+            sm.safety_violations += 1;
+            sm.first_violation_t.get_or_insert(tick.t);
+        }
+        if d < sm.min_distance.value {
+            sm.min_distance = MinDistance { value: d, t: tick.t, agents: [f.ids[i], f.ids[j]] };
+        }
+        self.solve_us.push(tick.solve_us);
+        Ok(TickSafety { min_distance: d, pair: (i, j), violated })
+    }
+
+    /// The aggregates so far.
+    pub fn summary(&self) -> &PlanSummary {
+        &self.summary
+    }
+
+    /// Flushes and renames the CSVs and writes `plan.json` (atomically); returns the summary.
+    pub fn finish(mut self) -> Result<PlanSummary, RecordError> {
+        let mut v = std::mem::take(&mut self.solve_us);
+        v.sort_by(f64::total_cmp);
+        let pct = |q: f64| -> f64 {
+            if v.is_empty() {
+                return 0.0;
+            }
+            let i = ((q * (v.len() - 1) as f64).round() as usize).min(v.len() - 1);
+            v[i]
+        };
+        self.summary.solve_us = SolveStats {
+            p50: pct(0.5),
+            p99: pct(0.99),
+            max: v.last().copied().unwrap_or(0.0),
+            mean: if v.is_empty() { 0.0 } else { v.iter().sum::<f64>() / v.len() as f64 },
+        };
+        let sm = &mut self.summary;
+        sm.violation_fraction = if sm.ticks == 0 { 0.0 } else { sm.safety_violations as f64 / sm.ticks as f64 };
+        self.alpha_csv.commit()?;
+        self.plan_csv.commit()?;
+        let mut json = Pending::create(&self.dir, "plan.json")?;
+        let text = serde_json::to_string_pretty(&self.summary)
+            .map_err(|e| RecordError { path: json.path.display().to_string(), source: e.into() })?;
+        json.line(&text)?;
+        json.commit()?;
+        Ok(self.summary)
+    }
+}
