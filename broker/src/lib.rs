@@ -11,4 +11,5 @@ pub mod cli;
 pub mod command;
 pub mod error;
 pub mod exit_codes;
+pub mod plan_record;
 pub mod record;
