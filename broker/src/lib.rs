@@ -11,3 +11,4 @@ pub mod cli;
 pub mod command;
 pub mod error;
 pub mod exit_codes;
+pub mod figures;

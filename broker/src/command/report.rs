@@ -1,8 +1,34 @@
-//! `mlcd report`.
+//! `mlcd report DIR [--agent ID]`: re-render every figure of a run directory from its files.
+//!
+//! Prints each file written, then a note per figure skipped (an absent file or column).
+//! Exit 0 when it rendered; 2 when the directory is missing or unreadable or a file in it is
+//! malformed (the message names the file and line); 1 when writing a figure failed.
 
 use crate::error::{CliError, CmdResult};
+use crate::exit_codes;
+use crate::figures::{self, FigureError};
 
 /// Runs `mlcd report`.
-pub fn run(_args: &crate::cli::ReportArgs) -> CmdResult {
-    Err(CliError::failed(anyhow::anyhow!("mlcd report is not implemented yet")))
+pub fn run(args: &crate::cli::ReportArgs) -> CmdResult {
+    let r = figures::render_dir(&args.dir, args.agent).map_err(classify)?;
+    for p in &r.written {
+        println!("wrote {}", p.display());
+    }
+    for s in &r.skipped {
+        println!("skipped {}: {}", s.figure, s.reason);
+    }
+    if r.written.is_empty() {
+        eprintln!("mlcd: note: {} holds nothing that makes a figure", args.dir.display());
+    }
+    Ok(exit_codes::SUCCESS)
+}
+
+fn classify(e: FigureError) -> CliError {
+    let bad = e.is_bad_input();
+    let e = anyhow::Error::new(e).context("unable to render the figures of the run directory");
+    if bad {
+        CliError::bad(e)
+    } else {
+        CliError::failed(e)
+    }
 }

@@ -1,0 +1,435 @@
+//! Reading a run directory: CSV tables by column name, and the few json fields the figures use.
+//!
+//! Tolerance rules: an absent file is `None` (its figures are skipped with a note); a file
+//! that is present must parse, and every error names the file and, for CSV, the line.
+
+use super::FigureError;
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+
+/// A CSV file held column by column.
+#[derive(Debug, Clone)]
+pub struct Table {
+    /// Where it was read from.
+    pub path: PathBuf,
+    names: Vec<String>,
+    cols: Vec<Vec<f64>>,
+}
+
+impl Table {
+    /// Reads `path`; `Ok(None)` if it does not exist. Every cell must be a number (`NaN` and
+    /// `inf` are accepted); an empty file is a table with no columns and no rows.
+    pub fn read(path: &Path) -> Result<Option<Table>, FigureError> {
+        let text = match std::fs::read_to_string(path) {
+            Ok(t) => t,
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+            Err(e) => return Err(FigureError::Read { path: path.to_path_buf(), source: e }),
+        };
+        Self::parse(path, &text).map(Some)
+    }
+
+    /// Parses CSV text read from `path` (the path is only used in messages).
+    pub fn parse(path: &Path, text: &str) -> Result<Table, FigureError> {
+        let err = |line: u64, message: String| FigureError::Csv { path: path.to_path_buf(), line, message };
+        let mut rdr = csv::ReaderBuilder::new().has_headers(true).trim(csv::Trim::All).from_reader(text.as_bytes());
+        let header = rdr.headers().map_err(|e| err(csv_line(&e), format!("unreadable header: {e}")))?.clone();
+        let names: Vec<String> = header.iter().map(str::to_string).collect();
+        for (i, n) in names.iter().enumerate() {
+            if n.is_empty() && !(names.len() == 1) {
+                return Err(err(1, format!("header column {} has no name", i + 1)));
+            }
+            if names[..i].contains(n) {
+                return Err(err(1, format!("header names column `{n}` twice")));
+            }
+        }
+        let names = if names.len() == 1 && names[0].is_empty() { Vec::new() } else { names };
+        let mut cols = vec![Vec::new(); names.len()];
+        for rec in rdr.records() {
+            let rec = rec.map_err(|e| err(csv_line(&e), csv_message(&e)))?;
+            let line = rec.position().map_or(0, |p| p.line());
+            for (c, cell) in rec.iter().enumerate() {
+                let v: f64 = cell
+                    .parse()
+                    .map_err(|_| err(line, format!("column `{}`: `{cell}` is not a number", names[c])))?;
+                cols[c].push(v);
+            }
+        }
+        Ok(Table { path: path.to_path_buf(), names, cols })
+    }
+
+    /// The column called `name`, if the header has it.
+    pub fn col(&self, name: &str) -> Option<&[f64]> {
+        self.names.iter().position(|n| n == name).map(|i| self.cols[i].as_slice())
+    }
+
+    /// Number of data rows.
+    pub fn rows(&self) -> usize {
+        self.cols.first().map_or(0, Vec::len)
+    }
+
+    /// The columns named `<prefix><k>` for k = 1, 2, … as (k, column), sorted by k.
+    pub fn indexed(&self, prefix: &str) -> Vec<(usize, &[f64])> {
+        let mut v: Vec<(usize, &[f64])> = self
+            .names
+            .iter()
+            .zip(&self.cols)
+            .filter_map(|(n, c)| n.strip_prefix(prefix)?.parse::<usize>().ok().map(|k| (k, c.as_slice())))
+            .collect();
+        v.sort_by_key(|(k, _)| *k);
+        v
+    }
+
+    /// The file's name for notes (`alpha.csv`).
+    pub fn file_name(&self) -> String {
+        file_name(&self.path)
+    }
+}
+
+/// The last component of a path, for messages.
+pub fn file_name(p: &Path) -> String {
+    p.file_name().map_or_else(|| p.display().to_string(), |n| n.to_string_lossy().into_owned())
+}
+
+fn csv_line(e: &csv::Error) -> u64 {
+    e.position().map_or(1, |p| p.line())
+}
+
+fn csv_message(e: &csv::Error) -> String {
+    match e.kind() {
+        csv::ErrorKind::UnequalLengths { expected_len, len, .. } => {
+            format!("row has {len} fields but the header has {expected_len}")
+        }
+        csv::ErrorKind::Utf8 { .. } => "row is not valid UTF-8".to_string(),
+        _ => e.to_string(),
+    }
+}
+
+/// A value given once for every leader or once per leader.
+#[derive(Debug, Clone, PartialEq)]
+pub enum PerLeader {
+    /// The same for all.
+    All(f64),
+    /// One per boundary leader, in α order.
+    Each(Vec<f64>),
+}
+
+impl PerLeader {
+    /// The value for 0-based α index `k`.
+    pub fn at(&self, k: usize) -> Option<f64> {
+        match self {
+            PerLeader::All(v) => Some(*v),
+            PerLeader::Each(v) => v.get(k).copied(),
+        }
+    }
+}
+
+/// One agent of the json's `formation.agents`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AgentInfo {
+    /// Agent id.
+    pub id: u32,
+    /// Layer (1 = primary leaders).
+    pub layer: u32,
+}
+
+/// An injected fault.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fault {
+    /// Simulated time of injection (s).
+    pub at: f64,
+    /// A short label: the fault's kind (if given) and target.
+    pub label: String,
+}
+
+/// Latency percentiles (µs) of one stage, in the order the json gives them.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Latency {
+    /// `layer_1`, …, `end_to_end`.
+    pub stage: String,
+    /// (`p50`, value), (`p90`, value), …
+    pub values: Vec<(String, f64)>,
+}
+
+/// The json fields the figures use (`summary.json` of a sim/run, else `plan.json`).
+#[derive(Debug, Clone, Default)]
+pub struct Info {
+    /// The file read, if any.
+    pub path: Option<PathBuf>,
+    /// λ_j, the lower bound on σ_min(Q_j) per triangle (eq. 29).
+    pub lambda: Option<Vec<f64>>,
+    /// 2ε (m).
+    pub collision_distance: Option<f64>,
+    /// δ, the tracking-error bound (eq. 28), if the run states it.
+    pub delta: Option<f64>,
+    /// The α box (eqs. 30–31).
+    pub alpha_bounds: Option<(PerLeader, PerLeader)>,
+    /// `formation.agents`.
+    pub agents: Vec<AgentInfo>,
+    /// `formation.triangles` as agent ids (core, l, m).
+    pub triangles: Vec<[u32; 3]>,
+    /// `faults`.
+    pub faults: Vec<Fault>,
+    /// `latency_us`, layers in numeric order, then `end_to_end`, then anything else.
+    pub latency: Vec<Latency>,
+}
+
+impl Info {
+    /// Reads the first of `summary.json`, `plan.json` that exists in `dir`.
+    pub fn read(dir: &Path) -> Result<Info, FigureError> {
+        for name in ["summary.json", "plan.json"] {
+            let path = dir.join(name);
+            match std::fs::read_to_string(&path) {
+                Ok(text) => return Self::parse(&path, &text),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => continue,
+                Err(e) => return Err(FigureError::Read { path, source: e }),
+            }
+        }
+        Ok(Info::default())
+    }
+
+    /// Parses json text read from `path`.
+    pub fn parse(path: &Path, text: &str) -> Result<Info, FigureError> {
+        let bad = |message: String| FigureError::Json { path: path.to_path_buf(), message };
+        let v: Value = serde_json::from_str(text).map_err(|e| bad(format!("not valid json: {e}")))?;
+        let Some(obj) = v.as_object() else {
+            return Err(bad("the top level is not a json object".into()));
+        };
+        let field = |k: &str| obj.get(k).filter(|x| !x.is_null());
+        let num = |k: &str, x: &Value| x.as_f64().ok_or_else(|| bad(format!("field `{k}` must be a number, got {x}")));
+        let nums = |k: &str, x: &Value| -> Result<Vec<f64>, FigureError> {
+            let arr = x.as_array().ok_or_else(|| bad(format!("field `{k}` must be an array of numbers")))?;
+            arr.iter().map(|e| e.as_f64().ok_or_else(|| bad(format!("field `{k}` holds {e}, not a number")))).collect()
+        };
+        let per_leader = |k: &str, x: &Value| -> Result<PerLeader, FigureError> {
+            if x.is_array() {
+                nums(k, x).map(PerLeader::Each)
+            } else {
+                num(k, x).map(PerLeader::All)
+            }
+        };
+        let id = |k: &str, x: &Value| -> Result<u32, FigureError> {
+            x.as_u64()
+                .and_then(|u| u32::try_from(u).ok())
+                .ok_or_else(|| bad(format!("field `{k}` must be an agent id (a non-negative integer), got {x}")))
+        };
+
+        let mut info = Info { path: Some(path.to_path_buf()), ..Info::default() };
+        if let Some(x) = field("lambda") {
+            info.lambda = Some(nums("lambda", x)?);
+        }
+        if let Some(x) = field("collision_distance") {
+            info.collision_distance = Some(num("collision_distance", x)?);
+        }
+        if let Some(x) = field("delta") {
+            info.delta = Some(num("delta", x)?);
+        }
+        if let Some(x) = field("alpha_bounds") {
+            let lo = x.get("min").ok_or_else(|| bad("field `alpha_bounds` has no `min`".into()))?;
+            let hi = x.get("max").ok_or_else(|| bad("field `alpha_bounds` has no `max`".into()))?;
+            info.alpha_bounds = Some((per_leader("alpha_bounds.min", lo)?, per_leader("alpha_bounds.max", hi)?));
+        }
+        if let Some(f) = field("formation") {
+            if let Some(agents) = f.get("agents").filter(|x| !x.is_null()) {
+                let arr = agents.as_array().ok_or_else(|| bad("field `formation.agents` must be an array".into()))?;
+                for (i, a) in arr.iter().enumerate() {
+                    let get = |k: &str| a.get(k).ok_or_else(|| bad(format!("formation.agents[{i}] has no `{k}`")));
+                    info.agents.push(AgentInfo {
+                        id: id(&format!("formation.agents[{i}].id"), get("id")?)?,
+                        layer: id(&format!("formation.agents[{i}].layer"), get("layer")?)?,
+                    });
+                }
+            }
+            if let Some(tris) = f.get("triangles").filter(|x| !x.is_null()) {
+                let arr = tris.as_array().ok_or_else(|| bad("field `formation.triangles` must be an array".into()))?;
+                for (j, t) in arr.iter().enumerate() {
+                    let k = format!("formation.triangles[{j}]");
+                    let ids = t.as_array().filter(|a| a.len() == 3).ok_or_else(|| bad(format!("{k} must be 3 ids")))?;
+                    info.triangles.push([id(&k, &ids[0])?, id(&k, &ids[1])?, id(&k, &ids[2])?]);
+                }
+            }
+        }
+        if let Some(x) = field("faults") {
+            let arr = x.as_array().ok_or_else(|| bad("field `faults` must be an array".into()))?;
+            for (i, f) in arr.iter().enumerate() {
+                let k = format!("faults[{i}].injected_at");
+                let at = f.get("injected_at").ok_or_else(|| bad(format!("faults[{i}] has no `injected_at`")))?;
+                let at = num(&k, at)?;
+                let show = |v: &Value| v.as_str().map_or_else(|| v.to_string(), str::to_string);
+                let target = f.get("target").map(show);
+                let kind = f.get("kind").or_else(|| f.get("type")).map(show);
+                let label = match (kind, target) {
+                    (Some(k), Some(t)) => format!("{k} {t}"),
+                    (None, Some(t)) => format!("fault {t}"),
+                    (Some(k), None) => k,
+                    (None, None) => "fault".into(),
+                };
+                info.faults.push(Fault { at, label });
+            }
+        }
+        if let Some(x) = field("latency_us") {
+            let m = x.as_object().ok_or_else(|| bad("field `latency_us` must be an object".into()))?;
+            let mut stages: Vec<Latency> = Vec::new();
+            for (stage, pct) in m {
+                let p = pct.as_object().ok_or_else(|| bad(format!("field `latency_us.{stage}` must be an object")))?;
+                let mut values = Vec::new();
+                for (name, v) in p {
+                    if v.is_null() {
+                        continue;
+                    }
+                    values.push((name.clone(), num(&format!("latency_us.{stage}.{name}"), v)?));
+                }
+                values.sort_by_key(|(n, _)| percentile_rank(n));
+                stages.push(Latency { stage: stage.clone(), values });
+            }
+            stages.sort_by_key(|s| stage_rank(&s.stage));
+            info.latency = stages;
+        }
+        Ok(info)
+    }
+
+    /// Layer of each agent id from `formation.agents`.
+    pub fn layers(&self) -> BTreeMap<u32, u32> {
+        self.agents.iter().map(|a| (a.id, a.layer)).collect()
+    }
+
+    /// The json's file name for notes.
+    pub fn file_name(&self) -> String {
+        self.path.as_deref().map_or_else(|| "summary.json/plan.json".into(), file_name)
+    }
+}
+
+/// Sort key of a percentile name: `p50` < `p90` < `p99` < `p999` < `max`, others last.
+fn percentile_rank(name: &str) -> (u8, u64, String) {
+    match name {
+        "min" => (0, 0, String::new()),
+        "max" => (2, 0, String::new()),
+        _ => match name.strip_prefix('p').and_then(|d| d.parse::<u64>().ok()) {
+            // p999 means 99.9: compare as the decimal fraction 0.<digits>.
+            Some(_) => {
+                let digits = &name[1..];
+                let scaled = format!("{digits:0<6}").parse::<u64>().unwrap_or(u64::MAX);
+                (1, scaled, String::new())
+            }
+            None => (3, 0, name.to_string()),
+        },
+    }
+}
+
+/// Sort key of a latency stage: `layer_1`, `layer_2`, …, then `end_to_end`, then others by name.
+fn stage_rank(stage: &str) -> (u8, u64, String) {
+    if let Some(k) = stage.strip_prefix("layer_").and_then(|d| d.parse::<u64>().ok()) {
+        (0, k, String::new())
+    } else if stage == "end_to_end" {
+        (1, 0, String::new())
+    } else {
+        (2, 0, stage.to_string())
+    }
+}
+
+/// Everything read from a run directory.
+#[derive(Debug, Clone)]
+pub struct Run {
+    /// The directory.
+    pub dir: PathBuf,
+    /// `alpha.csv`.
+    pub alpha: Option<Table>,
+    /// `plan.csv`.
+    pub plan: Option<Table>,
+    /// `tracking.csv`.
+    pub tracking: Option<Table>,
+    /// `agents.csv`.
+    pub agents: Option<Table>,
+    /// `summary.json` or `plan.json`.
+    pub info: Info,
+}
+
+impl Run {
+    /// Reads every known file of `dir`. A missing or unlistable directory is an error; a
+    /// missing file is `None`.
+    pub fn load(dir: &Path) -> Result<Run, FigureError> {
+        match std::fs::metadata(dir) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {
+                return Err(FigureError::MissingDir { dir: dir.to_path_buf() })
+            }
+            Err(e) => return Err(FigureError::UnreadableDir { dir: dir.to_path_buf(), reason: e.to_string() }),
+            Ok(m) if !m.is_dir() => {
+                return Err(FigureError::UnreadableDir { dir: dir.to_path_buf(), reason: "not a directory".into() })
+            }
+            Ok(_) => {}
+        }
+        std::fs::read_dir(dir)
+            .map_err(|e| FigureError::UnreadableDir { dir: dir.to_path_buf(), reason: e.to_string() })?;
+        Ok(Run {
+            dir: dir.to_path_buf(),
+            alpha: Table::read(&dir.join("alpha.csv"))?,
+            plan: Table::read(&dir.join("plan.csv"))?,
+            tracking: Table::read(&dir.join("tracking.csv"))?,
+            agents: Table::read(&dir.join("agents.csv"))?,
+            info: Info::read(dir)?,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn table_reads_columns_by_name_and_index() {
+        let t = Table::parse(Path::new("alpha.csv"), "t,alpha_2,alpha_1,alpha_10\n0,2,1,10\n0.1,2.5,1.5,NaN\n").unwrap();
+        assert_eq!(t.rows(), 2);
+        assert_eq!(t.col("t"), Some(&[0.0, 0.1][..]));
+        let ks: Vec<usize> = t.indexed("alpha_").iter().map(|(k, _)| *k).collect();
+        assert_eq!(ks, vec![1, 2, 10]);
+        assert!(t.indexed("alpha_")[2].1[1].is_nan());
+        assert!(t.col("missing").is_none());
+    }
+
+    #[test]
+    fn table_error_names_file_line_and_column() {
+        let e = Table::parse(Path::new("/r/plan.csv"), "t,p_x\n0,1\n0.1,oops\n").unwrap_err();
+        let msg = e.to_string();
+        assert!(msg.contains("plan.csv:3"), "{msg}");
+        assert!(msg.contains("`p_x`") && msg.contains("oops"), "{msg}");
+        let e = Table::parse(Path::new("/r/plan.csv"), "t,p_x\n0,1\n0.1\n").unwrap_err();
+        assert!(e.to_string().contains("plan.csv:3"), "{e}");
+        assert!(e.to_string().contains("1 fields but the header has 2"), "{e}");
+    }
+
+    #[test]
+    fn empty_csv_is_an_empty_table() {
+        let t = Table::parse(Path::new("a.csv"), "").unwrap();
+        assert_eq!(t.rows(), 0);
+        assert!(t.col("t").is_none());
+    }
+
+    #[test]
+    fn json_fields_are_read_and_sorted() {
+        let text = r#"{"lambda":[0.5,0.6],"collision_distance":0.6,"alpha_bounds":{"min":0.6,"max":[5,4]},
+            "formation":{"agents":[{"id":1,"layer":1,"reference":[1,0,0],"leaders":[]}],"triangles":[[7,1,2]]},
+            "faults":[{"target":3,"injected_at":12.5,"kind":"kill"}],
+            "latency_us":{"end_to_end":{"max":90,"p50":10},"layer_10":{"p999":7,"p99":5},"layer_2":{"p50":1}}}"#;
+        let i = Info::parse(Path::new("summary.json"), text).unwrap();
+        assert_eq!(i.lambda, Some(vec![0.5, 0.6]));
+        assert_eq!(i.collision_distance, Some(0.6));
+        let (lo, hi) = i.alpha_bounds.unwrap();
+        assert_eq!((lo.at(3), hi.at(1), hi.at(2)), (Some(0.6), Some(4.0), None));
+        assert_eq!(i.triangles, vec![[7, 1, 2]]);
+        assert_eq!(i.faults, vec![Fault { at: 12.5, label: "kill 3".into() }]);
+        let stages: Vec<&str> = i.latency.iter().map(|l| l.stage.as_str()).collect();
+        assert_eq!(stages, vec!["layer_2", "layer_10", "end_to_end"]);
+        let e2e: Vec<&str> = i.latency[2].values.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(e2e, vec!["p50", "max"]);
+        let l10: Vec<&str> = i.latency[1].values.iter().map(|(n, _)| n.as_str()).collect();
+        assert_eq!(l10, vec!["p99", "p999"]);
+    }
+
+    #[test]
+    fn json_with_a_wrong_type_names_the_field() {
+        let e = Info::parse(Path::new("summary.json"), r#"{"lambda": "x"}"#).unwrap_err();
+        assert!(e.to_string().contains("summary.json") && e.to_string().contains("`lambda`"), "{e}");
+        let e = Info::parse(Path::new("plan.json"), "{\n\"a\": }").unwrap_err();
+        assert!(e.to_string().contains("line 2"), "{e}");
+    }
+}
