@@ -11,5 +11,6 @@ pub mod cli;
 pub mod command;
 pub mod error;
 pub mod exit_codes;
+pub mod figures;
 pub mod plan_record;
 pub mod record;
