@@ -55,7 +55,7 @@ pub struct RunArgs {
     #[command(flatten)]
     pub scenario: ScenarioArgs,
     /// Simulated duration in seconds (overrides `scenario.duration`).
-    #[arg(long, value_name = "SECONDS")]
+    #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
     pub duration: Option<f64>,
     /// Output directory (created if missing).
     #[arg(long, value_name = "DIR", default_value = "mlcd-out")]

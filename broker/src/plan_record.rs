@@ -136,7 +136,9 @@ impl Pending {
     }
     fn commit(&mut self) -> Result<(), RecordError> {
         if let Some(w) = self.w.take() {
-            let f = w.into_inner().map_err(|e| RecordError { path: self.tmp.display().to_string(), source: e.into_error() })?;
+            let f = w
+                .into_inner()
+                .map_err(|e| RecordError { path: self.tmp.display().to_string(), source: e.into_error() })?;
             f.sync_all().map_err(io_err(&self.tmp))?;
         }
         std::fs::rename(&self.tmp, &self.path).map_err(io_err(&self.path))

@@ -282,7 +282,8 @@ impl RunRecorder {
     /// Commits every file and writes `summary.json` = `head` (mode, timing, …) + the planner's
     /// figures + the vehicles' figures. Returns the summary.
     pub fn finish(self, head: Value) -> Result<Value, RecordError> {
-        let plan = self.plan.finish().map_err(|e| RecordError::Io { path: PathBuf::from(&e.path), source: e.source })?;
+        let plan =
+            self.plan.finish().map_err(|e| RecordError::Io { path: PathBuf::from(&e.path), source: e.source })?;
         let vehicles = self.vehicles.finish()?;
         let mut summary = match head {
             Value::Object(m) => m,

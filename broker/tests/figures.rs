@@ -152,7 +152,8 @@ fn summary_json(f: &Formation, with_latency: bool) -> String {
         "faults": [{"target": 3, "injected_at": 600.0, "kind": "kill"}],
     });
     if with_latency {
-        let pct = |b: f64| serde_json::json!({"p50": b, "p90": 1.6 * b, "p99": 3.0 * b, "p999": 7.0 * b, "max": 20.0 * b});
+        let pct =
+            |b: f64| serde_json::json!({"p50": b, "p90": 1.6 * b, "p99": 3.0 * b, "p999": 7.0 * b, "max": 20.0 * b});
         v["latency_us"] = serde_json::json!({"layer_1": pct(12.0), "layer_2": pct(25.0), "layer_3": pct(41.0),
             "end_to_end": pct(48.0)});
     }

@@ -81,11 +81,7 @@ pub fn print_summary(s: &Value, out: &Path) {
         g("/rotor_speed/max"),
         u("/controller_faults")
     );
-    println!(
-        "  planner: σ_min < λ in {} ticks; solve p50 {:.1} µs",
-        u("/safety_violations"),
-        g("/plan/solve_us/p50")
-    );
+    println!("  planner: σ_min < λ in {} ticks; solve p50 {:.1} µs", u("/safety_violations"), g("/plan/solve_us/p50"));
 }
 
 /// Runs the whole scenario in this process and writes the run directory `out`. Returns the
@@ -125,7 +121,10 @@ pub fn simulate(sc: &Scenario, f: &Formation, out: &Path, log_hz: f64, progress:
     let fault_events: Vec<Value> = world
         .as_ref()
         .map(|w| {
-            w.fault_events.iter().map(|e| json!({"tick": e.k, "agent": e.agent, "fault": e.fault.to_string()})).collect()
+            w.fault_events
+                .iter()
+                .map(|e| json!({"tick": e.k, "agent": e.agent, "fault": e.fault.to_string()}))
+                .collect()
         })
         .unwrap_or_default();
     let head = json!({

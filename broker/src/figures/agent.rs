@@ -65,10 +65,8 @@ fn select(table: &Table, id: u32) -> Result<AgentRows, String> {
         let (lo, hi) = draw::extent(agent.iter().copied()).unwrap_or((f64::NAN, f64::NAN));
         return Err(format!("{file} has no rows for agent {id} (agents {lo}…{hi} are there; pick one with --agent)"));
     }
-    let cols = COLUMNS
-        .iter()
-        .filter_map(|&c| table.col(c).map(|v| (c, mine.iter().map(|&r| v[r]).collect())))
-        .collect();
+    let cols =
+        COLUMNS.iter().filter_map(|&c| table.col(c).map(|v| (c, mine.iter().map(|&r| v[r]).collect()))).collect();
     Ok(AgentRows { cols })
 }
 

@@ -49,9 +49,8 @@ impl Table {
             let rec = rec.map_err(|e| err(csv_line(&e), csv_message(&e)))?;
             let line = rec.position().map_or(0, |p| p.line());
             for (c, cell) in rec.iter().enumerate() {
-                let v: f64 = cell
-                    .parse()
-                    .map_err(|_| err(line, format!("column `{}`: `{cell}` is not a number", names[c])))?;
+                let v: f64 =
+                    cell.parse().map_err(|_| err(line, format!("column `{}`: `{cell}` is not a number", names[c])))?;
                 cols[c].push(v);
             }
         }
@@ -377,7 +376,8 @@ mod tests {
 
     #[test]
     fn table_reads_columns_by_name_and_index() {
-        let t = Table::parse(Path::new("alpha.csv"), "t,alpha_2,alpha_1,alpha_10\n0,2,1,10\n0.1,2.5,1.5,NaN\n").unwrap();
+        let t =
+            Table::parse(Path::new("alpha.csv"), "t,alpha_2,alpha_1,alpha_10\n0,2,1,10\n0.1,2.5,1.5,NaN\n").unwrap();
         assert_eq!(t.rows(), 2);
         assert_eq!(t.col("t"), Some(&[0.0, 0.1][..]));
         let ks: Vec<usize> = t.indexed("alpha_").iter().map(|(k, _)| *k).collect();

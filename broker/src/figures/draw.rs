@@ -24,7 +24,8 @@ pub fn write(dir: &Path, name: &str, fig: &impl Figure, out: &mut Rendered) -> R
     let size = fig.size();
     let png = dir.join(format!("{name}.png"));
     let svg = dir.join(format!("{name}.svg"));
-    let fail = |path: &PathBuf, message: String| FigureError::Draw { figure: name.to_string(), path: path.clone(), message };
+    let fail =
+        |path: &PathBuf, message: String| FigureError::Draw { figure: name.to_string(), path: path.clone(), message };
     {
         let root = BitMapBackend::new(&png, size).into_drawing_area();
         draw_on(&root, fig).map_err(|e| fail(&png, e.to_string()))?;
@@ -104,7 +105,8 @@ pub fn sup(n: i32) -> String {
 /// Thins `(t, y)` to at most about `2·buckets` points for drawing, keeping each bucket's
 /// minimum and maximum (in time order), so spikes survive. Non-finite points are dropped.
 pub fn thin(t: &[f64], y: &[f64], buckets: usize) -> Vec<(f64, f64)> {
-    let pts: Vec<(f64, f64)> = t.iter().zip(y).map(|(&a, &b)| (a, b)).filter(|(a, b)| a.is_finite() && b.is_finite()).collect();
+    let pts: Vec<(f64, f64)> =
+        t.iter().zip(y).map(|(&a, &b)| (a, b)).filter(|(a, b)| a.is_finite() && b.is_finite()).collect();
     if pts.len() <= 2 * buckets.max(1) {
         return pts;
     }
@@ -156,7 +158,8 @@ pub fn padded(lo: f64, hi: f64, min_span: f64, rel: f64) -> (f64, f64) {
 /// A tick formatter for a linear axis spanning `span`: enough decimals to tell ticks apart,
 /// trailing zeros trimmed, no `-0`.
 pub fn tick_format(span: f64) -> impl Fn(&f64) -> String {
-    let decimals = if span > 0.0 && span.is_finite() { (1.0 - (span / 10.0).log10().floor()).clamp(0.0, 8.0) } else { 2.0 };
+    let decimals =
+        if span > 0.0 && span.is_finite() { (1.0 - (span / 10.0).log10().floor()).clamp(0.0, 8.0) } else { 2.0 };
     let decimals = decimals as usize;
     move |v: &f64| {
         let s = format!("{v:.decimals$}");
@@ -239,7 +242,8 @@ impl TimePanel<'_> {
     pub fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
         let ly = |v: f64| if self.log_y { v.log10() } else { v };
         let (y0, y1) = (ly(self.y_range.0), ly(self.y_range.1));
-        let (t0, t1) = if self.t_range.1 > self.t_range.0 { self.t_range } else { (self.t_range.0, self.t_range.0 + 1.0) };
+        let (t0, t1) =
+            if self.t_range.1 > self.t_range.0 { self.t_range } else { (self.t_range.0, self.t_range.0 + 1.0) };
         let mut chart = ChartBuilder::on(area)
             .caption(&self.caption, font(CAPTION))
             .margin(12)
@@ -294,7 +298,8 @@ impl TimePanel<'_> {
                 if c.dashed {
                     a.label(l.as_str()).legend(move |c| dashed_sample(c, style));
                 } else {
-                    a.label(l.as_str()).legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], style.stroke_width(3)));
+                    a.label(l.as_str())
+                        .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], style.stroke_width(3)));
                 }
             }
         }
@@ -323,10 +328,7 @@ impl TimePanel<'_> {
 }
 
 /// A dashed legend sample, 24 px wide, at `c`.
-fn dashed_sample(
-    (x, y): (i32, i32),
-    style: ShapeStyle,
-) -> DashedPathElement<std::array::IntoIter<(i32, i32), 2>, u32> {
+fn dashed_sample((x, y): (i32, i32), style: ShapeStyle) -> DashedPathElement<std::array::IntoIter<(i32, i32), 2>, u32> {
     DashedPathElement::new([(x, y), (x + 24, y)], 7, 4, style)
 }
 

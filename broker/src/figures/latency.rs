@@ -20,7 +20,9 @@ pub fn render(run: &Run, out: &mut Rendered) -> Result<(), FigureError> {
     if stages.iter().all(|s| s.values.iter().all(|(_, v)| !(*v > 0.0))) {
         let reason = match &run.info.path {
             None => "no summary.json or plan.json".to_string(),
-            Some(_) if stages.is_empty() => format!("{} has no `latency_us` (only `mlcd run` measures it)", run.info.file_name()),
+            Some(_) if stages.is_empty() => {
+                format!("{} has no `latency_us` (only `mlcd run` measures it)", run.info.file_name())
+            }
             Some(_) => format!("{} has no positive latency value", run.info.file_name()),
         };
         out.skipped.push(Skipped { figure: "latency".into(), reason });
@@ -71,8 +73,7 @@ impl Figure for LatencyFigure<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
         let root = root.titled("Latency: planner tick to each layer and end to end", draw::font(draw::TITLE))?;
         let n = self.stages.len();
-        let (lo, hi) =
-            draw::log_range(self.stages.iter().flat_map(|s| s.values.iter().map(|(_, v)| *v)));
+        let (lo, hi) = draw::log_range(self.stages.iter().flat_map(|s| s.values.iter().map(|(_, v)| *v)));
         let (y0, y1) = (lo.log10(), hi.log10());
         let mut chart = ChartBuilder::on(&root)
             .margin(16)
@@ -114,7 +115,10 @@ impl Figure for LatencyFigure<'_> {
                 .iter()
                 .enumerate()
                 .filter_map(|(i, s)| {
-                    s.values.iter().find(|(m, v)| m == name && *v > 0.0).map(|(_, v)| (SegmentValue::CenterOf(i), v.log10()))
+                    s.values
+                        .iter()
+                        .find(|(m, v)| m == name && *v > 0.0)
+                        .map(|(_, v)| (SegmentValue::CenterOf(i), v.log10()))
                 })
                 .collect();
             // Each dot carries its value, right of the stem.

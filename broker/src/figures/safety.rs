@@ -100,12 +100,14 @@ impl Figure for SafetyFigure<'_> {
             }
             let mut levels = Vec::new();
             if let Some(c) = info.collision_distance {
-                levels.push(Level { label: Some(format!("collision distance 2ε = {c:.3} m")), y: c, color: draw::BOUND });
+                levels.push(Level {
+                    label: Some(format!("collision distance 2ε = {c:.3} m")),
+                    y: c,
+                    color: draw::BOUND,
+                });
             }
-            let hi = draw::extent(
-                curves.iter().flat_map(|c| c.pts.iter().map(|p| p.1)).chain(info.collision_distance),
-            )
-            .map_or(1.0, |e| e.1);
+            let hi = draw::extent(curves.iter().flat_map(|c| c.pts.iter().map(|p| p.1)).chain(info.collision_distance))
+                .map_or(1.0, |e| e.1);
             TimePanel {
                 caption,
                 y_desc: "distance [m]".into(),
@@ -148,10 +150,9 @@ impl Figure for SafetyFigure<'_> {
                         curves.push(Curve { label, pts, color: draw::palette(n), width: 2, dashed: true });
                     }
                 }
-                let (lo, hi) = draw::extent(
-                    cols.iter().flat_map(|(_, s)| s.iter().copied()).chain(lambda.iter().copied()),
-                )
-                .unwrap_or((0.0, 1.0));
+                let (lo, hi) =
+                    draw::extent(cols.iter().flat_map(|(_, s)| s.iter().copied()).chain(lambda.iter().copied()))
+                        .unwrap_or((0.0, 1.0));
                 let (lo, hi) = draw::padded(lo, hi, 0.1, 0.0);
                 let caption = if lambda.is_empty() {
                     format!("{caption} — no `lambda` in {}", info.file_name())
