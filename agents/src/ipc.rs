@@ -118,6 +118,9 @@ pub struct Profile {
     pub stale: u64,
     /// How the node ended: "done", "stopped", "terminated".
     pub end: String,
+    /// Node-specific results (physics: the controller-fault events of its world).
+    #[serde(default)]
+    pub extra: serde_json::Value,
 }
 
 /// CPU time of the calling thread (ns).

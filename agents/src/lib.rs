@@ -14,7 +14,6 @@ pub mod ipc;
 pub mod physics;
 pub mod planner;
 pub mod spec;
-pub mod stand_in;
 
 pub use ipc::{NodeError, Profile, StopFlag};
 pub use spec::{Clock, NodeKind, RunSpec, Topology};

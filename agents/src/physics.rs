@@ -8,7 +8,7 @@
 
 use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec};
-use crate::stand_in::World;
+use mlcd_common::engine::World;
 use iceoryx2::prelude::*;
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet3;
@@ -183,6 +183,15 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         prof.compute_ns += monotonic_ns() - t0;
     };
     prof.skipped = inputs.iter().map(|b| b.skipped).sum();
+    if let Some(w) = &world {
+        // The world's controller-fault events, exactly as `mlcd sim` reports them.
+        let events: Vec<serde_json::Value> = w
+            .fault_events
+            .iter()
+            .map(|e| serde_json::json!({"tick": e.k, "agent": e.agent, "fault": e.fault.to_string()}))
+            .collect();
+        prof.extra = serde_json::json!({ "controller_fault_events": events, "controller_fault_count": w.fault_count });
+    }
     prof.cpu_ns = ipc::thread_cpu_ns() - cpu0;
     prof.end = end.into();
     Ok(prof)

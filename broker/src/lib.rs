@@ -11,5 +11,7 @@ pub mod cli;
 pub mod command;
 pub mod error;
 pub mod exit_codes;
+pub mod figures;
 pub mod launch;
+pub mod plan_record;
 pub mod record;

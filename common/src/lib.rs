@@ -6,7 +6,12 @@
 //! - [`scenario`]: the TOML schema, loading and validation;
 //! - [`formation`]: layers, β composition, triangle cells, Δ, `p = Δα + s`;
 //! - [`trajectory`]: the desired trajectories `s(t)` with derivatives to snap;
+//! - [`planner`]: the α QP (paper eqs. 18–25) on clarabel and the C⁴ smoothing of α;
+//! - [`safety`]: α bounds, per-triangle σ_min, the certificate, the distance monitor;
 //! - [`jet`]: position…snap jets, the unit of everything that flows to the vehicles;
+//! - [`quad`]: the quadcopter plant and its feedback-linearizing controller;
+//! - [`engine`]: the world of vehicles stepped over planner ticks (sim and physics node);
+//! - [`telemetry`]: what the vehicles report each tick;
 //! - [`wire`]: the `#[repr(C)]` iceoryx2 payloads; [`naming`]: service names and the per-run namespace;
 //!
 //! Layering rule: this crate depends on no other mlcd crate; nothing here spawns processes
@@ -14,10 +19,13 @@
 #![allow(confusable_idents, mixed_script_confusables, uncommon_codepoints)]
 #![warn(missing_docs)]
 
+pub mod engine;
 pub mod formation;
 pub mod jet;
 pub mod naming;
+pub mod planner;
 pub mod quad;
+pub mod safety;
 pub mod scenario;
 pub mod telemetry;
 pub mod trajectory;

@@ -16,7 +16,7 @@ use crate::error::{CliError, CmdResult};
 use crate::launch::namespace::{self, Namespace};
 use crate::launch::nodes::{self, Fleet, Mode};
 use crate::launch::services::{self, Services};
-use crate::record::{write_atomic, Staged, VehicleRecorder};
+use crate::record::{write_atomic, RunRecorder};
 use anyhow::anyhow;
 use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
@@ -26,6 +26,7 @@ use mlcd_common::formation::Formation;
 use mlcd_common::naming::node_names;
 use mlcd_common::scenario::Scenario;
 use mlcd_common::telemetry::{TickRecord, VehicleSample};
+use mlcd_common::planner::PlanTick;
 use mlcd_common::wire::{control, monotonic_ns, AckMsg, ControlMsg, PlanMsg};
 use serde_json::{json, Value};
 use std::collections::VecDeque;
@@ -83,21 +84,27 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         log_hz: args.log_hz.unwrap_or(sc.runtime.log_hz),
         progress: true,
     };
+    if !f.index.contains_key(&args.agent) {
+        return Err(CliError::bad(anyhow!("--agent {}: no such agent in {}", args.agent, sc.origin)));
+    }
     let outcome = run_swarm(&sc, &f, &opts)?;
+    if !args.no_figures {
+        crate::figures::render_all(&opts.out, args.agent).map_err(CliError::failed)?;
+    }
     if outcome.interrupted {
         eprintln!("mlcd: run interrupted after {} of {} ticks; what was gathered is in {}", outcome.ticks, outcome.planned, opts.out.display());
         return Ok(crate::exit_codes::RUN_FAILED);
     }
-    eprintln!(
-        "mlcd: {} ticks in {:.2} s wall ({} mode, {} clock, {} processes); results in {}",
-        outcome.ticks,
-        outcome.wall_s,
-        opts.mode.name(),
+    super::sim::print_summary(&outcome.summary, &opts.out);
+    let e2e = |q: &str| outcome.summary.pointer(&format!("/latency_us/end_to_end/{q}")).and_then(Value::as_f64);
+    println!(
+        "  swarm: {} clock, {} node processes; end-to-end latency p50 {:.0} µs, p99 {:.0} µs",
         opts.clock.name(),
         outcome.processes,
-        opts.out.display()
+        e2e("p50").unwrap_or(f64::NAN),
+        e2e("p99").unwrap_or(f64::NAN)
     );
-    Ok(crate::exit_codes::SUCCESS)
+    Ok(super::sim::verdict(&outcome.summary))
 }
 
 /// What a swarm run did.
@@ -209,43 +216,9 @@ impl Latency {
     }
 }
 
-/// The α/s half of the records: alpha.csv and plan.csv (temporary writer until the
-/// reference's planner recorder is on main; same columns as `mlcd plan`).
-struct PlanRecorder {
-    alpha: Staged,
-    solve_us: Histogram<u64>,
-}
-
-impl PlanRecorder {
-    fn create(dir: &Path, n_pl: usize) -> Result<Self, CliError> {
-        let mut alpha = Staged::create(dir, "alpha.csv").map_err(CliError::failed)?;
-        let mut head = String::from("t");
-        for l in 1..=n_pl {
-            head.push_str(&format!(",alpha_qp_{l}"));
-        }
-        for l in 1..=n_pl {
-            head.push_str(&format!(",alpha_{l}"));
-        }
-        alpha.line(format_args!("{head}")).map_err(CliError::failed)?;
-        Ok(Self { alpha, solve_us: hist() })
-    }
-
-    fn record(&mut self, p: &PlanMsg) -> Result<(), CliError> {
-        let mut row = format!("{}", p.t);
-        for a in p.alpha_qp() {
-            row.push_str(&format!(",{a}"));
-        }
-        for a in p.alpha() {
-            row.push_str(&format!(",{}", a[0]));
-        }
-        self.alpha.line(format_args!("{row}")).map_err(CliError::failed)?;
-        let _ = self.solve_us.record(((p.solve_us * 1000.0) as u64).max(1));
-        Ok(())
-    }
-}
-
 /// Runs one swarm and writes its run directory. Used by `mlcd run` and `mlcd bench latency`.
 pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outcome, CliError> {
+    mlcd_common::safety::check_bounds(sc, f)?;
     let out = &opts.out;
     for d in [out.clone(), out.join("logs"), out.join("profile")] {
         std::fs::create_dir_all(&d).map_err(|e| CliError::bad(anyhow!("unable to create {}: {e}", d.display())))?;
@@ -352,8 +325,16 @@ fn fly(
         .unwrap_or_default(),
     );
 
-    let mut vrec = VehicleRecorder::create(out, sc, f, opts.log_hz).map_err(CliError::failed)?;
-    let mut prec = PlanRecorder::create(out, f.n_pl())?;
+    let bounds = mlcd_common::safety::AlphaBounds::new(sc, f).map_err(|e| CliError::bad(anyhow!("{}: α bounds: {e}", sc.origin)))?;
+    let mut recorder = RunRecorder::create(out, sc, f, &bounds, opts.log_hz).map_err(CliError::failed)?;
+    let mut tick = PlanTick {
+        k: 0,
+        t: 0.0,
+        alpha_qp: vec![0.0; f.n_pl()],
+        alpha: vec![[0.0; mlcd_common::jet::JET_ORDERS]; f.n_pl()],
+        s: mlcd_common::jet::Jet3::default(),
+        solve_us: 0.0,
+    };
     let mut lat = Latency::new(f.n_layers);
     let planned = spec.ticks;
     let mut recorded: u64 = 0;
@@ -403,7 +384,15 @@ fn fly(
                     }
                     dropped_telemetry += h.tick - recorded;
                 }
-                // The plan of this tick arrived before its telemetry (causality); skip older.
+                // The plan of this tick was published before its telemetry (causality), but it
+                // may have arrived after the drain above: drain again before giving up.
+                if !plans.iter().any(|p| p.tick == h.tick) {
+                    while let Some(p) =
+                        svc.plan_sub.receive().map_err(|e| CliError::failed(anyhow!("receive plan: {e:?}")))?
+                    {
+                        plans.push_back(*p.payload());
+                    }
+                }
                 while plans.front().is_some_and(|p| p.tick < h.tick) {
                     plans.pop_front();
                 }
@@ -424,8 +413,13 @@ fn fly(
                 }
                 drop(s);
                 stale_total += u64::from(h.stale);
-                prec.record(&plan)?;
-                vrec.record(&rec, &plan.s()).map_err(CliError::failed)?;
+                tick.k = plan.tick;
+                tick.t = plan.t;
+                tick.alpha_qp.copy_from_slice(plan.alpha_qp());
+                tick.alpha.copy_from_slice(plan.alpha());
+                tick.s = plan.s();
+                tick.solve_us = plan.solve_us;
+                recorder.record(&tick, &rec).map_err(CliError::failed)?;
                 if h.tick > 0 {
                     lat.add(f, h.tick, h.origin_ns, h.received_ns, &pubs, h.wakeups);
                 }
@@ -472,33 +466,49 @@ fn fly(
         }
     }
 
-    let vehicles = vrec.finish().map_err(CliError::failed)?;
-    prec.alpha.commit().map_err(CliError::failed)?;
     let profiles = collect_profiles(out, &fleet);
-    let summary = summary_json(SummaryParts {
-        sc,
-        f,
-        opts,
-        vehicles,
-        latency: lat.json(),
-        wakeups: count_json(&lat.wakeups),
-        solve_us: hist_json(&prec.solve_us),
-        recorded,
-        planned,
-        interrupted,
-        failure: failure.clone(),
-        wall_s,
-        startup_s,
-        shutdown_s,
-        processes,
-        profiles,
-        stale: stale_total,
-        dropped_telemetry,
-        cleaned,
-        run_id: &spec.namespace.run_id,
+    let fault_events = profiles
+        .iter()
+        .find(|p| p.node == node_names::PHYSICS)
+        .and_then(|p| p.extra.get("controller_fault_events").cloned())
+        .unwrap_or_else(|| json!([]));
+    let duration = recorded as f64 / sc.planner.rate_hz;
+    // The same head as `mlcd sim`, plus the swarm's own fields.
+    let head = json!({
+        "mode": opts.mode.name(),
+        "scenario": sc.scenario.name,
+        "agents": f.len(),
+        "duration_s": duration,
+        "ticks": recorded,
+        "rate_hz": sc.planner.rate_hz,
+        "vehicle_step_s": sc.vehicle.step,
+        "objective": sc.planner.objective.name(),
+        "constraints": sc.planner.constraints.name(),
+        "wall_s": wall_s,
+        "rtf": if wall_s > 0.0 { duration / wall_s } else { 0.0 },
+        "controller_fault_events": fault_events,
+        "faults": [],
+        "clock": opts.clock.name(),
+        "processes": processes,
+        "latency_us": lat.json(),
+        "runtime": {
+            "poll": opts.poll,
+            "run_id": spec.namespace.run_id,
+            "ticks_planned": planned,
+            "complete": recorded == planned && failure.is_none() && !interrupted,
+            "interrupted": interrupted,
+            "failure": failure,
+            "startup_s": startup_s,
+            "shutdown_s": shutdown_s,
+            "lockstep_window": spec.window,
+            "physics_wakeups_per_tick": count_json(&lat.wakeups),
+            "stale_inputs": stale_total,
+            "telemetry_dropped": dropped_telemetry,
+            "cleaned_stale_runs": cleaned.removed,
+            "profile": profile_json(f, &profiles),
+        },
     });
-    write_atomic(out, "summary.json", &serde_json::to_string_pretty(&summary).unwrap_or_default())
-        .map_err(CliError::failed)?;
+    let summary = recorder.finish(head).map_err(CliError::failed)?;
     if let Some(why) = failure {
         return Err(CliError::failed(anyhow!("the run failed after {recorded} of {planned} ticks: {why}")));
     }
@@ -517,29 +527,6 @@ fn collect_profiles(out: &Path, fleet: &Fleet) -> Vec<Profile> {
     }
     let _ = std::fs::remove_dir(out.join("profile"));
     v
-}
-
-struct SummaryParts<'a> {
-    sc: &'a Scenario,
-    f: &'a Formation,
-    opts: &'a RunOptions,
-    vehicles: Value,
-    latency: Value,
-    wakeups: Value,
-    solve_us: Value,
-    recorded: u64,
-    planned: u64,
-    interrupted: bool,
-    failure: Option<String>,
-    wall_s: f64,
-    startup_s: f64,
-    shutdown_s: f64,
-    processes: usize,
-    profiles: Vec<Profile>,
-    stale: u64,
-    dropped_telemetry: u64,
-    cleaned: &'a namespace::CleanReport,
-    run_id: &'a str,
 }
 
 /// Where the time went, summed over node kinds.
@@ -586,46 +573,3 @@ fn profile_json(f: &Formation, profiles: &[Profile]) -> Value {
     Value::Object(m)
 }
 
-fn summary_json(p: SummaryParts<'_>) -> Value {
-    let mut v = json!({
-        "scenario": p.sc.scenario.name,
-        "origin": p.sc.origin,
-        "n_agents": p.f.len(),
-        "layers": p.f.n_layers,
-        "planner_rate_hz": p.sc.planner.rate_hz,
-        "vehicle_step": p.sc.vehicle.step,
-        "objective": p.sc.planner.objective.name(),
-        "constraints": p.sc.planner.constraints.name(),
-        "duration": p.sc.scenario.duration,
-        "ticks": p.recorded,
-        "ticks_planned": p.planned,
-        "complete": p.recorded == p.planned && p.failure.is_none() && !p.interrupted,
-    });
-    if let (Value::Object(m), Value::Object(veh)) = (&mut v, p.vehicles) {
-        m.extend(veh);
-        m.insert("mode".into(), json!(p.opts.mode.name()));
-        m.insert("clock".into(), json!(p.opts.clock.name()));
-        m.insert("poll".into(), json!(p.opts.poll));
-        m.insert("processes".into(), json!(p.processes));
-        m.insert("interrupted".into(), json!(p.interrupted));
-        m.insert("failure".into(), json!(p.failure));
-        m.insert("run_id".into(), json!(p.run_id));
-        m.insert("latency_us".into(), p.latency);
-        m.insert("physics_wakeups_per_tick".into(), p.wakeups);
-        m.insert("solve_us".into(), p.solve_us);
-        m.insert(
-            "timing".into(),
-            json!({
-                "wall_s": p.wall_s,
-                "startup_s": p.startup_s,
-                "shutdown_s": p.shutdown_s,
-                "real_time_factor": if p.wall_s > 0.0 { p.recorded as f64 / p.sc.planner.rate_hz / p.wall_s } else { 0.0 },
-            }),
-        );
-        m.insert("profile".into(), profile_json(p.f, &p.profiles));
-        m.insert("stale_inputs".into(), json!(p.stale));
-        m.insert("telemetry_dropped".into(), json!(p.dropped_telemetry));
-        m.insert("cleaned_stale_runs".into(), json!(p.cleaned.removed));
-    }
-    v
-}
