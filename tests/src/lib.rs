@@ -60,7 +60,7 @@ pub fn json(dir: &Path, name: &str) -> serde_json::Value {
 /// mode and process facts): what must be equal between two runs of the same scenario.
 pub fn without_timing(mut v: serde_json::Value) -> serde_json::Value {
     const TIMING: &[&str] =
-        &["wall_s", "rtf", "solve_us", "latency_us", "mode", "clock", "processes", "threads", "startup_s", "nodes"];
+        &["wall_s", "rtf", "solve_us", "latency_us", "mode", "clock", "processes", "threads", "startup_s", "nodes", "runtime"];
     fn strip(v: &mut serde_json::Value) {
         if let serde_json::Value::Object(m) = v {
             for k in TIMING {
@@ -73,4 +73,106 @@ pub fn without_timing(mut v: serde_json::Value) -> serde_json::Value {
     }
     strip(&mut v);
     v
+}
+
+/// Swarm-test helpers: isolated iceoryx2 namespaces, processes, leftovers.
+pub mod swarm {
+    use std::path::{Path, PathBuf};
+    use std::process::{Child, Command, Stdio};
+    use std::time::{Duration, Instant};
+
+    /// `mlcd ARGS…` with its run namespaces under `ipc_dir` (so a test sees only its own runs).
+    pub fn command(ipc_dir: &Path, args: &[&str]) -> Command {
+        let mut c = Command::new(super::mlcd());
+        c.args(args).env("MLCD_IPC_DIR", ipc_dir);
+        c
+    }
+
+    /// Starts `mlcd ARGS…` in the background (stdout/stderr captured).
+    pub fn spawn(ipc_dir: &Path, args: &[&str]) -> Child {
+        command(ipc_dir, args)
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("the mlcd binary must start")
+    }
+
+    /// Polls `cond` every 20 ms until it holds; panics after `guard` (a deadlock guard, not a
+    /// timing assertion: choose it generously).
+    pub fn wait_until(guard: Duration, what: &str, mut cond: impl FnMut() -> bool) {
+        let t0 = Instant::now();
+        while !cond() {
+            assert!(t0.elapsed() < guard, "gave up after {guard:?} waiting for {what}");
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// Whether `pid` is a running (not zombie) process.
+    pub fn alive(pid: u32) -> bool {
+        match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+            Ok(stat) => {
+                // "pid (comm) S …": the state follows the last ')'.
+                let state = stat.rsplit_once(')').map(|(_, r)| r.trim_start().chars().next()).unwrap_or(None);
+                !matches!(state, Some('Z') | Some('X') | None)
+            }
+            Err(_) => false,
+        }
+    }
+
+    /// Pids of the live processes whose parent is `ppid`.
+    pub fn children_of(ppid: u32) -> Vec<u32> {
+        let mut out = Vec::new();
+        let Ok(rd) = std::fs::read_dir("/proc") else { return out };
+        for e in rd.flatten() {
+            let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else { continue };
+            let Ok(stat) = std::fs::read_to_string(format!("/proc/{pid}/stat")) else { continue };
+            let Some((_, rest)) = stat.rsplit_once(')') else { continue };
+            let f: Vec<&str> = rest.split_whitespace().collect();
+            if f.len() > 1 && f[1].parse::<u32>().ok() == Some(ppid) && f[0] != "Z" {
+                out.push(pid);
+            }
+        }
+        out.sort();
+        out
+    }
+
+    /// The command line of `pid`, split at NULs.
+    pub fn cmdline(pid: u32) -> Vec<String> {
+        std::fs::read(format!("/proc/{pid}/cmdline"))
+            .map(|b| b.split(|&c| c == 0).filter(|s| !s.is_empty()).map(|s| String::from_utf8_lossy(s).into()).collect())
+            .unwrap_or_default()
+    }
+
+    /// Files in /dev/shm that belong to run `run_id`.
+    pub fn shm_files(run_id: &str) -> Vec<PathBuf> {
+        let prefix = format!("mlcd_{run_id}_");
+        std::fs::read_dir("/dev/shm")
+            .map(|rd| {
+                rd.flatten()
+                    .filter(|e| e.file_name().to_string_lossy().starts_with(&prefix))
+                    .map(|e| e.path())
+                    .collect()
+            })
+            .unwrap_or_default()
+    }
+
+    /// Entries left in a namespace base directory.
+    pub fn entries(dir: &Path) -> Vec<String> {
+        let mut v: Vec<String> = std::fs::read_dir(dir)
+            .map(|rd| rd.flatten().map(|e| e.file_name().to_string_lossy().into_owned()).collect())
+            .unwrap_or_default();
+        v.sort();
+        v
+    }
+
+    /// The run id of a run directory (from services.json, written once every node is ready).
+    pub fn run_id(out: &Path) -> String {
+        super::json(out, "services.json")["run_id"].as_str().unwrap_or_default().to_string()
+    }
+
+    /// Sends `sig` to `pid`.
+    pub fn signal(pid: u32, sig: i32) {
+        // SAFETY: kill(2) with a pid this test started.
+        unsafe { libc::kill(pid as libc::pid_t, sig) };
+    }
 }

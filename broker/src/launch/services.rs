@@ -173,9 +173,12 @@ impl Services {
         let physics_wake = mk(topics::physics_wake(), 1 + SPARE, topo.physics_wakers.len() + SPARE)?;
         let broker_wake = mk(topics::broker_wake(), 1 + SPARE, n + 2 + SPARE)?;
 
-        let plan_sub = plan.subscriber_builder().buffer_size(l.buffer).create().map_err(err("subscribe to the plan"))?;
+        let me = PortName::new(mlcd_common::naming::node_names::BROKER).map_err(err("name the broker's ports"))?;
+        let plan_sub =
+            plan.subscriber_builder().buffer_size(l.buffer).name(&me).create().map_err(err("subscribe to the plan"))?;
         let telemetry_sub = telemetry
             .subscriber_builder()
+            .name(&me)
             .buffer_size(TELEMETRY_BUFFER)
             .create()
             .map_err(err("subscribe to telemetry"))?;

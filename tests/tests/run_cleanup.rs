@@ -1,0 +1,89 @@
+//! `mlcd run` under interruption and crashes: Ctrl-C stops every node and keeps what was
+//! gathered; a SIGKILLed broker leaves no orphan and the next run cleans its files through
+//! iceoryx2's dead-node cleanup. Real processes, real signals.
+
+use mlcd_tests::swarm::{self, alive, entries, shm_files, wait_until};
+use mlcd_tests::{code, json, stderr, tempdir};
+use std::path::Path;
+use std::time::Duration;
+
+const GUARD: Duration = Duration::from_secs(300);
+
+fn start_long_run(ipc: &Path, out: &Path, mode: &str) -> std::process::Child {
+    // Realtime, 60 s: long enough that the signal always lands mid-run.
+    swarm::spawn(
+        ipc,
+        &["run", "--mode", mode, "--clock", "realtime", "--duration", "60", "--out", out.to_str().unwrap(), "--no-figures"],
+    )
+}
+
+fn node_pids(out: &Path) -> Vec<u32> {
+    json(out, "services.json")["pids"].as_array().unwrap().iter().map(|p| p["pid"].as_u64().unwrap() as u32).collect()
+}
+
+#[test]
+fn sigint_stops_every_node_writes_what_was_gathered_and_exits_1() {
+    let ipc = tempdir();
+    let out = tempdir();
+    let child = start_long_run(ipc.path(), out.path(), "process");
+    wait_until(GUARD, "every node ready", || out.path().join("services.json").exists());
+    let pids = node_pids(out.path());
+    std::thread::sleep(Duration::from_millis(500));
+    swarm::signal(child.id(), libc::SIGINT);
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(code(&o), 1, "an interrupted run exits 1:\n{}", stderr(&o));
+    assert!(stderr(&o).contains("interrupted"), "{}", stderr(&o));
+    let s = json(out.path(), "summary.json");
+    assert_eq!(s["runtime"]["interrupted"], true);
+    assert_eq!(s["runtime"]["complete"], false);
+    assert!(s["ticks"].as_u64().unwrap() < 600);
+    let lines = std::fs::read_to_string(out.path().join("tracking.csv")).unwrap().lines().count() as u64;
+    assert_eq!(lines, s["ticks"].as_u64().unwrap() + 1, "every gathered tick is in tracking.csv");
+    for pid in pids {
+        assert!(!alive(pid), "node {pid} survived the interrupted run");
+    }
+    let id = swarm::run_id(out.path());
+    assert_eq!(entries(ipc.path()), Vec::<String>::new());
+    assert!(shm_files(&id).is_empty(), "{:?}", shm_files(&id));
+}
+
+fn sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up(mode: &str) {
+    let ipc = tempdir();
+    let out = tempdir();
+    let mut child = start_long_run(ipc.path(), out.path(), mode);
+    wait_until(GUARD, "every node ready", || out.path().join("services.json").exists());
+    let pids = node_pids(out.path());
+    let id = swarm::run_id(out.path());
+    swarm::signal(child.id(), libc::SIGKILL);
+    let _ = child.wait();
+    // Children die with the broker (PR_SET_PDEATHSIG); nobody is left running.
+    wait_until(GUARD, "every node process to die with the broker", || pids.iter().all(|&p| !alive(p)));
+    // The killed run's namespace is still there (the broker never cleaned it) ...
+    assert!(entries(ipc.path()).iter().any(|e| e.starts_with(&id)), "{:?}", entries(ipc.path()));
+    // ... until the next run, which removes it with iceoryx2's dead-node cleanup.
+    let next = tempdir();
+    let o = swarm::command(
+        ipc.path(),
+        &["run", "--mode", "thread", "--duration", "1", "--no-figures", "--out", next.path().to_str().unwrap()],
+    )
+    .output()
+    .unwrap();
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let s = json(next.path(), "summary.json");
+    let cleaned: Vec<String> =
+        s["runtime"]["cleaned_stale_runs"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().to_string()).collect();
+    assert_eq!(cleaned, vec![id.clone()]);
+    assert_eq!(entries(ipc.path()), Vec::<String>::new(), "namespace files left");
+    assert!(shm_files(&id).is_empty(), "shared memory of the killed run left: {:?}", shm_files(&id));
+    assert!(shm_files(&swarm::run_id(next.path())).is_empty());
+}
+
+#[test]
+fn sigkilled_broker_in_process_mode_leaves_no_orphan_and_the_next_run_cleans_up() {
+    sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up("process");
+}
+
+#[test]
+fn sigkilled_broker_in_thread_mode_leaves_nothing_after_the_next_run() {
+    sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up("thread");
+}

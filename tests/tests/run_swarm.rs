@@ -1,0 +1,168 @@
+//! `mlcd run`: the distributed swarm with real processes and real iceoryx2.
+//!
+//! Every test runs in a namespace directory of its own (`MLCD_IPC_DIR`), so the leftover
+//! checks see only its own runs. No test bounds wall time; waits are deadlock guards.
+
+use mlcd_tests::swarm::{self, children_of, cmdline, entries, shm_files, wait_until};
+use mlcd_tests::{code, json, run, stderr, tempdir, without_timing};
+use serde_json::Value;
+use std::collections::BTreeSet;
+use std::path::Path;
+use std::time::Duration;
+
+const GUARD: Duration = Duration::from_secs(300);
+
+fn run_swarm(ipc: &Path, out: &Path, extra: &[&str]) -> Value {
+    let mut args = vec!["run", "--out", out.to_str().unwrap(), "--no-figures"];
+    args.extend_from_slice(extra);
+    let o = swarm::command(ipc, &args).output().expect("mlcd runs");
+    assert_eq!(code(&o), 0, "mlcd run {extra:?} failed:\n{}", stderr(&o));
+    json(out, "summary.json")
+}
+
+fn file(dir: &Path, name: &str) -> Vec<u8> {
+    std::fs::read(dir.join(name)).unwrap_or_else(|e| panic!("{}: {e}", dir.join(name).display()))
+}
+
+fn assert_nothing_left(ipc: &Path, run_ids: &[&str]) {
+    assert_eq!(entries(ipc), Vec::<String>::new(), "namespace files left in {}", ipc.display());
+    for id in run_ids {
+        assert!(!id.is_empty());
+        assert_eq!(shm_files(id), Vec::<std::path::PathBuf>::new(), "shared memory of run {id} left in /dev/shm");
+    }
+}
+
+#[test]
+fn lockstep_process_and_thread_runs_equal_the_reference_simulation() {
+    let ipc = tempdir();
+    let (sim, pro, thr) = (tempdir(), tempdir(), tempdir());
+    let o = run(&["sim", "--duration", "3", "--out", sim.path().to_str().unwrap(), "--no-figures"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let s_pro = run_swarm(ipc.path(), pro.path(), &["--duration", "3", "--mode", "process"]);
+    let s_thr = run_swarm(ipc.path(), thr.path(), &["--duration", "3", "--mode", "thread"]);
+    assert_eq!(s_pro["mode"], "process");
+    assert_eq!(s_thr["mode"], "thread");
+    assert_eq!(s_pro["clock"], "lockstep");
+    assert_eq!(s_pro["ticks"], 30);
+    assert_eq!(s_pro["runtime"]["complete"], true);
+    for name in ["alpha.csv", "plan.csv", "tracking.csv", "agents.csv"] {
+        let reference = file(sim.path(), name);
+        assert!(!reference.is_empty());
+        assert!(file(pro.path(), name) == reference, "{name}: process mode differs from mlcd sim");
+        assert!(file(thr.path(), name) == reference, "{name}: thread mode differs from mlcd sim");
+    }
+    let reference = without_timing(json(sim.path(), "summary.json"));
+    assert_eq!(without_timing(s_pro.clone()), reference, "process-mode summary differs from mlcd sim");
+    assert_eq!(without_timing(s_thr.clone()), reference, "thread-mode summary differs from mlcd sim");
+    // Latency was measured for every tick but the first, per layer and end to end.
+    for s in [&s_pro, &s_thr] {
+        assert_eq!(s["latency_us"]["end_to_end"]["count"], 29);
+        for layer in ["1", "2", "3"] {
+            let l = &s["latency_us"]["layers"][layer];
+            assert_eq!(l["count"], 29, "layer {layer}: {l}");
+            assert!(l["p50"].as_f64().unwrap() > 0.0 && l["p50"].as_f64() <= l["max"].as_f64());
+        }
+    }
+    let (a, b) = (swarm::run_id(pro.path()), swarm::run_id(thr.path()));
+    assert_ne!(a, b);
+    assert_nothing_left(ipc.path(), &[&a, &b]);
+}
+
+#[test]
+fn process_mode_spawns_one_os_process_per_node_and_follower_inputs_are_only_its_leaders() {
+    let (sc, f) = mlcd_common::scenario::load(None).unwrap();
+    let n = f.len();
+    let ipc = tempdir();
+    let out = tempdir();
+    // Realtime at 10 Hz keeps the swarm alive for 3 s after it is ready: time to look at it.
+    let mut child = swarm::spawn(
+        ipc.path(),
+        &["run", "--mode", "process", "--clock", "realtime", "--duration", "3", "--out", out.path().to_str().unwrap(), "--no-figures"],
+    );
+    let broker = child.id();
+    wait_until(GUARD, "services.json (every node ready)", || out.path().join("services.json").exists());
+    let services = json(out.path(), "services.json");
+    let claimed: BTreeSet<u32> =
+        services["pids"].as_array().unwrap().iter().map(|p| p["pid"].as_u64().unwrap() as u32).collect();
+    assert_eq!(claimed.len(), n + 2, "one process per agent plus planner and physics");
+    // The kernel agrees: these are live children of the broker, each running `mlcd node …`.
+    let children: BTreeSet<u32> = children_of(broker).into_iter().collect();
+    assert!(claimed.is_subset(&children), "claimed pids that are not children of the broker: {:?}", claimed.difference(&children));
+    let mut kinds = BTreeSet::new();
+    for p in services["pids"].as_array().unwrap() {
+        let cmd = cmdline(p["pid"].as_u64().unwrap() as u32);
+        let pos = cmd.iter().position(|a| a == "node").unwrap_or_else(|| panic!("{p}: not an mlcd node: {cmd:?}"));
+        kinds.insert(cmd[pos + 3..].join(" "));
+    }
+    let mut expected: BTreeSet<String> = f.ids.iter().map(|id| format!("agent {id}")).collect();
+    expected.insert("planner".into());
+    expected.insert("physics".into());
+    assert_eq!(kinds, expected);
+
+    // The service graph as iceoryx2 reports it (subscriber ports are named after their node).
+    let graph = &services["graph"]["desired"];
+    for i in 0..n {
+        let me = format!("agent-{}", f.ids[i]);
+        let mut inputs = BTreeSet::new();
+        for j in 0..n {
+            let subs = graph[f.ids[j].to_string()]["subscribers"].as_array().unwrap();
+            if subs.iter().any(|s| s == me.as_str()) {
+                inputs.insert(f.ids[j]);
+            }
+        }
+        let leaders: BTreeSet<u32> = f.rows[i].leaders.iter().map(|&j| f.ids[j]).collect();
+        assert_eq!(inputs, leaders, "{me} subscribes to exactly its leaders");
+    }
+    for j in 0..n {
+        let svc = &graph[f.ids[j].to_string()];
+        assert_eq!(svc["publishers"], 1);
+        assert!(svc["subscribers"].as_array().unwrap().iter().any(|s| s == "physics"), "physics reads every agent");
+    }
+    let plan_subs: BTreeSet<String> = services["graph"]["plan"]["subscribers"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_str().unwrap().to_string())
+        .collect();
+    let mut expected: BTreeSet<String> = f.primary.iter().map(|&p| format!("agent-{}", f.ids[p])).collect();
+    expected.insert("broker".into());
+    assert_eq!(plan_subs, expected, "only primary leaders (and the recorder) read the planner");
+
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let s = json(out.path(), "summary.json");
+    assert_eq!(s["processes"], n + 2);
+    assert_eq!(s["clock"], "realtime");
+    assert_eq!(s["ticks"], (3.0 * sc.planner.rate_hz) as u64);
+    for pid in &claimed {
+        assert!(!swarm::alive(*pid), "node process {pid} outlived the run");
+    }
+    assert_nothing_left(ipc.path(), &[&swarm::run_id(out.path())]);
+}
+
+#[test]
+fn two_concurrent_runs_do_not_interfere() {
+    let ipc = tempdir();
+    let (a, b) = (tempdir(), tempdir());
+    let args = |d: &Path| -> Vec<String> {
+        ["run", "--mode", "process", "--duration", "4", "--no-figures", "--out", d.to_str().unwrap()]
+            .iter()
+            .map(|s| s.to_string())
+            .collect()
+    };
+    let (aa, ba) = (args(a.path()), args(b.path()));
+    let ra: Vec<&str> = aa.iter().map(String::as_str).collect();
+    let rb: Vec<&str> = ba.iter().map(String::as_str).collect();
+    let ca = swarm::spawn(ipc.path(), &ra);
+    let cb = swarm::spawn(ipc.path(), &rb);
+    let (oa, ob) = (ca.wait_with_output().unwrap(), cb.wait_with_output().unwrap());
+    assert_eq!(code(&oa), 0, "{}", stderr(&oa));
+    assert_eq!(code(&ob), 0, "{}", stderr(&ob));
+    for name in ["alpha.csv", "agents.csv", "tracking.csv"] {
+        assert!(file(a.path(), name) == file(b.path(), name), "{name} differs between the two concurrent runs");
+    }
+    let (ia, ib) = (swarm::run_id(a.path()), swarm::run_id(b.path()));
+    assert_ne!(ia, ib, "each run has a namespace of its own");
+    assert_eq!(json(a.path(), "summary.json")["ticks"], 40);
+    assert_nothing_left(ipc.path(), &[&ia, &ib]);
+}
