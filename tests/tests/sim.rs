@@ -96,3 +96,37 @@ fn an_unknown_agent_for_the_figure_is_bad_input() {
     assert_eq!(code(&o), 2);
     assert!(stderr(&o).contains("--agent 999"), "{}", stderr(&o));
 }
+
+#[test]
+fn every_scenario_in_the_repo_runs_and_keeps_its_promise() {
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios");
+    let mut seen = 0;
+    for e in std::fs::read_dir(&dir).unwrap() {
+        let p = e.unwrap().path();
+        if p.extension().is_none_or(|x| x != "toml") {
+            continue;
+        }
+        seen += 1;
+        let out = tempdir();
+        let o = run(&[
+            "sim",
+            p.to_str().unwrap(),
+            "--duration",
+            "10",
+            "--out",
+            out.path().to_str().unwrap(),
+            "--no-figures",
+        ]);
+        assert_eq!(code(&o), 0, "{}: {}", p.display(), stderr(&o));
+        let s = json(out.path(), "summary.json");
+        assert_eq!(s["collisions"], 0, "{}", p.display());
+        assert!(f(&s, "/tracking_error/max") < 0.1, "{}: {}", p.display(), s["tracking_error"]["max"]);
+        // Certified scenarios never break the σ bound.
+        if s["constraints"] == "certified" {
+            assert_eq!(s["safety_violations"], 0, "{}", p.display());
+            let c = run(&["check", p.to_str().unwrap()]);
+            assert_eq!(code(&c), 0, "{} should be provably safe", p.display());
+        }
+    }
+    assert!(seen >= 3, "expected the scenarios of the repo, found {seen}");
+}

@@ -48,3 +48,14 @@ pub fn create_out_dir(out: &std::path::Path) -> Result<(), CliError> {
     std::fs::create_dir_all(out)
         .map_err(|e| CliError::bad(anyhow::anyhow!("unable to create the output directory {}: {e}", out.display())))
 }
+
+/// The agent plotted in `agent-<id>`: the one asked for (which must exist), else 67 as in the
+/// paper, else the last agent of the last layer.
+pub fn figure_agent(asked: Option<u32>, f: &Formation, sc: &Scenario) -> Result<u32, CliError> {
+    match asked {
+        Some(id) if f.index.contains_key(&id) => Ok(id),
+        Some(id) => Err(CliError::bad(anyhow::anyhow!("--agent {id}: no such agent in {}", sc.origin))),
+        None if f.index.contains_key(&67) => Ok(67),
+        None => Ok(f.ids.last().copied().unwrap_or(0)),
+    }
+}

@@ -10,7 +10,8 @@ use crate::figures::{self, FigureError};
 
 /// Runs `mlcd report`.
 pub fn run(args: &crate::cli::ReportArgs) -> CmdResult {
-    let r = figures::render_dir(&args.dir, args.agent).map_err(classify)?;
+    let agent = args.agent.unwrap_or_else(|| default_agent(&args.dir));
+    let r = figures::render_dir(&args.dir, agent).map_err(classify)?;
     for p in &r.written {
         println!("wrote {}", p.display());
     }
@@ -21,6 +22,24 @@ pub fn run(args: &crate::cli::ReportArgs) -> CmdResult {
         eprintln!("mlcd: note: {} holds nothing that makes a figure", args.dir.display());
     }
     Ok(exit_codes::SUCCESS)
+}
+
+/// 67 as in the paper when the run has it, else the run's last agent (from `summary.json`).
+fn default_agent(dir: &std::path::Path) -> u32 {
+    let ids: Vec<u32> = std::fs::read_to_string(dir.join("summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
+        .and_then(|v| {
+            v.pointer("/formation/agents")?.as_array().map(|a| {
+                a.iter().filter_map(|x| x.get("id").and_then(serde_json::Value::as_u64)).map(|x| x as u32).collect()
+            })
+        })
+        .unwrap_or_default();
+    if ids.is_empty() || ids.contains(&67) {
+        67
+    } else {
+        ids.last().copied().unwrap_or(67)
+    }
 }
 
 fn classify(e: FigureError) -> CliError {

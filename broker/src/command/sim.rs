@@ -29,14 +29,15 @@ pub fn run(args: &crate::cli::SimArgs) -> CmdResult {
         Some(h) => h,
         None => sc.runtime.log_hz,
     };
-    if !f.index.contains_key(&args.agent) {
-        return Err(CliError::bad(anyhow::anyhow!("--agent {}: no such agent in {}", args.agent, sc.origin)));
-    }
+    let agent = super::figure_agent(args.agent, &f, &sc)?;
     let out = &args.run.out;
     super::create_out_dir(out)?;
     let summary = simulate(&sc, &f, out, log_hz, true)?;
     if !args.no_figures {
-        crate::figures::render_all(out, args.agent).map_err(CliError::failed)?;
+        let r = crate::figures::render_dir(out, agent).map_err(CliError::failed)?;
+        for s in r.skipped.iter().filter(|s| s.figure != "latency") {
+            eprintln!("mlcd: note: figure `{}` skipped: {}", s.figure, s.reason);
+        }
     }
     print_summary(&summary, out);
     Ok(verdict(&summary))
