@@ -14,8 +14,9 @@
 //! ```
 //!
 //! Two linear sufficient conditions are guarantees (proofs in `docs/math.md`):
-//! - **Weyl rows**: `(1+κ)α_l + (1−κ)α_m ≥ 2λ` and `(1−κ)α_l + (1+κ)α_m ≥ 2λ`
-//!   (from `σ_min(ᾱI + hM) ≥ ᾱ − κ|h|`);
+//! - **Weyl rows**: `(1+k)α_l + (1−k)α_m ≥ 2λ` and `(1−k)α_l + (1+k)α_m ≥ 2λ`
+//!   (from `σ_min(ᾱI + hM) ≥ ᾱ − ‖M‖|h|`), with `k = ‖M‖ = max(κ, 1/κ)`: κ for θ ≤ 90°, but
+//!   1/κ for an obtuse cell (see [`weyl_constant`]);
 //! - **box rule**: `α_l, α_m ≥ λ / sin θ` (from `σ_min ≥ min(α_l, α_m) sin θ`).
 //!
 //! The `certified` constraint mode picks, per triangle, the rule that keeps more of the α box
@@ -214,16 +215,27 @@ fn rect(a: [f64; 2], b: [f64; 2]) -> Vec<[f64; 2]> {
     vec![[a[0], b[0]], [a[1], b[0]], [a[1], b[1]], [a[0], b[1]]]
 }
 
-/// The two Weyl rows of a triangle as half-planes `c·(α_l, α_m) ≤ rhs` (module docs).
+/// The norm `‖M‖ = ‖C diag(−1, 1) C⁻¹‖` of a cell: `max(κ, 1/κ)` with `κ = cot(θ/2)`.
+///
+/// M is an oblique reflection (M² = I), so ‖M‖ ≥ 1; its singular values are κ and 1/κ. For
+/// θ ≤ 90° that is κ, as docs/mlcd-math.md states; for an obtuse cell (θ > 90°, κ < 1) it is
+/// 1/κ = tan(θ/2), and Weyl rows built with κ would not be a guarantee.
+pub fn weyl_constant(kappa: f64) -> f64 {
+    kappa.max(1.0 / kappa)
+}
+
+/// The two Weyl rows of a triangle as half-planes `c·(α_l, α_m) ≤ rhs`:
+/// `(1+k)α_l + (1−k)α_m ≥ 2λ`, `(1−k)α_l + (1+k)α_m ≥ 2λ`, `k = ‖M‖` ([`weyl_constant`]).
 fn weyl_halfplanes(kappa: f64, lambda: f64) -> [[f64; 3]; 2] {
-    [[-(1.0 + kappa), -(1.0 - kappa), -2.0 * lambda], [-(1.0 - kappa), -(1.0 + kappa), -2.0 * lambda]]
+    let k = weyl_constant(kappa);
+    [[-(1.0 + k), -(1.0 - k), -2.0 * lambda], [-(1.0 - k), -(1.0 + k), -2.0 * lambda]]
 }
 
 /// Which sufficient condition certifies a triangle in `certified` mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum SafetyRule {
-    /// `(1±κ)α_l + (1∓κ)α_m ≥ 2λ`.
+    /// `(1±k)α_l + (1∓k)α_m ≥ 2λ`, `k = max(κ, 1/κ)`.
     Weyl,
     /// `α_l, α_m ≥ λ / sin θ`.
     BoxRule,
@@ -410,16 +422,17 @@ impl AlphaBounds {
                     let why = if base_upper[binding] < alpha_max { "containment" } else { "α_max" };
                     return Err(BoundsError(format!(
                         "{} needs α ≥ {r:.4} by the box rule (λ/sin θ = {:.4}/sin {:.1}°) and the Weyl rows \
-                         (1±κ)α_l + (1∓κ)α_m ≥ 2λ (κ = {:.3}) cannot hold either, but {why} allows α_{} ≤ {:.4}",
+                         (1±k)α_l + (1∓k)α_m ≥ 2λ (k = {:.3}) cannot hold either, but {why} allows α_{} ≤ {:.4}",
                         triangle_name(f, j),
                         lambda[j],
                         t.theta.to_degrees(),
-                        t.kappa,
+                        weyl_constant(t.kappa),
                         leader_id(binding),
                         base_upper[binding]
                     )));
                 }
-                if box_area >= weyl_area {
+                // Ties (up to rounding) go to the box rule: it is a per-leader bound.
+                if box_area >= weyl_area * (1.0 - 1e-9) {
                     rules[j] = Some(SafetyRule::BoxRule);
                     for l in [t.l, t.m] {
                         rows.push(AlphaRow {
