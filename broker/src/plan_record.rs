@@ -136,7 +136,9 @@ impl Pending {
     }
     fn commit(&mut self) -> Result<(), RecordError> {
         if let Some(w) = self.w.take() {
-            let f = w.into_inner().map_err(|e| RecordError { path: self.tmp.display().to_string(), source: e.into_error() })?;
+            let f = w
+                .into_inner()
+                .map_err(|e| RecordError { path: self.tmp.display().to_string(), source: e.into_error() })?;
             f.sync_all().map_err(io_err(&self.tmp))?;
         }
         std::fs::rename(&self.tmp, &self.path).map_err(io_err(&self.path))
@@ -171,6 +173,11 @@ impl PlanRecorder {
         std::fs::create_dir_all(dir).map_err(io_err(dir))?;
         let n_pl = f.n_pl();
         let nt = f.triangles.len();
+        // A stale plan.json of an earlier run must not sit next to this run's files.
+        let stale = dir.join("plan.json");
+        if stale.exists() {
+            std::fs::remove_file(&stale).map_err(io_err(&stale))?;
+        }
         let mut alpha_csv = Pending::create(dir, "alpha.csv")?;
         let mut plan_csv = Pending::create(dir, "plan.csv")?;
         let mut h = String::from("t");
@@ -301,5 +308,73 @@ impl PlanRecorder {
         json.line(&text)?;
         json.commit()?;
         Ok(self.summary)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mlcd_common::planner::Planner;
+
+    fn tmpdir(name: &str) -> PathBuf {
+        let d = std::env::temp_dir().join(format!("mlcd-plan-record-{name}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&d);
+        d
+    }
+
+    #[test]
+    fn recorder_writes_three_complete_files() {
+        let (sc, f) = mlcd_common::scenario::load(None).expect("loads");
+        let mut p = Planner::new(&sc, &f).expect("planner");
+        let dir = tmpdir("ok");
+        let mut rec = PlanRecorder::create(&dir, &sc, &f, p.bounds()).expect("create");
+        assert!(!dir.join("alpha.csv").exists(), "not complete before finish");
+        for k in 0..25 {
+            let t = p.tick(k).expect("tick");
+            let ts = rec.record(t).expect("record");
+            assert!(ts.min_distance > 0.0);
+        }
+        let s = rec.finish().expect("finish");
+        let alpha = std::fs::read_to_string(dir.join("alpha.csv")).expect("alpha.csv");
+        let plan = std::fs::read_to_string(dir.join("plan.csv")).expect("plan.csv");
+        let lines: Vec<&str> = alpha.lines().collect();
+        assert_eq!(lines[0], "t,alpha_1,alpha_2,alpha_3,alpha_4,alpha_5,alpha_6,alpha_7");
+        assert_eq!(lines.len(), 26);
+        let plines: Vec<&str> = plan.lines().collect();
+        assert_eq!(plines[0], "t,p_x,p_y,p_z,s_x,s_y,s_z,sigma_1,sigma_2,sigma_3,sigma_4,sigma_5,sigma_6,min_distance");
+        assert_eq!(plines.len(), 26);
+        assert!(plines[1..].iter().all(|l| l.split(',').count() == 14));
+        let json: PlanSummary =
+            serde_json::from_str(&std::fs::read_to_string(dir.join("plan.json")).expect("plan.json")).expect("parses");
+        assert_eq!(json, s);
+        assert_eq!(json.ticks, 25);
+        assert_eq!(json.objective, "paper");
+        assert_eq!(json.alpha_min.len(), 7);
+        assert_eq!(json.sigma_min.len(), 6);
+        // The paper box violates σ_min ≥ λ at t = 0 already (α_1 = 0.6 next to α_2 = 1.58).
+        assert_eq!(json.first_violation_t, Some(0.0));
+        assert_eq!(json.safety_violations, 25);
+        assert!(std::fs::read_dir(&dir).expect("dir").all(|e| !e
+            .expect("entry")
+            .path()
+            .to_string_lossy()
+            .ends_with(".tmp")));
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn an_unfinished_record_leaves_no_file_behind() {
+        let (sc, f) = mlcd_common::scenario::load(None).expect("loads");
+        let mut p = Planner::new(&sc, &f).expect("planner");
+        let dir = tmpdir("abort");
+        std::fs::create_dir_all(&dir).expect("mkdir");
+        std::fs::write(dir.join("plan.json"), "stale").expect("stale file");
+        {
+            let mut rec = PlanRecorder::create(&dir, &sc, &f, p.bounds()).expect("create");
+            rec.record(p.tick(0).expect("tick")).expect("record");
+        }
+        let left: Vec<_> = std::fs::read_dir(&dir).expect("dir").map(|e| e.expect("entry").file_name()).collect();
+        assert!(left.is_empty(), "left behind: {left:?}");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 }

@@ -450,7 +450,13 @@ impl AlphaBounds {
                         let mut c = vec![0.0; n_pl];
                         c[t.l] = hp[0];
                         c[t.m] = hp[1];
-                        rows.push(AlphaRow { coeffs: c, rhs: hp[2], kind: RowKind::Weyl, triangle: Some(j), leader: None });
+                        rows.push(AlphaRow {
+                            coeffs: c,
+                            rhs: hp[2],
+                            kind: RowKind::Weyl,
+                            triangle: Some(j),
+                            leader: None,
+                        });
                     }
                 }
             }
@@ -466,7 +472,19 @@ impl AlphaBounds {
             // A box rule is only chosen when its area is positive, i.e. λ/sin θ < u_l, u_m, so every
             // leader's interval [lower, upper] is non-empty here.
         }
-        Ok(Self { mode, alpha_min, alpha_min_source, alpha_max, alpha_max_source, lambda, rules, containment, lower, upper, rows })
+        Ok(Self {
+            mode,
+            alpha_min,
+            alpha_min_source,
+            alpha_max,
+            alpha_max_source,
+            lambda,
+            rules,
+            containment,
+            lower,
+            upper,
+            rows,
+        })
     }
 
     /// True when `alpha` (α order) satisfies every row within `tol` (absolute, on each row).

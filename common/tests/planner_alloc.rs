@@ -67,7 +67,10 @@ fn planner_ticks_allocate_nothing_beyond_clarabels_timer() {
                 qp.solve(sc.trajectory.jet(k as f64 * 0.1).pos(), &mut alpha).expect("solve");
             }
         });
-        assert_eq!(ticks, solves, "{mode:?}: the planner allocates {ticks} times in {N} ticks, clarabel alone {solves}");
+        assert_eq!(
+            ticks, solves,
+            "{mode:?}: the planner allocates {ticks} times in {N} ticks, clarabel alone {solves}"
+        );
         assert!(solves <= N, "{mode:?}: clarabel allocated {solves} times in {N} solves");
         println!("{mode:?}: {ticks} allocations in {N} ticks (all inside clarabel's solve timers)");
     }

@@ -89,7 +89,7 @@ proptest! {
     fn sigma_min_closed_form_equals_svd(
         al in 0.05f64..20.0, am in 0.05f64..20.0,
         theta in 0.1f64..3.0, nl in 0.5f64..30.0, nm in 0.5f64..30.0,
-        tilt in -1.0f64..1.0, phase in 0.0f64..6.28,
+        tilt in -1.0f64..1.0, phase in 0.0f64..std::f64::consts::TAU,
     ) {
         let rot = |v: [f64; 3]| {
             // Rotate about x by `tilt` so the plane is not horizontal.
@@ -209,7 +209,8 @@ fn certified_constraints_guarantee_sigma_min_with_weyl_rows() {
     // A narrow box [0.6, 1.2]: in the 45° cells the Weyl wedge keeps more of it than the box
     // rule (α ≥ 0.832); in the 90° cells the box rule costs nothing.
     let (sc, f) = helix_with(|t| {
-        t.replace("alpha_max = 5.0", "alpha_max = 1.2").replace("constraints = \"paper\"", "constraints = \"certified\"")
+        t.replace("alpha_max = 5.0", "alpha_max = 1.2")
+            .replace("constraints = \"paper\"", "constraints = \"certified\"")
     })
     .expect("loads");
     let b = AlphaBounds::new(&sc, &f).expect("bounds");
@@ -249,7 +250,11 @@ fn helix67_paper_box_is_not_provably_safe_but_certified_is() {
     assert!((t1.kappa - 2.385).abs() < 1e-3);
     assert!((t1.box_worst_sigma - 0.453).abs() < 1e-3);
     assert_eq!(t1.box_worst_at, [0.6, 5.0]);
-    assert!(c.reasons[0].starts_with("triangle 1: α_1 = 0.6, α_2 = 5 gives σ_min = 0.453 < λ = 0.593"), "{}", c.reasons[0]);
+    assert!(
+        c.reasons[0].starts_with("triangle 1: α_1 = 0.6, α_2 = 5 gives σ_min = 0.453 < λ = 0.593"),
+        "{}",
+        c.reasons[0]
+    );
     assert!(c.containment.iter().all(|l| l.box_contained));
 
     sc.planner.constraints = ConstraintMode::Certified;
@@ -276,8 +281,7 @@ fn default_bounds_follow_eqs_30_and_31() {
 #[test]
 fn alpha_min_above_the_derived_alpha_max_is_rejected() {
     let err = helix_with(|t| t.replace("alpha_min = 0.6", "alpha_min = 6.0").replace("alpha_max = 5.0\n", ""))
-        .err()
-        .expect("must be rejected");
+        .expect_err("must be rejected");
     let msg = err.to_string();
     assert!(msg.contains("edited.toml"), "{msg}");
     assert!(msg.contains("α_min = 6.0000 (safety.alpha_min) is greater than α_max = 5.0003 (eq. 31)"), "{msg}");
@@ -292,22 +296,24 @@ fn infeasible_certified_bounds_name_the_binding_triangle() {
             .replace("a_max = 100.93", "a_max = 10.81")
             .replace("constraints = \"paper\"", "constraints = \"certified\"")
     })
-    .err()
-    .expect("must be rejected");
+    .expect_err("must be rejected");
     let msg = err.to_string();
     assert!(msg.contains("triangle 1 (core 7, leaders 1, 2) needs α ≥ 0.8320 by the box rule"), "{msg}");
     assert!(msg.contains("containment allows α_1 ≤ 0.4999"), "{msg}");
 
     // The same numbers in paper mode only use the box, which is feasible.
-    assert!(helix_with(|t| t.replace("alpha_min = 0.6", "alpha_min = 0.3").replace("alpha_max = 5.0", "alpha_max = 0.45"))
-        .is_ok());
+    assert!(helix_with(|t| t
+        .replace("alpha_min = 0.6", "alpha_min = 0.3")
+        .replace("alpha_max = 5.0", "alpha_max = 0.45"))
+    .is_ok());
 }
 
 #[test]
 fn containment_below_alpha_min_is_rejected_in_certified_mode() {
-    let err = helix_with(|t| t.replace("a_max = 100.93", "a_max = 10.81").replace("constraints = \"paper\"", "constraints = \"certified\""))
-        .err()
-        .expect("must be rejected");
+    let err = helix_with(|t| {
+        t.replace("a_max = 100.93", "a_max = 10.81").replace("constraints = \"paper\"", "constraints = \"certified\"")
+    })
+    .expect_err("must be rejected");
     let msg = err.to_string();
     assert!(msg.contains("containment allows α_1 ≤ 0.4999"), "{msg}");
     assert!(msg.contains("α_min = 0.6000"), "{msg}");

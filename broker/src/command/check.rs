@@ -116,7 +116,8 @@ pub fn render(c: &Certificate) -> String {
             let _ = writeln!(o, "  {r}");
         }
         if c.mode == mlcd_common::scenario::ConstraintMode::Paper {
-            let _ = writeln!(o, "  (hint: `--constraints certified` adds rows that guarantee σ_min ≥ λ_j and containment)");
+            let _ =
+                writeln!(o, "  (hint: `--constraints certified` adds rows that guarantee σ_min ≥ λ_j and containment)");
         }
     }
     o

@@ -120,18 +120,20 @@ impl std::fmt::Debug for AlphaQp {
 /// Solver settings: quiet, presolve off (so `update_q`/`update_b` are allowed), tolerances
 /// 1e-9 (defaults 1e-8), no iterative refinement (measured in `benches/planner.rs`).
 fn settings() -> Result<DefaultSettings<f64>, QpError> {
-    let mut s = DefaultSettings::<f64>::default();
-    s.verbose = false;
-    s.presolve_enable = false;
-    s.input_sparse_dropzeros = false;
-    s.tol_gap_abs = 1e-9;
-    s.tol_gap_rel = 1e-9;
-    s.tol_feas = 1e-9;
     // Iterative refinement costs ~30 % of a solve on this 10-variable problem; clarabel's
     // termination test uses the true residuals, so a `Solved` status still means the
-    // tolerances above hold (the KKT tests check it).
-    s.iterative_refinement_enable = false;
-    s.max_iter = 100;
+    // tolerances below hold (the KKT tests check it).
+    let s = DefaultSettings::<f64> {
+        verbose: false,
+        presolve_enable: false,
+        input_sparse_dropzeros: false,
+        tol_gap_abs: 1e-9,
+        tol_gap_rel: 1e-9,
+        tol_feas: 1e-9,
+        iterative_refinement_enable: false,
+        max_iter: 100,
+        ..Default::default()
+    };
     Ok(s)
 }
 
