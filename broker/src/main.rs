@@ -6,6 +6,12 @@ use mlcd_broker::command;
 use mlcd_broker::exit_codes;
 
 fn main() {
+    // Like other Unix tools, end quietly when the reader of stdout goes away (`mlcd check | head`)
+    // instead of panicking on a broken pipe.
+    // SAFETY: called first thing in main, before any thread exists; SIG_DFL is always valid.
+    unsafe {
+        libc::signal(libc::SIGPIPE, libc::SIG_DFL);
+    }
     let cli = match Cli::try_parse() {
         Ok(c) => c,
         Err(e) => {
