@@ -58,6 +58,7 @@ pub struct World {
     h: f64,
     steps: usize,
     record: TickRecord,
+    positions: Vec<[f64; 3]>,
     faults_pending: Vec<u32>,
     /// The first controller faults of the run (at most [`World::MAX_FAULT_EVENTS`]).
     pub fault_events: Vec<FaultEvent>,
@@ -87,6 +88,7 @@ impl World {
             h: sc.vehicle.step,
             steps: sc.steps_per_tick(),
             record,
+            positions: vec![[0.0; 3]; f.len()],
             faults_pending: vec![0; f.len()],
             fault_events: Vec::new(),
             fault_count: 0,
@@ -159,17 +161,11 @@ impl World {
         }
         r.err_max = err_max;
         r.err_mean = err_sum / self.vehicles.len().max(1) as f64;
-        let (mut dmin, mut pair) = (f64::INFINITY, (0, 0));
-        for a in 0..r.vehicles.len() {
-            for b in a + 1..r.vehicles.len() {
-                let d = dist(r.vehicles[a].pos, r.vehicles[b].pos);
-                if d < dmin {
-                    dmin = d;
-                    pair = (a as u32, b as u32);
-                }
-            }
+        for (p, v) in self.positions.iter_mut().zip(&r.vehicles) {
+            *p = v.pos;
         }
+        let (dmin, a, b) = crate::safety::min_distance(&self.positions);
         r.min_distance = dmin;
-        r.min_pair = pair;
+        r.min_pair = (a as u32, b as u32);
     }
 }

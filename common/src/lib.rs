@@ -19,6 +19,7 @@
 #![warn(missing_docs)]
 
 pub mod engine;
+pub mod faults;
 pub mod formation;
 pub mod jet;
 pub mod planner;

@@ -60,7 +60,7 @@ pub fn json(dir: &Path, name: &str) -> serde_json::Value {
 /// mode and process facts): what must be equal between two runs of the same scenario.
 pub fn without_timing(mut v: serde_json::Value) -> serde_json::Value {
     const TIMING: &[&str] =
-        &["wall_s", "rtf", "solve_us", "latency_us", "mode", "clock", "processes", "threads", "startup_s", "nodes"];
+        &["wall_s", "rtf", "solve_us", "latency_us", "mode", "clock", "processes", "threads", "startup_s", "nodes", "runtime"];
     fn strip(v: &mut serde_json::Value) {
         if let serde_json::Value::Object(m) = v {
             for k in TIMING {

@@ -1,0 +1,323 @@
+//! Faults: the kill schedule and what a follower does when a leader dies.
+//!
+//! Pure functions and small state machines, no IPC: the distributed agents call them when
+//! their liveness checks (input deadline, iceoryx2 dead-node detection) report a dead leader,
+//! and the tests call them directly.
+//!
+//! # Policies
+//! - [`FaultPolicy::Reweight`]: the follower renormalises β over its live leaders,
+//!   `β'_j = β_j / Σ_{live} β_k` ([`reweight`]). The row stays a convex combination, so the
+//!   follower stays inside the convex hull of its live leaders — which lie in the follower's own
+//!   triangle cell (every leader's barycentric support is inside the follower's, since β ≥ 0) —
+//!   and the cell's affine map `p = Q_j a + b_j` (paper eq. 27) still describes it, now with the
+//!   moved reference `a'_i = Σ β'_j a_j0`. The certificate's `p_min,j` must then be taken over
+//!   the moved references: [`reweighted_p_min`] recomputes it, and `λ_j = 2(δ+ε)/p_min,j` grows
+//!   when the follower moved towards a neighbour.
+//! - [`FaultPolicy::Hold`]: the follower keeps using the dead leader's last jet, continued
+//!   smoothly by [`HoldExtrapolator`]: each tick, the jet is advanced through the same
+//!   critically damped 5th-order prefilter that smooths α, driven by the leader's last
+//!   position, so position … snap stay continuous and the leader's ghost comes to rest.
+//! - [`FaultPolicy::Restart`]: the broker respawns the process, which rejoins at the current
+//!   tick from what its leaders publish.
+//!
+//! Planner death: primary leaders continue α with the prefilter and the last QP output held
+//! (`Prefilter::step(jet, last α_qp)`), exactly what the planner would publish if its QP kept
+//! returning the same α — no jerk into the vehicles.
+
+use crate::formation::{dist, Formation, Row};
+use crate::jet::Jet3;
+use crate::planner::smoothing::Prefilter;
+
+/// What a follower does when one of its leaders dies.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, Default)]
+#[serde(rename_all = "lowercase")]
+pub enum FaultPolicy {
+    /// Renormalise β over the live leaders.
+    #[default]
+    Reweight,
+    /// Keep using the dead leader's last jet, continued smoothly.
+    Hold,
+    /// The broker restarts the dead process.
+    Restart,
+}
+
+impl FaultPolicy {
+    /// Parses `reweight`, `hold` or `restart`.
+    pub fn parse(s: &str) -> Result<Self, String> {
+        match s {
+            "reweight" => Ok(Self::Reweight),
+            "hold" => Ok(Self::Hold),
+            "restart" => Ok(Self::Restart),
+            other => Err(format!("unknown fault policy `{other}` (expected reweight, hold or restart)")),
+        }
+    }
+    /// The name used in files and on the command line.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Reweight => "reweight",
+            Self::Hold => "hold",
+            Self::Restart => "restart",
+        }
+    }
+}
+
+/// Who a kill spec targets.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum KillTarget {
+    /// One agent, by id.
+    Agent(u32),
+    /// `K` distinct agents drawn with the run's seed.
+    Random(u32),
+    /// The planner process.
+    Planner,
+    /// The physics process (ends the run).
+    Physics,
+}
+
+/// `TARGET@T`: kill `target` at simulated time `at` (s).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KillSpec {
+    /// Who.
+    pub target: KillTarget,
+    /// When (simulated seconds).
+    pub at: f64,
+}
+
+impl KillSpec {
+    /// Parses `AGENT@T`, `random:K@T`, `planner@T` or `physics@T`.
+    pub fn parse(s: &str) -> Result<Self, String> {
+        let (who, when) =
+            s.split_once('@').ok_or_else(|| format!("kill `{s}`: expected TARGET@SECONDS, e.g. 42@10 or planner@30"))?;
+        let at: f64 = when.trim().parse().map_err(|_| format!("kill `{s}`: `{when}` is not a time in seconds"))?;
+        if !at.is_finite() || at < 0.0 {
+            return Err(format!("kill `{s}`: the time must be a finite number ≥ 0"));
+        }
+        let who = who.trim();
+        let target = if who == "planner" {
+            KillTarget::Planner
+        } else if who == "physics" {
+            KillTarget::Physics
+        } else if let Some(k) = who.strip_prefix("random:") {
+            let k: u32 = k.parse().map_err(|_| format!("kill `{s}`: `{k}` is not a count of agents"))?;
+            if k == 0 {
+                return Err(format!("kill `{s}`: random:K needs K ≥ 1"));
+            }
+            KillTarget::Random(k)
+        } else {
+            KillTarget::Agent(who.parse().map_err(|_| {
+                format!("kill `{s}`: `{who}` is neither an agent id nor planner, physics or random:K")
+            })?)
+        };
+        Ok(Self { target, at })
+    }
+}
+
+/// One resolved kill of the schedule.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Kill {
+    /// Agent id, or `None` for the planner.
+    pub agent: Option<u32>,
+    /// True for the physics process.
+    pub physics: bool,
+    /// Simulated time (s).
+    pub at: f64,
+}
+
+/// SplitMix64: a small, well-known 64-bit generator, enough for reproducible schedules.
+#[derive(Debug, Clone)]
+pub struct SplitMix64(u64);
+
+impl SplitMix64 {
+    /// Seeded generator.
+    pub fn new(seed: u64) -> Self {
+        Self(seed)
+    }
+    /// Next 64 random bits.
+    pub fn next_u64(&mut self) -> u64 {
+        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+        let mut z = self.0;
+        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+        z ^ (z >> 31)
+    }
+    /// Uniform in [0, 1).
+    pub fn next_f64(&mut self) -> f64 {
+        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
+    }
+    /// Uniform in 0..n (n ≥ 1).
+    pub fn below(&mut self, n: usize) -> usize {
+        (self.next_f64() * n as f64) as usize % n.max(1)
+    }
+}
+
+/// Resolves kill specs and a chaos rate into a time-ordered schedule. Random targets are drawn
+/// from `candidates` (agent ids) with `seed`, without repeating an agent within one spec;
+/// chaos kills arrive as a Poisson process of `rate` kills per simulated second over
+/// `(0, duration)`, each on a uniformly drawn candidate.
+pub fn schedule(
+    specs: &[KillSpec],
+    chaos_rate: Option<f64>,
+    seed: u64,
+    duration: f64,
+    candidates: &[u32],
+) -> Result<Vec<Kill>, String> {
+    let mut rng = SplitMix64::new(seed);
+    let mut out = Vec::new();
+    for s in specs {
+        match s.target {
+            KillTarget::Agent(id) => {
+                if !candidates.contains(&id) {
+                    return Err(format!("kill {id}@{}: agent {id} is not an agent of this scenario", s.at));
+                }
+                out.push(Kill { agent: Some(id), physics: false, at: s.at });
+            }
+            KillTarget::Planner => out.push(Kill { agent: None, physics: false, at: s.at }),
+            KillTarget::Physics => out.push(Kill { agent: None, physics: true, at: s.at }),
+            KillTarget::Random(k) => {
+                if k as usize > candidates.len() {
+                    return Err(format!("kill random:{k}@{}: only {} agents can be killed", s.at, candidates.len()));
+                }
+                let mut pool = candidates.to_vec();
+                for _ in 0..k {
+                    let id = pool.swap_remove(rng.below(pool.len()));
+                    out.push(Kill { agent: Some(id), physics: false, at: s.at });
+                }
+            }
+        }
+    }
+    if let Some(rate) = chaos_rate {
+        if !(rate.is_finite() && rate > 0.0) {
+            return Err(format!("chaos rate must be a positive number of kills per second, got {rate}"));
+        }
+        let mut t = 0.0;
+        loop {
+            t += -(1.0 - rng.next_f64()).ln() / rate;
+            if t >= duration || candidates.is_empty() {
+                break;
+            }
+            out.push(Kill { agent: Some(candidates[rng.below(candidates.len())]), physics: false, at: t });
+        }
+    }
+    out.sort_by(|a, b| a.at.total_cmp(&b.at));
+    Ok(out)
+}
+
+/// β renormalised over the live leaders: `β'_j = β_j / Σ_{live} β_k` for live j, 0 for dead.
+/// `None` when no live leader carries weight (the caller must then hold).
+pub fn reweight(row: &Row, alive: impl Fn(usize) -> bool) -> Option<Vec<f64>> {
+    let live: f64 = row.leaders.iter().zip(&row.weights).filter(|(j, _)| alive(**j)).map(|(_, w)| *w).sum();
+    if live <= 0.0 {
+        return None;
+    }
+    Some(row.leaders.iter().zip(&row.weights).map(|(j, w)| if alive(*j) { w / live } else { 0.0 }).collect())
+}
+
+/// `p_min,j` of cell `j` when agent `moved` sits at the reference `a` instead of its own
+/// (the effect of [`reweight`] on the certificate).
+pub fn reweighted_p_min(f: &Formation, cell: usize, moved: usize, a: [f64; 3]) -> f64 {
+    let refs = |i: usize| if i == moved { a } else { f.reference[i] };
+    let m = &f.triangles[cell].members;
+    let mut best = f64::INFINITY;
+    for (x, &p) in m.iter().enumerate() {
+        for &q in &m[x + 1..] {
+            best = best.min(dist(refs(p), refs(q)));
+        }
+    }
+    best
+}
+
+/// Continues a dead leader's jet smoothly: per axis, the jet is the state of the critically
+/// damped prefilter `ω⁵/(s+ω)⁵` driven by the leader's last position, advanced one planner
+/// period per tick. Position … snap are continuous at the moment of death and the ghost
+/// comes to rest near where the leader was.
+#[derive(Debug, Clone)]
+pub struct HoldExtrapolator {
+    filter: Prefilter,
+    jet: Jet3,
+    target: [f64; 3],
+}
+
+impl HoldExtrapolator {
+    /// Starts from the last jet received, for ticks of `period` seconds.
+    pub fn new(last: &Jet3, omega: f64, period: f64) -> Self {
+        Self { filter: Prefilter::new(omega, period), jet: *last, target: last.pos() }
+    }
+    /// The current jet.
+    pub fn jet(&self) -> &Jet3 {
+        &self.jet
+    }
+    /// Advances one planner period and returns the new jet.
+    pub fn step(&mut self) -> &Jet3 {
+        for c in 0..3 {
+            let mut x = [self.jet.d[0][c], self.jet.d[1][c], self.jet.d[2][c], self.jet.d[3][c], self.jet.d[4][c]];
+            self.filter.step(&mut x, self.target[c]);
+            for (k, v) in x.iter().enumerate() {
+                self.jet.d[k][c] = *v;
+            }
+        }
+        &self.jet
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn kill_specs_parse_and_bad_ones_say_why() {
+        assert_eq!(KillSpec::parse("42@10.5"), Ok(KillSpec { target: KillTarget::Agent(42), at: 10.5 }));
+        assert_eq!(KillSpec::parse("planner@3").map(|k| k.target), Ok(KillTarget::Planner));
+        assert_eq!(KillSpec::parse("random:3@1").map(|k| k.target), Ok(KillTarget::Random(3)));
+        assert!(KillSpec::parse("42").unwrap_err().contains("TARGET@SECONDS"));
+        assert!(KillSpec::parse("x@1").unwrap_err().contains("neither an agent id"));
+        assert!(KillSpec::parse("4@-1").unwrap_err().contains("≥ 0"));
+        assert!(KillSpec::parse("random:0@1").unwrap_err().contains("K ≥ 1"));
+    }
+
+    #[test]
+    fn schedules_are_reproducible_and_random_kills_distinct() {
+        let ids: Vec<u32> = (1..=67).collect();
+        let specs = [KillSpec::parse("random:5@2").unwrap(), KillSpec::parse("planner@1").unwrap()];
+        let a = schedule(&specs, Some(0.5), 7, 20.0, &ids).unwrap();
+        let b = schedule(&specs, Some(0.5), 7, 20.0, &ids).unwrap();
+        assert_eq!(a, b);
+        let c = schedule(&specs, Some(0.5), 8, 20.0, &ids).unwrap();
+        assert_ne!(a, c);
+        let mut at2: Vec<u32> = a.iter().filter(|k| k.at == 2.0).filter_map(|k| k.agent).collect();
+        at2.sort();
+        at2.dedup();
+        assert_eq!(at2.len(), 5);
+        assert!(a.windows(2).all(|w| w[0].at <= w[1].at));
+        assert!(a.iter().all(|k| k.at < 20.0));
+        assert!(schedule(&[KillSpec::parse("99@1").unwrap()], None, 0, 1.0, &ids).unwrap_err().contains("99"));
+    }
+
+    #[test]
+    fn reweight_stays_convex_over_live_leaders() {
+        let row = Row { leaders: vec![3, 5, 9], weights: vec![0.6, 0.2, 0.2] };
+        let w = reweight(&row, |j| j != 5).unwrap();
+        assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-15);
+        assert_eq!(w[1], 0.0);
+        assert!((w[0] - 0.75).abs() < 1e-15 && (w[2] - 0.25).abs() < 1e-15);
+        assert!(reweight(&row, |_| false).is_none());
+    }
+
+    #[test]
+    fn hold_is_continuous_and_comes_to_rest() {
+        let mut j = Jet3::at_rest([1.0, 2.0, 3.0]);
+        j.d[1] = [0.5, 0.0, -0.2];
+        j.d[2] = [0.01, 0.0, 0.0];
+        let mut h = HoldExtrapolator::new(&j, 2.0, 0.1);
+        let first = *h.step();
+        // After one short period the jet moved by about v·T, not by a jump.
+        assert!((first.d[0][0] - (1.0 + 0.05)).abs() < 0.01, "{:?}", first.d[0]);
+        for _ in 0..2000 {
+            h.step();
+        }
+        let end = h.jet();
+        for c in 0..3 {
+            assert!((end.d[0][c] - j.d[0][c]).abs() < 1e-6, "axis {c} rests at its last position");
+            assert!(end.d[1][c].abs() < 1e-9);
+        }
+    }
+}
