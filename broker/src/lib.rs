@@ -12,5 +12,6 @@ pub mod command;
 pub mod error;
 pub mod exit_codes;
 pub mod figures;
+pub mod launch;
 pub mod plan_record;
 pub mod record;

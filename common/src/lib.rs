@@ -12,6 +12,7 @@
 //! - [`quad`]: the quadcopter plant and its feedback-linearizing controller;
 //! - [`engine`]: the world of vehicles stepped over planner ticks (sim and physics node);
 //! - [`telemetry`]: what the vehicles report each tick;
+//! - [`wire`]: the `#[repr(C)]` iceoryx2 payloads; [`naming`]: service names and the per-run namespace;
 //!
 //! Layering rule: this crate depends on no other mlcd crate; nothing here spawns processes
 //! or touches the file system except [`scenario::load`].
@@ -22,9 +23,11 @@ pub mod engine;
 pub mod faults;
 pub mod formation;
 pub mod jet;
+pub mod naming;
 pub mod planner;
 pub mod quad;
 pub mod safety;
 pub mod scenario;
 pub mod telemetry;
 pub mod trajectory;
+pub mod wire;
