@@ -1,17 +1,315 @@
-//! `mlcd bench latency` (stub until implemented below).
+//! `mlcd bench latency`: the transport's own floor next to what the swarm achieves.
+//!
+//! In one invocation:
+//! 1. the raw iceoryx2 hop: this process publishes a timestamped [`ProbeMsg`] and notifies an
+//!    echo process (`mlcd node probe`), which wakes on its WaitSet, records the one-way
+//!    latency (`CLOCK_MONOTONIC`, comparable across processes) and answers the same way —
+//!    at the swarm's planner rate, event-driven and busy-polling;
+//! 2. the swarm (`mlcd run --clock realtime` at that rate) in process and thread mode,
+//!    event-driven and polling: per-layer, per-hop and end-to-end latency.
+//!
+//! Prints a table and writes `bench-latency.json`.
 
-use crate::cli::BenchCommand;
+use crate::cli::{BenchCommand, BenchLatencyArgs};
 use crate::error::{CliError, CmdResult};
-use mlcd_agents::RunSpec;
+use crate::launch::namespace::{self, Namespace};
+use crate::launch::nodes::Mode;
+use crate::record::write_atomic;
+use anyhow::anyhow;
+use hdrhistogram::Histogram;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use mlcd_agents::ipc::{self, Profile, StopFlag, Svc, Woke};
+use mlcd_agents::{Clock, RunSpec, Topology};
+use mlcd_common::naming::topics;
+use mlcd_common::wire::{monotonic_ns, ProbeMsg};
+use serde_json::{json, Value};
+use std::os::unix::process::CommandExt;
+use std::path::Path;
+use std::process::{Command, Stdio};
+use std::time::Duration;
 
 /// Runs `mlcd bench …`.
 pub fn run(cmd: &BenchCommand) -> CmdResult {
     match cmd {
-        BenchCommand::Latency(_) => Err(CliError::failed(anyhow::anyhow!("not yet"))),
+        BenchCommand::Latency(a) => latency(a),
     }
 }
 
-/// The probe node (raw hop).
-pub fn probe_node(_spec: &RunSpec, _role: u32) -> CmdResult {
-    Err(CliError::failed(anyhow::anyhow!("not yet")))
+fn fail(what: &str) -> impl FnOnce(String) -> CliError + '_ {
+    move |e| CliError::failed(anyhow!("{what}: {e}"))
+}
+
+fn dbg<E: std::fmt::Debug>(what: &'static str) -> impl FnOnce(E) -> CliError {
+    move |e| CliError::failed(anyhow!("{what}: {e:?}"))
+}
+
+struct ProbePorts {
+    publisher: Publisher<Svc, ProbeMsg, ()>,
+    notifier: Notifier<Svc>,
+    subscriber: Subscriber<Svc, ProbeMsg, ()>,
+    listener: Listener<Svc>,
+}
+
+/// Opens the probe ports: send on `probe/tx`, receive on `probe/rx`.
+fn probe_ports(node: &Node<Svc>, tx: u32, rx: u32, create: bool) -> Result<ProbePorts, CliError> {
+    let ps = |n: u32| {
+        let b = node.service_builder(&topics::probe(n)).publish_subscribe::<ProbeMsg>();
+        if create {
+            b.max_publishers(2).max_subscribers(2).subscriber_max_buffer_size(4).create().map_err(dbg("create probe"))
+        } else {
+            b.open().map_err(dbg("open probe"))
+        }
+    };
+    let ev = |n: u32| {
+        let b = node.service_builder(&topics::probe(n)).event();
+        if create {
+            b.max_listeners(2).max_notifiers(2).create().map_err(dbg("create probe event"))
+        } else {
+            b.open().map_err(dbg("open probe event"))
+        }
+    };
+    let (ptx, prx, etx, erx) = (ps(tx)?, ps(rx)?, ev(tx)?, ev(rx)?);
+    Ok(ProbePorts {
+        publisher: ptx.publisher_builder().create().map_err(dbg("probe publisher"))?,
+        notifier: etx.notifier_builder().create().map_err(dbg("probe notifier"))?,
+        subscriber: prx.subscriber_builder().buffer_size(4).create().map_err(dbg("probe subscriber"))?,
+        listener: erx.listener_builder().create().map_err(dbg("probe listener"))?,
+    })
+}
+
+/// The echo side of the raw hop (`mlcd node probe 0`): answers every ping with a pong that
+/// carries the ping's one-way latency, until the pinger sends `seq = u64::MAX`.
+pub fn probe_node(spec: &RunSpec, _role: u32) -> CmdResult {
+    let node = ipc::create_node(spec, mlcd_agents::NodeKind::Agent(0)).map_err(CliError::failed)?;
+    let ports = probe_ports(&node, 1, 0, false)?;
+    let ws = WaitSetBuilder::new().create::<Svc>().map_err(dbg("WaitSet"))?;
+    let _g = ws.attach_notification(&ports.listener).map_err(dbg("WaitSet"))?;
+    let _i = ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(dbg("WaitSet"))?;
+    let stop = StopFlag::new();
+    let mut prof = Profile::default();
+    // Ready: answer a first pong with seq 0 announce.
+    ports.publisher.send_copy(ProbeMsg::default()).map_err(dbg("probe send"))?;
+    ports.notifier.notify().map_err(dbg("probe notify"))?;
+    loop {
+        if ipc::wait_once(&node, &ws, spec.poll, None, &stop, &mut prof).map_err(CliError::failed)? == Woke::Terminate {
+            break;
+        }
+        let _ = ports.listener.try_wait(|_| {});
+        while let Some(s) = ports.subscriber.receive().map_err(dbg("probe receive"))? {
+            let now = monotonic_ns();
+            let m = *s.payload();
+            drop(s);
+            if m.seq == u64::MAX {
+                return Ok(crate::exit_codes::SUCCESS);
+            }
+            let mut pong = m;
+            pong.pad[0] = now.saturating_sub(m.sent_ns);
+            ports.publisher.send_copy(pong).map_err(dbg("probe send"))?;
+            if !spec.poll {
+                ports.notifier.notify().map_err(dbg("probe notify"))?;
+            }
+        }
+    }
+    Ok(crate::exit_codes::SUCCESS)
+}
+
+fn hist() -> Histogram<u64> {
+    match Histogram::new_with_bounds(1, 1_000_000_000_000, 3) {
+        Ok(h) => h,
+        Err(e) => unreachable!("constant histogram bounds: {e}"),
+    }
+}
+
+fn us_json(h: &Histogram<u64>) -> Value {
+    let us = |v: u64| v as f64 / 1000.0;
+    json!({
+        "p50": us(h.value_at_quantile(0.5)), "p90": us(h.value_at_quantile(0.9)),
+        "p99": us(h.value_at_quantile(0.99)), "p999": us(h.value_at_quantile(0.999)),
+        "max": us(h.max()), "count": h.len(),
+    })
+}
+
+/// The raw one-hop measurement: `samples` pings at `rate_hz`, event-driven or polling.
+fn raw_hop(sc: &mlcd_common::scenario::Scenario, f: &mlcd_common::formation::Formation, rate_hz: f64, samples: u64, poll: bool, out: &Path) -> Result<Value, CliError> {
+    let nsp = Namespace::create().map_err(CliError::failed)?;
+    let topo = Topology::new(f);
+    let limits = crate::launch::services::limits(sc, f, &topo, 1);
+    let cfg = nsp.ns.config(&limits).map_err(CliError::failed)?;
+    nsp.ns.write_config(&cfg).map_err(CliError::failed)?;
+    let spec = RunSpec {
+        scenario: sc.clone(),
+        namespace: nsp.ns.clone(),
+        limits,
+        clock: Clock::Realtime,
+        poll,
+        ticks: samples,
+        window: 1,
+        out: out.to_path_buf(),
+    };
+    let spec_file = RunSpec::file(&nsp.ns);
+    spec.write(&spec_file).map_err(CliError::failed)?;
+    nsp.ns.install_global().map_err(CliError::failed)?;
+    let result = (|| {
+        let name = NodeName::new("bench").map_err(dbg("node name"))?;
+        let node = NodeBuilder::new().name(&name).config(&cfg).create::<Svc>().map_err(dbg("bench node"))?;
+        let ports = probe_ports(&node, 0, 1, true)?;
+        let exe = std::env::current_exe().map_err(|e| CliError::failed(anyhow!("current_exe: {e}")))?;
+        let mut cmd = Command::new(exe);
+        cmd.arg("node").arg("--spec").arg(&spec_file).args(["probe", "0"]);
+        cmd.stdin(Stdio::null()).stdout(Stdio::null());
+        // SAFETY: prctl is async-signal-safe.
+        unsafe {
+            cmd.pre_exec(|| {
+                libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong, 0, 0, 0);
+                Ok(())
+            });
+        }
+        let mut child = cmd.spawn().map_err(|e| CliError::failed(anyhow!("start the echo process: {e}")))?;
+        let ws = WaitSetBuilder::new().create::<Svc>().map_err(dbg("WaitSet"))?;
+        let _g = ws.attach_notification(&ports.listener).map_err(dbg("WaitSet"))?;
+        let stop = StopFlag::new();
+        let mut prof = Profile::default();
+        // Wait for the echo's hello (its ports exist).
+        let t0 = std::time::Instant::now();
+        let mut hello = false;
+        while !hello {
+            let timeout = Some(Duration::from_millis(100));
+            if ipc::wait_once(&node, &ws, false, timeout, &stop, &mut prof).map_err(CliError::failed)? == Woke::Terminate {
+                break;
+            }
+            let _ = ports.listener.try_wait(|_| {});
+            hello = ports.subscriber.receive().map_err(dbg("probe receive"))?.is_some();
+            if t0.elapsed() > Duration::from_secs(60) || child.try_wait().ok().flatten().is_some() {
+                let _ = child.kill();
+                let _ = child.wait();
+                return Err(CliError::failed(anyhow!("the echo process did not come up")));
+            }
+        }
+        let (mut one_way, mut round) = (hist(), hist());
+        let period = (1e9 / rate_hz) as u64;
+        let start = monotonic_ns() + period;
+        for seq in 1..=samples {
+            let due = start + seq * period;
+            std::thread::sleep(Duration::from_nanos(due.saturating_sub(monotonic_ns())));
+            let sent = monotonic_ns();
+            ports.publisher.send_copy(ProbeMsg { seq, sent_ns: sent, pad: [0; 18] }).map_err(dbg("probe send"))?;
+            if !poll {
+                ports.notifier.notify().map_err(dbg("probe notify"))?;
+            }
+            let mut got = false;
+            while !got {
+                if ipc::wait_once(&node, &ws, poll, Some(Duration::from_secs(1)), &stop, &mut prof).map_err(CliError::failed)?
+                    == Woke::Terminate
+                {
+                    return Err(CliError::failed(anyhow!("interrupted")));
+                }
+                let _ = ports.listener.try_wait(|_| {});
+                while let Some(s) = ports.subscriber.receive().map_err(dbg("probe receive"))? {
+                    if s.payload().seq == seq {
+                        let now = monotonic_ns();
+                        let _ = one_way.record(s.payload().pad[0].max(1));
+                        let _ = round.record(now.saturating_sub(sent).max(1));
+                        got = true;
+                    }
+                }
+                if child.try_wait().ok().flatten().is_some() {
+                    return Err(CliError::failed(anyhow!("the echo process died")));
+                }
+            }
+        }
+        let _ = ports.publisher.send_copy(ProbeMsg { seq: u64::MAX, sent_ns: 0, pad: [0; 18] });
+        let _ = ports.notifier.notify();
+        let _ = child.wait();
+        Ok(json!({ "one_way_us": us_json(&one_way), "round_trip_us": us_json(&round), "rate_hz": rate_hz, "poll": poll }))
+    })();
+    nsp.remove();
+    result
+}
+
+fn latency(a: &BenchLatencyArgs) -> CmdResult {
+    let (mut sc, _) = super::load_scenario(&a.scenario, Some(a.duration))?;
+    if !a.rate.is_finite() || a.rate <= 0.0 {
+        return Err(CliError::bad(anyhow!("--rate must be a positive number of Hz, got {}", a.rate)));
+    }
+    sc.planner.rate_hz = a.rate;
+    if sc.vehicle.step * a.rate > 1.0 {
+        sc.vehicle.step = 1.0 / a.rate;
+    }
+    sc.validate()?;
+    let f = mlcd_common::formation::Formation::new(&sc)?;
+    super::create_out_dir(&a.out)?;
+    let _ = namespace::clean_stale(&mlcd_common::naming::RunNamespace::base_dir());
+    let polls: &[bool] = if a.no_poll { &[false] } else { &[false, true] };
+    let mut raw = Vec::new();
+    for &poll in polls {
+        eprintln!("mlcd bench: raw iceoryx2 hop at {} Hz, {}", a.rate, if poll { "polling" } else { "event-driven" });
+        raw.push(raw_hop(&sc, &f, a.rate, a.samples, poll, &a.out)?);
+    }
+    let mut swarms = Vec::new();
+    for mode in [Mode::Process, Mode::Thread] {
+        for &poll in polls {
+            let label = format!("{}-{}", mode.name(), if poll { "poll" } else { "event" });
+            eprintln!("mlcd bench: swarm {label}, realtime at {} Hz for {} s", a.rate, a.duration);
+            let opts = super::run::RunOptions {
+                mode,
+                clock: Clock::Realtime,
+                poll,
+                out: a.out.join(&label),
+                log_hz: sc.runtime.log_hz,
+                progress: false,
+            };
+            let o = super::run::run_swarm(&sc, &f, &opts)?;
+            swarms.push(json!({
+                "label": label,
+                "mode": mode.name(),
+                "poll": poll,
+                "latency_us": o.summary["latency_us"],
+                "stale_inputs": o.summary["runtime"]["stale_inputs"],
+                "profile": o.summary["runtime"]["profile"],
+                "ticks": o.ticks,
+            }));
+        }
+    }
+    let report = json!({
+        "scenario": sc.scenario.name,
+        "agents": f.len(),
+        "rate_hz": a.rate,
+        "duration_s": a.duration,
+        "raw_hop": raw,
+        "swarm": swarms,
+        "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+    });
+    write_atomic(&a.out, "bench-latency.json", &serde_json::to_string_pretty(&report).unwrap_or_default())
+        .map_err(|e| fail("write bench-latency.json")(e.to_string()))?;
+    print_table(&report);
+    Ok(crate::exit_codes::SUCCESS)
+}
+
+fn print_table(r: &Value) {
+    let g = |v: &Value, p: &str| v.pointer(p).and_then(Value::as_f64).map(|x| format!("{x:.0}")).unwrap_or_else(|| "-".into());
+    println!("latency at {} Hz, {} agents (µs; p50 / p99 / p99.9)", r["rate_hz"], r["agents"]);
+    println!("{:<22} {:>20} {:>20} {:>20} {:>20}", "", "hop (layer 3)", "layer 1 published", "layer 3 published", "end to end");
+    for h in r["raw_hop"].as_array().into_iter().flatten() {
+        let name = if h["poll"] == true { "raw hop, polling" } else { "raw hop, event" };
+        let c = |q: &str| g(h, &format!("/one_way_us/{q}"));
+        println!("{:<22} {:>20}", name, format!("{} / {} / {}", c("p50"), c("p99"), c("p999")));
+    }
+    for s in r["swarm"].as_array().into_iter().flatten() {
+        let c = |p: &str| {
+            let l = &s["latency_us"];
+            format!("{} / {} / {}", g(l, &format!("{p}/p50")), g(l, &format!("{p}/p99")), g(l, &format!("{p}/p999")))
+        };
+        println!(
+            "{:<22} {:>20} {:>20} {:>20} {:>20}",
+            format!("swarm {}", s["label"].as_str().unwrap_or("?")),
+            c("/hop/3"),
+            c("/layers/1"),
+            c("/layers/3"),
+            c("/end_to_end")
+        );
+    }
 }

@@ -396,10 +396,18 @@ fn fly(
                 while plans.front().is_some_and(|p| p.tick < h.tick) {
                     plans.pop_front();
                 }
-                let Some(plan) = plans.pop_front().filter(|p| p.tick == h.tick) else {
-                    failure = Some(format!("no plan message for tick {} (plan samples lost?)", h.tick));
-                    break 'run;
+                let Some(plan) = plans.front().filter(|p| p.tick == h.tick).copied() else {
+                    if lockstep {
+                        failure = Some(format!("no plan message for tick {} (plan samples lost)", h.tick));
+                        break 'run;
+                    }
+                    // realtime under overload: the recorder fell behind the planner; the tick
+                    // is counted as dropped, not recorded.
+                    dropped_telemetry += 1;
+                    recorded = h.tick + 1;
+                    continue;
                 };
+                plans.pop_front();
                 rec.k = h.tick;
                 rec.t = h.t;
                 rec.err_max = h.err_max;

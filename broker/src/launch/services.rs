@@ -124,7 +124,7 @@ impl Services {
             .max_publishers(1 + SPARE)
             .max_subscribers(f.n_pl() + 1 + SPARE)
             .max_nodes(f.n_pl() + 3 + SPARE)
-            .subscriber_max_buffer_size(l.buffer)
+            .subscriber_max_buffer_size(l.buffer.max(TELEMETRY_BUFFER))
             .subscriber_max_borrowed_samples(2)
             .create()
             .map_err(err("create the plan service"))?;
@@ -175,7 +175,7 @@ impl Services {
 
         let me = PortName::new(mlcd_common::naming::node_names::BROKER).map_err(err("name the broker's ports"))?;
         let plan_sub =
-            plan.subscriber_builder().buffer_size(l.buffer).name(&me).create().map_err(err("subscribe to the plan"))?;
+            plan.subscriber_builder().buffer_size(TELEMETRY_BUFFER).name(&me).create().map_err(err("subscribe to the plan"))?;
         let telemetry_sub = telemetry
             .subscriber_builder()
             .name(&me)
