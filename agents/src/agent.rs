@@ -20,7 +20,7 @@ use mlcd_common::wire::{flags, monotonic_ns, JetMsg, PlanMsg};
 use std::time::Duration;
 
 enum Inputs {
-    Plan(Inbox<PlanMsg>),
+    Plan(Box<Inbox<PlanMsg>>),
     Leaders(Vec<Inbox<JetMsg>>),
 }
 
@@ -74,7 +74,7 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
         .map_err(ipc::ipc_err(&me, "open my desired-jet service"))?;
     let publisher = desired.publisher_builder().create().map_err(ipc::ipc_err(&me, "publish my desired jet"))?;
     let mut inputs = if f.alpha_index[i].is_some() {
-        Inputs::Plan(Inbox::open(&node, &topics::plan(), "planner".into(), buffer)?)
+        Inputs::Plan(Box::new(Inbox::open(&node, &topics::plan(), "planner".into(), buffer)?))
     } else {
         let mut v = Vec::new();
         for &j in &f.rows[i].leaders {
@@ -97,14 +97,11 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     let (mut ctl, ctl_listener) = Control::open(&node)?;
     let ws = WaitSetBuilder::new().create::<Svc>().map_err(ipc::ipc_err(&me, "create the WaitSet"))?;
     let deadline = Duration::from_nanos(spec.deadline_ns());
-    let _g_in = if lockstep {
-        ws.attach_notification(&wake)
-    } else {
-        ws.attach_deadline(&wake, deadline)
-    }
-    .map_err(ipc::ipc_err(&me, "attach my wake-up listener"))?;
+    let _g_in = if lockstep { ws.attach_notification(&wake) } else { ws.attach_deadline(&wake, deadline) }
+        .map_err(ipc::ipc_err(&me, "attach my wake-up listener"))?;
     let _g_ctl = ws.attach_notification(&ctl_listener).map_err(ipc::ipc_err(&me, "attach the control listener"))?;
-    let _g_safety = ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?;
+    let _g_safety =
+        ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?;
     ipc::announce_ready(&node)?;
 
     let mut step = AgentStep::new(&f, i);

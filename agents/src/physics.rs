@@ -8,8 +8,8 @@
 
 use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec};
-use mlcd_common::engine::World;
 use iceoryx2::prelude::*;
+use mlcd_common::engine::World;
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet3;
 use mlcd_common::naming::topics;
@@ -36,11 +36,8 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         .user_header::<TelemetryHeader>()
         .open()
         .map_err(ipc::ipc_err(&me, "open the telemetry service"))?;
-    let publisher = tel
-        .publisher_builder()
-        .initial_max_slice_len(n)
-        .create()
-        .map_err(ipc::ipc_err(&me, "publish telemetry"))?;
+    let publisher =
+        tel.publisher_builder().initial_max_slice_len(n).create().map_err(ipc::ipc_err(&me, "publish telemetry"))?;
     let to_broker = ipc::notifier(&node, &topics::broker_wake())?;
     let wake = ipc::listener(&node, &topics::physics_wake())?;
     let (mut ctl, ctl_listener) = Control::open(&node)?;
@@ -154,8 +151,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                 stale,
                 reserved: rec.min_pair.0 << 16 | (rec.min_pair.1 & 0xffff),
             };
-            let mut sample =
-                publisher.loan_slice_uninit(n).map_err(ipc::ipc_err(&me, "loan a telemetry sample"))?;
+            let mut sample = publisher.loan_slice_uninit(n).map_err(ipc::ipc_err(&me, "loan a telemetry sample"))?;
             *sample.user_header_mut() = header;
             let sample = sample.write_from_fn(|i| {
                 let v = &rec.vehicles[i];

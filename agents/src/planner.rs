@@ -6,12 +6,12 @@
 
 use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Svc, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec};
-use mlcd_common::planner::Planner;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::JET_ORDERS;
 use mlcd_common::naming::topics;
+use mlcd_common::planner::Planner;
 use mlcd_common::wire::{monotonic_ns, AckMsg, PlanMsg, MAX_PRIMARY};
 use std::time::Duration;
 
@@ -68,7 +68,9 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         } else {
             None
         };
-        if timeout != Some(Duration::ZERO) && ipc::wait_once(&node, &ws, spec.poll, timeout, stop, &mut prof)? == Woke::Terminate {
+        if timeout != Some(Duration::ZERO)
+            && ipc::wait_once(&node, &ws, spec.poll, timeout, stop, &mut prof)? == Woke::Terminate
+        {
             break "terminated";
         }
         wake.try_wait(|_| {}).map_err(ipc::ipc_err(&me, "drain my listener"))?;

@@ -159,8 +159,8 @@ impl Topology {
         let mut wakers = vec![Vec::new(); n];
         let mut wakees = vec![Vec::new(); n];
         let mut followers = vec![Vec::new(); n];
-        for i in 0..n {
-            let leaders = &f.rows[i].leaders;
+        for (i, row) in f.rows.iter().enumerate() {
+            let leaders = &row.leaders;
             for &l in leaders {
                 followers[l].push(i);
                 let implied = leaders.iter().any(|&m| m != l && ancestors[m][l]);

@@ -86,28 +86,30 @@ pub struct KillSpec {
 impl KillSpec {
     /// Parses `AGENT@T`, `random:K@T`, `planner@T` or `physics@T`.
     pub fn parse(s: &str) -> Result<Self, String> {
-        let (who, when) =
-            s.split_once('@').ok_or_else(|| format!("kill `{s}`: expected TARGET@SECONDS, e.g. 42@10 or planner@30"))?;
+        let (who, when) = s
+            .split_once('@')
+            .ok_or_else(|| format!("kill `{s}`: expected TARGET@SECONDS, e.g. 42@10 or planner@30"))?;
         let at: f64 = when.trim().parse().map_err(|_| format!("kill `{s}`: `{when}` is not a time in seconds"))?;
         if !at.is_finite() || at < 0.0 {
             return Err(format!("kill `{s}`: the time must be a finite number ≥ 0"));
         }
         let who = who.trim();
-        let target = if who == "planner" {
-            KillTarget::Planner
-        } else if who == "physics" {
-            KillTarget::Physics
-        } else if let Some(k) = who.strip_prefix("random:") {
-            let k: u32 = k.parse().map_err(|_| format!("kill `{s}`: `{k}` is not a count of agents"))?;
-            if k == 0 {
-                return Err(format!("kill `{s}`: random:K needs K ≥ 1"));
-            }
-            KillTarget::Random(k)
-        } else {
-            KillTarget::Agent(who.parse().map_err(|_| {
-                format!("kill `{s}`: `{who}` is neither an agent id nor planner, physics or random:K")
-            })?)
-        };
+        let target =
+            if who == "planner" {
+                KillTarget::Planner
+            } else if who == "physics" {
+                KillTarget::Physics
+            } else if let Some(k) = who.strip_prefix("random:") {
+                let k: u32 = k.parse().map_err(|_| format!("kill `{s}`: `{k}` is not a count of agents"))?;
+                if k == 0 {
+                    return Err(format!("kill `{s}`: random:K needs K ≥ 1"));
+                }
+                KillTarget::Random(k)
+            } else {
+                KillTarget::Agent(who.parse().map_err(|_| {
+                    format!("kill `{s}`: `{who}` is neither an agent id nor planner, physics or random:K")
+                })?)
+            };
         Ok(Self { target, at })
     }
 }

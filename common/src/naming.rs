@@ -86,7 +86,8 @@ impl RunNamespace {
 
     /// A fresh namespace under [`Self::base_dir`], unique by pid and time.
     pub fn new_unique() -> Self {
-        let nanos = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
+        let nanos =
+            std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_nanos()).unwrap_or(0);
         let run_id = format!("r{}x{:x}", std::process::id(), (nanos as u64) & 0xff_ffff_ffff);
         Self { run_id, base: Self::base_dir() }
     }

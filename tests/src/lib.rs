@@ -59,8 +59,19 @@ pub fn json(dir: &Path, name: &str) -> serde_json::Value {
 /// A summary without its timing fields (wall time, real-time factor, solve and latency times,
 /// mode and process facts): what must be equal between two runs of the same scenario.
 pub fn without_timing(mut v: serde_json::Value) -> serde_json::Value {
-    const TIMING: &[&str] =
-        &["wall_s", "rtf", "solve_us", "latency_us", "mode", "clock", "processes", "threads", "startup_s", "nodes", "runtime"];
+    const TIMING: &[&str] = &[
+        "wall_s",
+        "rtf",
+        "solve_us",
+        "latency_us",
+        "mode",
+        "clock",
+        "processes",
+        "threads",
+        "startup_s",
+        "nodes",
+        "runtime",
+    ];
     fn strip(v: &mut serde_json::Value) {
         if let serde_json::Value::Object(m) = v {
             for k in TIMING {
@@ -139,7 +150,9 @@ pub mod swarm {
     /// The command line of `pid`, split at NULs.
     pub fn cmdline(pid: u32) -> Vec<String> {
         std::fs::read(format!("/proc/{pid}/cmdline"))
-            .map(|b| b.split(|&c| c == 0).filter(|s| !s.is_empty()).map(|s| String::from_utf8_lossy(s).into()).collect())
+            .map(|b| {
+                b.split(|&c| c == 0).filter(|s| !s.is_empty()).map(|s| String::from_utf8_lossy(s).into()).collect()
+            })
             .unwrap_or_default()
     }
 

@@ -13,7 +13,18 @@ fn start_long_run(ipc: &Path, out: &Path, mode: &str) -> std::process::Child {
     // Realtime, 60 s: long enough that the signal always lands mid-run.
     swarm::spawn(
         ipc,
-        &["run", "--mode", mode, "--clock", "realtime", "--duration", "60", "--out", out.to_str().unwrap(), "--no-figures"],
+        &[
+            "run",
+            "--mode",
+            mode,
+            "--clock",
+            "realtime",
+            "--duration",
+            "60",
+            "--out",
+            out.to_str().unwrap(),
+            "--no-figures",
+        ],
     )
 }
 
@@ -70,8 +81,12 @@ fn sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up(mode: &str) {
     .unwrap();
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let s = json(next.path(), "summary.json");
-    let cleaned: Vec<String> =
-        s["runtime"]["cleaned_stale_runs"].as_array().unwrap().iter().map(|v| v.as_str().unwrap().to_string()).collect();
+    let cleaned: Vec<String> = s["runtime"]["cleaned_stale_runs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap().to_string())
+        .collect();
     assert_eq!(cleaned, vec![id.clone()]);
     assert_eq!(entries(ipc.path()), Vec::<String>::new(), "namespace files left");
     assert!(shm_files(&id).is_empty(), "shared memory of the killed run left: {:?}", shm_files(&id));

@@ -75,9 +75,20 @@ fn process_mode_spawns_one_os_process_per_node_and_follower_inputs_are_only_its_
     let ipc = tempdir();
     let out = tempdir();
     // Realtime at 10 Hz keeps the swarm alive for 3 s after it is ready: time to look at it.
-    let mut child = swarm::spawn(
+    let child = swarm::spawn(
         ipc.path(),
-        &["run", "--mode", "process", "--clock", "realtime", "--duration", "3", "--out", out.path().to_str().unwrap(), "--no-figures"],
+        &[
+            "run",
+            "--mode",
+            "process",
+            "--clock",
+            "realtime",
+            "--duration",
+            "3",
+            "--out",
+            out.path().to_str().unwrap(),
+            "--no-figures",
+        ],
     );
     let broker = child.id();
     wait_until(GUARD, "services.json (every node ready)", || out.path().join("services.json").exists());
@@ -87,7 +98,11 @@ fn process_mode_spawns_one_os_process_per_node_and_follower_inputs_are_only_its_
     assert_eq!(claimed.len(), n + 2, "one process per agent plus planner and physics");
     // The kernel agrees: these are live children of the broker, each running `mlcd node …`.
     let children: BTreeSet<u32> = children_of(broker).into_iter().collect();
-    assert!(claimed.is_subset(&children), "claimed pids that are not children of the broker: {:?}", claimed.difference(&children));
+    assert!(
+        claimed.is_subset(&children),
+        "claimed pids that are not children of the broker: {:?}",
+        claimed.difference(&children)
+    );
     let mut kinds = BTreeSet::new();
     for p in services["pids"].as_array().unwrap() {
         let cmd = cmdline(p["pid"].as_u64().unwrap() as u32);

@@ -134,7 +134,14 @@ fn us_json(h: &Histogram<u64>) -> Value {
 }
 
 /// The raw one-hop measurement: `samples` pings at `rate_hz`, event-driven or polling.
-fn raw_hop(sc: &mlcd_common::scenario::Scenario, f: &mlcd_common::formation::Formation, rate_hz: f64, samples: u64, poll: bool, out: &Path) -> Result<Value, CliError> {
+fn raw_hop(
+    sc: &mlcd_common::scenario::Scenario,
+    f: &mlcd_common::formation::Formation,
+    rate_hz: f64,
+    samples: u64,
+    poll: bool,
+    out: &Path,
+) -> Result<Value, CliError> {
     let nsp = Namespace::create().map_err(CliError::failed)?;
     let topo = Topology::new(f);
     let limits = crate::launch::services::limits(sc, f, &topo, 1);
@@ -178,7 +185,9 @@ fn raw_hop(sc: &mlcd_common::scenario::Scenario, f: &mlcd_common::formation::For
         let mut hello = false;
         while !hello {
             let timeout = Some(Duration::from_millis(100));
-            if ipc::wait_once(&node, &ws, false, timeout, &stop, &mut prof).map_err(CliError::failed)? == Woke::Terminate {
+            if ipc::wait_once(&node, &ws, false, timeout, &stop, &mut prof).map_err(CliError::failed)?
+                == Woke::Terminate
+            {
                 break;
             }
             let _ = ports.listener.try_wait(|_| {});
@@ -202,7 +211,8 @@ fn raw_hop(sc: &mlcd_common::scenario::Scenario, f: &mlcd_common::formation::For
             }
             let mut got = false;
             while !got {
-                if ipc::wait_once(&node, &ws, poll, Some(Duration::from_secs(1)), &stop, &mut prof).map_err(CliError::failed)?
+                if ipc::wait_once(&node, &ws, poll, Some(Duration::from_secs(1)), &stop, &mut prof)
+                    .map_err(CliError::failed)?
                     == Woke::Terminate
                 {
                     return Err(CliError::failed(anyhow!("interrupted")));
@@ -224,7 +234,9 @@ fn raw_hop(sc: &mlcd_common::scenario::Scenario, f: &mlcd_common::formation::For
         let _ = ports.publisher.send_copy(ProbeMsg { seq: u64::MAX, sent_ns: 0, pad: [0; 18] });
         let _ = ports.notifier.notify();
         let _ = child.wait();
-        Ok(json!({ "one_way_us": us_json(&one_way), "round_trip_us": us_json(&round), "rate_hz": rate_hz, "poll": poll }))
+        Ok(
+            json!({ "one_way_us": us_json(&one_way), "round_trip_us": us_json(&round), "rate_hz": rate_hz, "poll": poll }),
+        )
     })();
     nsp.remove();
     result
@@ -290,9 +302,14 @@ fn latency(a: &BenchLatencyArgs) -> CmdResult {
 }
 
 fn print_table(r: &Value) {
-    let g = |v: &Value, p: &str| v.pointer(p).and_then(Value::as_f64).map(|x| format!("{x:.0}")).unwrap_or_else(|| "-".into());
+    let g = |v: &Value, p: &str| {
+        v.pointer(p).and_then(Value::as_f64).map(|x| format!("{x:.0}")).unwrap_or_else(|| "-".into())
+    };
     println!("latency at {} Hz, {} agents (µs; p50 / p99 / p99.9)", r["rate_hz"], r["agents"]);
-    println!("{:<22} {:>20} {:>20} {:>20} {:>20}", "", "hop (layer 3)", "layer 1 published", "layer 3 published", "end to end");
+    println!(
+        "{:<22} {:>20} {:>20} {:>20} {:>20}",
+        "", "hop (layer 3)", "layer 1 published", "layer 3 published", "end to end"
+    );
     for h in r["raw_hop"].as_array().into_iter().flatten() {
         let name = if h["poll"] == true { "raw hop, polling" } else { "raw hop, event" };
         let c = |q: &str| g(h, &format!("/one_way_us/{q}"));

@@ -19,10 +19,8 @@ pub fn run(args: &NodeArgs) -> CmdResult {
         NodeKindArg::Probe { role } => return super::bench::probe_node(&spec, role),
     };
     let prof = run_node(&spec, kind, &StopFlag::new()).map_err(CliError::failed)?;
-    let path = args
-        .profile
-        .clone()
-        .unwrap_or_else(|| spec.out.join("profile").join(format!("{}.json", kind.node_name())));
+    let path =
+        args.profile.clone().unwrap_or_else(|| spec.out.join("profile").join(format!("{}.json", kind.node_name())));
     if let Ok(text) = serde_json::to_string(&prof) {
         let _ = std::fs::write(path, text);
     }

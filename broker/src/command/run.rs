@@ -24,9 +24,9 @@ use mlcd_agents::ipc::{self, Profile, Svc, Woke};
 use mlcd_agents::{Clock, RunSpec, StopFlag, Topology};
 use mlcd_common::formation::Formation;
 use mlcd_common::naming::node_names;
+use mlcd_common::planner::PlanTick;
 use mlcd_common::scenario::Scenario;
 use mlcd_common::telemetry::{TickRecord, VehicleSample};
-use mlcd_common::planner::PlanTick;
 use mlcd_common::wire::{control, monotonic_ns, AckMsg, ControlMsg, PlanMsg};
 use serde_json::{json, Value};
 use std::collections::VecDeque;
@@ -92,7 +92,12 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         crate::figures::render_all(&opts.out, args.agent).map_err(CliError::failed)?;
     }
     if outcome.interrupted {
-        eprintln!("mlcd: run interrupted after {} of {} ticks; what was gathered is in {}", outcome.ticks, outcome.planned, opts.out.display());
+        eprintln!(
+            "mlcd: run interrupted after {} of {} ticks; what was gathered is in {}",
+            outcome.ticks,
+            outcome.planned,
+            opts.out.display()
+        );
         return Ok(crate::exit_codes::RUN_FAILED);
     }
     super::sim::print_summary(&outcome.summary, &opts.out);
@@ -273,9 +278,8 @@ fn fly(
     let svc = Services::create(&node, spec, f, topo).map_err(CliError::failed)?;
     let ws = WaitSetBuilder::new().create::<Svc>().map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
     let _g = ws.attach_notification(&svc.wake).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
-    let _gi = ws
-        .attach_interval(Duration::from_millis(100))
-        .map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
+    let _gi =
+        ws.attach_interval(Duration::from_millis(100)).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
 
     let kinds = nodes::kinds(&f.ids);
     let t_launch = Instant::now();
@@ -325,7 +329,8 @@ fn fly(
         .unwrap_or_default(),
     );
 
-    let bounds = mlcd_common::safety::AlphaBounds::new(sc, f).map_err(|e| CliError::bad(anyhow!("{}: α bounds: {e}", sc.origin)))?;
+    let bounds = mlcd_common::safety::AlphaBounds::new(sc, f)
+        .map_err(|e| CliError::bad(anyhow!("{}: α bounds: {e}", sc.origin)))?;
     let mut recorder = RunRecorder::create(out, sc, f, &bounds, opts.log_hz).map_err(CliError::failed)?;
     let mut tick = PlanTick {
         k: 0,
@@ -346,8 +351,10 @@ fn fly(
     let bar = if opts.progress && failure.is_none() && !interrupted {
         let b = indicatif::ProgressBar::new(planned);
         b.set_style(
-            indicatif::ProgressStyle::with_template("{elapsed_precise} [{bar:40}] {pos}/{len} ticks {per_sec} eta {eta}")
-                .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
+            indicatif::ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:40}] {pos}/{len} ticks {per_sec} eta {eta}",
+            )
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
         );
         Some(b)
     } else {
@@ -363,7 +370,8 @@ fn fly(
         let stall_guard = Duration::from_secs(120);
         let mut last_progress = Instant::now();
         'run: while recorded < planned {
-            if ipc::wait_once(&node, &ws, false, None, &never, &mut prof).map_err(CliError::failed)? == Woke::Terminate {
+            if ipc::wait_once(&node, &ws, false, None, &never, &mut prof).map_err(CliError::failed)? == Woke::Terminate
+            {
                 interrupted = true;
                 break;
             }
@@ -371,10 +379,8 @@ fn fly(
             while let Some(p) = svc.plan_sub.receive().map_err(|e| CliError::failed(anyhow!("receive plan: {e:?}")))? {
                 plans.push_back(*p.payload());
             }
-            while let Some(s) = svc
-                .telemetry_sub
-                .receive()
-                .map_err(|e| CliError::failed(anyhow!("receive telemetry: {e:?}")))?
+            while let Some(s) =
+                svc.telemetry_sub.receive().map_err(|e| CliError::failed(anyhow!("receive telemetry: {e:?}")))?
             {
                 let h = *s.user_header();
                 if h.tick != recorded {
@@ -415,8 +421,15 @@ fn fly(
                 rec.min_distance = h.min_distance;
                 rec.min_pair = (h.reserved >> 16, h.reserved & 0xffff);
                 for (i, v) in s.payload().iter().enumerate().take(f.len()) {
-                    rec.vehicles[i] =
-                        VehicleSample { des: v.des, pos: v.pos, err: v.err, rotors: v.rotors, thrust: v.thrust, faults: v.fault, _pad: 0 };
+                    rec.vehicles[i] = VehicleSample {
+                        des: v.des,
+                        pos: v.pos,
+                        err: v.err,
+                        rotors: v.rotors,
+                        thrust: v.thrust,
+                        faults: v.fault,
+                        _pad: 0,
+                    };
                     pubs[i] = (v.jet_tick, v.published_ns);
                 }
                 drop(s);
@@ -450,7 +463,8 @@ fn fly(
                     break;
                 }
                 if last_progress.elapsed() > stall_guard {
-                    failure = Some(format!("no tick recorded for {} s (stuck at tick {recorded})", stall_guard.as_secs()));
+                    failure =
+                        Some(format!("no tick recorded for {} s (stuck at tick {recorded})", stall_guard.as_secs()));
                     break;
                 }
             }
@@ -527,7 +541,9 @@ fn collect_profiles(out: &Path, fleet: &Fleet) -> Vec<Profile> {
     let mut v = fleet.profiles.clone();
     if let Ok(rd) = std::fs::read_dir(out.join("profile")) {
         for e in rd.flatten() {
-            if let Some(p) = std::fs::read_to_string(e.path()).ok().and_then(|t| serde_json::from_str::<Profile>(&t).ok()) {
+            if let Some(p) =
+                std::fs::read_to_string(e.path()).ok().and_then(|t| serde_json::from_str::<Profile>(&t).ok())
+            {
                 v.push(p);
             }
             let _ = std::fs::remove_file(e.path());
@@ -580,4 +596,3 @@ fn profile_json(f: &Formation, profiles: &[Profile]) -> Value {
         .collect();
     Value::Object(m)
 }
-

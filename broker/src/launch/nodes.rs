@@ -91,7 +91,13 @@ pub fn node_args(kind: NodeKind) -> Vec<String> {
 impl Fleet {
     /// Starts every node. Process mode: `exe node --spec FILE <kind>` with stderr to
     /// `<logs>/<node>.log`.
-    pub fn start(mode: Mode, spec: &RunSpec, spec_file: &Path, logs: &Path, kinds: &[NodeKind]) -> Result<Self, LaunchError> {
+    pub fn start(
+        mode: Mode,
+        spec: &RunSpec,
+        spec_file: &Path,
+        logs: &Path,
+        kinds: &[NodeKind],
+    ) -> Result<Self, LaunchError> {
         let stop = StopFlag::new();
         let mut nodes = Vec::with_capacity(kinds.len());
         let exe = if mode == Mode::Process { Some(std::env::current_exe().map_err(LaunchError::Exe)?) } else { None };
@@ -179,7 +185,8 @@ impl Fleet {
             if let Some(r) = ended {
                 if let Err(why) = &r {
                     if failure.is_none() {
-                        let hint = n.log.as_ref().map(|l| format!(" (its stderr is in {})", l.display())).unwrap_or_default();
+                        let hint =
+                            n.log.as_ref().map(|l| format!(" (its stderr is in {})", l.display())).unwrap_or_default();
                         failure = Some(format!("node {} {why}{hint}", n.kind.node_name()));
                     }
                 }

@@ -174,8 +174,12 @@ impl Services {
         let broker_wake = mk(topics::broker_wake(), 1 + SPARE, n + 2 + SPARE)?;
 
         let me = PortName::new(mlcd_common::naming::node_names::BROKER).map_err(err("name the broker's ports"))?;
-        let plan_sub =
-            plan.subscriber_builder().buffer_size(TELEMETRY_BUFFER).name(&me).create().map_err(err("subscribe to the plan"))?;
+        let plan_sub = plan
+            .subscriber_builder()
+            .buffer_size(TELEMETRY_BUFFER)
+            .name(&me)
+            .create()
+            .map_err(err("subscribe to the plan"))?;
         let telemetry_sub = telemetry
             .subscriber_builder()
             .name(&me)
@@ -214,7 +218,9 @@ impl Services {
     /// Sends a control message to every node and wakes them.
     pub fn send_control(&self, msg: ControlMsg) -> Result<(), ServiceError> {
         self.control_pub.send_copy(msg).map_err(err("send a control message"))?;
-        self.control_notify.notify_with_custom_event_id(EventId::new(events::CONTROL)).map_err(err("notify control"))?;
+        self.control_notify
+            .notify_with_custom_event_id(EventId::new(events::CONTROL))
+            .map_err(err("notify control"))?;
         Ok(())
     }
 
