@@ -152,7 +152,8 @@ fn summary_json(f: &Formation, with_latency: bool) -> String {
         "faults": [{"target": 3, "injected_at": 600.0, "kind": "kill"}],
     });
     if with_latency {
-        let pct = |b: f64| serde_json::json!({"p50": b, "p90": 1.6 * b, "p99": 3.0 * b, "p999": 7.0 * b, "max": 20.0 * b});
+        let pct =
+            |b: f64| serde_json::json!({"p50": b, "p90": 1.6 * b, "p99": 3.0 * b, "p999": 7.0 * b, "max": 20.0 * b});
         v["latency_us"] = serde_json::json!({"layer_1": pct(12.0), "layer_2": pct(25.0), "layer_3": pct(41.0),
             "end_to_end": pct(48.0)});
     }
@@ -194,7 +195,10 @@ fn render_all_writes_every_figure_as_valid_png_and_svg() {
     let svg = |f: &str| std::fs::read_to_string(dir.path().join(format!("{f}.svg"))).unwrap();
     let expect = [
         ("alpha", vec!["t [s]", "α₁", "α₆", "box [0.6, 5]", "kill 3"]),
-        ("agent-67", vec!["x [m]", "ω [rad/s]", "thrust [N]", "desired x", "actual z", "ω₄", "error [m]"]),
+        (
+            "agent-67",
+            vec!["x [m]", "z [m]", "desired (green) vs actual (red)", "ω [rad/s]", "thrust [N]", "ω₄", "error [m]"],
+        ),
         ("formation", vec!["x [m]", "y [m]", "t = 0 s", "t = 999 s", "layer 1: primary leaders", "layer 3"]),
         ("safety", vec!["distance [m]", "collision distance 2ε = 0.600 m", "σ_min(Q₆)", "actual (tracking.csv)"]),
         ("tracking", vec!["tracking error [m]", "max over agents", "log scale", "10⁻¹²"]),

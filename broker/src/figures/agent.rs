@@ -7,7 +7,7 @@
 //! (5 rad/s, 0.05 N, 1 m): a real variation shows, rounding noise stays a flat line.
 
 use super::data::{Run, Table};
-use super::draw::{self, Curve, DrawResult, Figure, TimePanel};
+use super::draw::{self, Curve, DrawResult, Figure, Legend, TimePanel};
 use super::{FigureError, Rendered, Skipped};
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -65,10 +65,8 @@ fn select(table: &Table, id: u32) -> Result<AgentRows, String> {
         let (lo, hi) = draw::extent(agent.iter().copied()).unwrap_or((f64::NAN, f64::NAN));
         return Err(format!("{file} has no rows for agent {id} (agents {lo}…{hi} are there; pick one with --agent)"));
     }
-    let cols = COLUMNS
-        .iter()
-        .filter_map(|&c| table.col(c).map(|v| (c, mine.iter().map(|&r| v[r]).collect())))
-        .collect();
+    let cols =
+        COLUMNS.iter().filter_map(|&c| table.col(c).map(|v| (c, mine.iter().map(|&r| v[r]).collect()))).collect();
     Ok(AgentRows { cols })
 }
 
@@ -97,7 +95,7 @@ impl Figure for AgentFigure<'_> {
             curves,
             levels: Vec::new(),
             faults,
-            legend: SeriesLabelPosition::UpperRight,
+            legend: Legend::Inside(SeriesLabelPosition::UpperRight),
         };
 
         for (k, axis) in ["x", "y", "z"].iter().enumerate() {
@@ -109,9 +107,10 @@ impl Figure for AgentFigure<'_> {
             };
             let (lo, hi) = draw::extent(d.iter().chain(a).copied()).unwrap_or((0.0, 1.0));
             // Desired drawn wide underneath, actual narrow on top: both show even when equal.
+            // The caption names the colours; a legend would hide the curve.
             let curves = vec![
-                Curve::solid(Some(format!("desired {axis}")), draw::thin(t, d, 600), draw::DESIRED, 5),
-                Curve::solid(Some(format!("actual {axis}")), draw::thin(t, a, 600), draw::ACTUAL, 2),
+                Curve::solid(None, draw::thin(t, d, 600), draw::DESIRED, 5),
+                Curve::solid(None, draw::thin(t, a, 600), draw::ACTUAL, 2),
             ];
             panel(caption, &format!("{axis} [m]"), draw::padded(lo, hi, MIN_SPAN_POS, 0.0), curves, false)
                 .draw(&panels[k])?;

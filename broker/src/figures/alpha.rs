@@ -5,7 +5,7 @@
 //! The last α column is the core leader's, identically 0, and is not drawn.
 
 use super::data::{Run, Table};
-use super::draw::{self, Curve, DrawResult, Figure, Level, TimePanel};
+use super::draw::{self, Curve, DrawResult, Figure, Legend, Level, TimePanel};
 use super::{FigureError, Rendered, Skipped};
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -96,7 +96,7 @@ impl Figure for AlphaFigure<'_> {
                 curves: vec![Curve::solid(None, draw::thin(self.t, a, 700), draw::palette(0), 2)],
                 levels,
                 faults: &self.run.info.faults,
-                legend: SeriesLabelPosition::UpperRight,
+                legend: Legend::Inside(SeriesLabelPosition::UpperRight),
             };
             panel.draw(area)?;
         }

@@ -36,23 +36,22 @@ impl Table {
         let header = rdr.headers().map_err(|e| err(csv_line(&e), format!("unreadable header: {e}")))?.clone();
         let names: Vec<String> = header.iter().map(str::to_string).collect();
         for (i, n) in names.iter().enumerate() {
-            if n.is_empty() && !(names.len() == 1) {
+            if n.is_empty() {
                 return Err(err(1, format!("header column {} has no name", i + 1)));
             }
             if names[..i].contains(n) {
                 return Err(err(1, format!("header names column `{n}` twice")));
             }
         }
-        let names = if names.len() == 1 && names[0].is_empty() { Vec::new() } else { names };
         let mut cols = vec![Vec::new(); names.len()];
         for rec in rdr.records() {
             let rec = rec.map_err(|e| err(csv_line(&e), csv_message(&e)))?;
             let line = rec.position().map_or(0, |p| p.line());
-            for (c, cell) in rec.iter().enumerate() {
-                let v: f64 = cell
-                    .parse()
-                    .map_err(|_| err(line, format!("column `{}`: `{cell}` is not a number", names[c])))?;
-                cols[c].push(v);
+            // The reader rejects rows whose length differs from the header's.
+            for ((cell, name), col) in rec.iter().zip(&names).zip(&mut cols) {
+                let v: f64 =
+                    cell.parse().map_err(|_| err(line, format!("column `{name}`: `{cell}` is not a number")))?;
+                col.push(v);
             }
         }
         Ok(Table { path: path.to_path_buf(), names, cols })
@@ -377,7 +376,8 @@ mod tests {
 
     #[test]
     fn table_reads_columns_by_name_and_index() {
-        let t = Table::parse(Path::new("alpha.csv"), "t,alpha_2,alpha_1,alpha_10\n0,2,1,10\n0.1,2.5,1.5,NaN\n").unwrap();
+        let t =
+            Table::parse(Path::new("alpha.csv"), "t,alpha_2,alpha_1,alpha_10\n0,2,1,10\n0.1,2.5,1.5,NaN\n").unwrap();
         assert_eq!(t.rows(), 2);
         assert_eq!(t.col("t"), Some(&[0.0, 0.1][..]));
         let ks: Vec<usize> = t.indexed("alpha_").iter().map(|(k, _)| *k).collect();
@@ -402,6 +402,17 @@ mod tests {
         let t = Table::parse(Path::new("a.csv"), "").unwrap();
         assert_eq!(t.rows(), 0);
         assert!(t.col("t").is_none());
+        let t = Table::parse(Path::new("a.csv"), "t,alpha_1\n").unwrap();
+        assert_eq!(t.rows(), 0);
+        assert_eq!(t.col("t"), Some(&[][..]));
+    }
+
+    #[test]
+    fn header_without_names_or_with_duplicates_is_an_error() {
+        for text in ["t,,x\n0,1,2\n", "\n5\n", "t,t\n0,1\n"] {
+            let e = Table::parse(Path::new("a.csv"), text).unwrap_err();
+            assert!(e.to_string().starts_with("a.csv:"), "{e}");
+        }
     }
 
     #[test]

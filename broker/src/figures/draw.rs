@@ -24,7 +24,8 @@ pub fn write(dir: &Path, name: &str, fig: &impl Figure, out: &mut Rendered) -> R
     let size = fig.size();
     let png = dir.join(format!("{name}.png"));
     let svg = dir.join(format!("{name}.svg"));
-    let fail = |path: &PathBuf, message: String| FigureError::Draw { figure: name.to_string(), path: path.clone(), message };
+    let fail =
+        |path: &PathBuf, message: String| FigureError::Draw { figure: name.to_string(), path: path.clone(), message };
     {
         let root = BitMapBackend::new(&png, size).into_drawing_area();
         draw_on(&root, fig).map_err(|e| fail(&png, e.to_string()))?;
@@ -40,7 +41,7 @@ pub fn write(dir: &Path, name: &str, fig: &impl Figure, out: &mut Rendered) -> R
 
 fn draw_on<DB: DrawingBackend>(root: &DrawingArea<DB, Shift>, fig: &impl Figure) -> DrawResult<DB> {
     root.fill(&WHITE)?;
-    fig.draw(root)?;
+    fig.draw(&root.margin(10, 4, 4, 4))?;
     root.present()
 }
 
@@ -104,7 +105,8 @@ pub fn sup(n: i32) -> String {
 /// Thins `(t, y)` to at most about `2·buckets` points for drawing, keeping each bucket's
 /// minimum and maximum (in time order), so spikes survive. Non-finite points are dropped.
 pub fn thin(t: &[f64], y: &[f64], buckets: usize) -> Vec<(f64, f64)> {
-    let pts: Vec<(f64, f64)> = t.iter().zip(y).map(|(&a, &b)| (a, b)).filter(|(a, b)| a.is_finite() && b.is_finite()).collect();
+    let pts: Vec<(f64, f64)> =
+        t.iter().zip(y).map(|(&a, &b)| (a, b)).filter(|(a, b)| a.is_finite() && b.is_finite()).collect();
     if pts.len() <= 2 * buckets.max(1) {
         return pts;
     }
@@ -156,7 +158,8 @@ pub fn padded(lo: f64, hi: f64, min_span: f64, rel: f64) -> (f64, f64) {
 /// A tick formatter for a linear axis spanning `span`: enough decimals to tell ticks apart,
 /// trailing zeros trimmed, no `-0`.
 pub fn tick_format(span: f64) -> impl Fn(&f64) -> String {
-    let decimals = if span > 0.0 && span.is_finite() { (1.0 - (span / 10.0).log10().floor()).clamp(0.0, 8.0) } else { 2.0 };
+    let decimals =
+        if span > 0.0 && span.is_finite() { (1.0 - (span / 10.0).log10().floor()).clamp(0.0, 8.0) } else { 2.0 };
     let decimals = decimals as usize;
     move |v: &f64| {
         let s = format!("{v:.decimals$}");
@@ -231,15 +234,45 @@ pub struct TimePanel<'a> {
     /// Faults: a dashed vertical line each.
     pub faults: &'a [Fault],
     /// Where the legend goes (none if no curve has a label).
-    pub legend: SeriesLabelPosition,
+    pub legend: Legend,
+}
+
+/// Where a panel's legend goes.
+#[derive(Clone)]
+pub enum Legend {
+    /// Over the plot, at this corner.
+    Inside(SeriesLabelPosition),
+    /// In a column this many pixels wide right of the plot, so it never hides a curve
+    /// (give stacked panels the same width so their time axes line up).
+    Right(u32),
 }
 
 impl TimePanel<'_> {
     /// Draws the panel on `area`.
     pub fn draw<DB: DrawingBackend>(&self, area: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
+        // (label, colour, dashed) of every legend entry.
+        let entries: Vec<(&str, RGBColor, bool)> = self
+            .levels
+            .iter()
+            .filter_map(|l| l.label.as_deref().map(|s| (s, l.color, true)))
+            .chain(self.curves.iter().filter_map(|c| c.label.as_deref().map(|s| (s, c.color, c.dashed))))
+            .collect();
+        let inside = match &self.legend {
+            Legend::Inside(p) => Some(p.clone()),
+            Legend::Right(_) => None,
+        };
+        let (area, column) = if let (Legend::Right(width), false) = (&self.legend, entries.is_empty()) {
+            let (w, _) = area.dim_in_pixel();
+            let (a, b) = area.split_horizontally(w.saturating_sub(*width));
+            (a, Some(b))
+        } else {
+            (area.clone(), None)
+        };
+        let area = &area;
         let ly = |v: f64| if self.log_y { v.log10() } else { v };
         let (y0, y1) = (ly(self.y_range.0), ly(self.y_range.1));
-        let (t0, t1) = if self.t_range.1 > self.t_range.0 { self.t_range } else { (self.t_range.0, self.t_range.0 + 1.0) };
+        let (t0, t1) =
+            if self.t_range.1 > self.t_range.0 { self.t_range } else { (self.t_range.0, self.t_range.0 + 1.0) };
         let mut chart = ChartBuilder::on(area)
             .caption(&self.caption, font(CAPTION))
             .margin(12)
@@ -249,9 +282,8 @@ impl TimePanel<'_> {
         let tf = tick_format(t1 - t0);
         let yf = tick_format(y1 - y0);
         let ylab = |v: &f64| if self.log_y { pow10_label(v) } else { yf(v) };
-        chart
-            .configure_mesh()
-            .x_desc("t [s]")
+        let mut mesh = chart.configure_mesh();
+        mesh.x_desc("t [s]")
             .y_desc(self.y_desc.as_str())
             .x_labels(8)
             .y_labels(7)
@@ -260,8 +292,18 @@ impl TimePanel<'_> {
             .label_style(font(LABEL))
             .axis_desc_style(font(DESC))
             .light_line_style(RGBColor(235, 235, 235))
-            .bold_line_style(RGBColor(205, 205, 205))
-            .draw()?;
+            .bold_line_style(RGBColor(205, 205, 205));
+        if self.log_y {
+            // Labels at whole decades, grid at 1…9 × 10ᵏ (drawn below).
+            mesh.y_labels(decade_labels(y0, y1)).disable_y_mesh();
+        }
+        mesh.draw()?;
+        if self.log_y {
+            for (y, major) in log_grid(y0, y1) {
+                let c = if major { RGBColor(205, 205, 205) } else { RGBColor(235, 235, 235) };
+                chart.draw_series(std::iter::once(PathElement::new([(t0, y), (t1, y)], c)))?;
+            }
+        }
 
         let keep = |&(t, v): &(f64, f64)| -> Option<(f64, f64)> {
             if self.log_y && v <= 0.0 {
@@ -276,7 +318,7 @@ impl TimePanel<'_> {
             }
             let style = ShapeStyle::from(&lv.color).stroke_width(2);
             let a = chart.draw_series(DashedLineSeries::new([(t0, ly(lv.y)), (t1, ly(lv.y))], 10, 6, style))?;
-            if let Some(l) = &lv.label {
+            if let (Some(l), Some(_)) = (&lv.label, &inside) {
                 any_label = true;
                 a.label(l.as_str()).legend(move |c| dashed_sample(c, style));
             }
@@ -289,12 +331,13 @@ impl TimePanel<'_> {
             } else {
                 chart.draw_series(LineSeries::new(pts, style))?
             };
-            if let Some(l) = &c.label {
+            if let (Some(l), Some(_)) = (&c.label, &inside) {
                 any_label = true;
                 if c.dashed {
                     a.label(l.as_str()).legend(move |c| dashed_sample(c, style));
                 } else {
-                    a.label(l.as_str()).legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], style.stroke_width(3)));
+                    a.label(l.as_str())
+                        .legend(move |(x, y)| PathElement::new([(x, y), (x + 20, y)], style.stroke_width(3)));
                 }
             }
         }
@@ -308,10 +351,26 @@ impl TimePanel<'_> {
                 + Text::new(f.label.clone(), (7, 5), font(LABEL).color(&FAULT));
             chart.draw_series(std::iter::once(label))?;
         }
-        if any_label {
+        if let Some(column) = column {
+            let style = font(LABEL).pos(plotters::style::text_anchor::Pos::new(
+                plotters::style::text_anchor::HPos::Left,
+                plotters::style::text_anchor::VPos::Center,
+            ));
+            for (k, (text, color, dashed)) in entries.iter().enumerate() {
+                let y = 70 + 24 * k as i32;
+                let line = ShapeStyle::from(color).stroke_width(3);
+                if *dashed {
+                    column.draw(&dashed_sample((8, y), ShapeStyle::from(color).stroke_width(2)))?;
+                } else {
+                    column.draw(&PathElement::new([(8, y), (32, y)], line))?;
+                }
+                column.draw_text(text, &style, (40, y))?;
+            }
+        }
+        if let (true, Some(pos)) = (any_label, inside) {
             chart
                 .configure_series_labels()
-                .position(self.legend.clone())
+                .position(pos)
                 .label_font(font(LABEL))
                 .background_style(WHITE.mix(0.85))
                 .border_style(RGBColor(170, 170, 170))
@@ -323,10 +382,7 @@ impl TimePanel<'_> {
 }
 
 /// A dashed legend sample, 24 px wide, at `c`.
-fn dashed_sample(
-    (x, y): (i32, i32),
-    style: ShapeStyle,
-) -> DashedPathElement<std::array::IntoIter<(i32, i32), 2>, u32> {
+fn dashed_sample((x, y): (i32, i32), style: ShapeStyle) -> DashedPathElement<std::array::IntoIter<(i32, i32), 2>, u32> {
     DashedPathElement::new([(x, y), (x + 24, y)], 7, 4, style)
 }
 
@@ -350,6 +406,30 @@ pub fn plain_pow10_label(v: &f64) -> String {
         let s = format!("{x:.6}");
         s.trim_end_matches('0').trim_end_matches('.').to_string()
     }
+}
+
+/// A label-count hint that makes plotters put one label per decade on a log10 axis.
+pub fn decade_labels(y0: f64, y1: f64) -> usize {
+    ((y1 - y0).round().max(1.0) as usize) + 1
+}
+
+/// Grid lines of a log10 axis over `[y0, y1]`: (log10 value, is a decade); the 2…9 × 10ᵏ
+/// lines only when the axis spans at most six decades.
+pub fn log_grid(y0: f64, y1: f64) -> Vec<(f64, bool)> {
+    let mut v = Vec::new();
+    let (k0, k1) = (y0.floor() as i32, y1.ceil() as i32);
+    for k in k0..=k1 {
+        for m in 1..10 {
+            if m > 1 && y1 - y0 > 6.0 {
+                break;
+            }
+            let y = f64::from(k) + f64::from(m).log10();
+            if y >= y0 - 1e-9 && y <= y1 + 1e-9 {
+                v.push((y, m == 1));
+            }
+        }
+    }
+    v
 }
 
 /// Is a positive series spread over more than `decades` decades (then plot it on a log axis)?

@@ -83,10 +83,7 @@ fn snapshots(run: &Run, table: &Table) -> Result<Vec<Snapshot>, String> {
                 .filter(|&&r| dx[r].is_finite() && dy[r].is_finite())
                 .map(|&r| {
                     let id = agent[r] as u32;
-                    let layer = layer_col
-                        .map(|l| l[r] as u32)
-                        .or_else(|| layer_json.get(&id).copied())
-                        .unwrap_or(0);
+                    let layer = layer_col.map(|l| l[r] as u32).or_else(|| layer_json.get(&id).copied()).unwrap_or(0);
                     (id, layer, [dx[r], dy[r], dz.map_or(0.0, |z| z[r])])
                 })
                 .collect();
@@ -237,7 +234,8 @@ impl Figure for FormationFigure<'_> {
             let pos: BTreeMap<u32, (f64, f64)> = s.agents.iter().map(|a| (a.0, (a.2[0], a.2[1]))).collect();
             let edge = ShapeStyle::from(&RGBColor(150, 150, 150)).stroke_width(1);
             for tri in &self.run.info.triangles {
-                let v: Option<Vec<(f64, f64)>> = [tri[0], tri[1], tri[2], tri[0]].iter().map(|id| pos.get(id).copied()).collect();
+                let v: Option<Vec<(f64, f64)>> =
+                    [tri[0], tri[1], tri[2], tri[0]].iter().map(|id| pos.get(id).copied()).collect();
                 if let Some(v) = v {
                     chart.draw_series(std::iter::once(PathElement::new(v, edge)))?;
                 }

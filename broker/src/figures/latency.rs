@@ -17,10 +17,12 @@ struct LatencyFigure<'a> {
 /// Renders `latency` if the json has a non-empty `latency_us`.
 pub fn render(run: &Run, out: &mut Rendered) -> Result<(), FigureError> {
     let stages = &run.info.latency;
-    if stages.iter().all(|s| s.values.iter().all(|(_, v)| !(*v > 0.0))) {
+    if stages.iter().all(|s| !s.values.iter().any(|(_, v)| *v > 0.0)) {
         let reason = match &run.info.path {
             None => "no summary.json or plan.json".to_string(),
-            Some(_) if stages.is_empty() => format!("{} has no `latency_us` (only `mlcd run` measures it)", run.info.file_name()),
+            Some(_) if stages.is_empty() => {
+                format!("{} has no `latency_us` (only `mlcd run` measures it)", run.info.file_name())
+            }
             Some(_) => format!("{} has no positive latency value", run.info.file_name()),
         };
         out.skipped.push(Skipped { figure: "latency".into(), reason });
@@ -71,8 +73,7 @@ impl Figure for LatencyFigure<'_> {
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
         let root = root.titled("Latency: planner tick to each layer and end to end", draw::font(draw::TITLE))?;
         let n = self.stages.len();
-        let (lo, hi) =
-            draw::log_range(self.stages.iter().flat_map(|s| s.values.iter().map(|(_, v)| *v)));
+        let (lo, hi) = draw::log_range(self.stages.iter().flat_map(|s| s.values.iter().map(|(_, v)| *v)));
         let (y0, y1) = (lo.log10(), hi.log10());
         let mut chart = ChartBuilder::on(&root)
             .margin(16)
@@ -88,8 +89,9 @@ impl Figure for LatencyFigure<'_> {
         chart
             .configure_mesh()
             .disable_x_mesh()
+            .disable_y_mesh()
             .x_labels(n + 1)
-            .y_labels(8)
+            .y_labels(draw::decade_labels(y0, y1))
             .x_label_formatter(&xf)
             .y_label_formatter(&draw::plain_pow10_label)
             .x_desc("stage")
@@ -99,6 +101,12 @@ impl Figure for LatencyFigure<'_> {
             .light_line_style(RGBColor(235, 235, 235))
             .bold_line_style(RGBColor(205, 205, 205))
             .draw()?;
+        let x_end = SegmentValue::Last;
+        for (y, major) in draw::log_grid(y0, y1) {
+            let c = if major { RGBColor(205, 205, 205) } else { RGBColor(235, 235, 235) };
+            chart
+                .draw_series(std::iter::once(PathElement::new([(SegmentValue::Exact(0), y), (x_end.clone(), y)], c)))?;
+        }
         // A grey stem from the smallest to the largest percentile of each stage.
         for (i, s) in stages.iter().enumerate() {
             let logs: Vec<f64> = s.values.iter().filter(|(_, v)| *v > 0.0).map(|(_, v)| v.log10()).collect();
@@ -114,7 +122,10 @@ impl Figure for LatencyFigure<'_> {
                 .iter()
                 .enumerate()
                 .filter_map(|(i, s)| {
-                    s.values.iter().find(|(m, v)| m == name && *v > 0.0).map(|(_, v)| (SegmentValue::CenterOf(i), v.log10()))
+                    s.values
+                        .iter()
+                        .find(|(m, v)| m == name && *v > 0.0)
+                        .map(|(_, v)| (SegmentValue::CenterOf(i), v.log10()))
                 })
                 .collect();
             // Each dot carries its value, right of the stem.

@@ -7,16 +7,21 @@
 //! the cell at least 2ε apart when each vehicle tracks within δ.
 
 use super::data::{Run, Table};
-use super::draw::{self, Curve, DrawResult, Figure, Level, TimePanel};
+use super::draw::{self, Curve, DrawResult, Figure, Legend, Level, TimePanel};
 use super::{FigureError, Rendered, Skipped};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
+/// Width of the legend column (px), the same for both panels so their time axes line up.
+const LEGEND_W: u32 = 290;
 /// Legend entries per triangle are shown up to this many triangles.
 const MAX_LEGEND: usize = 12;
 
 /// (t, min_distance) columns.
 type Series<'a> = (&'a [f64], &'a [f64]);
+
+/// plan.csv's `t` and its (j, σ_min,j) columns.
+type Sigmas<'a> = (&'a [f64], Vec<(usize, &'a [f64])>);
 
 struct SafetyFigure<'a> {
     run: &'a Run,
@@ -24,7 +29,7 @@ struct SafetyFigure<'a> {
     desired: Option<Series<'a>>,
     actual: Option<Series<'a>>,
     /// plan.csv t and σ_j columns.
-    sigma: Option<(&'a [f64], Vec<(usize, &'a [f64])>)>,
+    sigma: Option<Sigmas<'a>>,
 }
 
 /// Renders `safety` from whichever of `plan.csv` and `tracking.csv` are present.
@@ -100,12 +105,14 @@ impl Figure for SafetyFigure<'_> {
             }
             let mut levels = Vec::new();
             if let Some(c) = info.collision_distance {
-                levels.push(Level { label: Some(format!("collision distance 2ε = {c:.3} m")), y: c, color: draw::BOUND });
+                levels.push(Level {
+                    label: Some(format!("collision distance 2ε = {c:.3} m")),
+                    y: c,
+                    color: draw::BOUND,
+                });
             }
-            let hi = draw::extent(
-                curves.iter().flat_map(|c| c.pts.iter().map(|p| p.1)).chain(info.collision_distance),
-            )
-            .map_or(1.0, |e| e.1);
+            let hi = draw::extent(curves.iter().flat_map(|c| c.pts.iter().map(|p| p.1)).chain(info.collision_distance))
+                .map_or(1.0, |e| e.1);
             TimePanel {
                 caption,
                 y_desc: "distance [m]".into(),
@@ -115,7 +122,7 @@ impl Figure for SafetyFigure<'_> {
                 curves,
                 levels,
                 faults: &info.faults,
-                legend: SeriesLabelPosition::LowerRight,
+                legend: Legend::Right(LEGEND_W),
             }
             .draw(&panels[0])?;
         }
@@ -132,7 +139,7 @@ impl Figure for SafetyFigure<'_> {
                     if b - a < 5e-4 {
                         format!("λ_j = {a:.3}")
                     } else {
-                        format!("λ_j ∈ [{a:.3}, {b:.3}]")
+                        format!("λ_j = {a:.3} … {b:.3}")
                     }
                 });
                 for (n, &(j, s)) in cols.iter().enumerate() {
@@ -148,10 +155,9 @@ impl Figure for SafetyFigure<'_> {
                         curves.push(Curve { label, pts, color: draw::palette(n), width: 2, dashed: true });
                     }
                 }
-                let (lo, hi) = draw::extent(
-                    cols.iter().flat_map(|(_, s)| s.iter().copied()).chain(lambda.iter().copied()),
-                )
-                .unwrap_or((0.0, 1.0));
+                let (lo, hi) =
+                    draw::extent(cols.iter().flat_map(|(_, s)| s.iter().copied()).chain(lambda.iter().copied()))
+                        .unwrap_or((0.0, 1.0));
                 let (lo, hi) = draw::padded(lo, hi, 0.1, 0.0);
                 let caption = if lambda.is_empty() {
                     format!("{caption} — no `lambda` in {}", info.file_name())
@@ -167,7 +173,7 @@ impl Figure for SafetyFigure<'_> {
                     curves,
                     levels: Vec::new(),
                     faults: &info.faults,
-                    legend: SeriesLabelPosition::UpperRight,
+                    legend: Legend::Right(LEGEND_W),
                 }
                 .draw(&panels[1])?;
             }

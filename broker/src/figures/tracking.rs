@@ -4,7 +4,7 @@
 //! more than two decades (a converged controller reaches 1e-14 m).
 
 use super::data::Run;
-use super::draw::{self, Curve, DrawResult, Figure, Level, TimePanel};
+use super::draw::{self, Curve, DrawResult, Figure, Legend, Level, TimePanel};
 use super::{FigureError, Rendered, Skipped};
 use plotters::coord::Shift;
 use plotters::prelude::*;
@@ -80,7 +80,7 @@ impl Figure for TrackingFigure<'_> {
             curves,
             levels,
             faults: &self.run.info.faults,
-            legend: SeriesLabelPosition::UpperRight,
+            legend: Legend::Right(260),
         }
         .draw(&root)
     }
