@@ -409,7 +409,7 @@ mod tests {
 
     #[test]
     fn header_without_names_or_with_duplicates_is_an_error() {
-        for text in ["t,,x\n0,1,2\n", "\n5\n", "t,t\n0,1\n"] {
+        for text in ["t,,x\n0,1,2\n", ",\n1,2\n", "t,t\n0,1\n"] {
             let e = Table::parse(Path::new("a.csv"), text).unwrap_err();
             assert!(e.to_string().starts_with("a.csv:"), "{e}");
         }
