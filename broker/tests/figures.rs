@@ -328,6 +328,11 @@ fn mlcd_report_prints_what_it_wrote_and_exits_by_input() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("does not exist"));
 
+    let empty = tempfile::tempdir().unwrap();
+    let out = Command::new(mlcd).arg("report").arg(empty.path()).output().unwrap();
+    assert_eq!(out.status.code(), Some(2), "an empty directory has nothing to draw");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("holds none of"));
+
     std::fs::write(dir.path().join("agents.csv"), "t,agent\n0,1\nzero,2\n").unwrap();
     let out = Command::new(mlcd).arg("report").arg(dir.path()).output().unwrap();
     assert_eq!(out.status.code(), Some(2));

@@ -1,8 +1,9 @@
 //! `mlcd report DIR [--agent ID]`: re-render every figure of a run directory from its files.
 //!
 //! Prints each file written, then a note per figure skipped (an absent file or column).
-//! Exit 0 when it rendered; 2 when the directory is missing or unreadable or a file in it is
-//! malformed (the message names the file and line); 1 when writing a figure failed.
+//! Exit 0 when it rendered; 2 when the directory is missing, unreadable or holds no run file,
+//! or a file in it is malformed (the message names the file and line); 1 when writing a
+//! figure failed.
 
 use crate::error::{CliError, CmdResult};
 use crate::exit_codes;
@@ -18,14 +19,18 @@ pub fn run(args: &crate::cli::ReportArgs) -> CmdResult {
         println!("skipped {}: {}", s.figure, s.reason);
     }
     if r.written.is_empty() {
-        eprintln!("mlcd: note: {} holds nothing that makes a figure", args.dir.display());
+        return Err(CliError::bad(anyhow::anyhow!(
+            "{} holds none of alpha.csv, plan.csv, tracking.csv, agents.csv, summary.json: no figure to draw \
+             (hint: give the --out directory of `mlcd plan`, `mlcd sim` or `mlcd run`)",
+            args.dir.display()
+        )));
     }
     Ok(exit_codes::SUCCESS)
 }
 
 fn classify(e: FigureError) -> CliError {
     let bad = e.is_bad_input();
-    let e = anyhow::Error::new(e).context("unable to render the figures of the run directory");
+    let e = anyhow::Error::new(e);
     if bad {
         CliError::bad(e)
     } else {

@@ -61,11 +61,11 @@ fn snapshots(run: &Run, table: &Table) -> Result<Vec<Snapshot>, String> {
     let dz = table.col("des_z");
     let layer_col = table.col("layer");
     let layer_json = run.info.layers();
-    // Rows grouped by their exact log time.
-    let mut by_t: BTreeMap<u64, Vec<usize>> = BTreeMap::new();
+    // Rows grouped by their log time to the millisecond (writers may format t differently).
+    let mut by_t: BTreeMap<i64, Vec<usize>> = BTreeMap::new();
     for (r, &tr) in t.iter().enumerate() {
-        if tr.is_finite() {
-            by_t.entry(ordered_bits(tr)).or_default().push(r);
+        if tr.is_finite() && tr.abs() < 1e12 {
+            by_t.entry((tr * 1000.0).round() as i64).or_default().push(r);
         }
     }
     if by_t.is_empty() {
@@ -121,16 +121,6 @@ fn pick_times(stamps: &[f64], n: usize) -> BTreeSet<usize> {
         picks.insert(best);
     }
     picks
-}
-
-/// A total order on f64 bit patterns that matches numeric order (for grouping and sorting).
-fn ordered_bits(v: f64) -> u64 {
-    let b = v.to_bits();
-    if b >> 63 == 1 {
-        !b
-    } else {
-        b | (1 << 63)
-    }
 }
 
 impl FormationFigure<'_> {

@@ -135,25 +135,31 @@ impl Figure for SafetyFigure<'_> {
                 let lambda = info.lambda.as_deref().unwrap_or(&[]);
                 let legend = cols.len() <= MAX_LEGEND;
                 let mut curves = Vec::new();
-                let lambda_text = draw::extent(lambda.iter().copied()).map(|(a, b)| {
-                    if b - a < 5e-4 {
-                        format!("λ_j = {a:.3}")
-                    } else {
-                        format!("λ_j = {a:.3} … {b:.3}")
-                    }
-                });
+                let lambda_ext = draw::extent(lambda.iter().copied());
+                // One dark line when every λ_j is the same to 3 decimals, else one per triangle.
+                let same = lambda_ext.is_some_and(|(a, b)| b - a < 5e-4);
                 for (n, &(j, s)) in cols.iter().enumerate() {
                     let color = draw::palette(n);
                     let label = legend.then(|| format!("σ_min(Q{})", draw::sub(j)));
                     curves.push(Curve::solid(label, draw::thin(t, s, 600), color, 2));
                 }
                 // The bounds after the curves, so they stay visible where σ comes close.
-                for (n, &(j, _)) in cols.iter().enumerate() {
-                    if let Some(&l) = lambda.get(j - 1) {
-                        let pts = vec![(t_range.0, l), (t_range.1, l)];
-                        let label = if n == 0 { lambda_text.clone().map(|s| format!("{s} (dashed)")) } else { None };
-                        curves.push(Curve { label, pts, color: draw::palette(n), width: 2, dashed: true });
+                match lambda_ext {
+                    Some((a, _)) if same => {
+                        let pts = vec![(t_range.0, a), (t_range.1, a)];
+                        let label = Some(format!("λ_j = {a:.3}, every j (dashed)"));
+                        curves.push(Curve { label, pts, color: draw::BOUND, width: 2, dashed: true });
                     }
+                    Some((a, b)) => {
+                        for (n, &(j, _)) in cols.iter().enumerate() {
+                            if let Some(&l) = lambda.get(j - 1) {
+                                let pts = vec![(t_range.0, l), (t_range.1, l)];
+                                let label = (n == 0).then(|| format!("λ_j = {a:.3} … {b:.3} (dashed)"));
+                                curves.push(Curve { label, pts, color: draw::palette(n), width: 2, dashed: true });
+                            }
+                        }
+                    }
+                    None => {}
                 }
                 let (lo, hi) =
                     draw::extent(cols.iter().flat_map(|(_, s)| s.iter().copied()).chain(lambda.iter().copied()))
