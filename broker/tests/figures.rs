@@ -357,3 +357,36 @@ fn write_demo_run_for_visual_check() {
     let written = figures::render_all(&dir, 67).unwrap();
     eprintln!("rendered {} files in {:.3} s", written.len(), t0.elapsed().as_secs_f64());
 }
+
+#[test]
+fn degenerate_but_valid_inputs_still_render_every_figure() {
+    // One row, constant signals, NaN and inf cells, errors exactly 0, every agent at one
+    // point, a single latency stage, a fault outside the time range.
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    std::fs::write(p.join("alpha.csv"), "t,alpha_1,alpha_2,alpha_3\n5,1,NaN,0\n").unwrap();
+    std::fs::write(
+        p.join("plan.csv"),
+        "t,p_x,p_y,p_z,s_x,s_y,s_z,sigma_1,min_distance\n0,0,0,0,0,0,0,inf,1\n0.1,0,0,0,0,0,0,0.5,1\n",
+    )
+    .unwrap();
+    std::fs::write(p.join("tracking.csv"), "t,err_max,err_mean,min_distance\n0,0,0,1\n0.1,0,0,1\n").unwrap();
+    let mut agents = String::from("t,agent,layer,des_x,des_y,des_z,x,y,z,error,w1,w2,w3,w4,thrust\n");
+    for id in 1..=3 {
+        agents.push_str(&format!("0,{id},1,2,2,2,2,2,2,0,620.6,620.6,620.6,620.6,4.59\n"));
+    }
+    std::fs::write(p.join("agents.csv"), agents).unwrap();
+    std::fs::write(
+        p.join("summary.json"),
+        r#"{"lambda":[0.6],"collision_distance":0.6,"faults":[{"target":"leader-2","injected_at":1e6}],
+            "formation":{"agents":[],"triangles":[[1,2,3],[1,2,99]]},
+            "latency_us":{"end_to_end":{"p50":3.5,"max":3.5}}}"#,
+    )
+    .unwrap();
+    let r = figures::render_dir(p, 2).unwrap();
+    let got = names(&r.written);
+    for f in ["alpha", "agent-2", "formation", "safety", "tracking", "latency"] {
+        assert!(got.contains(&format!("{f}.png")), "{f} missing: {got:?}, skipped {:?}", r.skipped);
+        png_size(&p.join(format!("{f}.png")));
+    }
+}

@@ -67,7 +67,7 @@ fn percentile_label(name: &str) -> String {
 
 impl Figure for LatencyFigure<'_> {
     fn size(&self) -> (u32, u32) {
-        (300 + 180 * self.stages.len() as u32, 700)
+        (900.max(300 + 180 * self.stages.len() as u32), 700)
     }
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
@@ -79,18 +79,22 @@ impl Figure for LatencyFigure<'_> {
             .margin(16)
             .x_label_area_size(50)
             .y_label_area_size(90)
-            // An integer range a..b has b − a + 1 segments.
-            .build_cartesian_2d((0..n.saturating_sub(1)).into_segmented(), y0..y1)?;
+            // Stage i sits at x = i; ticks fall on the integers (one per stage).
+            .build_cartesian_2d(-0.5..(n as f64 - 0.5), y0..y1)?;
         let stages = self.stages;
-        let xf = |v: &SegmentValue<usize>| match v {
-            SegmentValue::CenterOf(i) => stages.get(*i).map_or(String::new(), |s| stage_label(&s.stage)),
-            _ => String::new(),
+        let xf = |v: &f64| {
+            let i = v.round();
+            if (v - i).abs() < 1e-6 && i >= 0.0 {
+                stages.get(i as usize).map_or(String::new(), |s| stage_label(&s.stage))
+            } else {
+                String::new()
+            }
         };
         chart
             .configure_mesh()
             .disable_x_mesh()
             .disable_y_mesh()
-            .x_labels(n + 1)
+            .x_labels(n)
             .y_labels(draw::decade_labels(y0, y1))
             .x_label_formatter(&xf)
             .y_label_formatter(&draw::plain_pow10_label)
@@ -101,35 +105,30 @@ impl Figure for LatencyFigure<'_> {
             .light_line_style(RGBColor(235, 235, 235))
             .bold_line_style(RGBColor(205, 205, 205))
             .draw()?;
-        let x_end = SegmentValue::Last;
         for (y, major) in draw::log_grid(y0, y1) {
             let c = if major { RGBColor(205, 205, 205) } else { RGBColor(235, 235, 235) };
-            chart
-                .draw_series(std::iter::once(PathElement::new([(SegmentValue::Exact(0), y), (x_end.clone(), y)], c)))?;
+            chart.draw_series(std::iter::once(PathElement::new([(-0.5, y), (n as f64 - 0.5, y)], c)))?;
         }
         // A grey stem from the smallest to the largest percentile of each stage.
         for (i, s) in stages.iter().enumerate() {
             let logs: Vec<f64> = s.values.iter().filter(|(_, v)| *v > 0.0).map(|(_, v)| v.log10()).collect();
             if let Some((a, b)) = draw::extent(logs) {
-                let x = SegmentValue::CenterOf(i);
+                let x = i as f64;
                 let style = ShapeStyle::from(&RGBColor(190, 190, 190)).stroke_width(3);
-                chart.draw_series(std::iter::once(PathElement::new([(x.clone(), a), (x, b)], style)))?;
+                chart.draw_series(std::iter::once(PathElement::new([(x, a), (x, b)], style)))?;
             }
         }
         for (k, name) in self.names.iter().enumerate() {
             let color = draw::palette(k);
-            let pts: Vec<(SegmentValue<usize>, f64)> = stages
+            let pts: Vec<(f64, f64)> = stages
                 .iter()
                 .enumerate()
                 .filter_map(|(i, s)| {
-                    s.values
-                        .iter()
-                        .find(|(m, v)| m == name && *v > 0.0)
-                        .map(|(_, v)| (SegmentValue::CenterOf(i), v.log10()))
+                    s.values.iter().find(|(m, v)| m == name && *v > 0.0).map(|(_, v)| (i as f64, v.log10()))
                 })
                 .collect();
             // Each dot carries its value, right of the stem.
-            let dot = |p: (SegmentValue<usize>, f64)| {
+            let dot = |p: (f64, f64)| {
                 let v = 10f64.powf(p.1);
                 EmptyElement::at(p)
                     + Circle::new((0, 0), 8, color.filled())
