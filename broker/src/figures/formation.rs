@@ -185,7 +185,10 @@ impl Figure for FormationFigure<'_> {
     }
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
-        let root = root.titled("Desired formation at six times (x–y projection)", draw::font(draw::TITLE))?;
+        let root = root.titled(
+            &format!("Desired formation at {} times (x–y projection)", self.snaps.len()),
+            draw::font(draw::TITLE),
+        )?;
         let (_, h) = root.dim_in_pixel();
         let (main, legend) = root.split_vertically(h.saturating_sub(LEGEND_H));
         let (rows, cols) = self.grid();

@@ -34,8 +34,6 @@ mod tracking;
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
 
-pub use data::Run;
-
 /// DejaVu Sans (Bitstream Vera licence, `assets/fonts/LICENSE-DejaVu.txt`).
 static DEJAVU_SANS: &[u8] = include_bytes!("../../../assets/fonts/DejaVuSans.ttf");
 
@@ -151,7 +149,7 @@ fn register_font() -> Result<(), FigureError> {
 /// malformed input; [`FigureError::Draw`] when writing a figure fails.
 pub fn render_dir(dir: &Path, agent: u32) -> Result<Rendered, FigureError> {
     register_font()?;
-    let run = Run::load(dir)?;
+    let run = data::Run::load(dir)?;
     let mut out = Rendered::default();
     alpha::render(&run, &mut out)?;
     agent::render(&run, agent, &mut out)?;
