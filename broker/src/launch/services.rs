@@ -173,7 +173,8 @@ impl Services {
         let physics_wake = mk(topics::physics_wake(), 1 + SPARE, topo.physics_wakers.len() + SPARE)?;
         let broker_wake = mk(topics::broker_wake(), 1 + SPARE, n + 2 + SPARE)?;
 
-        let plan_sub = plan.subscriber_builder().buffer_size(l.buffer).create().map_err(err("subscribe to the plan"))?;
+        let plan_sub =
+            plan.subscriber_builder().buffer_size(l.buffer).create().map_err(err("subscribe to the plan"))?;
         let telemetry_sub = telemetry
             .subscriber_builder()
             .buffer_size(TELEMETRY_BUFFER)
@@ -211,7 +212,9 @@ impl Services {
     /// Sends a control message to every node and wakes them.
     pub fn send_control(&self, msg: ControlMsg) -> Result<(), ServiceError> {
         self.control_pub.send_copy(msg).map_err(err("send a control message"))?;
-        self.control_notify.notify_with_custom_event_id(EventId::new(events::CONTROL)).map_err(err("notify control"))?;
+        self.control_notify
+            .notify_with_custom_event_id(EventId::new(events::CONTROL))
+            .map_err(err("notify control"))?;
         Ok(())
     }
 
