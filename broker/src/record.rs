@@ -256,6 +256,7 @@ pub struct RunRecorder {
     vehicles: VehicleRecorder,
     dir: PathBuf,
     formation: Value,
+    delta: f64,
 }
 
 impl RunRecorder {
@@ -270,7 +271,7 @@ impl RunRecorder {
         let plan = crate::plan_record::PlanRecorder::create(dir, sc, f, bounds)
             .map_err(|e| RecordError::Io { path: PathBuf::from(&e.path), source: e.source })?;
         let vehicles = VehicleRecorder::create(dir, sc, f, log_hz)?;
-        Ok(Self { plan, vehicles, dir: dir.to_path_buf(), formation: formation_json(f) })
+        Ok(Self { plan, vehicles, dir: dir.to_path_buf(), formation: formation_json(f), delta: sc.safety.delta })
     }
 
     /// Records planner tick k and the vehicles at t_k.
@@ -294,6 +295,8 @@ impl RunRecorder {
         }
         let plan_json = serde_json::to_value(&plan).unwrap_or(Value::Null);
         summary.insert("lambda".into(), json!(plan.lambda));
+        summary.insert("alpha_bounds".into(), json!({ "min": plan.bounds.lower, "max": plan.bounds.upper }));
+        summary.insert("delta".into(), json!(self.delta));
         summary.insert("safety_violations".into(), json!(plan.safety_violations));
         summary.insert("plan".into(), plan_json);
         summary.insert("formation".into(), self.formation);

@@ -268,18 +268,34 @@ impl Info {
         }
         if let Some(x) = field("latency_us") {
             let m = x.as_object().ok_or_else(|| bad("field `latency_us` must be an object".into()))?;
-            let mut stages: Vec<Latency> = Vec::new();
+            // Stages are objects of percentiles; `mlcd run` groups them (`layers.1`, `hop.2`):
+            // a group becomes `layer_1`, `hop_2`, …
+            let mut flat: Vec<(String, String, &serde_json::Map<String, Value>)> = Vec::new();
             for (stage, pct) in m {
                 let p = pct.as_object().ok_or_else(|| bad(format!("field `latency_us.{stage}` must be an object")))?;
+                if p.values().all(Value::is_object) && !p.is_empty() {
+                    let prefix = if stage == "layers" { "layer" } else { stage.as_str() };
+                    for (k, inner) in p {
+                        let q = inner
+                            .as_object()
+                            .ok_or_else(|| bad(format!("field `latency_us.{stage}.{k}` must be an object")))?;
+                        flat.push((format!("{prefix}_{k}"), format!("{stage}.{k}"), q));
+                    }
+                } else {
+                    flat.push((stage.clone(), stage.clone(), p));
+                }
+            }
+            let mut stages: Vec<Latency> = Vec::new();
+            for (stage, path, p) in flat {
                 let mut values = Vec::new();
                 for (name, v) in p {
-                    if v.is_null() {
+                    if v.is_null() || name == "count" || name == "mean" {
                         continue;
                     }
-                    values.push((name.clone(), num(&format!("latency_us.{stage}.{name}"), v)?));
+                    values.push((name.clone(), num(&format!("latency_us.{path}.{name}"), v)?));
                 }
                 values.sort_by_key(|(n, _)| percentile_rank(n));
-                stages.push(Latency { stage: stage.clone(), values });
+                stages.push(Latency { stage, values });
             }
             stages.sort_by_key(|s| stage_rank(&s.stage));
             info.latency = stages;
