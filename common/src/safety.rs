@@ -591,6 +591,12 @@ pub struct Certificate {
     pub triangles: Vec<TriangleCertificate>,
     /// Per boundary leader.
     pub containment: Vec<LeaderContainment>,
+    /// The smallest reference distance over *all* pairs (m) and the agent ids: pairs in
+    /// different cells are not covered by eq. 29 (p_min,j is per cell); the distance monitor
+    /// watches them.
+    pub reference_min_distance: f64,
+    /// The agent ids at `reference_min_distance`.
+    pub reference_min_pair: [u32; 2],
     /// The active constraints of the judged mode.
     pub bounds: AlphaBounds,
     /// The verdict: the configured mode provably keeps agents apart and contained.
@@ -688,8 +694,11 @@ impl Certificate {
                 box_contained,
             });
         }
+        let (rd, ri, rj) = min_distance(&f.reference);
         Ok(Self {
             scenario: sc.scenario.name.clone(),
+            reference_min_distance: rd,
+            reference_min_pair: [f.ids[ri], f.ids[rj]],
             mode: bounds.mode,
             delta: sc.safety.delta,
             epsilon: sc.safety.epsilon,

@@ -92,6 +92,15 @@ pub fn render(c: &Certificate) -> String {
             cert
         );
     }
+    let p_min = c.triangles.iter().map(|t| t.p_min).fold(f64::INFINITY, f64::min);
+    if c.reference_min_distance < p_min {
+        let _ = writeln!(
+            o,
+            "  note: agents {} and {} lie in different cells {:.4} m apart in the reference, closer than any p_min,j; \
+             eq. 29 covers pairs within a cell only, the distance monitor of `mlcd plan`/`sim` watches the rest",
+            c.reference_min_pair[0], c.reference_min_pair[1], c.reference_min_distance
+        );
+    }
     let _ = writeln!(o);
     let _ = writeln!(o, "  containment (α_l ≤ (a_max − 2(δ+ε))/‖a_l0‖):");
     let _ = writeln!(o, "  {:>6}  {:>9}  {:>9}  {:>12}", "leader", "‖a_l0‖", "α bound", "α_max fits");
