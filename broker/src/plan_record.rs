@@ -23,7 +23,7 @@ use std::path::{Path, PathBuf};
 
 /// A file of the record could not be written.
 #[derive(Debug, thiserror::Error)]
-#[error("unable to write {path}: {source}")]
+#[error("unable to write {path}")]
 pub struct RecordError {
     /// The file.
     pub path: String,

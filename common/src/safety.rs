@@ -543,7 +543,7 @@ pub struct TriangleCertificate {
     pub box_safe: bool,
     /// The box rule's bound λ_j / sin θ_j.
     pub box_rule_bound: f64,
-    /// Certified mode: the rule used.
+    /// Certified mode (whether or not it is the judged one): the rule used.
     pub certified_rule: Option<SafetyRule>,
     /// Certified mode: worst σ_min over the certified set projected on (α_l, α_m).
     pub certified_worst_sigma: Option<f64>,
@@ -599,6 +599,11 @@ pub struct Certificate {
     pub reference_min_pair: [u32; 2],
     /// The active constraints of the judged mode.
     pub bounds: AlphaBounds,
+    /// What `certified` mode would enforce (also filled when judging `paper`); `None` with
+    /// [`Certificate::certified_error`] when the certified set is empty.
+    pub certified: Option<AlphaBounds>,
+    /// Why the certified set is empty, if it is.
+    pub certified_error: Option<String>,
     /// The verdict: the configured mode provably keeps agents apart and contained.
     pub provably_safe: bool,
     /// Why not, one line per failure.
@@ -610,6 +615,13 @@ impl Certificate {
     pub fn new(sc: &Scenario, f: &Formation) -> Result<Self, BoundsError> {
         let bounds = AlphaBounds::new(sc, f)?;
         let paper = AlphaBounds::with_mode(sc, f, ConstraintMode::Paper)?;
+        let (certified, certified_error) = match AlphaBounds::with_mode(sc, f, ConstraintMode::Certified) {
+            Ok(b) => match crate::planner::qp::feasible_point(f, &b) {
+                Ok(_) => (Some(b), None),
+                Err(e) => (None, Some(e.0)),
+            },
+            Err(e) => (None, Some(e.0)),
+        };
         let core = f.ids[f.primary[f.n_pl() - 1]];
         let mut reasons = Vec::new();
         let mut triangles = Vec::new();
@@ -628,9 +640,9 @@ impl Certificate {
                     at[1]
                 ));
             }
-            let (mut cw, mut ca) = (None, None);
-            if let Some(rule) = bounds.rules[j] {
-                let (la, ua) = ([bounds.lower[t.l], bounds.upper[t.l]], [bounds.lower[t.m], bounds.upper[t.m]]);
+            let (mut cw, mut ca, mut crule) = (None, None, None);
+            if let Some((cb, rule)) = certified.as_ref().and_then(|cb| cb.rules[j].map(|r| (cb, r))) {
+                let (la, ua) = ([cb.lower[t.l], cb.upper[t.l]], [cb.lower[t.m], cb.upper[t.m]]);
                 let (s, x) = match rule {
                     SafetyRule::BoxRule => worst_sigma_box(la, ua, t.kappa),
                     SafetyRule::Weyl => {
@@ -641,7 +653,7 @@ impl Certificate {
                         worst_sigma_polygon(&poly, t.kappa)
                     }
                 };
-                if s < tol(lam) {
+                if s < tol(lam) && bounds.mode == ConstraintMode::Certified {
                     reasons.push(format!(
                         "triangle {}: the certified set still reaches α_{idl} = {:.4}, α_{idm} = {:.4} with σ_min = \
                          {s:.4} < λ = {lam:.4}",
@@ -652,6 +664,7 @@ impl Certificate {
                 }
                 cw = Some(s);
                 ca = Some(x);
+                crule = Some(rule);
             }
             triangles.push(TriangleCertificate {
                 triangle: j + 1,
@@ -668,7 +681,7 @@ impl Certificate {
                 box_worst_at: at,
                 box_safe,
                 box_rule_bound: lam / t.theta.sin(),
-                certified_rule: bounds.rules[j],
+                certified_rule: crule,
                 certified_worst_sigma: cw,
                 certified_worst_at: ca,
             });
@@ -711,6 +724,8 @@ impl Certificate {
             triangles,
             containment,
             bounds,
+            certified,
+            certified_error,
             provably_safe: reasons.is_empty(),
             reasons,
         })

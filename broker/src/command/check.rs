@@ -92,6 +92,9 @@ pub fn render(c: &Certificate) -> String {
             cert
         );
     }
+    if let Some(e) = &c.certified_error {
+        let _ = writeln!(o, "  certified mode is not available for this scenario: {e}");
+    }
     let p_min = c.triangles.iter().map(|t| t.p_min).fold(f64::INFINITY, f64::min);
     if c.reference_min_distance < p_min {
         let _ = writeln!(
@@ -124,10 +127,35 @@ pub fn render(c: &Certificate) -> String {
         for r in &c.reasons {
             let _ = writeln!(o, "  {r}");
         }
-        if c.mode == mlcd_common::scenario::ConstraintMode::Paper {
+        if c.mode == mlcd_common::scenario::ConstraintMode::Paper && c.certified.is_some() {
             let _ =
                 writeln!(o, "  (hint: `--constraints certified` adds rows that guarantee σ_min ≥ λ_j and containment)");
         }
     }
     o
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mlcd_common::scenario::{self, ConstraintMode};
+
+    #[test]
+    fn helix67_paper_box_table_gives_the_failing_triangles() {
+        let (mut sc, f) = scenario::load(None).expect("loads");
+        let c = Certificate::new(&sc, &f).expect("certificate");
+        let t = render(&c);
+        assert!(t.contains("verdict: NOT provably safe with constraints = paper:"), "{t}");
+        assert!(t.contains("triangle 1: α_1 = 0.6, α_2 = 5 gives σ_min = 0.453 < λ = 0.593"), "{t}");
+        assert!(!t.contains("triangle 2: α"), "{t}");
+        assert!(t.contains("--constraints certified"), "{t}");
+
+        sc.planner.constraints = ConstraintMode::Certified;
+        let c = Certificate::new(&sc, &f).expect("certificate");
+        let t = render(&c);
+        assert!(t.contains("verdict: provably safe with constraints = certified"), "{t}");
+        let json: serde_json::Value = serde_json::to_value(&c).expect("serialises");
+        assert_eq!(json["provably_safe"], serde_json::Value::Bool(true));
+        assert_eq!(json["triangles"].as_array().map(|a| a.len()), Some(6));
+    }
 }

@@ -30,18 +30,19 @@ pub enum PlanError {
     #[error("the α constraints are infeasible: {0}")]
     Bounds(String),
     /// The QP of a tick failed (infeasible, solver failure, non-finite result).
-    #[error("planner tick {k} (t = {t} s): {source}")]
+    #[error("planner tick {k} (t = {t} s) failed")]
     Qp {
         /// Tick.
         k: u64,
         /// Its time (s).
         t: f64,
         /// What clarabel said.
-        source: QpError,
+        #[source]
+        error: QpError,
     },
     /// The QP could not be set up.
-    #[error("unable to set up the planner QP: {0}")]
-    Setup(QpError),
+    #[error("unable to set up the planner QP")]
+    Setup(#[source] QpError),
     /// Ticks must be consecutive after the first.
     #[error("planner ticks must be consecutive: expected tick {expected}, got {got}")]
     OutOfOrder {
@@ -131,7 +132,7 @@ impl Planner {
         let start = Instant::now();
         let res = self.qp.solve(s.pos(), &mut self.out.alpha_qp);
         let solve_us = start.elapsed().as_secs_f64() * 1e6;
-        res.map_err(|source| PlanError::Qp { k, t, source })?;
+        res.map_err(|error| PlanError::Qp { k, t, error })?;
         self.out.alpha_qp[self.core] = 0.0;
         if self.next_k.is_none() {
             for (x, &u) in self.state.iter_mut().zip(&self.out.alpha_qp) {

@@ -95,8 +95,8 @@ impl Prefilter {
         *x = next;
     }
 
-    /// The exact state `τ` seconds after `x` with `u` held (0 ≤ τ, any length): used to
-    /// evaluate the continuous signal inside a tick.
+    /// The exact state `τ` seconds after `x` with `u` held (0 ≤ τ, any length): evaluates the
+    /// continuous signal inside a tick. Computes a matrix exponential per call (not for hot loops).
     pub fn advance(&self, x: &Jet1, u: f64, tau: f64) -> Jet1 {
         let mut out = *x;
         Prefilter::new(self.omega, tau).step(&mut out, u);
