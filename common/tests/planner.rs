@@ -139,6 +139,8 @@ fn qp_solution_satisfies_kkt() {
         for mode in [ConstraintMode::Paper, ConstraintMode::Certified] {
             let b = AlphaBounds::with_mode(&sc, &f, mode).expect("bounds");
             let mut qp = AlphaQp::new(&f, sc.planner.zeta, obj, &b).expect("qp");
+            // Certified rows parallel to the box rows merge into them: 12 rows either way.
+            assert_eq!(qp.m_ineq(), 12, "{mode:?}");
             let mut alpha = vec![0.0; f.n_pl()];
             for &t in &[0.0, 12.5, 100.0, 333.3, 646.4, 999.9] {
                 let s = sc.trajectory.jet(t).pos();
