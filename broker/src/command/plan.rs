@@ -34,7 +34,9 @@ pub fn run(args: &crate::cli::PlanArgs) -> CmdResult {
         _ => CliError::failed(e),
     })?;
     let out = &args.run.out;
-    let mut rec = PlanRecorder::create(out, &sc, &f, planner.bounds()).map_err(CliError::failed)?;
+    // The output directory is the user's choice: failing to create it is bad input.
+    let mut rec = PlanRecorder::create(out, &sc, &f, planner.bounds())
+        .map_err(|e| CliError::bad(anyhow::Error::new(e).context(format!("--out {}", out.display()))))?;
     let ticks = sc.ticks();
     let pb = progress(ticks, "plan");
     for k in 0..ticks {
