@@ -200,6 +200,20 @@ fn infeasible_qp_is_a_typed_error() {
     }
     assert!(alpha.iter().all(|a| a.is_nan()), "a failed solve must not write α");
     assert!(qp::feasible_point(&f, &b).is_err());
+
+    // Through the planner: a typed error naming the tick, and the tick can be retried.
+    let mut p = Planner::with_bounds(&sc, &f, b).expect("planner");
+    for _ in 0..2 {
+        match p.tick(0) {
+            Err(PlanError::Qp { k: 0, t, error: QpError::Infeasible { .. } }) => assert_eq!(t, 0.0),
+            other => panic!("expected PlanError::Qp(Infeasible), got {:?}", other.map(|t| t.k)),
+        }
+    }
+    let e = p
+        .tick(0)
+        .err()
+        .map(|e| format!("{e}: {}", std::error::Error::source(&e).map(|s| s.to_string()).unwrap_or_default()));
+    assert_eq!(e.as_deref(), Some("planner tick 0 (t = 0 s) failed: the QP is infeasible (clarabel status PrimalInfeasible): the α constraints are empty"));
 }
 
 #[test]

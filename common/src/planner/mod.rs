@@ -95,7 +95,19 @@ impl Planner {
     /// Builds the planner of a scenario: the α bounds of its constraint mode, the QP with its
     /// objective, the prefilter of bandwidth `planner.smoothing_bandwidth` at the planner period.
     pub fn new(sc: &Scenario, f: &Formation) -> Result<Planner, PlanError> {
-        let bounds = AlphaBounds::new(sc, f)?;
+        Self::with_bounds(sc, f, AlphaBounds::new(sc, f)?)
+    }
+
+    /// [`Planner::new`] with explicit α constraints instead of those of the scenario's mode
+    /// (for tools and tests that impose their own rows; `bounds.rows` must have n_pl coefficients).
+    pub fn with_bounds(sc: &Scenario, f: &Formation, bounds: AlphaBounds) -> Result<Planner, PlanError> {
+        if let Some(r) = bounds.rows.iter().find(|r| r.coeffs.len() != f.n_pl()) {
+            return Err(PlanError::Bounds(format!(
+                "a row has {} coefficients, the formation has {} primary leaders",
+                r.coeffs.len(),
+                f.n_pl()
+            )));
+        }
         let qp = AlphaQp::new(f, sc.planner.zeta, sc.planner.objective, &bounds).map_err(PlanError::Setup)?;
         let n_pl = f.n_pl();
         Ok(Planner {

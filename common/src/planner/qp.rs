@@ -37,13 +37,13 @@ pub enum QpError {
     #[error("clarabel refused the in-place data update: {0}")]
     Update(String),
     /// The constraints have no solution.
-    #[error("the QP is infeasible (clarabel status {status:?}): the α constraints are empty")]
+    #[error("the QP is infeasible (clarabel status {status}): the α constraints are empty")]
     Infeasible {
         /// Clarabel's status.
         status: String,
     },
     /// The solver stopped without a solution.
-    #[error("clarabel failed: status {status:?} after {iterations} iterations")]
+    #[error("clarabel failed: status {status} after {iterations} iterations")]
     Failed {
         /// Clarabel's status.
         status: String,
