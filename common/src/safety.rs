@@ -417,7 +417,10 @@ impl AlphaBounds {
                     poly = clip(&poly, hp);
                 }
                 let weyl_area = area(&poly);
-                if box_area <= 0.0 && weyl_area <= 0.0 {
+                // Feasibility separately from area, so a degenerate box (α_min = u_l) still works.
+                let box_feasible = r.max(alpha_min) <= ul.min(um);
+                let weyl_feasible = !poly.is_empty();
+                if !box_feasible && !weyl_feasible {
                     let binding = if ul <= um { t.l } else { t.m };
                     let why = if base_upper[binding] < alpha_max { "containment" } else { "α_max" };
                     return Err(BoundsError(format!(
@@ -432,7 +435,7 @@ impl AlphaBounds {
                     )));
                 }
                 // Ties (up to rounding) go to the box rule: it is a per-leader bound.
-                if box_area >= weyl_area * (1.0 - 1e-9) {
+                if box_feasible && (!weyl_feasible || box_area >= weyl_area * (1.0 - 1e-9)) {
                     rules[j] = Some(SafetyRule::BoxRule);
                     for l in [t.l, t.m] {
                         rows.push(AlphaRow {
@@ -469,8 +472,8 @@ impl AlphaBounds {
                     leader: Some(l),
                 });
             }
-            // A box rule is only chosen when its area is positive, i.e. λ/sin θ < u_l, u_m, so every
-            // leader's interval [lower, upper] is non-empty here.
+            // A box rule is only chosen when λ/sin θ ≤ u_l, u_m, so every leader's interval
+            // [lower, upper] is non-empty here; the joint check is `check_bounds`.
         }
         Ok(Self {
             mode,

@@ -357,3 +357,28 @@ fn min_distance_of_the_reference_formation_is_the_smallest_p_min() {
     }
     assert_eq!(d, best);
 }
+
+#[test]
+fn a_degenerate_box_is_certified_when_its_point_is_safe() {
+    // α_min = α_max = 1.0 ≥ λ/sin θ = 0.832: a single point, safe by the box rule.
+    let (sc, f) = helix_with(|t| {
+        t.replace("alpha_min = 0.6", "alpha_min = 1.0")
+            .replace("alpha_max = 5.0", "alpha_max = 1.0")
+            .replace("constraints = \"paper\"", "constraints = \"certified\"")
+    })
+    .expect("a single safe point is a valid α set");
+    let b = AlphaBounds::new(&sc, &f).expect("bounds");
+    assert!(b.rules.iter().all(|r| *r == Some(SafetyRule::BoxRule)));
+    assert!(Certificate::new(&sc, &f).expect("cert").provably_safe);
+    // α = 0.7 for everyone: the box rule fails (0.7 < 0.832) but the Weyl rows hold on the
+    // diagonal (0.7 ≥ λ), so the 45° cells fall back to them.
+    let (sc, f) = helix_with(|t| {
+        t.replace("alpha_min = 0.6", "alpha_min = 0.7")
+            .replace("alpha_max = 5.0", "alpha_max = 0.7")
+            .replace("constraints = \"paper\"", "constraints = \"certified\"")
+    })
+    .expect("a single safe point is a valid α set");
+    let b = AlphaBounds::new(&sc, &f).expect("bounds");
+    assert_eq!(b.rules[0], Some(SafetyRule::Weyl));
+    assert_eq!(b.rules[1], Some(SafetyRule::BoxRule));
+}
