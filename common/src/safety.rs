@@ -417,7 +417,10 @@ impl AlphaBounds {
                     poly = clip(&poly, hp);
                 }
                 let weyl_area = area(&poly);
-                if box_area <= 0.0 && weyl_area <= 0.0 {
+                // Feasibility separately from area, so a degenerate box (α_min = u_l) still works.
+                let box_feasible = r.max(alpha_min) <= ul.min(um);
+                let weyl_feasible = !poly.is_empty();
+                if !box_feasible && !weyl_feasible {
                     let binding = if ul <= um { t.l } else { t.m };
                     let why = if base_upper[binding] < alpha_max { "containment" } else { "α_max" };
                     return Err(BoundsError(format!(
@@ -432,7 +435,7 @@ impl AlphaBounds {
                     )));
                 }
                 // Ties (up to rounding) go to the box rule: it is a per-leader bound.
-                if box_area >= weyl_area * (1.0 - 1e-9) {
+                if box_feasible && (!weyl_feasible || box_area >= weyl_area * (1.0 - 1e-9)) {
                     rules[j] = Some(SafetyRule::BoxRule);
                     for l in [t.l, t.m] {
                         rows.push(AlphaRow {
@@ -469,8 +472,8 @@ impl AlphaBounds {
                     leader: Some(l),
                 });
             }
-            // A box rule is only chosen when its area is positive, i.e. λ/sin θ < u_l, u_m, so every
-            // leader's interval [lower, upper] is non-empty here.
+            // A box rule is only chosen when λ/sin θ ≤ u_l, u_m, so every leader's interval
+            // [lower, upper] is non-empty here; the joint check is `check_bounds`.
         }
         Ok(Self {
             mode,
@@ -543,7 +546,7 @@ pub struct TriangleCertificate {
     pub box_safe: bool,
     /// The box rule's bound λ_j / sin θ_j.
     pub box_rule_bound: f64,
-    /// Certified mode: the rule used.
+    /// Certified mode (whether or not it is the judged one): the rule used.
     pub certified_rule: Option<SafetyRule>,
     /// Certified mode: worst σ_min over the certified set projected on (α_l, α_m).
     pub certified_worst_sigma: Option<f64>,
@@ -591,8 +594,19 @@ pub struct Certificate {
     pub triangles: Vec<TriangleCertificate>,
     /// Per boundary leader.
     pub containment: Vec<LeaderContainment>,
+    /// The smallest reference distance over *all* pairs (m) and the agent ids: pairs in
+    /// different cells are not covered by eq. 29 (p_min,j is per cell); the distance monitor
+    /// watches them.
+    pub reference_min_distance: f64,
+    /// The agent ids at `reference_min_distance`.
+    pub reference_min_pair: [u32; 2],
     /// The active constraints of the judged mode.
     pub bounds: AlphaBounds,
+    /// What `certified` mode would enforce (also filled when judging `paper`); `None` with
+    /// [`Certificate::certified_error`] when the certified set is empty.
+    pub certified: Option<AlphaBounds>,
+    /// Why the certified set is empty, if it is.
+    pub certified_error: Option<String>,
     /// The verdict: the configured mode provably keeps agents apart and contained.
     pub provably_safe: bool,
     /// Why not, one line per failure.
@@ -604,6 +618,13 @@ impl Certificate {
     pub fn new(sc: &Scenario, f: &Formation) -> Result<Self, BoundsError> {
         let bounds = AlphaBounds::new(sc, f)?;
         let paper = AlphaBounds::with_mode(sc, f, ConstraintMode::Paper)?;
+        let (certified, certified_error) = match AlphaBounds::with_mode(sc, f, ConstraintMode::Certified) {
+            Ok(b) => match crate::planner::qp::feasible_point(f, &b) {
+                Ok(_) => (Some(b), None),
+                Err(e) => (None, Some(e.0)),
+            },
+            Err(e) => (None, Some(e.0)),
+        };
         let core = f.ids[f.primary[f.n_pl() - 1]];
         let mut reasons = Vec::new();
         let mut triangles = Vec::new();
@@ -622,9 +643,9 @@ impl Certificate {
                     at[1]
                 ));
             }
-            let (mut cw, mut ca) = (None, None);
-            if let Some(rule) = bounds.rules[j] {
-                let (la, ua) = ([bounds.lower[t.l], bounds.upper[t.l]], [bounds.lower[t.m], bounds.upper[t.m]]);
+            let (mut cw, mut ca, mut crule) = (None, None, None);
+            if let Some((cb, rule)) = certified.as_ref().and_then(|cb| cb.rules[j].map(|r| (cb, r))) {
+                let (la, ua) = ([cb.lower[t.l], cb.upper[t.l]], [cb.lower[t.m], cb.upper[t.m]]);
                 let (s, x) = match rule {
                     SafetyRule::BoxRule => worst_sigma_box(la, ua, t.kappa),
                     SafetyRule::Weyl => {
@@ -635,7 +656,7 @@ impl Certificate {
                         worst_sigma_polygon(&poly, t.kappa)
                     }
                 };
-                if s < tol(lam) {
+                if s < tol(lam) && bounds.mode == ConstraintMode::Certified {
                     reasons.push(format!(
                         "triangle {}: the certified set still reaches α_{idl} = {:.4}, α_{idm} = {:.4} with σ_min = \
                          {s:.4} < λ = {lam:.4}",
@@ -646,6 +667,7 @@ impl Certificate {
                 }
                 cw = Some(s);
                 ca = Some(x);
+                crule = Some(rule);
             }
             triangles.push(TriangleCertificate {
                 triangle: j + 1,
@@ -662,7 +684,7 @@ impl Certificate {
                 box_worst_at: at,
                 box_safe,
                 box_rule_bound: lam / t.theta.sin(),
-                certified_rule: bounds.rules[j],
+                certified_rule: crule,
                 certified_worst_sigma: cw,
                 certified_worst_at: ca,
             });
@@ -688,8 +710,11 @@ impl Certificate {
                 box_contained,
             });
         }
+        let (rd, ri, rj) = min_distance(&f.reference);
         Ok(Self {
             scenario: sc.scenario.name.clone(),
+            reference_min_distance: rd,
+            reference_min_pair: [f.ids[ri], f.ids[rj]],
             mode: bounds.mode,
             delta: sc.safety.delta,
             epsilon: sc.safety.epsilon,
@@ -702,6 +727,8 @@ impl Certificate {
             triangles,
             containment,
             bounds,
+            certified,
+            certified_error,
             provably_safe: reasons.is_empty(),
             reasons,
         })
