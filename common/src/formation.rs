@@ -44,7 +44,8 @@ pub struct Triangle {
     pub p_min_pair: (u32, u32),
     /// θ_j: the angle at the core between a_l0 and a_m0 (rad).
     pub theta: f64,
-    /// κ_j = ‖C diag(−1,1) C⁺‖ = cot(θ_j/2).
+    /// κ_j = cot(θ_j/2). For θ_j ≤ 90° this is ‖C diag(−1,1) C⁺‖; in general that norm is
+    /// max(κ_j, 1/κ_j) (`safety::weyl_constant`).
     pub kappa: f64,
 }
 

@@ -330,8 +330,9 @@ impl Scenario {
         (self.scenario.duration * self.planner.rate_hz - 1e-9).ceil().max(1.0) as u64
     }
 
-    /// Checks numbers and the leader graph. Geometry (cells, degenerate triangles, α bounds
-    /// against the safety parameters) is checked by [`crate::formation::Formation::new`].
+    /// Checks numbers and the leader graph. Geometry (cells, degenerate triangles) is checked
+    /// by [`crate::formation::Formation::new`], and the α bounds against the safety parameters
+    /// by `safety::check_bounds`; [`load`] runs all three.
     pub fn validate(&self) -> Result<(), ScenarioError> {
         self.validate_numbers()?;
         self.validate_graph()
