@@ -4,8 +4,10 @@ use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
 /// The `mlcd` binary of this build: `target/<profile>/mlcd`, next to the test executable's
-/// `deps/` directory. Brought up to date with cargo (same profile) once per test process,
-/// so `cargo test -p mlcd-tests` never runs a stale binary.
+/// `deps/` directory. `cargo test --workspace` builds it (the broker package is under test);
+/// when it is missing (`cargo test -p mlcd-tests` on a fresh tree) it is built here, once.
+/// (It is not rebuilt unconditionally: a plain `cargo build` resolves features without the
+/// dev-dependencies and would relink a different binary on every test run.)
 pub fn mlcd() -> PathBuf {
     static BUILT: std::sync::Once = std::sync::Once::new();
     let exe = std::env::current_exe().unwrap_or_default();
@@ -13,6 +15,9 @@ pub fn mlcd() -> PathBuf {
     let profile_dir = exe.parent().and_then(Path::parent).map(Path::to_path_buf).unwrap_or_default();
     let bin = profile_dir.join("mlcd");
     BUILT.call_once(|| {
+        if bin.exists() {
+            return;
+        }
         let release = profile_dir.file_name().is_some_and(|n| n == "release");
         let mut cmd = Command::new(std::env::var("CARGO").unwrap_or_else(|_| "cargo".into()));
         cmd.args(["build", "-p", "mlcd-broker", "--bin", "mlcd"]);
