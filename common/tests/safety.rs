@@ -165,10 +165,10 @@ fn check_certified_by_svd(f: &Formation, b: &AlphaBounds, seed: u64, samples: us
         }
     };
     for _ in 0..samples {
-        for l in 0..n_pl - 1 {
+        for (a, (lo, hi)) in alpha.iter_mut().zip(b.lower.iter().zip(&b.upper)).take(n_pl - 1) {
             // Bias toward the lower bound where the constraints bind.
             let u = next().powi(3);
-            alpha[l] = b.lower[l] + u * (b.upper[l] - b.lower[l]);
+            *a = lo + u * (hi - lo);
         }
         alpha[n_pl - 1] = 0.0;
         check(&alpha, &mut accepted);
