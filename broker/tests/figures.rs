@@ -195,7 +195,10 @@ fn render_all_writes_every_figure_as_valid_png_and_svg() {
     let svg = |f: &str| std::fs::read_to_string(dir.path().join(format!("{f}.svg"))).unwrap();
     let expect = [
         ("alpha", vec!["t [s]", "α₁", "α₆", "box [0.6, 5]", "kill 3"]),
-        ("agent-67", vec!["x [m]", "ω [rad/s]", "thrust [N]", "desired x", "actual z", "ω₄", "error [m]"]),
+        (
+            "agent-67",
+            vec!["x [m]", "z [m]", "desired (green) vs actual (red)", "ω [rad/s]", "thrust [N]", "ω₄", "error [m]"],
+        ),
         ("formation", vec!["x [m]", "y [m]", "t = 0 s", "t = 999 s", "layer 1: primary leaders", "layer 3"]),
         ("safety", vec!["distance [m]", "collision distance 2ε = 0.600 m", "σ_min(Q₆)", "actual (tracking.csv)"]),
         ("tracking", vec!["tracking error [m]", "max over agents", "log scale", "10⁻¹²"]),
@@ -325,6 +328,11 @@ fn mlcd_report_prints_what_it_wrote_and_exits_by_input() {
     assert_eq!(out.status.code(), Some(2));
     assert!(String::from_utf8_lossy(&out.stderr).contains("does not exist"));
 
+    let empty = tempfile::tempdir().unwrap();
+    let out = Command::new(mlcd).arg("report").arg(empty.path()).output().unwrap();
+    assert_eq!(out.status.code(), Some(2), "an empty directory has nothing to draw");
+    assert!(String::from_utf8_lossy(&out.stderr).contains("holds none of"));
+
     std::fs::write(dir.path().join("agents.csv"), "t,agent\n0,1\nzero,2\n").unwrap();
     let out = Command::new(mlcd).arg("report").arg(dir.path()).output().unwrap();
     assert_eq!(out.status.code(), Some(2));
@@ -348,4 +356,37 @@ fn write_demo_run_for_visual_check() {
     let t0 = std::time::Instant::now();
     let written = figures::render_all(&dir, 67).unwrap();
     eprintln!("rendered {} files in {:.3} s", written.len(), t0.elapsed().as_secs_f64());
+}
+
+#[test]
+fn degenerate_but_valid_inputs_still_render_every_figure() {
+    // One row, constant signals, NaN and inf cells, errors exactly 0, every agent at one
+    // point, a single latency stage, a fault outside the time range.
+    let dir = tempfile::tempdir().unwrap();
+    let p = dir.path();
+    std::fs::write(p.join("alpha.csv"), "t,alpha_1,alpha_2,alpha_3\n5,1,NaN,0\n").unwrap();
+    std::fs::write(
+        p.join("plan.csv"),
+        "t,p_x,p_y,p_z,s_x,s_y,s_z,sigma_1,min_distance\n0,0,0,0,0,0,0,inf,1\n0.1,0,0,0,0,0,0,0.5,1\n",
+    )
+    .unwrap();
+    std::fs::write(p.join("tracking.csv"), "t,err_max,err_mean,min_distance\n0,0,0,1\n0.1,0,0,1\n").unwrap();
+    let mut agents = String::from("t,agent,layer,des_x,des_y,des_z,x,y,z,error,w1,w2,w3,w4,thrust\n");
+    for id in 1..=3 {
+        agents.push_str(&format!("0,{id},1,2,2,2,2,2,2,0,620.6,620.6,620.6,620.6,4.59\n"));
+    }
+    std::fs::write(p.join("agents.csv"), agents).unwrap();
+    std::fs::write(
+        p.join("summary.json"),
+        r#"{"lambda":[0.6],"collision_distance":0.6,"faults":[{"target":"leader-2","injected_at":1e6}],
+            "formation":{"agents":[],"triangles":[[1,2,3],[1,2,99]]},
+            "latency_us":{"end_to_end":{"p50":3.5,"max":3.5}}}"#,
+    )
+    .unwrap();
+    let r = figures::render_dir(p, 2).unwrap();
+    let got = names(&r.written);
+    for f in ["alpha", "agent-2", "formation", "safety", "tracking", "latency"] {
+        assert!(got.contains(&format!("{f}.png")), "{f} missing: {got:?}, skipped {:?}", r.skipped);
+        png_size(&p.join(format!("{f}.png")));
+    }
 }

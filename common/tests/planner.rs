@@ -139,6 +139,8 @@ fn qp_solution_satisfies_kkt() {
         for mode in [ConstraintMode::Paper, ConstraintMode::Certified] {
             let b = AlphaBounds::with_mode(&sc, &f, mode).expect("bounds");
             let mut qp = AlphaQp::new(&f, sc.planner.zeta, obj, &b).expect("qp");
+            // Certified rows parallel to the box rows merge into them: 12 rows either way.
+            assert_eq!(qp.m_ineq(), 12, "{mode:?}");
             let mut alpha = vec![0.0; f.n_pl()];
             for &t in &[0.0, 12.5, 100.0, 333.3, 646.4, 999.9] {
                 let s = sc.trajectory.jet(t).pos();
@@ -198,6 +200,20 @@ fn infeasible_qp_is_a_typed_error() {
     }
     assert!(alpha.iter().all(|a| a.is_nan()), "a failed solve must not write α");
     assert!(qp::feasible_point(&f, &b).is_err());
+
+    // Through the planner: a typed error naming the tick, and the tick can be retried.
+    let mut p = Planner::with_bounds(&sc, &f, b).expect("planner");
+    for _ in 0..2 {
+        match p.tick(0) {
+            Err(PlanError::Qp { k: 0, t, error: QpError::Infeasible { .. } }) => assert_eq!(t, 0.0),
+            other => panic!("expected PlanError::Qp(Infeasible), got {:?}", other.map(|t| t.k)),
+        }
+    }
+    let e = p
+        .tick(0)
+        .err()
+        .map(|e| format!("{e}: {}", std::error::Error::source(&e).map(|s| s.to_string()).unwrap_or_default()));
+    assert_eq!(e.as_deref(), Some("planner tick 0 (t = 0 s) failed: the QP is infeasible (clarabel status PrimalInfeasible): the α constraints are empty"));
 }
 
 #[test]

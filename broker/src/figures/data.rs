@@ -36,22 +36,22 @@ impl Table {
         let header = rdr.headers().map_err(|e| err(csv_line(&e), format!("unreadable header: {e}")))?.clone();
         let names: Vec<String> = header.iter().map(str::to_string).collect();
         for (i, n) in names.iter().enumerate() {
-            if n.is_empty() && !(names.len() == 1) {
+            if n.is_empty() {
                 return Err(err(1, format!("header column {} has no name", i + 1)));
             }
             if names[..i].contains(n) {
                 return Err(err(1, format!("header names column `{n}` twice")));
             }
         }
-        let names = if names.len() == 1 && names[0].is_empty() { Vec::new() } else { names };
         let mut cols = vec![Vec::new(); names.len()];
         for rec in rdr.records() {
             let rec = rec.map_err(|e| err(csv_line(&e), csv_message(&e)))?;
             let line = rec.position().map_or(0, |p| p.line());
-            for (c, cell) in rec.iter().enumerate() {
+            // The reader rejects rows whose length differs from the header's.
+            for ((cell, name), col) in rec.iter().zip(&names).zip(&mut cols) {
                 let v: f64 =
-                    cell.parse().map_err(|_| err(line, format!("column `{}`: `{cell}` is not a number", names[c])))?;
-                cols[c].push(v);
+                    cell.parse().map_err(|_| err(line, format!("column `{name}`: `{cell}` is not a number")))?;
+                col.push(v);
             }
         }
         Ok(Table { path: path.to_path_buf(), names, cols })
@@ -268,18 +268,34 @@ impl Info {
         }
         if let Some(x) = field("latency_us") {
             let m = x.as_object().ok_or_else(|| bad("field `latency_us` must be an object".into()))?;
-            let mut stages: Vec<Latency> = Vec::new();
+            // Stages are objects of percentiles; `mlcd run` groups them (`layers.1`, `hop.2`):
+            // a group becomes `layer_1`, `hop_2`, …
+            let mut flat: Vec<(String, String, &serde_json::Map<String, Value>)> = Vec::new();
             for (stage, pct) in m {
                 let p = pct.as_object().ok_or_else(|| bad(format!("field `latency_us.{stage}` must be an object")))?;
+                if p.values().all(Value::is_object) && !p.is_empty() {
+                    let prefix = if stage == "layers" { "layer" } else { stage.as_str() };
+                    for (k, inner) in p {
+                        let q = inner
+                            .as_object()
+                            .ok_or_else(|| bad(format!("field `latency_us.{stage}.{k}` must be an object")))?;
+                        flat.push((format!("{prefix}_{k}"), format!("{stage}.{k}"), q));
+                    }
+                } else {
+                    flat.push((stage.clone(), stage.clone(), p));
+                }
+            }
+            let mut stages: Vec<Latency> = Vec::new();
+            for (stage, path, p) in flat {
                 let mut values = Vec::new();
                 for (name, v) in p {
-                    if v.is_null() {
+                    if v.is_null() || name == "count" || name == "mean" {
                         continue;
                     }
-                    values.push((name.clone(), num(&format!("latency_us.{stage}.{name}"), v)?));
+                    values.push((name.clone(), num(&format!("latency_us.{path}.{name}"), v)?));
                 }
                 values.sort_by_key(|(n, _)| percentile_rank(n));
-                stages.push(Latency { stage: stage.clone(), values });
+                stages.push(Latency { stage, values });
             }
             stages.sort_by_key(|s| stage_rank(&s.stage));
             info.latency = stages;
@@ -402,6 +418,17 @@ mod tests {
         let t = Table::parse(Path::new("a.csv"), "").unwrap();
         assert_eq!(t.rows(), 0);
         assert!(t.col("t").is_none());
+        let t = Table::parse(Path::new("a.csv"), "t,alpha_1\n").unwrap();
+        assert_eq!(t.rows(), 0);
+        assert_eq!(t.col("t"), Some(&[][..]));
+    }
+
+    #[test]
+    fn header_without_names_or_with_duplicates_is_an_error() {
+        for text in ["t,,x\n0,1,2\n", ",\n1,2\n", "t,t\n0,1\n"] {
+            let e = Table::parse(Path::new("a.csv"), text).unwrap_err();
+            assert!(e.to_string().starts_with("a.csv:"), "{e}");
+        }
     }
 
     #[test]
