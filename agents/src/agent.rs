@@ -9,6 +9,7 @@
 //! it bit for bit. The agent publishes its jet on its own service and notifies only the
 //! agents (and physics) whose inputs its publication completes (see [`Topology`]).
 
+use crate::barrier::TickBarrier;
 use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec, Topology};
 use iceoryx2::port::notifier::Notifier;
@@ -88,9 +89,15 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     for &w in &topo.wakees[i] {
         notify.push(ipc::notifier(&node, &topics::agent_wake(f.ids[w]))?);
     }
-    if topo.physics_wakers.contains(&i) {
-        notify.push(ipc::notifier(&node, &topics::physics_wake())?);
-    }
+    // A leaf rings physics only when it is the last leaf of the tick (see `barrier`).
+    let leaves = topo.physics_wakers.len() as u64;
+    let physics = if topo.physics_wakers.contains(&i) {
+        let b = TickBarrier::open(&spec.namespace)
+            .map_err(|e| NodeError::Setup { node: me.clone(), what: format!("open the tick barrier: {e}") })?;
+        Some((ipc::notifier(&node, &topics::physics_wake())?, b))
+    } else {
+        None
+    };
     if spec.poll {
         notify.clear(); // pollers look without being told; keep no notifier in the hot path
     }
@@ -125,13 +132,13 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                 if lockstep {
                     while let Some(m) = plan.queue.pop_front() {
                         let jet = step.from_plan(&f, &m);
-                        publish(&publisher, &notify, &me, &m_header(&m), id, 0, &jet)?;
+                        publish(&publisher, &notify, &physics, next, leaves, spec.poll, &me, &m_header(&m), id, 0, &jet)?;
                         next = m.tick + 1;
                         prof.ticks += 1;
                     }
                 } else if let Some(m) = plan.newest.filter(|m| m.tick >= next) {
                     let jet = step.from_plan(&f, &m);
-                    publish(&publisher, &notify, &me, &m_header(&m), id, 0, &jet)?;
+                    publish(&publisher, &notify, &physics, next, leaves, spec.poll, &me, &m_header(&m), id, 0, &jet)?;
                     next = m.tick + 1;
                     prof.ticks += 1;
                 }
@@ -146,7 +153,7 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                         let msgs: Vec<JetMsg> = leaders.iter_mut().filter_map(|l| l.queue.pop_front()).collect();
                         let jet = step.from_leaders(&f, msgs.iter().map(|m| m.jet3()));
                         let h = Header { tick: next, t: msgs[0].t, origin_ns: msgs[0].origin_ns };
-                        publish(&publisher, &notify, &me, &h, id, 0, &jet)?;
+                        publish(&publisher, &notify, &physics, next, leaves, spec.poll, &me, &h, id, 0, &jet)?;
                         next += 1;
                         prof.ticks += 1;
                     }
@@ -187,7 +194,7 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                                 prof.stale += 1;
                             }
                             let h = Header { tick: target, t: lead.t, origin_ns: lead.origin_ns };
-                            publish(&publisher, &notify, &me, &h, id, flag, &jet)?;
+                            publish(&publisher, &notify, &physics, next, leaves, spec.poll, &me, &h, id, flag, &jet)?;
                             next = target + 1;
                             first_seen_ns = None;
                             prof.ticks += 1;
@@ -214,9 +221,14 @@ fn m_header(m: &PlanMsg) -> Header {
     Header { tick: m.tick, t: m.t, origin_ns: m.origin_ns }
 }
 
+#[allow(clippy::too_many_arguments)]
 fn publish(
     publisher: &iceoryx2::port::publisher::Publisher<Svc, JetMsg, ()>,
     notify: &[Notifier<Svc>],
+    physics: &Option<(Notifier<Svc>, TickBarrier)>,
+    from: u64,
+    leaves: u64,
+    poll: bool,
     me: &str,
     h: &Header,
     id: u32,
@@ -235,6 +247,11 @@ fn publish(
     publisher.send_copy(msg).map_err(ipc::ipc_err(me, "publish my desired jet"))?;
     for n in notify {
         n.notify_with_custom_event_id(EventId::new(events::DATA)).map_err(ipc::ipc_err(me, "notify a follower"))?;
+    }
+    if let Some((n, barrier)) = physics {
+        if barrier.arrive_range(from, h.tick, leaves) && !poll {
+            n.notify_with_custom_event_id(EventId::new(events::DATA)).map_err(ipc::ipc_err(me, "notify physics"))?;
+        }
     }
     Ok(())
 }

@@ -10,6 +10,7 @@
 #![warn(missing_docs)]
 
 pub mod agent;
+pub mod barrier;
 pub mod ipc;
 pub mod physics;
 pub mod planner;
