@@ -117,11 +117,18 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     let mut next: u64 = 0; // the next tick to publish
     let mut first_seen_ns: Option<u64> = None; // realtime: when an input of tick `next` (or later) arrived
     let end = loop {
-        if ipc::wait_once(&node, &ws, spec.poll, None, stop, &mut prof)? == Woke::Terminate {
+        let (woke, control) = ipc::wait_watching(&node, &ws, spec.poll, None, stop, &mut prof, |id| {
+            id.has_event_from(&_g_ctl) || id.has_event_from(&_g_safety)
+        })?;
+        if woke == Woke::Terminate {
             break "terminated";
         }
         wake.try_wait(|_| {}).map_err(ipc::ipc_err(&me, "drain my wake-up listener"))?;
-        ctl.poll(&ctl_listener, &me)?;
+        // Control only when its listener or the safety interval fired (or every spin when
+        // polling): it costs a syscall, and the hot path wakes once per tick.
+        if control || spec.poll {
+            ctl.poll(&ctl_listener, &me)?;
+        }
         if ctl.stop {
             break if next >= spec.ticks { "done" } else { "stopped" };
         }
@@ -132,7 +139,19 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                 if lockstep {
                     while let Some(m) = plan.queue.pop_front() {
                         let jet = step.from_plan(&f, &m);
-                        publish(&publisher, &notify, &physics, next, leaves, spec.poll, &me, &m_header(&m), id, 0, &jet)?;
+                        publish(
+                            &publisher,
+                            &notify,
+                            &physics,
+                            next,
+                            leaves,
+                            spec.poll,
+                            &me,
+                            &m_header(&m),
+                            id,
+                            0,
+                            &jet,
+                        )?;
                         next = m.tick + 1;
                         prof.ticks += 1;
                     }

@@ -71,10 +71,10 @@ pub enum NodeError {
     },
 }
 
-/// Maps an iceoryx2 error to [`NodeError::Ipc`].
-pub fn ipc_err<E: Debug>(node: &str, what: impl std::fmt::Display) -> impl FnOnce(E) -> NodeError + '_ {
-    let what = what.to_string();
-    move |e| NodeError::Ipc { node: node.to_string(), what, reason: format!("{e:?}") }
+/// Maps an iceoryx2 error to [`NodeError::Ipc`]. The message is only formatted when there
+/// is an error: this sits on every receive of the hot loop.
+pub fn ipc_err<'a, E: Debug, D: std::fmt::Display + 'a>(node: &'a str, what: D) -> impl FnOnce(E) -> NodeError + 'a {
+    move |e| NodeError::Ipc { node: node.to_string(), what: what.to_string(), reason: format!("{e:?}") }
 }
 
 /// A stop request from the broker in thread mode (process mode uses SIGTERM/SIGINT, which
@@ -324,31 +324,47 @@ pub fn wait_once(
     stop: &StopFlag,
     prof: &mut Profile,
 ) -> Result<Woke, NodeError> {
+    wait_watching(node, ws, poll, timeout, stop, prof, |_| false).map(|(w, _)| w)
+}
+
+/// [`wait_once`] that also says whether a `watched` attachment (the control listener, the
+/// safety interval) fired, so the hot path polls control only when needed.
+pub fn wait_watching(
+    node: &Node<Svc>,
+    ws: &WaitSet<Svc>,
+    poll: bool,
+    timeout: Option<Duration>,
+    stop: &StopFlag,
+    prof: &mut Profile,
+    watched: impl Fn(&WaitSetAttachmentId<Svc>) -> bool,
+) -> Result<(Woke, bool), NodeError> {
     if stop.is_set() {
-        return Ok(Woke::Terminate);
+        return Ok((Woke::Terminate, true));
     }
     let t0 = mlcd_common::wire::monotonic_ns();
     let timeout = if poll { Duration::ZERO } else { timeout.unwrap_or(Duration::MAX) };
+    let mut fired = false;
     let r = ws
-        .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, timeout)
+        .wait_and_process_once_with_timeout(
+            |id| {
+                fired |= watched(&id);
+                CallbackProgression::Continue
+            },
+            timeout,
+        )
         .map_err(ipc_err(node.name().as_str(), "wait on the WaitSet"))?;
     prof.wait_ns += mlcd_common::wire::monotonic_ns() - t0;
     prof.wakeups += 1;
     if stop.is_set() {
-        return Ok(Woke::Terminate);
+        return Ok((Woke::Terminate, true));
     }
-    match r {
-        WaitSetRunResult::TerminationRequest => Ok(Woke::Terminate),
-        WaitSetRunResult::Interrupt => {
-            // EINTR: a termination signal, or an unrelated one. iceoryx2 tells which.
-            if node.wait(Duration::ZERO).is_err() {
-                Ok(Woke::Terminate)
-            } else {
-                Ok(Woke::Look)
-            }
-        }
-        _ => Ok(Woke::Look),
-    }
+    let woke = match r {
+        WaitSetRunResult::TerminationRequest => Woke::Terminate,
+        // EINTR: a termination signal, or an unrelated one. iceoryx2 tells which.
+        WaitSetRunResult::Interrupt if node.wait(Duration::ZERO).is_err() => Woke::Terminate,
+        _ => Woke::Look,
+    };
+    Ok((woke, fired))
 }
 
 pub use iceoryx2::waitset::WaitSetRunResult;

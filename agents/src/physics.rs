@@ -58,12 +58,19 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let mut wakeups_this_tick = 0u32;
     let mut first_seen_ns: Option<u64> = None;
     let end = loop {
-        if ipc::wait_once(&node, &ws, spec.poll, None, stop, &mut prof)? == Woke::Terminate {
+        let (woke, control) = ipc::wait_watching(&node, &ws, spec.poll, None, stop, &mut prof, |id| {
+            id.has_event_from(&_g2) || id.has_event_from(&_g3)
+        })?;
+        if woke == Woke::Terminate {
             break "terminated";
         }
         wakeups_this_tick += 1;
         wake.try_wait(|_| {}).map_err(ipc::ipc_err(&me, "drain my listener"))?;
-        ctl.poll(&ctl_listener, &me)?;
+        // Control only when its listener or the safety interval fired (or every spin when
+        // polling): it costs a syscall, and the hot path wakes once per tick.
+        if control || spec.poll {
+            ctl.poll(&ctl_listener, &me)?;
+        }
         if ctl.stop {
             break if next >= spec.ticks { "done" } else { "stopped" };
         }
