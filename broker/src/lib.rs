@@ -13,5 +13,6 @@ pub mod error;
 pub mod exit_codes;
 pub mod figures;
 pub mod launch;
+pub mod output;
 pub mod plan_record;
 pub mod record;

@@ -17,23 +17,10 @@ use mlcd_common::planner::PlanTick;
 use mlcd_common::safety::{self, AlphaBounds, SIGMA_RTOL};
 use mlcd_common::scenario::Scenario;
 use serde::{Deserialize, Serialize};
-use std::fs::File;
-use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-/// A file of the record could not be written.
-#[derive(Debug, thiserror::Error)]
-#[error("unable to write {path}")]
-pub struct RecordError {
-    /// The file.
-    pub path: String,
-    /// Why.
-    pub source: std::io::Error,
-}
-
-fn io_err(path: &Path) -> impl FnOnce(std::io::Error) -> RecordError + '_ {
-    move |source| RecordError { path: path.display().to_string(), source }
-}
+pub use crate::output::RecordError;
+use crate::output::{io_err, Pending};
 
 /// Percentiles of the solve times (µs).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -107,50 +94,6 @@ pub struct TickSafety {
     pub pair: (usize, usize),
     /// True when some triangle's σ_min < λ_j.
     pub violated: bool,
-}
-
-struct Pending {
-    tmp: PathBuf,
-    path: PathBuf,
-    w: Option<BufWriter<File>>,
-}
-
-impl Pending {
-    fn create(dir: &Path, name: &str) -> Result<Self, RecordError> {
-        let path = dir.join(name);
-        let tmp = dir.join(format!("{name}.tmp"));
-        if path.exists() {
-            std::fs::remove_file(&path).map_err(io_err(&path))?;
-        }
-        let f = File::create(&tmp).map_err(io_err(&tmp))?;
-        Ok(Self { tmp, path, w: Some(BufWriter::new(f)) })
-    }
-    fn line(&mut self, line: &str) -> Result<(), RecordError> {
-        match self.w.as_mut() {
-            Some(w) => writeln!(w, "{line}").map_err(io_err(&self.tmp)),
-            None => Err(RecordError {
-                path: self.path.display().to_string(),
-                source: std::io::Error::other("the file was already completed"),
-            }),
-        }
-    }
-    fn commit(&mut self) -> Result<(), RecordError> {
-        if let Some(w) = self.w.take() {
-            let f = w
-                .into_inner()
-                .map_err(|e| RecordError { path: self.tmp.display().to_string(), source: e.into_error() })?;
-            f.sync_all().map_err(io_err(&self.tmp))?;
-        }
-        std::fs::rename(&self.tmp, &self.path).map_err(io_err(&self.path))
-    }
-}
-
-impl Drop for Pending {
-    fn drop(&mut self) {
-        if self.tmp.exists() {
-            let _ = std::fs::remove_file(&self.tmp);
-        }
-    }
 }
 
 /// Writes the planner record of a run, tick by tick, and aggregates `plan.json`.
@@ -302,11 +245,9 @@ impl PlanRecorder {
         sm.violation_fraction = if sm.ticks == 0 { 0.0 } else { sm.safety_violations as f64 / sm.ticks as f64 };
         self.alpha_csv.commit()?;
         self.plan_csv.commit()?;
-        let mut json = Pending::create(&self.dir, "plan.json")?;
         let text = serde_json::to_string_pretty(&self.summary)
-            .map_err(|e| RecordError { path: json.path.display().to_string(), source: e.into() })?;
-        json.line(&text)?;
-        json.commit()?;
+            .map_err(|e| RecordError { path: self.dir.join("plan.json").display().to_string(), source: e.into() })?;
+        crate::output::write_atomic(&self.dir, "plan.json", &text)?;
         Ok(self.summary)
     }
 }

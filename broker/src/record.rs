@@ -11,63 +11,10 @@ use mlcd_common::scenario::Scenario;
 use mlcd_common::telemetry::TickRecord;
 use serde_json::{json, Value};
 use std::collections::BTreeSet;
-use std::fs::File;
-use std::io::{BufWriter, Write};
 use std::path::{Path, PathBuf};
 
-/// Why a run's files could not be written.
-#[derive(Debug, thiserror::Error)]
-pub enum RecordError {
-    /// An output file could not be created or written.
-    #[error("unable to write {path}: {source}")]
-    Io {
-        /// The file.
-        path: PathBuf,
-        /// Why.
-        source: std::io::Error,
-    },
-}
-
-/// A CSV file written to `<name>.tmp` and renamed into place by [`Staged::commit`].
-pub struct Staged {
-    tmp: PathBuf,
-    path: PathBuf,
-    out: BufWriter<File>,
-}
-
-impl Staged {
-    /// Creates `dir/name.tmp`.
-    pub fn create(dir: &Path, name: &str) -> Result<Self, RecordError> {
-        let path = dir.join(name);
-        let tmp = dir.join(format!("{name}.tmp"));
-        let f = File::create(&tmp).map_err(|source| RecordError::Io { path: tmp.clone(), source })?;
-        Ok(Self { tmp, path, out: BufWriter::with_capacity(1 << 16, f) })
-    }
-
-    /// Appends one line (the newline is added).
-    pub fn line(&mut self, args: std::fmt::Arguments<'_>) -> Result<(), RecordError> {
-        self.out
-            .write_fmt(args)
-            .and_then(|_| self.out.write_all(b"\n"))
-            .map_err(|source| RecordError::Io { path: self.tmp.clone(), source })
-    }
-
-    /// Flushes and renames into place.
-    pub fn commit(mut self) -> Result<PathBuf, RecordError> {
-        self.out.flush().map_err(|source| RecordError::Io { path: self.tmp.clone(), source })?;
-        std::fs::rename(&self.tmp, &self.path).map_err(|source| RecordError::Io { path: self.path.clone(), source })?;
-        Ok(self.path)
-    }
-}
-
-/// Writes `text` to `dir/name` through a temporary file.
-pub fn write_atomic(dir: &Path, name: &str, text: &str) -> Result<PathBuf, RecordError> {
-    let path = dir.join(name);
-    let tmp = dir.join(format!("{name}.tmp"));
-    std::fs::write(&tmp, text).map_err(|source| RecordError::Io { path: tmp.clone(), source })?;
-    std::fs::rename(&tmp, &path).map_err(|source| RecordError::Io { path: path.clone(), source })?;
-    Ok(path)
-}
+use crate::output::Pending;
+pub use crate::output::{write_atomic, RecordError};
 
 /// `{min, max}` accumulator.
 #[derive(Debug, Clone, Copy)]
@@ -93,8 +40,8 @@ impl Range {
 pub struct VehicleRecorder {
     ids: Vec<u32>,
     layers: Vec<u32>,
-    tracking: Staged,
-    agents: Staged,
+    tracking: Pending,
+    agents: Pending,
     log_every: u64,
     collision_distance: f64,
     a_max: f64,
@@ -114,10 +61,10 @@ pub struct VehicleRecorder {
 impl VehicleRecorder {
     /// Opens `tracking.csv` and `agents.csv` in `dir`.
     pub fn create(dir: &Path, sc: &Scenario, f: &Formation, log_hz: f64) -> Result<Self, RecordError> {
-        let mut tracking = Staged::create(dir, "tracking.csv")?;
-        tracking.line(format_args!("t,err_max,err_mean,min_distance"))?;
-        let mut agents = Staged::create(dir, "agents.csv")?;
-        agents.line(format_args!("t,agent,layer,des_x,des_y,des_z,x,y,z,error,w1,w2,w3,w4,thrust"))?;
+        let mut tracking = Pending::create(dir, "tracking.csv")?;
+        tracking.line(&format!("t,err_max,err_mean,min_distance"))?;
+        let mut agents = Pending::create(dir, "agents.csv")?;
+        agents.line(&format!("t,agent,layer,des_x,des_y,des_z,x,y,z,error,w1,w2,w3,w4,thrust"))?;
         let log_every = (sc.planner.rate_hz / log_hz).round().max(1.0) as u64;
         Ok(Self {
             ids: f.ids.clone(),
@@ -144,7 +91,7 @@ impl VehicleRecorder {
     /// Records one tick; `s` is the team's desired centre s(t_k) (the containment ball's centre).
     pub fn record(&mut self, r: &TickRecord, s: &Jet3) -> Result<(), RecordError> {
         self.ticks += 1;
-        self.tracking.line(format_args!("{},{:e},{:e},{}", r.t, r.err_max, r.err_mean, r.min_distance))?;
+        self.tracking.line(&format!("{},{:e},{:e},{}", r.t, r.err_max, r.err_mean, r.min_distance))?;
         if r.min_distance < self.min_distance {
             self.min_distance = r.min_distance;
             self.min_pair = (self.ids[r.min_pair.0 as usize], self.ids[r.min_pair.1 as usize]);
@@ -173,7 +120,7 @@ impl VehicleRecorder {
                 self.containment_violations += 1;
             }
             if log {
-                self.agents.line(format_args!(
+                self.agents.line(&format!(
                     "{},{},{},{:.6},{:.6},{:.6},{:.6},{:.6},{:.6},{:.3e},{:.4},{:.4},{:.4},{:.4},{:.6}",
                     r.t,
                     self.ids[i],
@@ -268,23 +215,21 @@ impl RunRecorder {
         bounds: &mlcd_common::safety::AlphaBounds,
         log_hz: f64,
     ) -> Result<Self, RecordError> {
-        let plan = crate::plan_record::PlanRecorder::create(dir, sc, f, bounds)
-            .map_err(|e| RecordError::Io { path: PathBuf::from(&e.path), source: e.source })?;
+        let plan = crate::plan_record::PlanRecorder::create(dir, sc, f, bounds)?;
         let vehicles = VehicleRecorder::create(dir, sc, f, log_hz)?;
         Ok(Self { plan, vehicles, dir: dir.to_path_buf(), formation: formation_json(f), delta: sc.safety.delta })
     }
 
     /// Records planner tick k and the vehicles at t_k.
     pub fn record(&mut self, plan: &mlcd_common::planner::PlanTick, tick: &TickRecord) -> Result<(), RecordError> {
-        self.plan.record(plan).map_err(|e| RecordError::Io { path: PathBuf::from(&e.path), source: e.source })?;
+        self.plan.record(plan)?;
         self.vehicles.record(tick, &plan.s)
     }
 
     /// Commits every file and writes `summary.json` = `head` (mode, timing, …) + the planner's
     /// figures + the vehicles' figures. Returns the summary.
     pub fn finish(self, head: Value) -> Result<Value, RecordError> {
-        let plan =
-            self.plan.finish().map_err(|e| RecordError::Io { path: PathBuf::from(&e.path), source: e.source })?;
+        let plan = self.plan.finish()?;
         let vehicles = self.vehicles.finish()?;
         let mut summary = match head {
             Value::Object(m) => m,
