@@ -351,14 +351,7 @@ fn fly(
     let mut stale_total = 0u64;
     let mut dropped_telemetry = 0u64;
     let bar = if opts.progress && failure.is_none() && !interrupted {
-        let b = indicatif::ProgressBar::new(planned);
-        b.set_style(
-            indicatif::ProgressStyle::with_template(
-                "{elapsed_precise} [{bar:40}] {pos}/{len} ticks {per_sec} eta {eta}",
-            )
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar()),
-        );
-        Some(b)
+        Some(super::plan::progress(planned, &format!("run ({}, {})", opts.mode.name(), opts.clock.name())))
     } else {
         None
     };
