@@ -10,20 +10,18 @@
 //! agents (and physics) whose inputs its publication completes (see [`Topology`]).
 
 use crate::barrier::TickBarrier;
+use crate::fault::{self, Seen, SourceState};
 use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc, Woke};
-use crate::spec::{Clock, NodeKind, RunSpec, Topology};
+use crate::spec::{Clock, NodeKind, RunSpec, Topology, REJOIN_ENV};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet3;
 use mlcd_common::naming::topics;
-use mlcd_common::wire::{flags, monotonic_ns, JetMsg, PlanMsg};
+use mlcd_common::faults::{reweight, FaultPolicy};
+use mlcd_common::planner::Prefilter;
+use mlcd_common::wire::{control, flags, monotonic_ns, JetMsg, PlanMsg};
 use std::time::Duration;
-
-enum Inputs {
-    Plan(Box<Inbox<PlanMsg>>),
-    Leaders(Vec<Inbox<JetMsg>>),
-}
 
 /// The pure part of an agent: its jet of a tick from its inputs.
 pub struct AgentStep {
@@ -55,7 +53,77 @@ impl AgentStep {
     }
 }
 
+/// The wake-up wiring of an agent under the current set of dead agents: whom it notifies,
+/// whether it rings physics (and through which barrier), how many leaves there are.
+struct Wiring {
+    notify: Vec<(usize, Notifier<Svc>)>,
+    physics: Option<(Notifier<Svc>, TickBarrier)>,
+    leaves: u64,
+    orphan: bool,
+}
+
+impl Wiring {
+    fn build(
+        node: &Node<Svc>,
+        spec: &RunSpec,
+        f: &Formation,
+        i: usize,
+        dead: &[bool],
+        old: Option<Wiring>,
+    ) -> Result<Wiring, NodeError> {
+        let me = node.name().as_str().to_string();
+        let topo = Topology::live(f, dead);
+        let mut old_notify = old.as_ref().map(|w| Vec::from_iter(w.notify.iter().map(|(d, _)| *d))).unwrap_or_default();
+        let (mut keep, mut old_physics) = match old {
+            Some(w) => (w.notify, w.physics),
+            None => (Vec::new(), None),
+        };
+        let mut notify = Vec::new();
+        if !spec.poll {
+            for &w in &topo.wakees[i] {
+                if let Some(pos) = old_notify.iter().position(|&d| d == w) {
+                    old_notify.remove(pos);
+                    let k = keep.iter().position(|(d, _)| *d == w).unwrap_or(0);
+                    notify.push(keep.swap_remove(k));
+                } else {
+                    notify.push((w, ipc::notifier(node, &topics::agent_wake(f.ids[w]))?));
+                }
+            }
+        }
+        let physics = if topo.physics_wakers.contains(&i) {
+            match old_physics.take() {
+                Some(p) => Some(p),
+                None => {
+                    let b = TickBarrier::open(&spec.namespace)
+                        .map_err(|e| NodeError::Setup { node: me.clone(), what: format!("open the tick barrier: {e}") })?;
+                    Some((ipc::notifier(node, &topics::physics_wake())?, b))
+                }
+            }
+        } else {
+            None
+        };
+        let orphan = f.alpha_index[i].is_none() && topo.wakers[i].is_empty();
+        Ok(Wiring { notify, physics, leaves: topo.physics_wakers.len() as u64, orphan })
+    }
+}
+
+/// One leader input of a led agent: its inbox and its fault state.
+struct Lead {
+    inbox: Inbox<JetMsg>,
+    dense: usize,
+    state: SourceState,
+}
+
 /// Runs agent `id` until the broker stops the run (or a termination request arrives).
+///
+/// Faults (issue 5): the broker announces dead agents and the dead planner on the control
+/// channel. A led agent then replaces a dead leader's missing ticks by the policy — `hold`
+/// and `restart`: the leader's ghost ([`SourceState::ghost`]) with the row's β; `reweight`:
+/// β renormalised over the live leaders ([`mlcd_common::faults::reweight`]) — and stops
+/// waiting for it, so a lockstep tick never deadlocks on a dead leader. Wake-ups are rewired
+/// ([`Topology::live`]). A realtime primary leader whose plan is a deadline late holds α:
+/// it continues the prefilter with the last QP output, `x ← Φ x + Γ u_last`, and s(t_k)
+/// from the trajectory, until a (restarted) planner publishes again.
 pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeError> {
     let kind = NodeKind::Agent(id);
     let me = kind.node_name();
@@ -63,10 +131,12 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     let Some(&i) = f.index.get(&id) else {
         return Err(NodeError::Setup { node: me, what: format!("agent {id} is not in the scenario") });
     };
-    let topo = Topology::new(&f);
+    let rejoin = std::env::var_os(REJOIN_ENV).is_some();
     let node = ipc::create_node(spec, kind)?;
     let buffer = spec.limits.buffer;
     let lockstep = spec.clock == Clock::Lockstep;
+    let period_s = 1.0 / spec.scenario.planner.rate_hz;
+    let omega = spec.scenario.planner.smoothing_bandwidth;
 
     let desired = node
         .service_builder(&topics::desired(id))
@@ -74,33 +144,24 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
         .open()
         .map_err(ipc::ipc_err(&me, "open my desired-jet service"))?;
     let publisher = desired.publisher_builder().create().map_err(ipc::ipc_err(&me, "publish my desired jet"))?;
-    let mut inputs = if f.alpha_index[i].is_some() {
-        Inputs::Plan(Box::new(Inbox::open(&node, &topics::plan(), "planner".into(), buffer)?))
-    } else {
-        let mut v = Vec::new();
-        for &j in &f.rows[i].leaders {
-            let lid = f.ids[j];
-            v.push(Inbox::open(&node, &topics::desired(lid), format!("agent {lid}"), buffer)?);
-        }
-        Inputs::Leaders(v)
-    };
-    let wake = ipc::listener(&node, &topics::agent_wake(id))?;
-    let mut notify: Vec<Notifier<Svc>> = Vec::new();
-    for &w in &topo.wakees[i] {
-        notify.push(ipc::notifier(&node, &topics::agent_wake(f.ids[w]))?);
-    }
-    // A leaf rings physics only when it is the last leaf of the tick (see `barrier`).
-    let leaves = topo.physics_wakers.len() as u64;
-    let physics = if topo.physics_wakers.contains(&i) {
-        let b = TickBarrier::open(&spec.namespace)
-            .map_err(|e| NodeError::Setup { node: me.clone(), what: format!("open the tick barrier: {e}") })?;
-        Some((ipc::notifier(&node, &topics::physics_wake())?, b))
+    let primary = f.alpha_index[i].is_some();
+    let mut plan_in: Option<Box<Inbox<PlanMsg>>> = if primary {
+        let mut p = Box::new(Inbox::open(&node, &topics::plan(), "planner".into(), buffer)?);
+        p.lenient = rejoin;
+        Some(p)
     } else {
         None
     };
-    if spec.poll {
-        notify.clear(); // pollers look without being told; keep no notifier in the hot path
+    let mut leads: Vec<Lead> = Vec::new();
+    for &j in &f.rows[i].leaders {
+        let lid = f.ids[j];
+        let mut inbox = Inbox::open(&node, &topics::desired(lid), format!("agent {lid}"), buffer)?;
+        inbox.lenient = rejoin;
+        leads.push(Lead { inbox, dense: j, state: SourceState::default() });
     }
+    let wake = ipc::listener(&node, &topics::agent_wake(id))?;
+    let mut dead = vec![false; f.len()];
+    let mut wiring = Wiring::build(&node, spec, &f, i, &dead, None)?;
     let (mut ctl, ctl_listener) = Control::open(&node)?;
     let ws = WaitSetBuilder::new().create::<Svc>().map_err(ipc::ipc_err(&me, "create the WaitSet"))?;
     let deadline = Duration::from_nanos(spec.deadline_ns());
@@ -113,11 +174,25 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
 
     let mut step = AgentStep::new(&f, i);
     let mut prof = Profile { node: me.clone(), ..Profile::default() };
+    let mut seen = Seen::default();
     let cpu0 = ipc::thread_cpu_ns();
     let mut next: u64 = 0; // the next tick to publish
     let mut first_seen_ns: Option<u64> = None; // realtime: when an input of tick `next` (or later) arrived
+    let mut planner_dead = false;
+    let mut holding: Option<PlanMsg> = None; // realtime primary leader: the plan continued by hold
+    let hold_filter = Prefilter::new(omega, period_s);
+    let mut notify_errors = 0u64;
     let end = loop {
-        let (woke, control) = ipc::wait_watching(&node, &ws, spec.poll, None, stop, &mut prof, |id| {
+        // Degraded lockstep (a source is dead): wake at least every few ms, so a wake-up lost
+        // while the wiring changes costs milliseconds, never a stall. Realtime hold: one period.
+        let timeout = if holding.is_some() {
+            Some(Duration::from_nanos(spec.period_ns()))
+        } else if lockstep && dead.iter().any(|&d| d) {
+            Some(DEGRADED_WAIT)
+        } else {
+            None
+        };
+        let (woke, control) = ipc::wait_watching(&node, &ws, spec.poll, timeout, stop, &mut prof, |id| {
             id.has_event_from(&_g_ctl) || id.has_event_from(&_g_safety)
         })?;
         if woke == Woke::Terminate {
@@ -126,108 +201,246 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
         wake.try_wait(|_| {}).map_err(ipc::ipc_err(&me, "drain my wake-up listener"))?;
         // Control only when its listener or the safety interval fired (or every spin when
         // polling): it costs a syscall, and the hot path wakes once per tick.
-        if control || spec.poll {
+        if control || spec.poll || timeout.is_some() {
             ctl.poll(&ctl_listener, &me)?;
         }
         if ctl.stop {
             break if next >= spec.ticks { "done" } else { "stopped" };
         }
-        let t0 = monotonic_ns();
-        match &mut inputs {
-            Inputs::Plan(plan) => {
-                plan.drain(&me, lockstep)?;
-                if lockstep {
-                    while let Some(m) = plan.queue.pop_front() {
-                        let jet = step.from_plan(&f, &m);
-                        publish(
-                            &publisher,
-                            &notify,
-                            &physics,
-                            next,
-                            leaves,
-                            spec.poll,
-                            &me,
-                            &m_header(&m),
-                            id,
-                            0,
-                            &jet,
-                        )?;
-                        next = m.tick + 1;
-                        prof.ticks += 1;
+        if !ctl.notices.is_empty() {
+            let mut rewire = false;
+            for (kind, target, _) in std::mem::take(&mut ctl.notices) {
+                match kind {
+                    control::PLANNER_DEAD if primary => {
+                        planner_dead = true;
+                        seen.push(None, next, "control");
                     }
-                } else if let Some(m) = plan.newest.filter(|m| m.tick >= next) {
+                    control::AGENT_DEAD | control::AGENT_ALIVE => {
+                        let Some(&d) = f.index.get(&target) else { continue };
+                        if d == i {
+                            continue;
+                        }
+                        let now_dead = kind == control::AGENT_DEAD;
+                        if dead[d] != now_dead {
+                            dead[d] = now_dead;
+                            rewire = true;
+                        }
+                        if let Some(l) = leads.iter_mut().find(|l| l.dense == d) {
+                            l.inbox.lenient = true;
+                            if now_dead && !l.state.dead {
+                                l.state.dead = true;
+                                seen.push(Some(target), next, "control");
+                            } else if !now_dead && l.state.dead {
+                                l.state.dead = false;
+                                l.state.rejoining = true;
+                            }
+                        }
+                    }
+                    _ => {}
+                }
+            }
+            if rewire {
+                wiring = Wiring::build(&node, spec, &f, i, &dead, Some(wiring))?;
+                if wiring.orphan && plan_in.is_none() {
+                    // No live leader left to pace this agent: follow the planner's ticks.
+                    let mut p = Box::new(Inbox::open(&node, &topics::plan(), "planner".into(), buffer)?);
+                    p.lenient = true;
+                    plan_in = Some(p);
+                }
+            }
+        }
+        let t0 = monotonic_ns();
+        let out = Out { publisher: &publisher, wiring: &wiring, poll: spec.poll, me: &me, id };
+        if primary {
+            let Some(plan) = plan_in.as_mut() else { unreachable!("primary leaders subscribe to the plan") };
+            plan.drain(&me, lockstep)?;
+            if lockstep {
+                while let Some(m) = plan.queue.pop_front() {
+                    if m.tick < next {
+                        continue; // a restarted planner repeating a tick already flown
+                    }
                     let jet = step.from_plan(&f, &m);
-                    publish(&publisher, &notify, &physics, next, leaves, spec.poll, &me, &m_header(&m), id, 0, &jet)?;
+                    notify_errors += out.publish(next, &m_header(&m), 0, &jet)?;
                     next = m.tick + 1;
                     prof.ticks += 1;
                 }
-                prof.skipped = plan.skipped;
-            }
-            Inputs::Leaders(leaders) => {
-                for l in leaders.iter_mut() {
-                    l.drain(&me, lockstep)?;
-                }
-                if lockstep {
-                    while leaders.iter().all(|l| l.front_tick() == Some(next)) {
-                        let msgs: Vec<JetMsg> = leaders.iter_mut().filter_map(|l| l.queue.pop_front()).collect();
-                        let jet = step.from_leaders(&f, msgs.iter().map(|m| m.jet3()));
-                        let h = Header { tick: next, t: msgs[0].t, origin_ns: msgs[0].origin_ns };
-                        publish(&publisher, &notify, &physics, next, leaves, spec.poll, &me, &h, id, 0, &jet)?;
-                        next += 1;
+            } else if let Some(m) = plan.newest.filter(|m| m.tick >= next) {
+                holding = None;
+                let jet = step.from_plan(&f, &m);
+                notify_errors += out.publish(next, &m_header(&m), 0, &jet)?;
+                next = m.tick + 1;
+                prof.ticks += 1;
+            } else if let Some(last) = plan.newest {
+                // Realtime: the plan is late. Past the deadline (or once the planner is
+                // announced dead), hold α: continue the prefilter with the last QP output.
+                let due = last.origin_ns + (next - last.tick) * spec.period_ns();
+                let late = monotonic_ns() >= due + spec.deadline_ns() - spec.period_ns().min(spec.deadline_ns());
+                if (late || planner_dead) && next < spec.ticks {
+                    if holding.is_none() {
+                        seen.push(None, next, if planner_dead { "control" } else { "deadline" });
+                        holding = Some(last);
+                    }
+                    while let Some(h) = holding.as_mut() {
+                        let due = last.origin_ns + (h.tick + 1 - last.tick) * spec.period_ns();
+                        if monotonic_ns() < due || h.tick + 1 >= spec.ticks {
+                            break;
+                        }
+                        hold_plan(h, &hold_filter, &spec.scenario.trajectory, period_s);
+                        let m = *h;
+                        let jet = step.from_plan(&f, &m);
+                        notify_errors += out.publish(next, &m_header(&m), flags::HOLD, &jet)?;
+                        next = m.tick + 1;
                         prof.ticks += 1;
+                        prof.stale += 1;
                     }
-                    // A leader ahead of another means a sample went missing somewhere.
-                    if let Some(l) = leaders.iter().find(|l| l.front_tick().is_some_and(|k| k < next)) {
-                        return Err(NodeError::SampleLost {
-                            node: me.clone(),
-                            from: l.from.clone(),
-                            expected: next,
-                            got: l.front_tick().unwrap_or(0),
-                        });
+                }
+            }
+            prof.skipped = plan.skipped;
+        } else if lockstep {
+            for l in leads.iter_mut() {
+                l.inbox.drain(&me, lockstep)?;
+            }
+            if let Some(p) = plan_in.as_mut() {
+                p.drain(&me, false)?;
+            }
+            loop {
+                for l in leads.iter_mut().filter(|l| l.state.ghosting()) {
+                    l.inbox.skip_to(next);
+                }
+                let ready =
+                    leads.iter().all(|l| l.inbox.front_tick() == Some(next) || (l.state.ghosting() && l.inbox.newest.is_some()));
+                // An orphan (no live leader) is paced by the planner's ticks.
+                let paced = !wiring.orphan || plan_in.as_ref().and_then(|p| p.newest).is_some_and(|m| m.tick >= next);
+                if !ready || !paced || next >= spec.ticks {
+                    break;
+                }
+                let mut h: Option<Header> = None;
+                let mut jets = Vec::with_capacity(leads.len());
+                let mut live = Vec::with_capacity(leads.len());
+                for l in leads.iter_mut() {
+                    if l.inbox.front_tick() == Some(next) {
+                        let Some(m) = l.inbox.queue.pop_front() else { unreachable!("front checked") };
+                        l.state.got_real();
+                        h.get_or_insert(Header { tick: next, t: m.t, origin_ns: m.origin_ns });
+                        jets.push(m.jet3());
+                        live.push(true);
+                    } else {
+                        let g = l.state.ghost(l.inbox.newest.as_ref(), next, omega, period_s);
+                        jets.push(g.unwrap_or_default());
+                        live.push(false);
                     }
-                } else {
-                    // Realtime: act on the newest data; wait for every leader of the newest
-                    // tick until the deadline, then extrapolate the late ones.
-                    let newest: Vec<Option<JetMsg>> = leaders.iter().map(|l| l.newest).collect();
-                    let target = newest.iter().flatten().map(|m| m.tick).max();
-                    if let Some(target) = target.filter(|&k| k >= next) {
-                        let now = monotonic_ns();
-                        let seen = *first_seen_ns.get_or_insert(now);
-                        let complete = newest.iter().all(|m| m.is_some_and(|m| m.tick >= target));
-                        let all_present = newest.iter().all(|m| m.is_some());
-                        if all_present && (complete || now.saturating_sub(seen) >= spec.deadline_ns()) {
-                            let lead = newest.iter().flatten().find(|m| m.tick == target).copied();
-                            let Some(lead) = lead else { unreachable!("target is the tick of one input") };
-                            let mut flag = 0;
-                            let jets = newest.iter().flatten().map(|m| {
-                                if m.tick == target {
-                                    m.jet3()
-                                } else {
-                                    flag = flags::STALE_INPUT;
-                                    m.jet3().taylor(lead.t - m.t)
-                                }
-                            });
-                            let jets: Vec<Jet3> = jets.collect();
-                            let jet = step.from_leaders(&f, jets.into_iter());
-                            if flag != 0 {
-                                prof.stale += 1;
-                            }
-                            let h = Header { tick: target, t: lead.t, origin_ns: lead.origin_ns };
-                            publish(&publisher, &notify, &physics, next, leaves, spec.poll, &me, &h, id, flag, &jet)?;
-                            next = target + 1;
-                            first_seen_ns = None;
-                            prof.ticks += 1;
+                }
+                let h = h.unwrap_or(Header { tick: next, t: next as f64 * period_s, origin_ns: 0 });
+                let (jet, flag) = compose_row(&mut step, &f, spec.policy, &jets, &live);
+                notify_errors += out.publish(next, &h, flag, &jet)?;
+                next += 1;
+                prof.ticks += 1;
+            }
+            // A live leader ahead of another means a sample went missing somewhere.
+            if let Some(l) =
+                leads.iter().find(|l| !l.state.ghosting() && !l.inbox.lenient && l.inbox.front_tick().is_some_and(|k| k < next))
+            {
+                return Err(NodeError::SampleLost {
+                    node: me.clone(),
+                    from: l.inbox.from.clone(),
+                    expected: next,
+                    got: l.inbox.front_tick().unwrap_or(0),
+                });
+            }
+        } else {
+            // Realtime: act on the newest data; wait for every live leader of the newest
+            // tick until the deadline, then extrapolate the late ones; dead ones are ghosts.
+            for l in leads.iter_mut() {
+                l.inbox.drain(&me, lockstep)?;
+            }
+            if let Some(p) = plan_in.as_mut() {
+                p.drain(&me, false)?;
+            }
+            let target = leads
+                .iter()
+                .filter(|l| !l.state.ghosting() || l.inbox.newest.is_some_and(|m| m.tick >= next))
+                .filter_map(|l| l.inbox.newest.map(|m| m.tick))
+                .chain(plan_in.as_ref().and_then(|p| p.newest).filter(|_| wiring.orphan).map(|m| m.tick))
+                .max();
+            if let Some(target) = target.filter(|&k| k >= next && k < spec.ticks) {
+                let now = monotonic_ns();
+                let seen_ns = *first_seen_ns.get_or_insert(now);
+                let complete = leads.iter().all(|l| l.state.ghosting() || l.inbox.newest.is_some_and(|m| m.tick >= target));
+                let all_present = leads.iter().all(|l| l.inbox.newest.is_some());
+                if all_present && (complete || now.saturating_sub(seen_ns) >= spec.deadline_ns()) {
+                    let mut flag = 0;
+                    let mut jets = Vec::with_capacity(leads.len());
+                    let mut live = Vec::with_capacity(leads.len());
+                    let mut h: Option<Header> = None;
+                    for l in leads.iter_mut() {
+                        let Some(m) = l.inbox.newest else { unreachable!("all present") };
+                        if m.tick >= target && (!l.state.ghosting() || m.tick == target) {
+                            l.state.got_real();
+                            h.get_or_insert(Header { tick: target, t: m.t, origin_ns: m.origin_ns });
+                            jets.push(m.jet3());
+                            live.push(true);
+                        } else if l.state.ghosting() {
+                            jets.push(l.state.ghost(Some(&m), target, omega, period_s).unwrap_or_default());
+                            live.push(false);
+                        } else {
+                            flag = flags::STALE_INPUT;
+                            jets.push(m.jet3().taylor(target as f64 * period_s - m.t));
+                            live.push(true);
                         }
                     }
-                    prof.skipped = leaders.iter().map(|l| l.skipped).sum();
+                    if flag != 0 {
+                        prof.stale += 1;
+                    }
+                    let h = h.unwrap_or(Header { tick: target, t: target as f64 * period_s, origin_ns: 0 });
+                    let (jet, f2) = compose_row(&mut step, &f, spec.policy, &jets, &live);
+                    notify_errors += out.publish(next, &h, flag | f2, &jet)?;
+                    next = target + 1;
+                    first_seen_ns = None;
+                    prof.ticks += 1;
                 }
             }
+            prof.skipped = leads.iter().map(|l| l.inbox.skipped).sum();
         }
         prof.compute_ns += monotonic_ns() - t0;
     };
     prof.cpu_ns = ipc::thread_cpu_ns() - cpu0;
     prof.end = end.into();
+    prof.extra = serde_json::json!({ "faults_seen": seen.json(), "notify_errors": notify_errors });
     Ok(prof)
+}
+
+/// Lockstep wait bound while some source is dead (see [`run`]).
+pub const DEGRADED_WAIT: Duration = Duration::from_millis(5);
+
+/// The row's jet from its leaders' jets (real or ghost): the exact reference composition when
+/// every leader is live; otherwise by `policy`. Returns the jet and its [`flags`].
+fn compose_row(step: &mut AgentStep, f: &Formation, policy: FaultPolicy, jets: &[Jet3], live: &[bool]) -> (Jet3, u32) {
+    if live.iter().all(|&l| l) {
+        return (step.from_leaders(f, jets.iter().copied()), 0);
+    }
+    if policy == FaultPolicy::Reweight {
+        let row = &f.rows[step.i];
+        let alive = |j: usize| row.leaders.iter().position(|&x| x == j).is_some_and(|p| live[p]);
+        if let Some(w) = reweight(row, alive) {
+            return (fault::compose(&w, jets), flags::HOLD);
+        }
+    }
+    (step.from_leaders(f, jets.iter().copied()), flags::HOLD)
+}
+
+/// Advances a held plan by one tick: α continues through the prefilter with the last QP
+/// output held, s is the trajectory at the new tick.
+pub fn hold_plan(h: &mut PlanMsg, filter: &Prefilter, traj: &mlcd_common::trajectory::Trajectory, period_s: f64) {
+    let n = (h.n_pl as usize).min(h.alpha.len());
+    for l in 0..n {
+        let u = h.alpha_qp[l];
+        filter.step(&mut h.alpha[l], u);
+    }
+    h.tick += 1;
+    h.t = h.tick as f64 * period_s;
+    h.s = traj.jet(h.t).d;
+    h.origin_ns = 0;
+    h.flags = flags::HOLD;
 }
 
 struct Header {
@@ -240,37 +453,42 @@ fn m_header(m: &PlanMsg) -> Header {
     Header { tick: m.tick, t: m.t, origin_ns: m.origin_ns }
 }
 
-#[allow(clippy::too_many_arguments)]
-fn publish(
-    publisher: &iceoryx2::port::publisher::Publisher<Svc, JetMsg, ()>,
-    notify: &[Notifier<Svc>],
-    physics: &Option<(Notifier<Svc>, TickBarrier)>,
-    from: u64,
-    leaves: u64,
+struct Out<'a> {
+    publisher: &'a iceoryx2::port::publisher::Publisher<Svc, JetMsg, ()>,
+    wiring: &'a Wiring,
     poll: bool,
-    me: &str,
-    h: &Header,
+    me: &'a str,
     id: u32,
-    flags: u32,
-    jet: &Jet3,
-) -> Result<(), NodeError> {
-    let msg = JetMsg {
-        tick: h.tick,
-        t: h.t,
-        origin_ns: h.origin_ns,
-        publish_ns: monotonic_ns(),
-        sender: id,
-        flags,
-        jet: jet.d,
-    };
-    publisher.send_copy(msg).map_err(ipc::ipc_err(me, "publish my desired jet"))?;
-    for n in notify {
-        n.notify_with_custom_event_id(EventId::new(events::DATA)).map_err(ipc::ipc_err(me, "notify a follower"))?;
-    }
-    if let Some((n, barrier)) = physics {
-        if barrier.arrive_range(from, h.tick, leaves) && !poll {
-            n.notify_with_custom_event_id(EventId::new(events::DATA)).map_err(ipc::ipc_err(me, "notify physics"))?;
+}
+
+impl Out<'_> {
+    /// Publishes a jet and rings whom it completes. Returns how many notifications failed
+    /// (a follower that just died): counted, never fatal.
+    fn publish(&self, from: u64, h: &Header, flags: u32, jet: &Jet3) -> Result<u64, NodeError> {
+        let msg = JetMsg {
+            tick: h.tick,
+            t: h.t,
+            origin_ns: h.origin_ns,
+            publish_ns: monotonic_ns(),
+            sender: self.id,
+            flags,
+            jet: jet.d,
+        };
+        self.publisher.send_copy(msg).map_err(ipc::ipc_err(self.me, "publish my desired jet"))?;
+        let mut failed = 0;
+        for (_, n) in &self.wiring.notify {
+            if n.notify_with_custom_event_id(EventId::new(events::DATA)).is_err() {
+                failed += 1;
+            }
         }
+        if let Some((n, barrier)) = &self.wiring.physics {
+            if barrier.arrive_range(from, h.tick, self.wiring.leaves)
+                && !self.poll
+                && n.notify_with_custom_event_id(EventId::new(events::DATA)).is_err()
+            {
+                failed += 1;
+            }
+        }
+        Ok(failed)
     }
-    Ok(())
 }

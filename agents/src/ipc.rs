@@ -171,6 +171,9 @@ pub struct Inbox<T: Ticked> {
     pub newest: Option<T>,
     /// Realtime: messages skipped over.
     pub skipped: u64,
+    /// After a fault (the source died, or this node rejoined a run): gaps are accepted and
+    /// messages older than the next tick are dropped instead of being an error.
+    pub lenient: bool,
 }
 
 impl<T: Ticked> Inbox<T> {
@@ -189,7 +192,7 @@ impl<T: Ticked> Inbox<T> {
             .name(&pname)
             .create()
             .map_err(ipc_err(&me, format_args!("subscribe to {}", service.as_str())))?;
-        Ok(Self { from, sub, next: 0, queue: VecDeque::new(), newest: None, skipped: 0 })
+        Ok(Self { from, sub, next: 0, queue: VecDeque::new(), newest: None, skipped: 0, lenient: false })
     }
 
     /// Receives everything available. Lockstep (`strict`): every tick must follow the last
@@ -203,7 +206,10 @@ impl<T: Ticked> Inbox<T> {
             let m = *sample.payload();
             drop(sample);
             n += 1;
-            if m.tick() != self.next {
+            if self.lenient && m.tick() < self.next {
+                continue;
+            }
+            if m.tick() != self.next && !self.lenient {
                 if strict || m.tick() < self.next {
                     return Err(NodeError::SampleLost {
                         node: node.to_string(),
@@ -223,6 +229,16 @@ impl<T: Ticked> Inbox<T> {
         Ok(n)
     }
 
+    /// Drops queued messages older than `tick` and, when lenient, expects nothing older.
+    pub fn skip_to(&mut self, tick: u64) {
+        while self.queue.front().is_some_and(|m| m.tick() < tick) {
+            self.queue.pop_front();
+        }
+        if self.lenient {
+            self.next = self.next.max(tick);
+        }
+    }
+
     /// The tick of the oldest unconsumed message (lockstep).
     pub fn front_tick(&self) -> Option<u64> {
         self.queue.front().map(|m| m.tick())
@@ -236,8 +252,8 @@ pub struct Control {
     pub stop: bool,
     /// Set when START arrived.
     pub started: bool,
-    /// Agents announced dead (issue 5 hook).
-    pub dead: Vec<u32>,
+    /// Fault notices in arrival order: (kind, target, broker's send time ns).
+    pub notices: Vec<(u32, u32, u64)>,
 }
 
 impl Control {
@@ -256,7 +272,7 @@ impl Control {
             .map_err(ipc_err(&me, "open the control service"))?;
         let pname = PortName::new(&me).map_err(ipc_err(&me, "name the port"))?;
         let sub = ps.subscriber_builder().name(&pname).create().map_err(ipc_err(&me, "subscribe to control"))?;
-        Ok((Self { sub, stop: false, started: false, dead: Vec::new() }, listener))
+        Ok((Self { sub, stop: false, started: false, notices: Vec::new() }, listener))
     }
 
     /// Drains the listener and the messages.
@@ -267,7 +283,9 @@ impl Control {
             match m.kind {
                 control::START => self.started = true,
                 control::STOP => self.stop = true,
-                control::AGENT_DEAD => self.dead.push(m.target),
+                control::AGENT_DEAD | control::AGENT_ALIVE | control::PLANNER_DEAD => {
+                    self.notices.push((m.kind, m.target, m.ns))
+                }
                 _ => {}
             }
         }

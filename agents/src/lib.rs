@@ -11,6 +11,7 @@
 
 pub mod agent;
 pub mod barrier;
+pub mod fault;
 pub mod ipc;
 pub mod physics;
 pub mod planner;

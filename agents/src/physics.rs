@@ -6,14 +6,15 @@
 //! stepped when every jet of tick k is in or the deadline after the first one passed; a late
 //! agent's newest jet is extrapolated to t_k (its vehicle keeps flying its last command).
 
+use crate::fault::{Seen, SourceState};
 use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc, Woke};
-use crate::spec::{Clock, NodeKind, RunSpec};
+use crate::spec::{Clock, NodeKind, RunSpec, REJOIN_ENV};
 use iceoryx2::prelude::*;
 use mlcd_common::engine::World;
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet3;
 use mlcd_common::naming::topics;
-use mlcd_common::wire::{monotonic_ns, JetMsg, TelemetryHeader, VehicleWire};
+use mlcd_common::wire::{control, monotonic_ns, JetMsg, TelemetryHeader, VehicleWire};
 use std::time::Duration;
 
 /// Runs physics until the broker stops the run (or a termination request arrives).
@@ -30,6 +31,16 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     for &id in &f.ids {
         inputs.push(Inbox::open(&node, &topics::desired(id), format!("agent {id}"), spec.limits.buffer)?);
     }
+    if std::env::var_os(REJOIN_ENV).is_some() {
+        return Err(setup("physics cannot rejoin a run: its death ends the world".into()));
+    }
+    // Faults (issue 5): a dead agent's vehicle keeps flying its ghost — its last jet brought
+    // smoothly to rest — and stays in the collision checks; a restarted agent's stream is
+    // used again from the first tick it publishes.
+    let mut states: Vec<SourceState> = vec![SourceState::default(); n];
+    let mut seen = Seen::default();
+    let period_s = 1.0 / spec.scenario.planner.rate_hz;
+    let omega = spec.scenario.planner.smoothing_bandwidth;
     let tel = node
         .service_builder(&topics::telemetry())
         .publish_subscribe::<[VehicleWire]>()
@@ -58,7 +69,9 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let mut wakeups_this_tick = 0u32;
     let mut first_seen_ns: Option<u64> = None;
     let end = loop {
-        let (woke, control) = ipc::wait_watching(&node, &ws, spec.poll, None, stop, &mut prof, |id| {
+        let degraded = lockstep && states.iter().any(|s| s.ghosting());
+        let timeout = if degraded { Some(crate::agent::DEGRADED_WAIT) } else { None };
+        let (woke, control) = ipc::wait_watching(&node, &ws, spec.poll, timeout, stop, &mut prof, |id| {
             id.has_event_from(&_g2) || id.has_event_from(&_g3)
         })?;
         if woke == Woke::Terminate {
@@ -68,11 +81,26 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         wake.try_wait(|_| {}).map_err(ipc::ipc_err(&me, "drain my listener"))?;
         // Control only when its listener or the safety interval fired (or every spin when
         // polling): it costs a syscall, and the hot path wakes once per tick.
-        if control || spec.poll {
+        if control || spec.poll || degraded {
             ctl.poll(&ctl_listener, &me)?;
         }
         if ctl.stop {
             break if next >= spec.ticks { "done" } else { "stopped" };
+        }
+        for (kind, target, _) in std::mem::take(&mut ctl.notices) {
+            let Some(&d) = f.index.get(&target) else { continue };
+            match kind {
+                control::AGENT_DEAD if !states[d].dead => {
+                    states[d].dead = true;
+                    inputs[d].lenient = true;
+                    seen.push(Some(target), next, "control");
+                }
+                control::AGENT_ALIVE if states[d].dead => {
+                    states[d].dead = false;
+                    states[d].rejoining = true;
+                }
+                _ => {}
+            }
         }
         let t0 = monotonic_ns();
         for inbox in inputs.iter_mut() {
@@ -85,8 +113,21 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
             let mut stale = 0u32;
             let (origin_ns, t_k);
             if lockstep {
-                if !inputs.iter().all(|b| b.front_tick() == Some(next)) {
-                    if let Some(b) = inputs.iter().find(|b| b.front_tick().is_some_and(|k| k < next)) {
+                for (b, st) in inputs.iter_mut().zip(&states) {
+                    if st.ghosting() {
+                        b.skip_to(next);
+                    }
+                }
+                let ready = |b: &Inbox<JetMsg>, st: &SourceState| {
+                    b.front_tick() == Some(next) || (st.ghosting() && b.newest.is_some())
+                };
+                if !inputs.iter().zip(&states).all(|(b, st)| ready(b, st)) {
+                    if let Some(b) = inputs
+                        .iter()
+                        .zip(&states)
+                        .find(|(b, st)| !st.ghosting() && !b.lenient && b.front_tick().is_some_and(|k| k < next))
+                        .map(|(b, _)| b)
+                    {
                         return Err(NodeError::SampleLost {
                             node: me.clone(),
                             from: b.from.clone(),
@@ -97,26 +138,41 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                     break;
                 }
                 let mut o = 0;
-                let mut t = 0.0;
+                let mut t = next as f64 * period_s;
                 for (i, b) in inputs.iter_mut().enumerate() {
-                    let Some(m) = b.queue.pop_front() else { unreachable!("checked above") };
-                    desired[i] = m.jet3();
-                    used[i] = (m.tick, m.publish_ns);
-                    o = m.origin_ns;
-                    t = m.t;
+                    if b.front_tick() == Some(next) {
+                        let Some(m) = b.queue.pop_front() else { unreachable!("checked above") };
+                        states[i].got_real();
+                        desired[i] = m.jet3();
+                        used[i] = (m.tick, m.publish_ns);
+                        o = m.origin_ns;
+                        t = m.t;
+                    } else {
+                        let Some(g) = states[i].ghost(b.newest.as_ref(), next, omega, period_s) else {
+                            unreachable!("ready checked a sample exists")
+                        };
+                        desired[i] = g;
+                        stale += 1;
+                    }
                 }
                 origin_ns = o;
                 t_k = t;
             } else {
                 // realtime: newest data; all of tick `next`, or the deadline passed.
                 let newest: Vec<Option<JetMsg>> = inputs.iter().map(|b| b.newest).collect();
-                let Some(lead) = newest.iter().flatten().filter(|m| m.tick >= next).min_by_key(|m| m.tick).copied()
+                let Some(lead) = newest
+                    .iter()
+                    .zip(&states)
+                    .filter(|(_, st)| !st.ghosting())
+                    .filter_map(|(m, _)| m.filter(|m| m.tick >= next))
+                    .min_by_key(|m| m.tick)
                 else {
                     break;
                 };
                 let now = monotonic_ns();
                 let seen = *first_seen_ns.get_or_insert(now);
-                let complete = newest.iter().all(|m| m.is_some_and(|m| m.tick >= next));
+                let complete =
+                    newest.iter().zip(&states).all(|(m, st)| st.ghosting() || m.is_some_and(|m| m.tick >= next));
                 let all_present = newest.iter().all(|m| m.is_some());
                 // Vehicles start on the trajectory of tick 0: wait for all of it.
                 let late_ok = next > 0 && all_present && now.saturating_sub(seen) >= spec.deadline_ns();
@@ -127,7 +183,11 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                 for (i, m) in newest.iter().enumerate() {
                     let Some(m) = m else { unreachable!("all present") };
                     if m.tick == next {
+                        states[i].got_real();
                         desired[i] = m.jet3();
+                    } else if states[i].ghosting() {
+                        desired[i] = states[i].ghost(Some(m), next, omega, period_s).unwrap_or(desired[i]);
+                        stale += 1;
                     } else {
                         desired[i] = m.jet3().taylor(t - m.t);
                         stale += 1;
@@ -195,6 +255,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
             .collect();
         prof.extra = serde_json::json!({ "controller_fault_events": events, "controller_fault_count": w.fault_count });
     }
+    prof.extra["faults_seen"] = seen.json();
     prof.cpu_ns = ipc::thread_cpu_ns() - cpu0;
     prof.end = end.into();
     Ok(prof)

@@ -5,14 +5,49 @@
 //! realtime: tick k is published at `start + k / rate` on the wall clock.
 
 use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Svc, Woke};
-use crate::spec::{Clock, NodeKind, RunSpec};
+use crate::spec::{Clock, NodeKind, RunSpec, Topology, REJOIN_ENV};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::JET_ORDERS;
 use mlcd_common::naming::topics;
 use mlcd_common::planner::Planner;
-use mlcd_common::wire::{monotonic_ns, AckMsg, PlanMsg, MAX_PRIMARY};
+use mlcd_common::jet::Jet1;
+use mlcd_common::naming::RunNamespace;
+use mlcd_common::wire::{control, monotonic_ns, AckMsg, PlanMsg, MAX_PRIMARY};
+use serde::{Deserialize, Serialize};
+
+/// What a restarted planner resumes from, written by the broker (which recorded every plan
+/// message) before it respawns the planner: the last tick published, its α jets and QP output.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+pub struct Resume {
+    /// The last tick the dead planner published.
+    pub last: u64,
+    /// Its α jets x(t_last).
+    pub alpha: Vec<Jet1>,
+    /// Its QP output u_last.
+    pub alpha_qp: Vec<f64>,
+    /// The run's clock start (`CLOCK_MONOTONIC` ns), for realtime pacing.
+    pub start_ns: u64,
+    /// The last tick recorded (lockstep flow control).
+    pub acked: Option<u64>,
+}
+
+impl Resume {
+    /// The resume file of a run.
+    pub fn file(ns: &RunNamespace) -> std::path::PathBuf {
+        ns.base.join(format!("{}.planner-resume.json", ns.run_id))
+    }
+    /// Writes it.
+    pub fn write(&self, path: &std::path::Path) -> std::io::Result<()> {
+        std::fs::write(path, serde_json::to_string(self).map_err(std::io::Error::other)?)
+    }
+    /// Reads it.
+    pub fn read(path: &std::path::Path) -> std::io::Result<Self> {
+        let t = std::fs::read_to_string(path)?;
+        serde_json::from_str(&t).map_err(std::io::Error::other)
+    }
+}
 use std::time::Duration;
 
 /// Runs the planner until the broker stops the run (or a termination request arrives).
@@ -34,12 +69,24 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         .open()
         .map_err(ipc::ipc_err(&me, "open the plan service"))?;
     let publisher = plan.publisher_builder().create().map_err(ipc::ipc_err(&me, "publish the plan"))?;
-    let mut notify: Vec<Notifier<Svc>> = Vec::new();
-    if !spec.poll {
-        for &p in &f.primary {
-            notify.push(ipc::notifier(&node, &topics::agent_wake(f.ids[p]))?);
+    // Whom to wake: the live primary leaders and, after faults, the orphans (Topology::live).
+    let mut dead = vec![false; f.len()];
+    let mut notify: Vec<(usize, Notifier<Svc>)> = Vec::new();
+    let rewire = |dead: &[bool], old: Vec<(usize, Notifier<Svc>)>| -> Result<Vec<(usize, Notifier<Svc>)>, NodeError> {
+        if spec.poll {
+            return Ok(Vec::new());
         }
-    }
+        let mut old = old;
+        let mut out = Vec::new();
+        for &w in &Topology::live(&f, dead).planner_wakees {
+            match old.iter().position(|(d, _)| *d == w) {
+                Some(k) => out.push(old.swap_remove(k)),
+                None => out.push((w, ipc::notifier(&node, &topics::agent_wake(f.ids[w]))?)),
+            }
+        }
+        Ok(out)
+    };
+    notify = rewire(&dead, std::mem::take(&mut notify))?;
     let acks = node
         .service_builder(&topics::ack())
         .publish_subscribe::<AckMsg>()
@@ -60,6 +107,12 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let mut next: u64 = 0;
     let mut acked: Option<u64> = None;
     let mut start_ns = 0u64;
+    // A restarted planner resumes where the dead one stopped (see `Resume`).
+    let resume = if std::env::var_os(REJOIN_ENV).is_some() {
+        Some(Resume::read(&Resume::file(&spec.namespace)).map_err(|e| setup(e.to_string()))?)
+    } else {
+        None
+    };
     let end = loop {
         // How long may we sleep? realtime: until the next tick is due.
         let timeout = if !lockstep && ctl.started && next < spec.ticks {
@@ -84,6 +137,31 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         }
         if !was_started {
             start_ns = monotonic_ns();
+            if let Some(r) = &resume {
+                start_ns = r.start_ns;
+                acked = r.acked;
+                // lockstep: the tick after the last one published; realtime: the tick due now.
+                let due = if lockstep { r.last + 1 } else { (monotonic_ns().saturating_sub(start_ns)) / period + 1 };
+                next = due.max(r.last + 1);
+                if next < spec.ticks {
+                    planner
+                        .resume(r.last, &r.alpha, &r.alpha_qp, next)
+                        .map_err(|e| setup(format!("resume: {e}")))?;
+                }
+            }
+        }
+        let mut rewired = false;
+        for (kind, target, _) in std::mem::take(&mut ctl.notices) {
+            if let Some(&d) = f.index.get(&target) {
+                let now_dead = kind == control::AGENT_DEAD;
+                if (kind == control::AGENT_DEAD || kind == control::AGENT_ALIVE) && dead[d] != now_dead {
+                    dead[d] = now_dead;
+                    rewired = true;
+                }
+            }
+        }
+        if rewired {
+            notify = rewire(&dead, std::mem::take(&mut notify))?;
         }
         while let Some(a) = ack_sub.receive().map_err(ipc::ipc_err(&me, "receive acks"))? {
             acked = Some(a.payload().tick);
@@ -118,9 +196,9 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
             msg.alpha_qp[..p.alpha_qp.len()].copy_from_slice(&p.alpha_qp);
             msg.origin_ns = monotonic_ns();
             publisher.send_copy(msg).map_err(ipc::ipc_err(&me, "publish the plan"))?;
-            for n in &notify {
-                n.notify_with_custom_event_id(EventId::new(events::DATA))
-                    .map_err(ipc::ipc_err(&me, "notify a primary leader"))?;
+            for (_, n) in &notify {
+                // A primary leader that just died cannot be woken: not the planner's failure.
+                let _ = n.notify_with_custom_event_id(EventId::new(events::DATA));
             }
             next += 1;
             prof.ticks += 1;

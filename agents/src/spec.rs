@@ -71,6 +71,26 @@ pub struct RunSpec {
     pub window: u64,
     /// The run's output directory (nodes write `profile/<node>.json` there).
     pub out: std::path::PathBuf,
+    /// What followers do when a leader dies.
+    #[serde(default)]
+    pub policy: mlcd_common::faults::FaultPolicy,
+}
+
+/// Environment variable set on a node the broker restarts after a fault: it rejoins a run
+/// in progress (its first inputs are of some tick > 0).
+pub const REJOIN_ENV: &str = "MLCD_REJOIN";
+
+/// What a node noticed about a fault, reported in its profile (`extra.faults_seen`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FaultSeen {
+    /// The dead node: an agent id, or `None` for the planner.
+    pub target: Option<u32>,
+    /// When this node acted on it (`CLOCK_MONOTONIC` ns).
+    pub ns: u64,
+    /// The first tick it published (or stepped) without the dead node's data.
+    pub tick: u64,
+    /// How it learnt it: "control" (the broker's notice) or "deadline" (an input deadline).
+    pub how: String,
 }
 
 /// Why a spec file could not be read or written.
@@ -139,16 +159,33 @@ pub struct Topology {
     pub followers: Vec<Vec<usize>>,
     /// Dense agents that notify physics.
     pub physics_wakers: Vec<usize>,
+    /// Dense agents the planner notifies: the live primary leaders and the orphans.
+    pub planner_wakees: Vec<usize>,
 }
 
 impl Topology {
     /// Derives the topology of a formation.
     pub fn new(f: &Formation) -> Self {
+        Self::live(f, &vec![false; f.len()])
+    }
+
+    /// The topology once the agents flagged in `dead` (dense) are gone (issue 5): a dead
+    /// agent notifies nobody and is notified by nobody; ancestry only runs through live
+    /// agents. Its followers then need wake-ups from their live leaders, an interior leader
+    /// whose followers all died becomes a physics waker, and a led agent with no live leader
+    /// left is an *orphan*: it computes every input itself (hold) and is paced by the
+    /// planner's ticks (`planner_wakees`).
+    pub fn live(f: &Formation, dead: &[bool]) -> Self {
         let n = f.len();
-        // ancestors[i][j]: j is a transitive leader of i. Dense order puts leaders first.
         let mut ancestors = vec![vec![false; n]; n];
         for i in 0..n {
+            if dead[i] {
+                continue;
+            }
             for &l in &f.rows[i].leaders {
+                if dead[l] {
+                    continue;
+                }
                 ancestors[i][l] = true;
                 let (head, tail) = ancestors.split_at_mut(i);
                 for (a, &b) in tail[0].iter_mut().zip(&head[l]) {
@@ -159,19 +196,27 @@ impl Topology {
         let mut wakers = vec![Vec::new(); n];
         let mut wakees = vec![Vec::new(); n];
         let mut followers = vec![Vec::new(); n];
+        let mut live_followers = vec![0usize; n];
         for (i, row) in f.rows.iter().enumerate() {
             let leaders = &row.leaders;
             for &l in leaders {
                 followers[l].push(i);
-                let implied = leaders.iter().any(|&m| m != l && ancestors[m][l]);
+                if dead[i] || dead[l] {
+                    continue;
+                }
+                live_followers[l] += 1;
+                let implied = leaders.iter().any(|&m| m != l && !dead[m] && ancestors[m][l]);
                 if !implied {
                     wakers[i].push(l);
                     wakees[l].push(i);
                 }
             }
         }
-        let physics_wakers = (0..n).filter(|&j| followers[j].is_empty()).collect();
-        Self { wakers, wakees, followers, physics_wakers }
+        let physics_wakers = (0..n).filter(|&j| !dead[j] && live_followers[j] == 0).collect();
+        let planner_wakees = (0..n)
+            .filter(|&j| !dead[j] && (f.alpha_index[j].is_some() || wakers[j].is_empty()))
+            .collect();
+        Self { wakers, wakees, followers, physics_wakers, planner_wakees }
     }
 
     /// The most subscribers any agent's desired-jet service has (followers + physics).

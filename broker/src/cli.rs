@@ -89,6 +89,20 @@ pub struct RunCmdArgs {
     /// Skip rendering figures.
     #[arg(long)]
     pub no_figures: bool,
+    /// Fault injection: SIGKILL `AGENT@T`, `random:K@T`, `planner@T` or `physics@T` at
+    /// simulated time T (repeatable; added to the scenario's `faults.kill`).
+    #[arg(long = "kill", value_name = "TARGET@T")]
+    pub kill: Vec<String>,
+    /// What followers do when a leader dies (overrides `faults.policy`; default reweight).
+    #[arg(long, value_name = "reweight|hold|restart")]
+    pub policy: Option<String>,
+    /// Chaos mode: random agent kills at RATE per simulated second (Poisson; overrides
+    /// `faults.chaos_rate`).
+    #[arg(long, value_name = "RATE")]
+    pub chaos: Option<f64>,
+    /// Seed of `random:K` and chaos kills (overrides `faults.seed`; default 0).
+    #[arg(long, value_name = "N")]
+    pub seed: Option<u64>,
 }
 
 /// `mlcd bench …`.

@@ -401,6 +401,29 @@ impl Scenario {
                 return Err(self.invalid(format!("agent {}: `weights` has a non-finite number ({w})", a.id)));
             }
         }
+        self.validate_faults()
+    }
+
+    /// `[faults]`: a known policy, parseable kill specs naming agents of this scenario, a
+    /// positive chaos rate.
+    fn validate_faults(&self) -> Result<(), ScenarioError> {
+        let fc = &self.faults;
+        if let Some(p) = &fc.policy {
+            crate::faults::FaultPolicy::parse(p).map_err(|e| self.invalid(format!("field `faults.policy`: {e}")))?;
+        }
+        for k in &fc.kill {
+            let spec = crate::faults::KillSpec::parse(k).map_err(|e| self.invalid(format!("field `faults.kill`: {e}")))?;
+            if let crate::faults::KillTarget::Agent(id) = spec.target {
+                if !self.agents.iter().any(|a| a.id == id) {
+                    return Err(self.invalid(format!("field `faults.kill`: `{k}`: agent {id} is not in the scenario")));
+                }
+            }
+        }
+        if let Some(r) = fc.chaos_rate {
+            if !(r.is_finite() && r > 0.0) {
+                return Err(self.invalid(format!("field `faults.chaos_rate` must be a positive number of kills per second, got {r}")));
+            }
+        }
         Ok(())
     }
 

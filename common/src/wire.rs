@@ -183,6 +183,10 @@ pub mod control {
     pub const STOP: u32 = 2;
     /// Agent `target` is dead (issue 5: followers apply the fault policy).
     pub const AGENT_DEAD: u32 = 3;
+    /// Agent `target` is back (a restarted process): wake-up topology restored.
+    pub const AGENT_ALIVE: u32 = 4;
+    /// The planner is dead (primary leaders hold α until a new planner publishes).
+    pub const PLANNER_DEAD: u32 = 5;
 }
 
 /// Broker → every node: start, stop, fault notices.

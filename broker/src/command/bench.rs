@@ -156,6 +156,7 @@ fn raw_hop(
         ticks: samples,
         window: 1,
         out: out.to_path_buf(),
+        policy: Default::default(),
     };
     let spec_file = RunSpec::file(&nsp.ns);
     spec.write(&spec_file).map_err(CliError::failed)?;
@@ -273,6 +274,7 @@ fn latency(a: &BenchLatencyArgs) -> CmdResult {
                 out: a.out.join(&label),
                 log_hz: sc.runtime.log_hz,
                 progress: false,
+                faults: Default::default(),
             };
             let o = super::run::run_swarm(&sc, &f, &opts)?;
             swarms.push(json!({

@@ -16,12 +16,14 @@ use crate::error::{CliError, CmdResult};
 use crate::launch::namespace::{self, Namespace};
 use crate::launch::nodes::{self, Fleet, Mode};
 use crate::launch::services::{self, Services};
+use crate::launch::supervise::{self, Supervisor};
 use crate::record::{write_atomic, RunRecorder};
 use anyhow::anyhow;
 use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
 use mlcd_agents::ipc::{self, Profile, Svc, Woke};
 use mlcd_agents::{Clock, RunSpec, StopFlag, Topology};
+use mlcd_common::faults::{FaultPolicy, Kill, KillSpec};
 use mlcd_common::formation::Formation;
 use mlcd_common::naming::node_names;
 use mlcd_common::planner::PlanTick;
@@ -53,6 +55,53 @@ pub struct RunOptions {
     pub log_hz: f64,
     /// Show a progress bar.
     pub progress: bool,
+    /// The fault plan (issue 5).
+    pub faults: FaultPlan,
+}
+
+/// What faults a run injects and how its followers answer them.
+#[derive(Debug, Clone, Default)]
+pub struct FaultPlan {
+    /// What followers do when a leader dies.
+    pub policy: FaultPolicy,
+    /// The resolved kill schedule, in time order.
+    pub kills: Vec<Kill>,
+}
+
+impl FaultPlan {
+    /// The scenario's `[faults]` merged with the command line (command line wins; kills add
+    /// up), resolved with the seed. Errors name the field or flag.
+    pub fn resolve(
+        sc: &Scenario,
+        f: &Formation,
+        kill: &[String],
+        policy: Option<&str>,
+        chaos: Option<f64>,
+        seed: Option<u64>,
+    ) -> Result<Self, CliError> {
+        let fc = &sc.faults;
+        let policy = match policy.or(fc.policy.as_deref()) {
+            Some(p) => FaultPolicy::parse(p).map_err(|e| CliError::bad(anyhow!("--policy: {e}")))?,
+            None => FaultPolicy::default(),
+        };
+        let mut specs = Vec::new();
+        for k in fc.kill.iter() {
+            specs.push(KillSpec::parse(k).map_err(|e| CliError::bad(anyhow!("{}: faults.kill: {e}", sc.origin)))?);
+        }
+        for k in kill {
+            specs.push(KillSpec::parse(k).map_err(|e| CliError::bad(anyhow!("--kill: {e}")))?);
+        }
+        let rate = chaos.or(fc.chaos_rate);
+        if let Some(r) = chaos {
+            if !(r.is_finite() && r > 0.0) {
+                return Err(CliError::bad(anyhow!("--chaos must be a positive number of kills per second, got {r}")));
+            }
+        }
+        let seed = seed.or(fc.seed).unwrap_or(0);
+        let kills = mlcd_common::faults::schedule(&specs, rate, seed, sc.scenario.duration, &f.ids)
+            .map_err(|e| CliError::bad(anyhow!("faults: {e}")))?;
+        Ok(Self { policy, kills })
+    }
 }
 
 /// Runs `mlcd run`.
@@ -83,7 +132,15 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         out: args.run.out.clone(),
         log_hz: args.log_hz.unwrap_or(sc.runtime.log_hz),
         progress: true,
+        faults: FaultPlan::resolve(&sc, &f, &args.kill, args.policy.as_deref(), args.chaos, args.seed)?,
     };
+    if opts.mode == Mode::Thread && !opts.faults.kills.is_empty() {
+        return Err(CliError::bad(anyhow!(
+            "fault injection needs --mode process: a thread cannot die the way a process does \
+             (its iceoryx2 node's liveness lock belongs to the broker's process, so iceoryx2 would \
+             never see it dead nor clean it up)"
+        )));
+    }
     if !f.index.contains_key(&args.agent) {
         return Err(CliError::bad(anyhow!("--agent {}: no such agent in {}", args.agent, sc.origin)));
     }
@@ -244,6 +301,7 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
         ticks: sc.ticks(),
         window: LOCKSTEP_WINDOW,
         out: out.clone(),
+        policy: opts.faults.policy,
     };
     let spec_file = RunSpec::file(&nsp.ns);
     spec.write(&spec_file).map_err(CliError::failed)?;
@@ -282,11 +340,22 @@ fn fly(
     let _g = ws.attach_notification(&svc.wake).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
     let _gi =
         ws.attach_interval(Duration::from_millis(100)).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
+    // Fault injection on: reap children every few ms (detection latency), see `supervise`.
+    let _gf = if opts.faults.kills.is_empty() {
+        None
+    } else {
+        Some(ws.attach_interval(supervise::POLL).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?)
+    };
 
     let kinds = nodes::kinds(&f.ids);
     let t_launch = Instant::now();
     let mut fleet = Fleet::start(opts.mode, spec, spec_file, &out.join("logs"), &kinds).map_err(CliError::failed)?;
     let expected = kinds.len();
+    let mut sup = Supervisor::new(f, opts.faults.policy, opts.faults.kills.clone(), expected);
+    let mut last_plan: Option<PlanMsg> = None;
+    let mut held: Option<PlanMsg> = None;
+    let start_ns;
+    let mut last_reap = Instant::now();
     let never = StopFlag::new();
     let mut prof = Profile::default();
     let mut interrupted = false;
@@ -358,8 +427,11 @@ fn fly(
     let t_start = Instant::now();
     let mut last_poll = Instant::now();
     let lockstep = spec.clock == Clock::Lockstep;
+    let hold_filter =
+        mlcd_common::planner::Prefilter::new(sc.planner.smoothing_bandwidth, 1.0 / sc.planner.rate_hz);
     if failure.is_none() && !interrupted {
-        svc.send_control(ControlMsg { kind: control::START, target: 0, tick: 0, ns: monotonic_ns() })
+        start_ns = monotonic_ns();
+        svc.send_control(ControlMsg { kind: control::START, target: 0, tick: 0, ns: start_ns })
             .map_err(CliError::failed)?;
         // Deadlock guard only: no tick for this long means something is wrong.
         let stall_guard = Duration::from_secs(120);
@@ -373,6 +445,22 @@ fn fly(
             let _ = svc.wake.try_wait(|_| {});
             while let Some(p) = svc.plan_sub.receive().map_err(|e| CliError::failed(anyhow!("receive plan: {e:?}")))? {
                 plans.push_back(*p.payload());
+                last_plan = Some(*p.payload());
+            }
+            if last_reap.elapsed() >= supervise::POLL {
+                last_reap = Instant::now();
+                if let Some(why) = fleet.poll() {
+                    failure = Some(why);
+                    break;
+                }
+                let acked = recorded.checked_sub(1);
+                let t_rec = recorded as f64 / sc.planner.rate_hz;
+                sup.check(f, spec, &mut fleet, &svc, last_plan.as_ref(), acked, start_ns, recorded, t_rec)
+                    .map_err(|e| CliError::failed(anyhow!("fault handling: {e}")))?;
+                if sup.world_ended {
+                    failure = Some(format!("physics died at t = {t_rec:.2} s: the world ended"));
+                    break;
+                }
             }
             while let Some(s) =
                 svc.telemetry_sub.receive().map_err(|e| CliError::failed(anyhow!("receive telemetry: {e:?}")))?
@@ -392,12 +480,27 @@ fn fly(
                         svc.plan_sub.receive().map_err(|e| CliError::failed(anyhow!("receive plan: {e:?}")))?
                     {
                         plans.push_back(*p.payload());
+                        last_plan = Some(*p.payload());
                     }
                 }
                 while plans.front().is_some_and(|p| p.tick < h.tick) {
                     plans.pop_front();
                 }
-                let Some(plan) = plans.front().filter(|p| p.tick == h.tick).copied() else {
+                let mut plan = plans.front().filter(|p| p.tick == h.tick).copied();
+                if plan.is_none() && !lockstep && sup.planner_down {
+                    // The planner is dead: the primary leaders hold α; so does the record.
+                    if let Some(base) = held.or(last_plan).filter(|p| p.tick < h.tick) {
+                        let mut hp = base;
+                        while hp.tick < h.tick {
+                            mlcd_agents::agent::hold_plan(&mut hp, &hold_filter, &sc.trajectory, 1.0 / sc.planner.rate_hz);
+                        }
+                        held = Some(hp);
+                        plan = Some(hp);
+                    }
+                } else if plan.is_some() {
+                    held = None;
+                }
+                let Some(plan) = plan else {
                     if lockstep {
                         failure = Some(format!("no plan message for tick {} (plan samples lost)", h.tick));
                         break 'run;
@@ -408,7 +511,9 @@ fn fly(
                     recorded = h.tick + 1;
                     continue;
                 };
-                plans.pop_front();
+                if plans.front().is_some_and(|p| p.tick == h.tick) {
+                    plans.pop_front();
+                }
                 rec.k = h.tick;
                 rec.t = h.t;
                 rec.err_max = h.err_max;
@@ -436,6 +541,8 @@ fn fly(
                 tick.s = plan.s();
                 tick.solve_us = plan.solve_us;
                 recorder.record(&tick, &rec).map_err(CliError::failed)?;
+                sup.on_tick(f, &rec, &pubs, plan.origin_ns);
+                sup.inject(f, &mut fleet, h.tick, h.t);
                 if h.tick > 0 {
                     lat.add(f, h.tick, h.origin_ns, h.received_ns, &pubs, h.wakeups);
                 }
@@ -453,10 +560,6 @@ fn fly(
             }
             if last_poll.elapsed() > Duration::from_millis(100) {
                 last_poll = Instant::now();
-                if let Some(why) = fleet.poll() {
-                    failure = Some(why);
-                    break;
-                }
                 if last_progress.elapsed() > stall_guard {
                     failure =
                         Some(format!("no tick recorded for {} s (stuck at tick {recorded})", stall_guard.as_secs()));
@@ -504,7 +607,8 @@ fn fly(
         "wall_s": wall_s,
         "rtf": if wall_s > 0.0 { duration / wall_s } else { 0.0 },
         "controller_fault_events": fault_events,
-        "faults": [],
+        "faults": sup.json(f, &profiles, sc.planner.rate_hz),
+        "fault_policy": opts.faults.policy.name(),
         "clock": opts.clock.name(),
         "processes": processes,
         "latency_us": lat.json(),

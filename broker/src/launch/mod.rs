@@ -4,3 +4,4 @@
 pub mod namespace;
 pub mod nodes;
 pub mod services;
+pub mod supervise;

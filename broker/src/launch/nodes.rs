@@ -61,6 +61,8 @@ pub struct Started {
     pub log: Option<PathBuf>,
     /// How it ended, once it has.
     pub exit: Option<Result<(), String>>,
+    /// The fault injector killed it.
+    pub killed: bool,
 }
 
 /// Every node of a run.
@@ -70,6 +72,13 @@ pub struct Fleet {
     stop: StopFlag,
     /// Profiles returned by thread-mode nodes.
     pub profiles: Vec<Profile>,
+    mode: Mode,
+    spec: RunSpec,
+    spec_file: PathBuf,
+    logs: PathBuf,
+    exe: Option<PathBuf>,
+    broker_pid: libc::pid_t,
+    deaths: Vec<(NodeKind, bool)>,
 }
 
 /// The node list of a run: planner, physics, then every agent in dense order.
@@ -98,46 +107,88 @@ impl Fleet {
         logs: &Path,
         kinds: &[NodeKind],
     ) -> Result<Self, LaunchError> {
-        let stop = StopFlag::new();
-        let mut nodes = Vec::with_capacity(kinds.len());
-        let exe = if mode == Mode::Process { Some(std::env::current_exe().map_err(LaunchError::Exe)?) } else { None };
-        // SAFETY: getpid has no preconditions.
-        let broker_pid = unsafe { libc::getpid() };
+        let mut fleet = Self {
+            nodes: Vec::with_capacity(kinds.len()),
+            stop: StopFlag::new(),
+            profiles: Vec::new(),
+            deaths: Vec::new(),
+            mode,
+            spec: spec.clone(),
+            spec_file: spec_file.to_path_buf(),
+            logs: logs.to_path_buf(),
+            exe: if mode == Mode::Process { Some(std::env::current_exe().map_err(LaunchError::Exe)?) } else { None },
+            // SAFETY: getpid has no preconditions.
+            broker_pid: unsafe { libc::getpid() },
+        };
         for &kind in kinds {
-            let name = kind.node_name();
-            let started = match mode {
-                Mode::Process => {
-                    let log = logs.join(format!("{name}.log"));
-                    let err = File::create(&log).map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
-                    let mut cmd = Command::new(exe.as_ref().map(|p| p.as_os_str()).unwrap_or_default());
-                    cmd.arg("node").arg("--spec").arg(spec_file).args(node_args(kind));
-                    cmd.stdin(Stdio::null()).stdout(Stdio::null()).stderr(err);
-                    // SAFETY: prctl, getppid and _exit are async-signal-safe.
-                    unsafe {
-                        cmd.pre_exec(move || {
-                            libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong, 0, 0, 0);
-                            if libc::getppid() != broker_pid {
-                                libc::_exit(3);
-                            }
-                            Ok(())
-                        });
-                    }
-                    let child = cmd.spawn().map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
-                    Started { kind, handle: Handle::Process(child), log: Some(log), exit: None }
-                }
-                Mode::Thread => {
-                    let spec = spec.clone();
-                    let stop = stop.clone();
-                    let h = std::thread::Builder::new()
-                        .name(name.clone())
-                        .spawn(move || run_node(&spec, kind, &stop))
-                        .map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
-                    Started { kind, handle: Handle::Thread(Some(h)), log: None, exit: None }
-                }
-            };
-            nodes.push(started);
+            let started = fleet.spawn(kind, false)?;
+            fleet.nodes.push(started);
         }
-        Ok(Self { nodes, stop, profiles: Vec::new() })
+        Ok(fleet)
+    }
+
+    fn spawn(&self, kind: NodeKind, rejoin: bool) -> Result<Started, LaunchError> {
+        let name = kind.node_name();
+        Ok(match self.mode {
+            Mode::Process => {
+                let suffix = if rejoin { ".restarted" } else { "" };
+                let log = self.logs.join(format!("{name}{suffix}.log"));
+                let err = File::create(&log).map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
+                let mut cmd = Command::new(self.exe.as_ref().map(|p| p.as_os_str()).unwrap_or_default());
+                cmd.arg("node").arg("--spec").arg(&self.spec_file).args(node_args(kind));
+                if rejoin {
+                    cmd.env(mlcd_agents::spec::REJOIN_ENV, "1");
+                }
+                cmd.stdin(Stdio::null()).stdout(Stdio::null()).stderr(err);
+                let broker_pid = self.broker_pid;
+                // SAFETY: prctl, getppid and _exit are async-signal-safe.
+                unsafe {
+                    cmd.pre_exec(move || {
+                        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong, 0, 0, 0);
+                        if libc::getppid() != broker_pid {
+                            libc::_exit(3);
+                        }
+                        Ok(())
+                    });
+                }
+                let child = cmd.spawn().map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
+                Started { kind, handle: Handle::Process(child), log: Some(log), exit: None, killed: false }
+            }
+            Mode::Thread => {
+                let spec = self.spec.clone();
+                let stop = self.stop.clone();
+                let h = std::thread::Builder::new()
+                    .name(name.clone())
+                    .spawn(move || run_node(&spec, kind, &stop))
+                    .map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
+                Started { kind, handle: Handle::Thread(Some(h)), log: None, exit: None, killed: false }
+            }
+        })
+    }
+
+    /// Fault injection: SIGKILL to the node's OS process (process mode). Returns its pid, or
+    /// `None` when the node is not running (or runs as a thread).
+    pub fn kill(&mut self, kind: NodeKind) -> Option<u32> {
+        let n = self.nodes.iter_mut().find(|n| n.kind == kind && n.exit.is_none())?;
+        let Handle::Process(c) = &n.handle else { return None };
+        // SAFETY: kill with a pid we spawned and have not yet reaped.
+        unsafe { libc::kill(c.id() as libc::pid_t, libc::SIGKILL) };
+        n.killed = true;
+        Some(c.id())
+    }
+
+    /// Restart policy: starts `kind` again (the same `mlcd node …` command, with
+    /// [`mlcd_agents::spec::REJOIN_ENV`] set) after its dead predecessor was cleaned.
+    pub fn respawn(&mut self, kind: NodeKind) -> Result<(), LaunchError> {
+        let started = self.spawn(kind, true)?;
+        self.nodes.push(started);
+        Ok(())
+    }
+
+    /// Nodes that ended by a signal (SIGKILL by the fault injector, or a crash) since the
+    /// last call: (kind, whether the injector killed it). Collected by [`Fleet::poll`].
+    pub fn take_deaths(&mut self) -> Vec<(NodeKind, bool)> {
+        std::mem::take(&mut self.deaths)
     }
 
     /// OS process ids of the children (empty in thread mode).
@@ -162,6 +213,12 @@ impl Fleet {
             let ended: Option<Result<(), String>> = match &mut n.handle {
                 Handle::Process(c) => match c.try_wait() {
                     Ok(Some(st)) if st.success() => Some(Ok(())),
+                    Ok(Some(st)) if std::os::unix::process::ExitStatusExt::signal(&st).is_some() => {
+                        // Killed by a signal: a fault the run survives, not a failure of the run.
+                        self.deaths.push((n.kind, n.killed));
+                        n.exit = Some(Err(format!("killed ({st})")));
+                        continue;
+                    }
                     Ok(Some(st)) => Some(Err(format!("exited with {st}"))),
                     Ok(None) => None,
                     Err(e) => Some(Err(format!("cannot be waited for: {e}"))),

@@ -166,6 +166,33 @@ impl Planner {
         Ok(&self.out)
     }
 
+    /// Resumes a planner that replaces a dead one: the last tick the dead planner published
+    /// was `last` with prefilter state `alpha` (the α jets x(t_last)) and QP output
+    /// `alpha_qp` (u_last). The primary leaders held u_last meanwhile (see `faults`), so the
+    /// prefilter is advanced with u_last up to `first`: x(t_{k+1}) = Φ x(t_k) + Γ u_last for
+    /// k = last … first − 1. The next [`Planner::tick`] must be `first`; its α jet then
+    /// continues exactly what the leaders flew (C⁴ in α, no jump), and only u changes.
+    pub fn resume(&mut self, last: u64, alpha: &[Jet1], alpha_qp: &[f64], first: u64) -> Result<(), PlanError> {
+        if alpha.len() != self.state.len() || alpha_qp.len() != self.state.len() || first <= last {
+            return Err(PlanError::Bounds(format!(
+                "resume: {} α jets and {} QP values for {} primary leaders, from tick {last} to {first}",
+                alpha.len(),
+                alpha_qp.len(),
+                self.state.len()
+            )));
+        }
+        self.state.copy_from_slice(alpha);
+        for _ in last..first {
+            for (l, (x, &u)) in self.state.iter_mut().zip(alpha_qp).enumerate() {
+                if l != self.core {
+                    self.filter.step(x, u);
+                }
+            }
+        }
+        self.next_k = Some(first);
+        Ok(())
+    }
+
     /// The active α constraints.
     pub fn bounds(&self) -> &AlphaBounds {
         &self.bounds
