@@ -303,6 +303,15 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
             if let Some(p) = plan_in.as_mut() {
                 p.drain(&me, false)?;
             }
+            if rejoin && prof.ticks == 0 {
+                // A restarted agent joins at the newest tick all its leaders have in common.
+                if let Some(k) = leads.iter().map(|l| l.inbox.front_tick()).collect::<Option<Vec<u64>>>().and_then(|v| v.into_iter().max()) {
+                    next = next.max(k);
+                    for l in leads.iter_mut() {
+                        l.inbox.skip_to(next);
+                    }
+                }
+            }
             loop {
                 for l in leads.iter_mut().filter(|l| l.state.ghosting()) {
                     l.inbox.skip_to(next);

@@ -356,6 +356,7 @@ fn fly(
     let mut held: Option<PlanMsg> = None;
     let start_ns;
     let mut last_reap = Instant::now();
+    let mut unacked: Option<u64> = None;
     let never = StopFlag::new();
     let mut prof = Profile::default();
     let mut interrupted = false;
@@ -548,12 +549,18 @@ fn fly(
                 }
                 recorded = h.tick + 1;
                 if lockstep {
-                    svc.ack_pub
-                        .send_copy(AckMsg { tick: h.tick, ns: monotonic_ns() })
-                        .map_err(|e| CliError::failed(anyhow!("send ack: {e:?}")))?;
-                    svc.planner_notify.notify().map_err(|e| CliError::failed(anyhow!("notify planner: {e:?}")))?;
+                    unacked = Some(h.tick);
                 }
                 last_progress = Instant::now();
+            }
+            // lockstep: the clock pauses while a restarted node joins (acks are held back), so it
+            // rejoins at the current tick.
+            if let Some(k) = unacked.filter(|_| !sup.restarting()) {
+                unacked = None;
+                svc.ack_pub
+                    .send_copy(AckMsg { tick: k, ns: monotonic_ns() })
+                    .map_err(|e| CliError::failed(anyhow!("send ack: {e:?}")))?;
+                svc.planner_notify.notify().map_err(|e| CliError::failed(anyhow!("notify planner: {e:?}")))?;
             }
             if let Some(b) = &bar {
                 b.set_position(recorded);

@@ -294,6 +294,11 @@ impl Supervisor {
         Ok(())
     }
 
+    /// Whether a replacement is starting (lockstep holds its clock meanwhile).
+    pub fn restarting(&self) -> bool {
+        !self.awaiting.is_empty()
+    }
+
     /// Whether a death is being handled (the broker then polls more often).
     pub fn busy(&self) -> bool {
         !self.unconfirmed.is_empty() || !self.awaiting.is_empty()
