@@ -615,12 +615,12 @@ fn fly(
         "rtf": if wall_s > 0.0 { duration / wall_s } else { 0.0 },
         "controller_fault_events": fault_events,
         "faults": sup.json(f, &profiles, sc.planner.rate_hz),
-        "fault_policy": opts.faults.policy.name(),
         "clock": opts.clock.name(),
         "processes": processes,
         "latency_us": lat.json(),
         "runtime": {
             "poll": opts.poll,
+            "fault_policy": opts.faults.policy.name(),
             "run_id": spec.namespace.run_id,
             "ticks_planned": planned,
             "complete": recorded == planned && failure.is_none() && !interrupted,

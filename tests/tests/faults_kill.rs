@@ -1,0 +1,282 @@
+//! Fault injection with real SIGKILL (issue 5): kill a follower, a primary leader, an
+//! interior leader, the planner, several agents at once, physics, and a seeded chaos run —
+//! for each policy, invariants rather than "it ran": the run completes, no collision, the
+//! agents not downstream of a fault fly exactly as in a run without it, every fault was
+//! detected and recorded, nothing is left in /dev/shm or the namespace directory, no node
+//! process survives.
+//!
+//! Runs are lockstep (deterministic, so "not downstream" agents can be compared with a
+//! fault-free run bit for bit) and short. The only time limit is a generous deadlock guard.
+
+use mlcd_tests::swarm::{self, entries, shm_files};
+use mlcd_tests::{code, json, stderr, tempdir};
+use serde_json::Value;
+use std::collections::BTreeSet;
+use std::path::{Path, PathBuf};
+use std::process::Output;
+use std::time::{Duration, Instant};
+
+const GUARD: Duration = Duration::from_secs(300);
+
+fn scenario(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios").join(name)
+}
+
+/// Runs `mlcd run SCENARIO --duration D ARGS…` in its own namespace directory under a
+/// deadlock guard; returns the output, the summary and the run id.
+fn run(ipc: &Path, out: &Path, scenario_file: &str, duration: &str, extra: &[&str]) -> (Output, Value) {
+    let sc = scenario(scenario_file);
+    let mut args = vec!["run", sc.to_str().unwrap(), "--duration", duration, "--out", out.to_str().unwrap(), "--no-figures"];
+    args.extend_from_slice(extra);
+    let mut child = swarm::command(ipc, &args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("mlcd starts");
+    let t0 = Instant::now();
+    while child.try_wait().expect("waitable").is_none() {
+        if t0.elapsed() > GUARD {
+            let _ = child.kill();
+            panic!("deadlock guard: mlcd run {extra:?} did not end within {GUARD:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let o = child.wait_with_output().expect("output");
+    let s = json(out, "summary.json");
+    (o, s)
+}
+
+fn per_agent_max(s: &Value) -> Vec<(u32, f64)> {
+    let m = s["tracking_error"]["per_agent_max"].as_object().expect("per_agent_max");
+    let mut v: Vec<(u32, f64)> = m.iter().map(|(k, v)| (k.parse().unwrap(), v.as_f64().unwrap())).collect();
+    v.sort_by_key(|x| x.0);
+    v
+}
+
+/// No node process of run `run_id` is alive (their command lines name the run's spec file).
+fn assert_no_orphans(run_id: &str) {
+    let mut left = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else { continue };
+        if swarm::cmdline(pid).iter().any(|a| a.contains(run_id)) && swarm::alive(pid) {
+            left.push(pid);
+        }
+    }
+    assert!(left.is_empty(), "node processes of run {run_id} survived: {left:?}");
+}
+
+fn assert_clean(ipc: &Path, out: &Path) {
+    let id = swarm::run_id(out);
+    assert!(!id.is_empty());
+    assert_eq!(entries(ipc), Vec::<String>::new(), "namespace files left in {}", ipc.display());
+    assert_eq!(shm_files(&id), Vec::<PathBuf>::new(), "shared memory of run {id} left in /dev/shm");
+    assert_no_orphans(&id);
+}
+
+/// The invariants of a survived fault run against the fault-free `base` run.
+fn assert_survived(o: &Output, s: &Value, base: &Value, ipc: &Path, out: &Path, kills: usize, policy: &str) {
+    assert_eq!(code(o), 0, "the run must survive its faults:\n{}", stderr(o));
+    assert_eq!(s["runtime"]["complete"], true, "{}", s["runtime"]);
+    assert_eq!(s["ticks"], base["ticks"]);
+    assert_eq!(s["collisions"], 0, "collision after a fault: min distance {}", s["min_distance"]);
+    let faults = s["faults"].as_array().expect("faults");
+    assert_eq!(faults.len(), kills, "{faults:#?}");
+    let mut downstream = BTreeSet::new();
+    for f in faults {
+        assert_eq!(f["kind"], "kill");
+        assert!(f["injected_at"].as_f64().unwrap() > 0.0);
+        if f["target"].is_number() {
+            assert_eq!(f["policy"], policy);
+        }
+        // iceoryx2 confirmed the death, the survivors were told, and each acted on it.
+        assert!(f["broker"]["detected_latency_ms"].as_f64().unwrap() > 0.0, "{f:#}");
+        let det = f["detected_at"].as_array().unwrap();
+        assert!(!det.is_empty(), "nobody acted on fault {f:#}");
+        for d in det {
+            assert!(d["latency_ms"].as_f64().unwrap() > 0.0);
+            assert!(d["at"].as_f64().unwrap() >= f["injected_at"].as_f64().unwrap());
+        }
+        assert!(f["recovered_at"].as_f64().is_some(), "no recovery recorded: {f:#}");
+        assert!(f["min_distance"].as_f64().unwrap() > s["collision_distance"].as_f64().unwrap());
+        downstream.extend(f["downstream"].as_array().unwrap().iter().map(|v| v.as_u64().unwrap() as u32));
+    }
+    // Agents no fault reaches fly exactly as without faults (lockstep is deterministic).
+    let (a, b) = (per_agent_max(s), per_agent_max(base));
+    assert_eq!(a.len(), b.len());
+    let mut compared = 0;
+    for ((id, e), (_, e0)) in a.iter().zip(&b) {
+        if !downstream.contains(id) {
+            assert!((e - e0).abs() <= 1e-12 * e0.max(1.0), "agent {id} is not downstream of a fault: {e} vs {e0}");
+            compared += 1;
+        }
+    }
+    assert!(compared > 0 || downstream.len() == a.len());
+    assert_clean(ipc, out);
+}
+
+fn baseline(ipc: &Path, file: &str, duration: &str) -> (tempfile::TempDir, Value) {
+    let out = tempdir();
+    let (o, s) = run(ipc, out.path(), file, duration, &[]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    assert_eq!(s["faults"], Value::Array(vec![]));
+    (out, s)
+}
+
+#[test]
+fn killing_a_follower_or_a_primary_leader_is_survived_under_every_policy() {
+    let ipc = tempdir();
+    let (_b, base) = baseline(ipc.path(), "hex13.toml", "8");
+    // 8 is a follower (leaf); 1 is a boundary primary leader (followers 8 and 13).
+    for target in ["8", "1"] {
+        for policy in ["reweight", "hold", "restart"] {
+            let out = tempdir();
+            let kill = format!("{target}@4");
+            let (o, s) = run(ipc.path(), out.path(), "hex13.toml", "8", &["--kill", &kill, "--policy", policy]);
+            assert_survived(&o, &s, &base, ipc.path(), out.path(), 1, policy);
+            let f = &s["faults"][0];
+            assert_eq!(f["target"].as_u64(), Some(target.parse().unwrap()));
+            let nodes: BTreeSet<String> =
+                f["detected_at"].as_array().unwrap().iter().map(|d| d["node"].as_str().unwrap().to_string()).collect();
+            // Physics always acts on a dead agent (its vehicle keeps flying its ghost);
+            // a leader's followers act on its death too.
+            assert!(nodes.contains("physics"), "{nodes:?}");
+            if target == "1" {
+                assert!(nodes.contains("agent-8") && nodes.contains("agent-13"), "{nodes:?}");
+            }
+            if policy == "restart" {
+                assert!(f["rejoin_s"].as_f64().unwrap() > 0.0, "{f:#}");
+                // The restarted process really ran: its own log exists.
+                assert!(out.path().join(format!("logs/agent-{target}.restarted.log")).exists());
+            } else {
+                assert_eq!(f["rejoin_s"], Value::Null);
+            }
+        }
+    }
+}
+
+#[test]
+fn hold_keeps_a_dead_primary_leaders_followers_smooth() {
+    // Hold continues the dead leader's jet through the prefilter: its followers' tracking
+    // error stays at the fault-free level, while reweight moves them (a step in p_des).
+    let ipc = tempdir();
+    let (_b, base) = baseline(ipc.path(), "hex13.toml", "8");
+    let e0 = base["tracking_error"]["max"].as_f64().unwrap();
+    let out = tempdir();
+    let (o, s) = run(ipc.path(), out.path(), "hex13.toml", "8", &["--kill", "1@4", "--policy", "hold"]);
+    assert_survived(&o, &s, &base, ipc.path(), out.path(), 1, "hold");
+    let e = s["faults"][0]["tracking_error"]["max"].as_f64().unwrap();
+    assert!(e < 10.0 * e0.max(1e-3), "hold must not jerk the followers: {e} m vs {e0} m without the fault");
+}
+
+#[test]
+fn a_killed_planner_is_restarted_and_lockstep_results_are_unchanged() {
+    let ipc = tempdir();
+    let (b, base) = baseline(ipc.path(), "hex13.toml", "8");
+    let out = tempdir();
+    let (o, s) = run(ipc.path(), out.path(), "hex13.toml", "8", &["--kill", "planner@4"]);
+    assert_survived(&o, &s, &base, ipc.path(), out.path(), 1, "");
+    let f = &s["faults"][0];
+    assert_eq!(f["target"], "planner");
+    assert!(f["rejoin_s"].as_f64().unwrap() > 0.0);
+    // The primary leaders (1–7) acted on the planner's death.
+    assert_eq!(f["detected_at"].as_array().unwrap().len(), 7, "{f:#}");
+    // The replacement resumed the prefilter from the last α published: every result is
+    // identical to the fault-free run.
+    for name in ["alpha.csv", "agents.csv", "tracking.csv"] {
+        let (x, y) = (std::fs::read(out.path().join(name)).unwrap(), std::fs::read(b.path().join(name)).unwrap());
+        assert!(x == y, "{name} differs after a planner restart");
+    }
+}
+
+#[test]
+fn several_agents_killed_at_once_are_all_detected() {
+    let ipc = tempdir();
+    let (_b, base) = baseline(ipc.path(), "hex13.toml", "8");
+    for policy in ["hold", "reweight"] {
+        let out = tempdir();
+        let (o, s) = run(ipc.path(), out.path(), "hex13.toml", "8", &["--kill", "random:3@4", "--seed", "5", "--policy", policy]);
+        assert_survived(&o, &s, &base, ipc.path(), out.path(), 3, policy);
+        let targets: BTreeSet<u64> = s["faults"].as_array().unwrap().iter().map(|f| f["target"].as_u64().unwrap()).collect();
+        assert_eq!(targets.len(), 3, "three distinct agents");
+    }
+}
+
+#[test]
+fn an_interior_leader_killed_by_the_kill_leader_scenario_is_survived() {
+    // helix67's three layers: interior leader 9 leads followers 23–31 (scenarios/kill-leader.toml).
+    let ipc = tempdir();
+    let (_b, base) = baseline(ipc.path(), "helix67.toml", "7");
+    let out = tempdir();
+    let (o, s) = run(ipc.path(), out.path(), "kill-leader.toml", "7", &[]);
+    assert_survived(&o, &s, &base, ipc.path(), out.path(), 1, "hold");
+    let f = &s["faults"][0];
+    assert_eq!(f["target"], 9);
+    assert_eq!(f["injected_at"], 5.0);
+    let nodes: BTreeSet<String> =
+        f["detected_at"].as_array().unwrap().iter().map(|d| d["node"].as_str().unwrap().to_string()).collect();
+    let expected: BTreeSet<String> =
+        (23..=31).map(|i| format!("agent-{i}")).chain(std::iter::once("physics".to_string())).collect();
+    assert_eq!(nodes, expected, "exactly the dead leader's followers and physics act on it");
+}
+
+#[test]
+fn a_seeded_chaos_run_survives_repeated_random_kills() {
+    let ipc = tempdir();
+    let (_b, base) = baseline(ipc.path(), "hex13.toml", "12");
+    let out = tempdir();
+    let (o, s) =
+        run(ipc.path(), out.path(), "hex13.toml", "12", &["--chaos", "0.5", "--seed", "11", "--policy", "restart"]);
+    let n = s["faults"].as_array().map(|v| v.len()).unwrap_or(0);
+    assert!(n >= 2, "the seeded schedule kills repeatedly: {n} faults");
+    assert_survived(&o, &s, &base, ipc.path(), out.path(), n, "restart");
+    // The same seed draws the same schedule.
+    let out2 = tempdir();
+    let (o2, s2) =
+        run(ipc.path(), out2.path(), "hex13.toml", "12", &["--chaos", "0.5", "--seed", "11", "--policy", "restart"]);
+    assert_eq!(code(&o2), 0, "{}", stderr(&o2));
+    let sched = |s: &Value| -> Vec<(Value, Value)> {
+        s["faults"].as_array().unwrap().iter().map(|f| (f["target"].clone(), f["injected_at"].clone())).collect()
+    };
+    assert_eq!(sched(&s), sched(&s2));
+}
+
+#[test]
+fn killing_physics_ends_the_world_cleanly_with_exit_1() {
+    let ipc = tempdir();
+    let out = tempdir();
+    let (o, s) = run(ipc.path(), out.path(), "hex13.toml", "8", &["--kill", "physics@3"]);
+    assert_eq!(code(&o), 1, "{}", stderr(&o));
+    assert!(stderr(&o).contains("the world ended"), "{}", stderr(&o));
+    assert_eq!(s["faults"][0]["target"], "physics");
+    assert_eq!(s["runtime"]["complete"], false);
+    assert!(s["ticks"].as_u64().unwrap() < 80);
+    assert_clean(ipc.path(), out.path());
+}
+
+#[test]
+fn bad_fault_options_exit_2_naming_the_field() {
+    let ipc = tempdir();
+    let out = tempdir();
+    for (args, needle) in [
+        (vec!["--policy", "pray"], "--policy"),
+        (vec!["--kill", "99@1"], "agent 99"),
+        (vec!["--kill", "1"], "TARGET@SECONDS"),
+        (vec!["--chaos", "-1"], "--chaos"),
+        (vec!["--kill", "1@2", "--mode", "thread"], "--mode process"),
+    ] {
+        let sc = scenario("hex13.toml");
+        let mut a = vec!["run", sc.to_str().unwrap(), "--duration", "1", "--out", out.path().to_str().unwrap()];
+        a.extend(args.iter().copied());
+        let o = swarm::command(ipc.path(), &a).output().unwrap();
+        assert_eq!(code(&o), 2, "{args:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(needle), "{args:?}: {}", stderr(&o));
+    }
+    // The scenario's [faults] section is validated like any other field.
+    let bad = tempdir();
+    let text = std::fs::read_to_string(scenario("hex13.toml")).unwrap() + "\n[faults]\npolicy = \"pray\"\n";
+    let p = bad.path().join("bad.toml");
+    std::fs::write(&p, text).unwrap();
+    let o = mlcd_tests::run(&["check", p.to_str().unwrap()]);
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains("faults.policy"), "{}", stderr(&o));
+}
