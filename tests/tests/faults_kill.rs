@@ -27,6 +27,9 @@ fn scenario(name: &str) -> PathBuf {
 fn run(ipc: &Path, out: &Path, scenario_file: &str, duration: &str, extra: &[&str]) -> (Output, Value) {
     let sc = scenario(scenario_file);
     let mut args = vec!["run", sc.to_str().unwrap(), "--duration", duration, "--out", out.to_str().unwrap(), "--no-figures"];
+    if scenario_file == "hex13.toml" {
+        args.extend(["--agent", "8"]); // the plotted agent (the default, 67, is helix67's)
+    }
     args.extend_from_slice(extra);
     let mut child = swarm::command(ipc, &args)
         .stdout(std::process::Stdio::piped())
@@ -261,11 +264,12 @@ fn bad_fault_options_exit_2_naming_the_field() {
         (vec!["--policy", "pray"], "--policy"),
         (vec!["--kill", "99@1"], "agent 99"),
         (vec!["--kill", "1"], "TARGET@SECONDS"),
-        (vec!["--chaos", "-1"], "--chaos"),
+        (vec!["--chaos", "0"], "--chaos"),
         (vec!["--kill", "1@2", "--mode", "thread"], "--mode process"),
     ] {
         let sc = scenario("hex13.toml");
-        let mut a = vec!["run", sc.to_str().unwrap(), "--duration", "1", "--out", out.path().to_str().unwrap()];
+        let mut a =
+            vec!["run", sc.to_str().unwrap(), "--duration", "1", "--agent", "8", "--out", out.path().to_str().unwrap()];
         a.extend(args.iter().copied());
         let o = swarm::command(ipc.path(), &a).output().unwrap();
         assert_eq!(code(&o), 2, "{args:?}: {}", stderr(&o));

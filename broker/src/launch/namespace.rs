@@ -131,7 +131,8 @@ fn remove_files(ns: &RunNamespace) {
         }
     }
     let _ = std::fs::remove_dir_all(ns.root());
-    for p in [ns.config_file(), mlcd_agents::RunSpec::file(ns), ns.lock_file()] {
+    let resume = mlcd_agents::planner::Resume::file(ns);
+    for p in [ns.config_file(), mlcd_agents::RunSpec::file(ns), resume, ns.lock_file()] {
         let _ = std::fs::remove_file(p);
     }
 }
