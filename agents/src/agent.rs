@@ -18,9 +18,9 @@ use iceoryx2::prelude::*;
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet3;
 use mlcd_common::naming::topics;
-use mlcd_common::faults::{reweight, FaultPolicy};
+use mlcd_common::faults::{safe_reweight, FaultPolicy};
 use mlcd_common::planner::Prefilter;
-use mlcd_common::wire::{control, flags, monotonic_ns, JetMsg, PlanMsg};
+use mlcd_common::wire::{control, flags, monotonic_ns, AckMsg, JetMsg, PlanMsg};
 use std::time::Duration;
 
 /// The pure part of an agent: its jet of a tick from its inputs.
@@ -182,6 +182,9 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     let mut holding: Option<PlanMsg> = None; // realtime primary leader: the plan continued by hold
     let hold_filter = Prefilter::new(omega, period_s);
     let mut notify_errors = 0u64;
+    let mut acks: Option<iceoryx2::port::subscriber::Subscriber<Svc, AckMsg, ()>> = None;
+    let mut acked: Option<u64> = None;
+    let mut rw: Option<Vec<f64>> = None; // reweighted β for the current dead set
     let end = loop {
         // Degraded lockstep (a source is dead): wake at least every few ms, so a wake-up lost
         // while the wiring changes costs milliseconds, never a stall. Realtime hold: one period.
@@ -240,8 +243,21 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                 }
             }
             if rewire {
+                rw = if spec.policy == FaultPolicy::Reweight { safe_reweight(&f, i, &dead) } else { None };
                 wiring = Wiring::build(&node, spec, &f, i, &dead, Some(wiring))?;
-                if wiring.orphan && plan_in.is_none() {
+                if wiring.orphan && lockstep && acks.is_none() {
+                    // lockstep: pace by the broker's acks, as the planner does (window rule).
+                    let svc = node
+                        .service_builder(&topics::ack())
+                        .publish_subscribe::<AckMsg>()
+                        .open()
+                        .map_err(ipc::ipc_err(&me, "open the ack service"))?;
+                    acks = Some(svc.subscriber_builder().create().map_err(ipc::ipc_err(&me, "subscribe to acks"))?);
+                    // Acks already sent are gone; what this agent published is at most a
+                    // window ahead of the record, so count its last tick as recorded.
+                    acked = next.checked_sub(1);
+                }
+                if wiring.orphan && !lockstep && plan_in.is_none() {
                     // No live leader left to pace this agent: follow the planner's ticks.
                     let mut p = Box::new(Inbox::open(&node, &topics::plan(), "planner".into(), buffer)?);
                     p.lenient = true;
@@ -300,8 +316,10 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
             for l in leads.iter_mut() {
                 l.inbox.drain(&me, lockstep)?;
             }
-            if let Some(p) = plan_in.as_mut() {
-                p.drain(&me, false)?;
+            if let Some(a) = acks.as_ref() {
+                while let Some(m) = a.receive().map_err(ipc::ipc_err(&me, "receive acks"))? {
+                    acked = Some(m.payload().tick);
+                }
             }
             if rejoin && prof.ticks == 0 {
                 // A restarted agent joins at the newest tick all its leaders have in common.
@@ -318,8 +336,9 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                 }
                 let ready =
                     leads.iter().all(|l| l.inbox.front_tick() == Some(next) || (l.state.ghosting() && l.inbox.newest.is_some()));
-                // An orphan (no live leader) is paced by the planner's ticks.
-                let paced = !wiring.orphan || plan_in.as_ref().and_then(|p| p.newest).is_some_and(|m| m.tick >= next);
+                // An orphan (no live leader) is paced like the planner: by the broker's acks.
+                let paced =
+                    !wiring.orphan || next < spec.window || acked.is_some_and(|a| a + spec.window >= next);
                 if !ready || !paced || next >= spec.ticks {
                     break;
                 }
@@ -340,7 +359,7 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                     }
                 }
                 let h = h.unwrap_or(Header { tick: next, t: next as f64 * period_s, origin_ns: 0 });
-                let (jet, flag) = compose_row(&mut step, &f, spec.policy, &jets, &live);
+                let (jet, flag) = compose_row(&mut step, &f, rw.as_deref(), &jets, &live);
                 notify_errors += out.publish(next, &h, flag, &jet)?;
                 next += 1;
                 prof.ticks += 1;
@@ -401,7 +420,7 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                         prof.stale += 1;
                     }
                     let h = h.unwrap_or(Header { tick: target, t: target as f64 * period_s, origin_ns: 0 });
-                    let (jet, f2) = compose_row(&mut step, &f, spec.policy, &jets, &live);
+                    let (jet, f2) = compose_row(&mut step, &f, rw.as_deref(), &jets, &live);
                     notify_errors += out.publish(next, &h, flag | f2, &jet)?;
                     next = target + 1;
                     first_seen_ns = None;
@@ -418,20 +437,23 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     Ok(prof)
 }
 
-/// Lockstep wait bound while some source is dead (see [`run`]).
+/// Lockstep wait bound while some source is dead (an orphan paced by acks also polls them at
+/// this rate) (see [`run`]).
 pub const DEGRADED_WAIT: Duration = Duration::from_millis(5);
 
 /// The row's jet from its leaders' jets (real or ghost): the exact reference composition when
 /// every leader is live; otherwise by `policy`. Returns the jet and its [`flags`].
-fn compose_row(step: &mut AgentStep, f: &Formation, policy: FaultPolicy, jets: &[Jet3], live: &[bool]) -> (Jet3, u32) {
+///
+/// `reweight` uses the weights [`safe_reweight`] accepted for the current dead set (`rw`),
+/// when exactly the dead leaders are missing; otherwise (or when refused) the row holds.
+fn compose_row(step: &mut AgentStep, f: &Formation, rw: Option<&[f64]>, jets: &[Jet3], live: &[bool]) -> (Jet3, u32) {
     if live.iter().all(|&l| l) {
         return (step.from_leaders(f, jets.iter().copied()), 0);
     }
-    if policy == FaultPolicy::Reweight {
-        let row = &f.rows[step.i];
-        let alive = |j: usize| row.leaders.iter().position(|&x| x == j).is_some_and(|p| live[p]);
-        if let Some(w) = reweight(row, alive) {
-            return (fault::compose(&w, jets), flags::HOLD);
+    if let Some(w) = rw {
+        // Missing leaders must be exactly those with zero weight (the dead).
+        if w.iter().zip(live).all(|(&x, &l)| l || x == 0.0) {
+            return (fault::compose(w, jets), flags::HOLD);
         }
     }
     (step.from_leaders(f, jets.iter().copied()), flags::HOLD)

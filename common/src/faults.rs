@@ -214,6 +214,47 @@ pub fn reweight(row: &Row, alive: impl Fn(usize) -> bool) -> Option<Vec<f64>> {
     Some(row.leaders.iter().zip(&row.weights).map(|(j, w)| if alive(*j) { w / live } else { 0.0 }).collect())
 }
 
+/// [`reweight`] only where it is geometrically safe: agent `i`'s row renormalised over its
+/// live leaders (`dead` flags dense agents), accepted when at least two live leaders carry
+/// weight and the moved reference `a'_i = Σ β'_j a_j0` stays at least the formation's
+/// smallest reference spacing away from every other agent's reference — every other led
+/// agent with a dead leader taken at *its* reweighted reference too, the dead at their own.
+/// Then the certificate's `p_min` (eq. 29) is not reduced by the move, and `σ_min(Q_j) ≥ λ_j`
+/// keeps the same meaning. With a single live leader the follower would sit on top of it:
+/// `None`, and the caller holds instead.
+pub fn safe_reweight(f: &Formation, i: usize, dead: &[bool]) -> Option<Vec<f64>> {
+    let moved = |k: usize| -> Option<(Vec<f64>, [f64; 3])> {
+        let row = &f.rows[k];
+        if row.leaders.is_empty() || !row.leaders.iter().any(|&j| dead[j]) {
+            return None;
+        }
+        let w = reweight(row, |j| !dead[j])?;
+        if w.iter().filter(|&&x| x > 0.0).count() < 2 {
+            return None;
+        }
+        let mut a = [0.0; 3];
+        for (&j, &x) in row.leaders.iter().zip(&w) {
+            for c in 0..3 {
+                a[c] += x * f.reference[j][c];
+            }
+        }
+        Some((w, a))
+    };
+    let (w, a) = moved(i)?;
+    let n = f.len();
+    let mut spacing = f64::INFINITY;
+    for p in 0..n {
+        for q in p + 1..n {
+            spacing = spacing.min(dist(f.reference[p], f.reference[q]));
+        }
+    }
+    let ok = (0..n).filter(|&k| k != i).all(|k| {
+        let r = if dead[k] { f.reference[k] } else { moved(k).map(|m| m.1).unwrap_or(f.reference[k]) };
+        dist(a, r) >= spacing * (1.0 - 1e-9)
+    });
+    ok.then_some(w)
+}
+
 /// `p_min,j` of cell `j` when agent `moved` sits at the reference `a` instead of its own
 /// (the effect of [`reweight`] on the certificate).
 pub fn reweighted_p_min(f: &Formation, cell: usize, moved: usize, a: [f64; 3]) -> f64 {
@@ -302,6 +343,24 @@ mod tests {
         assert_eq!(w[1], 0.0);
         assert!((w[0] - 0.75).abs() < 1e-15 && (w[2] - 0.25).abs() < 1e-15);
         assert!(reweight(&row, |_| false).is_none());
+    }
+
+    #[test]
+    fn reweight_is_refused_where_it_would_stack_a_follower_on_a_leader() {
+        let (_, f) = crate::scenario::load(None).unwrap();
+        let id = |x: u32| f.index[&x];
+        // Interior leader 9 sits on (7, 2, 3). One dead leader: two live ones remain and the
+        // moved reference keeps its distance — accepted, convex, zero on the dead one.
+        let mut dead = vec![false; f.len()];
+        dead[id(2)] = true;
+        let w = safe_reweight(&f, id(9), &dead).expect("two live leaders");
+        assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+        assert_eq!(w[f.rows[id(9)].leaders.iter().position(|&j| j == id(2)).unwrap()], 0.0);
+        // Two dead: the only live leader would be its position — refused (hold instead).
+        dead[id(7)] = true;
+        assert!(safe_reweight(&f, id(9), &dead).is_none());
+        // An agent with no dead leader is not reweighted at all.
+        assert!(safe_reweight(&f, id(10), &vec![false; f.len()]).is_none());
     }
 
     #[test]

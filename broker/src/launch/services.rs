@@ -143,8 +143,9 @@ impl Services {
             .service_builder(&topics::ack())
             .publish_subscribe::<AckMsg>()
             .max_publishers(1 + SPARE)
-            .max_subscribers(1 + SPARE)
-            .max_nodes(2 + SPARE)
+            // the planner, and (after faults) orphaned agents pacing themselves by the acks
+            .max_subscribers(n + 1 + SPARE)
+            .max_nodes(n + 2 + SPARE)
             .subscriber_max_buffer_size(l.buffer)
             .create()
             .map_err(err("create the ack service"))?;
