@@ -83,9 +83,10 @@ pub struct RunCmdArgs {
     /// Rate (Hz) at which agents.csv is written (overrides `runtime.log_hz`).
     #[arg(long, value_name = "HZ")]
     pub log_hz: Option<f64>,
-    /// The agent whose desired vs actual trajectory, rotors and thrust are plotted.
-    #[arg(long, default_value_t = 67)]
-    pub agent: u32,
+    /// The agent whose desired vs actual trajectory, rotors and thrust are plotted
+    /// (default: 67 as in the paper, or the last agent when there is no 67).
+    #[arg(long)]
+    pub agent: Option<u32>,
     /// Skip rendering figures.
     #[arg(long)]
     pub no_figures: bool,

@@ -84,12 +84,13 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         log_hz: args.log_hz.unwrap_or(sc.runtime.log_hz),
         progress: true,
     };
-    if !f.index.contains_key(&args.agent) {
-        return Err(CliError::bad(anyhow!("--agent {}: no such agent in {}", args.agent, sc.origin)));
-    }
+    let agent = super::figure_agent(args.agent, &f, &sc)?;
     let outcome = run_swarm(&sc, &f, &opts)?;
     if !args.no_figures {
-        crate::figures::render_all(&opts.out, args.agent).map_err(CliError::failed)?;
+        let r = crate::figures::render_dir(&opts.out, agent).map_err(CliError::failed)?;
+        for s in &r.skipped {
+            eprintln!("mlcd: note: figure `{}` skipped: {}", s.figure, s.reason);
+        }
     }
     if outcome.interrupted {
         eprintln!(
