@@ -14,6 +14,7 @@ pub mod barrier;
 pub mod ipc;
 pub mod physics;
 pub mod planner;
+pub mod probe;
 pub mod spec;
 
 pub use ipc::{NodeError, Profile, StopFlag};
@@ -25,5 +26,6 @@ pub fn run_node(spec: &RunSpec, kind: NodeKind, stop: &StopFlag) -> Result<Profi
         NodeKind::Planner => planner::run(spec, stop),
         NodeKind::Physics => physics::run(spec, stop),
         NodeKind::Agent(id) => agent::run(spec, id, stop),
+        NodeKind::Probe => probe::run(spec, stop),
     }
 }

@@ -36,6 +36,10 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let publisher = plan.publisher_builder().create().map_err(ipc::ipc_err(&me, "publish the plan"))?;
     let mut notify: Vec<Notifier<Svc>> = Vec::new();
     if !spec.poll {
+        // The probe is notified first: its latency is the floor, not inflated by our fan-out.
+        if spec.probe {
+            notify.push(ipc::notifier(&node, &topics::probe(0))?);
+        }
         for &p in &f.primary {
             notify.push(ipc::notifier(&node, &topics::agent_wake(f.ids[p]))?);
         }

@@ -37,6 +37,8 @@ pub enum NodeKind {
     Physics,
     /// One agent, by id.
     Agent(u32),
+    /// The in-run transport probe (`mlcd run --probe`).
+    Probe,
 }
 
 impl NodeKind {
@@ -47,6 +49,7 @@ impl NodeKind {
             NodeKind::Planner => node_names::PLANNER.into(),
             NodeKind::Physics => node_names::PHYSICS.into(),
             NodeKind::Agent(id) => node_names::agent(id),
+            NodeKind::Probe => "probe".into(),
         }
     }
 }
@@ -71,6 +74,9 @@ pub struct RunSpec {
     pub window: u64,
     /// The run's output directory (nodes write `profile/<node>.json` there).
     pub out: std::path::PathBuf,
+    /// Whether the in-run transport probe runs (the planner then notifies it too).
+    #[serde(default)]
+    pub probe: bool,
 }
 
 /// Why a spec file could not be read or written.

@@ -90,6 +90,11 @@ pub struct RunCmdArgs {
     /// Skip rendering figures.
     #[arg(long)]
     pub no_figures: bool,
+    /// Also run a transport probe: one extra node woken by the planner with the primary
+    /// leaders, doing no work; its one-way latency is reported as `latency_us.raw_hop`, the
+    /// floor the per-hop latency is compared with (same rate, same load, same run).
+    #[arg(long)]
+    pub probe: bool,
 }
 
 /// `mlcd bench …`.
@@ -149,6 +154,8 @@ pub enum NodeKindArg {
         /// Its id.
         id: u32,
     },
+    /// The in-run transport probe (`mlcd run --probe`).
+    InRunProbe,
     /// Raw hop probe: echo or measure one-hop latency (bench).
     Probe {
         /// 0 = the echoing side.

@@ -156,6 +156,7 @@ fn raw_hop(
         ticks: samples,
         window: 1,
         out: out.to_path_buf(),
+        probe: false,
     };
     let spec_file = RunSpec::file(&nsp.ns);
     spec.write(&spec_file).map_err(CliError::failed)?;
@@ -273,6 +274,7 @@ fn latency(a: &BenchLatencyArgs) -> CmdResult {
                 out: a.out.join(&label),
                 log_hz: sc.runtime.log_hz,
                 progress: false,
+                probe: true,
             };
             let o = super::run::run_swarm(&sc, &f, &opts)?;
             swarms.push(json!({
@@ -305,11 +307,13 @@ fn print_table(r: &Value) {
     let g = |v: &Value, p: &str| {
         v.pointer(p).and_then(Value::as_f64).map(|x| format!("{x:.0}")).unwrap_or_else(|| "-".into())
     };
+    let cols = ["raw hop (same run)", "hop layer 1", "hop layer 2", "hop layer 3", "layer 3 published", "end to end"];
     println!("latency at {} Hz, {} agents (µs; p50 / p99 / p99.9)", r["rate_hz"], r["agents"]);
-    println!(
-        "{:<22} {:>20} {:>20} {:>20} {:>20}",
-        "", "hop (layer 3)", "layer 1 published", "layer 3 published", "end to end"
-    );
+    print!("{:<22}", "");
+    for c in cols {
+        print!(" {c:>20}");
+    }
+    println!();
     for h in r["raw_hop"].as_array().into_iter().flatten() {
         let name = if h["poll"] == true { "raw hop, polling" } else { "raw hop, event" };
         let c = |q: &str| g(h, &format!("/one_way_us/{q}"));
@@ -320,13 +324,10 @@ fn print_table(r: &Value) {
             let l = &s["latency_us"];
             format!("{} / {} / {}", g(l, &format!("{p}/p50")), g(l, &format!("{p}/p99")), g(l, &format!("{p}/p999")))
         };
-        println!(
-            "{:<22} {:>20} {:>20} {:>20} {:>20}",
-            format!("swarm {}", s["label"].as_str().unwrap_or("?")),
-            c("/hop/3"),
-            c("/layers/1"),
-            c("/layers/3"),
-            c("/end_to_end")
-        );
+        print!("{:<22}", format!("swarm {}", s["label"].as_str().unwrap_or("?")));
+        for p in ["/raw_hop", "/hop/1", "/hop/2", "/hop/3", "/layers/3", "/end_to_end"] {
+            print!(" {:>20}", c(p));
+        }
+        println!();
     }
 }

@@ -16,6 +16,7 @@ pub fn run(args: &NodeArgs) -> CmdResult {
         NodeKindArg::Planner => NodeKind::Planner,
         NodeKindArg::Physics => NodeKind::Physics,
         NodeKindArg::Agent { id } => NodeKind::Agent(id),
+        NodeKindArg::InRunProbe => NodeKind::Probe,
         NodeKindArg::Probe { role } => return super::bench::probe_node(&spec, role),
     };
     let prof = run_node(&spec, kind, &StopFlag::new()).map_err(CliError::failed)?;

@@ -53,6 +53,8 @@ pub struct RunOptions {
     pub log_hz: f64,
     /// Show a progress bar.
     pub progress: bool,
+    /// Run the in-run transport probe.
+    pub probe: bool,
 }
 
 /// Runs `mlcd run`.
@@ -83,6 +85,7 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         out: args.run.out.clone(),
         log_hz: args.log_hz.unwrap_or(sc.runtime.log_hz),
         progress: true,
+        probe: args.probe,
     };
     let agent = super::figure_agent(args.agent, &f, &sc)?;
     let outcome = run_swarm(&sc, &f, &opts)?;
@@ -245,6 +248,7 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
         ticks: sc.ticks(),
         window: LOCKSTEP_WINDOW,
         out: out.clone(),
+        probe: opts.probe,
     };
     let spec_file = RunSpec::file(&nsp.ns);
     spec.write(&spec_file).map_err(CliError::failed)?;
@@ -284,7 +288,10 @@ fn fly(
     let _gi =
         ws.attach_interval(Duration::from_millis(100)).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
 
-    let kinds = nodes::kinds(&f.ids);
+    let mut kinds = nodes::kinds(&f.ids);
+    if opts.probe {
+        kinds.push(mlcd_agents::NodeKind::Probe);
+    }
     let t_launch = Instant::now();
     let mut fleet = Fleet::start(opts.mode, spec, spec_file, &out.join("logs"), &kinds).map_err(CliError::failed)?;
     let expected = kinds.len();
@@ -508,7 +515,7 @@ fn fly(
         "faults": [],
         "clock": opts.clock.name(),
         "processes": processes,
-        "latency_us": lat.json(),
+        "latency_us": with_raw_hop(lat.json(), &profiles),
         "runtime": {
             "poll": opts.poll,
             "run_id": spec.namespace.run_id,
@@ -591,4 +598,19 @@ fn profile_json(f: &Formation, profiles: &[Profile]) -> Value {
         })
         .collect();
     Value::Object(m)
+}
+
+/// Adds the in-run probe's one-way latencies (if it ran) as `latency_us.raw_hop`.
+fn with_raw_hop(mut latency: Value, profiles: &[Profile]) -> Value {
+    let Some(ns) = profiles.iter().find(|p| p.node == "probe").and_then(|p| p.extra.get("raw_hop_ns")) else {
+        return latency;
+    };
+    let mut h = hist();
+    for v in ns.as_array().into_iter().flatten().filter_map(Value::as_u64) {
+        let _ = h.record(v.max(1));
+    }
+    if let Value::Object(m) = &mut latency {
+        m.insert("raw_hop".into(), hist_json(&h));
+    }
+    latency
 }

@@ -85,6 +85,7 @@ pub fn node_args(kind: NodeKind) -> Vec<String> {
         NodeKind::Planner => vec!["planner".into()],
         NodeKind::Physics => vec!["physics".into()],
         NodeKind::Agent(id) => vec!["agent".into(), id.to_string()],
+        NodeKind::Probe => vec!["in-run-probe".into()],
     }
 }
 

@@ -172,6 +172,9 @@ impl Services {
         let planner_wake = mk(topics::planner_wake(), 1 + SPARE, 1 + SPARE)?;
         let physics_wake = mk(topics::physics_wake(), 1 + SPARE, topo.physics_wakers.len() + SPARE)?;
         let broker_wake = mk(topics::broker_wake(), 1 + SPARE, n + 2 + SPARE)?;
+        if spec.probe {
+            events_v.push(mk(topics::probe(0), 1 + SPARE, 1 + SPARE)?);
+        }
 
         let me = PortName::new(mlcd_common::naming::node_names::BROKER).map_err(err("name the broker's ports"))?;
         let plan_sub = plan
