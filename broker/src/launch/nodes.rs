@@ -217,6 +217,19 @@ impl Fleet {
         }
     }
 
+    /// Kills one node for real: SIGKILL to its process (process mode). Returns false in
+    /// thread mode or when the node has already ended (a thread cannot be killed; fault
+    /// injection in thread mode must make the node abandon its iceoryx2 node instead).
+    pub fn kill(&self, kind: NodeKind) -> bool {
+        for n in &self.nodes {
+            if let (true, Handle::Process(c), None) = (n.kind == kind, &n.handle, &n.exit) {
+                // SAFETY: kill with a pid we spawned and have not yet reaped.
+                return unsafe { libc::kill(c.id() as libc::pid_t, libc::SIGKILL) } == 0;
+            }
+        }
+        false
+    }
+
     /// Waits until every node has ended: control STOP was already sent; after `grace` the
     /// stragglers get SIGTERM (and the thread stop flag), after `2·grace` SIGKILL.
     pub fn wait_all(&mut self, grace: std::time::Duration) {
