@@ -144,7 +144,9 @@ pub struct PlannerConfig {
     #[serde(default)]
     pub constraints: ConstraintMode,
     /// Bandwidth ω_f (rad/s) of the 5th-order critically damped prefilter that turns the
-    /// QP's α into a C⁴ signal.
+    /// QP's α into a C⁴ signal. Its 5th derivative jumps by ω_f⁵·Δα_QP at each tick, which is
+    /// what the vehicles' Taylor extrapolation between ticks misses: on helix67 the tracking
+    /// error scales as ω_f⁴ (0.5 → 21 µm, 1.0 → 0.22 mm, 2.0 → 3.5 mm); α lags by ≈ 5/ω_f s.
     #[serde(default = "default_bandwidth")]
     pub smoothing_bandwidth: f64,
 }
@@ -156,7 +158,7 @@ fn default_zeta() -> f64 {
     1e-3
 }
 fn default_bandwidth() -> f64 {
-    2.0
+    1.0
 }
 
 impl Default for PlannerConfig {
