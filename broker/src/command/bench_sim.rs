@@ -1,0 +1,70 @@
+//! `mlcd bench sim`: how long the single-process reference simulation takes.
+//!
+//! Runs `mlcd sim`'s [`super::sim::simulate`] on the scenario (default: the full paper
+//! scenario, 67 vehicles for 1000 s) `--repeat` times into a temporary directory (figures
+//! are not rendered: they are not part of the simulation) and prints the wall time and the
+//! real-time factor of each run, their minimum and median, and writes them as JSON.
+
+use crate::cli::ScenarioArgs;
+use crate::error::{CliError, CmdResult};
+use crate::exit_codes;
+use clap::Args;
+use serde_json::json;
+use std::path::PathBuf;
+
+/// `mlcd bench sim`.
+#[derive(Debug, Args)]
+pub struct BenchSimArgs {
+    /// The scenario.
+    #[command(flatten)]
+    pub scenario: ScenarioArgs,
+    /// Simulated duration in seconds (overrides `scenario.duration`).
+    #[arg(long, value_name = "SECONDS", allow_negative_numbers = true)]
+    pub duration: Option<f64>,
+    /// How many runs.
+    #[arg(long, default_value_t = 3)]
+    pub repeat: u32,
+    /// Where to write bench-sim.json (and the runs' files, in DIR/run-N).
+    #[arg(long, value_name = "DIR", default_value = "mlcd-bench")]
+    pub out: PathBuf,
+}
+
+/// Runs `mlcd bench sim`.
+pub fn run(args: &BenchSimArgs) -> CmdResult {
+    if args.repeat == 0 {
+        return Err(CliError::bad(anyhow::anyhow!("--repeat must be at least 1")));
+    }
+    let (sc, f) = super::load_scenario(&args.scenario, args.duration)?;
+    super::create_out_dir(&args.out)?;
+    let mut walls = Vec::new();
+    println!(
+        "mlcd bench sim: {} ({} agents, {} s simulated, {} Hz planner, h = {} s), {} runs",
+        sc.scenario.name,
+        f.len(),
+        sc.scenario.duration,
+        sc.planner.rate_hz,
+        sc.vehicle.step,
+        args.repeat
+    );
+    for r in 0..args.repeat {
+        let dir = args.out.join(format!("run-{r}"));
+        super::create_out_dir(&dir)?;
+        let s = super::sim::simulate(&sc, &f, &dir, sc.runtime.log_hz, false)?;
+        let wall = s.get("wall_s").and_then(serde_json::Value::as_f64).unwrap_or(f64::NAN);
+        let rtf = s.get("rtf").and_then(serde_json::Value::as_f64).unwrap_or(f64::NAN);
+        println!("  run {}: {wall:.3} s wall, RTF {rtf:.0}", r + 1);
+        walls.push(wall);
+    }
+    let mut sorted = walls.clone();
+    sorted.sort_by(f64::total_cmp);
+    let (min, median) = (sorted[0], sorted[sorted.len() / 2]);
+    let duration = sc.ticks() as f64 / sc.planner.rate_hz;
+    println!("  min {min:.3} s (RTF {:.0}), median {median:.3} s (RTF {:.0})", duration / min, duration / median);
+    let report = json!({
+        "scenario": sc.scenario.name, "agents": f.len(), "duration_s": duration,
+        "wall_s": walls, "min_s": min, "median_s": median, "rtf_median": duration / median,
+    });
+    crate::output::write_atomic(&args.out, "bench-sim.json", &serde_json::to_string_pretty(&report).unwrap_or_default())
+        .map_err(CliError::failed)?;
+    Ok(exit_codes::SUCCESS)
+}
