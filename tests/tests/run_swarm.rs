@@ -181,3 +181,26 @@ fn two_concurrent_runs_do_not_interfere() {
     assert_eq!(json(a.path(), "summary.json")["ticks"], 40);
     assert_nothing_left(ipc.path(), &[&ia, &ib]);
 }
+
+#[test]
+fn realtime_thread_run_with_probe_reports_the_raw_hop_next_to_the_swarm_hops() {
+    let ipc = tempdir();
+    let out = tempdir();
+    let s =
+        run_swarm(ipc.path(), out.path(), &["--duration", "3", "--mode", "thread", "--clock", "realtime", "--probe"]);
+    assert_eq!(s["clock"], "realtime");
+    assert_eq!(s["processes"], 1, "thread mode runs every node inside the broker");
+    assert_eq!(s["ticks"], 30);
+    assert_eq!(s["runtime"]["complete"], true);
+    let raw = &s["latency_us"]["raw_hop"];
+    let n = raw["count"].as_u64().unwrap_or(0);
+    assert!(n > 0 && n <= 30, "one probe sample per planner tick at most: {raw}");
+    assert!(raw["p50"].as_f64().unwrap() > 0.0 && raw["p50"].as_f64() <= raw["max"].as_f64());
+    for layer in ["1", "2", "3"] {
+        assert!(s["latency_us"]["hop"][layer]["count"].as_u64().unwrap() > 0, "hop of layer {layer}");
+    }
+    // The probe is a node of the run like the others: it opened the plan topic.
+    let plan_subs = json(out.path(), "services.json")["graph"]["plan"]["subscribers"].clone();
+    assert!(plan_subs.as_array().unwrap().iter().any(|v| v == "probe"), "{plan_subs}");
+    assert_nothing_left(ipc.path(), &[&swarm::run_id(out.path())]);
+}

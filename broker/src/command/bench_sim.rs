@@ -64,7 +64,11 @@ pub fn run(args: &BenchSimArgs) -> CmdResult {
         "scenario": sc.scenario.name, "agents": f.len(), "duration_s": duration,
         "wall_s": walls, "min_s": min, "median_s": median, "rtf_median": duration / median,
     });
-    crate::output::write_atomic(&args.out, "bench-sim.json", &serde_json::to_string_pretty(&report).unwrap_or_default())
-        .map_err(CliError::failed)?;
+    crate::output::write_atomic(
+        &args.out,
+        "bench-sim.json",
+        &serde_json::to_string_pretty(&report).unwrap_or_default(),
+    )
+    .map_err(CliError::failed)?;
     Ok(exit_codes::SUCCESS)
 }
