@@ -33,10 +33,19 @@ fn node_pids(out: &Path) -> Vec<u32> {
 }
 
 #[test]
-fn sigint_stops_every_node_writes_what_was_gathered_and_exits_1() {
+fn sigint_stops_every_node_process_writes_what_was_gathered_and_exits_1() {
+    sigint_stops_every_node_writes_what_was_gathered_and_exits_1("process");
+}
+
+#[test]
+fn sigint_stops_every_node_thread_writes_what_was_gathered_and_exits_1() {
+    sigint_stops_every_node_writes_what_was_gathered_and_exits_1("thread");
+}
+
+fn sigint_stops_every_node_writes_what_was_gathered_and_exits_1(mode: &str) {
     let ipc = tempdir();
     let out = tempdir();
-    let child = start_long_run(ipc.path(), out.path(), "process");
+    let child = start_long_run(ipc.path(), out.path(), mode);
     wait_until(GUARD, "every node ready", || out.path().join("services.json").exists());
     let pids = node_pids(out.path());
     std::thread::sleep(Duration::from_millis(500));
