@@ -15,6 +15,7 @@ pub mod fault;
 pub mod ipc;
 pub mod physics;
 pub mod planner;
+pub mod probe;
 pub mod spec;
 
 pub use ipc::{NodeError, Profile, StopFlag};
@@ -26,5 +27,6 @@ pub fn run_node(spec: &RunSpec, kind: NodeKind, stop: &StopFlag) -> Result<Profi
         NodeKind::Planner => planner::run(spec, stop),
         NodeKind::Physics => physics::run(spec, stop),
         NodeKind::Agent(id) => agent::run(spec, id, stop),
+        NodeKind::Probe => probe::run(spec, stop),
     }
 }

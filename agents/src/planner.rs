@@ -69,6 +69,8 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         .open()
         .map_err(ipc::ipc_err(&me, "open the plan service"))?;
     let publisher = plan.publisher_builder().create().map_err(ipc::ipc_err(&me, "publish the plan"))?;
+    // The probe is notified first: its latency is the floor, not inflated by our fan-out.
+    let probe_notify = if spec.probe && !spec.poll { Some(ipc::notifier(&node, &topics::probe(0))?) } else { None };
     // Whom to wake: the live primary leaders and, after faults, the orphans (Topology::live).
     let mut dead = vec![false; f.len()];
     let mut notify: Vec<(usize, Notifier<Svc>)> = Vec::new();
@@ -196,6 +198,9 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
             msg.alpha_qp[..p.alpha_qp.len()].copy_from_slice(&p.alpha_qp);
             msg.origin_ns = monotonic_ns();
             publisher.send_copy(msg).map_err(ipc::ipc_err(&me, "publish the plan"))?;
+            if let Some(n) = &probe_notify {
+                let _ = n.notify_with_custom_event_id(EventId::new(events::DATA));
+            }
             for (_, n) in &notify {
                 // A primary leader that just died cannot be woken: not the planner's failure.
                 let _ = n.notify_with_custom_event_id(EventId::new(events::DATA));

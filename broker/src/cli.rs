@@ -83,9 +83,10 @@ pub struct RunCmdArgs {
     /// Rate (Hz) at which agents.csv is written (overrides `runtime.log_hz`).
     #[arg(long, value_name = "HZ")]
     pub log_hz: Option<f64>,
-    /// The agent whose desired vs actual trajectory, rotors and thrust are plotted.
-    #[arg(long, default_value_t = 67)]
-    pub agent: u32,
+    /// The agent whose desired vs actual trajectory, rotors and thrust are plotted
+    /// (default: 67 as in the paper, or the last agent when there is no 67).
+    #[arg(long)]
+    pub agent: Option<u32>,
     /// Skip rendering figures.
     #[arg(long)]
     pub no_figures: bool,
@@ -103,6 +104,11 @@ pub struct RunCmdArgs {
     /// Seed of `random:K` and chaos kills (overrides `faults.seed`; default 0).
     #[arg(long, value_name = "N")]
     pub seed: Option<u64>,
+    /// Also run a transport probe: one extra node woken by the planner with the primary
+    /// leaders, doing no work; its one-way latency is reported as `latency_us.raw_hop`, the
+    /// floor the per-hop latency is compared with (same rate, same load, same run).
+    #[arg(long)]
+    pub probe: bool,
 }
 
 /// `mlcd bench …`.
@@ -162,6 +168,8 @@ pub enum NodeKindArg {
         /// Its id.
         id: u32,
     },
+    /// The in-run transport probe (`mlcd run --probe`).
+    InRunProbe,
     /// Raw hop probe: echo or measure one-hop latency (bench).
     Probe {
         /// 0 = the echoing side.

@@ -55,6 +55,8 @@ pub struct RunOptions {
     pub log_hz: f64,
     /// Show a progress bar.
     pub progress: bool,
+    /// Run the in-run transport probe.
+    pub probe: bool,
     /// The fault plan (issue 5).
     pub faults: FaultPlan,
 }
@@ -132,6 +134,7 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         out: args.run.out.clone(),
         log_hz: args.log_hz.unwrap_or(sc.runtime.log_hz),
         progress: true,
+        probe: args.probe,
         faults: FaultPlan::resolve(&sc, &f, &args.kill, args.policy.as_deref(), args.chaos, args.seed)?,
     };
     if opts.mode == Mode::Thread && !opts.faults.kills.is_empty() {
@@ -141,12 +144,13 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
              never see it dead nor clean it up)"
         )));
     }
-    if !f.index.contains_key(&args.agent) {
-        return Err(CliError::bad(anyhow!("--agent {}: no such agent in {}", args.agent, sc.origin)));
-    }
+    let agent = super::figure_agent(args.agent, &f, &sc)?;
     let outcome = run_swarm(&sc, &f, &opts)?;
     if !args.no_figures {
-        crate::figures::render_all(&opts.out, args.agent).map_err(CliError::failed)?;
+        let r = crate::figures::render_dir(&opts.out, agent).map_err(CliError::failed)?;
+        for s in &r.skipped {
+            eprintln!("mlcd: note: figure `{}` skipped: {}", s.figure, s.reason);
+        }
     }
     if outcome.interrupted {
         eprintln!(
@@ -302,6 +306,7 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
         window: LOCKSTEP_WINDOW,
         out: out.clone(),
         policy: opts.faults.policy,
+        probe: opts.probe,
     };
     let spec_file = RunSpec::file(&nsp.ns);
     spec.write(&spec_file).map_err(CliError::failed)?;
@@ -347,7 +352,10 @@ fn fly(
         Some(ws.attach_interval(supervise::POLL).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?)
     };
 
-    let kinds = nodes::kinds(&f.ids);
+    let mut kinds = nodes::kinds(&f.ids);
+    if opts.probe {
+        kinds.push(mlcd_agents::NodeKind::Probe);
+    }
     let t_launch = Instant::now();
     let mut fleet = Fleet::start(opts.mode, spec, spec_file, &out.join("logs"), &kinds).map_err(CliError::failed)?;
     let expected = kinds.len();
@@ -617,7 +625,7 @@ fn fly(
         "faults": sup.json(f, &profiles, sc.planner.rate_hz),
         "clock": opts.clock.name(),
         "processes": processes,
-        "latency_us": lat.json(),
+        "latency_us": with_raw_hop(lat.json(), &profiles),
         "runtime": {
             "poll": opts.poll,
             "fault_policy": opts.faults.policy.name(),
@@ -701,4 +709,19 @@ fn profile_json(f: &Formation, profiles: &[Profile]) -> Value {
         })
         .collect();
     Value::Object(m)
+}
+
+/// Adds the in-run probe's one-way latencies (if it ran) as `latency_us.raw_hop`.
+fn with_raw_hop(mut latency: Value, profiles: &[Profile]) -> Value {
+    let Some(ns) = profiles.iter().find(|p| p.node == "probe").and_then(|p| p.extra.get("raw_hop_ns")) else {
+        return latency;
+    };
+    let mut h = hist();
+    for v in ns.as_array().into_iter().flatten().filter_map(Value::as_u64) {
+        let _ = h.record(v.max(1));
+    }
+    if let Value::Object(m) = &mut latency {
+        m.insert("raw_hop".into(), hist_json(&h));
+    }
+    latency
 }

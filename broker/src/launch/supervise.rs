@@ -124,6 +124,7 @@ impl Supervisor {
                 }
             }
             NodeKind::Planner | NodeKind::Physics => d.iter_mut().for_each(|x| *x = true),
+            NodeKind::Probe => {}
         }
         d
     }
@@ -234,6 +235,10 @@ impl Supervisor {
                 self.world_ended = true;
                 let _ = view.try_remove_stale_resources();
                 return Ok(());
+            }
+            if target == NodeKind::Probe {
+                let _ = view.try_remove_stale_resources(); // a measurement node: nobody depends on it
+                continue;
             }
             let (kind, id) = match target {
                 NodeKind::Agent(id) => (control::AGENT_DEAD, id),
@@ -380,10 +385,11 @@ impl Supervisor {
             let policy = match r.target {
                 NodeKind::Planner => "restart (planner)",
                 NodeKind::Physics => "none (the world ended)",
+                NodeKind::Probe => "none (measurement probe)",
                 NodeKind::Agent(_) => self.policy.name(),
             };
             out.push(json!({
-                "target": match r.target { NodeKind::Agent(id) => json!(id), NodeKind::Planner => json!("planner"), NodeKind::Physics => json!("physics") },
+                "target": match r.target { NodeKind::Agent(id) => json!(id), NodeKind::Planner => json!("planner"), NodeKind::Physics => json!("physics"), NodeKind::Probe => json!("probe") },
                 "kind": r.kind,
                 "injected_at": r.injected_at,
                 "injected_tick": r.tick,
