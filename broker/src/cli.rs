@@ -103,6 +103,9 @@ pub enum BenchCommand {
     /// Raw iceoryx2 hop vs the swarm's per-layer and end-to-end latency, process and thread
     /// mode, event-driven and polling, side by side; prints a table and writes JSON.
     Latency(BenchLatencyArgs),
+    /// The single-process reference simulation (default: the full paper scenario): wall time
+    /// and real-time factor over repeated runs.
+    Sim(crate::command::bench_sim::BenchSimArgs),
 }
 
 /// `mlcd bench latency`.

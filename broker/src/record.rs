@@ -62,9 +62,9 @@ impl VehicleRecorder {
     /// Opens `tracking.csv` and `agents.csv` in `dir`.
     pub fn create(dir: &Path, sc: &Scenario, f: &Formation, log_hz: f64) -> Result<Self, RecordError> {
         let mut tracking = Pending::create(dir, "tracking.csv")?;
-        tracking.line(&format!("t,err_max,err_mean,min_distance"))?;
+        tracking.line("t,err_max,err_mean,min_distance")?;
         let mut agents = Pending::create(dir, "agents.csv")?;
-        agents.line(&format!("t,agent,layer,des_x,des_y,des_z,x,y,z,error,w1,w2,w3,w4,thrust"))?;
+        agents.line("t,agent,layer,des_x,des_y,des_z,x,y,z,error,w1,w2,w3,w4,thrust")?;
         let log_every = (sc.planner.rate_hz / log_hz).round().max(1.0) as u64;
         Ok(Self {
             ids: f.ids.clone(),

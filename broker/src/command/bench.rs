@@ -36,6 +36,7 @@ use std::time::Duration;
 pub fn run(cmd: &BenchCommand) -> CmdResult {
     match cmd {
         BenchCommand::Latency(a) => latency(a),
+        BenchCommand::Sim(a) => super::bench_sim::run(a),
     }
 }
 
