@@ -8,7 +8,7 @@ use std::path::PathBuf;
 /// Exit codes: 0 success; 1 the run itself failed (for example a safety violation was found,
 /// or the scenario is not provably safe); 2 bad input.
 #[derive(Debug, Parser)]
-#[command(name = "mlcd", version, about, long_about = None, propagate_version = true)]
+#[command(name = "mlcd", version, propagate_version = true)]
 pub struct Cli {
     /// What to do.
     #[command(subcommand)]
@@ -36,7 +36,7 @@ pub enum Command {
     /// Re-render every figure of a run directory from its files.
     #[command(display_order = 5)]
     Report(ReportArgs),
-    /// Benchmarks (`mlcd bench latency`).
+    /// Benchmarks that print numbers: `mlcd bench sim`, `mlcd bench latency`.
     #[command(display_order = 6, subcommand)]
     Bench(BenchCommand),
     /// Internal: run one node of a swarm (the broker re-executes itself with this).
