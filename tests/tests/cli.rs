@@ -6,12 +6,22 @@ use mlcd_tests::{code, run, stderr, stdout, tempdir};
 fn every_subcommand_explains_itself() {
     let o = run(&["--help"]);
     assert_eq!(code(&o), 0);
-    for sub in ["check", "plan", "sim", "report"] {
+    for sub in ["check", "plan", "sim", "run", "report", "bench"] {
         assert!(stdout(&o).contains(sub), "`mlcd --help` should list {sub}");
         let h = run(&[sub, "--help"]);
         assert_eq!(code(&h), 0, "mlcd {sub} --help");
         assert!(stdout(&h).contains("Usage"), "mlcd {sub} --help");
     }
+    for sub in ["latency", "sim"] {
+        let h = run(&["bench", sub, "--help"]);
+        assert_eq!(code(&h), 0, "mlcd bench {sub} --help");
+        assert!(stdout(&h).contains("Usage"), "mlcd bench {sub} --help");
+    }
+    // The internal node role is hidden from users.
+    assert!(
+        !stdout(&o).lines().any(|l| l.trim_start().starts_with("node ")),
+        "`mlcd --help` should not list the hidden node command"
+    );
 }
 
 #[test]
