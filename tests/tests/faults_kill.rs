@@ -215,7 +215,13 @@ fn several_agents_killed_at_once_are_all_detected() {
 fn an_interior_leader_killed_by_the_kill_leader_scenario_is_survived() {
     // helix67's three layers: interior leader 9 leads followers 23–31 (scenarios/kill-leader.toml).
     let ipc = tempdir();
-    let (_b, base) = baseline(ipc.path(), "helix67.toml", "7");
+    // The baseline is the same file without its [faults] section.
+    let text = std::fs::read_to_string(scenario("kill-leader.toml")).unwrap();
+    let (a, b) = (text.find("\n[faults]\n").unwrap(), text.find("\n[[agents]]\n").unwrap());
+    let dir = tempdir();
+    let plain = dir.path().join("no-faults.toml");
+    std::fs::write(&plain, format!("{}{}", &text[..a], &text[b..])).unwrap();
+    let (_b, base) = baseline(ipc.path(), plain.to_str().unwrap(), "7");
     let out = tempdir();
     let (o, s) = run(ipc.path(), out.path(), "kill-leader.toml", "7", &[]);
     assert_survived(&o, &s, &base, ipc.path(), out.path(), 1, "hold");
