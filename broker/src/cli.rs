@@ -120,6 +120,9 @@ pub enum BenchCommand {
     /// The single-process reference simulation (default: the full paper scenario): wall time
     /// and real-time factor over repeated runs.
     Sim(crate::command::bench_sim::BenchSimArgs),
+    /// Fault detection latency in realtime mode: SIGKILL random agents during one run and
+    /// measure how fast every affected node acts on it (p50/p99/max).
+    Faults(crate::command::bench_faults::BenchFaultsArgs),
 }
 
 /// `mlcd bench latency`.

@@ -37,6 +37,7 @@ pub fn run(cmd: &BenchCommand) -> CmdResult {
     match cmd {
         BenchCommand::Latency(a) => latency(a),
         BenchCommand::Sim(a) => super::bench_sim::run(a),
+        BenchCommand::Faults(a) => super::bench_faults::run(a),
     }
 }
 
