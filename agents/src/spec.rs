@@ -255,6 +255,32 @@ mod tests {
     }
 
     #[test]
+    fn a_dead_interior_leaders_followers_are_woken_by_its_live_leaders_and_orphans_by_the_planner() {
+        let (_, f) = mlcd_common::scenario::load(None).unwrap();
+        let idx = |id: u32| f.index[&id];
+        let mut dead = vec![false; f.len()];
+        dead[idx(9)] = true;
+        let t = Topology::live(&f, &dead);
+        // Follower 23 (leaders 9, 7, 2): with 9 dead, 7 and 2 wake it, nobody waits on 9.
+        let w: Vec<u32> = t.wakers[idx(23)].iter().map(|&j| f.ids[j]).collect();
+        assert_eq!(w.iter().copied().collect::<std::collections::BTreeSet<_>>(), [2, 7].into());
+        assert!(t.wakees[idx(9)].is_empty() && t.wakers[idx(9)].is_empty());
+        assert!(!t.physics_wakers.contains(&idx(9)));
+        assert!(t.planner_wakees.iter().all(|&j| f.layer[j] == 1));
+        // Kill 9, 7 and 2: follower 23 has no live leader left — an orphan the planner paces.
+        dead[idx(7)] = true;
+        dead[idx(2)] = true;
+        let t = Topology::live(&f, &dead);
+        assert!(t.wakers[idx(23)].is_empty());
+        assert!(t.planner_wakees.contains(&idx(23)));
+        // No dead agent is woken or wakes anybody; every live leaf rings physics.
+        for d in [9, 7, 2] {
+            assert!(!t.planner_wakees.contains(&idx(d)));
+        }
+        assert_eq!(Topology::live(&f, &vec![false; f.len()]), Topology::new(&f));
+    }
+
+    #[test]
     fn wakers_are_leaders_and_list_their_wakees() {
         let (_, f) = mlcd_common::scenario::load(None).unwrap();
         let t = Topology::new(&f);

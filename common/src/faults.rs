@@ -364,6 +364,43 @@ mod tests {
     }
 
     #[test]
+    fn a_resumed_planner_continues_exactly_where_the_dead_one_stopped() {
+        let (sc, f) = crate::scenario::load(None).unwrap();
+        let mut a = crate::planner::Planner::new(&sc, &f).unwrap();
+        let mut last = None;
+        for k in 0..=20 {
+            last = Some(a.tick(k).unwrap().clone());
+        }
+        let last = last.unwrap();
+        // Lockstep: the replacement starts at the next tick; every number equals.
+        let mut b = crate::planner::Planner::new(&sc, &f).unwrap();
+        b.resume(20, &last.alpha, &last.alpha_qp, 21).unwrap();
+        for k in 21..30 {
+            let (x, y) = (a.tick(k).unwrap().clone(), b.tick(k).unwrap().clone());
+            assert_eq!(x.alpha, y.alpha, "tick {k}");
+            assert_eq!(x.alpha_qp, y.alpha_qp);
+        }
+        // Realtime: resumed later, the α jet continues what the leaders held (Φ x + Γ u_last).
+        let mut c = crate::planner::Planner::new(&sc, &f).unwrap();
+        c.resume(20, &last.alpha, &last.alpha_qp, 25).unwrap();
+        let held = {
+            let mut x = last.alpha.clone();
+            let core = x.len() - 1; // the core leader's α is not filtered
+            let p = Prefilter::new(sc.planner.smoothing_bandwidth, 1.0 / sc.planner.rate_hz);
+            for _ in 20..25 {
+                for (l, j) in x.iter_mut().enumerate() {
+                    if l != core {
+                        p.step(j, last.alpha_qp[l]);
+                    }
+                }
+            }
+            x
+        };
+        assert_eq!(c.tick(25).unwrap().alpha, held);
+        assert!(c.resume(20, &last.alpha, &last.alpha_qp, 20).is_err(), "resume must move forward");
+    }
+
+    #[test]
     fn hold_is_continuous_and_comes_to_rest() {
         let mut j = Jet3::at_rest([1.0, 2.0, 3.0]);
         j.d[1] = [0.5, 0.0, -0.2];
