@@ -15,10 +15,10 @@ use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc
 use crate::spec::{Clock, NodeKind, RunSpec, Topology, REJOIN_ENV};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
+use mlcd_common::faults::{safe_reweight, FaultPolicy};
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet3;
 use mlcd_common::naming::topics;
-use mlcd_common::faults::{safe_reweight, FaultPolicy};
 use mlcd_common::planner::Prefilter;
 use mlcd_common::wire::{control, flags, monotonic_ns, AckMsg, JetMsg, PlanMsg};
 use std::time::Duration;
@@ -94,8 +94,10 @@ impl Wiring {
             match old_physics.take() {
                 Some(p) => Some(p),
                 None => {
-                    let b = TickBarrier::open(&spec.namespace)
-                        .map_err(|e| NodeError::Setup { node: me.clone(), what: format!("open the tick barrier: {e}") })?;
+                    let b = TickBarrier::open(&spec.namespace).map_err(|e| NodeError::Setup {
+                        node: me.clone(),
+                        what: format!("open the tick barrier: {e}"),
+                    })?;
                     Some((ipc::notifier(node, &topics::physics_wake())?, b))
                 }
             }
@@ -323,7 +325,12 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
             }
             if rejoin && prof.ticks == 0 {
                 // A restarted agent joins at the newest tick all its leaders have in common.
-                if let Some(k) = leads.iter().map(|l| l.inbox.front_tick()).collect::<Option<Vec<u64>>>().and_then(|v| v.into_iter().max()) {
+                if let Some(k) = leads
+                    .iter()
+                    .map(|l| l.inbox.front_tick())
+                    .collect::<Option<Vec<u64>>>()
+                    .and_then(|v| v.into_iter().max())
+                {
                     next = next.max(k);
                     for l in leads.iter_mut() {
                         l.inbox.skip_to(next);
@@ -334,11 +341,11 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                 for l in leads.iter_mut().filter(|l| l.state.ghosting()) {
                     l.inbox.skip_to(next);
                 }
-                let ready =
-                    leads.iter().all(|l| l.inbox.front_tick() == Some(next) || (l.state.ghosting() && l.inbox.newest.is_some()));
+                let ready = leads
+                    .iter()
+                    .all(|l| l.inbox.front_tick() == Some(next) || (l.state.ghosting() && l.inbox.newest.is_some()));
                 // An orphan (no live leader) is paced like the planner: by the broker's acks.
-                let paced =
-                    !wiring.orphan || next < spec.window || acked.is_some_and(|a| a + spec.window >= next);
+                let paced = !wiring.orphan || next < spec.window || acked.is_some_and(|a| a + spec.window >= next);
                 if !ready || !paced || next >= spec.ticks {
                     break;
                 }
@@ -365,8 +372,9 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                 prof.ticks += 1;
             }
             // A live leader ahead of another means a sample went missing somewhere.
-            if let Some(l) =
-                leads.iter().find(|l| !l.state.ghosting() && !l.inbox.lenient && l.inbox.front_tick().is_some_and(|k| k < next))
+            if let Some(l) = leads
+                .iter()
+                .find(|l| !l.state.ghosting() && !l.inbox.lenient && l.inbox.front_tick().is_some_and(|k| k < next))
             {
                 return Err(NodeError::SampleLost {
                     node: me.clone(),
@@ -393,7 +401,8 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
             if let Some(target) = target.filter(|&k| k >= next && k < spec.ticks) {
                 let now = monotonic_ns();
                 let seen_ns = *first_seen_ns.get_or_insert(now);
-                let complete = leads.iter().all(|l| l.state.ghosting() || l.inbox.newest.is_some_and(|m| m.tick >= target));
+                let complete =
+                    leads.iter().all(|l| l.state.ghosting() || l.inbox.newest.is_some_and(|m| m.tick >= target));
                 let all_present = leads.iter().all(|l| l.inbox.newest.is_some());
                 if all_present && (complete || now.saturating_sub(seen_ns) >= spec.deadline_ns()) {
                     let mut flag = 0;

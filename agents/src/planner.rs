@@ -9,11 +9,11 @@ use crate::spec::{Clock, NodeKind, RunSpec, Topology, REJOIN_ENV};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use mlcd_common::formation::Formation;
+use mlcd_common::jet::Jet1;
 use mlcd_common::jet::JET_ORDERS;
 use mlcd_common::naming::topics;
-use mlcd_common::planner::Planner;
-use mlcd_common::jet::Jet1;
 use mlcd_common::naming::RunNamespace;
+use mlcd_common::planner::Planner;
 use mlcd_common::wire::{control, monotonic_ns, AckMsg, PlanMsg, MAX_PRIMARY};
 use serde::{Deserialize, Serialize};
 
@@ -146,9 +146,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                 let due = if lockstep { r.last + 1 } else { (monotonic_ns().saturating_sub(start_ns)) / period + 1 };
                 next = due.max(r.last + 1);
                 if next < spec.ticks {
-                    planner
-                        .resume(r.last, &r.alpha, &r.alpha_qp, next)
-                        .map_err(|e| setup(format!("resume: {e}")))?;
+                    planner.resume(r.last, &r.alpha, &r.alpha_qp, next).map_err(|e| setup(format!("resume: {e}")))?;
                 }
             }
         }

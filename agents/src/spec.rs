@@ -219,9 +219,8 @@ impl Topology {
             }
         }
         let physics_wakers = (0..n).filter(|&j| !dead[j] && live_followers[j] == 0).collect();
-        let planner_wakees = (0..n)
-            .filter(|&j| !dead[j] && (f.alpha_index[j].is_some() || wakers[j].is_empty()))
-            .collect();
+        let planner_wakees =
+            (0..n).filter(|&j| !dead[j] && (f.alpha_index[j].is_some() || wakers[j].is_empty())).collect();
         Self { wakers, wakees, followers, physics_wakers, planner_wakees }
     }
 

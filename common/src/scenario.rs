@@ -414,7 +414,8 @@ impl Scenario {
             crate::faults::FaultPolicy::parse(p).map_err(|e| self.invalid(format!("field `faults.policy`: {e}")))?;
         }
         for k in &fc.kill {
-            let spec = crate::faults::KillSpec::parse(k).map_err(|e| self.invalid(format!("field `faults.kill`: {e}")))?;
+            let spec =
+                crate::faults::KillSpec::parse(k).map_err(|e| self.invalid(format!("field `faults.kill`: {e}")))?;
             if let crate::faults::KillTarget::Agent(id) = spec.target {
                 if !self.agents.iter().any(|a| a.id == id) {
                     return Err(self.invalid(format!("field `faults.kill`: `{k}`: agent {id} is not in the scenario")));
@@ -423,7 +424,9 @@ impl Scenario {
         }
         if let Some(r) = fc.chaos_rate {
             if !(r.is_finite() && r > 0.0) {
-                return Err(self.invalid(format!("field `faults.chaos_rate` must be a positive number of kills per second, got {r}")));
+                return Err(self.invalid(format!(
+                    "field `faults.chaos_rate` must be a positive number of kills per second, got {r}"
+                )));
             }
         }
         Ok(())

@@ -26,7 +26,8 @@ fn scenario(name: &str) -> PathBuf {
 /// deadlock guard; returns the output, the summary and the run id.
 fn run(ipc: &Path, out: &Path, scenario_file: &str, duration: &str, extra: &[&str]) -> (Output, Value) {
     let sc = scenario(scenario_file);
-    let mut args = vec!["run", sc.to_str().unwrap(), "--duration", duration, "--out", out.to_str().unwrap(), "--no-figures"];
+    let mut args =
+        vec!["run", sc.to_str().unwrap(), "--duration", duration, "--out", out.to_str().unwrap(), "--no-figures"];
     if scenario_file == "hex13.toml" {
         args.extend(["--agent", "8"]); // the plotted agent (the default, 67, is helix67's)
     }
@@ -197,17 +198,23 @@ fn several_agents_killed_at_once_are_all_detected() {
     let (_b, base) = baseline(ipc.path(), "hex13.toml", "8");
     for policy in ["hold", "reweight"] {
         let out = tempdir();
-        let (o, s) = run(ipc.path(), out.path(), "hex13.toml", "8", &["--kill", "random:3@4", "--seed", "5", "--policy", policy]);
+        let (o, s) = run(
+            ipc.path(),
+            out.path(),
+            "hex13.toml",
+            "8",
+            &["--kill", "random:3@4", "--seed", "5", "--policy", policy],
+        );
         assert_survived(&o, &s, &base, ipc.path(), out.path(), 3, policy);
-        let targets: BTreeSet<u64> = s["faults"].as_array().unwrap().iter().map(|f| f["target"].as_u64().unwrap()).collect();
+        let targets: BTreeSet<u64> =
+            s["faults"].as_array().unwrap().iter().map(|f| f["target"].as_u64().unwrap()).collect();
         assert_eq!(targets.len(), 3, "three distinct agents");
     }
     // Core 7 and boundary leaders 1 and 2 at once: follower 8 (on 7, 1, 2) is left without a
     // live leader (an orphan, paced by the acks), 9 and 13 with a single one (reweight
     // refuses to stack them on it and holds).
     let out = tempdir();
-    let (o, s) =
-        run(ipc.path(), out.path(), "hex13.toml", "8", &["--kill", "7@4", "--kill", "1@4", "--kill", "2@4"]);
+    let (o, s) = run(ipc.path(), out.path(), "hex13.toml", "8", &["--kill", "7@4", "--kill", "1@4", "--kill", "2@4"]);
     assert_survived(&o, &s, &base, ipc.path(), out.path(), 3, "reweight");
 }
 

@@ -67,7 +67,10 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
     }
     super::create_out_dir(&a.out)?;
     let specs: Vec<KillSpec> = (1..=a.kills)
-        .map(|i| KillSpec { target: mlcd_common::faults::KillTarget::Random(1), at: a.duration * i as f64 / (a.kills + 1) as f64 })
+        .map(|i| KillSpec {
+            target: mlcd_common::faults::KillTarget::Random(1),
+            at: a.duration * i as f64 / (a.kills + 1) as f64,
+        })
         .collect();
     let kills = mlcd_common::faults::schedule(&specs, None, a.seed, a.duration, &f.ids)
         .map_err(|e| CliError::bad(anyhow!("faults: {e}")))?;
@@ -130,7 +133,12 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         let g = |k: &str| v[k].as_f64().map(|x| format!("{x:8.2}")).unwrap_or_else(|| "       -".into());
         println!("  {name:<34} {} {} {} {} {:>6}", g("p50"), g("p90"), g("p99"), g("max"), v["count"]);
     };
-    println!("fault detection, {} kills, realtime {} Hz, {} agents (ms from SIGKILL)", faults.len(), sc.planner.rate_hz, f.len());
+    println!(
+        "fault detection, {} kills, realtime {} Hz, {} agents (ms from SIGKILL)",
+        faults.len(),
+        sc.planner.rate_hz,
+        f.len()
+    );
     println!("  {:<34} {:>8} {:>8} {:>8} {:>8} {:>6}", "", "p50", "p90", "p99", "max", "n");
     row("every affected node acted", &report["detection_latency_ms"]);
     row("first affected node acted", &report["first_follower_latency_ms"]);

@@ -436,8 +436,7 @@ fn fly(
     let t_start = Instant::now();
     let mut last_poll = Instant::now();
     let lockstep = spec.clock == Clock::Lockstep;
-    let hold_filter =
-        mlcd_common::planner::Prefilter::new(sc.planner.smoothing_bandwidth, 1.0 / sc.planner.rate_hz);
+    let hold_filter = mlcd_common::planner::Prefilter::new(sc.planner.smoothing_bandwidth, 1.0 / sc.planner.rate_hz);
     if failure.is_none() && !interrupted {
         start_ns = monotonic_ns();
         svc.send_control(ControlMsg { kind: control::START, target: 0, tick: 0, ns: start_ns })
@@ -501,7 +500,12 @@ fn fly(
                     if let Some(base) = held.or(last_plan).filter(|p| p.tick < h.tick) {
                         let mut hp = base;
                         while hp.tick < h.tick {
-                            mlcd_agents::agent::hold_plan(&mut hp, &hold_filter, &sc.trajectory, 1.0 / sc.planner.rate_hz);
+                            mlcd_agents::agent::hold_plan(
+                                &mut hp,
+                                &hold_filter,
+                                &sc.trajectory,
+                                1.0 / sc.planner.rate_hz,
+                            );
                         }
                         held = Some(hp);
                         plan = Some(hp);

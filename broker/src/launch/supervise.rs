@@ -265,7 +265,9 @@ impl Supervisor {
                     start_ns,
                     acked,
                 };
-                resume.write(&Resume::file(&spec.namespace)).map_err(|e| format!("write the planner resume file: {e}"))?;
+                resume
+                    .write(&Resume::file(&spec.namespace))
+                    .map_err(|e| format!("write the planner resume file: {e}"))?;
             }
             if restart {
                 fleet.respawn(target).map_err(|e| e.to_string())?;
@@ -279,7 +281,8 @@ impl Supervisor {
             // Every replacement has opened its ports: start it, tell everyone it is back, and
             // tell it who is still dead.
             let now = monotonic_ns();
-            svc.send_control(ControlMsg { kind: control::START, target: 0, tick, ns: now }).map_err(|e| e.to_string())?;
+            svc.send_control(ControlMsg { kind: control::START, target: 0, tick, ns: now })
+                .map_err(|e| e.to_string())?;
             for idx in std::mem::take(&mut self.awaiting) {
                 let r = &mut self.faults[idx];
                 r.ready_ns = Some(now);
@@ -323,9 +326,7 @@ impl Supervisor {
             r.min_distance = r.min_distance.min(rec.min_distance);
             let (Some(sp), None) = (r.respawn_ns, r.recovered) else { continue };
             let back = match r.target {
-                NodeKind::Agent(id) => {
-                    f.index.get(&id).is_some_and(|&i| pubs[i].0 == rec.k && pubs[i].1 >= sp)
-                }
+                NodeKind::Agent(id) => f.index.get(&id).is_some_and(|&i| pubs[i].0 == rec.k && pubs[i].1 >= sp),
                 _ => plan_origin_ns >= sp,
             };
             if back {
@@ -346,9 +347,8 @@ impl Supervisor {
                 NodeKind::Agent(id) => Some(id),
                 _ => None,
             };
-            let until = self.faults.get(n + 1..).and_then(|rest| {
-                rest.iter().find(|q| q.target == r.target).map(|q| q.kill_ns)
-            });
+            let until =
+                self.faults.get(n + 1..).and_then(|rest| rest.iter().find(|q| q.target == r.target).map(|q| q.kill_ns));
             let mut detected = Vec::new();
             let mut lat = Vec::new();
             for p in profiles {
