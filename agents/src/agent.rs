@@ -17,7 +17,7 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use mlcd_common::faults::{safe_reweight, FaultPolicy};
 use mlcd_common::formation::Formation;
-use mlcd_common::jet::Jet3;
+use mlcd_common::jet::{Jet3, JET_ORDERS};
 use mlcd_common::naming::topics;
 use mlcd_common::planner::Prefilter;
 use mlcd_common::wire::{control, flags, monotonic_ns, AckMsg, JetMsg, PlanMsg};
@@ -187,6 +187,8 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     let mut acks: Option<iceoryx2::port::subscriber::Subscriber<Svc, AckMsg, ()>> = None;
     let mut acked: Option<u64> = None;
     let mut rw: Option<Vec<f64>> = None; // reweighted β for the current dead set
+    let mut blend_from: Option<u64> = None; // tick at which the reweight glide started
+    let blend_s = REWEIGHT_GLIDE_BANDWIDTHS / omega;
     let end = loop {
         // Degraded lockstep (a source is dead): wake at least every few ms, so a wake-up lost
         // while the wiring changes costs milliseconds, never a stall. Realtime hold: one period.
@@ -245,7 +247,11 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                 }
             }
             if rewire {
-                rw = if spec.policy == FaultPolicy::Reweight { safe_reweight(&f, i, &dead) } else { None };
+                let new_rw = if spec.policy == FaultPolicy::Reweight { safe_reweight(&f, i, &dead) } else { None };
+                if new_rw.is_some() && new_rw != rw {
+                    blend_from = Some(next); // glide from the held row into the new weights
+                }
+                rw = new_rw;
                 wiring = Wiring::build(&node, spec, &f, i, &dead, Some(wiring))?;
                 if wiring.orphan && lockstep && acks.is_none() {
                     // lockstep: pace by the broker's acks, as the planner does (window rule).
@@ -366,7 +372,8 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                     }
                 }
                 let h = h.unwrap_or(Header { tick: next, t: next as f64 * period_s, origin_ns: 0 });
-                let (jet, flag) = compose_row(&mut step, &f, rw.as_deref(), &jets, &live);
+                let glide = blend_from.map(|k0| (next.saturating_sub(k0) as f64 * period_s, blend_s));
+                let (jet, flag) = compose_row(&mut step, &f, rw.as_deref(), glide, &jets, &live);
                 notify_errors += out.publish(next, &h, flag, &jet)?;
                 next += 1;
                 prof.ticks += 1;
@@ -429,7 +436,8 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                         prof.stale += 1;
                     }
                     let h = h.unwrap_or(Header { tick: target, t: target as f64 * period_s, origin_ns: 0 });
-                    let (jet, f2) = compose_row(&mut step, &f, rw.as_deref(), &jets, &live);
+                    let glide = blend_from.map(|k0| (target.saturating_sub(k0) as f64 * period_s, blend_s));
+                    let (jet, f2) = compose_row(&mut step, &f, rw.as_deref(), glide, &jets, &live);
                     notify_errors += out.publish(next, &h, flag | f2, &jet)?;
                     next = target + 1;
                     first_seen_ns = None;
@@ -450,22 +458,76 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
 /// this rate) (see [`run`]).
 pub const DEGRADED_WAIT: Duration = Duration::from_millis(5);
 
+/// Duration of the reweight glide in prefilter time constants: `T_b = 5/ω`.
+pub const REWEIGHT_GLIDE_BANDWIDTHS: f64 = 5.0;
+
+/// The C⁴ smoothstep `w(τ) = τ⁵(126 − 420τ + 540τ² − 315τ³ + 70τ⁴)` on [0, 1] and its first
+/// four derivatives with respect to t = τ·T (w and w′…w⁗ vanish at both ends but w(1) = 1).
+pub fn glide_weight(t: f64, dur: f64) -> [f64; JET_ORDERS] {
+    let x = (t / dur).clamp(0.0, 1.0);
+    if x >= 1.0 {
+        return [1.0, 0.0, 0.0, 0.0, 0.0];
+    }
+    // p(x) = 126x⁵ − 420x⁶ + 540x⁷ − 315x⁸ + 70x⁹ and its derivatives in x.
+    let c = [(5, 126.0), (6, -420.0), (7, 540.0), (8, -315.0), (9, 70.0)];
+    let mut out = [0.0; JET_ORDERS];
+    for (k, o) in out.iter_mut().enumerate() {
+        let mut v = 0.0;
+        for &(p, a) in &c {
+            if p >= k {
+                let fall: f64 = (0..k).map(|j| (p - j) as f64).product();
+                v += a * fall * x.powi((p - k) as i32);
+            }
+        }
+        *o = v / dur.powi(k as i32);
+    }
+    out
+}
+
 /// The row's jet from its leaders' jets (real or ghost): the exact reference composition when
 /// every leader is live; otherwise by `policy`. Returns the jet and its [`flags`].
 ///
 /// `reweight` uses the weights [`safe_reweight`] accepted for the current dead set (`rw`),
 /// when exactly the dead leaders are missing; otherwise (or when refused) the row holds.
-fn compose_row(step: &mut AgentStep, f: &Formation, rw: Option<&[f64]>, jets: &[Jet3], live: &[bool]) -> (Jet3, u32) {
+/// Switching β is a step in p_des, so the reweighted row `B` is entered by a C⁴ glide from
+/// the held row `A` (`glide = (t since the switch, T_b)`): `p = A + w(t)(B − A)`, with
+/// `p⁽ⁿ⁾ = A⁽ⁿ⁾ + Σₖ C(n,k) w⁽ᵏ⁾ (B − A)⁽ⁿ⁻ᵏ⁾` to snap — no jump in any derivative.
+fn compose_row(
+    step: &mut AgentStep,
+    f: &Formation,
+    rw: Option<&[f64]>,
+    glide: Option<(f64, f64)>,
+    jets: &[Jet3],
+    live: &[bool],
+) -> (Jet3, u32) {
     if live.iter().all(|&l| l) {
         return (step.from_leaders(f, jets.iter().copied()), 0);
     }
+    let held = step.from_leaders(f, jets.iter().copied());
     if let Some(w) = rw {
         // Missing leaders must be exactly those with zero weight (the dead).
         if w.iter().zip(live).all(|(&x, &l)| l || x == 0.0) {
-            return (fault::compose(w, jets), flags::HOLD);
+            let b = fault::compose(w, jets);
+            let Some((t, dur)) = glide else { return (b, flags::HOLD) };
+            let g = glide_weight(t, dur);
+            if g[0] >= 1.0 {
+                return (b, flags::HOLD);
+            }
+            let binom = |n: usize, k: usize| -> f64 { (0..k).map(|j| (n - j) as f64 / (j + 1) as f64).product() };
+            let mut out = held;
+            for n in 0..JET_ORDERS {
+                for c in 0..3 {
+                    let mut v = 0.0;
+                    for k in 0..=n {
+                        v += binom(n, k) * g[k] * (b.d[n - k][c] - held.d[n - k][c]);
+                    }
+                    out.d[n][c] += v;
+                }
+            }
+            return (out, flags::HOLD);
         }
     }
-    (step.from_leaders(f, jets.iter().copied()), flags::HOLD)
+    (held, flags::HOLD)
 }
 
 /// Advances a held plan by one tick: α continues through the prefilter with the last QP
@@ -530,5 +592,35 @@ impl Out<'_> {
             }
         }
         Ok(failed)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::glide_weight;
+
+    #[test]
+    fn the_reweight_glide_is_c4_and_its_derivatives_are_consistent() {
+        let dur = 5.0;
+        assert_eq!(glide_weight(0.0, dur), [0.0; 5]);
+        assert_eq!(glide_weight(dur, dur), [1.0, 0.0, 0.0, 0.0, 0.0]);
+        // Every derivative vanishes at both ends (to the precision of the polynomial).
+        let end = glide_weight(dur * (1.0 - 1e-9), dur);
+        assert!((end[0] - 1.0).abs() < 1e-9 && end[1..].iter().all(|d| d.abs() < 1e-6), "{end:?}");
+        // Each derivative is the finite difference of the one below it.
+        let h = 1e-5;
+        for t in [0.7, 2.5, 4.1] {
+            let (a, b) = (glide_weight(t - h, dur), glide_weight(t + h, dur));
+            let m = glide_weight(t, dur);
+            for k in 0..4 {
+                let fd = (b[k] - a[k]) / (2.0 * h);
+                assert!(
+                    (fd - m[k + 1]).abs() < 1e-5 * (1.0 + m[k + 1].abs()),
+                    "t {t}, order {k}: {fd} vs {}",
+                    m[k + 1]
+                );
+            }
+        }
+        assert!((glide_weight(2.5, dur)[0] - 0.5).abs() < 1e-12, "symmetric about the midpoint");
     }
 }
