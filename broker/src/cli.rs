@@ -80,16 +80,9 @@ pub struct RunCmdArgs {
     /// Override the planner rate (Hz), e.g. `--rate 100` for the realtime latency benchmark.
     #[arg(long, value_name = "HZ")]
     pub rate: Option<f64>,
-    /// Rate (Hz) at which agents.csv is written (overrides `runtime.log_hz`).
-    #[arg(long, value_name = "HZ")]
-    pub log_hz: Option<f64>,
-    /// The agent whose desired vs actual trajectory, rotors and thrust are plotted
-    /// (default: 67 as in the paper, or the last agent when there is no 67).
-    #[arg(long)]
-    pub agent: Option<u32>,
-    /// Skip rendering figures.
-    #[arg(long)]
-    pub no_figures: bool,
+    /// What the run records and plots.
+    #[command(flatten)]
+    pub record: RecordArgs,
     /// Fault injection: SIGKILL `AGENT@T`, `random:K@T`, `planner@T` or `physics@T` at
     /// simulated time T (repeatable; added to the scenario's `faults.kill`).
     #[arg(long = "kill", value_name = "TARGET@T")]
@@ -248,12 +241,9 @@ pub struct PlanArgs {
     pub run: RunArgs,
 }
 
-/// `mlcd sim`.
-#[derive(Debug, Args)]
-pub struct SimArgs {
-    /// Scenario, duration, output.
-    #[command(flatten)]
-    pub run: RunArgs,
+/// What `mlcd sim` and `mlcd run` record and plot.
+#[derive(Debug, Clone, Args)]
+pub struct RecordArgs {
     /// Rate (Hz) at which agents.csv is written (overrides `runtime.log_hz`).
     #[arg(long, value_name = "HZ")]
     pub log_hz: Option<f64>,
@@ -264,6 +254,30 @@ pub struct SimArgs {
     /// Skip rendering figures (they can be made later with `mlcd report`).
     #[arg(long)]
     pub no_figures: bool,
+}
+
+impl RecordArgs {
+    /// `--log-hz`, else the scenario's `runtime.log_hz`; a non-positive rate is bad input.
+    pub fn log_hz(&self, scenario_default: f64) -> Result<f64, crate::error::CliError> {
+        match self.log_hz {
+            Some(h) if !(h.is_finite() && h > 0.0) => {
+                Err(crate::error::CliError::bad(anyhow::anyhow!("--log-hz must be a positive rate in Hz, got {h}")))
+            }
+            Some(h) => Ok(h),
+            None => Ok(scenario_default),
+        }
+    }
+}
+
+/// `mlcd sim`.
+#[derive(Debug, Args)]
+pub struct SimArgs {
+    /// Scenario, duration, output.
+    #[command(flatten)]
+    pub run: RunArgs,
+    /// What the run records and plots.
+    #[command(flatten)]
+    pub record: RecordArgs,
 }
 
 /// `mlcd report`.

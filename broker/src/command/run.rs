@@ -116,11 +116,7 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         sc.planner.rate_hz = r;
         sc.validate()?;
     }
-    if let Some(h) = args.log_hz {
-        if !h.is_finite() || h <= 0.0 {
-            return Err(CliError::bad(anyhow!("--log-hz must be a positive number, got {h}")));
-        }
-    }
+    let log_hz = args.record.log_hz(sc.runtime.log_hz)?;
     let opts = RunOptions {
         mode: match args.mode {
             ModeArg::Process => Mode::Process,
@@ -132,7 +128,7 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         },
         poll: args.poll,
         out: args.run.out.clone(),
-        log_hz: args.log_hz.unwrap_or(sc.runtime.log_hz),
+        log_hz,
         progress: true,
         probe: args.probe,
         faults: FaultPlan::resolve(&sc, &f, &args.kill, args.policy.as_deref(), args.chaos, args.seed)?,
@@ -144,9 +140,9 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
              never see it dead nor clean it up)"
         )));
     }
-    let agent = super::figure_agent(args.agent, &f, &sc)?;
+    let agent = super::figure_agent(args.record.agent, &f, &sc)?;
     let outcome = run_swarm(&sc, &f, &opts)?;
-    if !args.no_figures {
+    if !args.record.no_figures {
         let r = crate::figures::render_dir(&opts.out, agent).map_err(CliError::failed)?;
         for s in &r.skipped {
             eprintln!("mlcd: note: figure `{}` skipped: {}", s.figure, s.reason);

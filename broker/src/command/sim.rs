@@ -22,18 +22,12 @@ use std::time::Instant;
 /// Runs `mlcd sim`.
 pub fn run(args: &crate::cli::SimArgs) -> CmdResult {
     let (sc, f) = super::load_run(&args.run)?;
-    let log_hz = match args.log_hz {
-        Some(h) if !(h.is_finite() && h > 0.0) => {
-            return Err(CliError::bad(anyhow::anyhow!("--log-hz must be a positive rate in Hz, got {h}")));
-        }
-        Some(h) => h,
-        None => sc.runtime.log_hz,
-    };
-    let agent = super::figure_agent(args.agent, &f, &sc)?;
+    let log_hz = args.record.log_hz(sc.runtime.log_hz)?;
+    let agent = super::figure_agent(args.record.agent, &f, &sc)?;
     let out = &args.run.out;
     super::create_out_dir(out)?;
     let summary = simulate(&sc, &f, out, log_hz, true)?;
-    if !args.no_figures {
+    if !args.record.no_figures {
         let r = crate::figures::render_dir(out, agent).map_err(CliError::failed)?;
         for s in r.skipped.iter().filter(|s| s.figure != "latency") {
             eprintln!("mlcd: note: figure `{}` skipped: {}", s.figure, s.reason);
