@@ -77,6 +77,11 @@ pub struct RunCmdArgs {
     /// Busy-poll instead of sleeping on iceoryx2 events (burns every core; for benchmarks).
     #[arg(long)]
     pub poll: bool,
+    /// Run every node of the swarm under SCHED_FIFO at this priority (1–99; needs root or
+    /// CAP_SYS_NICE). Children inherit it. On a shared machine this keeps other work from
+    /// delaying the swarm: realtime end-to-end p99 ≈ 2 ms instead of 5–8 ms (README).
+    #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(u8).range(1..=99))]
+    pub rt_priority: Option<u8>,
     /// Override the planner rate (Hz), e.g. `--rate 100` for the realtime latency benchmark.
     #[arg(long, value_name = "HZ")]
     pub rate: Option<f64>,
@@ -127,6 +132,11 @@ pub struct BenchLatencyArgs {
     /// Planner rate of the swarm runs (Hz).
     #[arg(long, default_value_t = 100.0)]
     pub rate: f64,
+    /// Run every node of the swarm under SCHED_FIFO at this priority (1–99; needs root or
+    /// CAP_SYS_NICE). Children inherit it. On a shared machine this keeps other work from
+    /// delaying the swarm: realtime end-to-end p99 ≈ 2 ms instead of 5–8 ms (README).
+    #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(u8).range(1..=99))]
+    pub rt_priority: Option<u8>,
     /// Simulated (= wall) seconds of each swarm run.
     #[arg(long, default_value_t = 10.0)]
     pub duration: f64,

@@ -92,3 +92,12 @@ fn report_on_a_missing_directory_is_bad_input() {
 fn mlcd_common_helix() -> String {
     std::fs::read_to_string(concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/helix67.toml")).unwrap()
 }
+
+#[test]
+fn an_out_of_range_rt_priority_is_bad_input() {
+    for p in ["0", "100", "x"] {
+        let o = run(&["run", "--rt-priority", p, "--duration", "1"]);
+        assert_eq!(code(&o), 2, "--rt-priority {p}: {}", stderr(&o));
+        assert!(stderr(&o).contains("--rt-priority"), "{}", stderr(&o));
+    }
+}

@@ -247,6 +247,7 @@ fn raw_hop(
 }
 
 fn latency(a: &BenchLatencyArgs) -> CmdResult {
+    super::set_rt_priority(a.rt_priority)?;
     let (mut sc, _) = super::load_scenario(&a.scenario, Some(a.duration))?;
     if !a.rate.is_finite() || a.rate <= 0.0 {
         return Err(CliError::bad(anyhow!("--rate must be a positive number of Hz, got {}", a.rate)));

@@ -64,3 +64,19 @@ pub fn figure_agent(asked: Option<u32>, f: &Formation, sc: &Scenario) -> Result<
         None => Ok(f.ids.last().copied().unwrap_or(0)),
     }
 }
+
+/// Puts this process (and so every node it starts afterwards, process or thread) under
+/// SCHED_FIFO at `priority`, when asked.
+pub fn set_rt_priority(priority: Option<u8>) -> Result<(), CliError> {
+    let Some(p) = priority else { return Ok(()) };
+    let param = libc::sched_param { sched_priority: i32::from(p) };
+    // SAFETY: plain syscall on the calling thread (pid 0) with a valid, initialised parameter.
+    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+    if rc != 0 {
+        let e = std::io::Error::last_os_error();
+        return Err(CliError::bad(anyhow::anyhow!(
+            "--rt-priority {p}: unable to switch to SCHED_FIFO: {e}\n  (hint: it needs root or CAP_SYS_NICE)"
+        )));
+    }
+    Ok(())
+}

@@ -108,6 +108,7 @@ impl FaultPlan {
 
 /// Runs `mlcd run`.
 pub fn run(args: &RunCmdArgs) -> CmdResult {
+    super::set_rt_priority(args.rt_priority)?;
     let (mut sc, f) = super::load_run(&args.run)?;
     if let Some(r) = args.rate {
         if !r.is_finite() || r <= 0.0 {
