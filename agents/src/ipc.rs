@@ -293,25 +293,29 @@ impl Control {
     }
 }
 
-/// Opens a notifier on `service` (an event service the broker created).
-pub fn notifier(node: &Node<Svc>, service: &ServiceName) -> Result<Notifier<Svc>, NodeError> {
+/// Opens the event service `service` (the broker created it); returns it with this node's name.
+fn open_event(
+    node: &Node<Svc>,
+    service: &ServiceName,
+) -> Result<(iceoryx2::service::port_factory::event::PortFactory<Svc>, String), NodeError> {
     let me = node.name().as_str().to_string();
     let ev = node
         .service_builder(service)
         .event()
         .open()
         .map_err(ipc_err(&me, format_args!("open event {}", service.as_str())))?;
+    Ok((ev, me))
+}
+
+/// Opens a notifier on `service` (an event service the broker created).
+pub fn notifier(node: &Node<Svc>, service: &ServiceName) -> Result<Notifier<Svc>, NodeError> {
+    let (ev, me) = open_event(node, service)?;
     ev.notifier_builder().create().map_err(ipc_err(&me, format_args!("notify {}", service.as_str())))
 }
 
 /// Opens the listener of `service` (an event service the broker created).
 pub fn listener(node: &Node<Svc>, service: &ServiceName) -> Result<Listener<Svc>, NodeError> {
-    let me = node.name().as_str().to_string();
-    let ev = node
-        .service_builder(service)
-        .event()
-        .open()
-        .map_err(ipc_err(&me, format_args!("open event {}", service.as_str())))?;
+    let (ev, me) = open_event(node, service)?;
     ev.listener_builder().create().map_err(ipc_err(&me, format_args!("listen to {}", service.as_str())))
 }
 
