@@ -68,6 +68,30 @@ pub struct FaultRec {
     pub min_distance: f64,
 }
 
+impl FaultRec {
+    /// A fault of `target` at tick `tick` (sim time `t`), killed at `kill_ns`; nothing observed yet.
+    fn new(target: NodeKind, kind: &'static str, tick: u64, t: f64, kill_ns: u64, downstream: Vec<bool>) -> Self {
+        FaultRec {
+            target,
+            kind,
+            tick,
+            injected_at: t,
+            kill_ns,
+            detected_ns: None,
+            node_list_ms: 0.0,
+            cleanup_ms: 0.0,
+            notice_ns: None,
+            respawn_ns: None,
+            ready_ns: None,
+            recovered: None,
+            downstream,
+            err_max: 0.0,
+            err_max_others: 0.0,
+            min_distance: f64::INFINITY,
+        }
+    }
+}
+
 /// The supervisor of one run.
 pub struct Supervisor {
     /// The policy of the run.
@@ -143,24 +167,7 @@ impl Supervisor {
             if fleet.kill(target).is_none() {
                 continue; // already dead (chaos drew a dead agent): nothing to kill
             }
-            self.faults.push(FaultRec {
-                target,
-                kind: "kill",
-                tick,
-                injected_at: t,
-                kill_ns,
-                detected_ns: None,
-                node_list_ms: 0.0,
-                cleanup_ms: 0.0,
-                notice_ns: None,
-                respawn_ns: None,
-                ready_ns: None,
-                recovered: None,
-                downstream: self.downstream(f, target),
-                err_max: 0.0,
-                err_max_others: 0.0,
-                min_distance: f64::INFINITY,
-            });
+            self.faults.push(FaultRec::new(target, "kill", tick, t, kill_ns, self.downstream(f, target)));
         }
     }
 
@@ -184,24 +191,7 @@ impl Supervisor {
             let idx = match idx {
                 Some(i) => i,
                 None => {
-                    self.faults.push(FaultRec {
-                        target: kind,
-                        kind: "crash",
-                        tick,
-                        injected_at: t,
-                        kill_ns: monotonic_ns(),
-                        detected_ns: None,
-                        node_list_ms: 0.0,
-                        cleanup_ms: 0.0,
-                        notice_ns: None,
-                        respawn_ns: None,
-                        ready_ns: None,
-                        recovered: None,
-                        downstream: self.downstream(f, kind),
-                        err_max: 0.0,
-                        err_max_others: 0.0,
-                        min_distance: f64::INFINITY,
-                    });
+                    self.faults.push(FaultRec::new(kind, "crash", tick, t, monotonic_ns(), self.downstream(f, kind)));
                     self.faults.len() - 1
                 }
             };
