@@ -189,6 +189,9 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     let mut rw: Option<Vec<f64>> = None; // reweighted β for the current dead set
     let mut blend_from: Option<u64> = None; // tick at which the reweight glide started
     let blend_s = REWEIGHT_GLIDE_BANDWIDTHS / omega;
+    // Per-tick scratch (the hot path allocates nothing).
+    let mut jets: Vec<Jet3> = Vec::with_capacity(leads.len());
+    let mut live: Vec<bool> = Vec::with_capacity(leads.len());
     let end = loop {
         // Degraded lockstep (a source is dead): wake at least every few ms, so a wake-up lost
         // while the wiring changes costs milliseconds, never a stall. Realtime hold: one period.
@@ -356,8 +359,8 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                     break;
                 }
                 let mut h: Option<Header> = None;
-                let mut jets = Vec::with_capacity(leads.len());
-                let mut live = Vec::with_capacity(leads.len());
+                jets.clear();
+                live.clear();
                 for l in leads.iter_mut() {
                     if l.inbox.front_tick() == Some(next) {
                         let Some(m) = l.inbox.queue.pop_front() else { unreachable!("front checked") };
@@ -413,8 +416,8 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                 let all_present = leads.iter().all(|l| l.inbox.newest.is_some());
                 if all_present && (complete || now.saturating_sub(seen_ns) >= spec.deadline_ns()) {
                     let mut flag = 0;
-                    let mut jets = Vec::with_capacity(leads.len());
-                    let mut live = Vec::with_capacity(leads.len());
+                    jets.clear();
+                    live.clear();
                     let mut h: Option<Header> = None;
                     for l in leads.iter_mut() {
                         let Some(m) = l.inbox.newest else { unreachable!("all present") };

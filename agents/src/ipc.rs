@@ -118,6 +118,9 @@ pub struct Profile {
     pub stale: u64,
     /// How the node ended: "done", "stopped", "terminated".
     pub end: String,
+    /// The SCHED_FIFO priority the node ran at (`None`: the default scheduler).
+    #[serde(default)]
+    pub fifo_priority: Option<u32>,
     /// Node-specific results (physics: the controller-fault events of its world).
     #[serde(default)]
     pub extra: serde_json::Value,

@@ -16,17 +16,27 @@ pub mod ipc;
 pub mod physics;
 pub mod planner;
 pub mod probe;
+pub mod sched;
 pub mod spec;
 
 pub use ipc::{NodeError, Profile, StopFlag};
 pub use spec::{Clock, NodeKind, RunSpec, Topology};
 
 /// Runs one node to its end: the same call in a process and in a thread.
+///
+/// With `spec.rt` set, the calling thread first takes its SCHED_FIFO priority
+/// ([`sched::enter`]).
 pub fn run_node(spec: &RunSpec, kind: NodeKind, stop: &StopFlag) -> Result<Profile, NodeError> {
-    match kind {
+    sched::enter(spec, kind).map_err(|e| NodeError::Setup {
+        node: kind.node_name(),
+        what: format!("take its SCHED_FIFO priority ({:?}, +{}): {e}", spec.rt, sched::rank(spec, kind)),
+    })?;
+    let mut prof = match kind {
         NodeKind::Planner => planner::run(spec, stop),
         NodeKind::Physics => physics::run(spec, stop),
         NodeKind::Agent(id) => agent::run(spec, id, stop),
         NodeKind::Probe => probe::run(spec, stop),
-    }
+    }?;
+    prof.fifo_priority = sched::current_fifo();
+    Ok(prof)
 }

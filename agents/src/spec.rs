@@ -80,6 +80,10 @@ pub struct RunSpec {
     /// What followers do when a leader dies.
     #[serde(default)]
     pub policy: mlcd_common::faults::FaultPolicy,
+    /// `--rt-priority BASE --rt-order …`: every node runs under SCHED_FIFO
+    /// ([`crate::sched`]); `None`: the default scheduler.
+    #[serde(default)]
+    pub rt: Option<crate::sched::RtSched>,
 }
 
 /// Environment variable set on a node the broker restarts after a fault: it rejoins a run

@@ -77,11 +77,9 @@ pub struct RunCmdArgs {
     /// Busy-poll instead of sleeping on iceoryx2 events (burns every core; for benchmarks).
     #[arg(long)]
     pub poll: bool,
-    /// Run every node of the swarm under SCHED_FIFO at this priority (1–99; needs root or
-    /// CAP_SYS_NICE). Children inherit it. On a shared machine this keeps other work from
-    /// delaying the swarm: realtime end-to-end p99 ≈ 2 ms instead of 5–8 ms (README).
-    #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(u8).range(1..=99))]
-    pub rt_priority: Option<u8>,
+    /// Real-time scheduling of the swarm.
+    #[command(flatten)]
+    pub rt: RtArgs,
     /// Override the planner rate (Hz), e.g. `--rate 100` for the realtime latency benchmark.
     #[arg(long, value_name = "HZ")]
     pub rate: Option<f64>,
@@ -123,6 +121,45 @@ pub enum BenchCommand {
     Faults(crate::command::bench_faults::BenchFaultsArgs),
 }
 
+/// `--rt-priority` and `--rt-order`, shared by `mlcd run` and `mlcd bench latency`.
+#[derive(Debug, Clone, Args)]
+pub struct RtArgs {
+    /// Run every node of the swarm under SCHED_FIFO at this base priority (1–99; needs root
+    /// or CAP_SYS_NICE). On a shared machine this keeps other work from delaying the swarm:
+    /// realtime end-to-end p99 ≈ 2 ms instead of 5–8 ms (README).
+    #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(u8).range(1..=99))]
+    pub rt_priority: Option<u8>,
+    /// With --rt-priority: `flat` runs every node at the base priority (woken nodes queue in
+    /// FIFO order: the best end-to-end latency); `chain` gives layer k base + k and physics
+    /// base + layers + 1, so data in flight drains first (short deep-layer hops, longer
+    /// upper-layer hops; README).
+    #[arg(long, value_enum, default_value = "flat", requires = "rt_priority")]
+    pub rt_order: RtOrderArg,
+}
+
+/// `--rt-order`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum RtOrderArg {
+    /// Every node at the base priority.
+    Flat,
+    /// Priority rising along the chain planner → layers → physics.
+    Chain,
+}
+
+impl RtArgs {
+    /// The scheduling the nodes are told.
+    pub fn sched(&self) -> Option<mlcd_agents::sched::RtSched> {
+        use mlcd_agents::sched::{RtOrder, RtSched};
+        self.rt_priority.map(|base| RtSched {
+            base,
+            order: match self.rt_order {
+                RtOrderArg::Flat => RtOrder::Flat,
+                RtOrderArg::Chain => RtOrder::Chain,
+            },
+        })
+    }
+}
+
 /// `mlcd bench latency`.
 #[derive(Debug, Args)]
 pub struct BenchLatencyArgs {
@@ -132,11 +169,9 @@ pub struct BenchLatencyArgs {
     /// Planner rate of the swarm runs (Hz).
     #[arg(long, default_value_t = 100.0)]
     pub rate: f64,
-    /// Run every node of the swarm under SCHED_FIFO at this priority (1–99; needs root or
-    /// CAP_SYS_NICE). Children inherit it. On a shared machine this keeps other work from
-    /// delaying the swarm: realtime end-to-end p99 ≈ 2 ms instead of 5–8 ms (README).
-    #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(u8).range(1..=99))]
-    pub rt_priority: Option<u8>,
+    /// Real-time scheduling of the swarm.
+    #[command(flatten)]
+    pub rt: RtArgs,
     /// Simulated (= wall) seconds of each swarm run.
     #[arg(long, default_value_t = 10.0)]
     pub duration: f64,

@@ -94,6 +94,17 @@ fn mlcd_common_helix() -> String {
 }
 
 #[test]
+fn rt_order_needs_a_priority_and_chain_must_fit_under_99() {
+    let o = run(&["run", "--rt-order", "chain", "--duration", "1"]);
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains("--rt-priority"), "{}", stderr(&o));
+    // helix67 has 3 layers: physics would run at 97 + 3 + 1 = 101.
+    let o = run(&["run", "--rt-priority", "97", "--rt-order", "chain", "--duration", "1", "--out", "/nonexistent/x"]);
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains("101") && stderr(&o).contains("at most 95"), "{}", stderr(&o));
+}
+
+#[test]
 fn an_out_of_range_rt_priority_is_bad_input() {
     for p in ["0", "100", "x"] {
         let o = run(&["run", "--rt-priority", p, "--duration", "1"]);

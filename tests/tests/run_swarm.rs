@@ -204,3 +204,35 @@ fn realtime_thread_run_with_probe_reports_the_raw_hop_next_to_the_swarm_hops() {
     assert!(plan_subs.as_array().unwrap().iter().any(|v| v == "probe"), "{plan_subs}");
     assert_nothing_left(ipc.path(), &[&swarm::run_id(out.path())]);
 }
+
+#[test]
+fn rt_order_chain_runs_every_stage_at_its_own_fifo_priority() {
+    let ipc = tempdir();
+    let (chain, flat) = (tempdir(), tempdir());
+    let args = |order: &'static str| ["--duration", "1", "--rt-priority", "10", "--rt-order", order];
+    let probe = swarm::command(ipc.path(), &["run", "--out", chain.path().to_str().unwrap(), "--no-figures"])
+        .args(args("chain"))
+        .output()
+        .expect("mlcd runs");
+    if code(&probe) == 2 && stderr(&probe).contains("unable to switch to SCHED_FIFO") {
+        eprintln!("skipped: this machine does not allow SCHED_FIFO ({})", stderr(&probe).trim());
+        return;
+    }
+    assert_eq!(code(&probe), 0, "{}", stderr(&probe));
+    let s = json(chain.path(), "summary.json");
+    assert_eq!(s["runtime"]["rt"], serde_json::json!({ "base": 10, "order": "chain" }));
+    let prio = |s: &Value, group: &str| s["runtime"]["profile"][group]["fifo_priority"].clone();
+    // Each node set its own priority: planner 10, layer k 10 + k, physics 10 + 3 + 1.
+    for (group, p) in
+        [("planner", 10), ("agents_layer_1", 11), ("agents_layer_2", 12), ("agents_layer_3", 13), ("physics", 14)]
+    {
+        assert_eq!(prio(&s, group), serde_json::json!([p]), "{group}");
+    }
+    let s = run_swarm(ipc.path(), flat.path(), &args("flat"));
+    for group in ["planner", "agents_layer_1", "agents_layer_3", "physics"] {
+        assert_eq!(prio(&s, group), serde_json::json!([10]), "{group}");
+    }
+    // Scheduling changes no result.
+    assert_eq!(file(chain.path(), "agents.csv"), file(flat.path(), "agents.csv"));
+    assert_nothing_left(ipc.path(), &[]);
+}

@@ -160,6 +160,7 @@ fn raw_hop(
         out: out.to_path_buf(),
         policy: Default::default(),
         probe: false,
+        rt: None,
     };
     let spec_file = RunSpec::file(&nsp.ns);
     spec.write(&spec_file).map_err(CliError::failed)?;
@@ -247,7 +248,7 @@ fn raw_hop(
 }
 
 fn latency(a: &BenchLatencyArgs) -> CmdResult {
-    super::set_rt_priority(a.rt_priority)?;
+    super::set_rt_priority(a.rt.rt_priority)?;
     let (mut sc, _) = super::load_scenario(&a.scenario, Some(a.duration))?;
     if !a.rate.is_finite() || a.rate <= 0.0 {
         return Err(CliError::bad(anyhow!("--rate must be a positive number of Hz, got {}", a.rate)));
@@ -280,6 +281,7 @@ fn latency(a: &BenchLatencyArgs) -> CmdResult {
                 progress: false,
                 faults: Default::default(),
                 probe: true,
+                rt: a.rt.sched(),
             };
             let o = super::run::run_swarm(&sc, &f, &opts)?;
             swarms.push(json!({

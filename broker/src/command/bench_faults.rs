@@ -82,6 +82,7 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         log_hz: sc.runtime.log_hz,
         progress: false,
         probe: false,
+        rt: None,
         faults: super::run::FaultPlan { policy: FaultPolicy::Restart, kills },
     };
     eprintln!(

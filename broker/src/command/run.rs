@@ -57,6 +57,8 @@ pub struct RunOptions {
     pub progress: bool,
     /// Run the in-run transport probe.
     pub probe: bool,
+    /// `--rt-priority BASE --rt-order …`: SCHED_FIFO for the nodes ([`mlcd_agents::sched`]).
+    pub rt: Option<mlcd_agents::sched::RtSched>,
     /// The fault plan (issue 5).
     pub faults: FaultPlan,
 }
@@ -108,7 +110,7 @@ impl FaultPlan {
 
 /// Runs `mlcd run`.
 pub fn run(args: &RunCmdArgs) -> CmdResult {
-    super::set_rt_priority(args.rt_priority)?;
+    super::set_rt_priority(args.rt.rt_priority)?;
     let (mut sc, f) = super::load_run(&args.run)?;
     if let Some(r) = args.rate {
         if !r.is_finite() || r <= 0.0 {
@@ -132,6 +134,7 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         log_hz,
         progress: true,
         probe: args.probe,
+        rt: args.rt.sched(),
         faults: FaultPlan::resolve(&sc, &f, &args.kill, args.policy.as_deref(), args.chaos, args.seed)?,
     };
     if opts.mode == Mode::Thread && !opts.faults.kills.is_empty() {
@@ -282,6 +285,19 @@ impl Latency {
 /// Runs one swarm and writes its run directory. Used by `mlcd run` and `mlcd bench latency`.
 pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outcome, CliError> {
     mlcd_common::safety::check_bounds(sc, f)?;
+    if let Some(rt) = opts.rt {
+        let top = mlcd_agents::sched::top_priority(rt, f.n_layers);
+        if top > mlcd_agents::sched::MAX_PRIORITY {
+            let base = rt.base;
+            return Err(CliError::bad(anyhow!(
+                "--rt-priority {base} --rt-order chain: physics would run at {base} + {} layers + 1 = {top}, \
+                 above SCHED_FIFO's maximum {}; use at most {}",
+                f.n_layers,
+                mlcd_agents::sched::MAX_PRIORITY,
+                mlcd_agents::sched::MAX_PRIORITY - f.n_layers - 1
+            )));
+        }
+    }
     let out = &opts.out;
     for d in [out.clone(), out.join("logs"), out.join("profile")] {
         std::fs::create_dir_all(&d).map_err(|e| CliError::bad(anyhow!("unable to create {}: {e}", d.display())))?;
@@ -304,6 +320,7 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
         out: out.clone(),
         policy: opts.faults.policy,
         probe: opts.probe,
+        rt: opts.rt,
     };
     let spec_file = RunSpec::file(&nsp.ns);
     spec.write(&spec_file).map_err(CliError::failed)?;
@@ -629,6 +646,7 @@ fn fly(
         "latency_us": with_raw_hop(lat.json(), &profiles),
         "runtime": {
             "poll": opts.poll,
+            "rt": opts.rt.map(|r| json!({ "base": r.base, "order": r.order.name() })),
             "fault_policy": opts.faults.policy.name(),
             "run_id": spec.namespace.run_id,
             "ticks_planned": planned,
@@ -670,7 +688,8 @@ fn collect_profiles(out: &Path, fleet: &Fleet) -> Vec<Profile> {
 
 /// Where the time went, summed over node kinds.
 fn profile_json(f: &Formation, profiles: &[Profile]) -> Value {
-    let mut groups: std::collections::BTreeMap<String, (usize, Profile)> = Default::default();
+    type Group = (usize, Profile, std::collections::BTreeSet<Option<u32>>);
+    let mut groups: std::collections::BTreeMap<String, Group> = Default::default();
     for p in profiles {
         let key = if let Some(id) = p.node.strip_prefix("agent-").and_then(|s| s.parse::<u32>().ok()) {
             let layer = f.index.get(&id).map(|&i| f.layer[i]).unwrap_or(0);
@@ -687,10 +706,11 @@ fn profile_json(f: &Formation, profiles: &[Profile]) -> Value {
         e.1.cpu_ns += p.cpu_ns;
         e.1.stale += p.stale;
         e.1.skipped += p.skipped;
+        e.2.insert(p.fifo_priority);
     }
     let m: serde_json::Map<String, Value> = groups
         .into_iter()
-        .map(|(k, (n, p))| {
+        .map(|(k, (n, p, prio))| {
             let ticks = p.ticks.max(1) as f64;
             (
                 k,
@@ -705,6 +725,7 @@ fn profile_json(f: &Formation, profiles: &[Profile]) -> Value {
                     "wait_s": p.wait_ns as f64 * 1e-9,
                     "stale": p.stale,
                     "skipped": p.skipped,
+                    "fifo_priority": prio,
                 }),
             )
         })
