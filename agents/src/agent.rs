@@ -12,7 +12,7 @@
 use crate::barrier::TickBarrier;
 use crate::fault::{self, Seen, SourceState};
 use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc, Woke};
-use crate::spec::{Clock, NodeKind, RunSpec, Topology, REJOIN_ENV};
+use crate::spec::{Clock, NodeKind, RunSpec, Topology};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use mlcd_common::faults::{safe_reweight, FaultPolicy};
@@ -133,7 +133,7 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     let Some(&i) = f.index.get(&id) else {
         return Err(NodeError::Setup { node: me, what: format!("agent {id} is not in the scenario") });
     };
-    let rejoin = std::env::var_os(REJOIN_ENV).is_some();
+    let rejoin = stop.rejoin();
     let node = ipc::create_node(spec, kind)?;
     let buffer = spec.limits.buffer;
     let lockstep = spec.clock == Clock::Lockstep;

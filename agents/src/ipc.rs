@@ -61,6 +61,12 @@ pub enum NodeError {
         /// The tick that came.
         got: u64,
     },
+    /// Thread mode: the fault injector killed this node ([`KillSwitch`]).
+    #[error("{node}: killed by the fault injector")]
+    Killed {
+        /// The node.
+        node: String,
+    },
     /// The scenario or run spec is unusable.
     #[error("{node}: {what}")]
     Setup {
@@ -77,10 +83,15 @@ pub fn ipc_err<'a, E: Debug, D: std::fmt::Display + 'a>(node: &'a str, what: D) 
     move |e| NodeError::Ipc { node: node.to_string(), what: what.to_string(), reason: format!("{e:?}") }
 }
 
-/// A stop request from the broker in thread mode (process mode uses SIGTERM/SIGINT, which
-/// iceoryx2's wait calls report).
+/// What the broker can tell a node without iceoryx2: stop (thread mode; process mode uses
+/// SIGTERM/SIGINT, which iceoryx2's wait calls report), rejoin a run in progress (restart
+/// policy), and — thread mode's SIGKILL — die at once ([`KillSwitch`]).
 #[derive(Debug, Clone, Default)]
-pub struct StopFlag(Arc<AtomicBool>);
+pub struct StopFlag {
+    stop: Arc<AtomicBool>,
+    kill: Option<Arc<KillSwitch>>,
+    rejoin: bool,
+}
 
 impl StopFlag {
     /// A flag that is not set.
@@ -89,11 +100,94 @@ impl StopFlag {
     }
     /// Sets it.
     pub fn set(&self) {
-        self.0.store(true, Ordering::SeqCst);
+        self.stop.store(true, Ordering::SeqCst);
     }
     /// Whether it is set.
     pub fn is_set(&self) -> bool {
-        self.0.load(Ordering::SeqCst)
+        self.stop.load(Ordering::SeqCst)
+    }
+    /// The same stop flag for one thread-mode node, with a kill switch of its own.
+    pub fn for_thread(&self, switch: Arc<KillSwitch>, rejoin: bool) -> Self {
+        Self { stop: self.stop.clone(), kill: Some(switch), rejoin }
+    }
+    /// The same flag, marked as a node that rejoins a run in progress.
+    pub fn rejoining(mut self, rejoin: bool) -> Self {
+        self.rejoin = rejoin;
+        self
+    }
+    /// Whether the node rejoins a run in progress (a restarted node: its first inputs are of
+    /// some tick > 0). Process mode: [`crate::spec::REJOIN_ENV`] is set.
+    pub fn rejoin(&self) -> bool {
+        self.rejoin
+    }
+}
+
+/// Thread mode's stand-in for SIGKILL (issue 5).
+///
+/// A thread cannot be killed from outside, so the fault injector *requests* the kill and the
+/// node's thread stops abruptly at its next wake-up ([`wait_watching`] checks first thing,
+/// before anything more is published): it reports itself crashed and blocks, holding its
+/// iceoryx2 node and every port exactly as a dead process leaves them — publishers still
+/// registered, samples no longer coming, notifications unread. It publishes nothing ever
+/// again. iceoryx2 cannot tell that node dead (its liveness lock belongs to the broker's own
+/// process, and `Node::list` reports every node of the caller's process alive), so the
+/// broker confirms the death from this switch instead, and its cleanup of the dead node —
+/// `try_remove_stale_resources` in process mode — is [`KillSwitch::release`]: the abandoned
+/// thread is let go and drops its ports and node, after which nothing of it remains.
+#[derive(Debug, Default)]
+pub struct KillSwitch {
+    state: std::sync::Mutex<KillState>,
+    changed: std::sync::Condvar,
+}
+
+/// Where a thread node is in its life (see [`KillSwitch`]).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum KillState {
+    /// Flying.
+    #[default]
+    Running,
+    /// The injector asked it to die.
+    Requested,
+    /// It stopped at its crash point, abandoning its iceoryx2 node.
+    Crashed,
+    /// The broker cleaned up: the thread may drop what it abandoned and end.
+    Released,
+}
+
+impl KillSwitch {
+    fn lock(&self) -> std::sync::MutexGuard<'_, KillState> {
+        // A poisoned lock only means another thread panicked holding it; the state is a Copy value.
+        self.state.lock().unwrap_or_else(|e| e.into_inner())
+    }
+    /// The state now.
+    pub fn state(&self) -> KillState {
+        *self.lock()
+    }
+    /// Fault injection: kill the node at its next wake-up.
+    pub fn request(&self) {
+        let mut s = self.lock();
+        if *s == KillState::Running {
+            *s = KillState::Requested;
+        }
+    }
+    /// Cleanup of the dead node: its thread drops what it abandoned and ends.
+    pub fn release(&self) {
+        *self.lock() = KillState::Released;
+        self.changed.notify_all();
+    }
+    /// The node's side: when a kill was requested, report crashed and block until released.
+    /// Returns whether the node was killed (it must then return at once).
+    fn crash_point(&self) -> bool {
+        let mut s = self.lock();
+        if *s != KillState::Requested {
+            return false;
+        }
+        *s = KillState::Crashed;
+        self.changed.notify_all();
+        while *s != KillState::Released {
+            s = self.changed.wait(s).unwrap_or_else(|e| e.into_inner());
+        }
+        true
     }
 }
 
@@ -363,6 +457,7 @@ pub fn wait_watching(
     prof: &mut Profile,
     watched: impl Fn(&WaitSetAttachmentId<Svc>) -> bool,
 ) -> Result<(Woke, bool), NodeError> {
+    crash_point(node, stop)?;
     if stop.is_set() {
         return Ok((Woke::Terminate, true));
     }
@@ -380,6 +475,7 @@ pub fn wait_watching(
         .map_err(ipc_err(node.name().as_str(), "wait on the WaitSet"))?;
     prof.wait_ns += mlcd_common::wire::monotonic_ns() - t0;
     prof.wakeups += 1;
+    crash_point(node, stop)?;
     if stop.is_set() {
         return Ok((Woke::Terminate, true));
     }
@@ -390,6 +486,14 @@ pub fn wait_watching(
         _ => Woke::Look,
     };
     Ok((woke, fired))
+}
+
+/// Thread mode: dies here if the fault injector asked for it ([`KillSwitch`]).
+fn crash_point(node: &Node<Svc>, stop: &StopFlag) -> Result<(), NodeError> {
+    match &stop.kill {
+        Some(k) if k.crash_point() => Err(NodeError::Killed { node: node.name().as_str().to_string() }),
+        _ => Ok(()),
+    }
 }
 
 pub use iceoryx2::waitset::WaitSetRunResult;

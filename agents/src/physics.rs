@@ -8,7 +8,7 @@
 
 use crate::fault::{Seen, SourceState};
 use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc, Woke};
-use crate::spec::{Clock, NodeKind, RunSpec, REJOIN_ENV};
+use crate::spec::{Clock, NodeKind, RunSpec};
 use iceoryx2::prelude::*;
 use mlcd_common::engine::World;
 use mlcd_common::formation::Formation;
@@ -31,7 +31,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     for &id in &f.ids {
         inputs.push(Inbox::open(&node, &topics::desired(id), format!("agent {id}"), spec.limits.buffer)?);
     }
-    if std::env::var_os(REJOIN_ENV).is_some() {
+    if stop.rejoin() {
         return Err(setup("physics cannot rejoin a run: its death ends the world".into()));
     }
     // Faults (issue 5): a dead agent's vehicle keeps flying its ghost — its last jet brought

@@ -5,7 +5,7 @@
 //! realtime: tick k is published at `start + k / rate` on the wall clock.
 
 use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Svc, Woke};
-use crate::spec::{Clock, NodeKind, RunSpec, Topology, REJOIN_ENV};
+use crate::spec::{Clock, NodeKind, RunSpec, Topology};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use mlcd_common::formation::Formation;
@@ -110,7 +110,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let mut acked: Option<u64> = None;
     let mut start_ns = 0u64;
     // A restarted planner resumes where the dead one stopped (see `Resume`).
-    let resume = if std::env::var_os(REJOIN_ENV).is_some() {
+    let resume = if stop.rejoin() {
         Some(Resume::read(&Resume::file(&spec.namespace)).map_err(|e| setup(e.to_string()))?)
     } else {
         None

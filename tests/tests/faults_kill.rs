@@ -264,16 +264,49 @@ fn a_seeded_chaos_run_survives_repeated_random_kills() {
 }
 
 #[test]
+fn thread_mode_kills_are_survived_like_process_kills() {
+    // Thread mode: the killed node's thread stops at its next wake-up and abandons its
+    // iceoryx2 node until the broker's cleanup releases it (iceoryx2 cannot see a thread die:
+    // the broker confirms it from the thread's kill switch). Same invariants as with SIGKILL;
+    // the fault-free baseline is the process-mode run (lockstep results equal across modes).
+    let ipc = tempdir();
+    let (_b, base) = baseline(ipc.path(), "hex13.toml", "8");
+    let cases: [(&[&str], &str, usize); 4] = [
+        (&["--kill", "8@4", "--policy", "hold"], "hold", 1),
+        (&["--kill", "1@4", "--policy", "reweight"], "reweight", 1),
+        (&["--kill", "1@4", "--kill", "planner@5", "--policy", "restart"], "restart", 2),
+        (&["--kill", "random:3@4", "--seed", "5", "--policy", "hold"], "hold", 3),
+    ];
+    for (args, policy, kills) in cases {
+        let out = tempdir();
+        let mut a = vec!["--mode", "thread"];
+        a.extend_from_slice(args);
+        let (o, s) = run(ipc.path(), out.path(), "hex13.toml", "8", &a);
+        assert_eq!(s["mode"], "thread");
+        assert_survived(&o, &s, &base, ipc.path(), out.path(), kills, policy);
+        for f in s["faults"].as_array().unwrap() {
+            assert_eq!(f["broker"]["confirmed_by"], "kill switch", "{f:#}");
+            assert!(f["broker"]["cleanup_ms"].as_f64().unwrap() > 0.0, "the abandoned node was cleaned: {f:#}");
+            if policy == "restart" {
+                assert!(f["rejoin_s"].as_f64().unwrap() > 0.0, "restarted thread rejoined: {f:#}");
+            }
+        }
+    }
+}
+
+#[test]
 fn killing_physics_ends_the_world_cleanly_with_exit_1() {
     let ipc = tempdir();
-    let out = tempdir();
-    let (o, s) = run(ipc.path(), out.path(), "hex13.toml", "8", &["--kill", "physics@3"]);
-    assert_eq!(code(&o), 1, "{}", stderr(&o));
-    assert!(stderr(&o).contains("the world ended"), "{}", stderr(&o));
-    assert_eq!(s["faults"][0]["target"], "physics");
-    assert_eq!(s["runtime"]["complete"], false);
-    assert!(s["ticks"].as_u64().unwrap() < 80);
-    assert_clean(ipc.path(), out.path());
+    for mode in ["process", "thread"] {
+        let out = tempdir();
+        let (o, s) = run(ipc.path(), out.path(), "hex13.toml", "8", &["--kill", "physics@3", "--mode", mode]);
+        assert_eq!(code(&o), 1, "{mode}: {}", stderr(&o));
+        assert!(stderr(&o).contains("the world ended"), "{}", stderr(&o));
+        assert_eq!(s["faults"][0]["target"], "physics");
+        assert_eq!(s["runtime"]["complete"], false);
+        assert!(s["ticks"].as_u64().unwrap() < 80);
+        assert_clean(ipc.path(), out.path());
+    }
 }
 
 #[test]
@@ -285,7 +318,6 @@ fn bad_fault_options_exit_2_naming_the_field() {
         (vec!["--kill", "99@1"], "agent 99"),
         (vec!["--kill", "1"], "TARGET@SECONDS"),
         (vec!["--chaos", "0"], "--chaos"),
-        (vec!["--kill", "1@2", "--mode", "thread"], "--mode process"),
     ] {
         let sc = scenario("hex13.toml");
         let mut a =

@@ -137,13 +137,6 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         rt: args.rt.sched(),
         faults: FaultPlan::resolve(&sc, &f, &args.kill, args.policy.as_deref(), args.chaos, args.seed)?,
     };
-    if opts.mode == Mode::Thread && !opts.faults.kills.is_empty() {
-        return Err(CliError::bad(anyhow!(
-            "fault injection needs --mode process: a thread cannot die the way a process does \
-             (its iceoryx2 node's liveness lock belongs to the broker's process, so iceoryx2 would \
-             never see it dead nor clean it up)"
-        )));
-    }
     let agent = super::figure_agent(args.record.agent, &f, &sc)?;
     let outcome = run_swarm(&sc, &f, &opts)?;
     if !args.record.no_figures {

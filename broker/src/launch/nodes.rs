@@ -5,11 +5,13 @@
 //! kernel asks every child to terminate; iceoryx2 reports it in their wait loops and they
 //! drop their ports cleanly. A child whose parent is already gone at start exits at once.
 
+use mlcd_agents::ipc::{KillState, KillSwitch};
 use mlcd_agents::{run_node, NodeKind, Profile, RunSpec, StopFlag};
 use std::fs::File;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
+use std::sync::Arc;
 use std::thread::JoinHandle;
 
 /// How the nodes run.
@@ -49,7 +51,8 @@ pub enum LaunchError {
 
 enum Handle {
     Process(Child),
-    Thread(Option<JoinHandle<Result<Profile, mlcd_agents::NodeError>>>),
+    /// The thread and its kill switch (thread mode's SIGKILL).
+    Thread(Option<JoinHandle<Result<Profile, mlcd_agents::NodeError>>>, Arc<KillSwitch>),
 }
 
 /// One started node.
@@ -157,25 +160,63 @@ impl Fleet {
             }
             Mode::Thread => {
                 let spec = self.spec.clone();
-                let stop = self.stop.clone();
+                let switch = Arc::new(KillSwitch::default());
+                let stop = self.stop.for_thread(switch.clone(), rejoin);
                 let h = std::thread::Builder::new()
                     .name(name.clone())
                     .spawn(move || run_node(&spec, kind, &stop))
                     .map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
-                Started { kind, handle: Handle::Thread(Some(h)), log: None, exit: None, killed: false }
+                Started { kind, handle: Handle::Thread(Some(h), switch), log: None, exit: None, killed: false }
             }
         })
     }
 
-    /// Fault injection: SIGKILL to the node's OS process (process mode). Returns its pid, or
-    /// `None` when the node is not running (or runs as a thread).
-    pub fn kill(&mut self, kind: NodeKind) -> Option<u32> {
-        let n = self.nodes.iter_mut().find(|n| n.kind == kind && n.exit.is_none())?;
-        let Handle::Process(c) = &n.handle else { return None };
-        // SAFETY: kill with a pid we spawned and have not yet reaped.
-        unsafe { libc::kill(c.id() as libc::pid_t, libc::SIGKILL) };
+    /// How the nodes run.
+    pub fn mode(&self) -> Mode {
+        self.mode
+    }
+
+    /// Fault injection: SIGKILL to the node's OS process (process mode); in thread mode its
+    /// kill switch, so the thread stops abruptly at its next wake-up and abandons its iceoryx2
+    /// node ([`KillSwitch`]). False when the node is not running.
+    pub fn kill(&mut self, kind: NodeKind) -> bool {
+        let Some(n) = self.nodes.iter_mut().find(|n| n.kind == kind && n.exit.is_none() && !n.killed) else {
+            return false;
+        };
+        match &n.handle {
+            // SAFETY: kill with a pid we spawned and have not yet reaped.
+            Handle::Process(c) => unsafe {
+                libc::kill(c.id() as libc::pid_t, libc::SIGKILL);
+            },
+            Handle::Thread(_, switch) => switch.request(),
+        }
         n.killed = true;
-        Some(c.id())
+        true
+    }
+
+    /// Thread mode, the cleanup of a dead node: lets the killed thread of `kind` drop the
+    /// iceoryx2 node and ports it abandoned, and joins it. (Process mode cleans with
+    /// iceoryx2's `try_remove_stale_resources` instead; nothing to do here.)
+    pub fn release(&mut self, kind: NodeKind) {
+        for n in self.nodes.iter_mut().filter(|n| n.kind == kind && n.killed) {
+            if let Handle::Thread(h, switch) = &mut n.handle {
+                if switch.state() != KillState::Crashed {
+                    continue;
+                }
+                switch.release();
+                if let Some(h) = h.take() {
+                    let _ = h.join(); // returns NodeError::Killed: the fault, already recorded
+                }
+            }
+        }
+    }
+
+    /// Releases every killed thread not yet cleaned (end of a run).
+    fn release_all(&mut self) {
+        let kinds: Vec<NodeKind> = self.nodes.iter().filter(|n| n.killed).map(|n| n.kind).collect();
+        for k in kinds {
+            self.release(k);
+        }
     }
 
     /// Restart policy: starts `kind` again (the same `mlcd node …` command, with
@@ -198,7 +239,7 @@ impl Fleet {
             .iter()
             .filter_map(|n| match &n.handle {
                 Handle::Process(c) => Some(c.id()),
-                Handle::Thread(_) => None,
+                Handle::Thread(..) => None,
             })
             .collect()
     }
@@ -224,7 +265,13 @@ impl Fleet {
                     Ok(None) => None,
                     Err(e) => Some(Err(format!("cannot be waited for: {e}"))),
                 },
-                Handle::Thread(h) => {
+                Handle::Thread(_, switch) if switch.state() == KillState::Crashed => {
+                    // Stopped at its crash point: dead, its node abandoned until released.
+                    self.deaths.push((n.kind, n.killed));
+                    n.exit = Some(Err("killed (thread stopped at its crash point)".into()));
+                    continue;
+                }
+                Handle::Thread(h, _) => {
                     if h.as_ref().is_some_and(|h| h.is_finished()) {
                         let Some(h) = h.take() else { unreachable!("checked") };
                         Some(match h.join() {
@@ -293,5 +340,6 @@ impl Fleet {
             }
             std::thread::sleep(std::time::Duration::from_millis(5));
         }
+        self.release_all();
     }
 }

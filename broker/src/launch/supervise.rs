@@ -14,7 +14,7 @@
 //! Then `try_remove_stale_resources` on the dead node's view frees its ports, so a
 //! replacement can open the same services (restart policy; always for the planner).
 
-use super::nodes::Fleet;
+use super::nodes::{Fleet, Mode};
 use super::services::Services;
 use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
@@ -48,6 +48,9 @@ pub struct FaultRec {
     pub detected_ns: Option<u64>,
     /// Cost of that `Node::list` (ms).
     pub node_list_ms: f64,
+    /// What confirmed the death: "iceoryx2" (`Node::list`, process mode) or "kill switch"
+    /// (the thread reported its crash, thread mode).
+    pub confirmed_by: &'static str,
     /// Cost of `try_remove_stale_resources` (ms).
     pub cleanup_ms: f64,
     /// When the control notice went out.
@@ -79,6 +82,7 @@ impl FaultRec {
             kill_ns,
             detected_ns: None,
             node_list_ms: 0.0,
+            confirmed_by: "",
             cleanup_ms: 0.0,
             notice_ns: None,
             respawn_ns: None,
@@ -164,7 +168,7 @@ impl Supervisor {
                 (None, false) => NodeKind::Planner,
             };
             let kill_ns = monotonic_ns();
-            if fleet.kill(target).is_none() {
+            if !fleet.kill(target) {
                 continue; // already dead (chaos drew a dead agent): nothing to kill
             }
             self.faults.push(FaultRec::new(target, "kill", tick, t, kill_ns, self.downstream(f, target)));
@@ -202,32 +206,47 @@ impl Supervisor {
             let target = self.faults[idx].target;
             let name = target.node_name();
             let t0 = monotonic_ns();
-            let cfg = spec.namespace.config(&spec.limits).map_err(|e| e.to_string())?;
-            let mut view = None;
-            let _ = Node::<Svc>::list(&cfg, |state| {
-                if let NodeState::Dead(v) = state {
-                    if v.details().as_ref().is_some_and(|d| d.name().as_str() == name) {
-                        view = Some(v);
-                        return CallbackProgression::Stop;
+            // Process mode: iceoryx2 must see the node dead (its liveness lock released by
+            // the kernel). Thread mode: iceoryx2 reports every node of this process alive, so
+            // the thread's kill switch, which reported the crash, is the confirmation.
+            let view = if fleet.mode() == Mode::Thread {
+                None
+            } else {
+                let cfg = spec.namespace.config(&spec.limits).map_err(|e| e.to_string())?;
+                let mut view = None;
+                let _ = Node::<Svc>::list(&cfg, |state| {
+                    if let NodeState::Dead(v) = state {
+                        if v.details().as_ref().is_some_and(|d| d.name().as_str() == name) {
+                            view = Some(v);
+                            return CallbackProgression::Stop;
+                        }
                     }
+                    CallbackProgression::Continue
+                });
+                if view.is_none() {
+                    still.push(idx); // the kernel has not released its lock yet: look again
+                    continue;
                 }
-                CallbackProgression::Continue
-            });
+                view
+            };
             let t1 = monotonic_ns();
-            let Some(view) = view else {
-                still.push(idx); // the kernel has not released its lock yet: look again
-                continue;
+            let cleanup = move |fleet: &mut Fleet| match view {
+                Some(v) => {
+                    let _ = v.try_remove_stale_resources();
+                }
+                None => fleet.release(target),
             };
             let r = &mut self.faults[idx];
             r.detected_ns = Some(t1);
             r.node_list_ms = (t1 - t0) as f64 * 1e-6;
+            r.confirmed_by = if fleet.mode() == Mode::Thread { "kill switch" } else { "iceoryx2" };
             if target == NodeKind::Physics {
                 self.world_ended = true;
-                let _ = view.try_remove_stale_resources();
+                cleanup(fleet);
                 return Ok(());
             }
             if target == NodeKind::Probe {
-                let _ = view.try_remove_stale_resources(); // a measurement node: nobody depends on it
+                cleanup(fleet); // a measurement node: nobody depends on it
                 continue;
             }
             let (kind, id) = match target {
@@ -237,7 +256,7 @@ impl Supervisor {
             svc.send_control(ControlMsg { kind, target: id, tick, ns: t1 }).map_err(|e| e.to_string())?;
             r.notice_ns = Some(monotonic_ns());
             let t2 = monotonic_ns();
-            let _ = view.try_remove_stale_resources();
+            cleanup(fleet);
             r.cleanup_ms = (monotonic_ns() - t2) as f64 * 1e-6;
             self.expected -= 1;
             let restart = target == NodeKind::Planner || self.policy == FaultPolicy::Restart;
@@ -386,7 +405,8 @@ impl Supervisor {
                 "policy": policy,
                 "broker": {
                     "detected_latency_ms": ms(r.detected_ns),
-                    "node_list_ms": r.node_list_ms,
+                    "confirmed_by": r.confirmed_by,
+                    "node_list_ms": if r.confirmed_by == "iceoryx2" { json!(r.node_list_ms) } else { Value::Null },
                     "cleanup_ms": r.cleanup_ms,
                     "notice_latency_ms": ms(r.notice_ns),
                 },
