@@ -339,36 +339,42 @@ fn bad_fault_options_exit_2_naming_the_field() {
 
 #[test]
 fn realtime_deaths_are_detected_and_benchmarked() {
-    // `mlcd bench faults`: a realtime process-mode run with SIGKILLs; every fault detected,
-    // the latency numbers written (their size is measured, not asserted).
+    // `mlcd bench faults`: a realtime run with kills (SIGKILL, or the kill switch in thread
+    // mode); every fault detected, the latency numbers written (their size is measured, not
+    // asserted).
     let ipc = tempdir();
-    let out = tempdir();
     let sc = scenario("hex13.toml");
-    let o = swarm::command(
-        ipc.path(),
-        &[
-            "bench",
-            "faults",
-            sc.to_str().unwrap(),
-            "--duration",
-            "4",
-            "--kills",
-            "3",
-            "--out",
-            out.path().to_str().unwrap(),
-        ],
-    )
-    .output()
-    .unwrap();
-    assert_eq!(code(&o), 0, "{}", stderr(&o));
-    assert!(mlcd_tests::stdout(&o).contains("every affected node acted"));
-    let r = json(out.path(), "bench-faults.json");
-    assert_eq!(r["kills"], 3);
-    assert_eq!(r["undetected"], 0);
-    assert_eq!(r["complete"], true);
-    assert_eq!(r["collisions"], 0);
-    assert!(r["detection_latency_ms"]["count"].as_u64().unwrap() >= 3);
-    assert!(r["detection_latency_ms"]["p99"].as_f64().unwrap() > 0.0);
-    assert_eq!(r["rejoin_ms"]["count"], 3, "every killed agent was restarted and rejoined");
-    assert_clean(ipc.path(), &out.path().join("run"));
+    for mode in ["process", "thread"] {
+        let out = tempdir();
+        let o = swarm::command(
+            ipc.path(),
+            &[
+                "bench",
+                "faults",
+                sc.to_str().unwrap(),
+                "--duration",
+                "4",
+                "--kills",
+                "3",
+                "--mode",
+                mode,
+                "--out",
+                out.path().to_str().unwrap(),
+            ],
+        )
+        .output()
+        .unwrap();
+        assert_eq!(code(&o), 0, "{mode}: {}", stderr(&o));
+        assert!(mlcd_tests::stdout(&o).contains("every affected node acted"));
+        let r = json(out.path(), "bench-faults.json");
+        assert_eq!(r["mode"], mode);
+        assert_eq!(r["kills"], 3);
+        assert_eq!(r["undetected"], 0);
+        assert_eq!(r["complete"], true);
+        assert_eq!(r["collisions"], 0);
+        assert!(r["detection_latency_ms"]["count"].as_u64().unwrap() >= 3);
+        assert!(r["detection_latency_ms"]["p99"].as_f64().unwrap() > 0.0);
+        assert_eq!(r["rejoin_ms"]["count"], 3, "{mode}: every killed agent was restarted and rejoined");
+        assert_clean(ipc.path(), &out.path().join("run"));
+    }
 }

@@ -1,11 +1,12 @@
 //! `mlcd bench faults`: detection latency of agent deaths in realtime mode.
 //!
-//! One realtime process-mode run with `--kills K` agents SIGKILLed at evenly spaced times
+//! One realtime run (process mode, or `--mode thread`) with `--kills K` agents killed at
+//! evenly spaced times
 //! (random agents, seeded; the `restart` policy brings each back, so later kills find a full
 //! team). Every node that acts on a death reports when it did; the latency from SIGKILL to
 //! that moment, over every fault and every affected node, is summarised as p50/p99/max,
-//! next to the broker's own detection (`waitpid` + iceoryx2 `Node::list`) and the restart
-//! times. Prints a table and writes `bench-faults.json`.
+//! next to the broker's own detection (`waitpid` + iceoryx2 `Node::list`; thread mode: the
+//! kill switch) and the restart times. Prints a table and writes `bench-faults.json`.
 
 use crate::error::{CliError, CmdResult};
 use crate::launch::nodes::Mode;
@@ -35,6 +36,9 @@ pub struct BenchFaultsArgs {
     /// Seed of the random targets.
     #[arg(long, default_value_t = 1)]
     pub seed: u64,
+    /// Processes (SIGKILL) or threads (the kill switch: the thread stops at its next wake-up).
+    #[arg(long, value_enum, default_value = "process")]
+    pub mode: crate::cli::ModeArg,
     /// Where to write bench-faults.json and the run.
     #[arg(long, value_name = "DIR", default_value = "mlcd-bench-faults")]
     pub out: PathBuf,
@@ -74,8 +78,12 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         .collect();
     let kills = mlcd_common::faults::schedule(&specs, None, a.seed, a.duration, &f.ids)
         .map_err(|e| CliError::bad(anyhow!("faults: {e}")))?;
+    let mode = match a.mode {
+        crate::cli::ModeArg::Process => Mode::Process,
+        crate::cli::ModeArg::Thread => Mode::Thread,
+    };
     let opts = super::run::RunOptions {
-        mode: Mode::Process,
+        mode,
         clock: Clock::Realtime,
         poll: false,
         out: a.out.join("run"),
@@ -86,8 +94,9 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         faults: super::run::FaultPlan { policy: FaultPolicy::Restart, kills },
     };
     eprintln!(
-        "mlcd bench faults: {} agents, realtime at {} Hz for {} s, {} SIGKILLs (restart policy)",
+        "mlcd bench faults: {} agents, {} mode, realtime at {} Hz for {} s, {} kills (restart policy)",
         f.len(),
+        mode.name(),
         sc.planner.rate_hz,
         a.duration,
         a.kills
@@ -115,6 +124,7 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
     }
     let report = json!({
         "scenario": sc.scenario.name,
+        "mode": mode.name(),
         "agents": f.len(),
         "rate_hz": sc.planner.rate_hz,
         "duration_s": a.duration,
@@ -135,15 +145,17 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         println!("  {name:<34} {} {} {} {} {:>6}", g("p50"), g("p90"), g("p99"), g("max"), v["count"]);
     };
     println!(
-        "fault detection, {} kills, realtime {} Hz, {} agents (ms from SIGKILL)",
+        "fault detection, {} kills, realtime {} Hz, {} agents, {} mode (ms from the kill)",
         faults.len(),
         sc.planner.rate_hz,
-        f.len()
+        f.len(),
+        mode.name()
     );
     println!("  {:<34} {:>8} {:>8} {:>8} {:>8} {:>6}", "", "p50", "p90", "p99", "max", "n");
     row("every affected node acted", &report["detection_latency_ms"]);
     row("first affected node acted", &report["first_follower_latency_ms"]);
-    row("broker confirmed (Node::list)", &report["broker_detection_ms"]);
+    let how = if mode == Mode::Thread { "broker confirmed (kill switch)" } else { "broker confirmed (Node::list)" };
+    row(how, &report["broker_detection_ms"]);
     row("restarted agent rejoined", &report["rejoin_ms"]);
     println!("  undetected faults: {undetected}; collisions: {}", report["collisions"]);
     Ok(crate::exit_codes::SUCCESS)

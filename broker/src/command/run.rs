@@ -562,7 +562,8 @@ fn fly(
                 tick.solve_us = plan.solve_us;
                 recorder.record(&tick, &rec).map_err(CliError::failed)?;
                 sup.on_tick(f, &rec, &pubs, plan.origin_ns);
-                sup.inject(f, &mut fleet, h.tick, h.t);
+                sup.inject(f, &mut fleet, &svc, h.tick, h.t)
+                    .map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?;
                 if h.tick > 0 {
                     lat.add(f, h.tick, h.origin_ns, h.received_ns, &pubs, h.wakeups);
                 }

@@ -8,7 +8,7 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
 use mlcd_agents::ipc::{events, Svc};
-use mlcd_agents::{RunSpec, Topology};
+use mlcd_agents::{NodeKind, RunSpec, Topology};
 use mlcd_common::formation::Formation;
 use mlcd_common::naming::{topics, ServiceLimits};
 use mlcd_common::scenario::Scenario;
@@ -225,6 +225,23 @@ impl Services {
         self.control_notify
             .notify_with_custom_event_id(EventId::new(events::CONTROL))
             .map_err(err("notify control"))?;
+        Ok(())
+    }
+
+    /// Thread-mode fault injection: rings the wake-up service of `kind`, so its thread reaches
+    /// its crash point now rather than at its next input (the way the kernel delivers a
+    /// SIGKILL at once). A node that has nothing to do on a wake-up just waits again.
+    pub fn wake(&self, f: &Formation, kind: NodeKind) -> Result<(), ServiceError> {
+        let factory = match kind {
+            NodeKind::Agent(id) => f.index.get(&id).and_then(|&i| self.agent_wake.get(i)),
+            NodeKind::Planner => return self.planner_notify.notify().map(|_| ()).map_err(err("wake the planner")),
+            NodeKind::Physics => self.events.iter().find(|e| e.name() == &topics::physics_wake()),
+            NodeKind::Probe => self.events.iter().find(|e| e.name() == &topics::probe(0)),
+        };
+        let Some(factory) = factory else { return Ok(()) };
+        let n = factory.notifier_builder().create().map_err(err(format_args!("wake {}", kind.node_name())))?;
+        n.notify_with_custom_event_id(EventId::new(events::DATA))
+            .map_err(err(format_args!("wake {}", kind.node_name())))?;
         Ok(())
     }
 

@@ -157,8 +157,16 @@ impl Supervisor {
         d
     }
 
-    /// Injects the kills due at sim time `t` (just recorded tick `tick`).
-    pub fn inject(&mut self, f: &Formation, fleet: &mut Fleet, tick: u64, t: f64) {
+    /// Injects the kills due at sim time `t` (just recorded tick `tick`). Thread mode: the
+    /// target's kill switch, and a wake-up so that it dies now ([`Services::wake`]).
+    pub fn inject(
+        &mut self,
+        f: &Formation,
+        fleet: &mut Fleet,
+        svc: &Services,
+        tick: u64,
+        t: f64,
+    ) -> Result<(), String> {
         while self.next_kill < self.kills.len() && self.kills[self.next_kill].at <= t + 1e-9 {
             let k = self.kills[self.next_kill];
             self.next_kill += 1;
@@ -171,8 +179,12 @@ impl Supervisor {
             if !fleet.kill(target) {
                 continue; // already dead (chaos drew a dead agent): nothing to kill
             }
+            if fleet.mode() == Mode::Thread {
+                svc.wake(f, target).map_err(|e| e.to_string())?;
+            }
             self.faults.push(FaultRec::new(target, "kill", tick, t, kill_ns, self.downstream(f, target)));
         }
+        Ok(())
     }
 
     /// Reaps deaths, confirms them with `Node::list`, notifies, cleans, restarts; completes
