@@ -9,7 +9,7 @@
 //! it bit for bit. The agent publishes its jet on its own service and notifies only the
 //! agents (and physics) whose inputs its publication completes (see [`Topology`]).
 
-use crate::barrier::TickBarrier;
+use crate::barrier::{Ring, TickBarrier};
 use crate::fault::{self, Seen, SourceState};
 use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec, Topology};
@@ -53,11 +53,15 @@ impl AgentStep {
     }
 }
 
-/// The wake-up wiring of an agent under the current set of dead agents: whom it notifies,
-/// whether it rings physics (and through which barrier), how many leaves there are.
+/// The wake-up wiring of an agent under the current set of dead agents: whom it notifies
+/// (and, for a wakee with several wakers, through its barrier ring: only the last waker of a
+/// tick rings), whether it rings physics, how many leaves there are.
 struct Wiring {
-    notify: Vec<(usize, Notifier<Svc>)>,
-    physics: Option<(Notifier<Svc>, TickBarrier)>,
+    /// (dense wakee, its notifier, how many wakers it has).
+    notify: Vec<(usize, Notifier<Svc>, u64)>,
+    physics: Option<Notifier<Svc>>,
+    /// The run's barrier rings, opened when some wakee (or physics) needs them.
+    barrier: Option<TickBarrier>,
     leaves: u64,
     orphan: bool,
 }
@@ -73,39 +77,39 @@ impl Wiring {
     ) -> Result<Wiring, NodeError> {
         let me = node.name().as_str().to_string();
         let topo = Topology::live(f, dead);
-        let mut old_notify = old.as_ref().map(|w| Vec::from_iter(w.notify.iter().map(|(d, _)| *d))).unwrap_or_default();
-        let (mut keep, mut old_physics) = match old {
-            Some(w) => (w.notify, w.physics),
-            None => (Vec::new(), None),
+        let (mut keep, mut old_physics, mut barrier) = match old {
+            Some(w) => (w.notify, w.physics, w.barrier),
+            None => (Vec::new(), None, None),
         };
         let mut notify = Vec::new();
         if !spec.poll {
             for &w in &topo.wakees[i] {
-                if let Some(pos) = old_notify.iter().position(|&d| d == w) {
-                    old_notify.remove(pos);
-                    let k = keep.iter().position(|(d, _)| *d == w).unwrap_or(0);
-                    notify.push(keep.swap_remove(k));
+                let wakers = topo.wakers[w].len() as u64;
+                if let Some(k) = keep.iter().position(|(d, _, _)| *d == w) {
+                    let (_, n, _) = keep.swap_remove(k);
+                    notify.push((w, n, wakers));
                 } else {
-                    notify.push((w, ipc::notifier(node, &topics::agent_wake(f.ids[w]))?));
+                    notify.push((w, ipc::notifier(node, &topics::agent_wake(f.ids[w]))?, wakers));
                 }
             }
         }
         let physics = if topo.physics_wakers.contains(&i) {
             match old_physics.take() {
                 Some(p) => Some(p),
-                None => {
-                    let b = TickBarrier::open(&spec.namespace).map_err(|e| NodeError::Setup {
-                        node: me.clone(),
-                        what: format!("open the tick barrier: {e}"),
-                    })?;
-                    Some((ipc::notifier(node, &topics::physics_wake())?, b))
-                }
+                None => Some(ipc::notifier(node, &topics::physics_wake())?),
             }
         } else {
             None
         };
+        let needs_barrier = physics.is_some() || notify.iter().any(|(_, _, k)| *k > 1);
+        if needs_barrier && barrier.is_none() {
+            barrier = Some(
+                TickBarrier::open(&spec.namespace)
+                    .map_err(|e| NodeError::Setup { node: me.clone(), what: format!("open the tick barrier: {e}") })?,
+            );
+        }
         let orphan = f.alpha_index[i].is_none() && topo.wakers[i].is_empty();
-        Ok(Wiring { notify, physics, leaves: topo.physics_wakers.len() as u64, orphan })
+        Ok(Wiring { notify, physics, barrier, leaves: topo.physics_wakers.len() as u64, orphan })
     }
 }
 
@@ -580,14 +584,20 @@ impl Out<'_> {
             jet: jet.d,
         };
         self.publisher.send_copy(msg).map_err(ipc::ipc_err(self.me, "publish my desired jet"))?;
+        let w = self.wiring;
+        // Ring a wakee with several wakers only if this is the last of them for the tick.
+        let last = |ring: Ring, expected: u64| match &w.barrier {
+            Some(b) if expected > 1 || ring == Ring::Physics => b.arrive_range(ring, from, h.tick, expected),
+            _ => true,
+        };
         let mut failed = 0;
-        for (_, n) in &self.wiring.notify {
-            if n.notify_with_custom_event_id(EventId::new(events::DATA)).is_err() {
+        for (d, n, wakers) in &w.notify {
+            if last(Ring::Agent(*d), *wakers) && n.notify_with_custom_event_id(EventId::new(events::DATA)).is_err() {
                 failed += 1;
             }
         }
-        if let Some((n, barrier)) = &self.wiring.physics {
-            if barrier.arrive_range(from, h.tick, self.wiring.leaves)
+        if let Some(n) = &w.physics {
+            if last(Ring::Physics, w.leaves)
                 && !self.poll
                 && n.notify_with_custom_event_id(EventId::new(events::DATA)).is_err()
             {

@@ -62,6 +62,12 @@ fn lockstep_process_and_thread_runs_equal_the_reference_simulation() {
             assert_eq!(l["count"], 29, "layer {layer}: {l}");
             assert!(l["p50"].as_f64().unwrap() > 0.0 && l["p50"].as_f64() <= l["max"].as_f64());
         }
+        // Every node wakes once per tick (or less: lockstep may bring several ticks at once),
+        // not once per input — interior leaders have three wakers, physics 54 (the barriers).
+        for (group, p) in s["runtime"]["profile"].as_object().unwrap() {
+            let w = p["wakeups_per_tick_per_node"].as_f64().unwrap();
+            assert!(w <= 1.2, "{group} wakes {w} times per tick");
+        }
     }
     let (a, b) = (swarm::run_id(pro.path()), swarm::run_id(thr.path()));
     assert_ne!(a, b);

@@ -346,7 +346,7 @@ fn fly(
         .create::<Svc>()
         .map_err(|e| CliError::failed(anyhow!("unable to create the broker's iceoryx2 node: {e:?}")))?;
     let svc = Services::create(&node, spec, f, topo).map_err(CliError::failed)?;
-    let _barrier = mlcd_agents::barrier::TickBarrier::create(&spec.namespace)
+    let _barrier = mlcd_agents::barrier::TickBarrier::create(&spec.namespace, f.len())
         .map_err(|e| CliError::failed(anyhow!("unable to create the tick barrier: {e}")))?;
     let ws = WaitSetBuilder::new().create::<Svc>().map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
     let _g = ws.attach_notification(&svc.wake).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
