@@ -65,15 +65,11 @@ pub fn figure_agent(asked: Option<u32>, f: &Formation, sc: &Scenario) -> Result<
     }
 }
 
-/// Puts this process (and so every node it starts afterwards, process or thread) under
-/// SCHED_FIFO at `priority`, when asked.
+/// Puts the broker under SCHED_FIFO at the base `priority`, when asked (the nodes it starts
+/// inherit it, then each takes its own, [`mlcd_agents::sched::enter`]).
 pub fn set_rt_priority(priority: Option<u8>) -> Result<(), CliError> {
     let Some(p) = priority else { return Ok(()) };
-    let param = libc::sched_param { sched_priority: i32::from(p) };
-    // SAFETY: plain syscall on the calling thread (pid 0) with a valid, initialised parameter.
-    let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
-    if rc != 0 {
-        let e = std::io::Error::last_os_error();
+    if let Err(e) = mlcd_agents::sched::set_fifo(u32::from(p)) {
         return Err(CliError::bad(anyhow::anyhow!(
             "--rt-priority {p}: unable to switch to SCHED_FIFO: {e}\n  (hint: it needs root or CAP_SYS_NICE)"
         )));
