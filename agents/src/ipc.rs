@@ -479,6 +479,15 @@ pub fn wait_watching(
     if stop.is_set() {
         return Ok((Woke::Terminate, true));
     }
+    if poll {
+        // Busy-polling: the WaitSet returns at once without looking for termination requests,
+        // so ask the node (a signal-flag check), and yield, so that spinning nodes of one
+        // SCHED_FIFO priority take turns instead of two of them starving all the others.
+        std::thread::yield_now();
+        if node.wait(Duration::ZERO).is_err() {
+            return Ok((Woke::Terminate, true));
+        }
+    }
     let woke = match r {
         WaitSetRunResult::TerminationRequest => Woke::Terminate,
         // EINTR: a termination signal, or an unrelated one. iceoryx2 tells which.

@@ -9,23 +9,13 @@ use std::time::Duration;
 
 const GUARD: Duration = Duration::from_secs(300);
 
-fn start_long_run(ipc: &Path, out: &Path, mode: &str) -> std::process::Child {
+fn start_long_run(ipc: &Path, out: &Path, mode: &str, extra: &[&str]) -> std::process::Child {
     // Realtime, 60 s: long enough that the signal always lands mid-run.
-    swarm::spawn(
-        ipc,
-        &[
-            "run",
-            "--mode",
-            mode,
-            "--clock",
-            "realtime",
-            "--duration",
-            "60",
-            "--out",
-            out.to_str().unwrap(),
-            "--no-figures",
-        ],
-    )
+    let mut args =
+        vec!["run", "--mode", mode, "--clock", "realtime", "--duration", "60", "--out", out.to_str().unwrap()];
+    args.extend(["--no-figures"]);
+    args.extend_from_slice(extra);
+    swarm::spawn(ipc, &args)
 }
 
 fn node_pids(out: &Path) -> Vec<u32> {
@@ -45,7 +35,7 @@ fn sigint_stops_every_node_thread_writes_what_was_gathered_and_exits_1() {
 fn sigint_stops_every_node_writes_what_was_gathered_and_exits_1(mode: &str) {
     let ipc = tempdir();
     let out = tempdir();
-    let child = start_long_run(ipc.path(), out.path(), mode);
+    let child = start_long_run(ipc.path(), out.path(), mode, &[]);
     wait_until(GUARD, "every node ready", || out.path().join("services.json").exists());
     let pids = node_pids(out.path());
     std::thread::sleep(Duration::from_millis(500));
@@ -67,10 +57,10 @@ fn sigint_stops_every_node_writes_what_was_gathered_and_exits_1(mode: &str) {
     assert!(shm_files(&id).is_empty(), "{:?}", shm_files(&id));
 }
 
-fn sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up(mode: &str) {
+fn sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up(mode: &str, extra: &[&str]) {
     let ipc = tempdir();
     let out = tempdir();
-    let mut child = start_long_run(ipc.path(), out.path(), mode);
+    let mut child = start_long_run(ipc.path(), out.path(), mode, extra);
     wait_until(GUARD, "every node ready", || out.path().join("services.json").exists());
     let pids = node_pids(out.path());
     let id = swarm::run_id(out.path());
@@ -104,10 +94,34 @@ fn sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up(mode: &str) {
 
 #[test]
 fn sigkilled_broker_in_process_mode_leaves_no_orphan_and_the_next_run_cleans_up() {
-    sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up("process");
+    sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up("process", &[]);
+}
+
+/// Whether this machine lets us use SCHED_FIFO (tried on a throw-away thread).
+fn fifo_allowed() -> bool {
+    std::thread::spawn(|| {
+        let p = libc::sched_param { sched_priority: 1 };
+        // SAFETY: plain syscall on the calling (throw-away) thread with a valid parameter.
+        unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) == 0 }
+    })
+    .join()
+    .unwrap_or(false)
+}
+
+#[test]
+fn sigkilled_broker_of_a_busy_polling_run_leaves_no_orphan() {
+    // Spinning nodes never block in iceoryx2's WaitSet, so they must look for the SIGTERM
+    // that PR_SET_PDEATHSIG sends them themselves — and under SCHED_FIFO yield, or two
+    // spinners starve the other 67 (which then never start, let alone stop).
+    sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up("process", &["--poll"]);
+    if fifo_allowed() {
+        sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up("process", &["--poll", "--rt-priority", "10"]);
+    } else {
+        eprintln!("SCHED_FIFO not allowed here: the --rt-priority half of this test is skipped");
+    }
 }
 
 #[test]
 fn sigkilled_broker_in_thread_mode_leaves_nothing_after_the_next_run() {
-    sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up("thread");
+    sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up("thread", &[]);
 }
