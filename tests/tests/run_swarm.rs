@@ -242,3 +242,42 @@ fn rt_order_chain_runs_every_stage_at_its_own_fifo_priority() {
     assert_eq!(file(chain.path(), "agents.csv"), file(flat.path(), "agents.csv"));
     assert_nothing_left(ipc.path(), &[]);
 }
+
+#[test]
+fn bench_latency_measures_the_raw_hop_and_every_swarm_configuration() {
+    // `mlcd bench latency`: the raw iceoryx2 hop (event and polling) and realtime swarms in
+    // process and thread mode, event-driven and polling. Sizes are measured, not asserted;
+    // that every row is there and counted is.
+    let ipc = tempdir();
+    let out = tempdir();
+    let sc = concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/hex13.toml");
+    let o = swarm::command(
+        ipc.path(),
+        &["bench", "latency", sc, "--duration", "2", "--samples", "100", "--out", out.path().to_str().unwrap()],
+    )
+    .output()
+    .expect("mlcd runs");
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let table = mlcd_tests::stdout(&o);
+    assert!(table.contains("per-hop p50 / raw hop p50"), "{table}");
+    let r = json(out.path(), "bench-latency.json");
+    let layers = r["layers"].as_u64().unwrap();
+    assert!(layers >= 2);
+    let raw = r["raw_hop"].as_array().unwrap();
+    assert_eq!(raw.len(), 2, "event-driven and polling");
+    for h in raw {
+        assert_eq!(h["one_way_us"]["count"], 100, "{h}");
+    }
+    let labels: BTreeSet<&str> = r["swarm"].as_array().unwrap().iter().map(|s| s["label"].as_str().unwrap()).collect();
+    assert_eq!(labels, ["process-event", "process-poll", "thread-event", "thread-poll"].into());
+    for s in r["swarm"].as_array().unwrap() {
+        let lat = &s["latency_us"];
+        assert!(lat["end_to_end"]["count"].as_u64().unwrap() > 100, "{}: {lat}", s["label"]);
+        assert!(lat["raw_hop"]["count"].as_u64().unwrap() > 100, "{}: the in-run probe ran", s["label"]);
+        for l in 1..=layers {
+            let ratio = s["hop_p50_over_raw_p50"][l.to_string()].as_f64();
+            assert!(ratio.is_some_and(|x| x > 0.0), "{} layer {l}: {ratio:?}", s["label"]);
+        }
+    }
+    assert_nothing_left(ipc.path(), &[]);
+}

@@ -284,8 +284,22 @@ fn latency(a: &BenchLatencyArgs) -> CmdResult {
                 rt: a.rt.sched(),
             };
             let o = super::run::run_swarm(&sc, &f, &opts)?;
+            let lat = &o.summary["latency_us"];
+            let raw_p50 = lat.pointer("/raw_hop/p50").and_then(Value::as_f64);
+            // The target of issue 4: each layer's hop p50 over the raw hop p50 of the same run.
+            let ratios: serde_json::Map<String, Value> = (1..=f.n_layers)
+                .map(|l| {
+                    let hop = lat.pointer(&format!("/hop/{l}/p50")).and_then(Value::as_f64);
+                    let r = match (hop, raw_p50) {
+                        (Some(h), Some(r)) if r > 0.0 => json!(h / r),
+                        _ => Value::Null,
+                    };
+                    (l.to_string(), r)
+                })
+                .collect();
             swarms.push(json!({
                 "label": label,
+                "hop_p50_over_raw_p50": ratios,
                 "mode": mode.name(),
                 "poll": poll,
                 "latency_us": o.summary["latency_us"],
@@ -298,8 +312,10 @@ fn latency(a: &BenchLatencyArgs) -> CmdResult {
     let report = json!({
         "scenario": sc.scenario.name,
         "agents": f.len(),
+        "layers": f.n_layers,
         "rate_hz": a.rate,
         "duration_s": a.duration,
+        "rt": a.rt.sched().map(|r| json!({ "base": r.base, "order": r.order.name() })),
         "raw_hop": raw,
         "swarm": swarms,
         "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
@@ -314,10 +330,16 @@ fn print_table(r: &Value) {
     let g = |v: &Value, p: &str| {
         v.pointer(p).and_then(Value::as_f64).map(|x| format!("{x:.0}")).unwrap_or_else(|| "-".into())
     };
-    let cols = ["raw hop (same run)", "hop layer 1", "hop layer 2", "hop layer 3", "layer 3 published", "end to end"];
+    let layers = r["layers"].as_u64().unwrap_or(1);
+    let mut cols = vec!["raw hop (same run)".to_string()];
+    cols.extend((1..=layers).map(|l| format!("hop layer {l}")));
+    cols.extend([format!("layer {layers} published"), "end to end".to_string()]);
+    let mut paths = vec!["/raw_hop".to_string()];
+    paths.extend((1..=layers).map(|l| format!("/hop/{l}")));
+    paths.extend([format!("/layers/{layers}"), "/end_to_end".to_string()]);
     println!("latency at {} Hz, {} agents (µs; p50 / p99 / p99.9)", r["rate_hz"], r["agents"]);
     print!("{:<22}", "");
-    for c in cols {
+    for c in &cols {
         print!(" {c:>20}");
     }
     println!();
@@ -332,9 +354,20 @@ fn print_table(r: &Value) {
             format!("{} / {} / {}", g(l, &format!("{p}/p50")), g(l, &format!("{p}/p99")), g(l, &format!("{p}/p999")))
         };
         print!("{:<22}", format!("swarm {}", s["label"].as_str().unwrap_or("?")));
-        for p in ["/raw_hop", "/hop/1", "/hop/2", "/hop/3", "/layers/3", "/end_to_end"] {
+        for p in &paths {
             print!(" {:>20}", c(p));
         }
         println!();
+    }
+    println!("per-hop p50 / raw hop p50 of the same run (target ≤ 2):");
+    for s in r["swarm"].as_array().into_iter().flatten() {
+        let ratios: Vec<String> = (1..=layers)
+            .map(|l| {
+                s.pointer(&format!("/hop_p50_over_raw_p50/{l}"))
+                    .and_then(Value::as_f64)
+                    .map_or_else(|| "-".into(), |x| format!("layer {l} {x:.2}"))
+            })
+            .collect();
+        println!("  {:<20} {}", s["label"].as_str().unwrap_or("?"), ratios.join("  "));
     }
 }
