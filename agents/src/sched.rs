@@ -20,9 +20,11 @@
 //! | agent of layer k, in-run probe (as layer 1) | `BASE + k` |
 //! | physics (the chain's end) | `BASE + L + 1` |
 //!
-//! Total CPU per tick is unchanged, so the end-to-end latency stays what the two cores allow;
-//! what changes is which node waits. Every node blocks on its events once per tick, so a
-//! higher priority cannot starve anything.
+//! Total CPU per tick is unchanged; what changes is which node waits — and the leaders,
+//! preempted by their own followers, now wait longer (measured on two cores: layer-3 hop
+//! 2.1–2.5× the raw hop instead of 3.1–3.5×, layer-1/2 hops 3.2–6.7× instead of ≤ 1.9×,
+//! end-to-end p50 up by 10–40 %; README). Every node blocks on its events once per tick, so
+//! a higher priority cannot starve anything (busy-polling nodes yield on every spin).
 
 use crate::spec::{NodeKind, RunSpec};
 use serde::{Deserialize, Serialize};

@@ -177,8 +177,9 @@ impl Fleet {
     }
 
     /// Fault injection: SIGKILL to the node's OS process (process mode); in thread mode its
-    /// kill switch, so the thread stops abruptly at its next wake-up and abandons its iceoryx2
-    /// node ([`KillSwitch`]). False when the node is not running.
+    /// kill switch, so the thread stops abruptly at its next wake-up (which the supervisor
+    /// rings) and abandons its iceoryx2 node ([`KillSwitch`]). False when the node is not
+    /// running or was killed already.
     pub fn kill(&mut self, kind: NodeKind) -> bool {
         let Some(n) = self.nodes.iter_mut().find(|n| n.kind == kind && n.exit.is_none() && !n.killed) else {
             return false;
