@@ -101,7 +101,8 @@ impl Wiring {
         } else {
             None
         };
-        let needs_barrier = physics.is_some() || notify.iter().any(|(_, _, k)| *k > 1);
+        let leaves = topo.physics_wakers.len() as u64;
+        let needs_barrier = (physics.is_some() && leaves > 1) || notify.iter().any(|(_, _, k)| *k > 1);
         if needs_barrier && barrier.is_none() {
             barrier = Some(
                 TickBarrier::open(&spec.namespace)
@@ -109,7 +110,7 @@ impl Wiring {
             );
         }
         let orphan = f.alpha_index[i].is_none() && topo.wakers[i].is_empty();
-        Ok(Wiring { notify, physics, barrier, leaves: topo.physics_wakers.len() as u64, orphan })
+        Ok(Wiring { notify, physics, barrier, leaves, orphan })
     }
 }
 
@@ -587,7 +588,7 @@ impl Out<'_> {
         let w = self.wiring;
         // Ring a wakee with several wakers only if this is the last of them for the tick.
         let last = |ring: Ring, expected: u64| match &w.barrier {
-            Some(b) if expected > 1 || ring == Ring::Physics => b.arrive_range(ring, from, h.tick, expected),
+            Some(b) if expected > 1 => b.arrive_range(ring, from, h.tick, expected),
             _ => true,
         };
         let mut failed = 0;

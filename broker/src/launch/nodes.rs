@@ -68,6 +68,20 @@ pub struct Started {
     pub killed: bool,
 }
 
+impl Started {
+    /// A killed thread stopped at its crash point: let it drop what it abandoned, join it.
+    fn release_if_crashed(&mut self) {
+        let Handle::Thread(h, switch) = &mut self.handle else { return };
+        if !self.killed || switch.state() != KillState::Crashed {
+            return;
+        }
+        switch.release();
+        if let Some(h) = h.take() {
+            let _ = h.join(); // returns NodeError::Killed: the fault, already recorded
+        }
+    }
+}
+
 /// Every node of a run.
 pub struct Fleet {
     /// The nodes, planner and physics first.
@@ -199,25 +213,12 @@ impl Fleet {
     /// iceoryx2 node and ports it abandoned, and joins it. (Process mode cleans with
     /// iceoryx2's `try_remove_stale_resources` instead; nothing to do here.)
     pub fn release(&mut self, kind: NodeKind) {
-        for n in self.nodes.iter_mut().filter(|n| n.kind == kind && n.killed) {
-            if let Handle::Thread(h, switch) = &mut n.handle {
-                if switch.state() != KillState::Crashed {
-                    continue;
-                }
-                switch.release();
-                if let Some(h) = h.take() {
-                    let _ = h.join(); // returns NodeError::Killed: the fault, already recorded
-                }
-            }
-        }
+        self.nodes.iter_mut().filter(|n| n.kind == kind).for_each(Started::release_if_crashed);
     }
 
     /// Releases every killed thread not yet cleaned (end of a run).
     fn release_all(&mut self) {
-        let kinds: Vec<NodeKind> = self.nodes.iter().filter(|n| n.killed).map(|n| n.kind).collect();
-        for k in kinds {
-            self.release(k);
-        }
+        self.nodes.iter_mut().for_each(Started::release_if_crashed);
     }
 
     /// Restart policy: starts `kind` again (the same `mlcd node …` command, with
