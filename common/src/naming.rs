@@ -238,6 +238,10 @@ pub mod topics {
     pub fn control() -> ServiceName {
         service("mlcd/control".into())
     }
+    /// Node → broker: fault notices applied ([`crate::wire::AppliedMsg`]); every node publishes.
+    pub fn applied() -> ServiceName {
+        service("mlcd/broker/applied".into())
+    }
     /// Raw transport probe `n` ([`crate::wire::ProbeMsg`]; pub/sub and event of one name).
     pub fn probe(n: u32) -> ServiceName {
         service(format!("mlcd/probe/{n}"))

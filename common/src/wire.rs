@@ -192,7 +192,7 @@ pub mod control {
 /// Broker → every node: start, stop, fault notices.
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("mlcd::ControlMsg/v1")]
+#[type_name("mlcd::ControlMsg/v2")]
 pub struct ControlMsg {
     /// One of [`control`].
     pub kind: u32,
@@ -202,6 +202,39 @@ pub struct ControlMsg {
     pub tick: u64,
     /// When the broker sent it (`CLOCK_MONOTONIC` ns).
     pub ns: u64,
+    /// Sequence number of fault notices (1, 2, …; 0 for start/stop): answered by an
+    /// [`AppliedMsg`] once applied.
+    pub seq: u64,
+}
+
+/// Node → broker: "I have applied every fault notice up to `seq`" (the exact fault harness).
+///
+/// In lockstep a fault takes effect at exactly the tick its notice names
+/// ([`ControlMsg::tick`]): the broker holds the clock so that no node has produced that tick,
+/// sends the notice, and releases the clock only once every live node has answered with an
+/// `AppliedMsg` whose `seq` is at least the notice's `seq` (so followers have opened any new
+/// subscriptions before their new sources publish the tick).
+#[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
+#[repr(C)]
+#[type_name("mlcd::AppliedMsg/v1")]
+pub struct AppliedMsg {
+    /// [`node_code`] of the sender.
+    pub node: u32,
+    /// Reserved, zero (alignment).
+    pub reserved: u32,
+    /// The highest [`ControlMsg::seq`] the sender has applied.
+    pub seq: u64,
+    /// When (`CLOCK_MONOTONIC` ns).
+    pub ns: u64,
+}
+
+/// The [`AppliedMsg::node`] code of a node: `0` the planner, `1` physics, `2 + id` agent `id`.
+pub fn node_code(agent: Option<u32>, physics: bool) -> u32 {
+    match (agent, physics) {
+        (Some(id), _) => 2 + id,
+        (None, true) => 1,
+        (None, false) => 0,
+    }
 }
 
 /// Raw transport probe: one timestamped message (used by `mlcd bench latency`).

@@ -446,7 +446,7 @@ fn fly(
     let hold_filter = mlcd_common::planner::Prefilter::new(sc.planner.smoothing_bandwidth, 1.0 / sc.planner.rate_hz);
     if failure.is_none() && !interrupted {
         start_ns = monotonic_ns();
-        svc.send_control(ControlMsg { kind: control::START, target: 0, tick: 0, ns: start_ns })
+        svc.send_control(ControlMsg { kind: control::START, target: 0, tick: 0, ns: start_ns, seq: 0 })
             .map_err(CliError::failed)?;
         // Deadlock guard only: no tick for this long means something is wrong.
         let stall_guard = Duration::from_secs(120);
@@ -600,7 +600,7 @@ fn fly(
         b.finish_and_clear();
     }
     // Stop every node and wait for them (control STOP; SIGTERM / SIGKILL only as fallback).
-    let _ = svc.send_control(ControlMsg { kind: control::STOP, target: 0, tick: recorded, ns: monotonic_ns() });
+    let _ = svc.send_control(ControlMsg { kind: control::STOP, target: 0, tick: recorded, ns: monotonic_ns(), seq: 0 });
     if opts.mode == Mode::Thread && interrupted {
         fleet.stop_threads();
     }

@@ -265,7 +265,7 @@ impl Supervisor {
                 NodeKind::Agent(id) => (control::AGENT_DEAD, id),
                 _ => (control::PLANNER_DEAD, 0),
             };
-            svc.send_control(ControlMsg { kind, target: id, tick, ns: t1 }).map_err(|e| e.to_string())?;
+            svc.send_control(ControlMsg { kind, target: id, tick, ns: t1, seq: 0 }).map_err(|e| e.to_string())?;
             r.notice_ns = Some(monotonic_ns());
             let t2 = monotonic_ns();
             cleanup(fleet);
@@ -302,7 +302,7 @@ impl Supervisor {
             // Every replacement has opened its ports: start it, tell everyone it is back, and
             // tell it who is still dead.
             let now = monotonic_ns();
-            svc.send_control(ControlMsg { kind: control::START, target: 0, tick, ns: now })
+            svc.send_control(ControlMsg { kind: control::START, target: 0, tick, ns: now, seq: 0 })
                 .map_err(|e| e.to_string())?;
             for idx in std::mem::take(&mut self.awaiting) {
                 let r = &mut self.faults[idx];
@@ -311,12 +311,12 @@ impl Supervisor {
                     if let Some(&d) = f.index.get(&id) {
                         self.dead[d] = false;
                     }
-                    svc.send_control(ControlMsg { kind: control::AGENT_ALIVE, target: id, tick, ns: now })
+                    svc.send_control(ControlMsg { kind: control::AGENT_ALIVE, target: id, tick, ns: now, seq: 0 })
                         .map_err(|e| e.to_string())?;
                 }
             }
             for (d, _) in self.dead.iter().enumerate().filter(|(_, x)| **x) {
-                svc.send_control(ControlMsg { kind: control::AGENT_DEAD, target: f.ids[d], tick, ns: now })
+                svc.send_control(ControlMsg { kind: control::AGENT_DEAD, target: f.ids[d], tick, ns: now, seq: 0 })
                     .map_err(|e| e.to_string())?;
             }
         }

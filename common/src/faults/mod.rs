@@ -1,0 +1,11 @@
+//! Faults: what is injected (the [`schedule`]) and what the team does about it (the
+//! [`policy`] a follower applies to a dead leader).
+//!
+//! Pure functions and small state machines, no IPC: the distributed nodes call them when
+//! their liveness checks report a death, and the tests call them directly.
+
+pub mod policy;
+pub mod schedule;
+
+pub use policy::{reweight, reweighted_p_min, safe_reweight, FaultPolicy, HoldExtrapolator};
+pub use schedule::{schedule, Kill, KillSpec, KillTarget, SplitMix64};
