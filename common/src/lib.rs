@@ -12,7 +12,10 @@
 //! - [`quad`]: the quadcopter plant and its feedback-linearizing controller;
 //! - [`engine`]: the world of vehicles stepped over planner ticks (sim and physics node);
 //! - [`telemetry`]: what the vehicles report each tick;
-//! - [`wire`]: the `#[repr(C)]` iceoryx2 payloads; [`naming`]: service names and the per-run namespace;
+//! - [`stats`]: the one percentile definition (nearest rank) of every output;
+//! - `wire`: the `#[repr(C)]` iceoryx2 payloads; `naming`: service names and the per-run
+//!   namespace — both behind the default `ipc` feature, so the math builds and tests without
+//!   any IPC crate (`cargo test -p mlcd-common --no-default-features`).
 //!
 //! Layering rule: this crate depends on no other mlcd crate; nothing here spawns processes
 //! or touches the file system except [`scenario::load`].
@@ -23,11 +26,14 @@ pub mod engine;
 pub mod faults;
 pub mod formation;
 pub mod jet;
+#[cfg(feature = "ipc")]
 pub mod naming;
 pub mod planner;
 pub mod quad;
 pub mod safety;
 pub mod scenario;
+pub mod stats;
 pub mod telemetry;
 pub mod trajectory;
+#[cfg(feature = "ipc")]
 pub mod wire;

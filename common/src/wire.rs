@@ -10,7 +10,7 @@
 //! processes of one machine) and the sender, so per-hop and end-to-end latency are
 //! measurable everywhere without extra traffic.
 //!
-//! Directions (see `design.md`): planner → primary leaders and broker: [`PlanMsg`];
+//! Directions (see `docs/architecture.md`): planner → primary leaders and broker: [`PlanMsg`];
 //! agent → its followers and physics: [`JetMsg`]; physics → broker: [`TelemetryHeader`] +
 //! a slice of [`VehicleWire`]; broker → planner (lockstep flow control): [`AckMsg`];
 //! broker → every node: [`ControlMsg`].

@@ -1,4 +1,4 @@
-//! The sanity tests of quadcopter.md §8 for the vehicle model and its feedback-linearizing
+//! The sanity tests of docs/quadcopter.md §8 for the vehicle model and its feedback-linearizing
 //! controller, plus the fault behaviour. Run with `cargo test --release -p mlcd-common --test quad`
 //! (add `-- --nocapture` to see the measured numbers).
 
@@ -165,7 +165,7 @@ fn closed_loop_error_follows_the_linear_ode_exactly() {
             v.step(k as f64 * 0.01, 0.01, &|_| goal).unwrap();
         }
         let reference = -scalar_error(gains, 3.0);
-        assert!((reference - want).abs() < 1e-6, "scalar ODE gives {reference}, quadcopter.md §8 says {want}");
+        assert!((reference - want).abs() < 1e-6, "scalar ODE gives {reference}, docs/quadcopter.md §8 says {want}");
         let r = v.position();
         println!("gains {gains:?}: x(3)−1 = {:.7}, y(3)−1 = {:.7}, z(3)−1 = {:.7}", r[0] - 1.0, r[1] - 1.0, r[2] - 1.0);
         for (c, rc) in r.iter().enumerate() {
@@ -477,7 +477,7 @@ fn yaw_error_follows_its_second_order_ode_while_position_steps() {
 #[test]
 fn error_from_an_arbitrary_state_follows_the_linear_ode() {
     // Tilted, rotating, off-hover thrust: the output derivatives at t = 0 come from the model
-    // (quadcopter.md §4 step 1), re-derived here from §2–§3 independently of the crate.
+    // (docs/quadcopter.md §4 step 1), re-derived here from §2–§3 independently of the crate.
     let cfg = VehicleConfig::default();
     let (m, g, a) = (cfg.mass, cfg.gravity, cfg.drag);
     let s = State {

@@ -9,8 +9,28 @@ use crate::cli::ScenarioArgs;
 use crate::error::{CliError, CmdResult};
 use crate::exit_codes;
 use clap::Args;
-use serde_json::json;
+use mlcd_common::stats::Quantiles;
+use serde::Serialize;
 use std::path::PathBuf;
+
+/// `bench-sim.json`.
+#[derive(Debug, Serialize)]
+pub struct BenchSimReport {
+    /// Scenario name.
+    pub scenario: String,
+    /// Number of agents.
+    pub agents: usize,
+    /// Simulated seconds per run.
+    pub duration_s: f64,
+    /// Wall time of every run (s), in run order.
+    pub wall_s: Vec<f64>,
+    /// Wall time statistics over the runs (nearest rank, [`mlcd_common::stats`]).
+    pub wall: Quantiles,
+    /// Fastest run (s).
+    pub min_s: f64,
+    /// Real-time factor of the median run.
+    pub rtf_median: f64,
+}
 
 /// `mlcd bench sim`.
 #[derive(Debug, Args)]
@@ -55,20 +75,22 @@ pub fn run(args: &BenchSimArgs) -> CmdResult {
         println!("  run {}: {wall:.3} s wall, RTF {rtf:.0}", r + 1);
         walls.push(wall);
     }
-    let mut sorted = walls.clone();
-    sorted.sort_by(f64::total_cmp);
-    let (min, median) = (sorted[0], sorted[sorted.len() / 2]);
+    let wall = Quantiles::of(walls.iter().copied())
+        .ok_or_else(|| CliError::failed(anyhow::anyhow!("no run reported a wall time")))?;
+    let min = walls.iter().copied().fold(f64::INFINITY, f64::min);
     let duration = sc.ticks() as f64 / sc.planner.rate_hz;
-    println!("  min {min:.3} s (RTF {:.0}), median {median:.3} s (RTF {:.0})", duration / min, duration / median);
-    let report = json!({
-        "scenario": sc.scenario.name, "agents": f.len(), "duration_s": duration,
-        "wall_s": walls, "min_s": min, "median_s": median, "rtf_median": duration / median,
-    });
-    crate::output::write_atomic(
-        &args.out,
-        "bench-sim.json",
-        &serde_json::to_string_pretty(&report).unwrap_or_default(),
-    )
-    .map_err(CliError::failed)?;
+    println!("  min {min:.3} s (RTF {:.0}), median {:.3} s (RTF {:.0})", duration / min, wall.p50, duration / wall.p50);
+    let report = BenchSimReport {
+        scenario: sc.scenario.name.clone(),
+        agents: f.len(),
+        duration_s: duration,
+        wall_s: walls,
+        wall,
+        min_s: min,
+        rtf_median: duration / wall.p50,
+    };
+    let text = serde_json::to_string_pretty(&report)
+        .map_err(|e| CliError::failed(anyhow::anyhow!("unable to serialise bench-sim.json since {e}")))?;
+    crate::output::write_atomic(&args.out, "bench-sim.json", &text).map_err(CliError::failed)?;
     Ok(exit_codes::SUCCESS)
 }

@@ -1,4 +1,4 @@
-//! The input–output feedback-linearizing controller (quadcopter.md §4).
+//! The input–output feedback-linearizing controller (docs/docs/quadcopter.md §4).
 //!
 //! Outputs y = (x, y, z, ψ), inputs u = (p̈, ω̇_x, ω̇_y, ω̇_z); relative degrees {4, 4, 4, 2}, which
 //! sum to the 14 states, so there are no zero dynamics (§4 step 2). With the controller's model

@@ -1,4 +1,4 @@
-//! Rotor mixing, Luukkonen's "+" layout (quadcopter.md §3).
+//! Rotor mixing, Luukkonen's "+" layout (docs/docs/quadcopter.md §3).
 //!
 //! Forward, from squared rotor speeds ω_i² (rad²/s²) to thrust p (N) and body torque τ (N·m):
 //!

@@ -1,6 +1,6 @@
 //! The quadcopter: parameters, plant, input–output feedback-linearizing controller, RK4.
 //!
-//! See `shared/docs/quadcopter.md` for the model this implements and its sanity values; section
+//! See `docs/quadcopter.md` for the model this implements and its sanity values; section
 //! numbers (§n) below are that document's. The paper (Uppaluru & Rastgoftar) gives no vehicle
 //! equation: it only names a feedback-linearizing low-level controller.
 //!
@@ -123,7 +123,7 @@ pub struct VehicleConfig {
     /// A = diag(Ax, Ay, Az), linear aerodynamic drag (kg/s): F = −A ṙ.
     pub drag: [f64; 3],
     /// Whether the controller models the drag A (it should: without it the helix error settles
-    /// near 1.5 cm, quadcopter.md §4 "Drag consistency"). The plant always has it.
+    /// near 1.5 cm, docs/quadcopter.md §4 "Drag consistency"). The plant always has it.
     pub drag_in_controller: bool,
     /// Position gains k₃, k₂, k₁, k₀ of `e⁽⁴⁾ + k₃e⁽³⁾ + k₂ë + k₁ė + k₀e = 0`.
     pub gains: [f64; 4],
@@ -134,7 +134,7 @@ pub struct VehicleConfig {
     /// Lower bound on rotor speed (rad/s); leaving it is a controller fault.
     pub omega_min: f64,
     /// Upper bound on rotor speed (rad/s); leaving it is a controller fault. Luukkonen gives no
-    /// ω_max: the default 1500 rad/s (≈ 2.4× hover speed) is an assumption (quadcopter.md §1, §10).
+    /// ω_max: the default 1500 rad/s (≈ 2.4× hover speed) is an assumption (docs/quadcopter.md §1, §10).
     pub omega_max: f64,
     /// Largest roll or pitch (deg) before the controller reports approaching its singularity.
     pub max_tilt_deg: f64,

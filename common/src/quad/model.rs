@@ -1,6 +1,6 @@
-//! The plant: state, rotation, Euler kinematics and the rigid-body equations (quadcopter.md §2–§3).
+//! The plant: state, rotation, Euler kinematics and the rigid-body equations (docs/docs/quadcopter.md §2–§3).
 //!
-//! State (14 values, quadcopter.md §3): position r (m), velocity ṙ (m/s), Euler angles
+//! State (14 values, docs/quadcopter.md §3): position r (m), velocity ṙ (m/s), Euler angles
 //! η = (φ, θ, ψ) (rad), body rates ω (rad/s), and the controller's thrust states p (N), ṗ (N/s).
 //! World frame z up, gravity −g e₃.
 //!
@@ -21,7 +21,7 @@ use super::VehicleConfig;
 /// Number of state components.
 pub const STATE_DIM: usize = 14;
 
-/// The 14 plant states (quadcopter.md §3), or, as the result of
+/// The 14 plant states (docs/quadcopter.md §3), or, as the result of
 /// [`super::Vehicle::state_derivative`], their time derivatives.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub struct State {

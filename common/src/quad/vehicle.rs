@@ -1,4 +1,4 @@
-//! One quadcopter in closed loop: plant + controller, integrated by RK4 (quadcopter.md §7).
+//! One quadcopter in closed loop: plant + controller, integrated by RK4 (docs/docs/quadcopter.md §7).
 
 use super::controller::{evaluate, Actuation, Command};
 use super::model::{plant_derivative, Kinematics, Params, State, STATE_DIM};
@@ -8,7 +8,7 @@ use crate::jet::Jet3;
 /// A quadcopter flying its desired trajectory under the feedback-linearizing controller.
 ///
 /// The controller is evaluated at every RK4 stage, so the loop is continuous-time
-/// (quadcopter.md §7): with matching models the position error follows
+/// (docs/quadcopter.md §7): with matching models the position error follows
 /// e⁽⁴⁾ + k₃e⁽³⁾ + k₂ë + k₁ė + k₀e = 0 up to the RK4 truncation error.
 ///
 /// Deterministic: no randomness, no threads, no allocation in [`Vehicle::step`]; the same
@@ -38,7 +38,7 @@ fn axpy(a: f64, k: &[f64; STATE_DIM], x: &[f64; STATE_DIM]) -> [f64; STATE_DIM] 
     out
 }
 
-/// The consistent ("flat") initial state of quadcopter.md §5 for the jet `d`, with ψ = ψ̇ = 0:
+/// The consistent ("flat") initial state of docs/quadcopter.md §5 for the jet `d`, with ψ = ψ̇ = 0:
 ///
 /// ```text
 /// f = m(s̈ + g e₃) + A ṡ,   p = ‖f‖,   b₃ = f/p
@@ -83,7 +83,7 @@ fn flat_state(prm: &Params, cfg: &VehicleConfig, d: &Jet3) -> Result<State, Cont
 }
 
 impl Vehicle {
-    /// Starts on its trajectory: the flat initialisation of quadcopter.md §5 from `desired` (the
+    /// Starts on its trajectory: the flat initialisation of docs/quadcopter.md §5 from `desired` (the
     /// desired jet at t = 0), or, with `cfg.start = hover`, level and at rest at `desired.pos()`
     /// with p = m g.
     ///
@@ -132,7 +132,7 @@ impl Vehicle {
     /// x ← x + h/6 (k₁ + 2k₂ + 2k₃ + k₄)
     /// ```
     ///
-    /// where f is the plant (quadcopter.md §3) under the controller (§4) evaluated at that stage.
+    /// where f is the plant (docs/quadcopter.md §3) under the controller (§4) evaluated at that stage.
     ///
     /// Faults: the first fault of the four stages is returned. For `ThrustTooLow`, `TiltTooLarge`
     /// and `RotorSpeedOutOfBounds` the state is still advanced, with the rotors saturated into
@@ -235,7 +235,7 @@ impl Vehicle {
     }
 
     /// det Δ = p² cos φ / (m³ cos θ) of the decoupling matrix at the current state
-    /// (quadcopter.md §4 step 3); 205.63 at hover with the default parameters.
+    /// (docs/quadcopter.md §4 step 3); 205.63 at hover with the default parameters.
     pub fn decoupling_det(&self) -> f64 {
         let (p, phi, theta) = (self.x[12], self.x[6], self.x[7]);
         p * p * phi.cos() / (self.prm.m * self.prm.m * self.prm.m * theta.cos())
