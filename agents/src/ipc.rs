@@ -115,6 +115,10 @@ impl StopFlag {
         self.rejoin = rejoin;
         self
     }
+    /// Whether the node runs as a thread of the broker (it has a kill switch of its own).
+    pub fn is_thread(&self) -> bool {
+        self.kill.is_some()
+    }
     /// Whether the node rejoins a run in progress (a restarted node: its first inputs are of
     /// some tick > 0). Process mode: [`crate::spec::REJOIN_ENV`] is set.
     pub fn rejoin(&self) -> bool {

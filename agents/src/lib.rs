@@ -13,6 +13,7 @@ pub mod agent;
 pub mod barrier;
 pub mod fault;
 pub mod ipc;
+pub mod log;
 pub mod physics;
 pub mod planner;
 pub mod probe;
@@ -26,7 +27,22 @@ pub use spec::{Clock, NodeKind, RunSpec, Topology};
 ///
 /// With `spec.rt` set, the calling thread first takes its SCHED_FIFO priority
 /// ([`sched::enter`]).
+///
+/// The node logs through `tracing` into its own subscriber ([`log::scoped`]): one file per
+/// node in `DIR/logs/`, every line naming the node.
 pub fn run_node(spec: &RunSpec, kind: NodeKind, stop: &StopFlag) -> Result<Profile, NodeError> {
+    log::scoped(&spec.out, &kind.node_name(), stop.is_thread(), || {
+        tracing::info!(?kind, rejoin = stop.rejoin(), clock = spec.clock.name(), "node started");
+        let r = run_node_inner(spec, kind, stop);
+        match &r {
+            Ok(p) => tracing::info!(ticks = p.ticks, end = %p.end, "node ended"),
+            Err(e) => tracing::error!("node failed: {e}"),
+        }
+        r
+    })
+}
+
+fn run_node_inner(spec: &RunSpec, kind: NodeKind, stop: &StopFlag) -> Result<Profile, NodeError> {
     sched::enter(spec, kind).map_err(|e| NodeError::Setup {
         node: kind.node_name(),
         what: format!("take its SCHED_FIFO priority ({:?}, +{}): {e}", spec.rt, sched::rank(spec, kind)),

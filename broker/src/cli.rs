@@ -10,6 +10,10 @@ use std::path::PathBuf;
 #[derive(Debug, Parser)]
 #[command(name = "mlcd", version, propagate_version = true)]
 pub struct Cli {
+    /// More detail in the nodes' logs (`DIR/logs/<node>.log`): sets `RUST_LOG=mlcd=debug`
+    /// for the run unless `RUST_LOG` is set.
+    #[arg(short, long, global = true)]
+    pub verbose: bool,
     /// What to do.
     #[command(subcommand)]
     pub command: Command,

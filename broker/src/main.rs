@@ -20,6 +20,11 @@ fn main() {
             std::process::exit(code);
         }
     };
+    if cli.verbose && std::env::var_os(mlcd_agents::log::FILTER_ENV).is_none() {
+        // Still single-threaded: nothing reads the environment concurrently. Children
+        // (process mode) inherit it, threads (thread mode) read it.
+        std::env::set_var(mlcd_agents::log::FILTER_ENV, "mlcd=debug");
+    }
     let result = match &cli.command {
         Command::Check(a) => command::check::run(a),
         Command::Plan(a) => command::plan::run(a),
