@@ -11,6 +11,12 @@
 //! [`World::advance`] in-process; the distributed physics node calls the very same function
 //! with the jets it received over iceoryx2, which is why a lockstep run reproduces the
 //! reference simulation bit for bit.
+//!
+//! Vehicles are independent between ticks, so large teams are stepped on scoped worker
+//! threads (crossbeam), each over a contiguous chunk of vehicles, and the controller faults of
+//! the chunks are appended in chunk order: the result is identical to the one-thread pass,
+//! bit for bit (tested). Teams below [`World::MIN_VEHICLES_PER_THREAD`] per thread stay on the
+//! calling thread. The closest pair is found on a grid ([`crate::spatial`]), O(N) per tick.
 
 use crate::formation::{dist, Formation};
 use crate::jet::Jet3;
@@ -29,6 +35,9 @@ pub enum WorldError {
         /// The controller's reason.
         fault: ControllerFault,
     },
+    /// A vehicle worker thread panicked (a bug: the vehicle step itself never panics).
+    #[error("a vehicle worker thread panicked")]
+    Worker,
     /// The number of desired jets does not match the team.
     #[error("expected {expected} desired jets, got {got}")]
     Jets {
@@ -60,6 +69,7 @@ pub struct World {
     record: TickRecord,
     positions: Vec<[f64; 3]>,
     faults_pending: Vec<u32>,
+    threads: usize,
     /// The first controller faults of the run (at most [`World::MAX_FAULT_EVENTS`]).
     pub fault_events: Vec<FaultEvent>,
     /// Total number of faulted steps.
@@ -69,6 +79,16 @@ pub struct World {
 impl World {
     /// How many fault events are kept in detail.
     pub const MAX_FAULT_EVENTS: usize = 100;
+
+    /// Fewer vehicles than this per worker thread are not worth a thread.
+    pub const MIN_VEHICLES_PER_THREAD: usize = 128;
+
+    /// Steps the vehicles on `threads` worker threads at most (1: on the calling thread).
+    /// The default is the machine's parallelism, limited by [`Self::MIN_VEHICLES_PER_THREAD`].
+    pub fn with_threads(mut self, threads: usize) -> Self {
+        self.threads = threads.max(1);
+        self
+    }
 
     /// Puts every vehicle on its trajectory, from the desired jets of tick 0.
     pub fn new(sc: &Scenario, f: &Formation, desired0: &[Jet3]) -> Result<World, WorldError> {
@@ -90,6 +110,10 @@ impl World {
             record,
             positions: vec![[0.0; 3]; f.len()],
             faults_pending: vec![0; f.len()],
+            threads: std::thread::available_parallelism()
+                .map_or(1, |n| n.get())
+                .min(f.len() / Self::MIN_VEHICLES_PER_THREAD)
+                .max(1),
             fault_events: Vec::new(),
             fault_count: 0,
         })
@@ -123,17 +147,48 @@ impl World {
         }
         let t_k = Self::tick_time(k, self.rate_hz);
         self.sample(k, t_k, desired);
-        for (i, (v, jet)) in self.vehicles.iter_mut().zip(desired).enumerate() {
-            let follow = |tau: f64| jet.taylor(tau - t_k);
-            for s in 0..self.steps {
-                let t = t_k + s as f64 * self.h;
-                if let Err(fault) = v.step(t, self.h, &follow) {
-                    self.faults_pending[i] += 1;
-                    self.fault_count += 1;
-                    if self.fault_events.len() < Self::MAX_FAULT_EVENTS {
-                        self.fault_events.push(FaultEvent { k, agent: self.ids[i], fault });
+        let (steps, h) = (self.steps, self.h);
+        // Each chunk steps its vehicles and returns its faults (global index, fault) in order.
+        let step_chunk = |base: usize, vs: &mut [Vehicle], js: &[Jet3]| -> Vec<(usize, ControllerFault)> {
+            let mut faults = Vec::new();
+            for (o, (v, jet)) in vs.iter_mut().zip(js).enumerate() {
+                let follow = |tau: f64| jet.taylor(tau - t_k);
+                for s in 0..steps {
+                    let t = t_k + s as f64 * h;
+                    if let Err(fault) = v.step(t, h, &follow) {
+                        faults.push((base + o, fault));
                     }
                 }
+            }
+            faults
+        };
+        let n = self.vehicles.len();
+        let faults: Vec<(usize, ControllerFault)> = if self.threads <= 1 || n < 2 {
+            step_chunk(0, &mut self.vehicles, desired)
+        } else {
+            let chunk = n.div_ceil(self.threads);
+            let parts = crossbeam::thread::scope(|scope| {
+                let handles: Vec<_> = self
+                    .vehicles
+                    .chunks_mut(chunk)
+                    .zip(desired.chunks(chunk))
+                    .enumerate()
+                    .map(|(c, (vs, js))| scope.spawn(move |_| step_chunk(c * chunk, vs, js)))
+                    .collect();
+                handles.into_iter().map(|h| h.join()).collect::<Vec<_>>()
+            })
+            .map_err(|_| WorldError::Worker)?;
+            let mut all = Vec::new();
+            for part in parts {
+                all.extend(part.map_err(|_| WorldError::Worker)?);
+            }
+            all
+        };
+        for (i, fault) in faults {
+            self.faults_pending[i] += 1;
+            self.fault_count += 1;
+            if self.fault_events.len() < Self::MAX_FAULT_EVENTS {
+                self.fault_events.push(FaultEvent { k, agent: self.ids[i], fault });
             }
         }
         Ok(&self.record)
@@ -164,8 +219,55 @@ impl World {
         for (p, v) in self.positions.iter_mut().zip(&r.vehicles) {
             *p = v.pos;
         }
-        let (dmin, a, b) = crate::safety::min_distance(&self.positions);
+        let (dmin, a, b) = crate::spatial::closest_pair(&self.positions);
         r.min_distance = dmin;
         r.min_pair = (a as u32, b as u32);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Smoothly moving targets: agent i flies its reference position shifted along x at 0.5 m/s.
+    fn jets(f: &Formation, k: u64, rate: f64) -> Vec<Jet3> {
+        let t = k as f64 / rate;
+        f.reference
+            .iter()
+            .map(|r| {
+                let mut j = Jet3::at_rest([r[0] + 0.5 * t, r[1], r[2] + 10.0]);
+                j.d[1][0] = 0.5;
+                j
+            })
+            .collect()
+    }
+
+    #[test]
+    fn worker_threads_give_the_one_thread_result_bit_for_bit() {
+        let (sc, f) = crate::scenario::load(None).expect("embedded scenario");
+        let rate = sc.planner.rate_hz;
+        let mut one = World::new(&sc, &f, &jets(&f, 0, rate)).expect("world").with_threads(1);
+        let mut two = World::new(&sc, &f, &jets(&f, 0, rate)).expect("world").with_threads(2);
+        let mut three = World::new(&sc, &f, &jets(&f, 0, rate)).expect("world").with_threads(3);
+        for k in 0..50 {
+            let d = jets(&f, k, rate);
+            let a = one.advance(k, &d).expect("one thread").clone();
+            let b = two.advance(k, &d).expect("two threads").clone();
+            let c = three.advance(k, &d).expect("three threads").clone();
+            for (x, y) in [(&a, &b), (&a, &c)] {
+                assert_eq!(x.min_distance.to_bits(), y.min_distance.to_bits(), "tick {k}");
+                assert_eq!(x.min_pair, y.min_pair);
+                for (u, v) in x.vehicles.iter().zip(&y.vehicles) {
+                    assert_eq!(u.pos.map(f64::to_bits), v.pos.map(f64::to_bits), "tick {k}");
+                    assert_eq!(u.rotors.map(f64::to_bits), v.rotors.map(f64::to_bits));
+                }
+            }
+        }
+        for w in [&two, &three] {
+            for (u, v) in one.vehicles().iter().zip(w.vehicles()) {
+                assert_eq!(u.position().map(f64::to_bits), v.position().map(f64::to_bits));
+            }
+        }
+        assert_eq!(one.fault_count, two.fault_count);
     }
 }

@@ -12,6 +12,7 @@
 //! - [`quad`]: the quadcopter plant and its feedback-linearizing controller;
 //! - [`engine`]: the world of vehicles stepped over planner ticks (sim and physics node);
 //! - [`telemetry`]: what the vehicles report each tick;
+//! - [`spatial`]: the grid neighbour search (closest pair, pairs within a distance) in O(N);
 //! - [`stats`]: the one percentile definition (nearest rank) of every output;
 //! - `wire`: the `#[repr(C)]` iceoryx2 payloads; `naming`: service names and the per-run
 //!   namespace — both behind the default `ipc` feature, so the math builds and tests without
@@ -32,6 +33,7 @@ pub mod planner;
 pub mod quad;
 pub mod safety;
 pub mod scenario;
+pub mod spatial;
 pub mod stats;
 pub mod telemetry;
 pub mod trajectory;

@@ -97,25 +97,9 @@ pub fn lambdas(sc: &Scenario, f: &Formation) -> Vec<f64> {
 
 /// The distance monitor: the smallest pairwise distance between `points` and the pair
 /// `(i, j)`, `i < j`, at which it occurs (first pair in index order on ties).
-/// Fewer than two points give `(∞, 0, 0)`.
+/// Fewer than two points give `(∞, 0, 0)`. On a grid, O(N) ([`crate::spatial::closest_pair`]).
 pub fn min_distance(points: &[[f64; 3]]) -> (f64, usize, usize) {
-    let mut best = (f64::INFINITY, 0, 0);
-    let mut best_sq = f64::INFINITY;
-    for i in 0..points.len() {
-        let a = points[i];
-        for (j, b) in points.iter().enumerate().skip(i + 1) {
-            let d = [a[0] - b[0], a[1] - b[1], a[2] - b[2]];
-            let sq = d[0] * d[0] + d[1] * d[1] + d[2] * d[2];
-            if sq < best_sq {
-                best_sq = sq;
-                best = (0.0, i, j);
-            }
-        }
-    }
-    if best_sq.is_finite() {
-        best.0 = best_sq.sqrt();
-    }
-    best
+    crate::spatial::closest_pair(points)
 }
 
 /// Exact worst case (minimum) of σ_min over the box `[a0,a1]×[b0,b1]` (all > 0): the
