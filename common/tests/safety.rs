@@ -106,6 +106,28 @@ proptest! {
         prop_assert!((cf - svd).abs() <= 1e-9 * al.max(am), "closed form {cf}, svd {svd}");
     }
 
+    /// Issue 11 §4: near α_l ≈ α_m in a right-angled cell the closed form agrees with the SVD
+    /// to 1e-12 relative (the textbook `F − √(F² − 4α_l²α_m²)` loses ≈ 1e-8 there). In such a
+    /// cell `Q` is symmetric with eigenvalues α_l, α_m, ᾱ, so σ_min = min(α_l, α_m) exactly.
+    #[test]
+    fn sigma_min_closed_form_is_cancellation_free_in_right_angled_cells(
+        al in 0.05f64..20.0, rel in -1e-5f64..1e-5, nl in 0.5f64..30.0, nm in 0.5f64..30.0,
+        tilt in -1.0f64..1.0, phase in 0.0f64..std::f64::consts::TAU,
+    ) {
+        let am = al * (1.0 + rel);
+        let (s, c) = tilt.sin_cos();
+        let rot = |v: [f64; 3]| [v[0], c * v[1] - s * v[2], s * v[1] + c * v[2]];
+        let (ul, um) = (unit(phase), unit(phase + std::f64::consts::FRAC_PI_2));
+        let a_l0 = rot([nl * ul[0], nl * ul[1], 0.0]);
+        let a_m0 = rot([nm * um[0], nm * um[1], 0.0]);
+        let kappa = 1.0 / std::f64::consts::FRAC_PI_4.tan();
+        let cf = sigma_min_closed_form(al, am, kappa);
+        let svd = sigma_min_svd(al, am, a_l0, a_m0);
+        let exact = al.min(am);
+        prop_assert!((cf - exact).abs() <= 1e-12 * exact, "closed form {cf}, exact {exact}");
+        prop_assert!((cf - svd).abs() <= 1e-12 * svd, "closed form {cf}, svd {svd}");
+    }
+
     /// σ_min over a box is smallest at a corner: no point of a dense grid is below the
     /// corner minimum.
     #[test]
@@ -381,4 +403,18 @@ fn a_degenerate_box_is_certified_when_its_point_is_safe() {
     let b = AlphaBounds::new(&sc, &f).expect("bounds");
     assert_eq!(b.rules[0], Some(SafetyRule::Weyl));
     assert_eq!(b.rules[1], Some(SafetyRule::BoxRule));
+}
+
+/// The textbook form `σ² = (F − √(F² − 4α_l²α_m²))/2` really loses accuracy at α_l ≈ α_m
+/// (so the property test above can fail), and [`sigma_min_closed_form`] does not.
+#[test]
+fn textbook_sigma_form_cancels_where_the_closed_form_does_not() {
+    let (al, am, kappa) = (1.0f64, 1.0 + 3e-9, 1.0f64);
+    let abar = 0.5 * (al + am);
+    let h = 0.5 * (am - al);
+    let f = 2.0 * abar * abar + h * h * (kappa * kappa + 1.0 / (kappa * kappa));
+    let textbook = (0.5 * (f - (f * f - 4.0 * al * al * am * am).max(0.0).sqrt())).sqrt();
+    let exact = al.min(am);
+    assert!((textbook - exact).abs() > 1e-10, "textbook {textbook} vs {exact}");
+    assert!((sigma_min_closed_form(al, am, kappa) - exact).abs() <= 1e-15);
 }

@@ -13,6 +13,9 @@
 //! σ_min² = (F − √(F² − 4α_l²α_m²)) / 2
 //! ```
 //!
+//! evaluated without cancellation as `2α_lα_m / (√(4ᾱ² + h²(κ−κ⁻¹)²) + |h|(κ+κ⁻¹))`
+//! ([`sigma_min_closed_form`]).
+//!
 //! Two linear sufficient conditions are guarantees (proofs in `docs/math.md`):
 //! - **Weyl rows**: `(1+k)α_l + (1−k)α_m ≥ 2λ` and `(1−k)α_l + (1+k)α_m ≥ 2λ`
 //!   (from `σ_min(ᾱI + hM) ≥ ᾱ − ‖M‖|h|`), with `k = ‖M‖ = max(κ, 1/κ)`: κ for θ ≤ 90°, but
@@ -39,19 +42,29 @@ pub const SIGMA_RTOL: f64 = 1e-6;
 /// The smallest singular value of `Q_j` from the closed form (module docs), for
 /// `α_l, α_m > 0` and `κ_j = cot(θ_j/2)`.
 ///
-/// Evaluated as `σ_min² = 2α_l²α_m² / (F + √(F² − 4α_l²α_m²))` (the product of the two roots is
-/// `α_l²α_m²`), which has no cancellation.
+/// The two singular values σ₁ ≥ σ₂ of the in-plane block satisfy `σ₁² + σ₂² = F` and
+/// `σ₁σ₂ = α_lα_m`, so with `ᾱ² − h² = α_lα_m`
+///
+/// ```text
+/// (σ₁ + σ₂)² = F + 2α_lα_m = 4ᾱ² + h²(κ − κ⁻¹)²
+/// (σ₁ − σ₂)² = F − 2α_lα_m = h²(κ + κ⁻¹)²
+/// σ_min = σ₂ = 2α_lα_m / (√(4ᾱ² + h²(κ − κ⁻¹)²) + |h|(κ + κ⁻¹))
+/// ```
+///
+/// Every term is a sum of non-negative quantities: no `F² − 4α_l²α_m²` cancellation, so the
+/// result is accurate to a few ulps also at α_l ≈ α_m (where the textbook form loses ≈ 1e-8).
+/// The normal direction's singular value ᾱ is never smaller (`σ₂ ≤ √(α_lα_m) ≤ ᾱ`).
 pub fn sigma_min_closed_form(alpha_l: f64, alpha_m: f64, kappa: f64) -> f64 {
     let abar = 0.5 * (alpha_l + alpha_m);
     let h = 0.5 * (alpha_m - alpha_l);
-    let f = 2.0 * abar * abar + h * h * (kappa * kappa + 1.0 / (kappa * kappa));
-    let p = alpha_l * alpha_m;
-    let disc = (f * f - 4.0 * p * p).max(0.0);
-    let den = f + disc.sqrt();
+    let ki = 1.0 / kappa;
+    let sum = (4.0 * abar * abar + h * h * (kappa - ki) * (kappa - ki)).sqrt();
+    let diff = h.abs() * (kappa + ki);
+    let den = sum + diff;
     if den <= 0.0 {
         return 0.0;
     }
-    (2.0 * p * p / den).sqrt()
+    2.0 * alpha_l * alpha_m / den
 }
 
 /// `Q_j` built from the real geometry: `Q a_l0 = α_l a_l0`, `Q a_m0 = α_m a_m0`,
