@@ -14,7 +14,9 @@ pub fn run(args: &crate::cli::CheckArgs) -> CmdResult {
     let (sc, f) = super::load_scenario(&args.scenario, None)?;
     // The override may have changed the constraint mode: re-check the bounds for it.
     safety::check_bounds(&sc, &f)?;
+    let start = std::time::Instant::now();
     let cert = Certificate::new(&sc, &f).map_err(|e| CliError::bad(anyhow::anyhow!("{}: α bounds: {e}", sc.origin)))?;
+    let elapsed = start.elapsed().as_secs_f64();
     if args.json {
         let text = serde_json::to_string_pretty(&cert).map_err(|e| CliError::failed(anyhow::anyhow!(e)))?;
         println!("{text}");
@@ -23,12 +25,60 @@ pub fn run(args: &crate::cli::CheckArgs) -> CmdResult {
         }
     } else {
         print!("{}", render(&cert));
+        // Wall time is not part of the certificate (the JSON is deterministic).
+        println!(
+            "  (certificate built in {:.3} s: {} pairs, {} solved exactly)",
+            elapsed, cert.pairs.pairs, cert.pairs.solved
+        );
     }
     Ok(if cert.provably_safe { exit_codes::SUCCESS } else { exit_codes::RUN_FAILED })
 }
 
 fn fmt_pair(p: [f64; 2]) -> String {
     format!("({:.4}, {:.4})", p[0], p[1])
+}
+
+/// Rows of the pair table printed (the JSON has up to `pairs::TABLE_MAX`).
+const PRINTED_PAIRS: usize = 10;
+
+/// The all-pairs section: counts, then the worst pairs.
+fn render_pairs(o: &mut String, c: &Certificate) {
+    let p = &c.pairs;
+    let _ = writeln!(
+        o,
+        "  every pair, within and across cells (need min over the α set of ‖(Δ_i − Δ_j) α‖ ≥ 2(δ+ε) = {} m):",
+        p.bound
+    );
+    let _ = writeln!(
+        o,
+        "  {} pairs: {} proven by the projection/cell bounds, {} solved exactly, {} below the bound{}",
+        p.pairs,
+        p.pruned,
+        p.solved,
+        p.below,
+        if p.pair_rows > 0 { format!(", {} certified pair rows", p.pair_rows) } else { String::new() }
+    );
+    let _ = writeln!(
+        o,
+        "  {:>12}  {:>11}  {:>9}  {:>10}  {:>9}  {}",
+        "agents", "cells", "ref (m)", "worst (m)", "margin", "α at the worst case"
+    );
+    for w in p.worst.iter().take(PRINTED_PAIRS) {
+        let cells = |v: &[usize]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>().join("/");
+        let alpha: Vec<String> = w.alpha[..w.alpha.len() - 1].iter().map(|x| format!("{x:.3}")).collect();
+        let _ = writeln!(
+            o,
+            "  {:>12}  {:>11}  {:>9.4}  {:>10.4}  {:>+9.4}  [{}]{}{}",
+            format!("{}–{}", w.agents[0], w.agents[1]),
+            format!("{}|{}", cells(&w.cells[0]), cells(&w.cells[1])),
+            w.reference_distance,
+            w.distance,
+            w.margin,
+            alpha.join(", "),
+            if w.margin < -p.bound * safety::SIGMA_RTOL { "  BELOW" } else { "" },
+            if w.pair_row { "  (pair row)" } else { "" }
+        );
+    }
 }
 
 /// The human-readable certificate.
@@ -95,15 +145,8 @@ pub fn render(c: &Certificate) -> String {
     if let Some(e) = &c.certified_error {
         let _ = writeln!(o, "  certified mode is not available for this scenario: {e}");
     }
-    let p_min = c.triangles.iter().map(|t| t.p_min).fold(f64::INFINITY, f64::min);
-    if c.reference_min_distance < p_min {
-        let _ = writeln!(
-            o,
-            "  note: agents {} and {} lie in different cells {:.4} m apart in the reference, closer than any p_min,j; \
-             eq. 29 covers pairs within a cell only, the distance monitor of `mlcd plan`/`sim` watches the rest",
-            c.reference_min_pair[0], c.reference_min_pair[1], c.reference_min_distance
-        );
-    }
+    let _ = writeln!(o);
+    render_pairs(&mut o, c);
     let _ = writeln!(o);
     let _ = writeln!(o, "  containment (α_l ≤ (a_max − 2(δ+ε))/‖a_l0‖):");
     let _ = writeln!(o, "  {:>6}  {:>9}  {:>9}  {:>12}", "leader", "‖a_l0‖", "α bound", "α_max fits");

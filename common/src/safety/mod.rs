@@ -30,9 +30,12 @@
 //! (σ_min is 1-homogeneous, and along an edge it increases up to α_l = α_m and decreases
 //! after; proof in `docs/math.md`), so [`worst_sigma_box`] is exact.
 
+pub mod pairs;
+
 use crate::formation::{norm, Formation};
 use crate::scenario::{ConstraintMode, Scenario, ScenarioError};
 use nalgebra::Matrix3;
+pub use pairs::{PairTable, PairWorst};
 use serde::{Deserialize, Serialize};
 
 /// Relative tolerance below which σ_min < λ is attributed to rounding / solver tolerance and
@@ -268,6 +271,9 @@ pub enum RowKind {
     BoxRule,
     /// `α_l ≤ (a_max − 2(δ+ε))/‖a_l0‖`.
     Containment,
+    /// A certified pair row `nᵀD_ij α ≥ 2(δ+ε)` of two agents in different cells
+    /// ([`pairs::add_pair_rows`]).
+    Pair,
 }
 
 /// One linear inequality on α: `Σ_l coeffs[l] α_l ≤ rhs` (α order, length n_pl).
@@ -283,6 +289,9 @@ pub struct AlphaRow {
     pub triangle: Option<usize>,
     /// The α index a box or containment row bounds.
     pub leader: Option<usize>,
+    /// The agent ids of a pair row.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pair: Option<[u32; 2]>,
 }
 
 /// The active α constraints of a planner, serialisable: every row of `A_ineq α ≤ B_ineq`
@@ -332,7 +341,8 @@ impl AlphaBounds {
     /// - `paper`: the box rows of eqs. 20–21 only;
     /// - `certified`: the box, then per triangle the rule (Weyl or box rule) whose safe set keeps
     ///   the larger area of the triangle's box `[α_min, u_l]×[α_min, u_m]`,
-    ///   `u_l = min(α_max, containment_l)`, then the containment rows.
+    ///   `u_l = min(α_max, containment_l)`, then the containment rows, then one row per
+    ///   cross-cell pair that would otherwise come closer than 2(δ+ε) ([`pairs`]).
     ///
     /// Errors name the binding bound and triangle when the constraint set is empty in a way
     /// visible per leader or per triangle (the joint check is [`check_bounds`]).
@@ -340,8 +350,20 @@ impl AlphaBounds {
         Self::with_mode(sc, f, sc.planner.constraints)
     }
 
-    /// [`AlphaBounds::new`] for an explicit mode.
+    /// [`AlphaBounds::new`] for an explicit mode: [`AlphaBounds::per_cell`], then in certified
+    /// mode the pair rows of [`pairs::add_pair_rows`] for the cross-cell pairs the cells' rows
+    /// leave below 2(δ+ε) (an error names a pair no such row can fix).
     pub fn with_mode(sc: &Scenario, f: &Formation, mode: ConstraintMode) -> Result<Self, BoundsError> {
+        let mut b = Self::per_cell(sc, f, mode)?;
+        if mode == ConstraintMode::Certified {
+            pairs::add_pair_rows(sc, f, &mut b)?;
+        }
+        Ok(b)
+    }
+
+    /// The rows that do not depend on pairs: the box, and in certified mode each cell's rule
+    /// and the containment rows (what [`check_bounds`] checks at load).
+    pub fn per_cell(sc: &Scenario, f: &Formation, mode: ConstraintMode) -> Result<Self, BoundsError> {
         let n_pl = f.n_pl();
         let nb = n_pl - 1;
         let margin = 2.0 * (sc.safety.delta + sc.safety.epsilon);
@@ -386,6 +408,7 @@ impl AlphaBounds {
                 kind: RowKind::BoxLower,
                 triangle: None,
                 leader: Some(l),
+                pair: None,
             });
         }
         for l in 0..nb {
@@ -395,6 +418,7 @@ impl AlphaBounds {
                 kind: RowKind::BoxUpper,
                 triangle: None,
                 leader: Some(l),
+                pair: None,
             });
         }
         let mut lower = vec![alpha_min; n_pl];
@@ -457,6 +481,7 @@ impl AlphaBounds {
                             kind: RowKind::BoxRule,
                             triangle: Some(j),
                             leader: Some(l),
+                            pair: None,
                         });
                         lower[l] = lower[l].max(r);
                     }
@@ -472,6 +497,7 @@ impl AlphaBounds {
                             kind: RowKind::Weyl,
                             triangle: Some(j),
                             leader: None,
+                            pair: None,
                         });
                     }
                 }
@@ -483,6 +509,7 @@ impl AlphaBounds {
                     kind: RowKind::Containment,
                     triangle: None,
                     leader: Some(l),
+                    pair: None,
                 });
             }
             // A box rule is only chosen when λ/sin θ ≤ u_l, u_m, so every leader's interval
@@ -520,8 +547,11 @@ impl AlphaBounds {
 /// The bound-feasibility check [`crate::scenario::load`] runs: the α constraints of the
 /// scenario's constraint mode must be non-empty (per leader, per triangle, and jointly, the
 /// last by solving the planner's QP once at t = 0).
+///
+/// The pair rows of certified mode are not built here (they cost an all-pairs pass): the
+/// planner builds them ([`AlphaBounds::new`]) and `mlcd check` reports them.
 pub fn check_bounds(sc: &Scenario, f: &Formation) -> Result<(), ScenarioError> {
-    let b = AlphaBounds::new(sc, f).map_err(|e| sc.invalid(format!("α bounds: {e}")))?;
+    let b = AlphaBounds::per_cell(sc, f, sc.planner.constraints).map_err(|e| sc.invalid(format!("α bounds: {e}")))?;
     if b.mode == ConstraintMode::Certified {
         crate::planner::qp::feasible_point(f, &b).map_err(|e| sc.invalid(format!("α bounds: {e}")))?;
     }
@@ -613,6 +643,8 @@ pub struct Certificate {
     pub reference_min_distance: f64,
     /// The agent ids at `reference_min_distance`.
     pub reference_min_pair: [u32; 2],
+    /// Every pair over the judged set ([`pairs::analyse`]): the verdict needs all of them.
+    pub pairs: PairTable,
     /// The active constraints of the judged mode.
     pub bounds: AlphaBounds,
     /// What `certified` mode would enforce (also filled when judging `paper`); `None` with
@@ -629,8 +661,7 @@ pub struct Certificate {
 impl Certificate {
     /// Builds the certificate of `sc` in its configured constraint mode.
     pub fn new(sc: &Scenario, f: &Formation) -> Result<Self, BoundsError> {
-        let bounds = AlphaBounds::new(sc, f)?;
-        let paper = AlphaBounds::with_mode(sc, f, ConstraintMode::Paper)?;
+        let paper = AlphaBounds::per_cell(sc, f, ConstraintMode::Paper)?;
         let (certified, certified_error) = match AlphaBounds::with_mode(sc, f, ConstraintMode::Certified) {
             Ok(b) => match crate::planner::qp::feasible_point(f, &b) {
                 Ok(_) => (Some(b), None),
@@ -638,8 +669,46 @@ impl Certificate {
             },
             Err(e) => (None, Some(e.0)),
         };
-        let core = f.ids[f.primary[f.n_pl() - 1]];
         let mut reasons = Vec::new();
+        let bounds = match sc.planner.constraints {
+            ConstraintMode::Paper => paper.clone(),
+            ConstraintMode::Certified => match &certified {
+                Some(b) => b.clone(),
+                None => {
+                    // The cells' rows exist (else this is bad input); the pairs could not be fixed.
+                    let b = AlphaBounds::per_cell(sc, f, ConstraintMode::Certified)?;
+                    reasons.push(format!("certified set: {}", certified_error.clone().unwrap_or_default()));
+                    b
+                }
+            },
+        };
+        let pairs = pairs::analyse(sc, f, &bounds)?;
+        let name = |id: u32| {
+            let i = f.index[&id];
+            let cs: Vec<String> = f.cells_of[i].iter().map(|c| (c + 1).to_string()).collect();
+            format!("{id} (cell {})", cs.join(", "))
+        };
+        const REASON_PAIRS: usize = 8;
+        for w in pairs.worst.iter().filter(|w| w.distance < pairs.bound * (1.0 - SIGMA_RTOL)).take(REASON_PAIRS) {
+            let a: Vec<String> = w.alpha[..w.alpha.len() - 1].iter().map(|x| format!("{x:.4}")).collect();
+            reasons.push(format!(
+                "agents {} and {}: α = [{}] brings them to {:.4} m < 2(δ+ε) = {} m (reference distance {:.4} m, {})",
+                name(w.agents[0]),
+                name(w.agents[1]),
+                a.join(", "),
+                w.distance,
+                pairs.bound,
+                w.reference_distance,
+                if w.same_cell { "same cell" } else { "different cells" }
+            ));
+        }
+        if pairs.below as usize > REASON_PAIRS {
+            reasons.push(format!(
+                "… and {} more pairs below 2(δ+ε) (see the pair table)",
+                pairs.below as usize - REASON_PAIRS
+            ));
+        }
+        let core = f.ids[f.primary[f.n_pl() - 1]];
         let mut triangles = Vec::new();
         let tol = |lam: f64| lam * (1.0 - SIGMA_RTOL);
         for (j, t) in f.triangles.iter().enumerate() {
@@ -739,6 +808,7 @@ impl Certificate {
             alpha_max_source: bounds.alpha_max_source.clone(),
             triangles,
             containment,
+            pairs,
             bounds,
             certified,
             certified_error,
