@@ -13,7 +13,7 @@
 
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet3;
-use mlcd_common::planner::PlanTick;
+use mlcd_common::planner::{PlanTick, SolverStats};
 use mlcd_common::safety::{self, AlphaBounds, SIGMA_RTOL};
 use mlcd_common::scenario::Scenario;
 use serde::{Deserialize, Serialize};
@@ -81,6 +81,17 @@ pub struct PlanSummary {
     pub violations_per_triangle: Vec<u64>,
     /// Time of the first violating tick (s), if any.
     pub first_violation_t: Option<f64>,
+    /// The pair bound 2(δ+ε) (m).
+    #[serde(default)]
+    pub distance_bound: f64,
+    /// Ticks where some pair of desired positions (any two agents, within or across cells)
+    /// is closer than 2(δ+ε) (1 − 1e-6).
+    #[serde(default)]
+    pub distance_violations: u64,
+    /// The strict planner's counts (`mlcd plan`): first-solve status per tick, re-solved and
+    /// fallback ticks, and ticks flown unverified (0 by construction).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub solver: Option<SolverStats>,
     /// The active α constraints.
     pub bounds: AlphaBounds,
 }
@@ -151,6 +162,9 @@ impl PlanRecorder {
             violation_fraction: 0.0,
             violations_per_triangle: vec![0; nt],
             first_violation_t: None,
+            distance_bound: 2.0 * (sc.safety.delta + sc.safety.epsilon),
+            distance_violations: 0,
+            solver: None,
             bounds: bounds.clone(),
         };
         Ok(Self {
@@ -212,11 +226,19 @@ impl PlanRecorder {
             sm.safety_violations += 1;
             sm.first_violation_t.get_or_insert(tick.t);
         }
+        if d < sm.distance_bound * (1.0 - SIGMA_RTOL) {
+            sm.distance_violations += 1;
+        }
         if d < sm.min_distance.value {
             sm.min_distance = MinDistance { value: d, t: tick.t, agents: [f.ids[i], f.ids[j]] };
         }
         self.solve_us.push(tick.solve_us);
         Ok(TickSafety { min_distance: d, pair: (i, j), violated })
+    }
+
+    /// Records the strict planner's counts (written to `plan.json` by [`PlanRecorder::finish`]).
+    pub fn set_solver_stats(&mut self, stats: SolverStats) {
+        self.summary.solver = Some(stats);
     }
 
     /// The aggregates so far.

@@ -189,9 +189,16 @@ fn infeasible_qp_is_a_typed_error() {
     // α_1 ≥ 3 and α_1 ≤ 2: empty.
     let mut c = vec![0.0; 7];
     c[0] = -1.0;
-    b.rows.push(AlphaRow { coeffs: c.clone(), rhs: -3.0, kind: RowKind::BoxLower, triangle: None, leader: Some(0) });
+    b.rows.push(AlphaRow {
+        coeffs: c.clone(),
+        rhs: -3.0,
+        kind: RowKind::BoxLower,
+        triangle: None,
+        leader: Some(0),
+        pair: None,
+    });
     c[0] = 1.0;
-    b.rows.push(AlphaRow { coeffs: c, rhs: 2.0, kind: RowKind::BoxUpper, triangle: None, leader: Some(0) });
+    b.rows.push(AlphaRow { coeffs: c, rhs: 2.0, kind: RowKind::BoxUpper, triangle: None, leader: Some(0), pair: None });
     let mut qp = AlphaQp::new(&f, sc.planner.zeta, Objective::Paper, &b).expect("sets up");
     let mut alpha = vec![f64::NAN; 7];
     match qp.solve([0.0, 0.0, 0.6], &mut alpha) {

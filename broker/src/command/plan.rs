@@ -47,6 +47,8 @@ pub fn run(args: &crate::cli::PlanArgs) -> CmdResult {
         }
     }
     pb.finish_and_clear();
+    let stats = planner.solver_stats();
+    rec.set_solver_stats(stats.clone());
     let s = rec.finish().map_err(CliError::failed)?;
     println!(
         "mlcd plan: {} ticks ({} s at {} Hz), objective {}, constraints {} → {}",
@@ -73,6 +75,18 @@ pub fn run(args: &crate::cli::PlanArgs) -> CmdResult {
         s.ticks,
         100.0 * s.violation_fraction,
         s.first_violation_t.map(|t| format!(", first at t = {t} s")).unwrap_or_default()
+    );
+    println!(
+        "  pairs closer than 2(δ+ε) = {} m (desired positions, every pair): {} of {} ticks",
+        s.distance_bound, s.distance_violations, s.ticks
+    );
+    let status: Vec<String> = stats.solver_status.iter().map(|(k, v)| format!("{k} {v}")).collect();
+    println!(
+        "  strict planner: first solve {}; re-solved {}, fallback {}, flown unverified {}",
+        status.join(", "),
+        stats.resolved_ticks,
+        stats.fallback_ticks,
+        stats.unverified_ticks
     );
     Ok(exit_codes::SUCCESS)
 }

@@ -18,9 +18,10 @@ use crate::jet::{Jet1, Jet3, JET_ORDERS};
 use crate::safety::{AlphaBounds, BoundsError};
 use crate::scenario::Scenario;
 use crate::trajectory::Trajectory;
-pub use qp::{AlphaQp, QpError};
+pub use qp::{AlphaQp, QpError, QpStatus, VERIFY_TOL};
 use serde::{Deserialize, Serialize};
 pub use smoothing::Prefilter;
+use std::collections::BTreeMap;
 use std::time::Instant;
 
 /// Why the planner cannot be built or a tick cannot be planned.
@@ -76,6 +77,32 @@ pub struct PlanTick {
     pub solve_us: f64,
 }
 
+/// How the α of a tick was obtained (the strict planner, issue 11 §3).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum TickOutcome {
+    /// The first solve's α satisfied every row within [`VERIFY_TOL`] (`Solved` or a verified
+    /// `AlmostSolved`).
+    Verified,
+    /// The first solve failed or its α violated a row; the strict re-solve's α is verified.
+    Resolved,
+    /// Neither solve gave a verified α: the last verified α is flown again.
+    Fallback,
+}
+
+/// Counts of the strict planner over a run (`plan.json`).
+#[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+pub struct SolverStats {
+    /// Ticks per clarabel status of the first solve (`Solved`, `AlmostSolved`, or the failure).
+    pub solver_status: BTreeMap<String, u64>,
+    /// Ticks whose α came from the strict re-solve.
+    pub resolved_ticks: u64,
+    /// Ticks that flew the last verified α again.
+    pub fallback_ticks: u64,
+    /// Ticks whose flown α was not verified against its rows: 0 by construction.
+    pub unverified_ticks: u64,
+}
+
 /// The planner: one clarabel solver set up once, one prefilter state per primary leader.
 #[derive(Debug)]
 pub struct Planner {
@@ -89,6 +116,17 @@ pub struct Planner {
     /// Prefilter state x(t_k) of each primary leader for the next tick.
     state: Vec<Jet1>,
     out: PlanTick,
+    /// The last QP output that satisfied every row (valid when `has_verified`).
+    last_verified: Vec<f64>,
+    has_verified: bool,
+    outcome: TickOutcome,
+    /// First-solve statuses: `Solved`, `AlmostSolved`, others (counted without allocating
+    /// on the usual paths).
+    n_solved: u64,
+    n_almost: u64,
+    other_status: BTreeMap<String, u64>,
+    resolved_ticks: u64,
+    fallback_ticks: u64,
 }
 
 impl Planner {
@@ -127,6 +165,14 @@ impl Planner {
                 s: Jet3::default(),
                 solve_us: 0.0,
             },
+            last_verified: vec![0.0; n_pl],
+            has_verified: false,
+            outcome: TickOutcome::Verified,
+            n_solved: 0,
+            n_almost: 0,
+            other_status: BTreeMap::new(),
+            resolved_ticks: 0,
+            fallback_ticks: 0,
         })
     }
 
@@ -142,10 +188,14 @@ impl Planner {
         let t = k as f64 / self.rate_hz;
         let s = self.trajectory.jet(t);
         let start = Instant::now();
-        let res = self.qp.solve(s.pos(), &mut self.out.alpha_qp);
+        let outcome = self.solve_verified(s.pos()).map_err(|error| PlanError::Qp { k, t, error })?;
         let solve_us = start.elapsed().as_secs_f64() * 1e6;
-        res.map_err(|error| PlanError::Qp { k, t, error })?;
-        self.out.alpha_qp[self.core] = 0.0;
+        self.outcome = outcome;
+        match outcome {
+            TickOutcome::Verified => {}
+            TickOutcome::Resolved => self.resolved_ticks += 1,
+            TickOutcome::Fallback => self.fallback_ticks += 1,
+        }
         if self.next_k.is_none() {
             for (x, &u) in self.state.iter_mut().zip(&self.out.alpha_qp) {
                 *x = Prefilter::at_rest(u);
@@ -164,6 +214,70 @@ impl Planner {
         self.out.solve_us = solve_us;
         self.next_k = Some(k + 1);
         Ok(&self.out)
+    }
+
+    /// The strict solve of one tick into `out.alpha_qp`: the first solve's α is accepted
+    /// only when it satisfies every row within [`VERIFY_TOL`]; otherwise the strict re-solve's,
+    /// under the same test; otherwise the last verified α (the set does not change over a run,
+    /// so it still satisfies every row). With no verified α yet, the error.
+    fn solve_verified(&mut self, s: [f64; 3]) -> Result<TickOutcome, QpError> {
+        let first = self.qp.solve(s, &mut self.out.alpha_qp);
+        match &first {
+            Ok(QpStatus::Solved) => self.n_solved += 1,
+            Ok(QpStatus::AlmostSolved) => self.n_almost += 1,
+            Err(e) => {
+                let name = match e {
+                    QpError::Infeasible { status } | QpError::Failed { status, .. } => status.clone(),
+                    other => format!("{other:?}").split([' ', '(', '{']).next().unwrap_or("error").to_string(),
+                };
+                *self.other_status.entry(name).or_insert(0) += 1;
+            }
+        }
+        self.out.alpha_qp[self.core] = 0.0;
+        if first.is_ok() && self.qp.max_violation(&self.out.alpha_qp) <= VERIFY_TOL {
+            self.last_verified.copy_from_slice(&self.out.alpha_qp);
+            self.has_verified = true;
+            return Ok(TickOutcome::Verified);
+        }
+        let second = self.qp.solve_strict(s, &mut self.out.alpha_qp);
+        self.out.alpha_qp[self.core] = 0.0;
+        let violation = self.qp.max_violation(&self.out.alpha_qp);
+        if second.is_ok() && violation <= VERIFY_TOL {
+            self.last_verified.copy_from_slice(&self.out.alpha_qp);
+            self.has_verified = true;
+            return Ok(TickOutcome::Resolved);
+        }
+        if self.has_verified {
+            self.out.alpha_qp.copy_from_slice(&self.last_verified);
+            return Ok(TickOutcome::Fallback);
+        }
+        // Nothing verified to fall back on: report what went wrong, first solve first.
+        match (first, second) {
+            (Err(e), _) => Err(e),
+            (Ok(_), Err(e)) => Err(e),
+            (Ok(_), Ok(st)) => Err(QpError::Unverified { status: st.name().to_string(), violation }),
+        }
+    }
+
+    /// How the α of the last tick was obtained.
+    pub fn last_outcome(&self) -> TickOutcome {
+        self.outcome
+    }
+
+    /// The strict planner's counts so far.
+    pub fn solver_stats(&self) -> SolverStats {
+        let mut solver_status = self.other_status.clone();
+        for (name, n) in [("Solved", self.n_solved), ("AlmostSolved", self.n_almost)] {
+            if n > 0 {
+                solver_status.insert(name.to_string(), n);
+            }
+        }
+        SolverStats {
+            solver_status,
+            resolved_ticks: self.resolved_ticks,
+            fallback_ticks: self.fallback_ticks,
+            unverified_ticks: 0,
+        }
     }
 
     /// Resumes a planner that replaces a dead one: the last tick the dead planner published

@@ -53,6 +53,37 @@ pub enum QpError {
     /// The solver claimed success but the result is not finite.
     #[error("clarabel returned a non-finite solution")]
     NonFinite,
+    /// The returned α violates one of its rows by more than [`VERIFY_TOL`], also after a
+    /// strict re-solve.
+    #[error("clarabel returned α violating a row by {violation:.3e} (status {status}), also after a strict re-solve")]
+    Unverified {
+        /// Clarabel's status of the strict re-solve.
+        status: String,
+        /// The largest row violation `coeffs·α − rhs`.
+        violation: f64,
+    },
+}
+
+/// A returned α is flown only when every row holds within this (absolute, per row).
+pub const VERIFY_TOL: f64 = 1e-9;
+
+/// The status of a solve whose α was returned.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum QpStatus {
+    /// Clarabel's `Solved`.
+    Solved,
+    /// Clarabel's `AlmostSolved` (reduced accuracy): only flown once verified against the rows.
+    AlmostSolved,
+}
+
+impl QpStatus {
+    /// Clarabel's name of the status.
+    pub fn name(self) -> &'static str {
+        match self {
+            QpStatus::Solved => "Solved",
+            QpStatus::AlmostSolved => "AlmostSolved",
+        }
+    }
 }
 
 /// `R_c = [Δ_c, e_c]`, c ∈ {x, y, z}: the rows of eqs. 15–17, length n_pl + 3.
@@ -100,6 +131,10 @@ pub fn linear_term_into(r: &[Vec<f64>; 3], s: [f64; 3], objective: Objective, ou
 /// One clarabel solver for the α QP, set up once and updated in place.
 pub struct AlphaQp {
     solver: DefaultSolver<f64>,
+    /// The same problem with [`strict_settings`], set up on the first re-solve.
+    strict: Option<DefaultSolver<f64>>,
+    p: CscMatrix<f64>,
+    a: CscMatrix<f64>,
     r: [Vec<f64>; 3],
     q: Vec<f64>,
     b: Vec<f64>,
@@ -135,6 +170,22 @@ fn settings() -> Result<DefaultSettings<f64>, QpError> {
         ..Default::default()
     };
     Ok(s)
+}
+
+/// The re-solve settings when a point fails verification: iterative refinement on, tighter
+/// tolerances and more iterations.
+fn strict_settings() -> DefaultSettings<f64> {
+    DefaultSettings::<f64> {
+        verbose: false,
+        presolve_enable: false,
+        input_sparse_dropzeros: false,
+        tol_gap_abs: 1e-11,
+        tol_gap_rel: 1e-11,
+        tol_feas: 1e-11,
+        iterative_refinement_enable: true,
+        max_iter: 400,
+        ..Default::default()
+    }
 }
 
 impl AlphaQp {
@@ -187,30 +238,61 @@ impl AlphaQp {
         if !solver.is_data_update_allowed() {
             return Err(QpError::Setup("clarabel does not allow in-place updates of this problem".into()));
         }
-        Ok(Self { solver, r: r_rows(f), q, b, objective, n_pl, m_ineq, rows })
+        Ok(Self { solver, strict: None, p, a, r: r_rows(f), q, b, objective, n_pl, m_ineq, rows })
     }
 
     /// Solves for `s` (`B_eq = [0; s]`, k from s), writing α (length n_pl) into `alpha`.
-    /// Allocation-free apart from what clarabel does inside `solve`.
-    pub fn solve(&mut self, s: [f64; 3], alpha: &mut [f64]) -> Result<(), QpError> {
+    /// Allocation-free apart from what clarabel does inside `solve`. The α written is not yet
+    /// verified against the rows ([`AlphaQp::max_violation`]; [`crate::planner::Planner`] does).
+    pub fn solve(&mut self, s: [f64; 3], alpha: &mut [f64]) -> Result<QpStatus, QpError> {
         linear_term_into(&self.r, s, self.objective, &mut self.q);
         self.b[1..4].copy_from_slice(&s);
         self.solver.update_q(&self.q).map_err(|e| QpError::Update(e.to_string()))?;
         self.solver.update_b(&self.b).map_err(|e| QpError::Update(e.to_string()))?;
         self.solver.solve();
-        let sol = &self.solver.solution;
-        match sol.status {
-            SolverStatus::Solved | SolverStatus::AlmostSolved => {}
+        Self::take(&self.solver, self.n_pl, alpha)
+    }
+
+    /// The same solve with the strict settings (iterative refinement, tolerances 1e-11, 400
+    /// iterations), on a second solver set up the first time it is needed.
+    pub fn solve_strict(&mut self, s: [f64; 3], alpha: &mut [f64]) -> Result<QpStatus, QpError> {
+        linear_term_into(&self.r, s, self.objective, &mut self.q);
+        self.b[1..4].copy_from_slice(&s);
+        if self.strict.is_none() {
+            let m_ineq = self.m_ineq;
+            let cones = [SupportedConeT::ZeroConeT(4), SupportedConeT::NonnegativeConeT(m_ineq)];
+            let solver = DefaultSolver::new(&self.p, &self.q, &self.a, &self.b, &cones, strict_settings())
+                .map_err(|e| QpError::Setup(e.to_string()))?;
+            self.strict = Some(solver);
+        }
+        let Some(solver) = self.strict.as_mut() else { return Err(QpError::Setup("no strict solver".into())) };
+        solver.update_q(&self.q).map_err(|e| QpError::Update(e.to_string()))?;
+        solver.update_b(&self.b).map_err(|e| QpError::Update(e.to_string()))?;
+        solver.solve();
+        Self::take(solver, self.n_pl, alpha)
+    }
+
+    fn take(solver: &DefaultSolver<f64>, n_pl: usize, alpha: &mut [f64]) -> Result<QpStatus, QpError> {
+        let sol = &solver.solution;
+        let status = match sol.status {
+            SolverStatus::Solved => QpStatus::Solved,
+            SolverStatus::AlmostSolved => QpStatus::AlmostSolved,
             SolverStatus::PrimalInfeasible | SolverStatus::AlmostPrimalInfeasible => {
                 return Err(QpError::Infeasible { status: format!("{:?}", sol.status) })
             }
             st => return Err(QpError::Failed { status: format!("{st:?}"), iterations: sol.iterations }),
-        }
+        };
         if sol.x.iter().any(|x| !x.is_finite()) {
             return Err(QpError::NonFinite);
         }
-        alpha.copy_from_slice(&sol.x[..self.n_pl]);
-        Ok(())
+        alpha.copy_from_slice(&sol.x[..n_pl]);
+        Ok(status)
+    }
+
+    /// The largest violation `max(0, coeffs·α − rhs)` of the solver's rows at `alpha`
+    /// (α order, length n_pl; the core's coefficient is 0 in every row).
+    pub fn max_violation(&self, alpha: &[f64]) -> f64 {
+        self.rows.iter().map(|(c, rhs)| c.iter().zip(alpha).map(|(c, a)| c * a).sum::<f64>() - rhs).fold(0.0, f64::max)
     }
 
     /// The full primal solution X of the last solve.
@@ -262,7 +344,7 @@ pub fn feasible_point(f: &Formation, bounds: &AlphaBounds) -> Result<Vec<f64>, B
     let mut qp = AlphaQp::new(f, 1e-3, Objective::Centroid, bounds).map_err(|e| BoundsError(e.to_string()))?;
     let mut alpha = vec![0.0; f.n_pl()];
     match qp.solve([0.0; 3], &mut alpha) {
-        Ok(()) => Ok(alpha),
+        Ok(_) => Ok(alpha),
         Err(QpError::Infeasible { .. }) => Err(BoundsError(
             "the certified rows of the triangles are jointly infeasible together with the α box and containment \
              (each triangle alone is feasible, but neighbouring triangles share a leader and no α satisfies all)"
