@@ -13,6 +13,9 @@
 //! σ_min² = (F − √(F² − 4α_l²α_m²)) / 2
 //! ```
 //!
+//! evaluated without cancellation as `2α_lα_m / (√(4ᾱ² + h²(κ−κ⁻¹)²) + |h|(κ+κ⁻¹))`
+//! ([`sigma_min_closed_form`]).
+//!
 //! Two linear sufficient conditions are guarantees (proofs in `docs/math.md`):
 //! - **Weyl rows**: `(1+k)α_l + (1−k)α_m ≥ 2λ` and `(1−k)α_l + (1+k)α_m ≥ 2λ`
 //!   (from `σ_min(ᾱI + hM) ≥ ᾱ − ‖M‖|h|`), with `k = ‖M‖ = max(κ, 1/κ)`: κ for θ ≤ 90°, but
@@ -27,9 +30,12 @@
 //! (σ_min is 1-homogeneous, and along an edge it increases up to α_l = α_m and decreases
 //! after; proof in `docs/math.md`), so [`worst_sigma_box`] is exact.
 
+pub mod pairs;
+
 use crate::formation::{norm, Formation};
 use crate::scenario::{ConstraintMode, Scenario, ScenarioError};
 use nalgebra::Matrix3;
+pub use pairs::{PairTable, PairWorst};
 use serde::{Deserialize, Serialize};
 
 /// Relative tolerance below which σ_min < λ is attributed to rounding / solver tolerance and
@@ -39,19 +45,29 @@ pub const SIGMA_RTOL: f64 = 1e-6;
 /// The smallest singular value of `Q_j` from the closed form (module docs), for
 /// `α_l, α_m > 0` and `κ_j = cot(θ_j/2)`.
 ///
-/// Evaluated as `σ_min² = 2α_l²α_m² / (F + √(F² − 4α_l²α_m²))` (the product of the two roots is
-/// `α_l²α_m²`), which has no cancellation.
+/// The two singular values σ₁ ≥ σ₂ of the in-plane block satisfy `σ₁² + σ₂² = F` and
+/// `σ₁σ₂ = α_lα_m`, so with `ᾱ² − h² = α_lα_m`
+///
+/// ```text
+/// (σ₁ + σ₂)² = F + 2α_lα_m = 4ᾱ² + h²(κ − κ⁻¹)²
+/// (σ₁ − σ₂)² = F − 2α_lα_m = h²(κ + κ⁻¹)²
+/// σ_min = σ₂ = 2α_lα_m / (√(4ᾱ² + h²(κ − κ⁻¹)²) + |h|(κ + κ⁻¹))
+/// ```
+///
+/// Every term is a sum of non-negative quantities: no `F² − 4α_l²α_m²` cancellation, so the
+/// result is accurate to a few ulps also at α_l ≈ α_m (where the textbook form loses ≈ 1e-8).
+/// The normal direction's singular value ᾱ is never smaller (`σ₂ ≤ √(α_lα_m) ≤ ᾱ`).
 pub fn sigma_min_closed_form(alpha_l: f64, alpha_m: f64, kappa: f64) -> f64 {
     let abar = 0.5 * (alpha_l + alpha_m);
     let h = 0.5 * (alpha_m - alpha_l);
-    let f = 2.0 * abar * abar + h * h * (kappa * kappa + 1.0 / (kappa * kappa));
-    let p = alpha_l * alpha_m;
-    let disc = (f * f - 4.0 * p * p).max(0.0);
-    let den = f + disc.sqrt();
+    let ki = 1.0 / kappa;
+    let sum = (4.0 * abar * abar + h * h * (kappa - ki) * (kappa - ki)).sqrt();
+    let diff = h.abs() * (kappa + ki);
+    let den = sum + diff;
     if den <= 0.0 {
         return 0.0;
     }
-    (2.0 * p * p / den).sqrt()
+    2.0 * alpha_l * alpha_m / den
 }
 
 /// `Q_j` built from the real geometry: `Q a_l0 = α_l a_l0`, `Q a_m0 = α_m a_m0`,
@@ -239,6 +255,9 @@ pub enum RowKind {
     BoxRule,
     /// `α_l ≤ (a_max − 2(δ+ε))/‖a_l0‖`.
     Containment,
+    /// A certified pair row `nᵀD_ij α ≥ 2(δ+ε)` of two agents in different cells
+    /// ([`pairs::add_pair_rows`]).
+    Pair,
 }
 
 /// One linear inequality on α: `Σ_l coeffs[l] α_l ≤ rhs` (α order, length n_pl).
@@ -254,6 +273,9 @@ pub struct AlphaRow {
     pub triangle: Option<usize>,
     /// The α index a box or containment row bounds.
     pub leader: Option<usize>,
+    /// The agent ids of a pair row.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub pair: Option<[u32; 2]>,
 }
 
 /// The active α constraints of a planner, serialisable: every row of `A_ineq α ≤ B_ineq`
@@ -303,7 +325,8 @@ impl AlphaBounds {
     /// - `paper`: the box rows of eqs. 20–21 only;
     /// - `certified`: the box, then per triangle the rule (Weyl or box rule) whose safe set keeps
     ///   the larger area of the triangle's box `[α_min, u_l]×[α_min, u_m]`,
-    ///   `u_l = min(α_max, containment_l)`, then the containment rows.
+    ///   `u_l = min(α_max, containment_l)`, then the containment rows, then one row per
+    ///   cross-cell pair that would otherwise come closer than 2(δ+ε) ([`pairs`]).
     ///
     /// Errors name the binding bound and triangle when the constraint set is empty in a way
     /// visible per leader or per triangle (the joint check is [`check_bounds`]).
@@ -311,8 +334,20 @@ impl AlphaBounds {
         Self::with_mode(sc, f, sc.planner.constraints)
     }
 
-    /// [`AlphaBounds::new`] for an explicit mode.
+    /// [`AlphaBounds::new`] for an explicit mode: [`AlphaBounds::per_cell`], then in certified
+    /// mode the pair rows of [`pairs::add_pair_rows`] for the cross-cell pairs the cells' rows
+    /// leave below 2(δ+ε) (an error names a pair no such row can fix).
     pub fn with_mode(sc: &Scenario, f: &Formation, mode: ConstraintMode) -> Result<Self, BoundsError> {
+        let mut b = Self::per_cell(sc, f, mode)?;
+        if mode == ConstraintMode::Certified {
+            pairs::add_pair_rows(sc, f, &mut b)?;
+        }
+        Ok(b)
+    }
+
+    /// The rows that do not depend on pairs: the box, and in certified mode each cell's rule
+    /// and the containment rows (what [`check_bounds`] checks at load).
+    pub fn per_cell(sc: &Scenario, f: &Formation, mode: ConstraintMode) -> Result<Self, BoundsError> {
         let n_pl = f.n_pl();
         let nb = n_pl - 1;
         let margin = 2.0 * (sc.safety.delta + sc.safety.epsilon);
@@ -357,6 +392,7 @@ impl AlphaBounds {
                 kind: RowKind::BoxLower,
                 triangle: None,
                 leader: Some(l),
+                pair: None,
             });
         }
         for l in 0..nb {
@@ -366,6 +402,7 @@ impl AlphaBounds {
                 kind: RowKind::BoxUpper,
                 triangle: None,
                 leader: Some(l),
+                pair: None,
             });
         }
         let mut lower = vec![alpha_min; n_pl];
@@ -428,6 +465,7 @@ impl AlphaBounds {
                             kind: RowKind::BoxRule,
                             triangle: Some(j),
                             leader: Some(l),
+                            pair: None,
                         });
                         lower[l] = lower[l].max(r);
                     }
@@ -443,6 +481,7 @@ impl AlphaBounds {
                             kind: RowKind::Weyl,
                             triangle: Some(j),
                             leader: None,
+                            pair: None,
                         });
                     }
                 }
@@ -454,6 +493,7 @@ impl AlphaBounds {
                     kind: RowKind::Containment,
                     triangle: None,
                     leader: Some(l),
+                    pair: None,
                 });
             }
             // A box rule is only chosen when λ/sin θ ≤ u_l, u_m, so every leader's interval
@@ -491,8 +531,11 @@ impl AlphaBounds {
 /// The bound-feasibility check [`crate::scenario::load`] runs: the α constraints of the
 /// scenario's constraint mode must be non-empty (per leader, per triangle, and jointly, the
 /// last by solving the planner's QP once at t = 0).
+///
+/// The pair rows of certified mode are not built here (they cost an all-pairs pass): the
+/// planner builds them ([`AlphaBounds::new`]) and `mlcd check` reports them.
 pub fn check_bounds(sc: &Scenario, f: &Formation) -> Result<(), ScenarioError> {
-    let b = AlphaBounds::new(sc, f).map_err(|e| sc.invalid(format!("α bounds: {e}")))?;
+    let b = AlphaBounds::per_cell(sc, f, sc.planner.constraints).map_err(|e| sc.invalid(format!("α bounds: {e}")))?;
     if b.mode == ConstraintMode::Certified {
         crate::planner::qp::feasible_point(f, &b).map_err(|e| sc.invalid(format!("α bounds: {e}")))?;
     }
@@ -584,6 +627,8 @@ pub struct Certificate {
     pub reference_min_distance: f64,
     /// The agent ids at `reference_min_distance`.
     pub reference_min_pair: [u32; 2],
+    /// Every pair over the judged set ([`pairs::analyse`]): the verdict needs all of them.
+    pub pairs: PairTable,
     /// The active constraints of the judged mode.
     pub bounds: AlphaBounds,
     /// What `certified` mode would enforce (also filled when judging `paper`); `None` with
@@ -600,8 +645,7 @@ pub struct Certificate {
 impl Certificate {
     /// Builds the certificate of `sc` in its configured constraint mode.
     pub fn new(sc: &Scenario, f: &Formation) -> Result<Self, BoundsError> {
-        let bounds = AlphaBounds::new(sc, f)?;
-        let paper = AlphaBounds::with_mode(sc, f, ConstraintMode::Paper)?;
+        let paper = AlphaBounds::per_cell(sc, f, ConstraintMode::Paper)?;
         let (certified, certified_error) = match AlphaBounds::with_mode(sc, f, ConstraintMode::Certified) {
             Ok(b) => match crate::planner::qp::feasible_point(f, &b) {
                 Ok(_) => (Some(b), None),
@@ -609,8 +653,46 @@ impl Certificate {
             },
             Err(e) => (None, Some(e.0)),
         };
-        let core = f.ids[f.primary[f.n_pl() - 1]];
         let mut reasons = Vec::new();
+        let bounds = match sc.planner.constraints {
+            ConstraintMode::Paper => paper.clone(),
+            ConstraintMode::Certified => match &certified {
+                Some(b) => b.clone(),
+                None => {
+                    // The cells' rows exist (else this is bad input); the pairs could not be fixed.
+                    let b = AlphaBounds::per_cell(sc, f, ConstraintMode::Certified)?;
+                    reasons.push(format!("certified set: {}", certified_error.clone().unwrap_or_default()));
+                    b
+                }
+            },
+        };
+        let pairs = pairs::analyse(sc, f, &bounds)?;
+        let name = |id: u32| {
+            let i = f.index[&id];
+            let cs: Vec<String> = f.cells_of[i].iter().map(|c| (c + 1).to_string()).collect();
+            format!("{id} (cell {})", cs.join(", "))
+        };
+        const REASON_PAIRS: usize = 8;
+        for w in pairs.worst.iter().filter(|w| w.distance < pairs.bound * (1.0 - SIGMA_RTOL)).take(REASON_PAIRS) {
+            let a: Vec<String> = w.alpha[..w.alpha.len() - 1].iter().map(|x| format!("{x:.4}")).collect();
+            reasons.push(format!(
+                "agents {} and {}: α = [{}] brings them to {:.4} m < 2(δ+ε) = {} m (reference distance {:.4} m, {})",
+                name(w.agents[0]),
+                name(w.agents[1]),
+                a.join(", "),
+                w.distance,
+                pairs.bound,
+                w.reference_distance,
+                if w.same_cell { "same cell" } else { "different cells" }
+            ));
+        }
+        if pairs.below as usize > REASON_PAIRS {
+            reasons.push(format!(
+                "… and {} more pairs below 2(δ+ε) (see the pair table)",
+                pairs.below as usize - REASON_PAIRS
+            ));
+        }
+        let core = f.ids[f.primary[f.n_pl() - 1]];
         let mut triangles = Vec::new();
         let tol = |lam: f64| lam * (1.0 - SIGMA_RTOL);
         for (j, t) in f.triangles.iter().enumerate() {
@@ -710,6 +792,7 @@ impl Certificate {
             alpha_max_source: bounds.alpha_max_source.clone(),
             triangles,
             containment,
+            pairs,
             bounds,
             certified,
             certified_error,
