@@ -299,6 +299,17 @@ pub struct RecordArgs {
     /// Skip rendering figures (they can be made later with `mlcd report`).
     #[arg(long)]
     pub no_figures: bool,
+    /// Do not write the Foxglove recording run.mcap (docs/recording.md).
+    #[arg(long)]
+    pub no_mcap: bool,
+    /// Frames per simulated second of run.mcap and the live view: 3D scene, poses, numeric
+    /// channels (default 2; capped at the planner rate).
+    #[arg(long, value_name = "HZ", allow_negative_numbers = true)]
+    pub mcap_hz: Option<f64>,
+    /// Serve the recording's channels live over the Foxglove WebSocket protocol on ADDR
+    /// (`HOST:PORT` or `PORT`; default 127.0.0.1:8765). Meant for `--clock realtime`.
+    #[arg(long, value_name = "ADDR", num_args = 0..=1, default_missing_value = crate::recording::live::DEFAULT_ADDR)]
+    pub live: Option<String>,
 }
 
 impl RecordArgs {
@@ -311,6 +322,29 @@ impl RecordArgs {
             Some(h) => Ok(h),
             None => Ok(scenario_default),
         }
+    }
+
+    /// `--no-mcap`, `--mcap-hz`, `--live` as recording options; `lossless` runs wait for the
+    /// recorder instead of dropping frames. Bad rates and addresses name their flag.
+    pub fn recording(&self, lossless: bool) -> Result<crate::recording::RecordingOptions, crate::error::CliError> {
+        let bad = |m: String| crate::error::CliError::bad(anyhow::anyhow!(m));
+        let hz = match self.mcap_hz {
+            Some(h) if !(h.is_finite() && h > 0.0) => {
+                return Err(bad(format!("--mcap-hz must be a positive rate in Hz, got {h}")))
+            }
+            Some(h) => h,
+            None => crate::recording::DEFAULT_HZ,
+        };
+        let live = match self.live.as_deref() {
+            None => None,
+            Some(a) => {
+                let text = if a.parse::<u16>().is_ok() { format!("127.0.0.1:{a}") } else { a.to_string() };
+                Some(text.parse::<std::net::SocketAddr>().map_err(|e| {
+                    bad(format!("--live {a}: not an address (expected HOST:PORT such as 127.0.0.1:8765, or PORT): {e}"))
+                })?)
+            }
+        };
+        Ok(crate::recording::RecordingOptions { mcap: !self.no_mcap, hz, live, lossless })
     }
 }
 

@@ -16,3 +16,4 @@ pub mod launch;
 pub mod output;
 pub mod plan_record;
 pub mod record;
+pub mod recording;

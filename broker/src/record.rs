@@ -204,6 +204,8 @@ pub struct RunRecorder {
     dir: PathBuf,
     formation: Value,
     delta: f64,
+    /// `run.mcap` / the live view (issue 14), when on.
+    recording: Option<crate::recording::Recording>,
 }
 
 impl RunRecorder {
@@ -217,18 +219,51 @@ impl RunRecorder {
     ) -> Result<Self, RecordError> {
         let plan = crate::plan_record::PlanRecorder::create(dir, sc, f, bounds)?;
         let vehicles = VehicleRecorder::create(dir, sc, f, log_hz)?;
-        Ok(Self { plan, vehicles, dir: dir.to_path_buf(), formation: formation_json(f), delta: sc.safety.delta })
+        Ok(Self {
+            plan,
+            vehicles,
+            dir: dir.to_path_buf(),
+            formation: formation_json(f),
+            delta: sc.safety.delta,
+            recording: None,
+        })
+    }
+
+    /// Also records every tick into `recording` (`run.mcap`, the live view).
+    pub fn attach(&mut self, recording: Option<crate::recording::Recording>) {
+        self.recording = recording;
+    }
+
+    /// Swarm runs, before [`RunRecorder::record`] of the same tick: hands the recording the
+    /// supervisor's fault records and the tick's timing (`origin_ns`, `received_ns`, `pubs`).
+    pub fn swarm_tick(
+        &mut self,
+        f: &Formation,
+        sup: &crate::launch::supervise::Supervisor,
+        tick: &mlcd_common::wire::TelemetryHeader,
+        pubs: &[(u64, u64)],
+    ) {
+        if let Some(r) = self.recording.as_mut() {
+            r.swarm(f, sup, tick.t, tick.tick, (tick.origin_ns, tick.received_ns), pubs);
+        }
     }
 
     /// Records planner tick k and the vehicles at t_k.
     pub fn record(&mut self, plan: &mlcd_common::planner::PlanTick, tick: &TickRecord) -> Result<(), RecordError> {
         self.plan.record(plan)?;
+        if let Some(r) = self.recording.as_mut() {
+            r.tick(plan, tick);
+        }
         self.vehicles.record(tick, &plan.s)
     }
 
     /// Commits every file and writes `summary.json` = `head` (mode, timing, …) + the planner's
     /// figures + the vehicles' figures. Returns the summary.
-    pub fn finish(self, head: Value) -> Result<Value, RecordError> {
+    pub fn finish(mut self, head: Value) -> Result<Value, RecordError> {
+        let recording = match self.recording.take() {
+            Some(r) => Some(r.finish(&head)?),
+            None => None,
+        };
         let plan = self.plan.finish()?;
         let vehicles = self.vehicles.finish()?;
         let mut summary = match head {
@@ -245,6 +280,12 @@ impl RunRecorder {
         summary.insert("safety_violations".into(), json!(plan.safety_violations));
         summary.insert("plan".into(), plan_json);
         summary.insert("formation".into(), self.formation);
+        if let Some(r) = recording {
+            let runtime = summary.entry("runtime").or_insert_with(|| json!({}));
+            if let Value::Object(m) = runtime {
+                m.insert("recording".into(), r);
+            }
+        }
         let summary = Value::Object(summary);
         let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
         write_atomic(&self.dir, "summary.json", &text)?;

@@ -279,6 +279,7 @@ fn latency(a: &BenchLatencyArgs) -> CmdResult {
                 out: a.out.join(&label),
                 log_hz: sc.runtime.log_hz,
                 progress: false,
+                recording: crate::recording::RecordingOptions::off(),
                 faults: Default::default(),
                 probe: true,
                 rt: a.rt.sched(),

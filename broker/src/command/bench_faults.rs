@@ -91,6 +91,7 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         progress: false,
         probe: false,
         rt: None,
+        recording: crate::recording::RecordingOptions::off(),
         faults: super::run::FaultPlan { policy: FaultPolicy::Restart, kills },
     };
     eprintln!(

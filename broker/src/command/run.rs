@@ -61,6 +61,8 @@ pub struct RunOptions {
     pub rt: Option<mlcd_agents::sched::RtSched>,
     /// The fault plan (issue 5).
     pub faults: FaultPlan,
+    /// run.mcap and the live view (issue 14).
+    pub recording: crate::recording::RecordingOptions,
 }
 
 /// What faults a run injects and how its followers answer them.
@@ -136,6 +138,7 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         probe: args.probe,
         rt: args.rt.sched(),
         faults: FaultPlan::resolve(&sc, &f, &args.kill, args.policy.as_deref(), args.chaos, args.seed)?,
+        recording: args.record.recording(args.clock == ClockArg::Lockstep)?, // issue 14
     };
     let agent = super::figure_agent(args.record.agent, &f, &sc)?;
     let outcome = run_swarm(&sc, &f, &opts)?;
@@ -363,6 +366,7 @@ fn fly(
     if opts.probe {
         kinds.push(mlcd_agents::NodeKind::Probe);
     }
+    let recording = crate::recording::Recording::start(out, sc, f, &opts.recording)?; // issue 14: before any node starts
     let t_launch = Instant::now();
     let mut fleet = Fleet::start(opts.mode, spec, spec_file, &out.join("logs"), &kinds).map_err(CliError::failed)?;
     let expected = kinds.len();
@@ -419,6 +423,7 @@ fn fly(
     let bounds = mlcd_common::safety::AlphaBounds::new(sc, f)
         .map_err(|e| CliError::bad(anyhow!("{}: α bounds: {e}", sc.origin)))?;
     let mut recorder = RunRecorder::create(out, sc, f, &bounds, opts.log_hz).map_err(CliError::failed)?;
+    recorder.attach(recording); // issue 14
     let mut tick = PlanTick {
         k: 0,
         t: 0.0,
@@ -560,6 +565,7 @@ fn fly(
                 tick.alpha.copy_from_slice(plan.alpha());
                 tick.s = plan.s();
                 tick.solve_us = plan.solve_us;
+                recorder.swarm_tick(f, &sup, &h, &pubs); // issue 14: faults, states, latency
                 recorder.record(&tick, &rec).map_err(CliError::failed)?;
                 sup.on_tick(f, &rec, &pubs, plan.origin_ns);
                 sup.inject(f, &mut fleet, &svc, h.tick, h.t)

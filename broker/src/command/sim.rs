@@ -26,7 +26,8 @@ pub fn run(args: &crate::cli::SimArgs) -> CmdResult {
     let agent = super::figure_agent(args.record.agent, &f, &sc)?;
     let out = &args.run.out;
     super::create_out_dir(out)?;
-    let summary = simulate(&sc, &f, out, log_hz, true)?;
+    let recording = args.record.recording(true)?;
+    let summary = simulate_recorded(&sc, &f, out, log_hz, &recording, true)?;
     if !args.record.no_figures {
         let r = crate::figures::render_dir(out, agent).map_err(CliError::failed)?;
         for s in r.skipped.iter().filter(|s| s.figure != "latency") {
@@ -79,9 +80,21 @@ pub fn print_summary(s: &Value, out: &Path) {
     println!("  planner: σ_min < λ in {} ticks; solve p50 {:.1} µs", u("/safety_violations"), g("/plan/solve_us/p50"));
 }
 
-/// Runs the whole scenario in this process and writes the run directory `out`. Returns the
-/// summary that was written to `summary.json`.
+/// Runs the whole scenario in this process and writes the run directory `out` (without
+/// `run.mcap`). Returns the summary that was written to `summary.json`.
 pub fn simulate(sc: &Scenario, f: &Formation, out: &Path, log_hz: f64, progress: bool) -> Result<Value, CliError> {
+    simulate_recorded(sc, f, out, log_hz, &crate::recording::RecordingOptions::off(), progress)
+}
+
+/// [`simulate`], also recording `run.mcap` / the live view as `recording` says.
+pub fn simulate_recorded(
+    sc: &Scenario,
+    f: &Formation,
+    out: &Path,
+    log_hz: f64,
+    recording: &crate::recording::RecordingOptions,
+    progress: bool,
+) -> Result<Value, CliError> {
     safety::check_bounds(sc, f)?;
     let started = Instant::now();
     let mut planner = Planner::new(sc, f).map_err(|e| match e {
@@ -89,6 +102,7 @@ pub fn simulate(sc: &Scenario, f: &Formation, out: &Path, log_hz: f64, progress:
         _ => CliError::failed(e),
     })?;
     let mut rec = RunRecorder::create(out, sc, f, planner.bounds(), log_hz).map_err(CliError::failed)?;
+    rec.attach(crate::recording::Recording::start(out, sc, f, recording)?);
     let ticks = sc.ticks();
     let pb = if progress { super::plan::progress(ticks, "sim") } else { indicatif::ProgressBar::hidden() };
     let mut desired = vec![Jet3::default(); f.len()];
