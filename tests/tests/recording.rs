@@ -199,6 +199,15 @@ fn a_lockstep_swarm_recording_equals_the_simulation_and_logs_a_kill_with_latency
     assert!(!dets.is_empty(), "the followers' detections of the kill");
     assert!(dets.windows(2).all(|w| w[0].0 <= w[1].0));
     assert_eq!(entries(ipc.path()), Vec::<String>::new());
+    // `mlcd report` animates the run: every vehicle in both views, cells, the kill flashing.
+    let o = run(&["report", out.path().to_str().unwrap(), "--agent", "8"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let svg = std::fs::read_to_string(out.path().join("formation-anim.svg")).expect("formation-anim.svg");
+    assert!(svg.starts_with("<svg") && svg.trim_end().ends_with("</svg>"));
+    assert_eq!(svg.matches("<title>agent ").count(), 2 * 13, "13 vehicles in two views");
+    assert_eq!(svg.matches("<polygon").count(), 2 * 6, "hex13's 6 cells in two views");
+    assert!(svg.contains("<animate attributeName=\"cx\""));
+    assert_eq!(svg.matches(">kill agent 7</text>").count(), 2, "the kill flashes in both views");
 }
 
 #[test]

@@ -12,6 +12,7 @@
 //! | `safety`      | `plan.csv`, `tracking.csv`, json       | min pairwise distance (desired, actual) vs 2ε; σ_min(Q_j)(t) vs λ_j (eq. 29) |
 //! | `tracking`    | `tracking.csv`                         | max and mean ‖p_desired − p_actual‖ over the team, log axis when it spans decades |
 //! | `latency`     | json `latency_us`                      | per-layer and end-to-end latency percentiles (µs, log axis) |
+//! | `formation-anim` (SVG only) | `agents.csv`, `plan.csv`, json | the whole run animated, from above and from the side, cells drawn, faults flashing ([`animation`]) |
 //!
 //! A file or column that is absent skips its figure (or panel) with a note; a file that is
 //! present but malformed is an error naming the file and line. Every fault in the json's
@@ -24,6 +25,7 @@
 
 mod agent;
 mod alpha;
+pub mod animation;
 mod data;
 mod draw;
 mod formation;
@@ -157,6 +159,7 @@ pub fn render_dir(dir: &Path, agent: u32) -> Result<Rendered, FigureError> {
     safety::render(&run, &mut out)?;
     tracking::render(&run, &mut out)?;
     latency::render(&run, &mut out)?;
+    animation::render(&run, &mut out)?;
     Ok(out)
 }
 
