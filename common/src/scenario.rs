@@ -219,9 +219,18 @@ impl Default for RuntimeConfig {
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, Default)]
 #[serde(deny_unknown_fields)]
 pub struct FaultsConfig {
-    /// `reweight`, `hold` or `restart`.
+    /// `bypass` (default), `reweight`, `hold` or `restart`.
     #[serde(default)]
     pub policy: Option<String>,
+    /// What a dead agent's vehicle does: `land` (default) or `hover` (issue 9).
+    #[serde(default)]
+    pub failsafe: Option<String>,
+    /// `land`: cruise descent speed (m/s; default 0.5).
+    #[serde(default)]
+    pub land_speed: Option<f64>,
+    /// `land`: the ground plane's height (m; default: min over the run of s_z(t) − a_max).
+    #[serde(default)]
+    pub ground_z: Option<f64>,
     /// Kill specs as on the command line: `AGENT@T`, `random:K@T`, `planner@T`.
     #[serde(default)]
     pub kill: Vec<String>,
@@ -413,6 +422,7 @@ impl Scenario {
         if let Some(p) = &fc.policy {
             crate::faults::FaultPolicy::parse(p).map_err(|e| self.invalid(format!("field `faults.policy`: {e}")))?;
         }
+        crate::faults::Failsafe::of(self).map_err(|e| self.invalid(e))?;
         for k in &fc.kill {
             let spec =
                 crate::faults::KillSpec::parse(k).map_err(|e| self.invalid(format!("field `faults.kill`: {e}")))?;

@@ -4,8 +4,12 @@
 //! Pure functions and small state machines, no IPC: the distributed nodes call them when
 //! their liveness checks report a death, and the tests call them directly.
 
+pub mod bypass;
+pub mod failsafe;
 pub mod policy;
 pub mod schedule;
 
+pub use bypass::BypassPlan;
+pub use failsafe::{blend, glide_weight, Failsafe, FailsafeMode, LandProfile};
 pub use policy::{reweight, reweighted_p_min, safe_reweight, FaultPolicy, HoldExtrapolator};
 pub use schedule::{schedule, Kill, KillSpec, KillTarget, SplitMix64};

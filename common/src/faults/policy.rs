@@ -5,6 +5,10 @@
 //! and the tests call them directly.
 //!
 //! # Policies
+//! - [`FaultPolicy::Bypass`] (the default): the followers of a dead leader compute its jet
+//!   themselves from its nearest live ancestors (and the plan, for a dead primary leader),
+//!   bit-identical to the fault-free run: the formation does not change shape at all
+//!   ([`super::bypass`]).
 //! - [`FaultPolicy::Reweight`]: the follower renormalises β over its live leaders,
 //!   `β'_j = β_j / Σ_{live} β_k` ([`reweight`]). The row stays a convex combination, so the
 //!   follower stays inside the convex hull of its live leaders — which lie in the follower's own
@@ -12,7 +16,10 @@
 //!   and the cell's affine map `p = Q_j a + b_j` (paper eq. 27) still describes it, now with the
 //!   moved reference `a'_i = Σ β'_j a_j0`. The certificate's `p_min,j` must then be taken over
 //!   the moved references: [`reweighted_p_min`] recomputes it, and `λ_j = 2(δ+ε)/p_min,j` grows
-//!   when the follower moved towards a neighbour.
+//!   when the follower moved towards a neighbour. **Unsafe when a primary leader dies**: the
+//!   cell of that leader collapses (its interior leaders and followers are pulled onto the
+//!   remaining edge), which [`safe_reweight`] then refuses row by row, so those rows hold —
+//!   and a held row inside a moving formation is eventually hit. Use `bypass`.
 //! - [`FaultPolicy::Hold`]: the follower keeps using the dead leader's last jet, continued
 //!   smoothly by [`HoldExtrapolator`]: each tick, the jet is advanced through the same
 //!   critically damped 5th-order prefilter that smooths α, driven by the leader's last
@@ -32,8 +39,10 @@ use crate::planner::smoothing::Prefilter;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
 pub enum FaultPolicy {
-    /// Renormalise β over the live leaders.
+    /// Compute the dead leader's jet from its live ancestors (exact; [`super::bypass`]).
     #[default]
+    Bypass,
+    /// Renormalise β over the live leaders.
     Reweight,
     /// Keep using the dead leader's last jet, continued smoothly.
     Hold,
@@ -42,18 +51,20 @@ pub enum FaultPolicy {
 }
 
 impl FaultPolicy {
-    /// Parses `reweight`, `hold` or `restart`.
+    /// Parses `bypass`, `reweight`, `hold` or `restart`.
     pub fn parse(s: &str) -> Result<Self, String> {
         match s {
+            "bypass" => Ok(Self::Bypass),
             "reweight" => Ok(Self::Reweight),
             "hold" => Ok(Self::Hold),
             "restart" => Ok(Self::Restart),
-            other => Err(format!("unknown fault policy `{other}` (expected reweight, hold or restart)")),
+            other => Err(format!("unknown fault policy `{other}` (expected bypass, reweight, hold or restart)")),
         }
     }
     /// The name used in files and on the command line.
     pub fn name(self) -> &'static str {
         match self {
+            Self::Bypass => "bypass",
             Self::Reweight => "reweight",
             Self::Hold => "hold",
             Self::Restart => "restart",
@@ -73,31 +84,28 @@ pub fn reweight(row: &Row, alive: impl Fn(usize) -> bool) -> Option<Vec<f64>> {
 
 /// [`reweight`] only where it is geometrically safe: agent `i`'s row renormalised over its
 /// live leaders (`dead` flags dense agents), accepted when at least two live leaders carry
-/// weight and the moved reference `a'_i = Σ β'_j a_j0` stays at least the formation's
-/// smallest reference spacing away from every other agent's reference — every other led
-/// agent with a dead leader taken at *its* reweighted reference too, the dead at their own.
+/// weight and the whole team, moved as the reweighted rows move it, keeps the formation's
+/// smallest reference spacing between every two live agents.
+///
+/// The moved references are `a'_k = Σ_j β'_kj a'_j` in dense order for *every* agent — those
+/// that lost a leader take their reweighted row (or hold the dead leader at its reference
+/// when fewer than two live leaders remain), and every other agent follows its leaders' moved
+/// references — so a follower whose own leader moved is checked too (issue 9: interior leader
+/// 8 reweighted onto the midpoint of 7 and 1 put follower 14 exactly on 8). All live agents
+/// are checked against each other, so every agent reaches the same verdict for a dead set.
 /// Then the certificate's `p_min` (eq. 29) is not reduced by the move, and `σ_min(Q_j) ≥ λ_j`
 /// keeps the same meaning. With a single live leader the follower would sit on top of it:
 /// `None`, and the caller holds instead.
 pub fn safe_reweight(f: &Formation, i: usize, dead: &[bool]) -> Option<Vec<f64>> {
-    let moved = |k: usize| -> Option<(Vec<f64>, [f64; 3])> {
+    let rw = |k: usize| -> Option<Vec<f64>> {
         let row = &f.rows[k];
         if row.leaders.is_empty() || !row.leaders.iter().any(|&j| dead[j]) {
             return None;
         }
         let w = reweight(row, |j| !dead[j])?;
-        if w.iter().filter(|&&x| x > 0.0).count() < 2 {
-            return None;
-        }
-        let mut a = [0.0; 3];
-        for (&j, &x) in row.leaders.iter().zip(&w) {
-            for c in 0..3 {
-                a[c] += x * f.reference[j][c];
-            }
-        }
-        Some((w, a))
+        (w.iter().filter(|&&x| x > 0.0).count() >= 2).then_some(w)
     };
-    let (w, a) = moved(i)?;
+    let w = rw(i)?;
     let n = f.len();
     let mut spacing = f64::INFINITY;
     for p in 0..n {
@@ -105,10 +113,26 @@ pub fn safe_reweight(f: &Formation, i: usize, dead: &[bool]) -> Option<Vec<f64>>
             spacing = spacing.min(dist(f.reference[p], f.reference[q]));
         }
     }
-    let ok = (0..n).filter(|&k| k != i).all(|k| {
-        let r = if dead[k] { f.reference[k] } else { moved(k).map(|m| m.1).unwrap_or(f.reference[k]) };
-        dist(a, r) >= spacing * (1.0 - 1e-9)
-    });
+    let mut moved = f.reference.clone();
+    for k in 0..n {
+        let row = &f.rows[k];
+        if row.leaders.is_empty() || dead[k] {
+            continue;
+        }
+        let weights = rw(k).unwrap_or_else(|| row.weights.clone());
+        let mut a = [0.0; 3];
+        for (&j, &x) in row.leaders.iter().zip(&weights) {
+            for c in 0..3 {
+                a[c] += x * moved[j][c];
+            }
+        }
+        moved[k] = a;
+    }
+    let live: Vec<usize> = (0..n).filter(|&k| !dead[k]).collect();
+    let ok = live
+        .iter()
+        .enumerate()
+        .all(|(x, &p)| live[x + 1..].iter().all(|&q| dist(moved[p], moved[q]) >= spacing * (1.0 - 1e-9)));
     ok.then_some(w)
 }
 
@@ -178,16 +202,30 @@ mod tests {
     fn reweight_is_refused_where_it_would_stack_a_follower_on_a_leader() {
         let (_, f) = crate::scenario::load(None).unwrap();
         let id = |x: u32| f.index[&x];
-        // Interior leader 9 sits on (7, 2, 3). One dead leader: two live ones remain and the
-        // moved reference keeps its distance — accepted, convex, zero on the dead one.
+        // Issue 9: with primary leader 2 dead, reweighting interior leader 8 onto the midpoint
+        // of 7 and 1 put follower 14 (β 0.6, 0.2, 0.2 on 8, 7, 1) on top of it. The team-wide
+        // check refuses every reweight of that dead set (all rows hold instead).
         let mut dead = vec![false; f.len()];
         dead[id(2)] = true;
-        let w = safe_reweight(&f, id(9), &dead).expect("two live leaders");
-        assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12);
-        assert_eq!(w[f.rows[id(9)].leaders.iter().position(|&j| j == id(2)).unwrap()], 0.0);
-        // Two dead: the only live leader would be its position — refused (hold instead).
+        for k in 0..f.len() {
+            assert!(safe_reweight(&f, k, &dead).is_none(), "agent {} reweighted with 2 dead", f.ids[k]);
+        }
+        // Whatever is accepted for a single death is convex and zero on the dead leader.
+        for d in 0..f.len() {
+            let mut dead = vec![false; f.len()];
+            dead[d] = true;
+            for k in 0..f.len() {
+                if let Some(w) = safe_reweight(&f, k, &dead) {
+                    assert!((w.iter().sum::<f64>() - 1.0).abs() < 1e-12);
+                    assert_eq!(w[f.rows[k].leaders.iter().position(|&j| j == d).unwrap()], 0.0);
+                }
+            }
+        }
+        let mut dead = vec![false; f.len()];
+        dead[id(9)] = true;
+        // Two dead of three: the only live leader would be its position — refused (hold).
         dead[id(7)] = true;
-        assert!(safe_reweight(&f, id(9), &dead).is_none());
+        assert!(safe_reweight(&f, id(23), &dead).is_none());
         // An agent with no dead leader is not reweighted at all.
         assert!(safe_reweight(&f, id(10), &vec![false; f.len()]).is_none());
     }
