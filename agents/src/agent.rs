@@ -15,12 +15,12 @@ use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc
 use crate::spec::{Clock, NodeKind, RunSpec, Topology};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
-use mlcd_common::faults::{safe_reweight, FaultPolicy};
+use mlcd_common::faults::{safe_reweight, BypassPlan, FaultPolicy};
 use mlcd_common::formation::Formation;
-use mlcd_common::jet::{Jet3, JET_ORDERS};
+use mlcd_common::jet::Jet3;
 use mlcd_common::naming::topics;
 use mlcd_common::planner::Prefilter;
-use mlcd_common::wire::{control, flags, monotonic_ns, AckMsg, JetMsg, PlanMsg};
+use mlcd_common::wire::{control, flags, monotonic_ns, node_code, AckMsg, JetMsg, PlanMsg};
 use std::time::Duration;
 
 /// The pure part of an agent: its jet of a tick from its inputs.
@@ -76,7 +76,7 @@ impl Wiring {
         old: Option<Wiring>,
     ) -> Result<Wiring, NodeError> {
         let me = node.name().as_str().to_string();
-        let topo = Topology::live(f, dead);
+        let topo = Topology::for_policy(f, dead, spec.policy);
         let (mut keep, mut old_physics, mut barrier) = match old {
             Some(w) => (w.notify, w.physics, w.barrier),
             None => (Vec::new(), None, None),
@@ -169,7 +169,7 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     let wake = ipc::listener(&node, &topics::agent_wake(id))?;
     let mut dead = vec![false; f.len()];
     let mut wiring = Wiring::build(&node, spec, &f, i, &dead, None)?;
-    let (mut ctl, ctl_listener) = Control::open(&node)?;
+    let (mut ctl, ctl_listener) = Control::open(&node, node_code(Some(id), false))?;
     let ws = WaitSetBuilder::new().create::<Svc>().map_err(ipc::ipc_err(&me, "create the WaitSet"))?;
     let deadline = Duration::from_nanos(spec.deadline_ns());
     let _g_in = if lockstep { ws.attach_notification(&wake) } else { ws.attach_deadline(&wake, deadline) }
@@ -180,6 +180,10 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     ipc::announce_ready(&node)?;
 
     let mut step = AgentStep::new(&f, i);
+    let bypass = spec.policy == FaultPolicy::Bypass;
+    // bypass: what this agent reads and recomputes under the current dead set.
+    let mut bp = BypassPlan::new(&f, i, &dead);
+    let mut bscratch = vec![Jet3::default(); f.len()];
     let mut prof = Profile { node: me.clone(), ..Profile::default() };
     let mut seen = Seen::default();
     let cpu0 = ipc::thread_cpu_ns();
@@ -224,27 +228,32 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
         }
         if !ctl.notices.is_empty() {
             let mut rewire = false;
-            for (kind, target, _) in std::mem::take(&mut ctl.notices) {
-                match kind {
+            for n in std::mem::take(&mut ctl.notices) {
+                match n.kind {
                     control::PLANNER_DEAD if primary => {
                         planner_dead = true;
                         seen.push(None, next, "control");
                     }
                     control::AGENT_DEAD | control::AGENT_ALIVE => {
-                        let Some(&d) = f.index.get(&target) else { continue };
+                        let Some(&d) = f.index.get(&n.target) else { continue };
                         if d == i {
                             continue;
                         }
-                        let now_dead = kind == control::AGENT_DEAD;
+                        let now_dead = n.kind == control::AGENT_DEAD;
                         if dead[d] != now_dead {
                             dead[d] = now_dead;
                             rewire = true;
                         }
-                        if let Some(l) = leads.iter_mut().find(|l| l.dense == d) {
+                        if bypass {
+                            // Acted upon when it was one of this agent's sources.
+                            if now_dead && bp.sources.contains(&d) {
+                                seen.push(Some(n.target), next, "control");
+                            }
+                        } else if let Some(l) = leads.iter_mut().find(|l| l.dense == d) {
                             l.inbox.lenient = true;
                             if now_dead && !l.state.dead {
                                 l.state.dead = true;
-                                seen.push(Some(target), next, "control");
+                                seen.push(Some(n.target), next, "control");
                             } else if !now_dead && l.state.dead {
                                 l.state.dead = false;
                                 l.state.rejoining = true;
@@ -254,7 +263,34 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                     _ => {}
                 }
             }
-            if rewire {
+            if rewire && bypass {
+                // Open the new sources' subscriptions (from tick `next` on: in lockstep the
+                // broker holds the clock, so none of them has published it yet), close those
+                // no longer needed.
+                let nb = BypassPlan::new(&f, i, &dead);
+                if nb != bp {
+                    leads.retain(|l| nb.sources.contains(&l.dense));
+                    for &j in &nb.sources {
+                        if !leads.iter().any(|l| l.dense == j) {
+                            let lid = f.ids[j];
+                            let mut inbox = Inbox::open(&node, &topics::desired(lid), format!("agent {lid}"), buffer)?;
+                            inbox.lenient = true;
+                            inbox.skip_to(next);
+                            leads.push(Lead { inbox, dense: j, state: SourceState::default() });
+                        }
+                    }
+                    if !primary && nb.plan && plan_in.is_none() {
+                        let mut p = Box::new(Inbox::open(&node, &topics::plan(), "planner".into(), buffer)?);
+                        p.lenient = true;
+                        p.skip_to(next);
+                        plan_in = Some(p);
+                    } else if !primary && !nb.plan {
+                        plan_in = None;
+                    }
+                    bp = nb;
+                }
+                wiring = Wiring::build(&node, spec, &f, i, &dead, Some(wiring))?;
+            } else if rewire {
                 let new_rw = if spec.policy == FaultPolicy::Reweight { safe_reweight(&f, i, &dead) } else { None };
                 if new_rw.is_some() && new_rw != rw {
                     blend_from = Some(next); // glide from the held row into the new weights
@@ -280,6 +316,7 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                     plan_in = Some(p);
                 }
             }
+            ctl.confirm(&me)?;
         }
         let t0 = monotonic_ns();
         let out = Out { publisher: &publisher, wiring: &wiring, poll: spec.poll, me: &me, id };
@@ -328,6 +365,19 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                 }
             }
             prof.skipped = plan.skipped;
+        } else if bypass {
+            let period_ns = spec.period_ns();
+            let deadline_ns = spec.deadline_ns();
+            let io = BypassIo { f: &f, bp: &bp, out: &out, me: &me, period_s, period_ns, deadline_ns };
+            let (published, failed) = if lockstep {
+                io.lockstep(&mut leads, plan_in.as_deref_mut(), &mut bscratch, &mut next, spec.ticks)?
+            } else {
+                io.realtime(&mut leads, plan_in.as_deref_mut(), &mut bscratch, &mut next, spec.ticks, &mut first_seen_ns)?
+            };
+            prof.ticks += published.0;
+            prof.stale += published.1;
+            notify_errors += failed;
+            prof.skipped = leads.iter().map(|l| l.inbox.skipped).sum();
         } else if lockstep {
             for l in leads.iter_mut() {
                 l.inbox.drain(&me, lockstep)?;
@@ -462,6 +512,147 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     Ok(prof)
 }
 
+/// The `bypass` composition of a led agent, per clock (see [`BypassPlan`]): the shell's
+/// ports and the plan, nothing else.
+struct BypassIo<'a> {
+    f: &'a Formation,
+    bp: &'a BypassPlan,
+    out: &'a Out<'a>,
+    me: &'a str,
+    period_s: f64,
+    period_ns: u64,
+    deadline_ns: u64,
+}
+
+impl BypassIo<'_> {
+    /// Lockstep: every tick whose inputs (every source's jet and, if needed, the plan) are in,
+    /// composed exactly. Returns ((ticks, stale ticks), failed notifications).
+    fn lockstep(
+        &self,
+        leads: &mut [Lead],
+        mut plan: Option<&mut Inbox<PlanMsg>>,
+        scratch: &mut [Jet3],
+        next: &mut u64,
+        ticks: u64,
+    ) -> Result<((u64, u64), u64), NodeError> {
+        for l in leads.iter_mut() {
+            l.inbox.drain(self.me, true)?;
+        }
+        if let Some(p) = plan.as_deref_mut() {
+            p.drain(self.me, true)?;
+        }
+        let (mut n, mut failed) = (0, 0);
+        while *next < ticks {
+            let k = *next;
+            for l in leads.iter_mut().filter(|l| l.inbox.lenient) {
+                l.inbox.skip_to(k);
+            }
+            if let Some(p) = plan.as_deref_mut() {
+                p.skip_to(k);
+            }
+            let ready = leads.iter().all(|l| l.inbox.front_tick() == Some(k))
+                && plan.as_deref().is_none_or(|p| p.front_tick() == Some(k));
+            if !ready {
+                // A live source ahead of another means a sample went missing somewhere.
+                if let Some(l) = leads.iter().find(|l| !l.inbox.lenient && l.inbox.front_tick().is_some_and(|t| t < k)) {
+                    return Err(NodeError::SampleLost {
+                        node: self.me.to_string(),
+                        from: l.inbox.from.clone(),
+                        expected: k,
+                        got: l.inbox.front_tick().unwrap_or(0),
+                    });
+                }
+                break;
+            }
+            let mut h: Option<Header> = None;
+            for l in leads.iter_mut() {
+                let Some(m) = l.inbox.queue.pop_front() else { unreachable!("front checked") };
+                h.get_or_insert(Header { tick: k, t: m.t, origin_ns: m.origin_ns });
+                scratch[l.dense] = m.jet3();
+            }
+            let pm = plan.as_deref_mut().and_then(|p| p.queue.pop_front());
+            if let Some(m) = &pm {
+                h.get_or_insert(m_header(m));
+            }
+            let s = pm.map(|m| m.s()).unwrap_or_default();
+            let alpha: &[mlcd_common::jet::Jet1] = pm.as_ref().map(|m| m.alpha()).unwrap_or(&[]);
+            let jet = self.bp.compose(self.f, alpha, &s, scratch);
+            let h = h.unwrap_or(Header { tick: k, t: k as f64 * self.period_s, origin_ns: 0 });
+            failed += self.out.publish(k, &h, 0, &jet)?;
+            *next = k + 1;
+            n += 1;
+        }
+        Ok(((n, 0), failed))
+    }
+
+    /// Realtime: the newest tick any source brought, once every source has it or the input
+    /// deadline after the first arrival passed (late sources extrapolated to that tick).
+    fn realtime(
+        &self,
+        leads: &mut [Lead],
+        mut plan: Option<&mut Inbox<PlanMsg>>,
+        scratch: &mut [Jet3],
+        next: &mut u64,
+        ticks: u64,
+        first_seen_ns: &mut Option<u64>,
+    ) -> Result<((u64, u64), u64), NodeError> {
+        for l in leads.iter_mut() {
+            l.inbox.drain(self.me, false)?;
+        }
+        if let Some(p) = plan.as_deref_mut() {
+            p.drain(self.me, false)?;
+        }
+        let target = leads
+            .iter()
+            .filter_map(|l| l.inbox.newest.map(|m| m.tick))
+            .chain(plan.as_deref().and_then(|p| p.newest).map(|m| m.tick))
+            .max();
+        let Some(target) = target.filter(|&k| k >= *next && k < ticks) else { return Ok(((0, 0), 0)) };
+        let now = monotonic_ns();
+        let seen_ns = *first_seen_ns.get_or_insert(now);
+        let complete = leads.iter().all(|l| l.inbox.newest.is_some_and(|m| m.tick >= target))
+            && plan.as_deref().is_none_or(|p| p.newest.is_some_and(|m| m.tick >= target));
+        let all_present =
+            leads.iter().all(|l| l.inbox.newest.is_some()) && plan.as_deref().is_none_or(|p| p.newest.is_some());
+        let _ = self.period_ns;
+        if !(all_present && (complete || now.saturating_sub(seen_ns) >= self.deadline_ns)) {
+            return Ok(((0, 0), 0));
+        }
+        let t = target as f64 * self.period_s;
+        let mut stale = false;
+        let mut h: Option<Header> = None;
+        for l in leads.iter() {
+            let Some(m) = l.inbox.newest else { unreachable!("all present") };
+            if m.tick == target {
+                h.get_or_insert(Header { tick: target, t: m.t, origin_ns: m.origin_ns });
+                scratch[l.dense] = m.jet3();
+            } else {
+                stale = true;
+                scratch[l.dense] = m.jet3().taylor(t - m.t);
+            }
+        }
+        let pm = plan.as_deref().and_then(|p| p.newest);
+        let (alpha, s) = match pm {
+            Some(m) if m.tick == target => (m.alpha().to_vec(), m.s()),
+            Some(m) => {
+                stale = true;
+                let dt = t - m.t;
+                (m.alpha().iter().map(|a| mlcd_common::jet::taylor1(a, dt)).collect(), m.s().taylor(dt))
+            }
+            None => (Vec::new(), Jet3::default()),
+        };
+        if let Some(m) = pm.filter(|m| m.tick == target) {
+            h.get_or_insert(m_header(&m));
+        }
+        let jet = self.bp.compose(self.f, &alpha, &s, scratch);
+        let h = h.unwrap_or(Header { tick: target, t, origin_ns: 0 });
+        let failed = self.out.publish(*next, &h, if stale { flags::STALE_INPUT } else { 0 }, &jet)?;
+        *next = target + 1;
+        *first_seen_ns = None;
+        Ok(((1, u64::from(stale)), failed))
+    }
+}
+
 /// Lockstep wait bound while some source is dead (an orphan paced by acks also polls them at
 /// this rate) (see [`run`]).
 pub const DEGRADED_WAIT: Duration = Duration::from_millis(5);
@@ -469,28 +660,7 @@ pub const DEGRADED_WAIT: Duration = Duration::from_millis(5);
 /// Duration of the reweight glide in prefilter time constants: `T_b = 5/ω`.
 pub const REWEIGHT_GLIDE_BANDWIDTHS: f64 = 5.0;
 
-/// The C⁴ smoothstep `w(τ) = τ⁵(126 − 420τ + 540τ² − 315τ³ + 70τ⁴)` on [0, 1] and its first
-/// four derivatives with respect to t = τ·T (w and w′…w⁗ vanish at both ends but w(1) = 1).
-pub fn glide_weight(t: f64, dur: f64) -> [f64; JET_ORDERS] {
-    let x = (t / dur).clamp(0.0, 1.0);
-    if x >= 1.0 {
-        return [1.0, 0.0, 0.0, 0.0, 0.0];
-    }
-    // p(x) = 126x⁵ − 420x⁶ + 540x⁷ − 315x⁸ + 70x⁹ and its derivatives in x.
-    let c = [(5, 126.0), (6, -420.0), (7, 540.0), (8, -315.0), (9, 70.0)];
-    let mut out = [0.0; JET_ORDERS];
-    for (k, o) in out.iter_mut().enumerate() {
-        let mut v = 0.0;
-        for &(p, a) in &c {
-            if p >= k {
-                let fall: f64 = (0..k).map(|j| (p - j) as f64).product();
-                v += a * fall * x.powi((p - k) as i32);
-            }
-        }
-        *o = v / dur.powi(k as i32);
-    }
-    out
-}
+pub use mlcd_common::faults::glide_weight;
 
 /// The row's jet from its leaders' jets (real or ghost): the exact reference composition when
 /// every leader is live; otherwise by `policy`. Returns the jet and its [`flags`].
@@ -517,22 +687,7 @@ fn compose_row(
         if w.iter().zip(live).all(|(&x, &l)| l || x == 0.0) {
             let b = fault::compose(w, jets);
             let Some((t, dur)) = glide else { return (b, flags::HOLD) };
-            let g = glide_weight(t, dur);
-            if g[0] >= 1.0 {
-                return (b, flags::HOLD);
-            }
-            let binom = |n: usize, k: usize| -> f64 { (0..k).map(|j| (n - j) as f64 / (j + 1) as f64).product() };
-            let mut out = held;
-            for n in 0..JET_ORDERS {
-                for c in 0..3 {
-                    let mut v = 0.0;
-                    for k in 0..=n {
-                        v += binom(n, k) * g[k] * (b.d[n - k][c] - held.d[n - k][c]);
-                    }
-                    out.d[n][c] += v;
-                }
-            }
-            return (out, flags::HOLD);
+            return (mlcd_common::faults::blend(&held, &b, &glide_weight(t, dur)), flags::HOLD);
         }
     }
     (held, flags::HOLD)

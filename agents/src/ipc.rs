@@ -4,10 +4,11 @@
 use crate::spec::{NodeKind, RunSpec};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use mlcd_common::naming::topics;
-use mlcd_common::wire::{control, ControlMsg, JetMsg, PlanMsg};
+use mlcd_common::wire::{control, monotonic_ns, AppliedMsg, ControlMsg, JetMsg, PlanMsg};
 use std::collections::VecDeque;
 use std::fmt::Debug;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -342,23 +343,50 @@ impl<T: Ticked> Inbox<T> {
     }
 }
 
-/// The broker → node control channel.
+/// A fault notice from the broker (`AGENT_DEAD`, `AGENT_ALIVE`, `PLANNER_DEAD`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Notice {
+    /// One of [`control`].
+    pub kind: u32,
+    /// The agent concerned.
+    pub target: u32,
+    /// The tick from which it applies (lockstep: no node has produced it yet).
+    pub tick: u64,
+    /// Its sequence number (answered by [`Control::confirm`]).
+    pub seq: u64,
+    /// When the broker sent it (`CLOCK_MONOTONIC` ns).
+    pub ns: u64,
+}
+
+/// The broker → node control channel, and the node → broker answer to fault notices
+/// (the exact fault harness, issue 10.1: see [`AppliedMsg`]).
 pub struct Control {
     sub: Subscriber<Svc, ControlMsg, ()>,
+    applied: Publisher<Svc, AppliedMsg, ()>,
+    code: u32,
+    /// The highest notice `seq` received.
+    pub seq: u64,
     /// Set when STOP arrived.
     pub stop: bool,
     /// Set when START arrived.
     pub started: bool,
-    /// Fault notices in arrival order: (kind, target, broker's send time ns).
-    pub notices: Vec<(u32, u32, u64)>,
+    /// Fault notices in arrival order.
+    pub notices: Vec<Notice>,
 }
 
 impl Control {
-    /// Opens the control channel. Open it *last*: the broker counts control subscribers to
-    /// know that a node has opened every port. Returns the channel and the listener the
-    /// WaitSet attaches (woken for start, stop and faults).
-    pub fn open(node: &Node<Svc>) -> Result<(Self, Listener<Svc>), NodeError> {
+    /// Opens the control channel and the applied publisher of node `code`
+    /// ([`mlcd_common::wire::node_code`]). Open it *last*: the broker counts control
+    /// subscribers to know that a node has opened every port. Returns the channel and the
+    /// listener the WaitSet attaches (woken for start, stop and faults).
+    pub fn open(node: &Node<Svc>, code: u32) -> Result<(Self, Listener<Svc>), NodeError> {
         let me = node.name().as_str().to_string();
+        let ap = node
+            .service_builder(&topics::applied())
+            .publish_subscribe::<AppliedMsg>()
+            .open()
+            .map_err(ipc_err(&me, "open the applied service"))?;
+        let applied = ap.publisher_builder().create().map_err(ipc_err(&me, "publish applied notices"))?;
         let svc = topics::control();
         let ev = node.service_builder(&svc).event().open().map_err(ipc_err(&me, "open the control event"))?;
         let listener = ev.listener_builder().create().map_err(ipc_err(&me, "listen to control"))?;
@@ -369,7 +397,7 @@ impl Control {
             .map_err(ipc_err(&me, "open the control service"))?;
         let pname = PortName::new(&me).map_err(ipc_err(&me, "name the port"))?;
         let sub = ps.subscriber_builder().name(&pname).create().map_err(ipc_err(&me, "subscribe to control"))?;
-        Ok((Self { sub, stop: false, started: false, notices: Vec::new() }, listener))
+        Ok((Self { sub, applied, code, seq: 0, stop: false, started: false, notices: Vec::new() }, listener))
     }
 
     /// Drains the listener and the messages.
@@ -381,11 +409,20 @@ impl Control {
                 control::START => self.started = true,
                 control::STOP => self.stop = true,
                 control::AGENT_DEAD | control::AGENT_ALIVE | control::PLANNER_DEAD => {
-                    self.notices.push((m.kind, m.target, m.ns))
+                    self.seq = self.seq.max(m.seq);
+                    self.notices.push(Notice { kind: m.kind, target: m.target, tick: m.tick, seq: m.seq, ns: m.ns })
                 }
                 _ => {}
             }
         }
+        Ok(())
+    }
+
+    /// Tells the broker that every notice up to [`seq`](Self::seq) is applied (new rules in
+    /// force, subscriptions opened/closed). Call after acting on [`notices`](Self::notices).
+    pub fn confirm(&self, node: &str) -> Result<(), NodeError> {
+        let m = AppliedMsg { node: self.code, reserved: 0, seq: self.seq, ns: monotonic_ns() };
+        self.applied.send_copy(m).map_err(ipc_err(node, "publish applied"))?;
         Ok(())
     }
 }

@@ -11,6 +11,7 @@ use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc
 use crate::spec::{Clock, NodeKind, RunSpec};
 use iceoryx2::prelude::*;
 use mlcd_common::engine::World;
+use mlcd_common::faults::{blend, glide_weight, Failsafe, FailsafeMode, FaultPolicy, HoldExtrapolator, LandProfile};
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet3;
 use mlcd_common::naming::topics;
@@ -34,10 +35,13 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     if stop.rejoin() {
         return Err(setup("physics cannot rejoin a run: its death ends the world".into()));
     }
-    // Faults (issue 5): a dead agent's vehicle keeps flying its ghost — its last jet brought
-    // smoothly to rest — and stays in the collision checks; a restarted agent's stream is
-    // used again from the first tick it publishes.
+    // Faults (issues 5, 9): a dead agent's vehicle flies its failsafe ([`Wreck`]) and stays
+    // in the collision checks; a restarted agent's stream is used again from the first tick
+    // it publishes, entered by a C⁴ glide from the held state.
     let mut states: Vec<SourceState> = vec![SourceState::default(); n];
+    let failsafe = Failsafe::of(&spec.scenario).map_err(|e| setup(e.to_string()))?;
+    let land = failsafe.mode == FailsafeMode::Land && spec.policy != FaultPolicy::Restart;
+    let mut wreck = Wreck::new(n, failsafe, spec.scenario.planner.smoothing_bandwidth, 1.0 / spec.scenario.planner.rate_hz);
     let mut seen = Seen::default();
     let period_s = 1.0 / spec.scenario.planner.rate_hz;
     let omega = spec.scenario.planner.smoothing_bandwidth;
@@ -51,7 +55,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         tel.publisher_builder().initial_max_slice_len(n).create().map_err(ipc::ipc_err(&me, "publish telemetry"))?;
     let to_broker = ipc::notifier(&node, &topics::broker_wake())?;
     let wake = ipc::listener(&node, &topics::physics_wake())?;
-    let (mut ctl, ctl_listener) = Control::open(&node)?;
+    let (mut ctl, ctl_listener) = Control::open(&node, mlcd_common::wire::node_code(None, true))?;
     let ws = WaitSetBuilder::new().create::<Svc>().map_err(ipc::ipc_err(&me, "create the WaitSet"))?;
     let deadline = Duration::from_nanos(spec.deadline_ns());
     let _g1 = if lockstep { ws.attach_notification(&wake) } else { ws.attach_deadline(&wake, deadline) }
@@ -87,20 +91,29 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         if ctl.stop {
             break if next >= spec.ticks { "done" } else { "stopped" };
         }
-        for (kind, target, _) in std::mem::take(&mut ctl.notices) {
-            let Some(&d) = f.index.get(&target) else { continue };
-            match kind {
+        let noticed = !ctl.notices.is_empty();
+        for notice in std::mem::take(&mut ctl.notices) {
+            let Some(&d) = f.index.get(&notice.target) else { continue };
+            match notice.kind {
                 control::AGENT_DEAD if !states[d].dead => {
                     states[d].dead = true;
                     inputs[d].lenient = true;
-                    seen.push(Some(target), next, "control");
+                    seen.push(Some(notice.target), next, "control");
+                    if land {
+                        // From the tick the notice names on (lockstep: `next`), descend.
+                        wreck.land(d, next, inputs[d].newest.map(|m| m.jet3().pos()[2]));
+                    }
                 }
                 control::AGENT_ALIVE if states[d].dead => {
                     states[d].dead = false;
                     states[d].rejoining = true;
+                    wreck.clear(d);
                 }
                 _ => {}
             }
+        }
+        if noticed {
+            ctl.confirm(&me)?;
         }
         let t0 = monotonic_ns();
         for inbox in inputs.iter_mut() {
@@ -142,8 +155,11 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                 for (i, b) in inputs.iter_mut().enumerate() {
                     if b.front_tick() == Some(next) {
                         let Some(m) = b.queue.pop_front() else { unreachable!("checked above") };
+                        if states[i].rejoining {
+                            wreck.rejoin(i, next, &desired[i]);
+                        }
                         states[i].got_real();
-                        desired[i] = m.jet3();
+                        desired[i] = wreck.glide(i, next, m.jet3());
                         used[i] = (m.tick, m.publish_ns);
                         o = m.origin_ns;
                         t = m.t;
@@ -151,7 +167,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                         let Some(g) = states[i].ghost(b.newest.as_ref(), next, omega, period_s) else {
                             unreachable!("ready checked a sample exists")
                         };
-                        desired[i] = g;
+                        desired[i] = wreck.fly(i, next, g);
                         stale += 1;
                     }
                 }
@@ -183,10 +199,14 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                 for (i, m) in newest.iter().enumerate() {
                     let Some(m) = m else { unreachable!("all present") };
                     if m.tick == next {
+                        if states[i].rejoining {
+                            wreck.rejoin(i, next, &desired[i]);
+                        }
                         states[i].got_real();
-                        desired[i] = m.jet3();
+                        desired[i] = wreck.glide(i, next, m.jet3());
                     } else if states[i].ghosting() {
-                        desired[i] = states[i].ghost(Some(m), next, omega, period_s).unwrap_or(desired[i]);
+                        let g = states[i].ghost(Some(m), next, omega, period_s).unwrap_or(desired[i]);
+                        desired[i] = wreck.fly(i, next, g);
                         stale += 1;
                     } else {
                         desired[i] = m.jet3().taylor(t - m.t);
@@ -259,4 +279,69 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     prof.cpu_ns = ipc::thread_cpu_ns() - cpu0;
     prof.end = end.into();
     Ok(prof)
+}
+
+/// What physics flies for the vehicles of dead and rejoining agents (issue 9): the pure
+/// failsafe rules, per vehicle, in ticks.
+///
+/// - dead, `land`: the ghost (the last jet brought smoothly to rest) plus the C⁴ descent
+///   [`LandProfile`] from the tick of the notice, down to `ground_z`;
+/// - dead, `hover` (or `restart`, until the agent is back): the ghost alone;
+/// - rejoining (restart): a C⁴ glide ([`blend`]) from the held state, continued by the hold
+///   extrapolator, to the agent's jets, over `max(5/ω, 2.46 d / v_g)` for a gap of d metres
+///   at `v_g` = [`REJOIN_SPEED`] — never a jump.
+pub struct Wreck {
+    landing: Vec<Option<(u64, LandProfile)>>,
+    gliding: Vec<Option<(u64, f64, HoldExtrapolator)>>,
+    failsafe: Failsafe,
+    omega: f64,
+    period_s: f64,
+}
+
+/// Peak speed of the rejoin glide toward the formation (m/s).
+pub const REJOIN_SPEED: f64 = 2.0;
+
+impl Wreck {
+    /// For `n` vehicles.
+    pub fn new(n: usize, failsafe: Failsafe, omega: f64, period_s: f64) -> Self {
+        Self { landing: vec![None; n], gliding: (0..n).map(|_| None).collect(), failsafe, omega, period_s }
+    }
+    /// Vehicle `i` lands from tick `k` on, from height `z` (its last jet's; none: no descent).
+    pub fn land(&mut self, i: usize, k: u64, z: Option<f64>) {
+        if let Some(z) = z {
+            self.landing[i] = Some((k, LandProfile::new(z, self.failsafe.ground_z, self.failsafe.land_speed)));
+        }
+    }
+    /// Vehicle `i`'s agent is back: no more descent.
+    pub fn clear(&mut self, i: usize) {
+        self.landing[i] = None;
+    }
+    /// The desired jet of a dead agent's vehicle at tick `k` from its ghost.
+    pub fn fly(&self, i: usize, k: u64, mut ghost: mlcd_common::jet::Jet3) -> mlcd_common::jet::Jet3 {
+        if let Some((k0, p)) = self.landing[i] {
+            p.apply(k.saturating_sub(k0) as f64 * self.period_s, &mut ghost);
+        }
+        ghost
+    }
+    /// The agent of vehicle `i` is back at tick `k`; `held` is what the vehicle flew last.
+    pub fn rejoin(&mut self, i: usize, k: u64, held: &mlcd_common::jet::Jet3) {
+        let h = HoldExtrapolator::new(held, self.omega, self.period_s);
+        self.gliding[i] = Some((k, 0.0, h));
+    }
+    /// The desired jet of vehicle `i` at tick `k` given its agent's jet: the jet itself, or
+    /// during a rejoin glide the blend from the held state.
+    pub fn glide(&mut self, i: usize, k: u64, jet: mlcd_common::jet::Jet3) -> mlcd_common::jet::Jet3 {
+        let Some((k0, dur, h)) = self.gliding[i].as_mut() else { return jet };
+        let held = *h.step();
+        if *dur == 0.0 {
+            let gap = mlcd_common::formation::dist(held.pos(), jet.pos());
+            *dur = (5.0 / self.omega).max(2.46 * gap / REJOIN_SPEED);
+        }
+        let g = glide_weight(k.saturating_sub(*k0) as f64 * self.period_s, *dur);
+        if g[0] >= 1.0 {
+            self.gliding[i] = None;
+            return jet;
+        }
+        blend(&held, &jet, &g)
+    }
 }

@@ -80,7 +80,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         }
         let mut old = old;
         let mut out = Vec::new();
-        for &w in &Topology::live(&f, dead).planner_wakees {
+        for &w in &Topology::for_policy(&f, dead, spec.policy).planner_wakees {
             match old.iter().position(|(d, _)| *d == w) {
                 Some(k) => out.push(old.swap_remove(k)),
                 None => out.push((w, ipc::notifier(&node, &topics::agent_wake(f.ids[w]))?)),
@@ -96,7 +96,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         .map_err(ipc::ipc_err(&me, "open the ack service"))?;
     let ack_sub = acks.subscriber_builder().create().map_err(ipc::ipc_err(&me, "subscribe to acks"))?;
     let wake = ipc::listener(&node, &topics::planner_wake())?;
-    let (mut ctl, ctl_listener) = Control::open(&node)?;
+    let (mut ctl, ctl_listener) = Control::open(&node, mlcd_common::wire::node_code(None, false))?;
     let ws = WaitSetBuilder::new().create::<Svc>().map_err(ipc::ipc_err(&me, "create the WaitSet"))?;
     let _g1 = ws.attach_notification(&wake).map_err(ipc::ipc_err(&me, "attach my listener"))?;
     let _g2 = ws.attach_notification(&ctl_listener).map_err(ipc::ipc_err(&me, "attach the control listener"))?;
@@ -151,10 +151,11 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
             }
         }
         let mut rewired = false;
-        for (kind, target, _) in std::mem::take(&mut ctl.notices) {
-            if let Some(&d) = f.index.get(&target) {
-                let now_dead = kind == control::AGENT_DEAD;
-                if (kind == control::AGENT_DEAD || kind == control::AGENT_ALIVE) && dead[d] != now_dead {
+        let noticed = !ctl.notices.is_empty();
+        for n in std::mem::take(&mut ctl.notices) {
+            if let Some(&d) = f.index.get(&n.target) {
+                let now_dead = n.kind == control::AGENT_DEAD;
+                if (n.kind == control::AGENT_DEAD || n.kind == control::AGENT_ALIVE) && dead[d] != now_dead {
                     dead[d] = now_dead;
                     rewired = true;
                 }
@@ -162,6 +163,9 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         }
         if rewired {
             notify = rewire(&dead, std::mem::take(&mut notify))?;
+        }
+        if noticed {
+            ctl.confirm(&me)?;
         }
         while let Some(a) = ack_sub.receive().map_err(ipc::ipc_err(&me, "receive acks"))? {
             acked = Some(a.payload().tick);

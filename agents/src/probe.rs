@@ -29,7 +29,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         .create()
         .map_err(ipc::ipc_err(&me, "subscribe to the plan"))?;
     let wake = ipc::listener(&node, &topics::probe(0))?;
-    let (mut ctl, ctl_listener) = Control::open(&node)?;
+    let (mut ctl, ctl_listener) = Control::open(&node, u32::MAX)?;
     let ws = WaitSetBuilder::new().create::<Svc>().map_err(ipc::ipc_err(&me, "create the WaitSet"))?;
     let _g1 = ws.attach_notification(&wake).map_err(ipc::ipc_err(&me, "attach my listener"))?;
     let _g2 = ws.attach_notification(&ctl_listener).map_err(ipc::ipc_err(&me, "attach the control listener"))?;

@@ -1,6 +1,7 @@
 //! What every node of a run is told: the run spec (scenario, namespace, clock) and the
 //! wake-up topology derived from the formation.
 
+use mlcd_common::faults::{BypassPlan, FaultPolicy};
 use mlcd_common::formation::Formation;
 use mlcd_common::naming::{RunNamespace, ServiceLimits};
 use mlcd_common::scenario::Scenario;
@@ -171,6 +172,11 @@ pub struct Topology {
     pub physics_wakers: Vec<usize>,
     /// Dense agents the planner notifies: the live primary leaders and the orphans.
     pub planner_wakees: Vec<usize>,
+    /// Dense agent → how many agents may ever subscribe to it (its transitive followers: with
+    /// `bypass`, any descendant may read it once the agents between them died).
+    pub max_readers: Vec<usize>,
+    /// Dense agent → how many agents may ever wake it (its transitive leaders).
+    pub max_wakers: Vec<usize>,
 }
 
 impl Topology {
@@ -222,10 +228,90 @@ impl Topology {
                 }
             }
         }
+        for w in wakers.iter_mut() {
+            w.sort_unstable();
+        }
         let physics_wakers = (0..n).filter(|&j| !dead[j] && live_followers[j] == 0).collect();
         let planner_wakees =
             (0..n).filter(|&j| !dead[j] && (f.alpha_index[j].is_some() || wakers[j].is_empty())).collect();
-        Self { wakers, wakees, followers, physics_wakers, planner_wakees }
+        let (max_readers, max_wakers) = Self::bounds(f);
+        Self { wakers, wakees, followers, physics_wakers, planner_wakees, max_readers, max_wakers }
+    }
+
+    /// The topology under `policy`: [`Topology::bypass`] for `bypass`, else [`Topology::live`].
+    pub fn for_policy(f: &Formation, dead: &[bool], policy: FaultPolicy) -> Self {
+        if policy == FaultPolicy::Bypass {
+            Self::bypass(f, dead)
+        } else {
+            Self::live(f, dead)
+        }
+    }
+
+    /// The topology of the `bypass` policy once the agents flagged in `dead` are gone: every
+    /// live agent reads the sources of its [`BypassPlan`] (its live leaders and the nearest
+    /// live ancestors of its dead ones, perhaps the plan). The same wake-up rule on that read
+    /// graph: among an agent's sources only those that are not an ancestor (in the read
+    /// graph) of another of its sources wake it; an agent that reads only the plan is woken
+    /// by the planner; physics by the live agents nobody reads. With no deaths this is
+    /// exactly [`Topology::new`].
+    pub fn bypass(f: &Formation, dead: &[bool]) -> Self {
+        let n = f.len();
+        let plans: Vec<Option<BypassPlan>> =
+            (0..n).map(|i| (!dead[i]).then(|| BypassPlan::new(f, i, dead))).collect();
+        // Sources precede their readers in dense order (they are ancestors in the β graph).
+        let mut ancestors = vec![vec![false; n]; n];
+        for i in 0..n {
+            let Some(p) = &plans[i] else { continue };
+            for &l in &p.sources {
+                ancestors[i][l] = true;
+                let (head, tail) = ancestors.split_at_mut(i);
+                for (a, &b) in tail[0].iter_mut().zip(&head[l]) {
+                    *a |= b;
+                }
+            }
+        }
+        let mut wakers = vec![Vec::new(); n];
+        let mut wakees = vec![Vec::new(); n];
+        let mut read = vec![false; n];
+        for i in 0..n {
+            let Some(p) = &plans[i] else { continue };
+            for &l in &p.sources {
+                read[l] = true;
+                if !p.sources.iter().any(|&m| m != l && ancestors[m][l]) {
+                    wakers[i].push(l);
+                    wakees[l].push(i);
+                }
+            }
+        }
+        let mut followers = vec![Vec::new(); n];
+        for (i, row) in f.rows.iter().enumerate() {
+            for &l in &row.leaders {
+                followers[l].push(i);
+            }
+        }
+        let physics_wakers = (0..n).filter(|&j| !dead[j] && !read[j]).collect();
+        let planner_wakees =
+            (0..n).filter(|&j| !dead[j] && (f.alpha_index[j].is_some() || wakers[j].is_empty())).collect();
+        let (max_readers, max_wakers) = Self::bounds(f);
+        Self { wakers, wakees, followers, physics_wakers, planner_wakees, max_readers, max_wakers }
+    }
+
+    /// Transitive followers and transitive leaders of every agent (service sizing).
+    fn bounds(f: &Formation) -> (Vec<usize>, Vec<usize>) {
+        let n = f.len();
+        let mut anc = vec![vec![false; n]; n];
+        for i in 0..n {
+            for &l in &f.rows[i].leaders {
+                anc[i][l] = true;
+                let (head, tail) = anc.split_at_mut(i);
+                for (a, &b) in tail[0].iter_mut().zip(&head[l]) {
+                    *a |= b;
+                }
+            }
+        }
+        let readers = (0..n).map(|j| (0..n).filter(|&i| anc[i][j]).count()).collect();
+        let wakers = (0..n).map(|i| anc[i].iter().filter(|&&x| x).count()).collect();
+        (readers, wakers)
     }
 
     /// The most subscribers any agent's desired-jet service has (followers + physics).
@@ -281,6 +367,39 @@ mod tests {
             assert!(!t.planner_wakees.contains(&idx(d)));
         }
         assert_eq!(Topology::live(&f, &vec![false; f.len()]), Topology::new(&f));
+    }
+
+    #[test]
+    fn bypass_topology_wakes_from_the_new_sources_and_equals_the_plain_one_without_deaths() {
+        let (_, f) = mlcd_common::scenario::load(None).unwrap();
+        let idx = |id: u32| f.index[&id];
+        assert_eq!(Topology::bypass(&f, &vec![false; f.len()]), Topology::new(&f));
+        // Interior leader 9 dead: its followers read 9's leaders too; the last of those in
+        // the read graph wakes them (no primary leader is an ancestor of another).
+        let mut dead = vec![false; f.len()];
+        dead[idx(9)] = true;
+        let t = Topology::bypass(&f, &dead);
+        let p = BypassPlan::new(&f, idx(23), &dead);
+        let mut w = t.wakers[idx(23)].clone();
+        w.sort();
+        assert_eq!(w, p.sources, "every source of 23 is a primary leader: all wake it");
+        assert!(t.wakees[idx(9)].is_empty() && !t.physics_wakers.contains(&idx(9)));
+        // Primary leader 2 dead as well: followers of 9 read the plan, but live primary
+        // leaders still complete their inputs, so the planner does not wake them.
+        dead[idx(2)] = true;
+        let t = Topology::bypass(&f, &dead);
+        assert!(!t.planner_wakees.contains(&idx(23)));
+        // Every source of a live agent is live and wakes it or is an ancestor of a waker.
+        for i in (0..f.len()).filter(|&i| !dead[i]) {
+            for &s in &BypassPlan::new(&f, i, &dead).sources {
+                assert!(!dead[s]);
+            }
+            for &w in &t.wakers[i] {
+                assert!(t.wakees[w].contains(&i));
+            }
+        }
+        // The core leader may be read by every agent below it.
+        assert_eq!(t.max_readers[f.primary[f.n_pl() - 1]], f.len() - f.n_pl());
     }
 
     #[test]

@@ -367,6 +367,11 @@ fn fly(
     let mut fleet = Fleet::start(opts.mode, spec, spec_file, &out.join("logs"), &kinds).map_err(CliError::failed)?;
     let expected = kinds.len();
     let mut sup = Supervisor::new(f, opts.faults.policy, opts.faults.kills.clone(), expected);
+    if spec.clock == Clock::Lockstep {
+        sup.exact = Some(sc.planner.rate_hz); // kills take effect at exactly their tick
+    }
+    let mut applied = crate::launch::notice::Applied::default();
+    let mut acked_sent: Option<u64> = None;
     let mut last_plan: Option<PlanMsg> = None;
     let mut held: Option<PlanMsg> = None;
     let start_ns;
@@ -575,12 +580,28 @@ fn fly(
             }
             // lockstep: the clock pauses while a restarted node joins (acks are held back), so it
             // rejoins at the current tick.
+            // Exact faults: acks are also held while a kill is due or a notice is not applied
+            // everywhere (`launch::notice`).
             if let Some(k) = unacked.filter(|_| !sup.restarting()) {
-                unacked = None;
-                svc.ack_pub
-                    .send_copy(AckMsg { tick: k, ns: monotonic_ns() })
-                    .map_err(|e| CliError::failed(anyhow!("send ack: {e:?}")))?;
-                svc.planner_notify.notify().map_err(|e| CliError::failed(anyhow!("notify planner: {e:?}")))?;
+                let bound = match crate::launch::notice::ack_bound(f, &sup, &mut applied, &svc, spec.window) {
+                    Ok(b) => b,
+                    Err(e) => {
+                        failure = Some(e);
+                        break;
+                    }
+                };
+                if let Some(a) = bound.map(|b| k.min(b)).filter(|&a| acked_sent.is_none_or(|s| a > s)) {
+                    if a == k {
+                        unacked = None;
+                    }
+                    acked_sent = Some(a);
+                    svc.ack_pub
+                        .send_copy(AckMsg { tick: a, ns: monotonic_ns() })
+                        .map_err(|e| CliError::failed(anyhow!("send ack: {e:?}")))?;
+                    svc.planner_notify.notify().map_err(|e| CliError::failed(anyhow!("notify planner: {e:?}")))?;
+                } else if bound.is_some_and(|b| b >= k) {
+                    unacked = None;
+                }
             }
             if let Some(b) = &bar {
                 b.set_position(recorded);

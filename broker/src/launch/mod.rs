@@ -18,5 +18,6 @@
 
 pub mod namespace;
 pub mod nodes;
+pub mod notice;
 pub mod services;
 pub mod supervise;

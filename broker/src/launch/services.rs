@@ -12,7 +12,7 @@ use mlcd_agents::{NodeKind, RunSpec, Topology};
 use mlcd_common::formation::Formation;
 use mlcd_common::naming::{topics, ServiceLimits};
 use mlcd_common::scenario::Scenario;
-use mlcd_common::wire::{AckMsg, ControlMsg, JetMsg, PlanMsg, TelemetryHeader, VehicleWire};
+use mlcd_common::wire::{AckMsg, AppliedMsg, ControlMsg, JetMsg, PlanMsg, TelemetryHeader, VehicleWire};
 
 /// Spare subscribers/notifiers/listeners per service: room for a restarted node (issue 5)
 /// and for introspection tools, at no cost (sparse shared memory).
@@ -64,6 +64,10 @@ pub struct Services {
     pub ack: publish_subscribe::PortFactory<Svc, AckMsg, ()>,
     /// Control messages.
     pub control: publish_subscribe::PortFactory<Svc, ControlMsg, ()>,
+    /// Fault notices applied (node → broker).
+    pub applied: publish_subscribe::PortFactory<Svc, AppliedMsg, ()>,
+    /// Broker: applied-notice subscriber.
+    pub applied_sub: Subscriber<Svc, AppliedMsg, ()>,
     /// Other events: planner, physics, broker wake-ups and control.
     pub events: Vec<event::PortFactory<Svc>>,
     /// Broker: plan subscriber.
@@ -93,7 +97,9 @@ impl Services {
         let mut agent_wake = Vec::with_capacity(n);
         for i in 0..n {
             let id = f.ids[i];
-            let subs = topo.followers[i].len() + 1 + SPARE;
+            // Followers + physics, and (bypass, issue 9) any descendant that may read it once
+            // the agents between them died.
+            let subs = topo.followers[i].len().max(topo.max_readers[i]) + 1 + SPARE;
             desired.push(
                 node.service_builder(&topics::desired(id))
                     .publish_subscribe::<JetMsg>()
@@ -106,7 +112,8 @@ impl Services {
                     .create()
                     .map_err(err(format_args!("create service {}", topics::desired(id).as_str())))?,
             );
-            let notifiers = topo.wakers[i].len().max(1) + SPARE;
+            // Its wakers, or (bypass) any of its ancestors, and the planner.
+            let notifiers = topo.wakers[i].len().max(topo.max_wakers[i] + 1) + SPARE;
             agent_wake.push(
                 node.service_builder(&topics::agent_wake(id))
                     .event()
@@ -122,8 +129,9 @@ impl Services {
             .service_builder(&topics::plan())
             .publish_subscribe::<PlanMsg>()
             .max_publishers(1 + SPARE)
-            .max_subscribers(f.n_pl() + 1 + SPARE)
-            .max_nodes(f.n_pl() + 3 + SPARE)
+            // The primary leaders and the broker, and (bypass) every agent below a dead one.
+            .max_subscribers(n + 1 + SPARE)
+            .max_nodes(n + 3 + SPARE)
             .subscriber_max_buffer_size(l.buffer.max(TELEMETRY_BUFFER))
             .subscriber_max_borrowed_samples(2)
             .create()
@@ -158,6 +166,18 @@ impl Services {
             .subscriber_max_buffer_size(l.buffer)
             .create()
             .map_err(err("create the control service"))?;
+        // Node → broker: fault notices applied (issue 10.1). Every node publishes (restarted
+        // ones again), the broker alone subscribes.
+        let applied = node
+            .service_builder(&topics::applied())
+            .publish_subscribe::<AppliedMsg>()
+            .max_publishers(2 * (n + 2) + SPARE)
+            .max_subscribers(1 + SPARE)
+            .max_nodes(2 * (n + 2) + 1 + SPARE)
+            .subscriber_max_buffer_size(4 * (n + 2))
+            .history_size(0)
+            .create()
+            .map_err(err("create the applied service"))?;
         let mut events_v = Vec::new();
         let mk = |name: ServiceName, listeners: usize, notifiers: usize| {
             node.service_builder(&name)
@@ -171,7 +191,8 @@ impl Services {
         };
         let control_ev = mk(topics::control(), n + 2 + SPARE, 1 + SPARE)?;
         let planner_wake = mk(topics::planner_wake(), 1 + SPARE, 1 + SPARE)?;
-        let physics_wake = mk(topics::physics_wake(), 1 + SPARE, topo.physics_wakers.len() + SPARE)?;
+        // Leaves ring physics; after deaths (bypass) any agent may be a leaf.
+        let physics_wake = mk(topics::physics_wake(), 1 + SPARE, n + SPARE)?;
         let broker_wake = mk(topics::broker_wake(), 1 + SPARE, n + 2 + SPARE)?;
         if spec.probe {
             events_v.push(mk(topics::probe(0), 1 + SPARE, 1 + SPARE)?);
@@ -191,6 +212,12 @@ impl Services {
             .create()
             .map_err(err("subscribe to telemetry"))?;
         let ack_pub = ack.publisher_builder().create().map_err(err("publish acks"))?;
+        let applied_sub = applied
+            .subscriber_builder()
+            .name(&me)
+            .buffer_size(4 * (n + 2))
+            .create()
+            .map_err(err("subscribe to applied notices"))?;
         let planner_notify = planner_wake.notifier_builder().create().map_err(err("notify the planner"))?;
         let control_pub = control.publisher_builder().create().map_err(err("publish control"))?;
         let control_notify = control_ev.notifier_builder().create().map_err(err("notify control"))?;
@@ -203,6 +230,8 @@ impl Services {
             telemetry,
             ack,
             control,
+            applied,
+            applied_sub,
             events: events_v,
             plan_sub,
             telemetry_sub,

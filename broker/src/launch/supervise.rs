@@ -117,6 +117,11 @@ pub struct Supervisor {
     /// The planner is dead and not yet replaced (realtime: the broker holds α like the leaders).
     pub planner_down: bool,
     followers: Vec<Vec<usize>>,
+    /// The exact fault harness (issue 10.1, [`super::notice`]): in lockstep, the planner
+    /// rate; a kill at T then takes effect at the first tick k with t_k ≥ T.
+    pub exact: Option<f64>,
+    /// The sequence number of the last fault notice sent.
+    pub notice_seq: u64,
 }
 
 impl Supervisor {
@@ -135,6 +140,8 @@ impl Supervisor {
             world_ended: false,
             planner_down: false,
             followers: topo.followers,
+            exact: None,
+            notice_seq: 0,
         }
     }
 
@@ -167,8 +174,21 @@ impl Supervisor {
         tick: u64,
         t: f64,
     ) -> Result<(), String> {
-        while self.next_kill < self.kills.len() && self.kills[self.next_kill].at <= t + 1e-9 {
+        // Exact (lockstep): a kill of effective tick k goes once tick k − 1 is recorded, the
+        // acks having been held so that nothing of tick k exists yet (`notice::ack_bound`).
+        let due = |at: f64| match self.exact {
+            Some(rate) => super::notice::effective_tick(at, rate) <= tick + 1,
+            None => at <= t + 1e-9,
+        };
+        while self.next_kill < self.kills.len() && due(self.kills[self.next_kill].at) {
             let k = self.kills[self.next_kill];
+            let (tick, t) = match self.exact {
+                Some(rate) => {
+                    let k = super::notice::effective_tick(k.at, rate).max(tick + 1);
+                    (k, k as f64 / rate)
+                }
+                None => (tick, t),
+            };
             self.next_kill += 1;
             let target = match (k.agent, k.physics) {
                 (Some(id), _) => NodeKind::Agent(id),
@@ -265,7 +285,9 @@ impl Supervisor {
                 NodeKind::Agent(id) => (control::AGENT_DEAD, id),
                 _ => (control::PLANNER_DEAD, 0),
             };
-            svc.send_control(ControlMsg { kind, target: id, tick, ns: t1, seq: 0 }).map_err(|e| e.to_string())?;
+            self.notice_seq += 1;
+            let seq = self.notice_seq;
+            svc.send_control(ControlMsg { kind, target: id, tick, ns: t1, seq }).map_err(|e| e.to_string())?;
             r.notice_ns = Some(monotonic_ns());
             let t2 = monotonic_ns();
             cleanup(fleet);
@@ -311,16 +333,26 @@ impl Supervisor {
                     if let Some(&d) = f.index.get(&id) {
                         self.dead[d] = false;
                     }
-                    svc.send_control(ControlMsg { kind: control::AGENT_ALIVE, target: id, tick, ns: now, seq: 0 })
+                    self.notice_seq += 1;
+                    let seq = self.notice_seq;
+                    svc.send_control(ControlMsg { kind: control::AGENT_ALIVE, target: id, tick, ns: now, seq })
                         .map_err(|e| e.to_string())?;
                 }
             }
             for (d, _) in self.dead.iter().enumerate().filter(|(_, x)| **x) {
-                svc.send_control(ControlMsg { kind: control::AGENT_DEAD, target: f.ids[d], tick, ns: now, seq: 0 })
+                self.notice_seq += 1;
+                let seq = self.notice_seq;
+                svc.send_control(ControlMsg { kind: control::AGENT_DEAD, target: f.ids[d], tick, ns: now, seq })
                     .map_err(|e| e.to_string())?;
             }
         }
         Ok(())
+    }
+
+    /// The effective tick of the next kill not yet injected (exact harness only).
+    pub fn next_kill_tick(&self) -> Option<u64> {
+        let rate = self.exact?;
+        self.kills.get(self.next_kill).map(|k| super::notice::effective_tick(k.at, rate))
     }
 
     /// Whether a replacement is starting (lockstep holds its clock meanwhile).
