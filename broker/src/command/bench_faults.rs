@@ -7,6 +7,12 @@
 //! that moment, over every fault and every affected node, is summarised as p50/p99/max,
 //! next to the broker's own detection (`waitpid` + iceoryx2 `Node::list`; thread mode: the
 //! kill switch) and the restart times. Prints a table and writes `bench-faults.json`.
+//!
+//! `--sweep` (issue 9): instead, one `mlcd run` per case (lockstep by default), at most two
+//! at a time (child processes): every agent killed in turn at t = 10 s, or with `--random K`
+//! the seeds 1…`--seeds` of `random:K@10`, or with `--chaos R` the seeds 1…`--seeds` of chaos
+//! at rate R. Prints a table — case, role, exit code, collisions, min distance, max tracking
+//! error of the live agents — and writes `bench-faults-sweep.json`.
 
 use crate::error::{CliError, CmdResult};
 use crate::launch::nodes::Mode;
@@ -24,9 +30,30 @@ pub struct BenchFaultsArgs {
     /// The scenario.
     #[command(flatten)]
     pub scenario: crate::cli::ScenarioArgs,
-    /// Simulated (= wall) seconds of the run.
-    #[arg(long, default_value_t = 20.0)]
-    pub duration: f64,
+    /// Simulated (= wall) seconds of the run (default 20; `--sweep`: the scenario's).
+    #[arg(long)]
+    pub duration: Option<f64>,
+    /// Sweep: one run per case (see the module docs) instead of the latency bench.
+    #[arg(long)]
+    pub sweep: bool,
+    /// Sweep: the fault policy (default: the scenario's, else bypass).
+    #[arg(long, value_name = "POLICY")]
+    pub policy: Option<String>,
+    /// Sweep: `random:K@10` over seeds instead of every agent in turn.
+    #[arg(long, value_name = "K")]
+    pub random: Option<u32>,
+    /// Sweep: chaos at this many kills per second over seeds instead of every agent in turn.
+    #[arg(long, value_name = "RATE")]
+    pub chaos: Option<f64>,
+    /// Sweep: how many seeds (1…N) for `--random` / `--chaos`.
+    #[arg(long, default_value_t = 30)]
+    pub seeds: u64,
+    /// Sweep: lockstep (default) or realtime.
+    #[arg(long, value_enum, default_value = "lockstep")]
+    pub clock: crate::cli::ClockArg,
+    /// Sweep: runs at once (1 or 2).
+    #[arg(long, default_value_t = 2)]
+    pub jobs: usize,
     /// Number of kills, evenly spaced over the run.
     #[arg(long, default_value_t = 10)]
     pub kills: u32,
@@ -55,7 +82,11 @@ fn quantiles(mut v: Vec<f64>) -> Value {
 
 /// Runs the benchmark.
 pub fn run(a: &BenchFaultsArgs) -> CmdResult {
-    let (mut sc, f) = super::load_scenario(&a.scenario, Some(a.duration))?;
+    if a.sweep {
+        return sweep(a);
+    }
+    let duration = a.duration.unwrap_or(20.0);
+    let (mut sc, f) = super::load_scenario(&a.scenario, Some(duration))?;
     if let Some(r) = a.rate {
         if !(r.is_finite() && r > 0.0) {
             return Err(CliError::bad(anyhow!("--rate must be a positive number of Hz, got {r}")));
@@ -73,10 +104,10 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
     let specs: Vec<KillSpec> = (1..=a.kills)
         .map(|i| KillSpec {
             target: mlcd_common::faults::KillTarget::Random(1),
-            at: a.duration * i as f64 / (a.kills + 1) as f64,
+            at: duration * i as f64 / (a.kills + 1) as f64,
         })
         .collect();
-    let kills = mlcd_common::faults::schedule(&specs, None, a.seed, a.duration, &f.ids)
+    let kills = mlcd_common::faults::schedule(&specs, None, a.seed, duration, &f.ids)
         .map_err(|e| CliError::bad(anyhow!("faults: {e}")))?;
     let mode = match a.mode {
         crate::cli::ModeArg::Process => Mode::Process,
@@ -98,7 +129,7 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         f.len(),
         mode.name(),
         sc.planner.rate_hz,
-        a.duration,
+        duration,
         a.kills
     );
     let o = super::run::run_swarm(&sc, &f, &opts)?;
@@ -127,7 +158,7 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         "mode": mode.name(),
         "agents": f.len(),
         "rate_hz": sc.planner.rate_hz,
-        "duration_s": a.duration,
+        "duration_s": duration,
         "kills": faults.len(),
         "undetected": undetected,
         "detection_latency_ms": quantiles(per_node),
@@ -159,4 +190,159 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
     row("restarted agent rejoined", &report["rejoin_ms"]);
     println!("  undetected faults: {undetected}; collisions: {}", report["collisions"]);
     Ok(crate::exit_codes::SUCCESS)
+}
+
+/// One sweep case: what `mlcd run` gets and how the table names it.
+struct Case {
+    name: String,
+    role: String,
+    args: Vec<String>,
+}
+
+/// `mlcd bench faults --sweep`.
+fn sweep(a: &BenchFaultsArgs) -> CmdResult {
+    let (sc, f) = super::load_scenario(&a.scenario, a.duration)?;
+    let duration = sc.scenario.duration;
+    if let Some(p) = &a.policy {
+        FaultPolicy::parse(p).map_err(|e| CliError::bad(anyhow!("--policy: {e}")))?;
+    }
+    if !(1..=2).contains(&a.jobs) {
+        return Err(CliError::bad(anyhow!("--jobs must be 1 or 2 (the machine is shared), got {}", a.jobs)));
+    }
+    if duration <= 10.0 {
+        return Err(CliError::bad(anyhow!("--duration must be above 10 s: the sweep kills at t = 10 s")));
+    }
+    if let Some(r) = a.chaos {
+        if !(r.is_finite() && r > 0.0) {
+            return Err(CliError::bad(anyhow!("--chaos must be a positive number of kills per second, got {r}")));
+        }
+    }
+    super::create_out_dir(&a.out)?;
+    let role = |i: usize| match (f.alpha_index[i], f.layer[i]) {
+        (Some(l), _) if l + 1 == f.n_pl() => "core leader".to_string(),
+        (Some(_), _) => "boundary leader".to_string(),
+        (None, l) if l < f.n_layers => format!("interior leader (layer {l})"),
+        (None, l) => format!("follower (layer {l})"),
+    };
+    let mut cases = Vec::new();
+    if let Some(k) = a.random {
+        for seed in 1..=a.seeds {
+            let args = vec!["--kill".into(), format!("random:{k}@10"), "--seed".into(), seed.to_string()];
+            cases.push(Case { name: format!("random:{k}@10 seed {seed}"), role: "-".into(), args });
+        }
+    } else if let Some(r) = a.chaos {
+        for seed in 1..=a.seeds {
+            let args = vec!["--chaos".into(), r.to_string(), "--seed".into(), seed.to_string()];
+            cases.push(Case { name: format!("chaos {r} seed {seed}"), role: "-".into(), args });
+        }
+    } else {
+        for (i, &id) in f.ids.iter().enumerate() {
+            cases.push(Case { name: id.to_string(), role: role(i), args: vec!["--kill".into(), format!("{id}@10")] });
+        }
+    }
+    let exe = std::env::current_exe().map_err(|e| CliError::failed(anyhow!("find the mlcd executable: {e}")))?;
+    let mut common: Vec<String> = vec!["run".into()];
+    if let Some(p) = &a.scenario.scenario {
+        common.push(p.display().to_string());
+    }
+    common.extend(["--duration".into(), duration.to_string(), "--no-figures".into()]);
+    let mode = if a.mode == crate::cli::ModeArg::Thread { "thread" } else { "process" };
+    let clock = if a.clock == crate::cli::ClockArg::Realtime { "realtime" } else { "lockstep" };
+    common.extend(["--mode".into(), mode.into(), "--clock".into(), clock.into()]);
+    if let Some(p) = &a.policy {
+        common.extend(["--policy".into(), p.clone()]);
+    }
+    let policy = a.policy.as_deref().or(sc.faults.policy.as_deref()).unwrap_or(FaultPolicy::default().name());
+    eprintln!(
+        "mlcd bench faults --sweep: {} runs of {duration} s ({mode}, {clock}), {} at a time, policy {policy}",
+        cases.len(),
+        a.jobs
+    );
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results = std::sync::Mutex::new(vec![Value::Null; cases.len()]);
+    std::thread::scope(|s| {
+        for _ in 0..a.jobs {
+            s.spawn(|| loop {
+                let n = next.fetch_add(1, std::sync::atomic::Ordering::SeqCst);
+                let Some(c) = cases.get(n) else { break };
+                let dir = a.out.join(format!("case-{n:03}"));
+                let _ = std::fs::remove_dir_all(&dir);
+                let t0 = std::time::Instant::now();
+                let status = std::process::Command::new(&exe)
+                    .args(&common)
+                    .args(&c.args)
+                    .arg("--out")
+                    .arg(&dir)
+                    .stdout(std::process::Stdio::null())
+                    .stderr(std::process::Stdio::null())
+                    .status();
+                let code = status.ok().and_then(|s| s.code()).unwrap_or(-1);
+                let v = row_of(&dir, &f, code, t0.elapsed().as_secs_f64());
+                eprintln!("  {:<24} exit {code}, collisions {}", c.name, v["collisions"]);
+                if let Ok(mut r) = results.lock() {
+                    r[n] = v;
+                }
+            });
+        }
+    });
+    let results = results.into_inner().unwrap_or_default();
+    println!(
+        "{:<24} {:<26} {:>4} {:>10} {:>12} {:>16}",
+        "case", "role", "exit", "collisions", "min dist (m)", "max err live (m)"
+    );
+    let (mut ok, mut clean) = (0, 0);
+    for (c, r) in cases.iter().zip(&results) {
+        let num = |k: &str, p: usize| r[k].as_f64().map(|x| format!("{x:.p$}")).unwrap_or_else(|| "-".into());
+        println!(
+            "{:<24} {:<26} {:>4} {:>10} {:>12} {:>16}",
+            c.name,
+            c.role,
+            r["exit"],
+            r["collisions"],
+            num("min_distance", 4),
+            num("max_err_live", 6)
+        );
+        ok += usize::from(r["exit"].as_i64() == Some(0));
+        clean += usize::from(r["collisions"].as_u64() == Some(0));
+    }
+    println!("{ok} of {} runs exit 0; {clean} of {} with 0 collisions", cases.len(), cases.len());
+    let report = json!({
+        "scenario": sc.scenario.name,
+        "duration_s": duration,
+        "mode": mode,
+        "clock": clock,
+        "policy": policy,
+        "cases": cases.iter().zip(&results).map(|(c, r)| json!({"case": c.name, "role": c.role, "result": r})).collect::<Vec<_>>(),
+        "exit_0": ok,
+        "collision_free": clean,
+        "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+    });
+    write_atomic(&a.out, "bench-faults-sweep.json", &serde_json::to_string_pretty(&report).unwrap_or_default())
+        .map_err(|e| CliError::failed(anyhow!("write bench-faults-sweep.json: {e}")))?;
+    Ok(if ok == cases.len() && clean == cases.len() { crate::exit_codes::SUCCESS } else { crate::exit_codes::RUN_FAILED })
+}
+
+/// A sweep row from a run directory: exit code, collisions, min distance and the largest
+/// tracking error of the agents no fault killed.
+fn row_of(dir: &std::path::Path, f: &mlcd_common::formation::Formation, code: i32, wall_s: f64) -> Value {
+    let s: Value = std::fs::read_to_string(dir.join("summary.json"))
+        .ok()
+        .and_then(|t| serde_json::from_str(&t).ok())
+        .unwrap_or(Value::Null);
+    let dead: Vec<u64> = s["faults"].as_array().into_iter().flatten().filter_map(|x| x["target"].as_u64()).collect();
+    let per = &s["tracking_error"]["per_agent_max"];
+    let max_live = f
+        .ids
+        .iter()
+        .filter(|id| !dead.contains(&u64::from(**id)))
+        .filter_map(|id| per[id.to_string()].as_f64())
+        .fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x))));
+    json!({
+        "exit": code,
+        "collisions": s["collisions"],
+        "min_distance": s["min_distance"],
+        "max_err_live": max_live,
+        "killed": dead,
+        "wall_s": wall_s,
+    })
 }
