@@ -1,0 +1,203 @@
+//! The team survives faults (issue 9) and lockstep fault runs are exact (issue 10.1), with
+//! real SIGKILL (process mode) and the kill switch (thread mode), on the paper scenario over
+//! 200 s (the formation passes the points where agents died):
+//!
+//! - default policy `bypass` and failsafe `land`: 0 collisions;
+//! - every live agent's rows of agents.csv (desired position, position, error, rotors,
+//!   thrust — written at every tick, `--log-hz 10`) equal the fault-free run's: the followers
+//!   of a dead leader recompute its jet exactly, so nothing downstream changes;
+//! - the dead agent's vehicle lands (its last row is at the ground, below the formation);
+//! - every death is detected and recorded at the tick its kill names;
+//! - nothing is left in /dev/shm or the namespace directory, no node process survives;
+//! - two identical fault runs give byte-identical CSVs (process and thread mode alike).
+//!
+//! The bit-for-bit identity of the composition itself is proven without processes by
+//! `mlcd_common::faults::bypass` unit tests.
+
+use mlcd_tests::swarm::{self, entries, shm_files};
+use mlcd_tests::{code, json, stderr, tempdir};
+use serde_json::Value;
+use std::collections::{BTreeMap, BTreeSet};
+use std::path::{Path, PathBuf};
+use std::process::Output;
+use std::sync::OnceLock;
+use std::time::{Duration, Instant};
+
+const GUARD: Duration = Duration::from_secs(300);
+const DURATION: &str = "200";
+
+fn run(ipc: &Path, out: &Path, duration: &str, extra: &[&str]) -> (Output, Value) {
+    let mut args = vec!["run", "--duration", duration, "--log-hz", "10", "--out", out.to_str().unwrap(), "--no-figures"];
+    args.extend_from_slice(extra);
+    let mut child = swarm::command(ipc, &args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("mlcd starts");
+    let t0 = Instant::now();
+    while child.try_wait().expect("waitable").is_none() {
+        if t0.elapsed() > GUARD {
+            let _ = child.kill();
+            panic!("deadlock guard: mlcd run {extra:?} did not end within {GUARD:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let o = child.wait_with_output().expect("output");
+    let s = json(out, "summary.json");
+    (o, s)
+}
+
+/// agents.csv rows by agent id (the header dropped).
+fn rows(out: &Path) -> BTreeMap<u32, Vec<String>> {
+    let text = std::fs::read_to_string(out.join("agents.csv")).expect("agents.csv");
+    let mut m: BTreeMap<u32, Vec<String>> = BTreeMap::new();
+    for line in text.lines().skip(1) {
+        let id: u32 = line.split(',').nth(1).and_then(|x| x.parse().ok()).expect("agent column");
+        m.entry(id).or_default().push(line.to_string());
+    }
+    m
+}
+
+/// The fault-free run, once per test binary.
+fn baseline() -> &'static (BTreeMap<u32, Vec<String>>, Value) {
+    static BASE: OnceLock<(BTreeMap<u32, Vec<String>>, Value)> = OnceLock::new();
+    BASE.get_or_init(|| {
+        let (ipc, out) = (tempdir(), tempdir());
+        let (o, s) = run(ipc.path(), out.path(), DURATION, &[]);
+        assert_eq!(code(&o), 0, "{}", stderr(&o));
+        (rows(out.path()), s)
+    })
+}
+
+fn assert_no_orphans(run_id: &str) {
+    let mut left = Vec::new();
+    for e in std::fs::read_dir("/proc").unwrap().flatten() {
+        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else { continue };
+        if swarm::cmdline(pid).iter().any(|a| a.contains(run_id)) && swarm::alive(pid) {
+            left.push(pid);
+        }
+    }
+    assert!(left.is_empty(), "node processes of run {run_id} survived: {left:?}");
+}
+
+/// Runs the kills and checks every invariant of the module docs; returns the dead agents.
+fn survives(mode: &str, kills: &[&str]) -> BTreeSet<u32> {
+    let (base_rows, base) = baseline();
+    let (ipc, out) = (tempdir(), tempdir());
+    let mut args = vec!["--mode", mode];
+    for k in kills {
+        args.extend(["--kill", k]);
+    }
+    if kills.iter().any(|k| k.starts_with("random")) {
+        args.extend(["--seed", "7"]);
+    }
+    let (o, s) = run(ipc.path(), out.path(), DURATION, &args);
+    assert_eq!(code(&o), 0, "the run must survive its faults:\n{}", stderr(&o));
+    assert_eq!(s["runtime"]["complete"], true, "{}", s["runtime"]);
+    assert_eq!(s["runtime"]["fault_policy"], "bypass");
+    assert_eq!(s["ticks"], base["ticks"]);
+    assert_eq!(s["collisions"], 0, "collision after {kills:?}: min distance {}", s["min_distance"]);
+    let faults = s["faults"].as_array().expect("faults");
+    let dead: BTreeSet<u32> = faults.iter().map(|f| f["target"].as_u64().expect("an agent") as u32).collect();
+    assert!(!dead.is_empty());
+    for f in faults {
+        assert_eq!(f["kind"], "kill");
+        assert_eq!(f["policy"], "bypass");
+        // Exact: the kill at t = 10 s takes effect at tick 100 (10 Hz).
+        assert_eq!(f["injected_tick"], 100, "{f:#}");
+        assert!(f["broker"]["detected_latency_ms"].as_f64().unwrap() > 0.0, "{f:#}");
+        let det = f["detected_at"].as_array().unwrap();
+        assert!(det.iter().any(|d| d["node"] == "physics"), "physics must act on every death: {f:#}");
+        for d in det {
+            assert_eq!(d["tick"], 100, "every node switches at the notice's tick: {d}");
+        }
+    }
+    // Live agents: the very rows of the fault-free run.
+    let now = rows(out.path());
+    assert_eq!(now.len(), base_rows.len());
+    for (id, r) in &now {
+        if dead.contains(id) {
+            // The wreck landed: below every live vehicle at the end.
+            let z = |line: &str| line.split(',').nth(8).and_then(|x| x.parse::<f64>().ok()).unwrap();
+            let last = z(r.last().unwrap());
+            let lowest_live = now.iter().filter(|(i, _)| !dead.contains(i)).map(|(_, v)| z(v.last().unwrap()));
+            assert!(lowest_live.into_iter().all(|zl| last < zl), "agent {id} did not land (z = {last})");
+            continue;
+        }
+        assert_eq!(r.len(), base_rows[id].len());
+        for (a, b) in r.iter().zip(&base_rows[id]) {
+            assert_eq!(a, b, "live agent {id} differs from the fault-free run after {kills:?}");
+        }
+    }
+    let id = swarm::run_id(out.path());
+    assert!(!id.is_empty());
+    assert_eq!(entries(ipc.path()), Vec::<String>::new(), "namespace files left");
+    assert_eq!(shm_files(&id), Vec::<PathBuf>::new(), "shared memory of run {id} left in /dev/shm");
+    assert_no_orphans(&id);
+    dead
+}
+
+#[test]
+fn a_dead_boundary_leader_is_bypassed_exactly() {
+    assert_eq!(survives("process", &["1@10"]), [1].into());
+}
+
+#[test]
+fn the_dead_core_leader_is_bypassed_exactly_in_thread_mode() {
+    assert_eq!(survives("thread", &["7@10"]), [7].into());
+}
+
+#[test]
+fn a_dead_interior_leader_is_bypassed_exactly() {
+    assert_eq!(survives("process", &["9@10"]), [9].into());
+}
+
+#[test]
+fn a_dead_follower_lands_and_nobody_hits_it() {
+    assert_eq!(survives("thread", &["40@10"]), [40].into());
+}
+
+#[test]
+fn a_leader_and_its_own_leader_dead_together_stack() {
+    // Interior leader 9 sits on primary leader 2: its followers compose from the plan.
+    assert_eq!(survives("process", &["9@10", "2@10"]), [2, 9].into());
+}
+
+#[test]
+fn three_random_agents_killed_together_are_survived() {
+    assert_eq!(survives("thread", &["random:3@10"]).len(), 3);
+}
+
+#[test]
+fn identical_lockstep_fault_runs_give_identical_bytes_in_both_modes() {
+    let files = ["agents.csv", "tracking.csv", "plan.csv", "alpha.csv"];
+    let mut seen: Option<Vec<Vec<u8>>> = None;
+    let mut summaries = Vec::new();
+    for mode in ["process", "process", "thread", "thread"] {
+        let (ipc, out) = (tempdir(), tempdir());
+        let args =
+            ["--mode", mode, "--kill", "40@5", "--kill", "9@8", "--kill", "2@12.05", "--policy", "hold"];
+        let (o, s) = run(ipc.path(), out.path(), "30", &args);
+        assert_eq!(code(&o), 0, "{}", stderr(&o));
+        let bytes: Vec<Vec<u8>> = files.iter().map(|f| std::fs::read(out.path().join(f)).expect("csv")).collect();
+        match &seen {
+            None => seen = Some(bytes),
+            Some(b) => {
+                for (i, f) in files.iter().enumerate() {
+                    assert!(b[i] == bytes[i], "{f} differs between identical runs ({mode} mode)");
+                }
+            }
+        }
+        let pick = |s: &Value| {
+            let f: Vec<Value> = s["faults"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|f| serde_json::json!([f["target"], f["injected_tick"], f["downstream"], f["min_distance"]]))
+                .collect();
+            serde_json::json!([s["collisions"], s["min_distance"], s["tracking_error"], f])
+        };
+        summaries.push(pick(&s));
+    }
+    assert!(summaries.windows(2).all(|w| w[0] == w[1]), "{summaries:#?}");
+}
