@@ -372,7 +372,14 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
             let (published, failed) = if lockstep {
                 io.lockstep(&mut leads, plan_in.as_deref_mut(), &mut bscratch, &mut next, spec.ticks)?
             } else {
-                io.realtime(&mut leads, plan_in.as_deref_mut(), &mut bscratch, &mut next, spec.ticks, &mut first_seen_ns)?
+                io.realtime(
+                    &mut leads,
+                    plan_in.as_deref_mut(),
+                    &mut bscratch,
+                    &mut next,
+                    spec.ticks,
+                    &mut first_seen_ns,
+                )?
             };
             prof.ticks += published.0;
             prof.stale += published.1;
@@ -554,7 +561,8 @@ impl BypassIo<'_> {
                 && plan.as_deref().is_none_or(|p| p.front_tick() == Some(k));
             if !ready {
                 // A live source ahead of another means a sample went missing somewhere.
-                if let Some(l) = leads.iter().find(|l| !l.inbox.lenient && l.inbox.front_tick().is_some_and(|t| t < k)) {
+                if let Some(l) = leads.iter().find(|l| !l.inbox.lenient && l.inbox.front_tick().is_some_and(|t| t < k))
+                {
                     return Err(NodeError::SampleLost {
                         node: self.me.to_string(),
                         from: l.inbox.from.clone(),

@@ -41,7 +41,8 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let mut states: Vec<SourceState> = vec![SourceState::default(); n];
     let failsafe = Failsafe::of(&spec.scenario).map_err(|e| setup(e.to_string()))?;
     let land = failsafe.mode == FailsafeMode::Land && spec.policy != FaultPolicy::Restart;
-    let mut wreck = Wreck::new(n, failsafe, spec.scenario.planner.smoothing_bandwidth, 1.0 / spec.scenario.planner.rate_hz);
+    let mut wreck =
+        Wreck::new(n, failsafe, spec.scenario.planner.smoothing_bandwidth, 1.0 / spec.scenario.planner.rate_hz);
     let mut seen = Seen::default();
     let period_s = 1.0 / spec.scenario.planner.rate_hz;
     let omega = spec.scenario.planner.smoothing_bandwidth;

@@ -256,8 +256,7 @@ impl Topology {
     /// exactly [`Topology::new`].
     pub fn bypass(f: &Formation, dead: &[bool]) -> Self {
         let n = f.len();
-        let plans: Vec<Option<BypassPlan>> =
-            (0..n).map(|i| (!dead[i]).then(|| BypassPlan::new(f, i, dead))).collect();
+        let plans: Vec<Option<BypassPlan>> = (0..n).map(|i| (!dead[i]).then(|| BypassPlan::new(f, i, dead))).collect();
         // Sources precede their readers in dense order (they are ancestors in the β graph).
         let mut ancestors = vec![vec![false; n]; n];
         for i in 0..n {

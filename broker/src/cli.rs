@@ -90,9 +90,12 @@ pub struct RunCmdArgs {
     /// simulated time T (repeatable; added to the scenario's `faults.kill`).
     #[arg(long = "kill", value_name = "TARGET@T")]
     pub kill: Vec<String>,
-    /// What followers do when a leader dies (overrides `faults.policy`; default reweight).
-    #[arg(long, value_name = "reweight|hold|restart")]
+    /// What followers do when a leader dies (overrides `faults.policy`; default bypass).
+    #[arg(long, value_name = "bypass|reweight|hold|restart")]
     pub policy: Option<String>,
+    /// What a dead agent's vehicle does (overrides `faults.failsafe`; default land).
+    #[arg(long, value_name = "land|hover")]
+    pub failsafe: Option<String>,
     /// Chaos mode: random agent kills at RATE per simulated second (Poisson; overrides
     /// `faults.chaos_rate`).
     #[arg(long, value_name = "RATE")]

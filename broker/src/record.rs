@@ -52,6 +52,9 @@ pub struct VehicleRecorder {
     min_distance_t: f64,
     collisions: BTreeSet<(u32, u32)>,
     containment_violations: u64,
+    /// Vehicles of dead agents (issue 9): outside the formation, not held to its containment
+    /// ball (a landed wreck stays behind); still in the collision checks.
+    pub wrecked: Vec<bool>,
     thrust: Range,
     rotor: Range,
     faults: u64,
@@ -81,6 +84,7 @@ impl VehicleRecorder {
             min_distance_t: 0.0,
             collisions: BTreeSet::new(),
             containment_violations: 0,
+            wrecked: vec![false; f.len()],
             thrust: Range::new(),
             rotor: Range::new(),
             faults: 0,
@@ -116,7 +120,7 @@ impl VehicleRecorder {
                 self.rotor.add(w);
             }
             self.faults += u64::from(v.faults);
-            if dist(v.pos, s.pos()) > self.a_max {
+            if dist(v.pos, s.pos()) > self.a_max && !self.wrecked[i] {
                 self.containment_violations += 1;
             }
             if log {
@@ -207,6 +211,13 @@ pub struct RunRecorder {
 }
 
 impl RunRecorder {
+    /// Marks the vehicle of dense agent `i` as a dead agent's (or back: `false`).
+    pub fn set_wrecked(&mut self, i: usize, wrecked: bool) {
+        if let Some(w) = self.vehicles.wrecked.get_mut(i) {
+            *w = wrecked;
+        }
+    }
+
     /// Opens every file of a run in `dir` (which must exist).
     pub fn create(
         dir: &Path,

@@ -27,7 +27,8 @@ const GUARD: Duration = Duration::from_secs(300);
 const DURATION: &str = "200";
 
 fn run(ipc: &Path, out: &Path, duration: &str, extra: &[&str]) -> (Output, Value) {
-    let mut args = vec!["run", "--duration", duration, "--log-hz", "10", "--out", out.to_str().unwrap(), "--no-figures"];
+    let mut args =
+        vec!["run", "--duration", duration, "--log-hz", "10", "--out", out.to_str().unwrap(), "--no-figures"];
     args.extend_from_slice(extra);
     let mut child = swarm::command(ipc, &args)
         .stdout(std::process::Stdio::piped())
@@ -175,8 +176,7 @@ fn identical_lockstep_fault_runs_give_identical_bytes_in_both_modes() {
     let mut summaries = Vec::new();
     for mode in ["process", "process", "thread", "thread"] {
         let (ipc, out) = (tempdir(), tempdir());
-        let args =
-            ["--mode", mode, "--kill", "40@5", "--kill", "9@8", "--kill", "2@12.05", "--policy", "hold"];
+        let args = ["--mode", mode, "--kill", "40@5", "--kill", "9@8", "--kill", "2@12.05", "--policy", "hold"];
         let (o, s) = run(ipc.path(), out.path(), "30", &args);
         assert_eq!(code(&o), 0, "{}", stderr(&o));
         let bytes: Vec<Vec<u8>> = files.iter().map(|f| std::fs::read(out.path().join(f)).expect("csv")).collect();

@@ -319,7 +319,11 @@ fn sweep(a: &BenchFaultsArgs) -> CmdResult {
     });
     write_atomic(&a.out, "bench-faults-sweep.json", &serde_json::to_string_pretty(&report).unwrap_or_default())
         .map_err(|e| CliError::failed(anyhow!("write bench-faults-sweep.json: {e}")))?;
-    Ok(if ok == cases.len() && clean == cases.len() { crate::exit_codes::SUCCESS } else { crate::exit_codes::RUN_FAILED })
+    Ok(if ok == cases.len() && clean == cases.len() {
+        crate::exit_codes::SUCCESS
+    } else {
+        crate::exit_codes::RUN_FAILED
+    })
 }
 
 /// A sweep row from a run directory: exit code, collisions, min distance and the largest

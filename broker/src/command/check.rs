@@ -14,6 +14,10 @@ pub fn run(args: &crate::cli::CheckArgs) -> CmdResult {
     let (sc, f) = super::load_scenario(&args.scenario, None)?;
     // The override may have changed the constraint mode: re-check the bounds for it.
     safety::check_bounds(&sc, &f)?;
+    // Issue 9: the failsafe of dead agents' vehicles (a warning, not a failure).
+    if let Some(w) = mlcd_common::faults::Failsafe::of(&sc).ok().and_then(|fs| fs.warning()) {
+        eprintln!("mlcd: warning: {}: {w}", sc.origin);
+    }
     let cert = Certificate::new(&sc, &f).map_err(|e| CliError::bad(anyhow::anyhow!("{}: α bounds: {e}", sc.origin)))?;
     if args.json {
         let text = serde_json::to_string_pretty(&cert).map_err(|e| CliError::failed(anyhow::anyhow!(e)))?;

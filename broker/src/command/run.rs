@@ -119,6 +119,10 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         sc.planner.rate_hz = r;
         sc.validate()?;
     }
+    if let Some(fs) = &args.failsafe {
+        mlcd_common::faults::FailsafeMode::parse(fs).map_err(|e| CliError::bad(anyhow!("--failsafe: {e}")))?;
+        sc.faults.failsafe = Some(fs.clone());
+    }
     let log_hz = args.record.log_hz(sc.runtime.log_hz)?;
     let opts = RunOptions {
         mode: match args.mode {
@@ -155,6 +159,9 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         return Ok(crate::exit_codes::RUN_FAILED);
     }
     super::sim::print_summary(&outcome.summary, &opts.out);
+    for w in outcome.summary.pointer("/runtime/warnings").and_then(Value::as_array).into_iter().flatten() {
+        eprintln!("mlcd: warning: {}", w.as_str().unwrap_or_default());
+    }
     let e2e = |q: &str| outcome.summary.pointer(&format!("/latency_us/end_to_end/{q}")).and_then(Value::as_f64);
     println!(
         "  swarm: {} clock, {} node processes; end-to-end latency p50 {:.0} µs, p99 {:.0} µs",
@@ -565,6 +572,9 @@ fn fly(
                 tick.alpha.copy_from_slice(plan.alpha());
                 tick.s = plan.s();
                 tick.solve_us = plan.solve_us;
+                for (i, &d) in sup.dead.iter().enumerate() {
+                    recorder.set_wrecked(i, d); // a dead agent's vehicle leaves the formation
+                }
                 recorder.record(&tick, &rec).map_err(CliError::failed)?;
                 sup.on_tick(f, &rec, &pubs, plan.origin_ns);
                 sup.inject(f, &mut fleet, &svc, h.tick, h.t)
@@ -663,6 +673,8 @@ fn fly(
             "poll": opts.poll,
             "rt": opts.rt.map(|r| json!({ "base": r.base, "order": r.order.name() })),
             "fault_policy": opts.faults.policy.name(),
+            "failsafe": mlcd_common::faults::Failsafe::of(sc).map(|fs| fs.json()).unwrap_or(Value::Null),
+            "warnings": mlcd_common::faults::Failsafe::of(sc).ok().and_then(|fs| fs.warning()).into_iter().collect::<Vec<_>>(),
             "run_id": spec.namespace.run_id,
             "ticks_planned": planned,
             "complete": recorded == planned && failure.is_none() && !interrupted,

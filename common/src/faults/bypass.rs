@@ -115,7 +115,8 @@ mod tests {
             for &j in &b.sources {
                 jets[j] = truth[j];
             }
-            let (alpha, s) = if b.plan { (alpha.to_vec(), *s) } else { (vec![[f64::NAN; 5]; alpha.len()], Jet3::default()) };
+            let (alpha, s) =
+                if b.plan { (alpha.to_vec(), *s) } else { (vec![[f64::NAN; 5]; alpha.len()], Jet3::default()) };
             let got = b.compose(f, &alpha, &s, &mut jets);
             for (a, e) in got.d.iter().flatten().zip(truth[i].d.iter().flatten()) {
                 assert_eq!(a.to_bits(), e.to_bits(), "agent {} with dead {:?}", f.ids[i], dead);

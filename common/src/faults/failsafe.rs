@@ -92,6 +92,23 @@ impl Failsafe {
     }
 }
 
+impl Failsafe {
+    /// The warning `mlcd check` and the run summary print for `hover`: a hovering wreck
+    /// inside a moving formation will eventually be hit.
+    pub fn warning(&self) -> Option<String> {
+        (self.mode == FailsafeMode::Hover).then(|| {
+            "faults.failsafe = \"hover\": a dead agent's vehicle hovers where it died; inside a moving formation \
+             it will eventually be hit (the default \"land\" descends to faults.ground_z)"
+                .to_string()
+        })
+    }
+
+    /// As JSON for the run summary.
+    pub fn json(&self) -> serde_json::Value {
+        serde_json::json!({ "mode": self.mode.name(), "land_speed": self.land_speed, "ground_z": self.ground_z })
+    }
+}
+
 /// `W(t) = ∫₀ᵗ w(τ/T) dτ` of the C⁴ smoothstep `w` ([`glide_weight`]) with its derivatives
 /// to order 4: `W' = w, W'' = w', …`. For t ≥ T, `W = t − T/2`.
 fn ramp_integral(t: f64, dur: f64) -> [f64; JET_ORDERS] {

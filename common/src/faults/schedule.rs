@@ -176,5 +176,4 @@ mod tests {
         assert!(a.iter().all(|k| k.at < 20.0));
         assert!(schedule(&[KillSpec::parse("99@1").unwrap()], None, 0, 1.0, &ids).unwrap_err().contains("99"));
     }
-
 }
