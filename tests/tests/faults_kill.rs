@@ -210,12 +210,11 @@ fn several_agents_killed_at_once_are_all_detected() {
             s["faults"].as_array().unwrap().iter().map(|f| f["target"].as_u64().unwrap()).collect();
         assert_eq!(targets.len(), 3, "three distinct agents");
     }
-    // Core 7 and boundary leaders 1 and 2 at once: follower 8 (on 7, 1, 2) is left without a
-    // live leader (an orphan, paced by the acks), 9 and 13 with a single one (reweight
-    // refuses to stack them on it and holds).
+    // Core 7 and boundary leaders 1 and 2 at once, default policy (bypass): follower 8 (on
+    // 7, 1, 2) is left without a live leader and composes everything from the plan.
     let out = tempdir();
     let (o, s) = run(ipc.path(), out.path(), "hex13.toml", "8", &["--kill", "7@4", "--kill", "1@4", "--kill", "2@4"]);
-    assert_survived(&o, &s, &base, ipc.path(), out.path(), 3, "reweight");
+    assert_survived(&o, &s, &base, ipc.path(), out.path(), 3, "bypass");
 }
 
 #[test]

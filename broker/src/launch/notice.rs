@@ -73,7 +73,21 @@ impl Applied {
             live.push(node_code(None, false));
         }
         live.extend(f.ids.iter().zip(&sup.dead).filter(|(_, d)| !**d).map(|(&id, _)| node_code(Some(id), false)));
-        let late = live.into_iter().find(|c| self.seen.get(c).copied().unwrap_or(0) < seq);
+        // A replacement never saw the notices sent before it started.
+        let started_after = |c: u32| {
+            sup.faults
+                .iter()
+                .filter(|r| r.ready_ns.is_some())
+                .filter(|r| match r.target {
+                    mlcd_agents::NodeKind::Agent(id) => node_code(Some(id), false) == c,
+                    mlcd_agents::NodeKind::Planner => node_code(None, false) == c,
+                    _ => false,
+                })
+                .map(|r| r.ready_seq)
+                .max()
+                .unwrap_or(0)
+        };
+        let late = live.into_iter().find(|&c| seq > started_after(c) && self.seen.get(&c).copied().unwrap_or(0) < seq);
         match late {
             None => self.since = None,
             Some(c) => {

@@ -59,6 +59,9 @@ pub struct FaultRec {
     pub respawn_ns: Option<u64>,
     /// When the replacement had opened every port.
     pub ready_ns: Option<u64>,
+    /// The last notice sent before the replacement started: it never saw those, so it need
+    /// not answer them ([`super::notice`]).
+    pub ready_seq: u64,
     /// First tick recorded with the replacement's output, and when.
     pub recovered: Option<(u64, f64, u64)>,
     /// Dense agents downstream of the fault (the target and its transitive followers).
@@ -87,6 +90,7 @@ impl FaultRec {
             notice_ns: None,
             respawn_ns: None,
             ready_ns: None,
+            ready_seq: 0,
             recovered: None,
             downstream,
             err_max: 0.0,
@@ -329,6 +333,7 @@ impl Supervisor {
             for idx in std::mem::take(&mut self.awaiting) {
                 let r = &mut self.faults[idx];
                 r.ready_ns = Some(now);
+                r.ready_seq = self.notice_seq;
                 if let NodeKind::Agent(id) = r.target {
                     if let Some(&d) = f.index.get(&id) {
                         self.dead[d] = false;
