@@ -36,7 +36,8 @@ pub struct BenchFaultsArgs {
     /// Sweep: one run per case (see the module docs) instead of the latency bench.
     #[arg(long)]
     pub sweep: bool,
-    /// Sweep: the fault policy (default: the scenario's, else bypass).
+    /// The fault policy (sweep default: the scenario's, else bypass; latency bench default:
+    /// restart, so that later kills find a full team).
     #[arg(long, value_name = "POLICY")]
     pub policy: Option<String>,
     /// Sweep: `random:K@10` over seeds instead of every agent in turn.
@@ -109,6 +110,10 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         .collect();
     let kills = mlcd_common::faults::schedule(&specs, None, a.seed, duration, &f.ids)
         .map_err(|e| CliError::bad(anyhow!("faults: {e}")))?;
+    let policy = match &a.policy {
+        Some(p) => FaultPolicy::parse(p).map_err(|e| CliError::bad(anyhow!("--policy: {e}")))?,
+        None => FaultPolicy::Restart,
+    };
     let mode = match a.mode {
         crate::cli::ModeArg::Process => Mode::Process,
         crate::cli::ModeArg::Thread => Mode::Thread,
@@ -122,15 +127,16 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         progress: false,
         probe: false,
         rt: None,
-        faults: super::run::FaultPlan { policy: FaultPolicy::Restart, kills },
+        faults: super::run::FaultPlan { policy, kills },
     };
     eprintln!(
-        "mlcd bench faults: {} agents, {} mode, realtime at {} Hz for {} s, {} kills (restart policy)",
+        "mlcd bench faults: {} agents, {} mode, realtime at {} Hz for {} s, {} kills ({} policy)",
         f.len(),
         mode.name(),
         sc.planner.rate_hz,
         duration,
-        a.kills
+        a.kills,
+        policy.name()
     );
     let o = super::run::run_swarm(&sc, &f, &opts)?;
     let faults = o.summary["faults"].as_array().cloned().unwrap_or_default();
