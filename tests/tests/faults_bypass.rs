@@ -201,3 +201,28 @@ fn identical_lockstep_fault_runs_give_identical_bytes_in_both_modes() {
     }
     assert!(summaries.windows(2).all(|w| w[0] == w[1]), "{summaries:#?}");
 }
+
+#[test]
+fn a_bad_failsafe_is_bad_input_and_hover_is_warned() {
+    let (ipc, out) = (tempdir(), tempdir());
+    let o = swarm::command(ipc.path(), &["run", "--failsafe", "crash", "--out", out.path().to_str().unwrap()])
+        .output()
+        .expect("mlcd starts");
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains("--failsafe") && stderr(&o).contains("land or hover"), "{}", stderr(&o));
+    let o = mlcd_tests::run(&["check", "--json"]);
+    assert!(!stderr(&o).contains("hover"), "no warning for the default land: {}", stderr(&o));
+    let dir = tempdir();
+    let sc = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/hex13.toml");
+    let text = std::fs::read_to_string(&sc).unwrap() + "\n";
+    let hover = dir.path().join("hover.toml");
+    let text = if text.contains("\n[faults]\n") {
+        text.replace("\n[faults]\n", "\n[faults]\nfailsafe = \"hover\"\n")
+    } else {
+        // [faults] must come before the [[agents]] array of tables.
+        text.replacen("\n[[agents]]\n", "\n[faults]\nfailsafe = \"hover\"\n\n[[agents]]\n", 1)
+    };
+    std::fs::write(&hover, text).unwrap();
+    let o = mlcd_tests::run(&["check", hover.to_str().unwrap()]);
+    assert!(stderr(&o).contains("warning") && stderr(&o).contains("hover"), "{}", stderr(&o));
+}

@@ -257,6 +257,21 @@ mod tests {
     }
 
     #[test]
+    fn bad_failsafe_fields_are_named() {
+        let (mut sc, _) = crate::scenario::load(None).unwrap();
+        sc.faults.failsafe = Some("crash".into());
+        assert!(Failsafe::of(&sc).unwrap_err().contains("faults.failsafe"));
+        sc.faults.failsafe = Some("hover".into());
+        assert!(Failsafe::of(&sc).unwrap().warning().is_some());
+        sc.faults.land_speed = Some(0.0);
+        assert!(Failsafe::of(&sc).unwrap_err().contains("faults.land_speed"));
+        sc.faults.land_speed = None;
+        sc.faults.ground_z = Some(f64::NAN);
+        assert!(Failsafe::of(&sc).unwrap_err().contains("faults.ground_z"));
+        assert!(sc.validate().is_err(), "validation rejects it too");
+    }
+
+    #[test]
     fn the_default_ground_is_below_the_whole_formation() {
         let (sc, _) = crate::scenario::load(None).unwrap();
         let fs = Failsafe::of(&sc).unwrap();
