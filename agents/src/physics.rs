@@ -346,3 +346,61 @@ impl Wreck {
         blend(&held, &jet, &g)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mlcd_common::jet::Jet3;
+
+    fn fs() -> Failsafe {
+        Failsafe { mode: FailsafeMode::Land, land_speed: 0.5, ground_z: -10.0 }
+    }
+
+    #[test]
+    fn a_landing_wreck_descends_smoothly_to_the_ground_and_stays() {
+        let mut w = Wreck::new(2, fs(), 2.0, 0.1);
+        let mut last = Jet3::at_rest([1.0, 2.0, 5.0]);
+        last.d[1] = [0.3, 0.0, 0.0];
+        let mut ghost = mlcd_common::faults::HoldExtrapolator::new(&last, 2.0, 0.1);
+        w.land(0, 100, Some(5.0));
+        let mut prev = last;
+        for k in 100..600 {
+            let j = w.fly(0, k, *ghost.step());
+            // No jump: per tick the position moves by at most the cruise speed (+ ghost).
+            assert!((j.d[0][2] - prev.d[0][2]).abs() <= 0.5 * 0.1 + 1e-3, "tick {k}");
+            prev = j;
+        }
+        assert!((prev.d[0][2] + 10.0).abs() < 1e-6, "on the ground: {}", prev.d[0][2]);
+        assert!(prev.d[1].iter().all(|v| v.abs() < 1e-6), "at rest: {:?}", prev.d[1]);
+        // The other vehicle flies its jets untouched.
+        let j = Jet3::at_rest([0.0, 0.0, 3.0]);
+        assert_eq!(w.fly(1, 200, j).d, j.d);
+        assert_eq!(w.glide(1, 200, j).d, j.d);
+    }
+
+    #[test]
+    fn a_rejoin_glides_from_the_held_state_to_the_agents_jets() {
+        let mut w = Wreck::new(1, fs(), 2.0, 0.1);
+        let held = Jet3::at_rest([0.0, 0.0, 0.0]);
+        w.rejoin(0, 50, &held);
+        let target = |k: u64| {
+            let mut j = Jet3::at_rest([4.0 + 0.1 * k as f64 * 0.1, 0.0, 0.0]);
+            j.d[1] = [0.1, 0.0, 0.0];
+            j
+        };
+        let first = w.glide(0, 50, target(50));
+        assert!(first.d[0][0].abs() < 1e-9, "starts at the held state: {:?}", first.d[0]);
+        let mut prev = first;
+        let mut k = 51;
+        loop {
+            let j = w.glide(0, k, target(k));
+            assert!((j.d[0][0] - prev.d[0][0]).abs() < REJOIN_SPEED * 0.1 * 1.3 + 0.02, "tick {k}: no jump");
+            prev = j;
+            if j.d == target(k).d {
+                break;
+            }
+            k += 1;
+            assert!(k < 1000, "the glide ends");
+        }
+    }
+}
