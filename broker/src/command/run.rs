@@ -121,6 +121,10 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         sc.planner.rate_hz = r;
         sc.validate()?;
     }
+    if let Some(fs) = &args.failsafe {
+        mlcd_common::faults::FailsafeMode::parse(fs).map_err(|e| CliError::bad(anyhow!("--failsafe: {e}")))?;
+        sc.faults.failsafe = Some(fs.clone());
+    }
     let log_hz = args.record.log_hz(sc.runtime.log_hz)?;
     let opts = RunOptions {
         mode: match args.mode {
@@ -158,6 +162,9 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         return Ok(crate::exit_codes::RUN_FAILED);
     }
     super::sim::print_summary(&outcome.summary, &opts.out);
+    for w in outcome.summary.pointer("/runtime/warnings").and_then(Value::as_array).into_iter().flatten() {
+        eprintln!("mlcd: warning: {}", w.as_str().unwrap_or_default());
+    }
     let e2e = |q: &str| outcome.summary.pointer(&format!("/latency_us/end_to_end/{q}")).and_then(Value::as_f64);
     println!(
         "  swarm: {} clock, {} node processes; end-to-end latency p50 {:.0} µs, p99 {:.0} µs",
@@ -371,6 +378,11 @@ fn fly(
     let mut fleet = Fleet::start(opts.mode, spec, spec_file, &out.join("logs"), &kinds).map_err(CliError::failed)?;
     let expected = kinds.len();
     let mut sup = Supervisor::new(f, opts.faults.policy, opts.faults.kills.clone(), expected);
+    if spec.clock == Clock::Lockstep {
+        sup.exact = Some(sc.planner.rate_hz); // kills take effect at exactly their tick
+    }
+    let mut applied = crate::launch::notice::Applied::default();
+    let mut acked_sent: Option<u64> = None;
     let mut last_plan: Option<PlanMsg> = None;
     let mut held: Option<PlanMsg> = None;
     let start_ns;
@@ -565,6 +577,9 @@ fn fly(
                 tick.alpha.copy_from_slice(plan.alpha());
                 tick.s = plan.s();
                 tick.solve_us = plan.solve_us;
+                for (i, &d) in sup.dead.iter().enumerate() {
+                    recorder.set_wrecked(i, d); // a dead agent's vehicle leaves the formation
+                }
                 recorder.swarm_tick(f, &sup, &h, &pubs); // issue 14: faults, states, latency
                 recorder.record(&tick, &rec).map_err(CliError::failed)?;
                 sup.on_tick(f, &rec, &pubs, plan.origin_ns);
@@ -581,12 +596,28 @@ fn fly(
             }
             // lockstep: the clock pauses while a restarted node joins (acks are held back), so it
             // rejoins at the current tick.
+            // Exact faults: acks are also held while a kill is due or a notice is not applied
+            // everywhere (`launch::notice`).
             if let Some(k) = unacked.filter(|_| !sup.restarting()) {
-                unacked = None;
-                svc.ack_pub
-                    .send_copy(AckMsg { tick: k, ns: monotonic_ns() })
-                    .map_err(|e| CliError::failed(anyhow!("send ack: {e:?}")))?;
-                svc.planner_notify.notify().map_err(|e| CliError::failed(anyhow!("notify planner: {e:?}")))?;
+                let bound = match crate::launch::notice::ack_bound(f, &sup, &mut applied, &svc, spec.window) {
+                    Ok(b) => b,
+                    Err(e) => {
+                        failure = Some(e);
+                        break;
+                    }
+                };
+                if let Some(a) = bound.map(|b| k.min(b)).filter(|&a| acked_sent.is_none_or(|s| a > s)) {
+                    if a == k {
+                        unacked = None;
+                    }
+                    acked_sent = Some(a);
+                    svc.ack_pub
+                        .send_copy(AckMsg { tick: a, ns: monotonic_ns() })
+                        .map_err(|e| CliError::failed(anyhow!("send ack: {e:?}")))?;
+                    svc.planner_notify.notify().map_err(|e| CliError::failed(anyhow!("notify planner: {e:?}")))?;
+                } else if bound.is_some_and(|b| b >= k) {
+                    unacked = None;
+                }
             }
             if let Some(b) = &bar {
                 b.set_position(recorded);
@@ -648,6 +679,8 @@ fn fly(
             "poll": opts.poll,
             "rt": opts.rt.map(|r| json!({ "base": r.base, "order": r.order.name() })),
             "fault_policy": opts.faults.policy.name(),
+            "failsafe": mlcd_common::faults::Failsafe::of(sc).map(|fs| fs.json()).unwrap_or(Value::Null),
+            "warnings": mlcd_common::faults::Failsafe::of(sc).ok().and_then(|fs| fs.warning()).into_iter().collect::<Vec<_>>(),
             "run_id": spec.namespace.run_id,
             "ticks_planned": planned,
             "complete": recorded == planned && failure.is_none() && !interrupted,
