@@ -134,10 +134,20 @@ impl StopFlag {
 /// broker confirms the death from this switch instead, and its cleanup of the dead node —
 /// `try_remove_stale_resources` in process mode — is [`KillSwitch::release`]: the abandoned
 /// thread is let go and drops its ports and node, after which nothing of it remains.
+///
+/// The same switch is thread mode's SIGSTOP/SIGCONT ([`KillSwitch::pause`]): the thread
+/// blocks at its next wake-up for the time asked, exactly where a stopped process would sit.
 #[derive(Debug, Default)]
 pub struct KillSwitch {
-    state: std::sync::Mutex<KillState>,
+    state: std::sync::Mutex<Switch>,
     changed: std::sync::Condvar,
+}
+
+#[derive(Debug, Default)]
+struct Switch {
+    state: KillState,
+    /// Thread mode's SIGSTOP: the thread blocks at its next wake-up until then (or a kill).
+    paused_until: Option<std::time::Instant>,
 }
 
 /// Where a thread node is in its life (see [`KillSwitch`]).
@@ -155,36 +165,61 @@ pub enum KillState {
 }
 
 impl KillSwitch {
-    fn lock(&self) -> std::sync::MutexGuard<'_, KillState> {
-        // A poisoned lock only means another thread panicked holding it; the state is a Copy value.
+    fn lock(&self) -> std::sync::MutexGuard<'_, Switch> {
+        // A poisoned lock only means another thread panicked holding it; the state is plain data.
         self.state.lock().unwrap_or_else(|e| e.into_inner())
     }
     /// The state now.
     pub fn state(&self) -> KillState {
-        *self.lock()
+        self.lock().state
     }
-    /// Fault injection: kill the node at its next wake-up.
+    /// Fault injection: kill the node at its next wake-up (a paused node at once).
     pub fn request(&self) {
         let mut s = self.lock();
-        if *s == KillState::Running {
-            *s = KillState::Requested;
+        if s.state == KillState::Running {
+            s.state = KillState::Requested;
         }
+        self.changed.notify_all();
     }
     /// Cleanup of the dead node: its thread drops what it abandoned and ends.
     pub fn release(&self) {
-        *self.lock() = KillState::Released;
+        self.lock().state = KillState::Released;
         self.changed.notify_all();
     }
-    /// The node's side: when a kill was requested, report crashed and block until released.
-    /// Returns whether the node was killed (it must then return at once).
+    /// Hang injection (thread mode's SIGSTOP … SIGCONT): the node's thread blocks at its next
+    /// wake-up until `until` (the broker rings it so that this is now), publishing nothing;
+    /// a kill meanwhile ends the pause at once.
+    pub fn pause(&self, until: std::time::Instant) {
+        self.lock().paused_until = Some(until);
+        self.changed.notify_all();
+    }
+    /// Ends a pause early (end of a run: SIGCONT).
+    pub fn resume(&self) {
+        self.lock().paused_until = None;
+        self.changed.notify_all();
+    }
+    /// Whether a pause is set and not over.
+    pub fn paused(&self) -> bool {
+        self.lock().paused_until.is_some_and(|u| std::time::Instant::now() < u)
+    }
+    /// The node's side: sits out a pause; when a kill was requested, reports crashed and
+    /// blocks until released. Returns whether the node was killed (it must then return at once).
     fn crash_point(&self) -> bool {
         let mut s = self.lock();
-        if *s != KillState::Requested {
+        while let Some(until) = s.paused_until {
+            let now = std::time::Instant::now();
+            if now >= until || s.state != KillState::Running {
+                s.paused_until = None;
+                break;
+            }
+            s = self.changed.wait_timeout(s, until - now).unwrap_or_else(|e| e.into_inner()).0;
+        }
+        if s.state != KillState::Requested {
             return false;
         }
-        *s = KillState::Crashed;
+        s.state = KillState::Crashed;
         self.changed.notify_all();
-        while *s != KillState::Released {
+        while s.state != KillState::Released {
             s = self.changed.wait(s).unwrap_or_else(|e| e.into_inner());
         }
         true

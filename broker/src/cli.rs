@@ -42,6 +42,24 @@ pub enum Command {
     /// Internal: run one node of a swarm (the broker re-executes itself with this).
     #[command(hide = true)]
     Node(NodeArgs),
+    /// Internal: the run's sentinel, which cleans up after a broker that died
+    /// (`broker/src/launch/sentinel.rs`).
+    #[command(hide = true)]
+    Sentinel(SentinelArgs),
+}
+
+/// `mlcd sentinel` (hidden).
+#[derive(Debug, Args)]
+pub struct SentinelArgs {
+    /// The run's namespace id.
+    #[arg(long, value_name = "ID")]
+    pub run_id: String,
+    /// The run's output directory.
+    #[arg(long, value_name = "DIR")]
+    pub out: PathBuf,
+    /// process or thread (recorded in the summary it writes).
+    #[arg(long, value_name = "MODE")]
+    pub mode: String,
 }
 
 /// `--mode`.
@@ -90,6 +108,11 @@ pub struct RunCmdArgs {
     /// simulated time T (repeatable; added to the scenario's `faults.kill`).
     #[arg(long = "kill", value_name = "TARGET@T")]
     pub kill: Vec<String>,
+    /// Hang injection: stop agent AGENT at simulated time T for D wall-clock seconds
+    /// (SIGSTOP, then SIGCONT; thread mode: its thread blocks), e.g. `9@5+20` (repeatable;
+    /// added to the scenario's `faults.stop`).
+    #[arg(long = "stop", value_name = "AGENT@T+D")]
+    pub stop: Vec<String>,
     /// What followers do when a leader dies (overrides `faults.policy`; default reweight).
     #[arg(long, value_name = "reweight|hold|restart")]
     pub policy: Option<String>,

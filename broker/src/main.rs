@@ -28,6 +28,7 @@ fn main() {
         Command::Run(a) => command::run::run(a),
         Command::Bench(crate_bench) => command::bench::run(crate_bench),
         Command::Node(a) => command::node::run(a),
+        Command::Sentinel(a) => Ok(mlcd_broker::launch::sentinel::run(&a.run_id, &a.out, &a.mode)),
     };
     match result {
         Ok(code) => std::process::exit(code),

@@ -231,6 +231,10 @@ pub struct FaultsConfig {
     /// Seed of the chaos schedule.
     #[serde(default)]
     pub seed: Option<u64>,
+    /// Hangs as on the command line (`--stop`): `AGENT@T+D` stops the agent at simulated time
+    /// T for D wall-clock seconds (SIGSTOP, then SIGCONT).
+    #[serde(default)]
+    pub stop: Vec<String>,
 }
 
 /// One `[[agents]]` entry.
@@ -420,6 +424,15 @@ impl Scenario {
                 if !self.agents.iter().any(|a| a.id == id) {
                     return Err(self.invalid(format!("field `faults.kill`: `{k}`: agent {id} is not in the scenario")));
                 }
+            }
+        }
+        for k in &fc.stop {
+            let spec =
+                crate::faults::StopSpec::parse(k).map_err(|e| self.invalid(format!("field `faults.stop`: {e}")))?;
+            if !self.agents.iter().any(|a| a.id == spec.agent) {
+                return Err(
+                    self.invalid(format!("field `faults.stop`: `{k}`: agent {} is not in the scenario", spec.agent))
+                );
             }
         }
         if let Some(r) = fc.chaos_rate {

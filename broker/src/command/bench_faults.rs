@@ -91,7 +91,7 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         progress: false,
         probe: false,
         rt: None,
-        faults: super::run::FaultPlan { policy: FaultPolicy::Restart, kills },
+        faults: super::run::FaultPlan { policy: FaultPolicy::Restart, kills, stops: Vec::new() },
     };
     eprintln!(
         "mlcd bench faults: {} agents, {} mode, realtime at {} Hz for {} s, {} kills (restart policy)",

@@ -15,6 +15,7 @@ use crate::cli::{ClockArg, ModeArg, RunCmdArgs};
 use crate::error::{CliError, CmdResult};
 use crate::launch::namespace::{self, Namespace};
 use crate::launch::nodes::{self, Fleet, Mode};
+use crate::launch::sentinel::{OutLock, PidReporter, Sentinel};
 use crate::launch::services::{self, Services};
 use crate::launch::supervise::{self, Supervisor};
 use crate::record::{write_atomic, RunRecorder};
@@ -23,7 +24,7 @@ use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
 use mlcd_agents::ipc::{self, Profile, Svc, Woke};
 use mlcd_agents::{Clock, RunSpec, StopFlag, Topology};
-use mlcd_common::faults::{FaultPolicy, Kill, KillSpec};
+use mlcd_common::faults::{FaultPolicy, Kill, KillSpec, StopSpec};
 use mlcd_common::formation::Formation;
 use mlcd_common::naming::node_names;
 use mlcd_common::planner::PlanTick;
@@ -70,15 +71,21 @@ pub struct FaultPlan {
     pub policy: FaultPolicy,
     /// The resolved kill schedule, in time order.
     pub kills: Vec<Kill>,
+    /// The hangs (`--stop`, `faults.stop`), in time order.
+    pub stops: Vec<StopSpec>,
 }
 
 impl FaultPlan {
-    /// The scenario's `[faults]` merged with the command line (command line wins; kills add
-    /// up), resolved with the seed. Errors name the field or flag.
+    /// The scenario's `[faults]` merged with the command line (command line wins; kills and
+    /// stops add up), resolved with the seed. Faults that cannot happen (after the run's last
+    /// tick, twice the same target at the same tick, overlapping stops) are refused. Errors
+    /// name the field or flag and the spec.
+    #[allow(clippy::too_many_arguments)]
     pub fn resolve(
         sc: &Scenario,
         f: &Formation,
         kill: &[String],
+        stop: &[String],
         policy: Option<&str>,
         chaos: Option<f64>,
         seed: Option<u64>,
@@ -89,12 +96,30 @@ impl FaultPlan {
             None => FaultPolicy::default(),
         };
         let mut specs = Vec::new();
+        let mut written = Vec::new();
         for k in fc.kill.iter() {
-            specs.push(KillSpec::parse(k).map_err(|e| CliError::bad(anyhow!("{}: faults.kill: {e}", sc.origin)))?);
+            let s = KillSpec::parse(k).map_err(|e| CliError::bad(anyhow!("{}: faults.kill: {e}", sc.origin)))?;
+            specs.push(s);
+            written.push((format!("{}: faults.kill `{k}`", sc.origin), s));
         }
         for k in kill {
-            specs.push(KillSpec::parse(k).map_err(|e| CliError::bad(anyhow!("--kill: {e}")))?);
+            let s = KillSpec::parse(k).map_err(|e| CliError::bad(anyhow!("--kill: {e}")))?;
+            specs.push(s);
+            written.push((format!("--kill {k}"), s));
         }
+        let (ticks, rate_hz) = (sc.ticks(), sc.planner.rate_hz);
+        mlcd_common::faults::check_in_run(&written, ticks, rate_hz).map_err(|e| CliError::bad(anyhow!("{e}")))?;
+        let mut stop_specs = Vec::new();
+        for k in fc.stop.iter() {
+            let s = StopSpec::parse(k).map_err(|e| CliError::bad(anyhow!("{}: faults.stop: {e}", sc.origin)))?;
+            stop_specs.push((format!("{}: faults.stop `{k}`", sc.origin), s));
+        }
+        for k in stop {
+            let s = StopSpec::parse(k).map_err(|e| CliError::bad(anyhow!("--stop: {e}")))?;
+            stop_specs.push((format!("--stop {k}"), s));
+        }
+        let stops = mlcd_common::faults::check_stops(&stop_specs, ticks, rate_hz, &f.ids)
+            .map_err(|e| CliError::bad(anyhow!("{e}")))?;
         let rate = chaos.or(fc.chaos_rate);
         if let Some(r) = chaos {
             if !(r.is_finite() && r > 0.0) {
@@ -102,9 +127,12 @@ impl FaultPlan {
             }
         }
         let seed = seed.or(fc.seed).unwrap_or(0);
-        let kills = mlcd_common::faults::schedule(&specs, rate, seed, sc.scenario.duration, &f.ids)
+        let mut kills = mlcd_common::faults::schedule(&specs, rate, seed, sc.scenario.duration, &f.ids)
             .map_err(|e| CliError::bad(anyhow!("faults: {e}")))?;
-        Ok(Self { policy, kills })
+        // Chaos draws over (0, duration); one after the last tick names no tick of the run:
+        // not part of the schedule (the user's own specs were checked above).
+        kills.retain(|k| mlcd_common::faults::tick_of(k.at, rate_hz) < ticks);
+        Ok(Self { policy, kills, stops })
     }
 }
 
@@ -135,7 +163,7 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         progress: true,
         probe: args.probe,
         rt: args.rt.sched(),
-        faults: FaultPlan::resolve(&sc, &f, &args.kill, args.policy.as_deref(), args.chaos, args.seed)?,
+        faults: FaultPlan::resolve(&sc, &f, &args.kill, &args.stop, args.policy.as_deref(), args.chaos, args.seed)?,
     };
     let agent = super::figure_agent(args.record.agent, &f, &sc)?;
     let outcome = run_swarm(&sc, &f, &opts)?;
@@ -295,9 +323,20 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
     for d in [out.clone(), out.join("logs"), out.join("profile")] {
         std::fs::create_dir_all(&d).map_err(|e| CliError::bad(anyhow!("unable to create {}: {e}", d.display())))?;
     }
+    // One run per output directory: a second run into a busy --out is refused.
+    let out_lock = OutLock::take(out).map_err(|e| CliError::bad(anyhow!("{e}")))?;
     let base = mlcd_common::naming::RunNamespace::base_dir();
     let cleaned = namespace::clean_stale(&base);
     let nsp = Namespace::create().map_err(CliError::failed)?;
+    // Started before anything else of the run exists: if the broker dies from here on, the
+    // sentinel removes what the run left ([`crate::launch::sentinel`]).
+    let sentinel = match Sentinel::start(&nsp, &out_lock, out, opts.mode.name()) {
+        Ok(s) => s,
+        Err(e) => {
+            let _ = nsp.remove();
+            return Err(CliError::failed(anyhow!("{e}")));
+        }
+    };
     let topo = Topology::new(f);
     let limits = services::limits(sc, f, &topo, LOCKSTEP_WINDOW);
     let cfg = nsp.ns.config(&limits).map_err(CliError::failed)?;
@@ -320,11 +359,19 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
     // The broker is a node of the run like any other: the run's config goes global first.
     nsp.ns.install_global().map_err(CliError::failed)?;
 
-    let result = fly(sc, f, &topo, &spec, &spec_file, opts, &cleaned);
+    let reporter = sentinel.as_ref().and_then(Sentinel::reporter);
+    let result = fly(sc, f, &topo, &spec, &spec_file, opts, &cleaned, reporter);
+    if let Some(s) = &sentinel {
+        s.output_written();
+    }
     let alive = nsp.remove();
     if alive > 0 {
         eprintln!("mlcd: warning: {alive} iceoryx2 nodes of the run were still alive at the end; namespace kept");
     }
+    if let Some(s) = sentinel {
+        s.finish();
+    }
+    drop(out_lock);
     result
 }
 
@@ -337,6 +384,7 @@ fn fly(
     spec_file: &Path,
     opts: &RunOptions,
     cleaned: &namespace::CleanReport,
+    reporter: Option<PidReporter>,
 ) -> Result<Outcome, CliError> {
     let out = &opts.out;
     let node_name = NodeName::new(node_names::BROKER).map_err(|e| CliError::failed(anyhow!("{e:?}")))?;
@@ -353,7 +401,7 @@ fn fly(
     let _gi =
         ws.attach_interval(Duration::from_millis(100)).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
     // Fault injection on: reap children every few ms (detection latency), see `supervise`.
-    let _gf = if opts.faults.kills.is_empty() {
+    let _gf = if opts.faults.kills.is_empty() && opts.faults.stops.is_empty() {
         None
     } else {
         Some(ws.attach_interval(supervise::POLL).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?)
@@ -364,9 +412,11 @@ fn fly(
         kinds.push(mlcd_agents::NodeKind::Probe);
     }
     let t_launch = Instant::now();
-    let mut fleet = Fleet::start(opts.mode, spec, spec_file, &out.join("logs"), &kinds).map_err(CliError::failed)?;
+    let mut fleet =
+        Fleet::start(opts.mode, spec, spec_file, &out.join("logs"), &kinds, reporter).map_err(CliError::failed)?;
     let expected = kinds.len();
-    let mut sup = Supervisor::new(f, opts.faults.policy, opts.faults.kills.clone(), expected);
+    let mut sup =
+        Supervisor::new(f, opts.faults.policy, opts.faults.kills.clone(), opts.faults.stops.clone(), expected);
     let mut last_plan: Option<PlanMsg> = None;
     let mut held: Option<PlanMsg> = None;
     let start_ns;
@@ -448,9 +498,12 @@ fn fly(
         start_ns = monotonic_ns();
         svc.send_control(ControlMsg { kind: control::START, target: 0, tick: 0, ns: start_ns, seq: 0 })
             .map_err(CliError::failed)?;
-        // Deadlock guard only: no tick for this long means something is wrong.
-        let stall_guard = Duration::from_secs(120);
+        // The watchdog ([`Supervisor::watchdog`]) looks at the time since the last tick.
         let mut last_progress = Instant::now();
+        // Realtime hang detection: a jet this many ticks old, and this old in wall-clock time,
+        // belongs to a hung agent (twice the input deadline, at least 200 ms).
+        let hang_lag = (2.0 * sc.runtime.deadline_periods).ceil().max(2.0) as u64;
+        let hang_age_ns = (2.0 * spec.deadline_ns() as f64).max(2e8) as u64;
         'run: while recorded < planned {
             if ipc::wait_once(&node, &ws, false, None, &never, &mut prof).map_err(CliError::failed)? == Woke::Terminate
             {
@@ -562,7 +615,13 @@ fn fly(
                 tick.solve_us = plan.solve_us;
                 recorder.record(&tick, &rec).map_err(CliError::failed)?;
                 sup.on_tick(f, &rec, &pubs, plan.origin_ns);
+                if !lockstep {
+                    sup.watch_jets(f, &svc, &rec, &pubs, hang_lag, hang_age_ns)
+                        .map_err(|e| CliError::failed(anyhow!("hang detection: {e}")))?;
+                }
                 sup.inject(f, &mut fleet, &svc, h.tick, h.t)
+                    .map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?;
+                sup.inject_stops(f, &mut fleet, &svc, h.tick, h.t)
                     .map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?;
                 if h.tick > 0 {
                     lat.add(f, h.tick, h.origin_ns, h.received_ns, &pubs, h.wakeups);
@@ -587,12 +646,25 @@ fn fly(
             }
             if last_poll.elapsed() > Duration::from_millis(100) {
                 last_poll = Instant::now();
-                if last_progress.elapsed() > stall_guard {
-                    failure =
-                        Some(format!("no tick recorded for {} s (stuck at tick {recorded})", stall_guard.as_secs()));
-                    break;
+                let t_rec = recorded as f64 / sc.planner.rate_hz;
+                let last_plan_tick = last_plan.as_ref().map(|p| p.tick);
+                let since = last_progress.elapsed();
+                match sup.watchdog(f, &mut fleet, &svc, lockstep, since, recorded, t_rec, last_plan_tick) {
+                    Ok(None) => {}
+                    Ok(Some(why)) => {
+                        failure = Some(why);
+                        break;
+                    }
+                    Err(e) => return Err(CliError::failed(anyhow!("fault handling: {e}"))),
                 }
             }
+        }
+    }
+    // A scheduled physics kill ends the world, even when it lands on the last tick (the run
+    // loop has nothing left to detect it in): such a run always fails (exit 1).
+    if failure.is_none() && !interrupted {
+        if let Some(r) = sup.faults.iter().find(|r| r.target == mlcd_agents::NodeKind::Physics) {
+            failure = Some(format!("physics was killed at t = {:.2} s: the world ended", r.injected_at));
         }
     }
     let wall_s = t_start.elapsed().as_secs_f64();

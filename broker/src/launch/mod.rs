@@ -18,5 +18,6 @@
 
 pub mod namespace;
 pub mod nodes;
+pub mod sentinel;
 pub mod services;
 pub mod supervise;

@@ -72,6 +72,11 @@ impl Namespace {
         Ok(Self { ns, _lock: lock })
     }
 
+    /// The lock's file descriptor (shared with the run's sentinel, [`super::sentinel`]).
+    pub fn lock_fd(&self) -> std::os::fd::RawFd {
+        self._lock.as_raw_fd()
+    }
+
     /// Removes this run's namespace after every node of it is gone: iceoryx2 leaves one
     /// `…global_mgmt` file in /dev/shm and empty directories after a clean shutdown. Dead
     /// nodes (a crashed child) are cleaned through iceoryx2 first. Returns how many nodes
@@ -83,6 +88,19 @@ impl Namespace {
         }
         alive
     }
+}
+
+/// The sentinel's cleanup after a dead broker whose node processes it has seen end: when
+/// iceoryx2's `Node::list` reports no node of `ns` alive, every file of the run is removed at
+/// once. (iceoryx2's per-node `try_remove_stale_resources` costs ≈ 60 ms a node — 4 s for a
+/// 69-node run — and does nothing more here: no process of the run is left to share a file
+/// with.) Returns how many nodes were still alive (then nothing is removed).
+pub fn remove_dead(ns: &RunNamespace) -> usize {
+    let alive = node_states(ns).0.len();
+    if alive == 0 {
+        remove_files(ns);
+    }
+    alive
 }
 
 /// Cleans the dead nodes of a namespace with iceoryx2's dead-node cleanup; returns how many

@@ -69,6 +69,18 @@ pub struct Started {
 }
 
 impl Started {
+    /// SIGKILL (process mode) or the kill switch (thread mode).
+    fn hit(&mut self) {
+        match &self.handle {
+            // SAFETY: kill with a pid we spawned and have not yet reaped.
+            Handle::Process(c) => unsafe {
+                libc::kill(c.id() as libc::pid_t, libc::SIGKILL);
+            },
+            Handle::Thread(_, switch) => switch.request(),
+        }
+        self.killed = true;
+    }
+
     /// A killed thread stopped at its crash point: let it drop what it abandoned, join it.
     fn release_if_crashed(&mut self) {
         let Handle::Thread(h, switch) = &mut self.handle else { return };
@@ -96,6 +108,8 @@ pub struct Fleet {
     exe: Option<PathBuf>,
     broker_pid: libc::pid_t,
     deaths: Vec<(NodeKind, bool)>,
+    deferred: Vec<NodeKind>,
+    reporter: Option<super::sentinel::PidReporter>,
 }
 
 /// The node list of a run: planner, physics, then every agent in dense order.
@@ -124,12 +138,14 @@ impl Fleet {
         spec_file: &Path,
         logs: &Path,
         kinds: &[NodeKind],
+        reporter: Option<super::sentinel::PidReporter>,
     ) -> Result<Self, LaunchError> {
         let mut fleet = Self {
             nodes: Vec::with_capacity(kinds.len()),
             stop: StopFlag::new(),
             profiles: Vec::new(),
             deaths: Vec::new(),
+            deferred: Vec::new(),
             mode,
             spec: spec.clone(),
             spec_file: spec_file.to_path_buf(),
@@ -137,6 +153,7 @@ impl Fleet {
             exe: if mode == Mode::Process { Some(std::env::current_exe().map_err(LaunchError::Exe)?) } else { None },
             // SAFETY: getpid has no preconditions.
             broker_pid: unsafe { libc::getpid() },
+            reporter,
         };
         for &kind in kinds {
             let started = fleet.spawn(kind, false)?;
@@ -170,6 +187,9 @@ impl Fleet {
                     });
                 }
                 let child = cmd.spawn().map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
+                if let Some(r) = &self.reporter {
+                    r.node_started(child.id());
+                }
                 Started { kind, handle: Handle::Process(child), log: Some(log), exit: None, killed: false }
             }
             Mode::Thread => {
@@ -192,21 +212,83 @@ impl Fleet {
 
     /// Fault injection: SIGKILL to the node's OS process (process mode); in thread mode its
     /// kill switch, so the thread stops abruptly at its next wake-up (which the supervisor
-    /// rings) and abandons its iceoryx2 node ([`KillSwitch`]). False when the node is not
-    /// running or was killed already.
+    /// rings) and abandons its iceoryx2 node ([`KillSwitch`]).
+    ///
+    /// A kill of a node that is dead already (killed and not yet replaced) is *deferred*: it
+    /// hits the next replacement the moment [`Fleet::respawn`] starts it — before it has an
+    /// iceoryx2 node, the hardest interleaving for the supervisor — or, when no replacement
+    /// comes, the supervisor records it as a kill of a dead target
+    /// ([`Fleet::cancel_deferred`]). Returns false only when no node of `kind` was ever started.
     pub fn kill(&mut self, kind: NodeKind) -> bool {
+        let Some(n) = self.nodes.iter_mut().find(|n| n.kind == kind && n.exit.is_none() && !n.killed) else {
+            if self.nodes.iter().any(|n| n.kind == kind) {
+                self.deferred.push(kind);
+                return true;
+            }
+            return false;
+        };
+        n.hit();
+        true
+    }
+
+    /// Kills deferred for `kind` and not carried out (no replacement came): forgets them and
+    /// returns how many there were.
+    pub fn cancel_deferred(&mut self, kind: NodeKind) -> usize {
+        let before = self.deferred.len();
+        self.deferred.retain(|&k| k != kind);
+        before - self.deferred.len()
+    }
+
+    /// Kinds with a deferred kill.
+    pub fn deferred(&self) -> &[NodeKind] {
+        &self.deferred
+    }
+
+    /// Hang injection: SIGSTOP to the node's process (process mode), or its thread blocks at
+    /// its next wake-up until `until` (thread mode; the supervisor rings it). False when the
+    /// node is not running.
+    pub fn stop(&mut self, kind: NodeKind, until: std::time::Instant) -> bool {
         let Some(n) = self.nodes.iter_mut().find(|n| n.kind == kind && n.exit.is_none() && !n.killed) else {
             return false;
         };
         match &n.handle {
             // SAFETY: kill with a pid we spawned and have not yet reaped.
             Handle::Process(c) => unsafe {
-                libc::kill(c.id() as libc::pid_t, libc::SIGKILL);
+                libc::kill(c.id() as libc::pid_t, libc::SIGSTOP);
             },
-            Handle::Thread(_, switch) => switch.request(),
+            Handle::Thread(_, switch) => switch.pause(until),
         }
-        n.killed = true;
         true
+    }
+
+    /// The end of a hang: SIGCONT (process mode), or the thread's pause is lifted.
+    pub fn cont(&mut self, kind: NodeKind) {
+        for n in self.nodes.iter_mut().filter(|n| n.kind == kind && n.exit.is_none()) {
+            match &n.handle {
+                // SAFETY: kill with a pid we spawned and have not yet reaped.
+                Handle::Process(c) => unsafe {
+                    libc::kill(c.id() as libc::pid_t, libc::SIGCONT);
+                },
+                Handle::Thread(_, switch) => switch.resume(),
+            }
+        }
+    }
+
+    /// Nodes that are stopped now: process state `T` in `/proc/<pid>/stat` (an injected stop
+    /// or anyone's SIGSTOP), or a paused thread.
+    pub fn stopped(&self) -> Vec<NodeKind> {
+        self.nodes
+            .iter()
+            .filter(|n| n.exit.is_none() && !n.killed)
+            .filter(|n| match &n.handle {
+                Handle::Process(c) => std::fs::read_to_string(format!("/proc/{}/stat", c.id()))
+                    .ok()
+                    .and_then(|s| s.rsplit_once(')').and_then(|(_, r)| r.trim_start().chars().next()))
+                    .is_some_and(|c| c == 'T' || c == 't'),
+                Handle::Thread(_, switch) => switch.paused(),
+            })
+            .map(|n| n.kind)
+            .collect()
     }
 
     /// Thread mode, the cleanup of a dead node: lets the killed thread of `kind` drop the
@@ -223,10 +305,20 @@ impl Fleet {
 
     /// Restart policy: starts `kind` again (the same `mlcd node …` command, with
     /// [`mlcd_agents::spec::REJOIN_ENV`] set) after its dead predecessor was cleaned.
-    pub fn respawn(&mut self, kind: NodeKind) -> Result<(), LaunchError> {
-        let started = self.spawn(kind, true)?;
+    /// A kill deferred for `kind` ([`Fleet::kill`]) hits the replacement at once; returns
+    /// whether one did.
+    pub fn respawn(&mut self, kind: NodeKind) -> Result<bool, LaunchError> {
+        let mut started = self.spawn(kind, true)?;
+        let hit = match self.deferred.iter().position(|&k| k == kind) {
+            Some(i) => {
+                self.deferred.remove(i);
+                started.hit();
+                true
+            }
+            None => false,
+        };
         self.nodes.push(started);
-        Ok(())
+        Ok(hit)
     }
 
     /// Nodes that ended by a signal (SIGKILL by the fault injector, or a crash) since the
@@ -326,6 +418,13 @@ impl Fleet {
     /// Waits until every node has ended: control STOP was already sent; after `grace` the
     /// stragglers get SIGTERM (and the thread stop flag), after `2·grace` SIGKILL.
     pub fn wait_all(&mut self, grace: std::time::Duration) {
+        // A stopped node cannot act on STOP (nor on SIGTERM): continue every one first.
+        self.signal(libc::SIGCONT);
+        for n in &self.nodes {
+            if let Handle::Thread(_, switch) = &n.handle {
+                switch.resume();
+            }
+        }
         let t0 = std::time::Instant::now();
         let mut termed = false;
         let mut killed = false;

@@ -21,22 +21,42 @@ use iceoryx2::prelude::*;
 use mlcd_agents::ipc::{Profile, Svc};
 use mlcd_agents::planner::Resume;
 use mlcd_agents::{NodeKind, RunSpec, Topology};
+use mlcd_common::faults::StopSpec;
 use mlcd_common::faults::{FaultPolicy, Kill};
 use mlcd_common::formation::Formation;
 use mlcd_common::telemetry::TickRecord;
 use mlcd_common::wire::{control, monotonic_ns, ControlMsg, PlanMsg};
 use serde_json::{json, Value};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 /// How often the supervisor reaps children.
 pub const POLL: Duration = Duration::from_millis(2);
+
+/// At most one `Node::list` this often while deaths await confirmation (it costs ≈ 12 ms:
+/// listing on every 2 ms poll kept the broker at 100 % CPU).
+pub const LIST_EVERY: Duration = Duration::from_millis(20);
+
+/// A reaped node that iceoryx2 still does not list after this long never had an iceoryx2
+/// node (it was killed while starting).
+pub const NO_NODE_GRACE: Duration = Duration::from_millis(200);
+
+/// Lockstep: no tick for this long (wall clock) with a stopped node → that node is hung.
+pub const HANG_TIMEOUT: Duration = Duration::from_secs(5);
+
+/// A replacement must open its ports, a death be confirmed, within this long.
+pub const READY_TIMEOUT: Duration = Duration::from_secs(60);
+
+/// No tick for this long and no hung node to blame: the run fails, saying what it waits for.
+pub const STALL_TIMEOUT: Duration = Duration::from_secs(90);
 
 /// One fault of a run.
 #[derive(Debug, Clone)]
 pub struct FaultRec {
     /// The node.
     pub target: NodeKind,
-    /// "kill" (injected) or "crash" (died on its own by a signal).
+    /// "kill" (injected), "crash" (died on its own by a signal), "stop" (injected hang:
+    /// SIGSTOP … SIGCONT) or "hang" (a node without progress: killed by the lockstep
+    /// watchdog, or declared dead in realtime).
     pub kind: &'static str,
     /// Recorded tick at injection (the swarm runs up to the lockstep window ahead).
     pub tick: u64,
@@ -69,6 +89,16 @@ pub struct FaultRec {
     pub err_max_others: f64,
     /// Post-fault min distance between two vehicles.
     pub min_distance: f64,
+    /// What became of the fault when it did not go the plain way (`None`: carried out,
+    /// detected, handled). See docs/faults.md, "Harness guarantees".
+    pub outcome: Option<String>,
+    /// The fault had no effect (a kill of a target already dead for good): it does not end
+    /// the window of the fault before it.
+    pub no_effect: bool,
+    /// A stop: how long (wall-clock s), and when it was continued (SIGCONT).
+    pub stop_s: Option<f64>,
+    /// See `stop_s`.
+    pub resumed_ns: Option<u64>,
 }
 
 impl FaultRec {
@@ -92,7 +122,16 @@ impl FaultRec {
             err_max: 0.0,
             err_max_others: 0.0,
             min_distance: f64::INFINITY,
+            outcome: None,
+            no_effect: false,
+            stop_s: None,
+            resumed_ns: None,
         }
+    }
+
+    /// Whether a reaped death can be this fault's (an injected kill not yet detected).
+    fn awaits_death(&self, kind: NodeKind) -> bool {
+        self.target == kind && self.detected_ns.is_none() && !self.no_effect && self.kind != "stop"
     }
 }
 
@@ -104,8 +143,17 @@ pub struct Supervisor {
     next_kill: usize,
     /// Every fault so far.
     pub faults: Vec<FaultRec>,
-    /// Deaths reaped but not yet confirmed by `Node::list` (index into `faults`).
-    unconfirmed: Vec<usize>,
+    /// Deaths reaped but not yet confirmed by `Node::list` (index into `faults`, when reaped).
+    unconfirmed: Vec<(usize, Instant)>,
+    /// When `Node::list` last ran (it costs ≈ 12 ms: at most every [`LIST_EVERY`]).
+    last_list: Option<Instant>,
+    /// The injected hangs, in time order, and the next one due.
+    stops: Vec<StopSpec>,
+    next_stop: usize,
+    /// Stops in progress: (agent, wall-clock end, index into `faults`).
+    stopped: Vec<(NodeKind, Instant, usize)>,
+    /// Realtime: dense agents declared hung (index into `faults`), until they catch up.
+    hung: Vec<Option<usize>>,
     /// Replacements not yet ready (index into `faults`).
     awaiting: Vec<usize>,
     /// Agents dead and not restarted (dense).
@@ -121,7 +169,7 @@ pub struct Supervisor {
 
 impl Supervisor {
     /// For a run of `expected` nodes.
-    pub fn new(f: &Formation, policy: FaultPolicy, kills: Vec<Kill>, expected: usize) -> Self {
+    pub fn new(f: &Formation, policy: FaultPolicy, kills: Vec<Kill>, stops: Vec<StopSpec>, expected: usize) -> Self {
         let topo = Topology::new(f);
         Self {
             policy,
@@ -129,6 +177,11 @@ impl Supervisor {
             next_kill: 0,
             faults: Vec::new(),
             unconfirmed: Vec::new(),
+            last_list: None,
+            stops,
+            next_stop: 0,
+            stopped: Vec::new(),
+            hung: vec![None; f.len()],
             awaiting: Vec::new(),
             dead: vec![false; f.len()],
             expected,
@@ -203,7 +256,7 @@ impl Supervisor {
         t: f64,
     ) -> Result<(), String> {
         for (kind, killed) in fleet.take_deaths() {
-            let idx = self.faults.iter().position(|r| r.target == kind && r.detected_ns.is_none() && killed);
+            let idx = self.faults.iter().position(|r| killed && r.awaits_death(kind));
             let idx = match idx {
                 Some(i) => i,
                 None => {
@@ -211,35 +264,72 @@ impl Supervisor {
                     self.faults.len() - 1
                 }
             };
-            self.unconfirmed.push(idx);
+            self.unconfirmed.push((idx, Instant::now()));
+            if let Some(k) = self.stopped.iter().position(|s| s.0 == kind) {
+                self.stopped.remove(k); // a stopped node killed: its stop is over
+            }
         }
+        self.end_stops(fleet);
+        self.settle_deferred(fleet);
         let mut still = Vec::new();
-        for idx in std::mem::take(&mut self.unconfirmed) {
+        // Process mode: iceoryx2 must see the node dead (its liveness lock released by the
+        // kernel, which happens before the parent can reap it). One `Node::list` per pass, at
+        // most every LIST_EVERY. Thread mode: iceoryx2 reports every node of this process
+        // alive, so the thread's kill switch, which reported the crash, is the confirmation.
+        let mut dead_views: Vec<(String, NodeState<Svc>)> = Vec::new();
+        let mut listed = false;
+        let list_ms;
+        if fleet.mode() == Mode::Process
+            && !self.unconfirmed.is_empty()
+            && self.last_list.is_none_or(|l| l.elapsed() >= LIST_EVERY)
+        {
+            let t0 = monotonic_ns();
+            let cfg = spec.namespace.config(&spec.limits).map_err(|e| e.to_string())?;
+            let _ = Node::<Svc>::list(&cfg, |state| {
+                if let NodeState::Dead(v) = &state {
+                    if let Some(d) = v.details().as_ref() {
+                        dead_views.push((d.name().as_str().to_string(), state));
+                    }
+                }
+                CallbackProgression::Continue
+            });
+            self.last_list = Some(Instant::now());
+            listed = true;
+            list_ms = (monotonic_ns() - t0) as f64 * 1e-6;
+        } else {
+            list_ms = 0.0;
+        }
+        for (idx, reaped) in std::mem::take(&mut self.unconfirmed) {
             let target = self.faults[idx].target;
             let name = target.node_name();
-            let t0 = monotonic_ns();
-            // Process mode: iceoryx2 must see the node dead (its liveness lock released by
-            // the kernel). Thread mode: iceoryx2 reports every node of this process alive, so
-            // the thread's kill switch, which reported the crash, is the confirmation.
+            let mut confirmed_by = "kill switch";
             let view = if fleet.mode() == Mode::Thread {
                 None
             } else {
-                let cfg = spec.namespace.config(&spec.limits).map_err(|e| e.to_string())?;
-                let mut view = None;
-                let _ = Node::<Svc>::list(&cfg, |state| {
-                    if let NodeState::Dead(v) = state {
-                        if v.details().as_ref().is_some_and(|d| d.name().as_str() == name) {
-                            view = Some(v);
-                            return CallbackProgression::Stop;
-                        }
-                    }
-                    CallbackProgression::Continue
-                });
-                if view.is_none() {
-                    still.push(idx); // the kernel has not released its lock yet: look again
+                if !listed {
+                    still.push((idx, reaped));
                     continue;
                 }
-                view
+                match dead_views.iter().position(|(n, _)| *n == name) {
+                    Some(i) => {
+                        confirmed_by = "iceoryx2";
+                        match dead_views.swap_remove(i).1 {
+                            NodeState::Dead(v) => Some(v),
+                            _ => None,
+                        }
+                    }
+                    None if reaped.elapsed() < NO_NODE_GRACE => {
+                        still.push((idx, reaped)); // not listed yet: look again
+                        continue;
+                    }
+                    None => {
+                        // Reaped, and iceoryx2 lists no node of that name, dead or alive: the
+                        // process was killed before it created its iceoryx2 node (a kill
+                        // during a restart). Nothing of it to clean; go on with the death.
+                        confirmed_by = "waitpid (no iceoryx2 node yet)";
+                        None
+                    }
+                }
             };
             let t1 = monotonic_ns();
             let cleanup = move |fleet: &mut Fleet| match view {
@@ -248,10 +338,25 @@ impl Supervisor {
                 }
                 None => fleet.release(target),
             };
+            // A replacement of this target that was not ready yet died with it: its restart
+            // is over, this death's restart takes its place.
+            for a in std::mem::take(&mut self.awaiting) {
+                if self.faults[a].target == target {
+                    self.faults[a].outcome =
+                        Some(format!("its replacement was killed before it was ready (fault {idx} restarts it)"));
+                } else {
+                    self.awaiting.push(a);
+                }
+            }
+            if let NodeKind::Agent(id) = target {
+                if let Some(h) = f.index.get(&id).and_then(|&d| self.hung.get_mut(d)) {
+                    *h = None;
+                }
+            }
             let r = &mut self.faults[idx];
             r.detected_ns = Some(t1);
-            r.node_list_ms = (t1 - t0) as f64 * 1e-6;
-            r.confirmed_by = if fleet.mode() == Mode::Thread { "kill switch" } else { "iceoryx2" };
+            r.node_list_ms = list_ms;
+            r.confirmed_by = confirmed_by;
             if target == NodeKind::Physics {
                 self.world_ended = true;
                 cleanup(fleet);
@@ -291,10 +396,28 @@ impl Supervisor {
                     .map_err(|e| format!("write the planner resume file: {e}"))?;
             }
             if restart {
-                fleet.respawn(target).map_err(|e| e.to_string())?;
+                let hit = fleet.respawn(target).map_err(|e| e.to_string())?;
                 r.respawn_ns = Some(monotonic_ns());
                 self.expected += 1;
                 self.awaiting.push(idx);
+                if hit {
+                    // The deferred kill of a dead target: it hit this replacement as it started.
+                    let now = monotonic_ns();
+                    if let Some(q) = self
+                        .faults
+                        .iter_mut()
+                        .enumerate()
+                        .find(|(j, q)| *j != idx && q.awaits_death(target))
+                        .map(|x| x.1)
+                    {
+                        q.kill_ns = now;
+                        q.outcome = Some(
+                            "the target was dead when the kill was due: it hit the replacement as it started".into(),
+                        );
+                    }
+                }
+            } else {
+                self.settle_deferred(fleet);
             }
         }
         self.unconfirmed = still;
@@ -333,18 +456,255 @@ impl Supervisor {
         !self.unconfirmed.is_empty() || !self.awaiting.is_empty()
     }
 
+    /// Kills deferred on targets that stay dead (no restart comes): recorded as kills of a
+    /// dead target, with no effect.
+    fn settle_deferred(&mut self, fleet: &mut Fleet) {
+        let pending: Vec<NodeKind> = fleet.deferred().to_vec();
+        for kind in pending {
+            let dead_for_good = match kind {
+                NodeKind::Agent(_) => {
+                    self.policy != FaultPolicy::Restart
+                        && self.faults.iter().any(|r| r.target == kind && r.detected_ns.is_some())
+                        && !self.unconfirmed.iter().any(|(i, _)| self.faults[*i].target == kind)
+                }
+                NodeKind::Physics => self.world_ended,
+                NodeKind::Planner | NodeKind::Probe => false,
+            };
+            if !dead_for_good {
+                continue;
+            }
+            let n = fleet.cancel_deferred(kind);
+            let mut left = n;
+            for r in self.faults.iter_mut().filter(|r| r.awaits_death(kind)) {
+                if left == 0 {
+                    break;
+                }
+                left -= 1;
+                r.no_effect = true;
+                r.outcome = Some("no effect: the target was already dead (and is not restarted)".into());
+            }
+        }
+    }
+
+    /// Injects the stops (hangs) due at sim time `t` (just recorded tick `tick`): SIGSTOP, or
+    /// in thread mode a pause of the node's thread, rung so that it starts now.
+    pub fn inject_stops(
+        &mut self,
+        f: &Formation,
+        fleet: &mut Fleet,
+        svc: &Services,
+        tick: u64,
+        t: f64,
+    ) -> Result<(), String> {
+        while self.next_stop < self.stops.len() && self.stops[self.next_stop].at <= t + 1e-9 {
+            let st = self.stops[self.next_stop];
+            self.next_stop += 1;
+            let target = NodeKind::Agent(st.agent);
+            let until = Instant::now() + Duration::from_secs_f64(st.for_s);
+            let ns = monotonic_ns();
+            let mut r = FaultRec::new(target, "stop", tick, t, ns, self.downstream(f, target));
+            r.stop_s = Some(st.for_s);
+            if !fleet.stop(target, until) {
+                r.no_effect = true;
+                r.outcome = Some("no effect: the target was not running".into());
+                self.faults.push(r);
+                continue;
+            }
+            if fleet.mode() == Mode::Thread {
+                svc.wake(f, target).map_err(|e| e.to_string())?;
+            }
+            self.faults.push(r);
+            self.stopped.push((target, until, self.faults.len() - 1));
+        }
+        Ok(())
+    }
+
+    /// Continues (SIGCONT) the stops whose time is up.
+    fn end_stops(&mut self, fleet: &mut Fleet) {
+        let now = Instant::now();
+        for (kind, until, idx) in std::mem::take(&mut self.stopped) {
+            if now >= until {
+                fleet.cont(kind);
+                self.faults[idx].resumed_ns = Some(monotonic_ns());
+            } else {
+                self.stopped.push((kind, until, idx));
+            }
+        }
+    }
+
+    /// The watchdog, run every 100 ms with the wall-clock time since the last recorded tick.
+    /// It never spins and never waits forever:
+    /// - a replacement not ready within [`READY_TIMEOUT`] fails the run, naming it;
+    /// - lockstep, no tick for [`HANG_TIMEOUT`]: every stopped node (process state `T`, or a
+    ///   paused thread) is hung — it is killed and recorded as a `hang`, and the fault policy
+    ///   takes over from there;
+    /// - no tick for [`STALL_TIMEOUT`] otherwise: the run fails with what it waits for.
+    ///
+    /// Returns the failure, if any.
+    #[allow(clippy::too_many_arguments)]
+    pub fn watchdog(
+        &mut self,
+        f: &Formation,
+        fleet: &mut Fleet,
+        svc: &Services,
+        lockstep: bool,
+        since: Duration,
+        tick: u64,
+        t: f64,
+        last_plan: Option<u64>,
+    ) -> Result<Option<String>, String> {
+        let now = monotonic_ns();
+        for &a in &self.awaiting {
+            let r = &self.faults[a];
+            if let Some(sp) = r.respawn_ns.filter(|&sp| now.saturating_sub(sp) > READY_TIMEOUT.as_nanos() as u64) {
+                return Ok(Some(format!(
+                    "the replacement of {} has not opened its ports {:.0} s after it was started",
+                    r.target.node_name(),
+                    (now - sp) as f64 * 1e-9
+                )));
+            }
+        }
+        if let Some((i, _)) = self.unconfirmed.iter().find(|(_, at)| at.elapsed() > READY_TIMEOUT) {
+            return Ok(Some(format!(
+                "the death of {} was not confirmed within {} s",
+                self.faults[*i].target.node_name(),
+                READY_TIMEOUT.as_secs()
+            )));
+        }
+        if lockstep && since >= HANG_TIMEOUT {
+            let hung = fleet.stopped();
+            for kind in hung {
+                eprintln!(
+                    "mlcd: no tick for {:.1} s, waiting for tick {tick}: {} is stopped; killed as hung",
+                    since.as_secs_f64(),
+                    kind.node_name()
+                );
+                let ns = monotonic_ns();
+                if !fleet.kill(kind) {
+                    continue;
+                }
+                if fleet.mode() == Mode::Thread {
+                    svc.wake(f, kind).map_err(|e| e.to_string())?;
+                }
+                let mut r = FaultRec::new(kind, "hang", tick, t, ns, self.downstream(f, kind));
+                r.outcome = Some(format!("no progress for {:.1} s (lockstep watchdog): killed", since.as_secs_f64()));
+                self.faults.push(r);
+                let n = self.faults.len() - 1;
+                for &(k, _, idx) in &self.stopped {
+                    if k == kind {
+                        self.faults[idx].outcome = Some(format!("hung: the watchdog killed it (fault {n})"));
+                    }
+                }
+            }
+        }
+        if since >= STALL_TIMEOUT {
+            let waiting = if self.restarting() {
+                let names: Vec<String> = self.awaiting.iter().map(|&a| self.faults[a].target.node_name()).collect();
+                format!("the restart of {}", names.join(", "))
+            } else if last_plan.is_none_or(|p| p < tick) {
+                format!("the planner (its last plan is of tick {last_plan:?})")
+            } else {
+                "physics or an agent (the planner published tick {tick}; no telemetry came)"
+                    .replace("{tick}", &tick.to_string())
+            };
+            return Ok(Some(format!(
+                "no tick recorded for {} s (stuck at tick {tick}, waiting for {waiting})",
+                STALL_TIMEOUT.as_secs()
+            )));
+        }
+        Ok(None)
+    }
+
+    /// Realtime: per recorded tick, the agents whose newest jet is `lag` ticks or more behind
+    /// and older than `min_age_ns` are declared hung — the same `AGENT_DEAD` notice as a death,
+    /// so their followers apply the fault policy and physics stops waiting for them — and a
+    /// hung agent whose jets are current again (its tick within one of the record's) rejoins
+    /// like a restarted one (`AGENT_ALIVE`; followers recognise its stale samples by tick).
+    pub fn watch_jets(
+        &mut self,
+        f: &Formation,
+        svc: &Services,
+        rec: &TickRecord,
+        pubs: &[(u64, u64)],
+        lag: u64,
+        min_age_ns: u64,
+    ) -> Result<(), String> {
+        let now = monotonic_ns();
+        let busy: Vec<NodeKind> = self
+            .unconfirmed
+            .iter()
+            .map(|(i, _)| self.faults[*i].target)
+            .chain(self.awaiting.iter().map(|&i| self.faults[i].target))
+            .collect();
+        for i in 0..f.len().min(pubs.len()) {
+            let (jt, pns) = pubs[i];
+            let kind = NodeKind::Agent(f.ids[i]);
+            match self.hung[i] {
+                None if !self.dead[i]
+                    && rec.k >= jt + lag
+                    && now.saturating_sub(pns) >= min_age_ns
+                    && !busy.contains(&kind) =>
+                {
+                    let idx = match self.stopped.iter().find(|s| s.0 == kind) {
+                        Some(&(_, _, idx)) => idx,
+                        None => {
+                            let mut r = FaultRec::new(kind, "hang", rec.k, rec.t, pns, self.downstream(f, kind));
+                            r.kill_ns = pns;
+                            self.faults.push(r);
+                            self.faults.len() - 1
+                        }
+                    };
+                    svc.send_control(ControlMsg {
+                        kind: control::AGENT_DEAD,
+                        target: f.ids[i],
+                        tick: rec.k,
+                        ns: now,
+                        seq: 0,
+                    })
+                    .map_err(|e| e.to_string())?;
+                    let r = &mut self.faults[idx];
+                    r.detected_ns = Some(now);
+                    r.confirmed_by = "telemetry (jet tick)";
+                    r.notice_ns = Some(monotonic_ns());
+                    self.dead[i] = true;
+                    self.hung[i] = Some(idx);
+                }
+                Some(idx) if jt + 1 >= rec.k => {
+                    svc.send_control(ControlMsg {
+                        kind: control::AGENT_ALIVE,
+                        target: f.ids[i],
+                        tick: rec.k,
+                        ns: now,
+                        seq: 0,
+                    })
+                    .map_err(|e| e.to_string())?;
+                    self.dead[i] = false;
+                    self.hung[i] = None;
+                    self.faults[idx].recovered = Some((rec.k, rec.t, now));
+                }
+                _ => {}
+            }
+        }
+        Ok(())
+    }
+
     /// Per recorded tick: post-fault statistics and recovery of restarted nodes.
     /// `pubs[i]` = (jet tick, publish ns) of vehicle i's jet; `plan_origin_ns` of the tick.
     pub fn on_tick(&mut self, f: &Formation, rec: &TickRecord, pubs: &[(u64, u64)], plan_origin_ns: u64) {
         let now = monotonic_ns();
-        for r in self.faults.iter_mut().filter(|r| rec.k >= r.tick) {
-            for (i, v) in rec.vehicles.iter().enumerate().take(f.len()) {
-                r.err_max = r.err_max.max(v.err);
-                if !r.downstream[i] {
-                    r.err_max_others = r.err_max_others.max(v.err);
+        let ends: Vec<Option<u64>> = (0..self.faults.len()).map(|n| self.window_end(n)).collect();
+        for (r, end) in self.faults.iter_mut().zip(ends).filter(|(r, _)| rec.k >= r.tick) {
+            // Each fault's figures cover its own window: from its tick until the next fault
+            // with an effect at a later tick (faults of one tick share their window).
+            if end.is_none_or(|e| rec.k < e) {
+                for (i, v) in rec.vehicles.iter().enumerate().take(f.len()) {
+                    r.err_max = r.err_max.max(v.err);
+                    if !r.downstream[i] {
+                        r.err_max_others = r.err_max_others.max(v.err);
+                    }
                 }
+                r.min_distance = r.min_distance.min(rec.min_distance);
             }
-            r.min_distance = r.min_distance.min(rec.min_distance);
             let (Some(sp), None) = (r.respawn_ns, r.recovered) else { continue };
             let back = match r.target {
                 NodeKind::Agent(id) => f.index.get(&id).is_some_and(|&i| pubs[i].0 == rec.k && pubs[i].1 >= sp),
@@ -357,6 +717,13 @@ impl Supervisor {
                 }
             }
         }
+    }
+
+    /// The first tick after fault `n`'s window: the tick of the next fault with an effect
+    /// recorded at a later tick; `None` (to the end of the run) when there is none.
+    fn window_end(&self, n: usize) -> Option<u64> {
+        let start = self.faults[n].tick;
+        self.faults[n + 1..].iter().filter(|q| !q.no_effect && q.tick > start).map(|q| q.tick).min()
     }
 
     /// The `faults` array of `summary.json`: each fault with the detection by every node that
@@ -428,6 +795,10 @@ impl Supervisor {
                 "rejoin_s": r.recovered.map(|(_, _, ns)| ns.saturating_sub(r.kill_ns) as f64 * 1e-9),
                 "restart_ready_s": ms(r.ready_ns).map(|m| m * 1e-3),
                 "downstream": f.ids.iter().zip(&r.downstream).filter(|(_, d)| **d).map(|(id, _)| *id).collect::<Vec<_>>(),
+                "outcome": r.outcome,
+                "stop_s": r.stop_s,
+                "resumed_latency_s": ms(r.resumed_ns).map(|m| m * 1e-3),
+                "window": { "from_tick": r.tick, "until_tick": self.window_end(n) },
                 "tracking_error": { "max": r.err_max, "max_not_downstream": r.err_max_others },
                 "min_distance": if r.min_distance.is_finite() { json!(r.min_distance) } else { Value::Null },
             }));

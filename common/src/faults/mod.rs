@@ -8,4 +8,4 @@ pub mod policy;
 pub mod schedule;
 
 pub use policy::{reweight, reweighted_p_min, safe_reweight, FaultPolicy, HoldExtrapolator};
-pub use schedule::{schedule, Kill, KillSpec, KillTarget, SplitMix64};
+pub use schedule::{check_in_run, check_stops, schedule, tick_of, Kill, KillSpec, KillTarget, SplitMix64, StopSpec};

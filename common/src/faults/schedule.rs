@@ -1,5 +1,12 @@
 //! The fault schedule: kill specs as the user writes them (`AGENT@T`, `random:K@T`,
-//! `planner@T`, `physics@T`), the seeded generator and the resolved, time-ordered schedule.
+//! `planner@T`, `physics@T`), stop specs (`AGENT@T+D`: a hang of D seconds), the seeded
+//! generator and the resolved, time-ordered schedule.
+//!
+//! # Which tick a time names
+//! A fault at simulated time `T` in a run at `rate` Hz names tick `k = ⌈T·rate − 10⁻⁹⌉`
+//! ([`tick_of`]), the first tick whose time `k / rate` is not before `T`. A run of `ticks`
+//! ticks has ticks `0 … ticks − 1`; a fault naming tick `ticks` or later cannot happen and is
+//! refused ([`check_in_run`]) instead of being dropped.
 
 /// Who a kill spec targets.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -52,6 +59,116 @@ impl KillSpec {
             };
         Ok(Self { target, at })
     }
+}
+
+/// The tick a fault at simulated time `at` names in a run at `rate_hz`: `⌈at·rate − 10⁻⁹⌉`.
+pub fn tick_of(at: f64, rate_hz: f64) -> u64 {
+    (at * rate_hz - 1e-9).ceil().max(0.0) as u64
+}
+
+impl KillSpec {
+    /// The target as written (`42`, `random:3`, `planner`, `physics`).
+    pub fn target_name(&self) -> String {
+        match self.target {
+            KillTarget::Agent(id) => id.to_string(),
+            KillTarget::Random(k) => format!("random:{k}"),
+            KillTarget::Planner => "planner".into(),
+            KillTarget::Physics => "physics".into(),
+        }
+    }
+}
+
+/// Refuses faults that cannot happen: every spec must name a tick of the run (see the module
+/// doc), and one target cannot be killed twice at the same tick by the user's own specs (the
+/// second kill would have nothing to kill). `specs` are `(the spec as the user wrote it and where, spec)`; the error names
+/// the spec. Kills drawn by the generator (random, chaos) that meet a dead target are not
+/// refused here: the supervisor records them (`docs/faults.md`, "Harness guarantees").
+pub fn check_in_run(specs: &[(String, KillSpec)], ticks: u64, rate_hz: f64) -> Result<(), String> {
+    let last = ticks.saturating_sub(1) as f64 / rate_hz;
+    for (i, (text, s)) in specs.iter().enumerate() {
+        if tick_of(s.at, rate_hz) >= ticks {
+            return Err(format!(
+                "{text}: {} s is at or after the end of the run (its last tick is at {last} s): \
+                 the kill cannot happen",
+                s.at
+            ));
+        }
+        if matches!(s.target, KillTarget::Random(_)) {
+            continue;
+        }
+        if let Some((other, _)) =
+            specs[..i].iter().find(|(_, o)| o.target == s.target && tick_of(o.at, rate_hz) == tick_of(s.at, rate_hz))
+        {
+            return Err(format!(
+                "{text}: {other} already kills {} at that tick; a target can be killed once per tick",
+                s.target_name()
+            ));
+        }
+    }
+    Ok(())
+}
+
+/// `AGENT@T+D`: stop (SIGSTOP; thread mode: block the node's thread) agent `agent` at
+/// simulated time `at` for `for_s` wall-clock seconds, then continue it (SIGCONT).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StopSpec {
+    /// The agent.
+    pub agent: u32,
+    /// When (simulated seconds).
+    pub at: f64,
+    /// How long it stays stopped (wall-clock seconds).
+    pub for_s: f64,
+}
+
+impl StopSpec {
+    /// Parses `AGENT@T+D`.
+    pub fn parse(s: &str) -> Result<Self, String> {
+        let bad = || format!("stop `{s}`: expected AGENT@SECONDS+SECONDS, e.g. 9@5+20 (stop agent 9 at 5 s for 20 s)");
+        let (who, when) = s.split_once('@').ok_or_else(bad)?;
+        let (at, d) = when.split_once('+').ok_or_else(bad)?;
+        let agent: u32 = who.trim().parse().map_err(|_| format!("stop `{s}`: `{}` is not an agent id", who.trim()))?;
+        let at: f64 = at.trim().parse().map_err(|_| format!("stop `{s}`: `{at}` is not a time in seconds"))?;
+        let for_s: f64 = d.trim().parse().map_err(|_| format!("stop `{s}`: `{d}` is not a duration in seconds"))?;
+        if !at.is_finite() || at < 0.0 {
+            return Err(format!("stop `{s}`: the time must be a finite number ≥ 0"));
+        }
+        if !for_s.is_finite() || for_s <= 0.0 {
+            return Err(format!("stop `{s}`: the duration must be a finite number > 0"));
+        }
+        Ok(Self { agent, at, for_s })
+    }
+}
+
+/// Refuses stops that cannot happen: each must name an agent of the run and a tick of the
+/// run, and two stops of one agent cannot overlap (the second would find it stopped; its
+/// stop ends at `at + for_s` in simulated time at the earliest). Returns the stops in time order.
+pub fn check_stops(
+    specs: &[(String, StopSpec)],
+    ticks: u64,
+    rate_hz: f64,
+    candidates: &[u32],
+) -> Result<Vec<StopSpec>, String> {
+    let last = ticks.saturating_sub(1) as f64 / rate_hz;
+    for (i, (text, s)) in specs.iter().enumerate() {
+        if !candidates.contains(&s.agent) {
+            return Err(format!("{text}: agent {} is not an agent of this scenario", s.agent));
+        }
+        if tick_of(s.at, rate_hz) >= ticks {
+            return Err(format!(
+                "{text}: {} s is at or after the end of the run (its last tick is at {last} s): \
+                 the stop cannot happen",
+                s.at
+            ));
+        }
+        if let Some((other, _)) =
+            specs[..i].iter().find(|(_, o)| o.agent == s.agent && o.at < s.at + s.for_s && s.at < o.at + o.for_s)
+        {
+            return Err(format!("{text}: it overlaps {other} (agent {} would already be stopped)", s.agent));
+        }
+    }
+    let mut v: Vec<StopSpec> = specs.iter().map(|(_, s)| *s).collect();
+    v.sort_by(|a, b| a.at.total_cmp(&b.at));
+    Ok(v)
 }
 
 /// One resolved kill of the schedule.
@@ -177,4 +294,42 @@ mod tests {
         assert!(schedule(&[KillSpec::parse("99@1").unwrap()], None, 0, 1.0, &ids).unwrap_err().contains("99"));
     }
 
+    fn specs(v: &[&str]) -> Vec<(String, KillSpec)> {
+        v.iter().map(|s| (s.to_string(), KillSpec::parse(s).unwrap())).collect()
+    }
+
+    #[test]
+    fn kills_that_cannot_happen_are_refused_naming_the_spec() {
+        // 30 s at 10 Hz: ticks 0 … 299, the last at 29.9 s.
+        assert_eq!(tick_of(29.9, 10.0), 299);
+        assert_eq!(tick_of(29.91, 10.0), 300);
+        assert_eq!(tick_of(0.0, 10.0), 0);
+        assert!(check_in_run(&specs(&["9@29.9", "physics@29.9", "planner@0"]), 300, 10.0).is_ok());
+        for bad in ["9@30", "9@1000", "physics@29.95", "random:2@30"] {
+            let e = check_in_run(&specs(&["4@1", bad]), 300, 10.0).unwrap_err();
+            assert!(e.contains(bad) && e.contains("end of the run"), "{e}");
+        }
+        let e = check_in_run(&specs(&["9@5", "9@5.0"]), 300, 10.0).unwrap_err();
+        assert!(e.starts_with("9@5.0: 9@5 already kills 9"), "{e}");
+        let e = check_in_run(&specs(&["planner@5", "planner@4.95"]), 300, 10.0).unwrap_err();
+        assert!(e.contains("planner"), "{e}");
+        // The same target at another tick, or random draws, are fine here.
+        assert!(check_in_run(&specs(&["9@5", "9@5.1", "random:3@5", "random:3@5"]), 300, 10.0).is_ok());
+    }
+
+    #[test]
+    fn stop_specs_parse_and_overlaps_are_refused() {
+        assert_eq!(StopSpec::parse("9@5+20"), Ok(StopSpec { agent: 9, at: 5.0, for_s: 20.0 }));
+        assert!(StopSpec::parse("9@5").unwrap_err().contains("AGENT@SECONDS+SECONDS"));
+        assert!(StopSpec::parse("x@5+1").unwrap_err().contains("not an agent id"));
+        assert!(StopSpec::parse("9@5+0").unwrap_err().contains("> 0"));
+        assert!(StopSpec::parse("9@-1+2").unwrap_err().contains("≥ 0"));
+        let s = |v: &[&str]| v.iter().map(|t| (t.to_string(), StopSpec::parse(t).unwrap())).collect::<Vec<_>>();
+        let ids = [1, 9];
+        assert_eq!(check_stops(&s(&["9@8+1", "1@2+3"]), 300, 10.0, &ids).unwrap()[0].agent, 1);
+        assert!(check_stops(&s(&["9@5+20", "9@10+1"]), 300, 10.0, &ids).unwrap_err().contains("overlaps"));
+        assert!(check_stops(&s(&["9@5+2", "9@7+1"]), 300, 10.0, &ids).is_ok());
+        assert!(check_stops(&s(&["3@5+2"]), 300, 10.0, &ids).unwrap_err().contains("agent 3"));
+        assert!(check_stops(&s(&["9@30+2"]), 300, 10.0, &ids).unwrap_err().contains("end of the run"));
+    }
 }
