@@ -1,6 +1,7 @@
 //! `mlcd run` under interruption and crashes: Ctrl-C stops every node and keeps what was
-//! gathered; a SIGKILLed broker leaves no orphan and the next run cleans its files through
-//! iceoryx2's dead-node cleanup. Real processes, real signals.
+//! gathered; a SIGKILLed broker leaves no orphan and its sentinel removes its files (when the
+//! sentinel dies too, the next run cleans them through iceoryx2's dead-node cleanup:
+//! tests/tests/harness_cleanup.rs). Real processes, real signals.
 
 use mlcd_tests::swarm::{self, alive, entries, shm_files, wait_until};
 use mlcd_tests::{code, json, stderr, tempdir};
@@ -66,11 +67,15 @@ fn sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up(mode: &str, extr
     let id = swarm::run_id(out.path());
     swarm::signal(child.id(), libc::SIGKILL);
     let _ = child.wait();
-    // Children die with the broker (PR_SET_PDEATHSIG); nobody is left running.
+    // Children die with the broker (PR_SET_PDEATHSIG, and the run's sentinel); nobody is
+    // left running.
     wait_until(GUARD, "every node process to die with the broker", || pids.iter().all(|&p| !alive(p)));
-    // The killed run's namespace is still there (the broker never cleaned it) ...
-    assert!(entries(ipc.path()).iter().any(|e| e.starts_with(&id)), "{:?}", entries(ipc.path()));
-    // ... until the next run, which removes it with iceoryx2's dead-node cleanup.
+    // The sentinel removed the killed run's namespace (tests/tests/harness_cleanup.rs checks
+    // the 2 s bound) ...
+    wait_until(Duration::from_secs(10), "the sentinel's cleanup", || {
+        entries(ipc.path()).is_empty() && shm_files(&id).is_empty()
+    });
+    // ... so the next run has nothing left to clean.
     let next = tempdir();
     let o = swarm::command(
         ipc.path(),
@@ -80,13 +85,7 @@ fn sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up(mode: &str, extr
     .unwrap();
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let s = json(next.path(), "summary.json");
-    let cleaned: Vec<String> = s["runtime"]["cleaned_stale_runs"]
-        .as_array()
-        .unwrap()
-        .iter()
-        .map(|v| v.as_str().unwrap().to_string())
-        .collect();
-    assert_eq!(cleaned, vec![id.clone()]);
+    assert_eq!(s["runtime"]["cleaned_stale_runs"], serde_json::json!([]));
     assert_eq!(entries(ipc.path()), Vec::<String>::new(), "namespace files left");
     assert!(shm_files(&id).is_empty(), "shared memory of the killed run left: {:?}", shm_files(&id));
     assert!(shm_files(&swarm::run_id(next.path())).is_empty());

@@ -500,9 +500,10 @@ fn fly(
             .map_err(CliError::failed)?;
         // The watchdog ([`Supervisor::watchdog`]) looks at the time since the last tick.
         let mut last_progress = Instant::now();
-        // Realtime hang detection: a jet this many ticks old, and this old in wall-clock time,
-        // belongs to a hung agent (twice the input deadline, at least 200 ms).
-        let hang_lag = (2.0 * sc.runtime.deadline_periods).ceil().max(2.0) as u64;
+        // Realtime hang detection: a jet at least two ticks old, published this long before
+        // the freshest jet of the tick (twice the input deadline, at least 200 ms), belongs
+        // to a hung agent: it missed its deadline twice over.
+        let hang_lag = 2;
         let hang_age_ns = (2.0 * spec.deadline_ns() as f64).max(2e8) as u64;
         'run: while recorded < planned {
             if ipc::wait_once(&node, &ws, false, None, &never, &mut prof).map_err(CliError::failed)? == Woke::Terminate

@@ -616,7 +616,8 @@ impl Supervisor {
     }
 
     /// Realtime: per recorded tick, the agents whose newest jet is `lag` ticks or more behind
-    /// and older than `min_age_ns` are declared hung — the same `AGENT_DEAD` notice as a death,
+    /// the record and `min_age_ns` older (wall clock, publish times) than the freshest jet of
+    /// the tick are declared hung — the same `AGENT_DEAD` notice as a death,
     /// so their followers apply the fault policy and physics stops waiting for them — and a
     /// hung agent whose jets are current again (its tick within one of the record's) rejoins
     /// like a restarted one (`AGENT_ALIVE`; followers recognise its stale samples by tick).
@@ -630,6 +631,7 @@ impl Supervisor {
         min_age_ns: u64,
     ) -> Result<(), String> {
         let now = monotonic_ns();
+        let freshest = pubs.iter().map(|p| p.1).max().unwrap_or(0);
         let busy: Vec<NodeKind> = self
             .unconfirmed
             .iter()
@@ -642,7 +644,7 @@ impl Supervisor {
             match self.hung[i] {
                 None if !self.dead[i]
                     && rec.k >= jt + lag
-                    && now.saturating_sub(pns) >= min_age_ns
+                    && freshest.saturating_sub(pns) >= min_age_ns
                     && !busy.contains(&kind) =>
                 {
                     let idx = match self.stopped.iter().find(|s| s.0 == kind) {
