@@ -128,7 +128,7 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         probe: false,
         rt: None,
         recording: crate::recording::RecordingOptions::off(),
-        faults: super::run::FaultPlan { policy, kills },
+        faults: super::run::FaultPlan { policy, kills, stops: Vec::new() },
     };
     eprintln!(
         "mlcd bench faults: {} agents, {} mode, realtime at {} Hz for {} s, {} kills ({} policy)",

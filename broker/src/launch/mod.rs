@@ -19,5 +19,6 @@
 pub mod namespace;
 pub mod nodes;
 pub mod notice;
+pub mod sentinel;
 pub mod services;
 pub mod supervise;

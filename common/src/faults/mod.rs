@@ -12,4 +12,4 @@ pub mod schedule;
 pub use bypass::BypassPlan;
 pub use failsafe::{blend, glide_weight, Failsafe, FailsafeMode, LandProfile};
 pub use policy::{reweight, reweighted_p_min, safe_reweight, FaultPolicy, HoldExtrapolator};
-pub use schedule::{schedule, Kill, KillSpec, KillTarget, SplitMix64};
+pub use schedule::{check_in_run, check_stops, schedule, tick_of, Kill, KillSpec, KillTarget, SplitMix64, StopSpec};
