@@ -108,7 +108,6 @@ impl FaultPlan {
             written.push((format!("--kill {k}"), s));
         }
         let (ticks, rate_hz) = (sc.ticks(), sc.planner.rate_hz);
-        mlcd_common::faults::check_in_run(&written, ticks, rate_hz).map_err(|e| CliError::bad(anyhow!("{e}")))?;
         let mut stop_specs = Vec::new();
         for k in fc.stop.iter() {
             let s = StopSpec::parse(k).map_err(|e| CliError::bad(anyhow!("{}: faults.stop: {e}", sc.origin)))?;
@@ -129,6 +128,8 @@ impl FaultPlan {
         let seed = seed.or(fc.seed).unwrap_or(0);
         let mut kills = mlcd_common::faults::schedule(&specs, rate, seed, sc.scenario.duration, &f.ids)
             .map_err(|e| CliError::bad(anyhow!("faults: {e}")))?;
+        // After the targets are known to exist: each kill must name a tick of the run.
+        mlcd_common::faults::check_in_run(&written, ticks, rate_hz).map_err(|e| CliError::bad(anyhow!("{e}")))?;
         // Chaos draws over (0, duration); one after the last tick names no tick of the run:
         // not part of the schedule (the user's own specs were checked above).
         kills.retain(|k| mlcd_common::faults::tick_of(k.at, rate_hz) < ticks);

@@ -632,11 +632,14 @@ impl Supervisor {
     ) -> Result<(), String> {
         let now = monotonic_ns();
         let freshest = pubs.iter().map(|p| p.1).max().unwrap_or(0);
+        // Not judged: deaths being handled, restarts under way, and replacements that have not
+        // published a current jet yet (their restart's `recovered` is still open).
         let busy: Vec<NodeKind> = self
             .unconfirmed
             .iter()
             .map(|(i, _)| self.faults[*i].target)
             .chain(self.awaiting.iter().map(|&i| self.faults[i].target))
+            .chain(self.faults.iter().filter(|r| r.respawn_ns.is_some() && r.recovered.is_none()).map(|r| r.target))
             .collect();
         for i in 0..f.len().min(pubs.len()) {
             let (jt, pns) = pubs[i];
