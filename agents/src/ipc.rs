@@ -541,3 +541,39 @@ fn crash_point(node: &Node<Svc>, stop: &StopFlag) -> Result<(), NodeError> {
 }
 
 pub use iceoryx2::waitset::WaitSetRunResult;
+
+#[cfg(test)]
+mod tests {
+    use super::{KillState, KillSwitch};
+    use std::sync::Arc;
+    use std::time::{Duration, Instant};
+
+    #[test]
+    fn a_paused_thread_blocks_at_its_crash_point_for_the_time_asked() {
+        let k = Arc::new(KillSwitch::default());
+        k.pause(Instant::now() + Duration::from_millis(300));
+        assert!(k.paused());
+        let t0 = Instant::now();
+        let k2 = k.clone();
+        let killed = std::thread::spawn(move || k2.crash_point()).join().unwrap();
+        assert!(!killed);
+        assert!(t0.elapsed() >= Duration::from_millis(300), "{:?}", t0.elapsed());
+        assert!(!k.paused());
+        assert_eq!(k.state(), KillState::Running);
+    }
+
+    #[test]
+    fn a_kill_ends_a_pause_at_once_and_the_thread_crashes() {
+        let k = Arc::new(KillSwitch::default());
+        k.pause(Instant::now() + Duration::from_secs(3600));
+        let k2 = k.clone();
+        let h = std::thread::spawn(move || k2.crash_point());
+        std::thread::sleep(Duration::from_millis(50));
+        k.request();
+        while k.state() != KillState::Crashed {
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        k.release();
+        assert!(h.join().unwrap(), "the paused thread died at its crash point");
+    }
+}

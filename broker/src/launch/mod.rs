@@ -1,5 +1,7 @@
-//! Launching a run: its namespace ([`namespace`]), its services ([`services`]) and its
-//! nodes as processes or threads ([`nodes`]).
+//! Launching a run: its namespace ([`namespace`]), its services ([`services`]), its nodes as
+//! processes or threads ([`nodes`]), their supervision ([`supervise`]: kills, stops, deaths,
+//! restarts, the watchdog) and its [`sentinel`] (the output-directory lock, and the cleanup
+//! after a broker that died).
 //!
 //! Supervision and the hooks fault handling (issue 5) builds on:
 //! - [`nodes::Fleet::poll`] reaps ended nodes (waitpid / thread join) — the run loop calls it
