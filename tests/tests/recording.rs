@@ -131,6 +131,14 @@ fn no_mcap_writes_none_and_bad_recording_flags_are_bad_input() {
         assert_eq!(code(&o), 2, "{flag} {value}: {}", stderr(&o));
         assert!(stderr(&o).contains(flag), "{flag}: {}", stderr(&o));
     }
+    // An address already taken: bad input before anything runs, no file left behind.
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = taken.local_addr().unwrap().to_string();
+    let fresh = tempdir();
+    let o = run(&["sim", "--duration", "1", "--out", fresh.path().to_str().unwrap(), "--no-figures", "--live", &addr]);
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains(&format!("--live {addr}")), "{}", stderr(&o));
+    assert!(!fresh.path().join("run.mcap").exists() && !fresh.path().join("run.mcap.tmp").exists());
 }
 
 #[test]

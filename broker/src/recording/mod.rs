@@ -364,6 +364,8 @@ impl Recording {
     /// only now) on `/faults/detections` in time order, then the file's summary. Returns
     /// `runtime.recording` of `summary.json`.
     pub fn finish(mut self, head: &Value) -> Result<Value, RecordError> {
+        // The run is over: nothing is left to slow down, so the last lines wait for room.
+        let lossless = std::mem::replace(&mut self.lossless, true);
         let mut det = Vec::new();
         for fault in head.get("faults").and_then(Value::as_array).into_iter().flatten() {
             let target = match &fault["target"] {
@@ -407,7 +409,7 @@ impl Recording {
             "log_lines": self.logs,
             "detection_lines": detections,
             "messages": stats.messages,
-            "lossless": self.lossless,
+            "lossless": lossless,
             "queue_capacity": QUEUE_CAPACITY,
             "queue_dropped": self.queue_dropped,
             "live": match (self.live_addr, stats.live) {
