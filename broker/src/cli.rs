@@ -303,7 +303,7 @@ pub struct RecordArgs {
     #[arg(long)]
     pub no_mcap: bool,
     /// Frames per simulated second of run.mcap and the live view: 3D scene, poses, numeric
-    /// channels (default 2; capped at the planner rate).
+    /// channels (default: the `--log-hz` rate; capped at the planner rate).
     #[arg(long, value_name = "HZ", allow_negative_numbers = true)]
     pub mcap_hz: Option<f64>,
     /// Serve the recording's channels live over the Foxglove WebSocket protocol on ADDR
@@ -324,16 +324,21 @@ impl RecordArgs {
         }
     }
 
-    /// `--no-mcap`, `--mcap-hz`, `--live` as recording options; `lossless` runs wait for the
-    /// recorder instead of dropping frames. Bad rates and addresses name their flag.
-    pub fn recording(&self, lossless: bool) -> Result<crate::recording::RecordingOptions, crate::error::CliError> {
+    /// `--no-mcap`, `--mcap-hz` (default `log_hz`, the resolved `--log-hz`), `--live` as
+    /// recording options; `lossless` runs wait for the recorder instead of dropping frames.
+    /// Bad rates and addresses name their flag.
+    pub fn recording(
+        &self,
+        lossless: bool,
+        log_hz: f64,
+    ) -> Result<crate::recording::RecordingOptions, crate::error::CliError> {
         let bad = |m: String| crate::error::CliError::bad(anyhow::anyhow!(m));
         let hz = match self.mcap_hz {
             Some(h) if !(h.is_finite() && h > 0.0) => {
                 return Err(bad(format!("--mcap-hz must be a positive rate in Hz, got {h}")))
             }
             Some(h) => h,
-            None => crate::recording::DEFAULT_HZ,
+            None => log_hz,
         };
         let live = match self.live.as_deref() {
             None => None,

@@ -147,13 +147,27 @@ fn a_lockstep_swarm_recording_equals_the_simulation_and_logs_a_kill_with_latency
     let (sim, out) = (tempdir(), tempdir());
     let sc = scenario("hex13.toml");
     let sc = sc.to_str().unwrap();
-    let o = run(&["sim", sc, "--duration", "4", "--agent", "8", "--out", sim.path().to_str().unwrap(), "--no-figures"]);
+    let o = run(&[
+        "sim",
+        sc,
+        "--duration",
+        "4",
+        "--mcap-hz",
+        "2",
+        "--agent",
+        "8",
+        "--out",
+        sim.path().to_str().unwrap(),
+        "--no-figures",
+    ]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let args = [
         "run",
         sc,
         "--duration",
         "4",
+        "--mcap-hz",
+        "2",
         "--agent",
         "8",
         "--mode",
@@ -239,6 +253,8 @@ fn the_live_view_streams_the_scene_to_a_foxglove_websocket_client() {
         "--clock",
         "realtime",
         "--no-mcap",
+        "--mcap-hz",
+        "5",
         "--out",
         out.path().to_str().unwrap(),
         "--no-figures",

@@ -138,7 +138,7 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         probe: args.probe,
         rt: args.rt.sched(),
         faults: FaultPlan::resolve(&sc, &f, &args.kill, args.policy.as_deref(), args.chaos, args.seed)?,
-        recording: args.record.recording(args.clock == ClockArg::Lockstep)?, // issue 14
+        recording: args.record.recording(args.clock == ClockArg::Lockstep, log_hz)?, // issue 14
     };
     let agent = super::figure_agent(args.record.agent, &f, &sc)?;
     let outcome = run_swarm(&sc, &f, &opts)?;

@@ -26,7 +26,7 @@ pub fn run(args: &crate::cli::SimArgs) -> CmdResult {
     let agent = super::figure_agent(args.record.agent, &f, &sc)?;
     let out = &args.run.out;
     super::create_out_dir(out)?;
-    let recording = args.record.recording(true)?;
+    let recording = args.record.recording(true, log_hz)?;
     let summary = simulate_recorded(&sc, &f, out, log_hz, &recording, true)?;
     if !args.record.no_figures {
         let r = crate::figures::render_dir(out, agent).map_err(CliError::failed)?;

@@ -36,7 +36,7 @@ use std::path::Path;
 use std::thread::JoinHandle;
 use std::time::Duration;
 
-/// Default `--mcap-hz`: a scene every 0.5 s of simulated time (capped at the planner rate).
+/// The rate of [`RecordingOptions::off`] (unused while off); `--mcap-hz` defaults to `--log-hz`.
 pub const DEFAULT_HZ: f64 = 2.0;
 /// Items (frames and log lines) the queue to the recorder thread holds.
 pub const QUEUE_CAPACITY: usize = 64;
