@@ -131,6 +131,14 @@ fn no_mcap_writes_none_and_bad_recording_flags_are_bad_input() {
         assert_eq!(code(&o), 2, "{flag} {value}: {}", stderr(&o));
         assert!(stderr(&o).contains(flag), "{flag}: {}", stderr(&o));
     }
+    // An address already taken: bad input before anything runs, no file left behind.
+    let taken = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = taken.local_addr().unwrap().to_string();
+    let fresh = tempdir();
+    let o = run(&["sim", "--duration", "1", "--out", fresh.path().to_str().unwrap(), "--no-figures", "--live", &addr]);
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains(&format!("--live {addr}")), "{}", stderr(&o));
+    assert!(!fresh.path().join("run.mcap").exists() && !fresh.path().join("run.mcap.tmp").exists());
 }
 
 #[test]
@@ -139,13 +147,27 @@ fn a_lockstep_swarm_recording_equals_the_simulation_and_logs_a_kill_with_latency
     let (sim, out) = (tempdir(), tempdir());
     let sc = scenario("hex13.toml");
     let sc = sc.to_str().unwrap();
-    let o = run(&["sim", sc, "--duration", "4", "--agent", "8", "--out", sim.path().to_str().unwrap(), "--no-figures"]);
+    let o = run(&[
+        "sim",
+        sc,
+        "--duration",
+        "4",
+        "--mcap-hz",
+        "2",
+        "--agent",
+        "8",
+        "--out",
+        sim.path().to_str().unwrap(),
+        "--no-figures",
+    ]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let args = [
         "run",
         sc,
         "--duration",
         "4",
+        "--mcap-hz",
+        "2",
         "--agent",
         "8",
         "--mode",
@@ -231,6 +253,8 @@ fn the_live_view_streams_the_scene_to_a_foxglove_websocket_client() {
         "--clock",
         "realtime",
         "--no-mcap",
+        "--mcap-hz",
+        "5",
         "--out",
         out.path().to_str().unwrap(),
         "--no-figures",
