@@ -197,6 +197,7 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     let mut acked: Option<u64> = None;
     let mut rw: Option<Vec<f64>> = None; // reweighted β for the current dead set
     let mut blend_from: Option<u64> = None; // tick at which the reweight glide started
+    let mut glide_from: Option<Vec<f64>> = None; // the row it glides from (None: the held row)
     let blend_s = REWEIGHT_GLIDE_BANDWIDTHS / omega;
     // Per-tick scratch (the hot path allocates nothing).
     let mut jets: Vec<Jet3> = Vec::with_capacity(leads.len());
@@ -292,8 +293,11 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                 wiring = Wiring::build(&node, spec, &f, i, &dead, Some(wiring))?;
             } else if rewire {
                 let new_rw = if spec.policy == FaultPolicy::Reweight { safe_reweight(&f, i, &dead) } else { None };
-                if new_rw.is_some() && new_rw != rw {
-                    blend_from = Some(next); // glide from the held row into the new weights
+                if new_rw != rw {
+                    // Glide from the row flown so far (held or reweighted) into the new one:
+                    // a second death in the same row never steps p_des (issue 9).
+                    glide_from = rw.clone();
+                    blend_from = Some(next);
                 }
                 rw = new_rw;
                 wiring = Wiring::build(&node, spec, &f, i, &dead, Some(wiring))?;
@@ -438,7 +442,7 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                 }
                 let h = h.unwrap_or(Header { tick: next, t: next as f64 * period_s, origin_ns: 0 });
                 let glide = blend_from.map(|k0| (next.saturating_sub(k0) as f64 * period_s, blend_s));
-                let (jet, flag) = compose_row(&mut step, &f, rw.as_deref(), glide, &jets, &live);
+                let (jet, flag) = compose_row(&mut step, &f, rw.as_deref(), glide_from.as_deref(), glide, &jets, &live);
                 notify_errors += out.publish(next, &h, flag, &jet)?;
                 next += 1;
                 prof.ticks += 1;
@@ -502,7 +506,8 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
                     }
                     let h = h.unwrap_or(Header { tick: target, t: target as f64 * period_s, origin_ns: 0 });
                     let glide = blend_from.map(|k0| (target.saturating_sub(k0) as f64 * period_s, blend_s));
-                    let (jet, f2) = compose_row(&mut step, &f, rw.as_deref(), glide, &jets, &live);
+                    let (jet, f2) =
+                        compose_row(&mut step, &f, rw.as_deref(), glide_from.as_deref(), glide, &jets, &live);
                     notify_errors += out.publish(next, &h, flag | f2, &jet)?;
                     next = target + 1;
                     first_seen_ns = None;
@@ -675,30 +680,44 @@ pub use mlcd_common::faults::glide_weight;
 ///
 /// `reweight` uses the weights [`safe_reweight`] accepted for the current dead set (`rw`),
 /// when exactly the dead leaders are missing; otherwise (or when refused) the row holds.
-/// Switching β is a step in p_des, so the reweighted row `B` is entered by a C⁴ glide from
-/// the held row `A` (`glide = (t since the switch, T_b)`): `p = A + w(t)(B − A)`, with
-/// `p⁽ⁿ⁾ = A⁽ⁿ⁾ + Σₖ C(n,k) w⁽ᵏ⁾ (B − A)⁽ⁿ⁻ᵏ⁾` to snap — no jump in any derivative.
+/// Every switch of row (held → reweighted, reweighted → other weights, reweighted → held when
+/// a second death leaves one live leader) is a step in p_des, so the new row `B` is entered
+/// by a C⁴ glide from the row flown before, `A` (`from`; `None` = the held row), over
+/// `glide = (t since the switch, T_b)`: `p = A + w(t)(B − A)`, with
+/// `p⁽ⁿ⁾ = A⁽ⁿ⁾ + Σₖ C(n,k) w⁽ᵏ⁾ (B − A)⁽ⁿ⁻ᵏ⁾` to snap ([`mlcd_common::faults::blend`]).
 fn compose_row(
     step: &mut AgentStep,
     f: &Formation,
     rw: Option<&[f64]>,
+    from: Option<&[f64]>,
     glide: Option<(f64, f64)>,
     jets: &[Jet3],
     live: &[bool],
 ) -> (Jet3, u32) {
-    if live.iter().all(|&l| l) {
+    let all_live = live.iter().all(|&l| l);
+    let flag = if all_live { 0 } else { flags::HOLD };
+    if all_live && glide.is_none() {
         return (step.from_leaders(f, jets.iter().copied()), 0);
     }
     let held = step.from_leaders(f, jets.iter().copied());
-    if let Some(w) = rw {
-        // Missing leaders must be exactly those with zero weight (the dead).
-        if w.iter().zip(live).all(|(&x, &l)| l || x == 0.0) {
-            let b = fault::compose(w, jets);
-            let Some((t, dur)) = glide else { return (b, flags::HOLD) };
-            return (mlcd_common::faults::blend(&held, &b, &glide_weight(t, dur)), flags::HOLD);
+    let row = |w: Option<&[f64]>| match w {
+        Some(w) => fault::compose(w, jets),
+        None => held,
+    };
+    // Missing leaders must be exactly those with zero weight (the dead).
+    let target = rw.filter(|w| w.iter().zip(live).all(|(&x, &l)| l || x == 0.0));
+    let b = row(target);
+    match glide {
+        Some((t, dur)) => {
+            let g = glide_weight(t, dur);
+            if g[0] >= 1.0 {
+                (b, flag)
+            } else {
+                (mlcd_common::faults::blend(&row(from), &b, &g), flag)
+            }
         }
+        None => (b, flag),
     }
-    (held, flags::HOLD)
 }
 
 /// Advances a held plan by one tick: α continues through the prefilter with the last QP
