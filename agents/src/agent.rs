@@ -10,7 +10,7 @@
 //! agents (and physics) whose inputs its publication completes (see [`Topology`]).
 
 use crate::barrier::{Ring, TickBarrier};
-use crate::fault::{self, Seen, SourceState};
+use crate::fault::{Seen, SourceState};
 use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec, Topology};
 use iceoryx2::port::notifier::Notifier;
@@ -22,36 +22,6 @@ use mlcd_common::naming::topics;
 use mlcd_common::planner::Prefilter;
 use mlcd_common::wire::{control, flags, monotonic_ns, node_code, AckMsg, JetMsg, PlanMsg};
 use std::time::Duration;
-
-/// The pure part of an agent: its jet of a tick from its inputs.
-pub struct AgentStep {
-    /// Dense index.
-    pub i: usize,
-    /// Scratch jets indexed by dense agent (only the leaders' entries are used).
-    scratch: Vec<Jet3>,
-}
-
-impl AgentStep {
-    /// For dense agent `i` of `f`.
-    pub fn new(f: &Formation, i: usize) -> Self {
-        Self { i, scratch: vec![Jet3::default(); f.len()] }
-    }
-
-    /// A primary leader's jet from the plan (eq. 4).
-    pub fn from_plan(&self, f: &Formation, plan: &PlanMsg) -> Jet3 {
-        let s = plan.s();
-        f.agent_jet(self.i, plan.alpha(), &s, |_| &s)
-    }
-
-    /// A led agent's jet from its leaders' jets, given in row order (eq. 2).
-    pub fn from_leaders(&mut self, f: &Formation, jets: impl Iterator<Item = Jet3>) -> Jet3 {
-        for (&j, jet) in f.rows[self.i].leaders.iter().zip(jets) {
-            self.scratch[j] = jet;
-        }
-        let scratch = &self.scratch;
-        f.agent_jet(self.i, &[], &Jet3::default(), |j| &scratch[j])
-    }
-}
 
 /// The wake-up wiring of an agent under the current set of dead agents: whom it notifies
 /// (and, for a wakee with several wakers, through its barrier ring: only the last waker of a
@@ -673,67 +643,9 @@ pub const DEGRADED_WAIT: Duration = Duration::from_millis(5);
 /// Duration of the reweight glide in prefilter time constants: `T_b = 5/ω`.
 pub const REWEIGHT_GLIDE_BANDWIDTHS: f64 = 5.0;
 
+use crate::step::agent::compose_row;
+pub use crate::step::agent::{hold_plan, AgentStep};
 pub use mlcd_common::faults::glide_weight;
-
-/// The row's jet from its leaders' jets (real or ghost): the exact reference composition when
-/// every leader is live; otherwise by `policy`. Returns the jet and its [`flags`].
-///
-/// `reweight` uses the weights [`safe_reweight`] accepted for the current dead set (`rw`),
-/// when exactly the dead leaders are missing; otherwise (or when refused) the row holds.
-/// Every switch of row (held → reweighted, reweighted → other weights, reweighted → held when
-/// a second death leaves one live leader) is a step in p_des, so the new row `B` is entered
-/// by a C⁴ glide from the row flown before, `A` (`from`; `None` = the held row), over
-/// `glide = (t since the switch, T_b)`: `p = A + w(t)(B − A)`, with
-/// `p⁽ⁿ⁾ = A⁽ⁿ⁾ + Σₖ C(n,k) w⁽ᵏ⁾ (B − A)⁽ⁿ⁻ᵏ⁾` to snap ([`mlcd_common::faults::blend`]).
-fn compose_row(
-    step: &mut AgentStep,
-    f: &Formation,
-    rw: Option<&[f64]>,
-    from: Option<&[f64]>,
-    glide: Option<(f64, f64)>,
-    jets: &[Jet3],
-    live: &[bool],
-) -> (Jet3, u32) {
-    let all_live = live.iter().all(|&l| l);
-    let flag = if all_live { 0 } else { flags::HOLD };
-    if all_live && glide.is_none() {
-        return (step.from_leaders(f, jets.iter().copied()), 0);
-    }
-    let held = step.from_leaders(f, jets.iter().copied());
-    let row = |w: Option<&[f64]>| match w {
-        Some(w) => fault::compose(w, jets),
-        None => held,
-    };
-    // Missing leaders must be exactly those with zero weight (the dead).
-    let target = rw.filter(|w| w.iter().zip(live).all(|(&x, &l)| l || x == 0.0));
-    let b = row(target);
-    match glide {
-        Some((t, dur)) => {
-            let g = glide_weight(t, dur);
-            if g[0] >= 1.0 {
-                (b, flag)
-            } else {
-                (mlcd_common::faults::blend(&row(from), &b, &g), flag)
-            }
-        }
-        None => (b, flag),
-    }
-}
-
-/// Advances a held plan by one tick: α continues through the prefilter with the last QP
-/// output held, s is the trajectory at the new tick.
-pub fn hold_plan(h: &mut PlanMsg, filter: &Prefilter, traj: &mlcd_common::trajectory::Trajectory, period_s: f64) {
-    let n = (h.n_pl as usize).min(h.alpha.len());
-    for l in 0..n {
-        let u = h.alpha_qp[l];
-        filter.step(&mut h.alpha[l], u);
-    }
-    h.tick += 1;
-    h.t = h.tick as f64 * period_s;
-    h.s = traj.jet(h.t).d;
-    h.origin_ns = 0;
-    h.flags = flags::HOLD;
-}
 
 struct Header {
     tick: u64,

@@ -18,6 +18,7 @@ pub mod planner;
 pub mod probe;
 pub mod sched;
 pub mod spec;
+pub mod step;
 
 pub use ipc::{NodeError, Profile, StopFlag};
 pub use spec::{Clock, NodeKind, RunSpec, Topology};
