@@ -39,6 +39,10 @@ pub enum Command {
     /// Benchmarks that print numbers: `mlcd bench sim`, `mlcd bench latency`.
     #[command(display_order = 6, subcommand)]
     Bench(BenchCommand),
+    /// Write a generated scenario: N agents in layers of bounded fan-out, spaced so that it
+    /// passes `mlcd check --constraints certified`.
+    #[command(display_order = 7)]
+    Generate(GenerateArgs),
     /// Internal: run one node of a swarm (the broker re-executes itself with this).
     #[command(hide = true)]
     Node(NodeArgs),
@@ -335,4 +339,44 @@ pub struct ReportArgs {
     /// (default: 67 as in the paper, or the run's last agent when there is no 67).
     #[arg(long)]
     pub agent: Option<u32>,
+}
+
+/// `--trajectory` of `mlcd generate`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum GenTrajectoryArg {
+    /// The paper's helix.
+    Helix,
+    /// A straight line at 0.5 m/s.
+    Line,
+    /// Holding station.
+    Hover,
+}
+
+/// `mlcd generate`.
+#[derive(Debug, Args)]
+pub struct GenerateArgs {
+    /// Number of agents N (≥ B + 1).
+    #[arg(long, value_name = "N")]
+    pub agents: usize,
+    /// Number of layers P (default: as many as the fan-out needs).
+    #[arg(long, value_name = "P")]
+    pub layers: Option<u32>,
+    /// Largest number of followers one agent leads, K.
+    #[arg(long, value_name = "K", default_value_t = 8)]
+    pub fanout: usize,
+    /// Number of boundary leaders B around the core.
+    #[arg(long, value_name = "B", default_value_t = 6)]
+    pub boundary: usize,
+    /// ε, vehicle radius (m).
+    #[arg(long, value_name = "E", default_value_t = 0.3)]
+    pub epsilon: f64,
+    /// δ, tracking-error bound (m).
+    #[arg(long, value_name = "D", default_value_t = 0.1)]
+    pub delta: f64,
+    /// The desired trajectory.
+    #[arg(long, value_enum, default_value = "helix")]
+    pub trajectory: GenTrajectoryArg,
+    /// Where to write the scenario (TOML).
+    #[arg(long, value_name = "FILE")]
+    pub out: PathBuf,
 }

@@ -22,6 +22,7 @@ fn main() {
     };
     let result = match &cli.command {
         Command::Check(a) => command::check::run(a),
+        Command::Generate(a) => command::generate::run(a),
         Command::Plan(a) => command::plan::run(a),
         Command::Sim(a) => command::sim::run(a),
         Command::Report(a) => command::report::run(a),

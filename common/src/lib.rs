@@ -7,7 +7,8 @@
 //! - [`formation`]: layers, β composition, triangle cells, Δ, `p = Δα + s`;
 //! - [`trajectory`]: the desired trajectories `s(t)` with derivatives to snap;
 //! - [`planner`]: the α QP (paper eqs. 18–25) on clarabel and the C⁴ smoothing of α;
-//! - [`safety`]: α bounds, per-triangle σ_min, the certificate, the distance monitor;
+//! - [`safety`]: α bounds, per-triangle σ_min, every pair's worst case, the certificate, the distance monitor;
+//! - [`generate`]: generated scenarios of any size (`mlcd generate`);
 //! - [`jet`]: position…snap jets, the unit of everything that flows to the vehicles;
 //! - [`quad`]: the quadcopter plant and its feedback-linearizing controller;
 //! - [`engine`]: the world of vehicles stepped over planner ticks (sim and physics node);
@@ -22,6 +23,7 @@
 pub mod engine;
 pub mod faults;
 pub mod formation;
+pub mod generate;
 pub mod jet;
 pub mod naming;
 pub mod planner;

@@ -4,6 +4,7 @@ pub mod bench;
 pub mod bench_faults;
 pub mod bench_sim;
 pub mod check;
+pub mod generate;
 pub mod node;
 pub mod plan;
 pub mod report;
