@@ -446,3 +446,45 @@ fn planner_jets_are_continuous_between_ticks() {
         prev = t;
     }
 }
+
+/// Issue 11 §3: over the whole helix67 run, both objectives, paper and certified rows, every
+/// QP output the planner flies satisfies its rows within 1e-9, the status counts cover every
+/// tick, and (certified) no pair of desired positions comes below 2(δ+ε).
+#[test]
+fn strict_planner_flies_only_verified_alpha() {
+    use mlcd_common::planner::{TickOutcome, VERIFY_TOL};
+    use mlcd_common::scenario::ConstraintMode;
+    for obj in [Objective::Paper, Objective::Centroid] {
+        for mode in [ConstraintMode::Paper, ConstraintMode::Certified] {
+            let (mut sc, f) = helix67();
+            sc.planner.objective = obj;
+            sc.planner.constraints = mode;
+            let b = AlphaBounds::new(&sc, &f).expect("bounds");
+            let mut p = Planner::new(&sc, &f).expect("planner");
+            let r = 2.0 * (sc.safety.delta + sc.safety.epsilon);
+            let mut pos = vec![[0.0; 3]; f.len()];
+            for k in 0..sc.ticks() {
+                let t = p.tick(k).expect("tick");
+                assert!(b.max_violation(&t.alpha_qp) <= VERIFY_TOL, "{obj:?}/{mode:?} tick {k}: {:?}", t.alpha_qp);
+                if mode == ConstraintMode::Certified {
+                    for (i, w) in f.bary.iter().enumerate() {
+                        pos[i] = [0.0; 3];
+                        for (l, &wl) in w.iter().enumerate() {
+                            let a = f.reference[f.primary[l]];
+                            for c in 0..3 {
+                                pos[i][c] += wl * t.alpha[l][0] * a[c];
+                            }
+                        }
+                    }
+                    let (d, _, _) = mlcd_common::safety::min_distance(&pos);
+                    assert!(d >= r * (1.0 - 1e-9), "{obj:?} certified tick {k}: {d}");
+                }
+                assert_ne!(p.last_outcome(), TickOutcome::Fallback, "{obj:?}/{mode:?} tick {k}");
+            }
+            let s = p.solver_stats();
+            assert_eq!(s.solver_status.values().sum::<u64>(), sc.ticks(), "{s:?}");
+            assert_eq!(s.unverified_ticks, 0);
+            assert_eq!(s.fallback_ticks, 0, "{s:?}");
+        }
+    }
+}

@@ -29,16 +29,15 @@ pub fn run(args: &GenerateArgs) -> CmdResult {
     let g = generate(&spec).map_err(|e| CliError::bad(anyhow::anyhow!("{e}")))?;
     let origin = args.out.display().to_string();
     // The generator's own check: the text parses, validates and builds a formation.
-    let sc = Scenario::from_toml(&g.text, &origin).map_err(|e| CliError::failed(anyhow::anyhow!("generated file: {e}")))?;
+    let sc =
+        Scenario::from_toml(&g.text, &origin).map_err(|e| CliError::failed(anyhow::anyhow!("generated file: {e}")))?;
     sc.validate().map_err(|e| CliError::failed(anyhow::anyhow!("generated file: {e}")))?;
     Formation::new(&sc).map_err(|e| CliError::failed(anyhow::anyhow!("generated file: {e}")))?;
     let tmp = args.out.with_extension("toml.tmp");
-    std::fs::write(&tmp, &g.text)
-        .and_then(|_| std::fs::rename(&tmp, &args.out))
-        .map_err(|e| {
-            let _ = std::fs::remove_file(&tmp);
-            CliError::bad(anyhow::anyhow!("--out {origin}: {e}"))
-        })?;
+    std::fs::write(&tmp, &g.text).and_then(|_| std::fs::rename(&tmp, &args.out)).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        CliError::bad(anyhow::anyhow!("--out {origin}: {e}"))
+    })?;
     println!(
         "mlcd generate: {} agents, {} layers, fan-out ≤ {} (largest {}), R = {:.3} m, spacing {:.3} m → {origin}",
         g.agents.len(),
