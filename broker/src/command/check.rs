@@ -60,8 +60,8 @@ fn render_pairs(o: &mut String, c: &Certificate) {
     );
     let _ = writeln!(
         o,
-        "  {:>12}  {:>11}  {:>9}  {:>10}  {:>9}  {}",
-        "agents", "cells", "ref (m)", "worst (m)", "margin", "α at the worst case"
+        "  {:>12}  {:>11}  {:>9}  {:>10}  {:>9}  α at the worst case",
+        "agents", "cells", "ref (m)", "worst (m)", "margin"
     );
     for w in p.worst.iter().take(PRINTED_PAIRS) {
         let cells = |v: &[usize]| v.iter().map(|x| x.to_string()).collect::<Vec<_>>().join("/");

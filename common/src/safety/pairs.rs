@@ -369,7 +369,7 @@ pub fn analyse(sc: &Scenario, f: &Formation, b: &AlphaBounds) -> Result<PairTabl
     }
     worst.sort_by(|a, b| a.distance.total_cmp(&b.distance).then(a.agents.cmp(&b.agents)));
     let below = worst.iter().filter(|w| w.distance < r * (1.0 - SIGMA_RTOL)).count() as u64;
-    let keep = (below as usize).max(REPORT_PAIRS).min(TABLE_MAX);
+    let keep = (below as usize).clamp(REPORT_PAIRS, TABLE_MAX);
     worst.truncate(keep);
     Ok(PairTable {
         bound: r,
