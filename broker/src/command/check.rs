@@ -1,8 +1,11 @@
 //! `mlcd check`: the safety certificate of a scenario, as a table or JSON.
 //!
-//! Exit 0 when the scenario as configured (its constraint mode) provably keeps every pair of
-//! agents in a cell apart (σ_min(Q_j) ≥ λ_j, paper eq. 29) and every agent contained; exit 1
-//! with the reasons when it does not; exit 2 for bad input.
+//! Exit 0 when the scenario as configured (its constraint mode) satisfies the per-cell
+//! condition (σ_min(Q_j) ≥ λ_j, paper eq. 29), keeps **every** pair of agents, within and
+//! across cells, at least 2(δ+ε) apart over the whole α set (`safety::pairs`, exact), and
+//! every agent contained; exit 1 with the reasons when it does not (including a cross-cell
+//! pair certified mode cannot fix); exit 2 for bad input. The text ends with the wall time of
+//! the certificate (not in the JSON, which is deterministic).
 
 use crate::error::{CliError, CmdResult};
 use crate::exit_codes;
