@@ -449,6 +449,12 @@ impl Control {
                 control::STOP => self.stop = true,
                 control::AGENT_DEAD | control::AGENT_ALIVE | control::PLANNER_DEAD => {
                     self.seq = self.seq.max(m.seq);
+                    let what = match m.kind {
+                        control::AGENT_DEAD => "agent dead",
+                        control::AGENT_ALIVE => "agent back",
+                        _ => "planner dead",
+                    };
+                    tracing::info!(tick = m.tick, seq = m.seq, target = m.target, "fault notice: {what}");
                     self.notices.push(Notice { kind: m.kind, target: m.target, tick: m.tick, seq: m.seq, ns: m.ns })
                 }
                 _ => {}
@@ -461,6 +467,7 @@ impl Control {
     /// force, subscriptions opened/closed). Call after acting on [`notices`](Self::notices).
     pub fn confirm(&self, node: &str) -> Result<(), NodeError> {
         let m = AppliedMsg { node: self.code, reserved: 0, seq: self.seq, ns: monotonic_ns() };
+        tracing::debug!(seq = self.seq, "fault notices applied");
         self.applied.send_copy(m).map_err(ipc_err(node, "publish applied"))?;
         Ok(())
     }

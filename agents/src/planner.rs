@@ -2,15 +2,16 @@
 //!
 //! lockstep: tick k is published once the broker has recorded tick k − window (flow
 //! control, so that no subscriber queue can overflow and the run stays deterministic);
-//! realtime: tick k is published at `start + k / rate` on the wall clock.
+//! realtime: tick k is published at `start + k / rate` on the wall clock. The rules are the
+//! pure [`PlannerStep`](crate::step::planner::PlannerStep); this is its iceoryx2 shell.
 
 use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Svc, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec, Topology};
+use crate::step::planner::PlannerStep;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet1;
-use mlcd_common::jet::JET_ORDERS;
 use mlcd_common::naming::topics;
 use mlcd_common::naming::RunNamespace;
 use mlcd_common::planner::Planner;
@@ -59,9 +60,9 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     if f.n_pl() > MAX_PRIMARY {
         return Err(setup(format!("{} primary leaders, the wire carries at most {MAX_PRIMARY}", f.n_pl())));
     }
-    let mut planner = Planner::new(&spec.scenario, &f).map_err(|e| setup(e.to_string()))?;
+    let planner = Planner::new(&spec.scenario, &f).map_err(|e| setup(e.to_string()))?;
+    let mut step = PlannerStep::new(planner, spec.clock == Clock::Lockstep, spec.window, spec.ticks, spec.period_ns());
     let node = ipc::create_node(spec, kind)?;
-    let lockstep = spec.clock == Clock::Lockstep;
 
     let plan = node
         .service_builder(&topics::plan())
@@ -105,10 +106,6 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
 
     let mut prof = Profile { node: me.clone(), ..Profile::default() };
     let cpu0 = ipc::thread_cpu_ns();
-    let period = spec.period_ns();
-    let mut next: u64 = 0;
-    let mut acked: Option<u64> = None;
-    let mut start_ns = 0u64;
     // A restarted planner resumes where the dead one stopped (see `Resume`).
     let resume = if stop.rejoin() {
         Some(Resume::read(&Resume::file(&spec.namespace)).map_err(|e| setup(e.to_string()))?)
@@ -117,12 +114,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     };
     let end = loop {
         // How long may we sleep? realtime: until the next tick is due.
-        let timeout = if !lockstep && ctl.started && next < spec.ticks {
-            let due = start_ns + next * period;
-            Some(Duration::from_nanos(due.saturating_sub(monotonic_ns())))
-        } else {
-            None
-        };
+        let timeout = step.sleep_ns(monotonic_ns(), ctl.started).map(Duration::from_nanos);
         if timeout != Some(Duration::ZERO)
             && ipc::wait_once(&node, &ws, spec.poll, timeout, stop, &mut prof)? == Woke::Terminate
         {
@@ -132,23 +124,13 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         let was_started = ctl.started;
         ctl.poll(&ctl_listener, &me)?;
         if ctl.stop {
-            break if next >= spec.ticks { "done" } else { "stopped" };
+            break if step.done() { "done" } else { "stopped" };
         }
         if !ctl.started {
             continue;
         }
         if !was_started {
-            start_ns = monotonic_ns();
-            if let Some(r) = &resume {
-                start_ns = r.start_ns;
-                acked = r.acked;
-                // lockstep: the tick after the last one published; realtime: the tick due now.
-                let due = if lockstep { r.last + 1 } else { (monotonic_ns().saturating_sub(start_ns)) / period + 1 };
-                next = due.max(r.last + 1);
-                if next < spec.ticks {
-                    planner.resume(r.last, &r.alpha, &r.alpha_qp, next).map_err(|e| setup(format!("resume: {e}")))?;
-                }
-            }
+            step.start(monotonic_ns(), resume.as_ref()).map_err(setup)?;
         }
         let mut rewired = false;
         let noticed = !ctl.notices.is_empty();
@@ -168,36 +150,11 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
             ctl.confirm(&me)?;
         }
         while let Some(a) = ack_sub.receive().map_err(ipc::ipc_err(&me, "receive acks"))? {
-            acked = Some(a.payload().tick);
+            step.on_ack(a.payload().tick);
         }
         let t0 = monotonic_ns();
-        loop {
-            if next >= spec.ticks {
-                break;
-            }
-            let may = if lockstep {
-                // Tick k may go once tick k − window is recorded.
-                next < spec.window || acked.is_some_and(|a| a + spec.window >= next)
-            } else {
-                monotonic_ns() >= start_ns + next * period
-            };
-            if !may {
-                break;
-            }
-            let p = planner.tick(next).map_err(|e| NodeError::Setup { node: me.clone(), what: e.to_string() })?;
-            let mut msg = PlanMsg {
-                tick: next,
-                t: p.t,
-                origin_ns: 0,
-                n_pl: p.alpha.len() as u32,
-                flags: 0,
-                solve_us: p.solve_us,
-                s: p.s.d,
-                alpha: [[0.0; JET_ORDERS]; MAX_PRIMARY],
-                alpha_qp: [0.0; MAX_PRIMARY],
-            };
-            msg.alpha[..p.alpha.len()].copy_from_slice(&p.alpha);
-            msg.alpha_qp[..p.alpha_qp.len()].copy_from_slice(&p.alpha_qp);
+        while step.may_publish(monotonic_ns()) {
+            let mut msg = step.tick().map_err(|what| NodeError::Setup { node: me.clone(), what })?;
             msg.origin_ns = monotonic_ns();
             publisher.send_copy(msg).map_err(ipc::ipc_err(&me, "publish the plan"))?;
             if let Some(n) = &probe_notify {
@@ -207,9 +164,8 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                 // A primary leader that just died cannot be woken: not the planner's failure.
                 let _ = n.notify_with_custom_event_id(EventId::new(events::DATA));
             }
-            next += 1;
             prof.ticks += 1;
-            if !lockstep {
+            if step.one_per_wake() {
                 break; // one tick per due time
             }
         }

@@ -76,3 +76,13 @@ pub fn write_atomic(dir: &Path, name: &str, text: &str) -> Result<PathBuf, Recor
     p.commit()?;
     Ok(dir.join(name))
 }
+
+/// Writes `value` as pretty JSON to `dir/name` through `dir/name.tmp`. A value that cannot be
+/// serialised is an error naming the file, never an empty file.
+pub fn write_json(dir: &Path, name: &str, value: &impl serde::Serialize) -> Result<PathBuf, RecordError> {
+    let text = serde_json::to_string_pretty(value).map_err(|e| RecordError {
+        path: dir.join(name).display().to_string(),
+        source: std::io::Error::other(format!("unable to serialise it as JSON since {e}")),
+    })?;
+    write_atomic(dir, name, &text)
+}

@@ -250,13 +250,7 @@ impl PlanRecorder {
     pub fn finish(mut self) -> Result<PlanSummary, RecordError> {
         let mut v = std::mem::take(&mut self.solve_us);
         v.sort_by(f64::total_cmp);
-        let pct = |q: f64| -> f64 {
-            if v.is_empty() {
-                return 0.0;
-            }
-            let i = ((q * (v.len() - 1) as f64).round() as usize).min(v.len() - 1);
-            v[i]
-        };
+        let pct = |q: f64| -> f64 { mlcd_common::stats::quantile_sorted(&v, q).unwrap_or(0.0) };
         self.summary.solve_us = SolveStats {
             p50: pct(0.5),
             p99: pct(0.99),

@@ -155,8 +155,7 @@ impl VehicleRecorder {
         let p99 = if n == 0 {
             0.0
         } else {
-            let idx = ((n as f64) * 0.99).ceil() as usize;
-            let idx = idx.clamp(1, n) - 1;
+            let idx = mlcd_common::stats::rank(n, 0.99) - 1; // nearest rank
             let (_, v, _) = self.errors.select_nth_unstable_by(idx, f64::total_cmp);
             *v
         };
@@ -298,8 +297,7 @@ impl RunRecorder {
             }
         }
         let summary = Value::Object(summary);
-        let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
-        write_atomic(&self.dir, "summary.json", &text)?;
+        crate::output::write_json(&self.dir, "summary.json", &summary)?;
         Ok(summary)
     }
 }

@@ -190,7 +190,9 @@ fn render_all_writes_every_figure_as_valid_png_and_svg() {
         let (w, h) = png_size(&dir.path().join(format!("{f}.png")));
         assert!(w >= 600 && h >= 400, "{f}.png is {w}×{h}");
     }
-    assert_eq!(written.len(), 2 * ALL.len());
+    // Every static figure as PNG and SVG, and the animation (formation-anim.svg).
+    assert!(got.contains(&"formation-anim.svg".to_string()), "no animation; got {got:?}");
+    assert_eq!(written.len(), 2 * ALL.len() + 1);
     // The SVGs carry their text as text: axis labels with units, captions, legends.
     let svg = |f: &str| std::fs::read_to_string(dir.path().join(format!("{f}.svg"))).unwrap();
     let expect = [

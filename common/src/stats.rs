@@ -15,6 +15,12 @@
 
 use serde::{Deserialize, Serialize};
 
+/// The nearest rank `r = max(1, ⌈q · n⌉)` (1-based) of the q-quantile of `n ≥ 1` samples;
+/// `q` is clamped to [0, 1]. For selection without a full sort (`select_nth_unstable`).
+pub fn rank(n: usize, q: f64) -> usize {
+    ((q.clamp(0.0, 1.0) * n as f64).ceil() as usize).clamp(1, n.max(1))
+}
+
 /// The nearest-rank q-quantile of `sorted` (ascending). `None` for an empty sample.
 ///
 /// `q` is clamped to [0, 1].
@@ -22,9 +28,7 @@ pub fn quantile_sorted(sorted: &[f64], q: f64) -> Option<f64> {
     if sorted.is_empty() {
         return None;
     }
-    let n = sorted.len();
-    let r = ((q.clamp(0.0, 1.0) * n as f64).ceil() as usize).clamp(1, n);
-    Some(sorted[r - 1])
+    Some(sorted[rank(sorted.len(), q) - 1])
 }
 
 /// Count, mean, p50/p90/p99 and max of a sample, as every `summary.json` and bench report

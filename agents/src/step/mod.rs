@@ -1,10 +1,12 @@
 //! Pure steps of the node loops (issue 9): the rules — composition, fault policy, glides,
 //! failsafe — with no IPC, unit-tested without processes. The node shells
-//! ([`crate::agent`], [`crate::physics`]) move samples between iceoryx2 ports and these.
+//! ([`crate::agent`], [`crate::physics`], [`crate::planner`]) move samples between iceoryx2 ports and these.
 //!
-//! Status: the agent's row composition and the physics failsafe live here (the `bypass`
-//! composition is `mlcd_common::faults::BypassPlan`); the planner's loop and the agents'
-//! per-clock input handling are still in their shells.
+//! Here: the agent's row composition, glides and held plan ([`agent`]), the physics failsafe
+//! of dead vehicles ([`physics`]), the planner's pacing, resume and plan message
+//! ([`planner`]); the `bypass` composition is `mlcd_common::faults::BypassPlan`. Still in the
+//! agent shell: its per-clock input readiness (which inbox samples make a tick complete).
 
 pub mod agent;
 pub mod physics;
+pub mod planner;

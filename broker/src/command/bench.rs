@@ -14,9 +14,7 @@ use crate::cli::{BenchCommand, BenchLatencyArgs};
 use crate::error::{CliError, CmdResult};
 use crate::launch::namespace::{self, Namespace};
 use crate::launch::nodes::Mode;
-use crate::record::write_atomic;
 use anyhow::anyhow;
-use hdrhistogram::Histogram;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -119,22 +117,6 @@ pub fn probe_node(spec: &RunSpec, _role: u32) -> CmdResult {
     Ok(crate::exit_codes::SUCCESS)
 }
 
-fn hist() -> Histogram<u64> {
-    match Histogram::new_with_bounds(1, 1_000_000_000_000, 3) {
-        Ok(h) => h,
-        Err(e) => unreachable!("constant histogram bounds: {e}"),
-    }
-}
-
-fn us_json(h: &Histogram<u64>) -> Value {
-    let us = |v: u64| v as f64 / 1000.0;
-    json!({
-        "p50": us(h.value_at_quantile(0.5)), "p90": us(h.value_at_quantile(0.9)),
-        "p99": us(h.value_at_quantile(0.99)), "p999": us(h.value_at_quantile(0.999)),
-        "max": us(h.max()), "count": h.len(),
-    })
-}
-
 /// The raw one-hop measurement: `samples` pings at `rate_hz`, event-driven or polling.
 fn raw_hop(
     sc: &mlcd_common::scenario::Scenario,
@@ -203,7 +185,7 @@ fn raw_hop(
                 return Err(CliError::failed(anyhow!("the echo process did not come up")));
             }
         }
-        let (mut one_way, mut round) = (hist(), hist());
+        let (mut one_way, mut round) = (crate::latency::ns_histogram(), crate::latency::ns_histogram());
         let period = (1e9 / rate_hz) as u64;
         let start = monotonic_ns() + period;
         for seq in 1..=samples {
@@ -240,7 +222,7 @@ fn raw_hop(
         let _ = ports.notifier.notify();
         let _ = child.wait();
         Ok(
-            json!({ "one_way_us": us_json(&one_way), "round_trip_us": us_json(&round), "rate_hz": rate_hz, "poll": poll }),
+            json!({ "one_way_us": crate::latency::us_json(&one_way), "round_trip_us": crate::latency::us_json(&round), "rate_hz": rate_hz, "poll": poll }),
         )
     })();
     nsp.remove();
@@ -321,7 +303,7 @@ fn latency(a: &BenchLatencyArgs) -> CmdResult {
         "swarm": swarms,
         "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
     });
-    write_atomic(&a.out, "bench-latency.json", &serde_json::to_string_pretty(&report).unwrap_or_default())
+    crate::output::write_json(&a.out, "bench-latency.json", &report)
         .map_err(|e| fail("write bench-latency.json")(e.to_string()))?;
     print_table(&report);
     Ok(crate::exit_codes::SUCCESS)

@@ -16,7 +16,6 @@
 
 use crate::error::{CliError, CmdResult};
 use crate::launch::nodes::Mode;
-use crate::record::write_atomic;
 use anyhow::anyhow;
 use clap::Args;
 use mlcd_agents::Clock;
@@ -72,13 +71,12 @@ pub struct BenchFaultsArgs {
     pub out: PathBuf,
 }
 
-fn quantiles(mut v: Vec<f64>) -> Value {
-    if v.is_empty() {
-        return json!({ "count": 0 });
+/// count, mean, p50, p90, p99, max (nearest rank, [`mlcd_common::stats`]); `{"count": 0}` when empty.
+fn quantiles(v: Vec<f64>) -> Value {
+    match mlcd_common::stats::Quantiles::of(v) {
+        Some(q) => serde_json::to_value(q).unwrap_or_else(|_| json!({ "count": 0 })),
+        None => json!({ "count": 0 }),
     }
-    v.sort_by(f64::total_cmp);
-    let q = |x: f64| v[((v.len() as f64 - 1.0) * x).round() as usize];
-    json!({ "p50": q(0.5), "p90": q(0.9), "p99": q(0.99), "max": v[v.len() - 1], "count": v.len() })
 }
 
 /// Runs the benchmark.
@@ -176,7 +174,7 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         "complete": o.summary["runtime"]["complete"],
         "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
     });
-    write_atomic(&a.out, "bench-faults.json", &serde_json::to_string_pretty(&report).unwrap_or_default())
+    crate::output::write_json(&a.out, "bench-faults.json", &report)
         .map_err(|e| CliError::failed(anyhow!("write bench-faults.json: {e}")))?;
     let row = |name: &str, v: &Value| {
         let g = |k: &str| v[k].as_f64().map(|x| format!("{x:8.2}")).unwrap_or_else(|| "       -".into());
@@ -324,7 +322,7 @@ fn sweep(a: &BenchFaultsArgs) -> CmdResult {
         "collision_free": clean,
         "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
     });
-    write_atomic(&a.out, "bench-faults-sweep.json", &serde_json::to_string_pretty(&report).unwrap_or_default())
+    crate::output::write_json(&a.out, "bench-faults-sweep.json", &report)
         .map_err(|e| CliError::failed(anyhow!("write bench-faults-sweep.json: {e}")))?;
     Ok(if ok == cases.len() && clean == cases.len() {
         crate::exit_codes::SUCCESS

@@ -230,30 +230,6 @@ struct Latency {
     wakeups: Histogram<u64>,
 }
 
-fn hist() -> Histogram<u64> {
-    // 1 ns … 1000 s at 3 significant digits; the bounds are constants, so this cannot fail.
-    match Histogram::new_with_bounds(1, 1_000_000_000_000, 3) {
-        Ok(h) => h,
-        Err(e) => unreachable!("constant histogram bounds: {e}"),
-    }
-}
-
-fn hist_json(h: &Histogram<u64>) -> Value {
-    if h.is_empty() {
-        return json!({ "count": 0 });
-    }
-    let us = |v: u64| v as f64 / 1000.0;
-    json!({
-        "p50": us(h.value_at_quantile(0.5)),
-        "p90": us(h.value_at_quantile(0.9)),
-        "p99": us(h.value_at_quantile(0.99)),
-        "p999": us(h.value_at_quantile(0.999)),
-        "max": us(h.max()),
-        "mean": h.mean() / 1000.0,
-        "count": h.len(),
-    })
-}
-
 fn count_json(h: &Histogram<u64>) -> Value {
     if h.is_empty() {
         return json!({ "count": 0 });
@@ -270,10 +246,10 @@ fn count_json(h: &Histogram<u64>) -> Value {
 impl Latency {
     fn new(n_layers: u32) -> Self {
         Self {
-            layers: (0..n_layers).map(|_| hist()).collect(),
-            hops: (0..n_layers).map(|_| hist()).collect(),
-            e2e: hist(),
-            wakeups: hist(),
+            layers: (0..n_layers).map(|_| crate::latency::ns_histogram()).collect(),
+            hops: (0..n_layers).map(|_| crate::latency::ns_histogram()).collect(),
+            e2e: crate::latency::ns_histogram(),
+            wakeups: crate::latency::ns_histogram(),
         }
     }
 
@@ -307,10 +283,10 @@ impl Latency {
 
     fn json(&self) -> Value {
         let layers: serde_json::Map<String, Value> =
-            self.layers.iter().enumerate().map(|(l, h)| ((l + 1).to_string(), hist_json(h))).collect();
+            self.layers.iter().enumerate().map(|(l, h)| ((l + 1).to_string(), crate::latency::us_json(h))).collect();
         let hops: serde_json::Map<String, Value> =
-            self.hops.iter().enumerate().map(|(l, h)| ((l + 1).to_string(), hist_json(h))).collect();
-        json!({ "layers": layers, "hop": hops, "end_to_end": hist_json(&self.e2e) })
+            self.hops.iter().enumerate().map(|(l, h)| ((l + 1).to_string(), crate::latency::us_json(h))).collect();
+        json!({ "layers": layers, "hop": hops, "end_to_end": crate::latency::us_json(&self.e2e) })
     }
 }
 
@@ -845,12 +821,12 @@ fn with_raw_hop(mut latency: Value, profiles: &[Profile]) -> Value {
     let Some(ns) = profiles.iter().find(|p| p.node == "probe").and_then(|p| p.extra.get("raw_hop_ns")) else {
         return latency;
     };
-    let mut h = hist();
+    let mut h = crate::latency::ns_histogram();
     for v in ns.as_array().into_iter().flatten().filter_map(Value::as_u64) {
         let _ = h.record(v.max(1));
     }
     if let Value::Object(m) = &mut latency {
-        m.insert("raw_hop".into(), hist_json(&h));
+        m.insert("raw_hop".into(), crate::latency::us_json(&h));
     }
     latency
 }

@@ -126,7 +126,7 @@ pub fn ack_bound(
     if sup.exact.is_none() {
         return Ok(Some(u64::MAX));
     }
-    if sup.busy() || sup.faults.iter().any(|r| r.detected_ns.is_none()) {
+    if sup.busy() || sup.faults.iter().any(|r| r.pending()) {
         return Ok(None);
     }
     applied.drain(svc)?;

@@ -275,8 +275,7 @@ pub fn run(run_id: &str, out: &Path, mode: &str) -> i32 {
             "iceoryx2_nodes_left_alive": alive,
         },
     });
-    let text = serde_json::to_string_pretty(&summary).unwrap_or_default();
-    if let Err(e) = crate::record::write_atomic(out, SUMMARY, &text) {
+    if let Err(e) = crate::output::write_json(out, SUMMARY, &summary) {
         eprintln!("mlcd sentinel: unable to write {}: {e}", out.join(SUMMARY).display());
     }
     eprintln!(

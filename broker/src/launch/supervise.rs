@@ -135,7 +135,13 @@ impl FaultRec {
 
     /// Whether a reaped death can be this fault's (an injected kill not yet detected).
     fn awaits_death(&self, kind: NodeKind) -> bool {
-        self.target == kind && self.detected_ns.is_none() && !self.no_effect && self.kind != "stop"
+        self.target == kind && self.pending()
+    }
+
+    /// A death injected or reaped but not yet confirmed (a stop, or a kill that found its
+    /// target already dead, never is: nothing will confirm them).
+    pub fn pending(&self) -> bool {
+        self.detected_ns.is_none() && !self.no_effect && self.kind != "stop"
     }
 }
 
@@ -480,7 +486,13 @@ impl Supervisor {
     /// The effective tick of the next kill not yet injected (exact harness only).
     pub fn next_kill_tick(&self) -> Option<u64> {
         let rate = self.exact?;
-        self.kills.get(self.next_kill).map(|k| super::notice::effective_tick(k.at, rate))
+        let kill = self.kills.get(self.next_kill).map(|k| super::notice::effective_tick(k.at, rate));
+        // A stop is held to its tick the same way: the node is stopped before producing it.
+        let stop = self.stops.get(self.next_stop).map(|st| super::notice::effective_tick(st.at, rate));
+        match (kill, stop) {
+            (Some(a), Some(b)) => Some(a.min(b)),
+            (a, b) => a.or(b),
+        }
     }
 
     /// Whether a replacement is starting (lockstep holds its clock meanwhile).
@@ -533,9 +545,22 @@ impl Supervisor {
         tick: u64,
         t: f64,
     ) -> Result<(), String> {
-        while self.next_stop < self.stops.len() && self.stops[self.next_stop].at <= t + 1e-9 {
+        // Exact (lockstep): a stop of effective tick k goes once tick k − 1 is recorded, the
+        // acks held so that nothing of tick k exists yet — the node stops before producing it.
+        let due = |at: f64| match self.exact {
+            Some(rate) => super::notice::effective_tick(at, rate) <= tick + 1,
+            None => at <= t + 1e-9,
+        };
+        while self.next_stop < self.stops.len() && due(self.stops[self.next_stop].at) {
             let st = self.stops[self.next_stop];
             self.next_stop += 1;
+            let (tick, t) = match self.exact {
+                Some(rate) => {
+                    let k = super::notice::effective_tick(st.at, rate).max(tick + 1);
+                    (k, k as f64 / rate)
+                }
+                None => (tick, t),
+            };
             let target = NodeKind::Agent(st.agent);
             let until = Instant::now() + Duration::from_secs_f64(st.for_s);
             let ns = monotonic_ns();
@@ -803,7 +828,7 @@ impl Supervisor {
                 }
             }
             lat.sort_by(f64::total_cmp);
-            let q = |x: f64| lat.get(((lat.len() as f64 - 1.0) * x).round() as usize).copied();
+            let q = |x: f64| mlcd_common::stats::quantile_sorted(&lat, x);
             let ms = |a: Option<u64>| a.map(|a| a.saturating_sub(r.kill_ns) as f64 * 1e-6);
             let recovered_at = match r.recovered {
                 Some((_, t, _)) => Some(t),

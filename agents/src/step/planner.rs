@@ -1,0 +1,185 @@
+//! The planner's pure step: when tick k may be published, what a restarted planner resumes
+//! from, and the plan message of a tick — no IPC.
+//!
+//! Pacing (the rule the shell applies every time it wakes):
+//! - lockstep: tick k may go once the broker has recorded tick k − W (W = the lockstep
+//!   window; the first W ticks go at once): `k < W ∨ acked + W ≥ k`;
+//! - realtime: tick k is due at `start + k · T` on the wall clock (T the planner period), one
+//!   tick per due time.
+//!
+//! Resume: a replacement planner starts at `max(last + 1, due)` (lockstep: `last + 1`;
+//! realtime: the tick due now) from the dead planner's α prefilter state and QP output
+//! (`Planner::resume`), so α is C⁴ across the restart.
+
+use super::super::planner::Resume;
+use mlcd_common::jet::JET_ORDERS;
+use mlcd_common::planner::Planner;
+use mlcd_common::wire::{PlanMsg, MAX_PRIMARY};
+
+/// The planner's state between wake-ups.
+pub struct PlannerStep {
+    planner: Planner,
+    lockstep: bool,
+    window: u64,
+    ticks: u64,
+    period_ns: u64,
+    /// The next tick to publish.
+    pub next: u64,
+    /// The last tick the broker recorded (lockstep flow control).
+    pub acked: Option<u64>,
+    /// When the run's clock started (`CLOCK_MONOTONIC` ns); 0 until [`PlannerStep::start`].
+    pub start_ns: u64,
+}
+
+impl PlannerStep {
+    /// A planner for `ticks` ticks of `period_ns`, lockstep with window `window` or realtime.
+    pub fn new(planner: Planner, lockstep: bool, window: u64, ticks: u64, period_ns: u64) -> Self {
+        Self { planner, lockstep, window, ticks, period_ns: period_ns.max(1), next: 0, acked: None, start_ns: 0 }
+    }
+
+    /// The clock starts at `now_ns`; a replacement planner (`resume`) continues the dead one.
+    pub fn start(&mut self, now_ns: u64, resume: Option<&Resume>) -> Result<(), String> {
+        self.start_ns = now_ns;
+        let Some(r) = resume else { return Ok(()) };
+        self.start_ns = r.start_ns;
+        self.acked = r.acked;
+        let due = if self.lockstep { r.last + 1 } else { now_ns.saturating_sub(r.start_ns) / self.period_ns + 1 };
+        self.next = due.max(r.last + 1);
+        if self.next < self.ticks {
+            self.planner.resume(r.last, &r.alpha, &r.alpha_qp, self.next).map_err(|e| format!("resume: {e}"))?;
+        }
+        Ok(())
+    }
+
+    /// The broker recorded tick `tick`.
+    pub fn on_ack(&mut self, tick: u64) {
+        self.acked = Some(tick);
+    }
+
+    /// Whether every tick has been published.
+    pub fn done(&self) -> bool {
+        self.next >= self.ticks
+    }
+
+    /// Whether tick [`next`](Self::next) may be published at `now_ns` (module docs).
+    pub fn may_publish(&self, now_ns: u64) -> bool {
+        if self.done() {
+            return false;
+        }
+        if self.lockstep {
+            self.next < self.window || self.acked.is_some_and(|a| a + self.window >= self.next)
+        } else {
+            now_ns >= self.due_ns(self.next)
+        }
+    }
+
+    /// When tick `k` is due (realtime).
+    pub fn due_ns(&self, k: u64) -> u64 {
+        self.start_ns + k * self.period_ns
+    }
+
+    /// How long the shell may sleep at `now_ns` (realtime: until the next tick is due;
+    /// lockstep or before the start: until woken).
+    pub fn sleep_ns(&self, now_ns: u64, started: bool) -> Option<u64> {
+        (!self.lockstep && started && !self.done()).then(|| self.due_ns(self.next).saturating_sub(now_ns))
+    }
+
+    /// Solves tick [`next`](Self::next) and returns its message (the shell stamps
+    /// `origin_ns` when it publishes), advancing to the next tick.
+    pub fn tick(&mut self) -> Result<PlanMsg, String> {
+        let k = self.next;
+        let p = self.planner.tick(k).map_err(|e| e.to_string())?;
+        let n = p.alpha.len().min(MAX_PRIMARY);
+        let mut msg = PlanMsg {
+            tick: k,
+            t: p.t,
+            origin_ns: 0,
+            n_pl: n as u32,
+            flags: 0,
+            solve_us: p.solve_us,
+            s: p.s.d,
+            alpha: [[0.0; JET_ORDERS]; MAX_PRIMARY],
+            alpha_qp: [0.0; MAX_PRIMARY],
+        };
+        msg.alpha[..n].copy_from_slice(&p.alpha[..n]);
+        msg.alpha_qp[..n].copy_from_slice(&p.alpha_qp[..n]);
+        self.next += 1;
+        Ok(msg)
+    }
+
+    /// In lockstep the shell publishes every tick it may; in realtime one per due time.
+    pub fn one_per_wake(&self) -> bool {
+        !self.lockstep
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn step(lockstep: bool) -> PlannerStep {
+        let (sc, f) = mlcd_common::scenario::load(None).expect("embedded scenario");
+        let planner = Planner::new(&sc, &f).expect("planner");
+        PlannerStep::new(planner, lockstep, 2, 10, 100_000_000)
+    }
+
+    #[test]
+    fn lockstep_publishes_the_window_then_one_tick_per_recorded_tick() {
+        let mut s = step(true);
+        s.start(5, None).expect("start");
+        let mut sent = Vec::new();
+        while s.may_publish(0) {
+            sent.push(s.tick().expect("tick").tick);
+        }
+        assert_eq!(sent, [0, 1], "the window goes at once");
+        s.on_ack(0);
+        assert!(s.may_publish(0));
+        assert_eq!(s.tick().expect("tick").tick, 2);
+        assert!(!s.may_publish(0), "tick 3 waits for tick 1 to be recorded");
+        s.on_ack(7);
+        while s.may_publish(0) {
+            s.tick().expect("tick");
+        }
+        assert!(s.done() && !s.may_publish(u64::MAX), "never past the last tick");
+        assert_eq!(s.sleep_ns(0, true), None, "lockstep sleeps until woken");
+    }
+
+    #[test]
+    fn realtime_ticks_are_due_on_the_wall_clock() {
+        let mut s = step(false);
+        s.start(1_000, None).expect("start");
+        assert!(s.may_publish(1_000));
+        assert_eq!(s.tick().expect("tick").tick, 0);
+        assert!(!s.may_publish(1_000 + 99_999_999));
+        assert_eq!(s.sleep_ns(1_000 + 40_000_000, true), Some(60_000_000));
+        assert!(s.may_publish(1_000 + 100_000_000));
+        assert!(s.one_per_wake());
+    }
+
+    #[test]
+    fn a_replacement_resumes_after_the_last_published_tick_with_the_same_numbers() {
+        let mut a = step(true);
+        a.start(0, None).expect("start");
+        a.acked = Some(100);
+        let mut last = None;
+        for _ in 0..5 {
+            last = Some(a.tick().expect("tick"));
+        }
+        let last = last.expect("five ticks");
+        let n = last.n_pl as usize;
+        let r = Resume {
+            last: last.tick,
+            alpha: last.alpha[..n].to_vec(),
+            alpha_qp: last.alpha_qp[..n].to_vec(),
+            start_ns: 0,
+            acked: Some(3),
+        };
+        let mut b = step(true);
+        b.start(0, Some(&r)).expect("resume");
+        assert_eq!((b.next, b.acked), (5, Some(3)));
+        let (x, y) = (a.tick().expect("tick"), b.tick().expect("tick"));
+        assert_eq!(x.tick, y.tick);
+        assert_eq!(x.alpha, y.alpha, "the replacement continues exactly");
+        assert_eq!(x.alpha_qp, y.alpha_qp);
+    }
+}
