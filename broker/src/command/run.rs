@@ -521,7 +521,15 @@ fn fly(
                 sup.check(f, spec, &mut fleet, &svc, last_plan.as_ref(), acked, start_ns, recorded, t_rec)
                     .map_err(|e| CliError::failed(anyhow!("fault handling: {e}")))?;
                 if sup.world_ended {
-                    failure = Some(format!("physics died at t = {t_rec:.2} s: the world ended"));
+                    let killed = sup
+                        .faults
+                        .iter()
+                        .find(|r| r.target == mlcd_agents::NodeKind::Physics && r.kind == "kill")
+                        .map(|r| r.injected_at);
+                    failure = Some(match killed {
+                        Some(at) => format!("physics was killed at t = {at:.2} s: the world ended"),
+                        None => format!("physics died at t = {t_rec:.2} s: the world ended"),
+                    });
                     break;
                 }
             }
