@@ -148,6 +148,9 @@ fn a_long_stop_in_lockstep_becomes_a_hang_kill(mode: &str) {
     assert!(f[0]["outcome"].as_str().unwrap().contains("watchdog killed it"), "{:#}", f[0]);
     assert_eq!(f[1]["kind"], "hang");
     assert_eq!(f[1]["target"], 9);
+    // Exact: the stop is held to its tick (t = 5 s → tick 50) like a kill, so the node never
+    // produced tick 50 and the hang takes effect there, in process and thread mode alike.
+    assert_eq!((f[0]["injected_tick"].as_u64(), f[1]["injected_tick"].as_u64()), (Some(50), Some(50)), "{f:#?}");
     assert!(f[1]["broker"]["detected_latency_ms"].as_f64().is_some(), "{:#}", f[1]);
     assert!(!f[1]["detected_at"].as_array().unwrap().is_empty(), "nobody acted on the hang: {:#}", f[1]);
     assert_clean(ipc.path(), out.path());
