@@ -113,6 +113,22 @@ pub mod swarm {
             .expect("the mlcd binary must start")
     }
 
+    /// Runs `mlcd ARGS…` (namespaces under `ipc_dir`) to its end, stdout/stderr captured,
+    /// under a deadlock guard: kills it and panics after `guard` (not a timing assertion:
+    /// choose it generously).
+    pub fn run_guarded(ipc_dir: &Path, args: &[&str], guard: Duration) -> std::process::Output {
+        let mut child = spawn(ipc_dir, args);
+        let t0 = Instant::now();
+        while child.try_wait().expect("waitable").is_none() {
+            if t0.elapsed() > guard {
+                let _ = child.kill();
+                panic!("deadlock guard: mlcd {args:?} did not end within {guard:?}");
+            }
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        child.wait_with_output().expect("output")
+    }
+
     /// Polls `cond` every 20 ms until it holds; panics after `guard` (a deadlock guard, not a
     /// timing assertion: choose it generously).
     pub fn wait_until(guard: Duration, what: &str, mut cond: impl FnMut() -> bool) {

@@ -21,7 +21,7 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 use std::process::Output;
 use std::sync::OnceLock;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 const GUARD: Duration = Duration::from_secs(300);
 const DURATION: &str = "200";
@@ -30,20 +30,7 @@ fn run(ipc: &Path, out: &Path, duration: &str, extra: &[&str]) -> (Output, Value
     let mut args =
         vec!["run", "--duration", duration, "--log-hz", "10", "--out", out.to_str().unwrap(), "--no-figures"];
     args.extend_from_slice(extra);
-    let mut child = swarm::command(ipc, &args)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .expect("mlcd starts");
-    let t0 = Instant::now();
-    while child.try_wait().expect("waitable").is_none() {
-        if t0.elapsed() > GUARD {
-            let _ = child.kill();
-            panic!("deadlock guard: mlcd run {extra:?} did not end within {GUARD:?}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let o = child.wait_with_output().expect("output");
+    let o = swarm::run_guarded(ipc, &args, GUARD);
     let s = json(out, "summary.json");
     (o, s)
 }

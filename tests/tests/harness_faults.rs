@@ -9,7 +9,7 @@ use mlcd_tests::{code, json, stderr, tempdir};
 use serde_json::Value;
 use std::path::{Path, PathBuf};
 use std::process::Output;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 const GUARD: Duration = Duration::from_secs(300);
 
@@ -22,20 +22,7 @@ fn scenario(name: &str) -> PathBuf {
 fn run(ipc: &Path, out: &Path, args: &[&str]) -> (Output, Value) {
     let mut all = vec!["run", "--out", out.to_str().unwrap(), "--no-figures"];
     all.extend_from_slice(args);
-    let mut child = swarm::command(ipc, &all)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .expect("mlcd starts");
-    let t0 = Instant::now();
-    while child.try_wait().expect("waitable").is_none() {
-        if t0.elapsed() > GUARD {
-            let _ = child.kill();
-            panic!("deadlock guard: mlcd run {args:?} did not end within {GUARD:?}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let o = child.wait_with_output().expect("output");
+    let o = swarm::run_guarded(ipc, &all, GUARD);
     let s = if out.join("summary.json").exists() { json(out, "summary.json") } else { Value::Null };
     (o, s)
 }

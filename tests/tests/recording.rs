@@ -180,20 +180,7 @@ fn a_lockstep_swarm_recording_equals_the_simulation_and_logs_a_kill_with_latency
         out.path().to_str().unwrap(),
         "--no-figures",
     ];
-    let mut child = swarm::command(ipc.path(), &args)
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .expect("mlcd starts");
-    let t0 = Instant::now();
-    while child.try_wait().expect("waitable").is_none() {
-        if t0.elapsed() > GUARD {
-            let _ = child.kill();
-            panic!("deadlock guard: mlcd run did not end within {GUARD:?}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let o = child.wait_with_output().expect("output");
+    let o = swarm::run_guarded(ipc.path(), &args, GUARD);
     assert!(code(&o) <= 1, "{}", String::from_utf8_lossy(&o.stderr));
     let (a, b) = (read_mcap(sim.path()), read_mcap(out.path()));
     // Before the kill the lockstep swarm flew exactly like the reference: same poses, byte for byte.
