@@ -129,6 +129,18 @@ pub mod swarm {
         child.wait_with_output().expect("output")
     }
 
+    /// No node process of run `run_id` is alive (their command lines name the run's spec file).
+    pub fn assert_no_orphans(run_id: &str) {
+        let mut left = Vec::new();
+        for e in std::fs::read_dir("/proc").expect("/proc is readable").flatten() {
+            let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else { continue };
+            if cmdline(pid).iter().any(|a| a.contains(run_id)) && alive(pid) {
+                left.push(pid);
+            }
+        }
+        assert!(left.is_empty(), "node processes of run {run_id} survived: {left:?}");
+    }
+
     /// Polls `cond` every 20 ms until it holds; panics after `guard` (a deadlock guard, not a
     /// timing assertion: choose it generously).
     pub fn wait_until(guard: Duration, what: &str, mut cond: impl FnMut() -> bool) {

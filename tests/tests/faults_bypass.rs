@@ -57,17 +57,6 @@ fn baseline() -> &'static (BTreeMap<u32, Vec<String>>, Value) {
     })
 }
 
-fn assert_no_orphans(run_id: &str) {
-    let mut left = Vec::new();
-    for e in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else { continue };
-        if swarm::cmdline(pid).iter().any(|a| a.contains(run_id)) && swarm::alive(pid) {
-            left.push(pid);
-        }
-    }
-    assert!(left.is_empty(), "node processes of run {run_id} survived: {left:?}");
-}
-
 /// Runs the kills and checks every invariant of the module docs; returns the dead agents.
 fn survives(mode: &str, kills: &[&str]) -> BTreeSet<u32> {
     let (base_rows, base) = baseline();
@@ -121,7 +110,7 @@ fn survives(mode: &str, kills: &[&str]) -> BTreeSet<u32> {
     assert!(!id.is_empty());
     assert_eq!(entries(ipc.path()), Vec::<String>::new(), "namespace files left");
     assert_eq!(shm_files(&id), Vec::<PathBuf>::new(), "shared memory of run {id} left in /dev/shm");
-    assert_no_orphans(&id);
+    swarm::assert_no_orphans(&id);
     dead
 }
 

@@ -44,24 +44,12 @@ fn per_agent_max(s: &Value) -> Vec<(u32, f64)> {
     v
 }
 
-/// No node process of run `run_id` is alive (their command lines name the run's spec file).
-fn assert_no_orphans(run_id: &str) {
-    let mut left = Vec::new();
-    for e in std::fs::read_dir("/proc").unwrap().flatten() {
-        let Some(pid) = e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()) else { continue };
-        if swarm::cmdline(pid).iter().any(|a| a.contains(run_id)) && swarm::alive(pid) {
-            left.push(pid);
-        }
-    }
-    assert!(left.is_empty(), "node processes of run {run_id} survived: {left:?}");
-}
-
 fn assert_clean(ipc: &Path, out: &Path) {
     let id = swarm::run_id(out);
     assert!(!id.is_empty());
     assert_eq!(entries(ipc), Vec::<String>::new(), "namespace files left in {}", ipc.display());
     assert_eq!(shm_files(&id), Vec::<PathBuf>::new(), "shared memory of run {id} left in /dev/shm");
-    assert_no_orphans(&id);
+    swarm::assert_no_orphans(&id);
 }
 
 /// The invariants of a survived fault run against the fault-free `base` run.

@@ -227,6 +227,24 @@ impl Supervisor {
         d
     }
 
+    /// Whether a fault (kill or stop) at sim time `at` is due now that tick `tick` (time `t`)
+    /// is recorded, and the (tick, time) it is recorded at. Exact (lockstep): a fault of
+    /// effective tick k goes once tick k − 1 is recorded, the acks having been held so that
+    /// nothing of tick k exists yet (`notice::ack_bound`); otherwise at the first recorded
+    /// tick at or after `at`.
+    fn due(&self, at: f64, tick: u64, t: f64) -> Option<(u64, f64)> {
+        match self.exact {
+            Some(rate) => {
+                let k = super::notice::effective_tick(at, rate);
+                (k <= tick + 1).then(|| {
+                    let k = k.max(tick + 1);
+                    (k, k as f64 / rate)
+                })
+            }
+            None => (at <= t + 1e-9).then_some((tick, t)),
+        }
+    }
+
     /// Injects the kills due at sim time `t` (just recorded tick `tick`). Thread mode: the
     /// target's kill switch, and a wake-up so that it dies now ([`Services::wake`]).
     pub fn inject(
@@ -237,21 +255,8 @@ impl Supervisor {
         tick: u64,
         t: f64,
     ) -> Result<(), String> {
-        // Exact (lockstep): a kill of effective tick k goes once tick k − 1 is recorded, the
-        // acks having been held so that nothing of tick k exists yet (`notice::ack_bound`).
-        let due = |at: f64| match self.exact {
-            Some(rate) => super::notice::effective_tick(at, rate) <= tick + 1,
-            None => at <= t + 1e-9,
-        };
-        while self.next_kill < self.kills.len() && due(self.kills[self.next_kill].at) {
+        while let Some((tick, t)) = self.kills.get(self.next_kill).and_then(|k| self.due(k.at, tick, t)) {
             let k = self.kills[self.next_kill];
-            let (tick, t) = match self.exact {
-                Some(rate) => {
-                    let k = super::notice::effective_tick(k.at, rate).max(tick + 1);
-                    (k, k as f64 / rate)
-                }
-                None => (tick, t),
-            };
             self.next_kill += 1;
             let target = match (k.agent, k.physics) {
                 (Some(id), _) => NodeKind::Agent(id),
@@ -545,22 +550,10 @@ impl Supervisor {
         tick: u64,
         t: f64,
     ) -> Result<(), String> {
-        // Exact (lockstep): a stop of effective tick k goes once tick k − 1 is recorded, the
-        // acks held so that nothing of tick k exists yet — the node stops before producing it.
-        let due = |at: f64| match self.exact {
-            Some(rate) => super::notice::effective_tick(at, rate) <= tick + 1,
-            None => at <= t + 1e-9,
-        };
-        while self.next_stop < self.stops.len() && due(self.stops[self.next_stop].at) {
+        // The node stops before producing the stop's tick, exactly as a kill (`due`).
+        while let Some((tick, t)) = self.stops.get(self.next_stop).and_then(|st| self.due(st.at, tick, t)) {
             let st = self.stops[self.next_stop];
             self.next_stop += 1;
-            let (tick, t) = match self.exact {
-                Some(rate) => {
-                    let k = super::notice::effective_tick(st.at, rate).max(tick + 1);
-                    (k, k as f64 / rate)
-                }
-                None => (tick, t),
-            };
             let target = NodeKind::Agent(st.agent);
             let until = Instant::now() + Duration::from_secs_f64(st.for_s);
             let ns = monotonic_ns();
