@@ -225,6 +225,14 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                 world = Some(World::new(&spec.scenario, &f, &desired).map_err(|e| setup(e.to_string()))?);
             }
             let Some(w) = world.as_mut() else { unreachable!("just created") };
+            // A landed wreck is parked on the ground, rotors stopped (issue 9 §2).
+            if land {
+                for i in 0..n {
+                    if wreck.landed(i, next) {
+                        w.park(i, wreck.ground_z());
+                    }
+                }
+            }
             let rec = w.advance(next, &desired).map_err(|e| setup(e.to_string()))?;
             let header = TelemetryHeader {
                 tick: next,

@@ -17,6 +17,12 @@
 //! the chunks are appended in chunk order: the result is identical to the one-thread pass,
 //! bit for bit (tested). Teams below [`World::MIN_VEHICLES_PER_THREAD`] per thread stay on the
 //! calling thread. The closest pair is found on a grid ([`crate::spatial`]), O(N) per tick.
+//!
+//! Parking (issue 9 §2): the vehicle of a dead agent that landed under failsafe `land` is
+//! parked by [`World::park`]: from then on it is no longer integrated, its rotor speeds and
+//! thrust are 0 in every record, and it stays in the closest-pair check at its ground
+//! position. A run in which nothing is parked takes exactly the same steps as before (the
+//! parked flag is only read).
 
 use crate::formation::{dist, Formation};
 use crate::jet::Jet3;
@@ -129,6 +135,24 @@ impl World {
         self.vehicles.is_empty()
     }
 
+    /// Parks vehicle `i` (dense index) on the ground plane at `ground_z` with its rotors
+    /// stopped ([`Vehicle::park`]); it is not integrated any more. Idempotent; an index out
+    /// of range is ignored (false).
+    pub fn park(&mut self, i: usize, ground_z: f64) -> bool {
+        match self.vehicles.get_mut(i) {
+            Some(v) => {
+                v.park(ground_z);
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// How many vehicles are parked.
+    pub fn parked(&self) -> usize {
+        self.vehicles.iter().filter(|v| v.is_parked()).count()
+    }
+
     /// The vehicles (read-only).
     pub fn vehicles(&self) -> &[Vehicle] {
         &self.vehicles
@@ -152,6 +176,9 @@ impl World {
         let step_chunk = |base: usize, vs: &mut [Vehicle], js: &[Jet3]| -> Vec<(usize, ControllerFault)> {
             let mut faults = Vec::new();
             for (o, (v, jet)) in vs.iter_mut().zip(js).enumerate() {
+                if v.is_parked() {
+                    continue;
+                }
                 let follow = |tau: f64| jet.taylor(tau - t_k);
                 for s in 0..steps {
                     let t = t_k + s as f64 * h;
@@ -269,5 +296,51 @@ mod tests {
             }
         }
         assert_eq!(one.fault_count, two.fault_count);
+    }
+
+    #[test]
+    fn a_parked_vehicle_stays_on_the_ground_with_its_rotors_stopped_and_is_still_checked() {
+        let (sc, f) = crate::scenario::load(None).expect("embedded scenario");
+        let rate = sc.planner.rate_hz;
+        // Vehicle b flies 2 m above vehicle a; once parked 0.3 m above a's height, the pair
+        // (a, b) is the closest of the team.
+        let (a, b) = (0, 1);
+        let jets = |k: u64| {
+            let mut d = jets(&f, k, rate);
+            d[b] = d[a];
+            d[b].d[0][2] += 2.0;
+            d
+        };
+        let mut w = World::new(&sc, &f, &jets(0)).expect("world").with_threads(1);
+        let mut free = World::new(&sc, &f, &jets(0)).expect("world").with_threads(1);
+        for k in 0..5 {
+            w.advance(k, &jets(k)).expect("advance");
+            free.advance(k, &jets(k)).expect("advance");
+        }
+        let pos: Vec<[f64; 3]> = w.vehicles().iter().map(Vehicle::position).collect();
+        let (d0, _, _) = crate::spatial::closest_pair(&pos);
+        let ground = pos[a][2] + 0.3;
+        assert!(w.park(b, ground) && !w.park(f.len(), ground));
+        let at = w.vehicles()[b].position();
+        assert_eq!(at, [pos[b][0], pos[b][1], ground]);
+        assert_eq!(w.parked(), 1);
+        for k in 5..20 {
+            let d = jets(k);
+            let r = w.advance(k, &d).expect("advance").clone();
+            let g = free.advance(k, &d).expect("advance").clone();
+            let p = &r.vehicles[b];
+            assert_eq!(p.pos, at, "tick {k}: a parked vehicle does not move");
+            assert_eq!((p.rotors, p.thrust), ([0.0; 4], 0.0), "tick {k}: rotors stopped");
+            // Every other vehicle flies exactly as in the run without parking.
+            for (i, (u, v)) in r.vehicles.iter().zip(&g.vehicles).enumerate().filter(|(i, _)| *i != b) {
+                assert_eq!(u.pos.map(f64::to_bits), v.pos.map(f64::to_bits), "tick {k} vehicle {i}");
+            }
+            if k == 5 {
+                // Still in the closest-pair check, at its ground position.
+                assert_eq!(r.min_distance.to_bits(), dist(r.vehicles[a].pos, at).to_bits());
+                assert!(r.min_distance < d0, "{} vs {d0}", r.min_distance);
+                assert_eq!(r.min_pair, (a as u32, b as u32));
+            }
+        }
     }
 }

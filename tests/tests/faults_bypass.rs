@@ -145,16 +145,49 @@ fn three_random_agents_killed_together_are_survived() {
     assert_eq!(survives("thread", &["random:3@10"]).len(), 3);
 }
 
+/// The paper scenario with the ground 7 m below its centre: a wreck lands within seconds.
+const LOW_GROUND_Z: f64 = -7.0;
+
+fn low_ground_scenario(dir: &Path) -> PathBuf {
+    let sc = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/helix67.toml");
+    let text = std::fs::read_to_string(&sc).unwrap();
+    assert!(!text.contains("\n[faults]\n"), "helix67 has no [faults] table to amend");
+    // [faults] must come before the [[agents]] array of tables.
+    let text = text.replacen("\n[[agents]]\n", &format!("\n[faults]\nground_z = {LOW_GROUND_Z:.1}\n\n[[agents]]\n"), 1);
+    let path = dir.join("helix67-low-ground.toml");
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
+/// Agent 40 (killed at 5 s) lands at ≈ 22 s of the 30 s run: after touchdown its vehicle is
+/// parked (issue 9 §2) — on the ground, rotors and thrust 0, not moving — and the run is still
+/// byte-identical between identical runs and between process and thread mode.
 #[test]
 fn identical_lockstep_fault_runs_give_identical_bytes_in_both_modes() {
     let files = ["agents.csv", "tracking.csv", "plan.csv", "alpha.csv"];
     let mut seen: Option<Vec<Vec<u8>>> = None;
     let mut summaries = Vec::new();
+    let dir = tempdir();
+    let scenario = low_ground_scenario(dir.path());
     for mode in ["process", "process", "thread", "thread"] {
         let (ipc, out) = (tempdir(), tempdir());
-        let args = ["--mode", mode, "--kill", "40@5", "--kill", "9@8", "--kill", "2@12.05", "--policy", "hold"];
+        let args = [
+            scenario.to_str().unwrap(),
+            "--mode",
+            mode,
+            "--kill",
+            "40@5",
+            "--kill",
+            "9@8",
+            "--kill",
+            "2@12.05",
+            "--policy",
+            "hold",
+        ];
         let (o, s) = run(ipc.path(), out.path(), "30", &args);
         assert_eq!(code(&o), 0, "{}", stderr(&o));
+        assert_eq!(s["runtime"]["failsafe"]["ground_z"], LOW_GROUND_Z, "{}", s["runtime"]);
+        assert_parked(&rows(out.path())[&40]);
         let bytes: Vec<Vec<u8>> = files.iter().map(|f| std::fs::read(out.path().join(f)).expect("csv")).collect();
         match &seen {
             None => seen = Some(bytes),
@@ -201,4 +234,24 @@ fn a_bad_failsafe_is_bad_input_and_hover_is_warned() {
     std::fs::write(&hover, text).unwrap();
     let o = mlcd_tests::run(&["check", hover.to_str().unwrap()]);
     assert!(stderr(&o).contains("warning") && stderr(&o).contains("hover"), "{}", stderr(&o));
+}
+
+/// Agent 40's agents.csv rows: flying with its rotors turning until it touches down at
+/// `LOW_GROUND_Z` between 20 s and 25 s, then parked: the same position every row, z on the
+/// ground, rotor speeds and thrust exactly 0.
+fn assert_parked(rows: &[String]) {
+    let cols = |line: &str| -> Vec<f64> { line.split(',').map(|x| x.parse().unwrap()).collect() };
+    let all: Vec<Vec<f64>> = rows.iter().map(|r| cols(r)).collect();
+    // t, agent, layer, des_x, des_y, des_z, x, y, z, error, w1..w4, thrust
+    let first = all.iter().position(|c| c[14] == 0.0).expect("agent 40 never touched down");
+    let t_down = all[first][0];
+    assert!((20.0..25.0).contains(&t_down), "touchdown at {t_down} s");
+    assert!(all[..first].iter().all(|c| c[10..14].iter().all(|&w| w > 100.0) && c[14] > 1.0), "rotors turn in flight");
+    let at = &all[first][6..9];
+    assert_eq!(at[2], LOW_GROUND_Z, "parked on the ground");
+    for c in &all[first..] {
+        assert_eq!(&c[6..9], at, "a parked vehicle does not move (t = {})", c[0]);
+        assert!(c[10..15].iter().all(|&w| w == 0.0), "rotors and thrust 0 after touchdown: {c:?}");
+    }
+    assert!(all.len() - first >= 40, "parked for at least 4 s of the run");
 }

@@ -34,6 +34,20 @@ impl Wreck {
             self.landing[i] = Some((k, LandProfile::new(z, self.failsafe.ground_z, self.failsafe.land_speed)));
         }
     }
+    /// True once vehicle `i`'s descent is over at tick `k` (its desired jet at rest on the
+    /// ground since `LandProfile::duration`): the shell then parks it
+    /// (`World::park`, rotors stopped). Never for a vehicle that had nothing to descend.
+    pub fn landed(&self, i: usize, k: u64) -> bool {
+        self.landing
+            .get(i)
+            .copied()
+            .flatten()
+            .is_some_and(|(k0, p)| p.drop > 0.0 && k.saturating_sub(k0) as f64 * self.period_s >= p.duration())
+    }
+    /// The height of the ground plane the wrecks land on (m).
+    pub fn ground_z(&self) -> f64 {
+        self.failsafe.ground_z
+    }
     /// Vehicle `i`'s agent is back: no more descent.
     pub fn clear(&mut self, i: usize) {
         self.landing[i] = None;
@@ -93,6 +107,9 @@ mod tests {
             prev = j;
         }
         assert!((prev.d[0][2] + 10.0).abs() < 1e-6, "on the ground: {}", prev.d[0][2]);
+        // 15 m at 0.5 m/s plus the ramps: 32 s = 320 ticks after the notice, then parked.
+        assert!(!w.landed(0, 100 + 319) && w.landed(0, 100 + 320) && w.landed(0, 599));
+        assert!(!w.landed(1, 599), "a flying vehicle is never parked");
         assert!(prev.d[1].iter().all(|v| v.abs() < 1e-6), "at rest: {:?}", prev.d[1]);
         // The other vehicle flies its jets untouched.
         let j = Jet3::at_rest([0.0, 0.0, 3.0]);

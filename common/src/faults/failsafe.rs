@@ -4,8 +4,9 @@
 //! - `land` (default): from the vehicle's last commanded state, the jet is continued by the
 //!   hold extrapolator (it comes to rest smoothly, C⁴) plus a vertical descent
 //!   `z_off(τ)` at `land_speed` down to `ground_z`, built from the C⁴ smoothstep so that
-//!   nothing jumps (see [`LandProfile`]). On the ground it holds (the vehicle model has no
-//!   ground contact: the landed vehicle is held at `ground_z`).
+//!   nothing jumps (see [`LandProfile`]). When the descent is over the vehicle is parked on
+//!   the ground plane with its rotors stopped (`World::park`: no longer integrated, rotor
+//!   speeds and thrust 0).
 //! - `hover`: the hold extrapolator alone (the behaviour before issue 9): the wreck hovers
 //!   where it died — inside a moving formation it is eventually hit (`mlcd check` and the run
 //!   summary warn).

@@ -19,6 +19,8 @@ pub struct Vehicle {
     x: [f64; STATE_DIM],
     /// The controller's command at the start state of the last step (or at construction).
     last: Command,
+    /// Parked on the ground with its rotors stopped ([`Vehicle::park`]): no longer integrated.
+    parked: bool,
 }
 
 /// Right-hand side of the closed loop: plant derivative under the controller's actuation.
@@ -120,7 +122,7 @@ impl Vehicle {
         let (_, act) = closed_loop(&prm, &x, desired);
         match act.fault {
             Some(f) => Err(f),
-            None => Ok(Vehicle { prm, x, last: act.cmd }),
+            None => Ok(Vehicle { prm, x, last: act.cmd, parked: false }),
         }
     }
 
@@ -143,6 +145,9 @@ impl Vehicle {
     pub fn step(&mut self, t: f64, h: f64, desired: &dyn Fn(f64) -> Jet3) -> Result<(), ControllerFault> {
         if !(h > 0.0 && h.is_finite()) {
             return Err(ControllerFault::InvalidStep { h });
+        }
+        if self.parked {
+            return Ok(());
         }
         let (d0, dm, d1) = (desired(t), desired(t + 0.5 * h), desired(t + h));
         if !(d0.is_finite() && dm.is_finite() && d1.is_finite()) {
@@ -179,6 +184,35 @@ impl Vehicle {
             None => Ok(()),
             Some(f) => Err(f),
         }
+    }
+
+    /// Parks the vehicle on the ground at height `ground_z` (issue 9 §2, failsafe `land`):
+    /// it touches down level at its current (x, y), with its rotors stopped. From then on
+    /// [`Vehicle::step`] leaves it where it is (it is no longer integrated: the model has no
+    /// ground contact, so flying it would keep its rotors at hover speed), and
+    ///
+    /// ```text
+    /// r = (x, y, ground_z),  ṙ = 0,  φ = θ = 0,  ω = 0,  p = ṗ = 0,  ω₁…ω₄ = 0
+    /// ```
+    ///
+    /// (ψ is kept). Idempotent.
+    pub fn park(&mut self, ground_z: f64) {
+        if self.parked {
+            return;
+        }
+        let psi = self.x[8];
+        let (x, y) = (self.x[0], self.x[1]);
+        self.x = [0.0; STATE_DIM];
+        self.x[0] = x;
+        self.x[1] = y;
+        self.x[2] = ground_z;
+        self.x[8] = psi;
+        self.parked = true;
+    }
+
+    /// True once [`Vehicle::park`] stopped it.
+    pub fn is_parked(&self) -> bool {
+        self.parked
     }
 
     /// The closed-loop state derivative at the current state for the desired jet `desired`,
@@ -225,7 +259,11 @@ impl Vehicle {
     /// stage, time t of `step(t, h, ..)`), clamped into [ω_min, ω_max] as the rotors would be.
     /// Right after construction: the command at the initial state for the initial jet, i.e. the
     /// hover-like ≈ 620.6 rad/s for a gentle trajectory.
+    /// A parked vehicle's rotors are stopped: 0.
     pub fn rotor_speeds(&self) -> [f64; 4] {
+        if self.parked {
+            return [0.0; 4];
+        }
         self.last.rotor_speeds(self.prm.omega_min, self.prm.omega_max)
     }
 
