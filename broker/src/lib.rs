@@ -14,6 +14,7 @@ pub mod exit_codes;
 pub mod figures;
 pub mod latency;
 pub mod launch;
+pub mod limits;
 pub mod output;
 pub mod plan_record;
 pub mod record;

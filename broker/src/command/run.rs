@@ -293,6 +293,8 @@ impl Latency {
 /// Runs one swarm and writes its run directory. Used by `mlcd run` and `mlcd bench latency`.
 pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outcome, CliError> {
     mlcd_common::safety::check_bounds(sc, f)?;
+    // Open files, processes, /dev/shm: refused here rather than failing half-way (issue 13).
+    crate::limits::check(f.len(), opts.mode == Mode::Thread)?;
     if let Some(rt) = opts.rt {
         let top = mlcd_agents::sched::top_priority(rt, f.n_layers);
         if top > mlcd_agents::sched::MAX_PRIORITY {

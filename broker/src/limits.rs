@@ -1,0 +1,202 @@
+//! What a swarm run needs from the machine, checked before anything is launched (issue 13).
+//!
+//! A run that hits the open-file limit half-way fails deep inside iceoryx2 (thousands of
+//! `PerProcessFileHandleLimitReached` warnings, then "unable to notify …"). Instead,
+//! [`check`] estimates the run's needs from figures measured on these machines and refuses
+//! to start (exit 2) with a message naming the limit, the need and the command that raises
+//! it.
+//!
+//! Measured (iceoryx2 0.10, `ls /proc/PID/fd`, `du /dev/shm`, realtime runs):
+//!
+//! | run                         | largest process (fds) | agent node (fds) | /dev/shm allocated |
+//! |-----------------------------|-----------------------|------------------|--------------------|
+//! | helix67, process mode       | broker 528, physics 531 | 210–269        | —                  |
+//! | gen250, process mode        | broker 1809, physics 1812 | 571–616      | 21.6 MB            |
+//! | helix67, thread mode        | the one process: 4768 |                  | 4.6 MB             |
+//! | gen250, thread mode         | the one process: 16 912 |                |                    |
+//!
+//! Each service a node uses keeps its static-config file open, and physics and the broker use
+//! one per agent (jets, telemetry, control), so per N agents:
+//!
+//! ```text
+//! process mode:  fds(largest process) ≈ 100 + 7.5 N      (broker, physics: 59 + 7.0 N fitted)
+//! thread mode:   fds(the process)     ≈ 400 + 70 N       (320 + 66.4 N fitted)
+//! tasks (RLIMIT_NPROC counts threads): N + 16, plus what the user already runs
+//! /dev/shm:      bytes ≈ N (64 KiB + 112 B · N)          (allocated pages, not apparent size)
+//! ```
+//!
+//! The coefficients carry a margin of ≈ 5–10 % over the fit; the limits compared are the soft
+//! `RLIMIT_NOFILE` and `RLIMIT_NPROC` and the free space `statvfs("/dev/shm")`.
+
+use nix::sys::resource::{getrlimit, Resource, RLIM_INFINITY};
+
+/// The estimated needs of a run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Need {
+    /// File descriptors of the largest process of the run.
+    pub fds: u64,
+    /// Which process that is.
+    pub fds_process: &'static str,
+    /// Processes and threads the run adds for this user.
+    pub tasks: u64,
+    /// Bytes of /dev/shm the run allocates.
+    pub shm_bytes: u64,
+}
+
+/// The machine's limits, as read now.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Limits {
+    /// Soft and hard `RLIMIT_NOFILE` (None: unlimited).
+    pub nofile: (Option<u64>, Option<u64>),
+    /// Soft `RLIMIT_NPROC` (None: unlimited).
+    pub nproc: Option<u64>,
+    /// Tasks (processes and threads) this user already runs.
+    pub user_tasks: u64,
+    /// Free bytes of /dev/shm for an unprivileged user (None: not mounted or unreadable).
+    pub shm_free: Option<u64>,
+}
+
+/// Estimates what a run of `agents` agents needs (see the module docs for the figures).
+pub fn need(agents: usize, thread_mode: bool) -> Need {
+    let n = agents as u64;
+    let (fds, fds_process) = if thread_mode {
+        (400 + 70 * n, "the run's one process (thread mode)")
+    } else {
+        (100 + 15 * n / 2, "physics or the broker")
+    };
+    Need { fds, fds_process, tasks: n + 16, shm_bytes: n * (64 * 1024 + 112 * n) }
+}
+
+fn finite(v: u64) -> Option<u64> {
+    (v != RLIM_INFINITY).then_some(v)
+}
+
+/// Reads the limits of this process and the free space of /dev/shm.
+pub fn read() -> Limits {
+    let nofile = getrlimit(Resource::RLIMIT_NOFILE).map_or((None, None), |(s, h)| (finite(s), finite(h)));
+    let nproc = getrlimit(Resource::RLIMIT_NPROC).ok().and_then(|(s, _)| finite(s));
+    let shm_free =
+        nix::sys::statvfs::statvfs("/dev/shm").ok().map(|s| s.blocks_available() as u64 * s.fragment_size() as u64);
+    Limits { nofile, nproc, user_tasks: user_tasks(), shm_free }
+}
+
+/// Processes and threads of this process's real user (what RLIMIT_NPROC counts).
+fn user_tasks() -> u64 {
+    use std::os::unix::fs::MetadataExt;
+    let Ok(uid) = std::fs::metadata("/proc/self").map(|m| m.uid()) else { return 0 };
+    let Ok(dir) = std::fs::read_dir("/proc") else { return 0 };
+    let mut n = 0;
+    for e in dir.flatten() {
+        let name = e.file_name();
+        if !name.to_str().is_some_and(|s| s.bytes().all(|b| b.is_ascii_digit())) {
+            continue;
+        }
+        let Ok(status) = std::fs::read_to_string(e.path().join("status")) else { continue };
+        let field = |k: &str| status.lines().find_map(|l| l.strip_prefix(k)).map(str::trim);
+        let mine =
+            field("Uid:").and_then(|u| u.split_whitespace().next()).and_then(|u| u.parse::<u32>().ok()) == Some(uid);
+        if mine {
+            n += field("Threads:").and_then(|t| t.parse::<u64>().ok()).unwrap_or(1);
+        }
+    }
+    n
+}
+
+/// Rounds up to a "nice" limit to suggest: the next power of two ≥ `v`, at least 1024.
+fn suggest(v: u64) -> u64 {
+    v.max(1024).next_power_of_two()
+}
+
+/// Why the run cannot start here, or None when every estimate fits.
+pub fn refuse(agents: usize, thread_mode: bool, lim: &Limits) -> Option<String> {
+    let need = need(agents, thread_mode);
+    let mode = if thread_mode { "thread" } else { "process" };
+    if let (Some(soft), hard) = lim.nofile {
+        if need.fds > soft {
+            let raise = suggest(need.fds);
+            let how = match hard {
+                Some(h) if raise > h => format!(
+                    "the hard limit is {h}, so raise it first as root (/etc/security/limits.conf `nofile`, or \
+                     `prlimit --nofile={raise}:{raise} --pid $$`), then `ulimit -n {raise}`"
+                ),
+                _ => format!("raise it with `ulimit -n {raise}` in the shell that starts mlcd"),
+            };
+            let alt = if thread_mode { "; or use --mode process (one process per node)" } else { "" };
+            return Some(format!(
+                "open-file limit too low for {agents} agents in {mode} mode: {} needs about {} file descriptors \
+                 (RLIMIT_NOFILE soft limit: {soft}); {how}{alt}",
+                need.fds_process, need.fds
+            ));
+        }
+    }
+    if let Some(nproc) = lim.nproc {
+        let total = lim.user_tasks + need.tasks;
+        if total > nproc {
+            return Some(format!(
+                "process limit too low for {agents} agents in {mode} mode: the run adds about {} processes and threads \
+                 to the {} this user already runs, {total} in all (RLIMIT_NPROC soft limit: {nproc}); raise it with \
+                 `ulimit -u {}`",
+                need.tasks,
+                lim.user_tasks,
+                suggest(total)
+            ));
+        }
+    }
+    if let Some(free) = lim.shm_free {
+        if need.shm_bytes > free {
+            let mib = |b: u64| b.div_ceil(1 << 20);
+            return Some(format!(
+                "/dev/shm too small for {agents} agents: the run needs about {} MiB of shared memory, {} MiB are \
+                 free; enlarge it with `sudo mount -o remount,size={}M /dev/shm`",
+                mib(need.shm_bytes),
+                mib(free),
+                suggest(mib(need.shm_bytes) * 2)
+            ));
+        }
+    }
+    None
+}
+
+/// [`refuse`] with this machine's limits, as bad input (exit 2).
+pub fn check(agents: usize, thread_mode: bool) -> Result<(), crate::error::CliError> {
+    match refuse(agents, thread_mode, &read()) {
+        Some(why) => Err(crate::error::CliError::bad(anyhow::anyhow!("{why}"))),
+        None => Ok(()),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn roomy() -> Limits {
+        Limits { nofile: (Some(20_000), Some(1 << 20)), nproc: Some(96_352), user_tasks: 500, shm_free: Some(25 << 30) }
+    }
+
+    #[test]
+    fn the_estimates_cover_what_was_measured() {
+        // Largest process: 1812 fds at 250 agents (process), 16 912 (thread), 4768 at 67.
+        assert!(need(250, false).fds >= 1812 && need(250, false).fds < 2200);
+        assert!(need(250, true).fds >= 16_912 && need(250, true).fds < 19_000);
+        assert!(need(67, true).fds >= 4768);
+        assert!(need(250, false).shm_bytes >= 21_624 * 1024);
+    }
+
+    #[test]
+    fn each_limit_is_named_with_the_command_that_raises_it() {
+        let l = roomy();
+        assert_eq!(refuse(67, true, &l), None, "the paper run fits in thread mode");
+        assert_eq!(refuse(1000, false, &l), None, "1000 processes fit");
+        let m = refuse(1000, true, &l).expect("1000 agents in one process do not fit 20 000 fds");
+        assert!(m.contains("RLIMIT_NOFILE") && m.contains("ulimit -n 131072") && m.contains("--mode process"), "{m}");
+        let low = Limits { nofile: (Some(256), Some(256)), ..l };
+        let m = refuse(250, false, &low).expect("256 fds");
+        assert!(m.contains("hard limit is 256") && m.contains("ulimit -n 2048"), "{m}");
+        let few = Limits { nproc: Some(600), ..l };
+        let m = refuse(250, false, &few).expect("nproc");
+        assert!(m.contains("RLIMIT_NPROC") && m.contains("ulimit -u 1024"), "{m}");
+        let small = Limits { shm_free: Some(1 << 20), ..l };
+        let m = refuse(250, false, &small).expect("shm");
+        assert!(m.contains("/dev/shm") && m.contains("mount -o remount,size="), "{m}");
+    }
+}

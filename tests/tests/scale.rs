@@ -1,0 +1,184 @@
+//! Large teams (issue 13): the generated 250-agent team in process mode (252 node processes),
+//! and the limits checked before a run starts.
+//!
+//! - lockstep, process mode: CSVs and summary byte-identical to `mlcd sim`;
+//! - a dead leader of the 250-agent team (real SIGKILL, policy bypass): 0 collisions, every
+//!   live agent's agents.csv rows identical to the fault-free run's (`mlcd sim`, which the
+//!   lockstep run equals), the death detected at its tick, nothing left behind;
+//! - a run that does not fit the open-file limit (`ulimit -n` lowered in a shell) exits 2
+//!   before launching anything, naming RLIMIT_NOFILE, the need and `ulimit -n …`.
+//!
+//! Durations are short (a few simulated seconds) to keep these cheap on 2 cores; waits are
+//! deadlock guards, never timing assertions.
+
+use mlcd_tests::swarm::{self, entries, shm_files};
+use mlcd_tests::{code, json, run, stderr, tempdir, without_timing};
+use serde_json::Value;
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::process::Command;
+use std::time::Duration;
+
+const GUARD: Duration = Duration::from_secs(600);
+
+fn gen250() -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/gen250.toml").to_str().unwrap().to_string()
+}
+
+fn file(dir: &Path, name: &str) -> Vec<u8> {
+    std::fs::read(dir.join(name)).unwrap_or_else(|e| panic!("{}: {e}", dir.join(name).display()))
+}
+
+/// `mlcd sim gen250 --duration D --log-hz 10` (the fault-free reference).
+fn sim(out: &Path, duration: &str) {
+    let o = run(&[
+        "sim",
+        &gen250(),
+        "--duration",
+        duration,
+        "--log-hz",
+        "10",
+        "--out",
+        out.to_str().unwrap(),
+        "--no-figures",
+        "--no-mcap",
+    ]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+}
+
+fn run250(ipc: &Path, out: &Path, duration: &str, extra: &[&str]) -> Value {
+    let sc = gen250();
+    let mut args = vec![
+        "run",
+        &sc,
+        "--mode",
+        "process",
+        "--duration",
+        duration,
+        "--log-hz",
+        "10",
+        "--out",
+        out.to_str().unwrap(),
+        "--no-figures",
+        "--no-mcap",
+    ];
+    args.extend_from_slice(extra);
+    let o = swarm::run_guarded(ipc, &args, GUARD);
+    assert_eq!(code(&o), 0, "mlcd run gen250 {extra:?} failed:\n{}", stderr(&o));
+    json(out, "summary.json")
+}
+
+fn assert_nothing_left(ipc: &Path, out: &Path) {
+    let id = swarm::run_id(out);
+    assert!(!id.is_empty());
+    assert_eq!(entries(ipc), Vec::<String>::new(), "namespace files left");
+    assert_eq!(shm_files(&id), Vec::<PathBuf>::new(), "shared memory of run {id} left in /dev/shm");
+    swarm::assert_no_orphans(&id);
+}
+
+/// agents.csv rows by agent id (the header dropped).
+fn rows(out: &Path) -> BTreeMap<u32, Vec<String>> {
+    let text = std::fs::read_to_string(out.join("agents.csv")).expect("agents.csv");
+    let mut m: BTreeMap<u32, Vec<String>> = BTreeMap::new();
+    for line in text.lines().skip(1) {
+        let id: u32 = line.split(',').nth(1).and_then(|x| x.parse().ok()).expect("agent column");
+        m.entry(id).or_default().push(line.to_string());
+    }
+    m
+}
+
+#[test]
+fn the_250_agent_team_in_process_mode_equals_the_reference_simulation() {
+    let (ipc, reference, out) = (tempdir(), tempdir(), tempdir());
+    sim(reference.path(), "3");
+    let s = run250(ipc.path(), out.path(), "3", &[]);
+    assert_eq!(s["agents"], 250);
+    assert_eq!(s["mode"], "process");
+    assert_eq!(s["clock"], "lockstep");
+    assert_eq!(s["ticks"], 30);
+    assert_eq!(s["runtime"]["complete"], true);
+    assert_eq!(s["processes"], 252, "planner + physics + 250 agent processes");
+    for name in ["alpha.csv", "plan.csv", "tracking.csv", "agents.csv"] {
+        let want = file(reference.path(), name);
+        assert!(!want.is_empty());
+        assert!(file(out.path(), name) == want, "{name}: the 250-agent process run differs from mlcd sim");
+    }
+    assert_eq!(without_timing(s), without_timing(json(reference.path(), "summary.json")));
+    assert_nothing_left(ipc.path(), out.path());
+}
+
+#[test]
+fn a_dead_leader_of_the_250_agent_team_is_bypassed_exactly() {
+    // Agent 10 is an interior leader of layer 2 (gen250.toml): its followers compose its jet.
+    let (ipc, reference, out) = (tempdir(), tempdir(), tempdir());
+    sim(reference.path(), "10");
+    let s = run250(ipc.path(), out.path(), "10", &["--kill", "10@2"]);
+    assert_eq!(s["runtime"]["fault_policy"], "bypass");
+    assert_eq!(s["collisions"], 0, "min distance {}", s["min_distance"]);
+    let faults = s["faults"].as_array().expect("faults");
+    assert_eq!(faults.len(), 1, "{faults:#?}");
+    let f = &faults[0];
+    assert_eq!((f["target"].as_u64(), f["kind"].as_str()), (Some(10), Some("kill")), "{f:#}");
+    assert_eq!(f["injected_tick"], 20, "{f:#}");
+    assert!(!f["downstream"].as_array().expect("downstream").is_empty(), "agent 10 leads someone: {f:#}");
+    for d in f["detected_at"].as_array().expect("detections") {
+        assert_eq!(d["tick"], 20, "every node switches at the kill's tick: {d}");
+    }
+    let (now, base) = (rows(out.path()), rows(reference.path()));
+    assert_eq!(now.len(), 250);
+    for (id, r) in &now {
+        if *id == 10 {
+            assert_ne!(r, &base[id], "the dead agent's vehicle leaves its slot");
+            continue;
+        }
+        assert_eq!(r, &base[id], "live agent {id} differs from the fault-free run");
+    }
+    assert_nothing_left(ipc.path(), out.path());
+}
+
+/// `sh -c 'ulimit -n LIMIT; exec mlcd ARGS…'`: the limit is lowered for mlcd alone.
+fn under_ulimit(ipc: &Path, limit: u32, args: &[&str]) -> std::process::Output {
+    Command::new("sh")
+        .arg("-c")
+        .arg(format!("ulimit -n {limit} && exec \"$0\" \"$@\""))
+        .arg(mlcd_tests::mlcd())
+        .args(args)
+        .env("MLCD_IPC_DIR", ipc)
+        .output()
+        .expect("sh runs")
+}
+
+#[test]
+fn a_run_beyond_the_open_file_limit_exits_2_before_launching() {
+    let (ipc, dir) = (tempdir(), tempdir());
+    let out = dir.path().join("out");
+    let sc = gen250();
+    // Process mode: physics and the broker need ≈ 2000 descriptors for 250 agents.
+    let o = under_ulimit(ipc.path(), 256, &["run", &sc, "--duration", "1", "--out", out.to_str().unwrap()]);
+    let e = stderr(&o);
+    assert_eq!(code(&o), 2, "{e}");
+    assert!(e.contains("RLIMIT_NOFILE") && e.contains("256") && e.contains("ulimit -n 2048"), "{e}");
+    assert!(e.contains("250 agents in process mode"), "{e}");
+    assert!(!e.contains("panicked") && !e.contains("PerProcessFileHandleLimitReached"), "{e}");
+    assert!(!out.exists(), "nothing written for a refused run");
+    assert_eq!(entries(ipc.path()), Vec::<String>::new(), "nothing launched");
+    // Thread mode: one process holds every node's descriptors (≈ 18 000 for 250 agents).
+    let o = under_ulimit(
+        ipc.path(),
+        4096,
+        &["run", &sc, "--mode", "thread", "--duration", "1", "--out", out.to_str().unwrap()],
+    );
+    let e = stderr(&o);
+    assert_eq!(code(&o), 2, "{e}");
+    assert!(e.contains("thread mode") && e.contains("ulimit -n 32768") && e.contains("--mode process"), "{e}");
+    assert!(!out.exists());
+    // A small team fits the same lowered limit and flies.
+    let hex13 = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/hex13.toml");
+    let o = under_ulimit(
+        ipc.path(),
+        1024,
+        &["run", hex13.to_str().unwrap(), "--duration", "2", "--out", out.to_str().unwrap(), "--no-figures"],
+    );
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    assert_nothing_left(ipc.path(), &out);
+}
