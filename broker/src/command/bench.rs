@@ -36,6 +36,7 @@ pub fn run(cmd: &BenchCommand) -> CmdResult {
         BenchCommand::Latency(a) => latency(a),
         BenchCommand::Sim(a) => super::bench_sim::run(a),
         BenchCommand::Faults(a) => super::bench_faults::run(a),
+        BenchCommand::Scale(a) => super::bench_scale::run(a),
     }
 }
 

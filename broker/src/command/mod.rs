@@ -2,6 +2,7 @@
 
 pub mod bench;
 pub mod bench_faults;
+pub mod bench_scale;
 pub mod bench_sim;
 pub mod check;
 pub mod generate;

@@ -31,6 +31,7 @@ mod draw;
 mod formation;
 mod latency;
 mod safety;
+pub mod scale;
 mod tracking;
 
 use std::path::{Path, PathBuf};
