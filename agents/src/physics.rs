@@ -238,7 +238,9 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                 n: n as u32,
                 wakeups: wakeups_this_tick,
                 stale,
-                reserved: rec.min_pair.0 << 16 | (rec.min_pair.1 & 0xffff),
+                min_pair_a: rec.min_pair.0,
+                min_pair_b: rec.min_pair.1,
+                pad: 0,
             };
             let mut sample = publisher.loan_slice_uninit(n).map_err(ipc::ipc_err(&me, "loan a telemetry sample"))?;
             *sample.user_header_mut() = header;

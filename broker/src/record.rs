@@ -97,8 +97,21 @@ impl VehicleRecorder {
         self.ticks += 1;
         self.tracking.line(&format!("{},{:e},{:e},{}", r.t, r.err_max, r.err_mean, r.min_distance))?;
         if r.min_distance < self.min_distance {
+            let id = |i: u32| self.ids.get(i as usize).copied();
+            let (Some(a), Some(b)) = (id(r.min_pair.0), id(r.min_pair.1)) else {
+                return Err(RecordError {
+                    path: "tracking.csv".into(),
+                    source: std::io::Error::other(format!(
+                        "tick {} names the closest pair of vehicles ({}, {}) outside the {} vehicles",
+                        r.k,
+                        r.min_pair.0,
+                        r.min_pair.1,
+                        self.ids.len()
+                    )),
+                });
+            };
             self.min_distance = r.min_distance;
-            self.min_pair = (self.ids[r.min_pair.0 as usize], self.ids[r.min_pair.1 as usize]);
+            self.min_pair = (a, b);
             self.min_distance_t = r.t;
         }
         if r.min_distance < self.collision_distance {

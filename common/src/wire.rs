@@ -109,9 +109,14 @@ impl PlanMsg {
 
 /// Per-tick header of the physics telemetry (a slice of [`VehicleWire`], one per agent in
 /// dense order, follows).
+///
+/// Layout (`#[repr(C)]`, 88 bytes, 8-aligned, no implicit padding): eight 8-byte fields, then
+/// six `u32` (the last, [`TelemetryHeader::pad`], keeps the size a multiple of 8 and is zero).
+/// The type name carries the layout's version: a node built with another layout is refused
+/// by iceoryx2 when it opens the service instead of misreading the bytes.
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]
 #[repr(C)]
-#[type_name("mlcd::TelemetryHeader/v1")]
+#[type_name("mlcd::TelemetryHeader/v2")]
 pub struct TelemetryHeader {
     /// Tick k whose state at t_k this reports.
     pub tick: u64,
@@ -135,9 +140,20 @@ pub struct TelemetryHeader {
     pub wakeups: u32,
     /// Number of agents whose jet was not of this tick (realtime: late; extrapolated).
     pub stale: u32,
-    /// Reserved, zero.
-    pub reserved: u32,
+    /// The closest pair of vehicles at t_k (the pair at [`TelemetryHeader::min_distance`]):
+    /// dense index (0-based position in the telemetry slice, not the agent id) of the first,
+    /// `min_pair_a < min_pair_b < n`. A reader must check both against the slice's length.
+    pub min_pair_a: u32,
+    /// Dense index of the second vehicle of the closest pair (see `min_pair_a`).
+    pub min_pair_b: u32,
+    /// Explicit padding to a multiple of 8 bytes; zero.
+    pub pad: u32,
 }
+
+// The header crosses processes through shared memory: its size and alignment are part of the
+// protocol (`/v2` in its type name).
+const _: () = assert!(std::mem::size_of::<TelemetryHeader>() == 88);
+const _: () = assert!(std::mem::align_of::<TelemetryHeader>() == 8);
 
 /// One vehicle's state at t_k in the physics telemetry.
 #[derive(Debug, Clone, Copy, Default, ZeroCopySend)]

@@ -595,7 +595,15 @@ fn fly(
                 rec.err_max = h.err_max;
                 rec.err_mean = h.err_mean;
                 rec.min_distance = h.min_distance;
-                rec.min_pair = (h.reserved >> 16, h.reserved & 0xffff);
+                let n_vehicles = f.len().min(s.payload().len());
+                if h.min_pair_a as usize >= n_vehicles || h.min_pair_b as usize >= n_vehicles {
+                    failure = Some(format!(
+                        "telemetry of tick {} names the closest pair ({}, {}) outside its {n_vehicles} vehicles",
+                        h.tick, h.min_pair_a, h.min_pair_b
+                    ));
+                    break 'run;
+                }
+                rec.min_pair = (h.min_pair_a, h.min_pair_b);
                 for (i, v) in s.payload().iter().enumerate().take(f.len()) {
                     rec.vehicles[i] = VehicleSample {
                         des: v.des,
