@@ -47,6 +47,10 @@ pub enum Command {
     /// passes `mlcd check --constraints certified`.
     #[command(display_order = 7)]
     Generate(GenerateArgs),
+    /// Print the JSON Schema of an output file: summary, plan, services, bench-latency,
+    /// bench-sim, bench-faults, bench-faults-sweep (issue 12).
+    #[command(display_order = 8)]
+    Schema(crate::command::schema::SchemaArgs),
     /// Internal: run one node of a swarm (the broker re-executes itself with this).
     #[command(hide = true)]
     Node(NodeArgs),

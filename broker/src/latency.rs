@@ -5,8 +5,8 @@
 //! microseconds. `value_at_quantile` is the nearest-rank quantile of `mlcd_common::stats` on the
 //! histogram's rounded values.
 
+use crate::output::summary::{CountStats, LatencyUs};
 use hdrhistogram::Histogram;
-use serde_json::{json, Value};
 
 /// An empty nanosecond histogram, 1 ns … 1000 s, 3 significant digits.
 pub fn ns_histogram() -> Histogram<u64> {
@@ -17,20 +17,35 @@ pub fn ns_histogram() -> Histogram<u64> {
     }
 }
 
-/// `{p50, p90, p99, p999, max, mean, count}` in µs of a nanosecond histogram; `{"count": 0}`
-/// when it is empty.
-pub fn us_json(h: &Histogram<u64>) -> Value {
+/// `{p50, p90, p99, p999, max, mean, count}` in µs of a nanosecond histogram; only
+/// `{"count": 0}` when it is empty.
+pub fn us_stats(h: &Histogram<u64>) -> LatencyUs {
     if h.is_empty() {
-        return json!({ "count": 0 });
+        return LatencyUs::default();
     }
-    let us = |v: u64| v as f64 / 1000.0;
-    json!({
-        "p50": us(h.value_at_quantile(0.5)),
-        "p90": us(h.value_at_quantile(0.9)),
-        "p99": us(h.value_at_quantile(0.99)),
-        "p999": us(h.value_at_quantile(0.999)),
-        "max": us(h.max()),
-        "mean": h.mean() / 1000.0,
-        "count": h.len(),
-    })
+    let us = |v: u64| Some(v as f64 / 1000.0);
+    LatencyUs {
+        p50: us(h.value_at_quantile(0.5)),
+        p90: us(h.value_at_quantile(0.9)),
+        p99: us(h.value_at_quantile(0.99)),
+        p999: us(h.value_at_quantile(0.999)),
+        max: us(h.max()),
+        mean: Some(h.mean() / 1000.0),
+        count: h.len(),
+    }
+}
+
+/// `{p50, p99, max, mean, count}` of a histogram of counts (not times); only `{"count": 0}`
+/// when it is empty.
+pub fn count_stats(h: &Histogram<u64>) -> CountStats {
+    if h.is_empty() {
+        return CountStats::default();
+    }
+    CountStats {
+        p50: Some(h.value_at_quantile(0.5)),
+        p99: Some(h.value_at_quantile(0.99)),
+        max: Some(h.max()),
+        mean: Some(h.mean()),
+        count: h.len(),
+    }
 }

@@ -33,6 +33,7 @@ fn main() {
         Command::Report(a) => command::report::run(a),
         Command::Run(a) => command::run::run(a),
         Command::Bench(crate_bench) => command::bench::run(crate_bench),
+        Command::Schema(a) => command::schema::run(a),
         Command::Node(a) => command::node::run(a),
         Command::Sentinel(a) => Ok(mlcd_broker::launch::sentinel::run(&a.run_id, &a.out, &a.mode)),
     };

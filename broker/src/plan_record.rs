@@ -5,7 +5,7 @@
 //! - `plan.csv`: `t,p_x,p_y,p_z,s_x,s_y,s_z,sigma_1..sigma_T,min_distance`: the nominal position
 //!   `p = Δα + s` (eq. 6/15, the mean of every desired position), s(t), σ_min(Q_j) of the
 //!   smoothed α per triangle, and the smallest pairwise distance of all desired positions;
-//! - `plan.json`: [`PlanSummary`].
+//! - `plan.json`: [`PlanSummary`] (in [`crate::output::plan`]).
 //!
 //! Files are written as `NAME.tmp` and renamed when [`PlanRecorder::finish`] succeeds, so a
 //! failed run never leaves a truncated file under the final name (the `.tmp` files of a failed
@@ -16,85 +16,11 @@ use mlcd_common::jet::Jet3;
 use mlcd_common::planner::{PlanTick, SolverStats};
 use mlcd_common::safety::{self, AlphaBounds, SIGMA_RTOL};
 use mlcd_common::scenario::Scenario;
-use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
+pub use crate::output::plan::{MinDistance, PlanSummary, SolveStats};
 pub use crate::output::RecordError;
 use crate::output::{io_err, Pending};
-
-/// Percentiles of the solve times (µs).
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct SolveStats {
-    /// Median.
-    pub p50: f64,
-    /// 99th percentile.
-    pub p99: f64,
-    /// Largest.
-    pub max: f64,
-    /// Mean.
-    pub mean: f64,
-}
-
-/// The smallest pairwise distance of the desired positions over the run.
-#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
-pub struct MinDistance {
-    /// Distance (m).
-    pub value: f64,
-    /// When (s).
-    pub t: f64,
-    /// The agent ids.
-    pub agents: [u32; 2],
-}
-
-/// `plan.json`.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct PlanSummary {
-    /// Scenario name.
-    pub scenario: String,
-    /// The objective (`paper` / `centroid`).
-    pub objective: String,
-    /// The constraint mode (`paper` / `certified`).
-    pub constraints: String,
-    /// Planner rate (Hz).
-    pub rate_hz: f64,
-    /// Ticks recorded.
-    pub ticks: u64,
-    /// QP solve time (µs).
-    pub solve_us: SolveStats,
-    /// Ids of the primary leaders in α order (core last).
-    pub leader_ids: Vec<u32>,
-    /// Per leader: the smallest smoothed α over the run.
-    pub alpha_min: Vec<f64>,
-    /// Per leader: the largest smoothed α over the run.
-    pub alpha_max: Vec<f64>,
-    /// Per triangle: the smallest σ_min over the run.
-    pub sigma_min: Vec<f64>,
-    /// Per triangle: λ_j.
-    pub lambda: Vec<f64>,
-    /// Smallest pairwise distance of desired positions.
-    pub min_distance: MinDistance,
-    /// Ticks where some triangle's σ_min < λ_j (1 − 1e-6).
-    pub safety_violations: u64,
-    /// `safety_violations / ticks`.
-    pub violation_fraction: f64,
-    /// Per triangle: ticks where its σ_min < λ_j.
-    pub violations_per_triangle: Vec<u64>,
-    /// Time of the first violating tick (s), if any.
-    pub first_violation_t: Option<f64>,
-    /// The pair bound 2(δ+ε) (m).
-    #[serde(default)]
-    pub distance_bound: f64,
-    /// Ticks where some pair of desired positions (any two agents, within or across cells)
-    /// is closer than 2(δ+ε) (1 − 1e-6).
-    #[serde(default)]
-    pub distance_violations: u64,
-    /// The strict planner's counts (`mlcd plan`): first-solve status per tick, re-solved and
-    /// fallback ticks, and ticks flown unverified (0 by construction).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub solver: Option<SolverStats>,
-    /// The active α constraints.
-    pub bounds: AlphaBounds,
-}
 
 /// What [`PlanRecorder::record`] measured at one tick.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -261,9 +187,7 @@ impl PlanRecorder {
         sm.violation_fraction = if sm.ticks == 0 { 0.0 } else { sm.safety_violations as f64 / sm.ticks as f64 };
         self.alpha_csv.commit()?;
         self.plan_csv.commit()?;
-        let text = serde_json::to_string_pretty(&self.summary)
-            .map_err(|e| RecordError { path: self.dir.join("plan.json").display().to_string(), source: e.into() })?;
-        crate::output::write_atomic(&self.dir, "plan.json", &text)?;
+        crate::output::write_json(&self.dir, "plan.json", &self.summary)?;
         Ok(self.summary)
     }
 }

@@ -9,21 +9,24 @@ use mlcd_common::formation::{dist, Formation};
 use mlcd_common::jet::Jet3;
 use mlcd_common::scenario::Scenario;
 use mlcd_common::telemetry::TickRecord;
-use serde_json::{json, Value};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
+use crate::output::summary::{
+    AlphaBox, ControllerFaultEvent, FaultRecord, FormationAgent, FormationSummary, Range, RecordingSummary, Runtime,
+    SimRuntime, Summary, SwarmFacts, SwarmRuntime, TrackingError, VehicleSummary,
+};
 use crate::output::Pending;
 pub use crate::output::{write_atomic, RecordError};
 
 /// `{min, max}` accumulator.
 #[derive(Debug, Clone, Copy)]
-struct Range {
+struct Extent {
     min: f64,
     max: f64,
 }
 
-impl Range {
+impl Extent {
     fn new() -> Self {
         Self { min: f64::INFINITY, max: f64::NEG_INFINITY }
     }
@@ -31,8 +34,8 @@ impl Range {
         self.min = self.min.min(x);
         self.max = self.max.max(x);
     }
-    fn json(&self) -> Value {
-        json!({ "min": self.min, "max": self.max })
+    fn summary(&self) -> Range {
+        Range { min: self.min, max: self.max }
     }
 }
 
@@ -55,8 +58,8 @@ pub struct VehicleRecorder {
     /// Vehicles of dead agents (issue 9): outside the formation, not held to its containment
     /// ball (a landed wreck stays behind); still in the collision checks.
     pub wrecked: Vec<bool>,
-    thrust: Range,
-    rotor: Range,
+    thrust: Extent,
+    rotor: Extent,
     faults: u64,
     ticks: u64,
 }
@@ -85,8 +88,8 @@ impl VehicleRecorder {
             collisions: BTreeSet::new(),
             containment_violations: 0,
             wrecked: vec![false; f.len()],
-            thrust: Range::new(),
-            rotor: Range::new(),
+            thrust: Extent::new(),
+            rotor: Extent::new(),
             faults: 0,
             ticks: 0,
         })
@@ -161,7 +164,7 @@ impl VehicleRecorder {
     }
 
     /// Commits the CSVs and returns the vehicle half of `summary.json`.
-    pub fn finish(mut self) -> Result<Value, RecordError> {
+    pub fn finish(mut self) -> Result<VehicleSummary, RecordError> {
         self.tracking.commit()?;
         self.agents.commit()?;
         let n = self.errors.len();
@@ -173,43 +176,59 @@ impl VehicleRecorder {
             *v
         };
         let max = self.per_agent_max.iter().copied().fold(0.0, f64::max);
-        let per_agent: serde_json::Map<String, Value> =
-            self.ids.iter().zip(&self.per_agent_max).map(|(id, e)| (id.to_string(), json!(e))).collect();
-        Ok(json!({
-            "tracking_error": { "max": max, "p99": p99, "per_agent_max": per_agent },
-            "min_distance": self.min_distance,
-            "min_distance_pair": [self.min_pair.0, self.min_pair.1],
-            "min_distance_t": self.min_distance_t,
-            "collision_distance": self.collision_distance,
-            "collisions": self.collisions.len(),
-            "collision_pairs": self.collisions.iter().take(50).map(|p| [p.0, p.1]).collect::<Vec<_>>(),
-            "containment_violations": self.containment_violations,
-            "thrust": self.thrust.json(),
-            "rotor_speed": self.rotor.json(),
-            "controller_faults": self.faults,
-            "vehicle_ticks": self.ticks,
-        }))
+        let per_agent_max = self.ids.iter().zip(&self.per_agent_max).map(|(id, e)| (id.to_string(), *e)).collect();
+        Ok(VehicleSummary {
+            tracking_error: TrackingError { max, p99, per_agent_max },
+            min_distance: self.min_distance,
+            min_distance_pair: [self.min_pair.0, self.min_pair.1],
+            min_distance_t: self.min_distance_t,
+            collision_distance: self.collision_distance,
+            collisions: self.collisions.len(),
+            collision_pairs: self.collisions.iter().take(50).map(|p| [p.0, p.1]).collect(),
+            containment_violations: self.containment_violations,
+            thrust: self.thrust.summary(),
+            rotor_speed: self.rotor.summary(),
+            controller_faults: self.faults,
+            vehicle_ticks: self.ticks,
+        })
     }
 }
 
 /// The formation as the figures want it: agents with layer, reference and leaders; triangles
 /// as `[core, l, m]` agent ids.
-pub fn formation_json(f: &Formation) -> Value {
-    let agents: Vec<Value> = (0..f.len())
-        .map(|i| {
-            json!({
-                "id": f.ids[i],
-                "layer": f.layer[i],
-                "reference": f.reference[i],
-                "leaders": f.rows[i].leaders.iter().map(|&j| f.ids[j]).collect::<Vec<_>>(),
-                "weights": f.rows[i].weights,
-            })
+pub fn formation_summary(f: &Formation) -> FormationSummary {
+    let agents = (0..f.len())
+        .map(|i| FormationAgent {
+            id: f.ids[i],
+            layer: f.layer[i],
+            reference: f.reference[i],
+            leaders: f.rows[i].leaders.iter().map(|&j| f.ids[j]).collect(),
+            weights: f.rows[i].weights.clone(),
         })
         .collect();
     let core = f.ids[f.primary[f.n_pl() - 1]];
-    let triangles: Vec<Value> =
-        f.triangles.iter().map(|t| json!([core, f.ids[f.primary[t.l]], f.ids[f.primary[t.m]]])).collect();
-    json!({ "agents": agents, "triangles": triangles })
+    let triangles = f.triangles.iter().map(|t| [core, f.ids[f.primary[t.l]], f.ids[f.primary[t.m]]]).collect();
+    FormationSummary { agents, triangles }
+}
+
+/// The run's own facts: the head of `summary.json`, before the vehicles' and the planner's
+/// records are added by [`RunRecorder::finish`].
+#[derive(Debug, Clone)]
+pub struct RunFacts {
+    /// `sim`, `process` or `thread`.
+    pub mode: String,
+    /// Number of ticks recorded.
+    pub ticks: u64,
+    /// Wall time (s).
+    pub wall_s: f64,
+    /// The vehicles' controller faults in detail.
+    pub controller_fault_events: Vec<ControllerFaultEvent>,
+    /// The node faults (a sim: none).
+    pub faults: Vec<FaultRecord>,
+    /// A swarm run's clock, processes and latency.
+    pub swarm: Option<SwarmFacts>,
+    /// A swarm run's runtime facts.
+    pub runtime: Option<SwarmRuntime>,
 }
 
 /// Everything a run writes: the planner's files (`alpha.csv`, `plan.csv`, `plan.json`) and the
@@ -218,8 +237,14 @@ pub struct RunRecorder {
     plan: crate::plan_record::PlanRecorder,
     vehicles: VehicleRecorder,
     dir: PathBuf,
-    formation: Value,
+    formation: FormationSummary,
     delta: f64,
+    scenario: String,
+    rate_hz: f64,
+    vehicle_step_s: f64,
+    objective: String,
+    constraints: String,
+    agents: usize,
     /// `run.mcap` / the live view (issue 14), when on.
     recording: Option<crate::recording::Recording>,
 }
@@ -246,8 +271,14 @@ impl RunRecorder {
             plan,
             vehicles,
             dir: dir.to_path_buf(),
-            formation: formation_json(f),
+            formation: formation_summary(f),
             delta: sc.safety.delta,
+            scenario: sc.scenario.name.clone(),
+            rate_hz: sc.planner.rate_hz,
+            vehicle_step_s: sc.vehicle.step,
+            objective: sc.planner.objective.name().to_string(),
+            constraints: sc.planner.constraints.name().to_string(),
+            agents: f.len(),
             recording: None,
         })
     }
@@ -280,36 +311,55 @@ impl RunRecorder {
         self.vehicles.record(tick, &plan.s)
     }
 
-    /// Commits every file and writes `summary.json` = `head` (mode, timing, …) + the planner's
-    /// figures + the vehicles' figures. Returns the summary.
-    pub fn finish(mut self, head: Value) -> Result<Value, RecordError> {
+    /// Commits every file and writes `summary.json`: the run's facts + the planner's record +
+    /// the vehicles' record (+ the recording's, when on). Returns the summary.
+    pub fn finish(mut self, head: RunFacts) -> Result<Summary, RecordError> {
         let recording = match self.recording.take() {
-            Some(r) => Some(r.finish(&head)?),
+            Some(r) => {
+                let faults = serde_json::json!({ "faults": &head.faults });
+                let v = r.finish(&faults)?;
+                Some(serde_json::from_value::<RecordingSummary>(v).map_err(|e| RecordError {
+                    path: "summary.json".into(),
+                    source: std::io::Error::other(format!("unable to read the recording's summary since {e}")),
+                })?)
+            }
             None => None,
         };
         let plan = self.plan.finish()?;
         let vehicles = self.vehicles.finish()?;
-        let mut summary = match head {
-            Value::Object(m) => m,
-            _ => serde_json::Map::new(),
-        };
-        if let Value::Object(v) = vehicles {
-            summary.extend(v);
-        }
-        let plan_json = serde_json::to_value(&plan).unwrap_or(Value::Null);
-        summary.insert("lambda".into(), json!(plan.lambda));
-        summary.insert("alpha_bounds".into(), json!({ "min": plan.bounds.lower, "max": plan.bounds.upper }));
-        summary.insert("delta".into(), json!(self.delta));
-        summary.insert("safety_violations".into(), json!(plan.safety_violations));
-        summary.insert("plan".into(), plan_json);
-        summary.insert("formation".into(), self.formation);
-        if let Some(r) = recording {
-            let runtime = summary.entry("runtime").or_insert_with(|| json!({}));
-            if let Value::Object(m) = runtime {
-                m.insert("recording".into(), r);
+        let duration_s = head.ticks as f64 / self.rate_hz;
+        let runtime = match (head.runtime, recording) {
+            (Some(mut r), recording) => {
+                r.recording = recording;
+                Some(Runtime::Swarm(Box::new(r)))
             }
-        }
-        let summary = Value::Object(summary);
+            (None, Some(recording)) => Some(Runtime::Sim(SimRuntime { recording })),
+            (None, None) => None,
+        };
+        let summary = Summary {
+            mode: head.mode,
+            scenario: self.scenario,
+            agents: self.agents,
+            duration_s,
+            ticks: head.ticks,
+            rate_hz: self.rate_hz,
+            vehicle_step_s: self.vehicle_step_s,
+            objective: self.objective,
+            constraints: self.constraints,
+            wall_s: head.wall_s,
+            rtf: if head.wall_s > 0.0 { duration_s / head.wall_s } else { 0.0 },
+            controller_fault_events: head.controller_fault_events,
+            faults: head.faults,
+            swarm: head.swarm,
+            runtime,
+            vehicles,
+            lambda: plan.lambda.clone(),
+            alpha_bounds: AlphaBox { min: plan.bounds.lower.clone(), max: plan.bounds.upper.clone() },
+            delta: self.delta,
+            safety_violations: plan.safety_violations,
+            plan,
+            formation: self.formation,
+        };
         crate::output::write_json(&self.dir, "summary.json", &summary)?;
         Ok(summary)
     }

@@ -98,6 +98,7 @@ pub enum Objective {
 /// Which constraints bound α.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, Default)]
 #[serde(rename_all = "lowercase")]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub enum ConstraintMode {
     /// The paper's box `α_min ≤ α_l ≤ α_max` (eqs. 19a, 20–21).
     #[default]

@@ -34,6 +34,7 @@ pub fn quantile_sorted(sorted: &[f64], q: f64) -> Option<f64> {
 /// Count, mean, p50/p90/p99 and max of a sample, as every `summary.json` and bench report
 /// writes them.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, Default)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct Quantiles {
     /// Number of samples.
     pub count: usize,

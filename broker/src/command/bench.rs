@@ -14,6 +14,8 @@ use crate::cli::{BenchCommand, BenchLatencyArgs};
 use crate::error::{CliError, CmdResult};
 use crate::launch::namespace::{self, Namespace};
 use crate::launch::nodes::Mode;
+use crate::output::bench::{BenchLatencyReport, RawHop, SwarmLatency};
+use crate::output::summary::{LatencyUs, RtSummary};
 use anyhow::anyhow;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -24,7 +26,6 @@ use mlcd_agents::ipc::{self, Profile, StopFlag, Svc, Woke};
 use mlcd_agents::{Clock, RunSpec, Topology};
 use mlcd_common::naming::topics;
 use mlcd_common::wire::{monotonic_ns, ProbeMsg};
-use serde_json::{json, Value};
 use std::os::unix::process::CommandExt;
 use std::path::Path;
 use std::process::{Command, Stdio};
@@ -125,7 +126,7 @@ fn raw_hop(
     samples: u64,
     poll: bool,
     out: &Path,
-) -> Result<Value, CliError> {
+) -> Result<RawHop, CliError> {
     let nsp = Namespace::create().map_err(CliError::failed)?;
     let topo = Topology::new(f);
     let limits = crate::launch::services::limits(sc, f, &topo, 1);
@@ -221,9 +222,12 @@ fn raw_hop(
         let _ = ports.publisher.send_copy(ProbeMsg { seq: u64::MAX, sent_ns: 0, pad: [0; 18] });
         let _ = ports.notifier.notify();
         let _ = child.wait();
-        Ok(
-            json!({ "one_way_us": crate::latency::us_json(&one_way), "round_trip_us": crate::latency::us_json(&round), "rate_hz": rate_hz, "poll": poll }),
-        )
+        Ok(RawHop {
+            one_way_us: crate::latency::us_stats(&one_way),
+            round_trip_us: crate::latency::us_stats(&round),
+            rate_hz,
+            poll,
+        })
     })();
     nsp.remove();
     result
@@ -267,90 +271,96 @@ fn latency(a: &BenchLatencyArgs) -> CmdResult {
                 rt: a.rt.sched(),
             };
             let o = super::run::run_swarm(&sc, &f, &opts)?;
-            let lat = &o.summary["latency_us"];
-            let raw_p50 = lat.pointer("/raw_hop/p50").and_then(Value::as_f64);
+            let Some(swarm) = o.summary.swarm else {
+                return Err(CliError::failed(anyhow!("the swarm run {label} wrote no latency")));
+            };
+            let lat = swarm.latency_us;
+            let raw_p50 = lat.raw_hop.and_then(|r| r.p50);
             // The target of issue 4: each layer's hop p50 over the raw hop p50 of the same run.
-            let ratios: serde_json::Map<String, Value> = (1..=f.n_layers)
+            let ratios = (1..=f.n_layers)
                 .map(|l| {
-                    let hop = lat.pointer(&format!("/hop/{l}/p50")).and_then(Value::as_f64);
+                    let hop = lat.hop.get(&l.to_string()).and_then(|h| h.p50);
                     let r = match (hop, raw_p50) {
-                        (Some(h), Some(r)) if r > 0.0 => json!(h / r),
-                        _ => Value::Null,
+                        (Some(h), Some(r)) if r > 0.0 => Some(h / r),
+                        _ => None,
                     };
                     (l.to_string(), r)
                 })
                 .collect();
-            swarms.push(json!({
-                "label": label,
-                "hop_p50_over_raw_p50": ratios,
-                "mode": mode.name(),
-                "poll": poll,
-                "latency_us": o.summary["latency_us"],
-                "stale_inputs": o.summary["runtime"]["stale_inputs"],
-                "profile": o.summary["runtime"]["profile"],
-                "ticks": o.ticks,
-            }));
+            let runtime = o.summary.runtime.as_ref().and_then(|r| r.swarm());
+            swarms.push(SwarmLatency {
+                label,
+                hop_p50_over_raw_p50: ratios,
+                mode: mode.name().to_string(),
+                poll,
+                latency_us: lat,
+                stale_inputs: runtime.map_or(0, |r| r.stale_inputs),
+                profile: runtime.map(|r| r.profile.clone()).unwrap_or_default(),
+                ticks: o.ticks,
+            });
         }
     }
-    let report = json!({
-        "scenario": sc.scenario.name,
-        "agents": f.len(),
-        "layers": f.n_layers,
-        "rate_hz": a.rate,
-        "duration_s": a.duration,
-        "rt": a.rt.sched().map(|r| json!({ "base": r.base, "order": r.order.name() })),
-        "raw_hop": raw,
-        "swarm": swarms,
-        "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
-    });
+    let report = BenchLatencyReport {
+        scenario: sc.scenario.name.clone(),
+        agents: f.len(),
+        layers: f.n_layers,
+        rate_hz: a.rate,
+        duration_s: a.duration,
+        rt: a.rt.sched().map(|r| RtSummary { base: r.base, order: r.order.name().to_string() }),
+        raw_hop: raw,
+        swarm: swarms,
+        cpus: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+    };
     crate::output::write_json(&a.out, "bench-latency.json", &report)
         .map_err(|e| fail("write bench-latency.json")(e.to_string()))?;
     print_table(&report);
     Ok(crate::exit_codes::SUCCESS)
 }
 
-fn print_table(r: &Value) {
-    let g = |v: &Value, p: &str| {
-        v.pointer(p).and_then(Value::as_f64).map(|x| format!("{x:.0}")).unwrap_or_else(|| "-".into())
+fn print_table(r: &BenchLatencyReport) {
+    let three = |l: Option<&LatencyUs>| {
+        let g = |x: Option<f64>| x.map(|x| format!("{x:.0}")).unwrap_or_else(|| "-".into());
+        match l {
+            Some(l) => format!("{} / {} / {}", g(l.p50), g(l.p99), g(l.p999)),
+            None => "- / - / -".into(),
+        }
     };
-    let layers = r["layers"].as_u64().unwrap_or(1);
+    let layers = r.layers.max(1);
     let mut cols = vec!["raw hop (same run)".to_string()];
     cols.extend((1..=layers).map(|l| format!("hop layer {l}")));
     cols.extend([format!("layer {layers} published"), "end to end".to_string()]);
-    let mut paths = vec!["/raw_hop".to_string()];
-    paths.extend((1..=layers).map(|l| format!("/hop/{l}")));
-    paths.extend([format!("/layers/{layers}"), "/end_to_end".to_string()]);
-    println!("latency at {} Hz, {} agents (µs; p50 / p99 / p99.9)", r["rate_hz"], r["agents"]);
+    println!("latency at {} Hz, {} agents (µs; p50 / p99 / p99.9)", r.rate_hz, r.agents);
     print!("{:<22}", "");
     for c in &cols {
         print!(" {c:>20}");
     }
     println!();
-    for h in r["raw_hop"].as_array().into_iter().flatten() {
-        let name = if h["poll"] == true { "raw hop, polling" } else { "raw hop, event" };
-        let c = |q: &str| g(h, &format!("/one_way_us/{q}"));
-        println!("{:<22} {:>20}", name, format!("{} / {} / {}", c("p50"), c("p99"), c("p999")));
+    for h in &r.raw_hop {
+        let name = if h.poll { "raw hop, polling" } else { "raw hop, event" };
+        println!("{:<22} {:>20}", name, three(Some(&h.one_way_us)));
     }
-    for s in r["swarm"].as_array().into_iter().flatten() {
-        let c = |p: &str| {
-            let l = &s["latency_us"];
-            format!("{} / {} / {}", g(l, &format!("{p}/p50")), g(l, &format!("{p}/p99")), g(l, &format!("{p}/p999")))
-        };
-        print!("{:<22}", format!("swarm {}", s["label"].as_str().unwrap_or("?")));
-        for p in &paths {
-            print!(" {:>20}", c(p));
+    for s in &r.swarm {
+        let l = &s.latency_us;
+        print!("{:<22}", format!("swarm {}", s.label));
+        print!(" {:>20}", three(l.raw_hop.as_ref()));
+        for k in 1..=layers {
+            print!(" {:>20}", three(l.hop.get(&k.to_string())));
         }
+        print!(" {:>20}", three(l.layers.get(&layers.to_string())));
+        print!(" {:>20}", three(Some(&l.end_to_end)));
         println!();
     }
     println!("per-hop p50 / raw hop p50 of the same run (target ≤ 2):");
-    for s in r["swarm"].as_array().into_iter().flatten() {
+    for s in &r.swarm {
         let ratios: Vec<String> = (1..=layers)
             .map(|l| {
-                s.pointer(&format!("/hop_p50_over_raw_p50/{l}"))
-                    .and_then(Value::as_f64)
+                s.hop_p50_over_raw_p50
+                    .get(&l.to_string())
+                    .copied()
+                    .flatten()
                     .map_or_else(|| "-".into(), |x| format!("layer {l} {x:.2}"))
             })
             .collect();
-        println!("  {:<20} {}", s["label"].as_str().unwrap_or("?"), ratios.join("  "));
+        println!("  {:<20} {}", s.label, ratios.join("  "));
     }
 }

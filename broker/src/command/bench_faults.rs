@@ -16,11 +16,12 @@
 
 use crate::error::{CliError, CmdResult};
 use crate::launch::nodes::Mode;
+use crate::output::bench::{BenchFaultsReport, BenchFaultsSweepReport, Sample, SweepCase, SweepResult};
+use crate::output::summary::{FaultTarget, Summary};
 use anyhow::anyhow;
 use clap::Args;
 use mlcd_agents::Clock;
 use mlcd_common::faults::{FaultPolicy, KillSpec};
-use serde_json::{json, Value};
 use std::path::PathBuf;
 
 /// `mlcd bench faults`.
@@ -69,14 +70,6 @@ pub struct BenchFaultsArgs {
     /// Where to write bench-faults.json and the run.
     #[arg(long, value_name = "DIR", default_value = "mlcd-bench-faults")]
     pub out: PathBuf,
-}
-
-/// count, mean, p50, p90, p99, max (nearest rank, [`mlcd_common::stats`]); `{"count": 0}` when empty.
-fn quantiles(v: Vec<f64>) -> Value {
-    match mlcd_common::stats::Quantiles::of(v) {
-        Some(q) => serde_json::to_value(q).unwrap_or_else(|_| json!({ "count": 0 })),
-        None => json!({ "count": 0 }),
-    }
 }
 
 /// Runs the benchmark.
@@ -138,47 +131,53 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         policy.name()
     );
     let o = super::run::run_swarm(&sc, &f, &opts)?;
-    let faults = o.summary["faults"].as_array().cloned().unwrap_or_default();
-    let num = |v: &Value, p: &str| v.pointer(p).and_then(Value::as_f64);
+    let faults = &o.summary.faults;
     let mut per_node = Vec::new();
     let mut first = Vec::new();
     let mut broker = Vec::new();
     let mut rejoin = Vec::new();
     let mut undetected = 0;
-    for fr in &faults {
-        let det = fr["detected_at"].as_array().cloned().unwrap_or_default();
-        if det.is_empty() {
+    for fr in faults {
+        if fr.detected_at.is_empty() {
             undetected += 1;
         }
-        let lat: Vec<f64> = det.iter().filter_map(|d| d["latency_ms"].as_f64()).collect();
+        let lat: Vec<f64> = fr.detected_at.iter().map(|d| d.latency_ms).collect();
         if let Some(m) = lat.iter().copied().reduce(f64::min) {
             first.push(m);
         }
         per_node.extend(lat);
-        broker.extend(num(fr, "/broker/detected_latency_ms"));
-        rejoin.extend(num(fr, "/rejoin_s").map(|s| s * 1e3));
+        broker.extend(fr.broker.detected_latency_ms);
+        rejoin.extend(fr.rejoin_s.map(|s| s * 1e3));
     }
-    let report = json!({
-        "scenario": sc.scenario.name,
-        "mode": mode.name(),
-        "agents": f.len(),
-        "rate_hz": sc.planner.rate_hz,
-        "duration_s": duration,
-        "kills": faults.len(),
-        "undetected": undetected,
-        "detection_latency_ms": quantiles(per_node),
-        "first_follower_latency_ms": quantiles(first),
-        "broker_detection_ms": quantiles(broker),
-        "rejoin_ms": quantiles(rejoin),
-        "collisions": o.summary["collisions"],
-        "complete": o.summary["runtime"]["complete"],
-        "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
-    });
+    let report = BenchFaultsReport {
+        scenario: sc.scenario.name.clone(),
+        mode: mode.name().to_string(),
+        agents: f.len(),
+        rate_hz: sc.planner.rate_hz,
+        duration_s: duration,
+        kills: faults.len(),
+        undetected,
+        detection_latency_ms: Sample::of(per_node),
+        first_follower_latency_ms: Sample::of(first),
+        broker_detection_ms: Sample::of(broker),
+        rejoin_ms: Sample::of(rejoin),
+        collisions: o.summary.vehicles.collisions,
+        complete: o.summary.runtime.as_ref().and_then(|r| r.swarm()).is_some_and(|r| r.complete),
+        cpus: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+    };
     crate::output::write_json(&a.out, "bench-faults.json", &report)
         .map_err(|e| CliError::failed(anyhow!("write bench-faults.json: {e}")))?;
-    let row = |name: &str, v: &Value| {
-        let g = |k: &str| v[k].as_f64().map(|x| format!("{x:8.2}")).unwrap_or_else(|| "       -".into());
-        println!("  {name:<34} {} {} {} {} {:>6}", g("p50"), g("p90"), g("p99"), g("max"), v["count"]);
+    let row = |name: &str, v: &Sample| {
+        let g = |x: Option<f64>| x.map(|x| format!("{x:8.2}")).unwrap_or_else(|| "       -".into());
+        let q = v.stats();
+        println!(
+            "  {name:<34} {} {} {} {} {:>6}",
+            g(q.map(|q| q.p50)),
+            g(q.map(|q| q.p90)),
+            g(q.map(|q| q.p99)),
+            g(q.map(|q| q.max)),
+            v.count()
+        );
     };
     println!(
         "fault detection, {} kills, realtime {} Hz, {} agents, {} mode (ms from the kill)",
@@ -188,12 +187,12 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         mode.name()
     );
     println!("  {:<34} {:>8} {:>8} {:>8} {:>8} {:>6}", "", "p50", "p90", "p99", "max", "n");
-    row("every affected node acted", &report["detection_latency_ms"]);
-    row("first affected node acted", &report["first_follower_latency_ms"]);
+    row("every affected node acted", &report.detection_latency_ms);
+    row("first affected node acted", &report.first_follower_latency_ms);
     let how = if mode == Mode::Thread { "broker confirmed (kill switch)" } else { "broker confirmed (Node::list)" };
-    row(how, &report["broker_detection_ms"]);
-    row("restarted agent rejoined", &report["rejoin_ms"]);
-    println!("  undetected faults: {undetected}; collisions: {}", report["collisions"]);
+    row(how, &report.broker_detection_ms);
+    row("restarted agent rejoined", &report.rejoin_ms);
+    println!("  undetected faults: {undetected}; collisions: {}", report.collisions);
     Ok(crate::exit_codes::SUCCESS)
 }
 
@@ -264,7 +263,7 @@ fn sweep(a: &BenchFaultsArgs) -> CmdResult {
         a.jobs
     );
     let next = std::sync::atomic::AtomicUsize::new(0);
-    let results = std::sync::Mutex::new(vec![Value::Null; cases.len()]);
+    let results = std::sync::Mutex::new(vec![SweepResult::default(); cases.len()]);
     std::thread::scope(|s| {
         for _ in 0..a.jobs {
             s.spawn(|| loop {
@@ -283,7 +282,7 @@ fn sweep(a: &BenchFaultsArgs) -> CmdResult {
                     .status();
                 let code = status.ok().and_then(|s| s.code()).unwrap_or(-1);
                 let v = row_of(&dir, &f, code, t0.elapsed().as_secs_f64());
-                eprintln!("  {:<24} exit {code}, collisions {}", c.name, v["collisions"]);
+                eprintln!("  {:<24} exit {code}, collisions {}", c.name, show(v.collisions));
                 if let Ok(mut r) = results.lock() {
                     r[n] = v;
                 }
@@ -297,31 +296,35 @@ fn sweep(a: &BenchFaultsArgs) -> CmdResult {
     );
     let (mut ok, mut clean) = (0, 0);
     for (c, r) in cases.iter().zip(&results) {
-        let num = |k: &str, p: usize| r[k].as_f64().map(|x| format!("{x:.p$}")).unwrap_or_else(|| "-".into());
+        let num = |x: Option<f64>, p: usize| x.map(|x| format!("{x:.p$}")).unwrap_or_else(|| "-".into());
         println!(
             "{:<24} {:<26} {:>4} {:>10} {:>12} {:>16}",
             c.name,
             c.role,
-            r["exit"],
-            r["collisions"],
-            num("min_distance", 4),
-            num("max_err_live", 6)
+            r.exit,
+            show(r.collisions),
+            num(r.min_distance, 4),
+            num(r.max_err_live, 6)
         );
-        ok += usize::from(r["exit"].as_i64() == Some(0));
-        clean += usize::from(r["collisions"].as_u64() == Some(0));
+        ok += usize::from(r.exit == 0);
+        clean += usize::from(r.collisions == Some(0));
     }
     println!("{ok} of {} runs exit 0; {clean} of {} with 0 collisions", cases.len(), cases.len());
-    let report = json!({
-        "scenario": sc.scenario.name,
-        "duration_s": duration,
-        "mode": mode,
-        "clock": clock,
-        "policy": policy,
-        "cases": cases.iter().zip(&results).map(|(c, r)| json!({"case": c.name, "role": c.role, "result": r})).collect::<Vec<_>>(),
-        "exit_0": ok,
-        "collision_free": clean,
-        "cpus": std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
-    });
+    let report = BenchFaultsSweepReport {
+        scenario: sc.scenario.name.clone(),
+        duration_s: duration,
+        mode: mode.to_string(),
+        clock: clock.to_string(),
+        policy: policy.to_string(),
+        cases: cases
+            .iter()
+            .zip(results)
+            .map(|(c, r)| SweepCase { case: c.name.clone(), role: c.role.clone(), result: r })
+            .collect(),
+        exit_0: ok,
+        collision_free: clean,
+        cpus: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+    };
     crate::output::write_json(&a.out, "bench-faults-sweep.json", &report)
         .map_err(|e| CliError::failed(anyhow!("write bench-faults-sweep.json: {e}")))?;
     Ok(if ok == cases.len() && clean == cases.len() {
@@ -331,27 +334,41 @@ fn sweep(a: &BenchFaultsArgs) -> CmdResult {
     })
 }
 
+/// `null` or the number, as the JSON shows it.
+fn show(x: Option<usize>) -> String {
+    x.map_or_else(|| "null".into(), |x| x.to_string())
+}
+
 /// A sweep row from a run directory: exit code, collisions, min distance and the largest
-/// tracking error of the agents no fault killed.
-fn row_of(dir: &std::path::Path, f: &mlcd_common::formation::Formation, code: i32, wall_s: f64) -> Value {
-    let s: Value = std::fs::read_to_string(dir.join("summary.json"))
-        .ok()
-        .and_then(|t| serde_json::from_str(&t).ok())
-        .unwrap_or(Value::Null);
-    let dead: Vec<u64> = s["faults"].as_array().into_iter().flatten().filter_map(|x| x["target"].as_u64()).collect();
-    let per = &s["tracking_error"]["per_agent_max"];
+/// tracking error of the agents no fault killed (`null`s when the run wrote no complete
+/// `summary.json`).
+fn row_of(dir: &std::path::Path, f: &mlcd_common::formation::Formation, code: i32, wall_s: f64) -> SweepResult {
+    let s: Option<Summary> =
+        std::fs::read_to_string(dir.join("summary.json")).ok().and_then(|t| serde_json::from_str(&t).ok());
+    let Some(s) = s else {
+        return SweepResult { exit: code, wall_s, ..SweepResult::default() };
+    };
+    let dead: Vec<u32> = s
+        .faults
+        .iter()
+        .filter_map(|x| match x.target {
+            FaultTarget::Agent(id) => Some(id),
+            FaultTarget::Node(_) => None,
+        })
+        .collect();
+    let per = &s.vehicles.tracking_error.per_agent_max;
     let max_live = f
         .ids
         .iter()
-        .filter(|id| !dead.contains(&u64::from(**id)))
-        .filter_map(|id| per[id.to_string()].as_f64())
+        .filter(|id| !dead.contains(id))
+        .filter_map(|id| per.get(&id.to_string()).copied())
         .fold(None, |m: Option<f64>, x| Some(m.map_or(x, |m| m.max(x))));
-    json!({
-        "exit": code,
-        "collisions": s["collisions"],
-        "min_distance": s["min_distance"],
-        "max_err_live": max_live,
-        "killed": dead,
-        "wall_s": wall_s,
-    })
+    SweepResult {
+        exit: code,
+        collisions: Some(s.vehicles.collisions),
+        min_distance: Some(s.vehicles.min_distance),
+        max_err_live: max_live,
+        killed: dead,
+        wall_s,
+    }
 }

@@ -3,34 +3,16 @@
 //! Runs `mlcd sim`'s [`super::sim::simulate`] on the scenario (default: the full paper
 //! scenario, 67 vehicles for 1000 s) `--repeat` times into a temporary directory (figures
 //! are not rendered: they are not part of the simulation) and prints the wall time and the
-//! real-time factor of each run, their minimum and median, and writes them as JSON.
+//! real-time factor of each run, their minimum and median, and writes them as JSON
+//! ([`BenchSimReport`]).
 
 use crate::cli::ScenarioArgs;
 use crate::error::{CliError, CmdResult};
 use crate::exit_codes;
+use crate::output::bench::BenchSimReport;
 use clap::Args;
 use mlcd_common::stats::Quantiles;
-use serde::Serialize;
 use std::path::PathBuf;
-
-/// `bench-sim.json`.
-#[derive(Debug, Serialize)]
-pub struct BenchSimReport {
-    /// Scenario name.
-    pub scenario: String,
-    /// Number of agents.
-    pub agents: usize,
-    /// Simulated seconds per run.
-    pub duration_s: f64,
-    /// Wall time of every run (s), in run order.
-    pub wall_s: Vec<f64>,
-    /// Wall time statistics over the runs (nearest rank, [`mlcd_common::stats`]).
-    pub wall: Quantiles,
-    /// Fastest run (s).
-    pub min_s: f64,
-    /// Real-time factor of the median run.
-    pub rtf_median: f64,
-}
 
 /// `mlcd bench sim`.
 #[derive(Debug, Args)]
@@ -70,8 +52,7 @@ pub fn run(args: &BenchSimArgs) -> CmdResult {
         let dir = args.out.join(format!("run-{r}"));
         super::create_out_dir(&dir)?;
         let s = super::sim::simulate(&sc, &f, &dir, sc.runtime.log_hz, false)?;
-        let wall = s.get("wall_s").and_then(serde_json::Value::as_f64).unwrap_or(f64::NAN);
-        let rtf = s.get("rtf").and_then(serde_json::Value::as_f64).unwrap_or(f64::NAN);
+        let (wall, rtf) = (s.wall_s, s.rtf);
         println!("  run {}: {wall:.3} s wall, RTF {rtf:.0}", r + 1);
         walls.push(wall);
     }
@@ -89,8 +70,6 @@ pub fn run(args: &BenchSimArgs) -> CmdResult {
         min_s: min,
         rtf_median: duration / wall.p50,
     };
-    let text = serde_json::to_string_pretty(&report)
-        .map_err(|e| CliError::failed(anyhow::anyhow!("unable to serialise bench-sim.json since {e}")))?;
-    crate::output::write_atomic(&args.out, "bench-sim.json", &text).map_err(CliError::failed)?;
+    crate::output::write_json(&args.out, "bench-sim.json", &report).map_err(CliError::failed)?;
     Ok(exit_codes::SUCCESS)
 }

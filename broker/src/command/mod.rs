@@ -9,6 +9,7 @@ pub mod node;
 pub mod plan;
 pub mod report;
 pub mod run;
+pub mod schema;
 pub mod sim;
 
 use crate::cli::{ConstraintsArg, ObjectiveArg, RunArgs, ScenarioArgs};

@@ -8,6 +8,7 @@
 use crate::error::{CliError, CmdResult};
 use crate::exit_codes;
 use crate::figures::{self, FigureError};
+use crate::output::summary::FormationSummary;
 
 /// Runs `mlcd report`.
 pub fn run(args: &crate::cli::ReportArgs) -> CmdResult {
@@ -29,16 +30,18 @@ pub fn run(args: &crate::cli::ReportArgs) -> CmdResult {
     Ok(exit_codes::SUCCESS)
 }
 
-/// 67 as in the paper when the run has it, else the run's last agent (from `summary.json`).
+/// 67 as in the paper when the run has it, else the run's last agent (from `summary.json`'s
+/// `formation`; a file without one, such as the sentinel's summary of a run whose broker died,
+/// gives 67).
 fn default_agent(dir: &std::path::Path) -> u32 {
+    #[derive(serde::Deserialize)]
+    struct WithFormation {
+        formation: FormationSummary,
+    }
     let ids: Vec<u32> = std::fs::read_to_string(dir.join("summary.json"))
         .ok()
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-        .and_then(|v| {
-            v.pointer("/formation/agents")?.as_array().map(|a| {
-                a.iter().filter_map(|x| x.get("id").and_then(serde_json::Value::as_u64)).map(|x| x as u32).collect()
-            })
-        })
+        .and_then(|t| serde_json::from_str::<WithFormation>(&t).ok())
+        .map(|s| s.formation.agents.iter().map(|a| a.id).collect())
         .unwrap_or_default();
     if ids.is_empty() || ids.contains(&67) {
         67

@@ -18,7 +18,10 @@ use crate::launch::nodes::{self, Fleet, Mode};
 use crate::launch::sentinel::{OutLock, PidReporter, Sentinel};
 use crate::launch::services::{self, Services};
 use crate::launch::supervise::{self, Supervisor};
-use crate::record::{write_atomic, RunRecorder};
+use crate::output::summary::{
+    LatencyUs, NodePid, NodeProfile, RtSummary, RunLatency, ServicesFile, Summary, SwarmFacts, SwarmRuntime,
+};
+use crate::record::{RunFacts, RunRecorder};
 use anyhow::anyhow;
 use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
@@ -31,8 +34,7 @@ use mlcd_common::planner::PlanTick;
 use mlcd_common::scenario::Scenario;
 use mlcd_common::telemetry::{TickRecord, VehicleSample};
 use mlcd_common::wire::{control, monotonic_ns, AckMsg, ControlMsg, PlanMsg};
-use serde_json::{json, Value};
-use std::collections::VecDeque;
+use std::collections::{BTreeMap, VecDeque};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -191,16 +193,16 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         return Ok(crate::exit_codes::RUN_FAILED);
     }
     super::sim::print_summary(&outcome.summary, &opts.out);
-    for w in outcome.summary.pointer("/runtime/warnings").and_then(Value::as_array).into_iter().flatten() {
-        eprintln!("mlcd: warning: {}", w.as_str().unwrap_or_default());
+    for w in outcome.summary.runtime.as_ref().and_then(|r| r.swarm()).into_iter().flat_map(|r| &r.warnings) {
+        eprintln!("mlcd: warning: {w}");
     }
-    let e2e = |q: &str| outcome.summary.pointer(&format!("/latency_us/end_to_end/{q}")).and_then(Value::as_f64);
+    let e2e = outcome.summary.swarm.as_ref().map(|s| s.latency_us.end_to_end).unwrap_or_default();
     println!(
         "  swarm: {} clock, {} node processes; end-to-end latency p50 {:.0} µs, p99 {:.0} µs",
         opts.clock.name(),
         outcome.processes,
-        e2e("p50").unwrap_or(f64::NAN),
-        e2e("p99").unwrap_or(f64::NAN)
+        e2e.p50.unwrap_or(f64::NAN),
+        e2e.p99.unwrap_or(f64::NAN)
     );
     Ok(super::sim::verdict(&outcome.summary))
 }
@@ -219,7 +221,7 @@ pub struct Outcome {
     /// OS processes of the run (broker included).
     pub processes: usize,
     /// The summary written.
-    pub summary: Value,
+    pub summary: Summary,
 }
 
 /// Per-tick latency statistics (ns histograms, reported in µs).
@@ -228,19 +230,6 @@ struct Latency {
     hops: Vec<Histogram<u64>>,
     e2e: Histogram<u64>,
     wakeups: Histogram<u64>,
-}
-
-fn count_json(h: &Histogram<u64>) -> Value {
-    if h.is_empty() {
-        return json!({ "count": 0 });
-    }
-    json!({
-        "p50": h.value_at_quantile(0.5),
-        "p99": h.value_at_quantile(0.99),
-        "max": h.max(),
-        "mean": h.mean(),
-        "count": h.len(),
-    })
 }
 
 impl Latency {
@@ -281,12 +270,16 @@ impl Latency {
         let _ = self.wakeups.record(u64::from(wakeups).max(1));
     }
 
-    fn json(&self) -> Value {
-        let layers: serde_json::Map<String, Value> =
-            self.layers.iter().enumerate().map(|(l, h)| ((l + 1).to_string(), crate::latency::us_json(h))).collect();
-        let hops: serde_json::Map<String, Value> =
-            self.hops.iter().enumerate().map(|(l, h)| ((l + 1).to_string(), crate::latency::us_json(h))).collect();
-        json!({ "layers": layers, "hop": hops, "end_to_end": crate::latency::us_json(&self.e2e) })
+    fn summary(&self) -> RunLatency {
+        let per_layer = |hs: &[Histogram<u64>]| {
+            hs.iter().enumerate().map(|(l, h)| ((l + 1).to_string(), crate::latency::us_stats(h))).collect()
+        };
+        RunLatency {
+            layers: per_layer(&self.layers),
+            hop: per_layer(&self.hops),
+            end_to_end: crate::latency::us_stats(&self.e2e),
+            raw_hop: None,
+        }
     }
 }
 
@@ -446,18 +439,16 @@ fn fly(
     let pids = fleet.pids();
     // OS processes that run nodes: N + 2 children in process mode, the broker in thread mode.
     let processes = if opts.mode == Mode::Process { pids.len() } else { 1 };
-    let _ = write_atomic(
-        out,
-        "services.json",
-        &serde_json::to_string_pretty(&json!({
-            "run_id": spec.namespace.run_id,
-            "mode": opts.mode.name(),
-            "broker_pid": std::process::id(),
-            "pids": kinds.iter().zip(pids.iter()).map(|(k, p)| json!({"node": k.node_name(), "pid": p})).collect::<Vec<_>>(),
-            "graph": graph,
-        }))
-        .unwrap_or_default(),
-    );
+    let services = ServicesFile {
+        run_id: spec.namespace.run_id.clone(),
+        mode: opts.mode.name().to_string(),
+        broker_pid: std::process::id(),
+        pids: kinds.iter().zip(pids.iter()).map(|(k, &pid)| NodePid { node: k.node_name(), pid }).collect(),
+        graph,
+    };
+    if let Err(e) = crate::output::write_json(out, "services.json", &services) {
+        eprintln!("mlcd: warning: {e}: {}", e.source);
+    }
 
     let bounds = mlcd_common::safety::AlphaBounds::new(sc, f)
         .map_err(|e| CliError::bad(anyhow!("{}: α bounds: {e}", sc.origin)))?;
@@ -717,51 +708,56 @@ fn fly(
     }
 
     let profiles = collect_profiles(out, &fleet);
-    let fault_events = profiles
+    let controller_fault_events = match profiles
         .iter()
         .find(|p| p.node == node_names::PHYSICS)
-        .and_then(|p| p.extra.get("controller_fault_events").cloned())
-        .unwrap_or_else(|| json!([]));
-    let duration = recorded as f64 / sc.planner.rate_hz;
+        .and_then(|p| p.extra.get("controller_fault_events"))
+    {
+        Some(v) => serde_json::from_value(v.clone())
+            .map_err(|e| CliError::failed(anyhow!("physics reported unreadable controller faults: {e}")))?,
+        None => Vec::new(),
+    };
+    let faults = serde_json::from_value(sup.json(f, &profiles, sc.planner.rate_hz))
+        .map_err(|e| CliError::failed(anyhow!("the fault records are not of their type: {e}")))?;
+    let failsafe = mlcd_common::faults::Failsafe::of(sc);
+    let failsafe_summary = match failsafe.as_ref().map(|fs| fs.json()) {
+        Ok(v) if !v.is_null() => Some(
+            serde_json::from_value(v).map_err(|e| CliError::failed(anyhow!("the failsafe is not of its type: {e}")))?,
+        ),
+        _ => None,
+    };
+    let mut latency_us = lat.summary();
+    latency_us.raw_hop = raw_hop(&profiles);
     // The same head as `mlcd sim`, plus the swarm's own fields.
-    let head = json!({
-        "mode": opts.mode.name(),
-        "scenario": sc.scenario.name,
-        "agents": f.len(),
-        "duration_s": duration,
-        "ticks": recorded,
-        "rate_hz": sc.planner.rate_hz,
-        "vehicle_step_s": sc.vehicle.step,
-        "objective": sc.planner.objective.name(),
-        "constraints": sc.planner.constraints.name(),
-        "wall_s": wall_s,
-        "rtf": if wall_s > 0.0 { duration / wall_s } else { 0.0 },
-        "controller_fault_events": fault_events,
-        "faults": sup.json(f, &profiles, sc.planner.rate_hz),
-        "clock": opts.clock.name(),
-        "processes": processes,
-        "latency_us": with_raw_hop(lat.json(), &profiles),
-        "runtime": {
-            "poll": opts.poll,
-            "rt": opts.rt.map(|r| json!({ "base": r.base, "order": r.order.name() })),
-            "fault_policy": opts.faults.policy.name(),
-            "failsafe": mlcd_common::faults::Failsafe::of(sc).map(|fs| fs.json()).unwrap_or(Value::Null),
-            "warnings": mlcd_common::faults::Failsafe::of(sc).ok().and_then(|fs| fs.warning()).into_iter().collect::<Vec<_>>(),
-            "run_id": spec.namespace.run_id,
-            "ticks_planned": planned,
-            "complete": recorded == planned && failure.is_none() && !interrupted,
-            "interrupted": interrupted,
-            "failure": failure,
-            "startup_s": startup_s,
-            "shutdown_s": shutdown_s,
-            "lockstep_window": spec.window,
-            "physics_wakeups_per_tick": count_json(&lat.wakeups),
-            "stale_inputs": stale_total,
-            "telemetry_dropped": dropped_telemetry,
-            "cleaned_stale_runs": cleaned.removed,
-            "profile": profile_json(f, &profiles),
-        },
-    });
+    let head = RunFacts {
+        mode: opts.mode.name().to_string(),
+        ticks: recorded,
+        wall_s,
+        controller_fault_events,
+        faults,
+        swarm: Some(SwarmFacts { clock: opts.clock.name().to_string(), processes, latency_us }),
+        runtime: Some(SwarmRuntime {
+            poll: opts.poll,
+            rt: opts.rt.map(|r| RtSummary { base: r.base, order: r.order.name().to_string() }),
+            fault_policy: opts.faults.policy.name().to_string(),
+            failsafe: failsafe_summary,
+            warnings: failsafe.ok().and_then(|fs| fs.warning()).into_iter().collect(),
+            run_id: spec.namespace.run_id.clone(),
+            ticks_planned: planned,
+            complete: recorded == planned && failure.is_none() && !interrupted,
+            interrupted,
+            failure: failure.clone(),
+            startup_s,
+            shutdown_s,
+            lockstep_window: spec.window,
+            physics_wakeups_per_tick: crate::latency::count_stats(&lat.wakeups),
+            stale_inputs: stale_total,
+            telemetry_dropped: dropped_telemetry,
+            cleaned_stale_runs: cleaned.removed.clone(),
+            profile: profile_summary(f, &profiles),
+            recording: None,
+        }),
+    };
     let summary = recorder.finish(head).map_err(CliError::failed)?;
     if let Some(why) = failure {
         return Err(CliError::failed(anyhow!("the run failed after {recorded} of {planned} ticks: {why}")));
@@ -786,9 +782,9 @@ fn collect_profiles(out: &Path, fleet: &Fleet) -> Vec<Profile> {
 }
 
 /// Where the time went, summed over node kinds.
-fn profile_json(f: &Formation, profiles: &[Profile]) -> Value {
+fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, NodeProfile> {
     type Group = (usize, Profile, std::collections::BTreeSet<Option<u32>>);
-    let mut groups: std::collections::BTreeMap<String, Group> = Default::default();
+    let mut groups: BTreeMap<String, Group> = Default::default();
     for p in profiles {
         let key = if let Some(id) = p.node.strip_prefix("agent-").and_then(|s| s.parse::<u32>().ok()) {
             let layer = f.index.get(&id).map(|&i| f.layer[i]).unwrap_or(0);
@@ -807,42 +803,35 @@ fn profile_json(f: &Formation, profiles: &[Profile]) -> Value {
         e.1.skipped += p.skipped;
         e.2.insert(p.fifo_priority);
     }
-    let m: serde_json::Map<String, Value> = groups
+    groups
         .into_iter()
         .map(|(k, (n, p, prio))| {
             let ticks = p.ticks.max(1) as f64;
-            (
-                k,
-                json!({
-                    "nodes": n,
-                    "ticks": p.ticks,
-                    "wakeups": p.wakeups,
-                    "wakeups_per_tick_per_node": p.wakeups as f64 / ticks / n as f64,
-                    "cpu_s": p.cpu_ns as f64 * 1e-9,
-                    "cpu_us_per_tick_per_node": p.cpu_ns as f64 * 1e-3 / ticks / n as f64,
-                    "compute_us_per_tick_per_node": p.compute_ns as f64 * 1e-3 / ticks / n as f64,
-                    "wait_s": p.wait_ns as f64 * 1e-9,
-                    "stale": p.stale,
-                    "skipped": p.skipped,
-                    "fifo_priority": prio,
-                }),
-            )
+            let per = |x: u64, unit: f64| x as f64 * unit / ticks / n as f64;
+            let profile = NodeProfile {
+                nodes: n,
+                ticks: p.ticks,
+                wakeups: p.wakeups,
+                wakeups_per_tick_per_node: per(p.wakeups, 1.0),
+                cpu_s: p.cpu_ns as f64 * 1e-9,
+                cpu_us_per_tick_per_node: per(p.cpu_ns, 1e-3),
+                compute_us_per_tick_per_node: per(p.compute_ns, 1e-3),
+                wait_s: p.wait_ns as f64 * 1e-9,
+                stale: p.stale,
+                skipped: p.skipped,
+                fifo_priority: prio.into_iter().collect(),
+            };
+            (k, profile)
         })
-        .collect();
-    Value::Object(m)
+        .collect()
 }
 
-/// Adds the in-run probe's one-way latencies (if it ran) as `latency_us.raw_hop`.
-fn with_raw_hop(mut latency: Value, profiles: &[Profile]) -> Value {
-    let Some(ns) = profiles.iter().find(|p| p.node == "probe").and_then(|p| p.extra.get("raw_hop_ns")) else {
-        return latency;
-    };
+/// The in-run probe's one-way latencies (if it ran), for `latency_us.raw_hop`.
+fn raw_hop(profiles: &[Profile]) -> Option<LatencyUs> {
+    let ns = profiles.iter().find(|p| p.node == "probe").and_then(|p| p.extra.get("raw_hop_ns"))?;
     let mut h = crate::latency::ns_histogram();
-    for v in ns.as_array().into_iter().flatten().filter_map(Value::as_u64) {
+    for v in ns.as_array().into_iter().flatten().filter_map(serde_json::Value::as_u64) {
         let _ = h.record(v.max(1));
     }
-    if let Value::Object(m) = &mut latency {
-        m.insert("raw_hop".into(), crate::latency::us_json(&h));
-    }
-    latency
+    Some(crate::latency::us_stats(&h))
 }

@@ -8,14 +8,14 @@
 
 use crate::error::{CliError, CmdResult};
 use crate::exit_codes;
-use crate::record::RunRecorder;
+use crate::output::summary::{ControllerFaultEvent, Summary};
+use crate::record::{RunFacts, RunRecorder};
 use mlcd_common::engine::World;
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet3;
 use mlcd_common::planner::{PlanError, Planner};
 use mlcd_common::safety;
 use mlcd_common::scenario::Scenario;
-use serde_json::{json, Value};
 use std::path::Path;
 use std::time::Instant;
 
@@ -39,9 +39,9 @@ pub fn run(args: &crate::cli::SimArgs) -> CmdResult {
 }
 
 /// Exit code of a finished run: 1 if vehicles collided, left containment or faulted.
-pub fn verdict(summary: &Value) -> i32 {
-    let n = |k: &str| summary.get(k).and_then(Value::as_u64).unwrap_or(0);
-    if n("collisions") > 0 || n("containment_violations") > 0 || n("controller_faults") > 0 {
+pub fn verdict(summary: &Summary) -> i32 {
+    let v = &summary.vehicles;
+    if v.collisions > 0 || v.containment_violations > 0 || v.controller_faults > 0 {
         exit_codes::RUN_FAILED
     } else {
         exit_codes::SUCCESS
@@ -49,40 +49,32 @@ pub fn verdict(summary: &Value) -> i32 {
 }
 
 /// One-screen summary of a run.
-pub fn print_summary(s: &Value, out: &Path) {
-    let g = |p: &str| s.pointer(p).and_then(Value::as_f64).unwrap_or(f64::NAN);
-    let u = |p: &str| s.pointer(p).and_then(Value::as_u64).unwrap_or(0);
+pub fn print_summary(s: &Summary, out: &Path) {
+    let v = &s.vehicles;
     println!(
         "mlcd {}: {} agents, {} s simulated in {:.2} s wall (RTF {:.0}) → {}",
-        s.get("mode").and_then(Value::as_str).unwrap_or("?"),
-        u("/agents"),
-        g("/duration_s"),
-        g("/wall_s"),
-        g("/rtf"),
+        s.mode,
+        s.agents,
+        s.duration_s,
+        s.wall_s,
+        s.rtf,
         out.display()
     );
-    println!("  tracking error: max {:.3e} m, p99 {:.3e} m", g("/tracking_error/max"), g("/tracking_error/p99"));
+    println!("  tracking error: max {:.3e} m, p99 {:.3e} m", v.tracking_error.max, v.tracking_error.p99);
     println!(
         "  min distance {:.4} m (collision below {:.3} m): {} colliding pairs, {} containment violations",
-        g("/min_distance"),
-        g("/collision_distance"),
-        u("/collisions"),
-        u("/containment_violations")
+        v.min_distance, v.collision_distance, v.collisions, v.containment_violations
     );
     println!(
         "  thrust {:.4}–{:.4} N, rotor speed {:.2}–{:.2} rad/s, controller faults {}",
-        g("/thrust/min"),
-        g("/thrust/max"),
-        g("/rotor_speed/min"),
-        g("/rotor_speed/max"),
-        u("/controller_faults")
+        v.thrust.min, v.thrust.max, v.rotor_speed.min, v.rotor_speed.max, v.controller_faults
     );
-    println!("  planner: σ_min < λ in {} ticks; solve p50 {:.1} µs", u("/safety_violations"), g("/plan/solve_us/p50"));
+    println!("  planner: σ_min < λ in {} ticks; solve p50 {:.1} µs", s.safety_violations, s.plan.solve_us.p50);
 }
 
 /// Runs the whole scenario in this process and writes the run directory `out` (without
 /// `run.mcap`). Returns the summary that was written to `summary.json`.
-pub fn simulate(sc: &Scenario, f: &Formation, out: &Path, log_hz: f64, progress: bool) -> Result<Value, CliError> {
+pub fn simulate(sc: &Scenario, f: &Formation, out: &Path, log_hz: f64, progress: bool) -> Result<Summary, CliError> {
     simulate_recorded(sc, f, out, log_hz, &crate::recording::RecordingOptions::off(), progress)
 }
 
@@ -94,7 +86,7 @@ pub fn simulate_recorded(
     log_hz: f64,
     recording: &crate::recording::RecordingOptions,
     progress: bool,
-) -> Result<Value, CliError> {
+) -> Result<Summary, CliError> {
     safety::check_bounds(sc, f)?;
     let started = Instant::now();
     let mut planner = Planner::new(sc, f).map_err(|e| match e {
@@ -125,31 +117,24 @@ pub fn simulate_recorded(
         }
     }
     pb.finish_and_clear();
-    let wall = started.elapsed().as_secs_f64();
-    let duration = ticks as f64 / sc.planner.rate_hz;
-    let fault_events: Vec<Value> = world
+    let wall_s = started.elapsed().as_secs_f64();
+    let controller_fault_events = world
         .as_ref()
         .map(|w| {
             w.fault_events
                 .iter()
-                .map(|e| json!({"tick": e.k, "agent": e.agent, "fault": e.fault.to_string()}))
+                .map(|e| ControllerFaultEvent { tick: e.k, agent: e.agent, fault: e.fault.to_string() })
                 .collect()
         })
         .unwrap_or_default();
-    let head = json!({
-        "mode": "sim",
-        "scenario": sc.scenario.name,
-        "agents": f.len(),
-        "duration_s": duration,
-        "ticks": ticks,
-        "rate_hz": sc.planner.rate_hz,
-        "vehicle_step_s": sc.vehicle.step,
-        "objective": sc.planner.objective.name(),
-        "constraints": sc.planner.constraints.name(),
-        "wall_s": wall,
-        "rtf": if wall > 0.0 { duration / wall } else { 0.0 },
-        "controller_fault_events": fault_events,
-        "faults": [],
-    });
+    let head = RunFacts {
+        mode: "sim".into(),
+        ticks,
+        wall_s,
+        controller_fault_events,
+        faults: Vec::new(),
+        swarm: None,
+        runtime: None,
+    };
     rec.finish(head).map_err(CliError::failed)
 }

@@ -1,10 +1,17 @@
 //! Reading a run directory: CSV tables by column name, and the few json fields the figures use.
 //!
 //! Tolerance rules: an absent file is `None` (its figures are skipped with a note); a file
-//! that is present must parse, and every error names the file and, for CSV, the line.
+//! that is present must parse, and every error names the file and, for CSV, the line; for
+//! json, the field.
+//!
+//! The json is deserialised with the output types of [`crate::output`] where the figures need
+//! a whole part (`formation`: [`FormationSummary`], a fault's target: [`FaultTarget`]); the
+//! figures read any json file of a run (`summary.json` of `mlcd sim` / `mlcd run`, else
+//! `plan.json` of `mlcd plan`), so every field they use is optional ([`InfoFile`]).
 
 use super::FigureError;
-use serde_json::Value;
+use crate::output::summary::{FaultTarget, FormationSummary};
+use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
@@ -105,7 +112,8 @@ fn csv_message(e: &csv::Error) -> String {
 }
 
 /// A value given once for every leader or once per leader.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, Deserialize)]
+#[serde(untagged)]
 pub enum PerLeader {
     /// The same for all.
     All(f64),
@@ -150,6 +158,51 @@ pub struct Latency {
     pub values: Vec<(String, f64)>,
 }
 
+/// The fields of a run's json file the figures read, each optional (`null` is absent).
+#[derive(Debug, Deserialize)]
+struct InfoFile {
+    #[serde(default)]
+    lambda: Option<Vec<f64>>,
+    #[serde(default)]
+    collision_distance: Option<f64>,
+    #[serde(default)]
+    delta: Option<f64>,
+    #[serde(default)]
+    alpha_bounds: Option<BoundsFile>,
+    #[serde(default)]
+    formation: Option<FormationSummary>,
+    #[serde(default)]
+    faults: Option<Vec<FaultMark>>,
+    #[serde(default)]
+    latency_us: Option<BTreeMap<String, Stage>>,
+}
+
+/// `alpha_bounds`: per leader, or one value for all.
+#[derive(Debug, Deserialize)]
+struct BoundsFile {
+    min: PerLeader,
+    max: PerLeader,
+}
+
+/// What the figures mark of a fault ([`crate::output::summary::FaultRecord`] has more).
+#[derive(Debug, Deserialize)]
+struct FaultMark {
+    injected_at: f64,
+    #[serde(default)]
+    target: Option<FaultTarget>,
+    #[serde(default, alias = "type")]
+    kind: Option<String>,
+}
+
+/// One entry of `latency_us`: percentiles of a stage (`end_to_end`), or a group of stages by
+/// layer (`mlcd run`'s `layers`, `hop`: [`crate::output::summary::RunLatency`]).
+#[derive(Debug, Deserialize)]
+#[serde(untagged)]
+enum Stage {
+    Stats(BTreeMap<String, Option<f64>>),
+    Group(BTreeMap<String, BTreeMap<String, Option<f64>>>),
+}
+
 /// The json fields the figures use (`summary.json` of a sim/run, else `plan.json`).
 #[derive(Debug, Clone, Default)]
 pub struct Info {
@@ -187,119 +240,71 @@ impl Info {
         Ok(Info::default())
     }
 
-    /// Parses json text read from `path`.
+    /// Parses json text read from `path`; an error names the field (`formation.agents[3].id`)
+    /// or, when the text is not json, the line and column.
     pub fn parse(path: &Path, text: &str) -> Result<Info, FigureError> {
         let bad = |message: String| FigureError::Json { path: path.to_path_buf(), message };
-        let v: Value = serde_json::from_str(text).map_err(|e| bad(format!("not valid json: {e}")))?;
-        let Some(obj) = v.as_object() else {
-            return Err(bad("the top level is not a json object".into()));
-        };
-        let field = |k: &str| obj.get(k).filter(|x| !x.is_null());
-        let num = |k: &str, x: &Value| x.as_f64().ok_or_else(|| bad(format!("field `{k}` must be a number, got {x}")));
-        let nums = |k: &str, x: &Value| -> Result<Vec<f64>, FigureError> {
-            let arr = x.as_array().ok_or_else(|| bad(format!("field `{k}` must be an array of numbers")))?;
-            arr.iter().map(|e| e.as_f64().ok_or_else(|| bad(format!("field `{k}` holds {e}, not a number")))).collect()
-        };
-        let per_leader = |k: &str, x: &Value| -> Result<PerLeader, FigureError> {
-            if x.is_array() {
-                nums(k, x).map(PerLeader::Each)
+        let mut de = serde_json::Deserializer::from_str(text);
+        let file: InfoFile = serde_path_to_error::deserialize(&mut de).map_err(|e| {
+            let field = e.path().to_string();
+            let inner = e.into_inner();
+            if inner.is_syntax() || inner.is_eof() || field == "." {
+                bad(format!("not a valid run file: {inner}"))
             } else {
-                num(k, x).map(PerLeader::All)
+                bad(format!("field `{field}`: {inner}"))
             }
+        })?;
+        let mut info = Info {
+            path: Some(path.to_path_buf()),
+            lambda: file.lambda,
+            collision_distance: file.collision_distance,
+            delta: file.delta,
+            alpha_bounds: file.alpha_bounds.map(|b| (b.min, b.max)),
+            ..Info::default()
         };
-        let id = |k: &str, x: &Value| -> Result<u32, FigureError> {
-            x.as_u64()
-                .and_then(|u| u32::try_from(u).ok())
-                .ok_or_else(|| bad(format!("field `{k}` must be an agent id (a non-negative integer), got {x}")))
+        if let Some(f) = file.formation {
+            info.agents = f.agents.iter().map(|a| AgentInfo { id: a.id, layer: a.layer }).collect();
+            info.triangles = f.triangles;
+        }
+        for m in file.faults.into_iter().flatten() {
+            let target = m.target.map(|t| match t {
+                FaultTarget::Agent(id) => id.to_string(),
+                FaultTarget::Node(name) => name,
+            });
+            let label = match (m.kind, target) {
+                (Some(k), Some(t)) => format!("{k} {t}"),
+                (None, Some(t)) => format!("fault {t}"),
+                (Some(k), None) => k,
+                (None, None) => "fault".into(),
+            };
+            info.faults.push(Fault { at: m.injected_at, label });
+        }
+        // Stages are maps of percentiles; `mlcd run` groups them (`layers.1`, `hop.2`): a
+        // group becomes `layer_1`, `hop_2`, …
+        let mut stages: Vec<Latency> = Vec::new();
+        let values = |p: BTreeMap<String, Option<f64>>| -> Vec<(String, f64)> {
+            let mut v: Vec<(String, f64)> = p
+                .into_iter()
+                .filter(|(name, _)| name != "count" && name != "mean")
+                .filter_map(|(name, x)| x.map(|x| (name, x)))
+                .collect();
+            v.sort_by_key(|(n, _)| percentile_rank(n));
+            v
         };
-
-        let mut info = Info { path: Some(path.to_path_buf()), ..Info::default() };
-        if let Some(x) = field("lambda") {
-            info.lambda = Some(nums("lambda", x)?);
-        }
-        if let Some(x) = field("collision_distance") {
-            info.collision_distance = Some(num("collision_distance", x)?);
-        }
-        if let Some(x) = field("delta") {
-            info.delta = Some(num("delta", x)?);
-        }
-        if let Some(x) = field("alpha_bounds") {
-            let lo = x.get("min").ok_or_else(|| bad("field `alpha_bounds` has no `min`".into()))?;
-            let hi = x.get("max").ok_or_else(|| bad("field `alpha_bounds` has no `max`".into()))?;
-            info.alpha_bounds = Some((per_leader("alpha_bounds.min", lo)?, per_leader("alpha_bounds.max", hi)?));
-        }
-        if let Some(f) = field("formation") {
-            if let Some(agents) = f.get("agents").filter(|x| !x.is_null()) {
-                let arr = agents.as_array().ok_or_else(|| bad("field `formation.agents` must be an array".into()))?;
-                for (i, a) in arr.iter().enumerate() {
-                    let get = |k: &str| a.get(k).ok_or_else(|| bad(format!("formation.agents[{i}] has no `{k}`")));
-                    info.agents.push(AgentInfo {
-                        id: id(&format!("formation.agents[{i}].id"), get("id")?)?,
-                        layer: id(&format!("formation.agents[{i}].layer"), get("layer")?)?,
-                    });
-                }
-            }
-            if let Some(tris) = f.get("triangles").filter(|x| !x.is_null()) {
-                let arr = tris.as_array().ok_or_else(|| bad("field `formation.triangles` must be an array".into()))?;
-                for (j, t) in arr.iter().enumerate() {
-                    let k = format!("formation.triangles[{j}]");
-                    let ids = t.as_array().filter(|a| a.len() == 3).ok_or_else(|| bad(format!("{k} must be 3 ids")))?;
-                    info.triangles.push([id(&k, &ids[0])?, id(&k, &ids[1])?, id(&k, &ids[2])?]);
-                }
-            }
-        }
-        if let Some(x) = field("faults") {
-            let arr = x.as_array().ok_or_else(|| bad("field `faults` must be an array".into()))?;
-            for (i, f) in arr.iter().enumerate() {
-                let k = format!("faults[{i}].injected_at");
-                let at = f.get("injected_at").ok_or_else(|| bad(format!("faults[{i}] has no `injected_at`")))?;
-                let at = num(&k, at)?;
-                let show = |v: &Value| v.as_str().map_or_else(|| v.to_string(), str::to_string);
-                let target = f.get("target").map(show);
-                let kind = f.get("kind").or_else(|| f.get("type")).map(show);
-                let label = match (kind, target) {
-                    (Some(k), Some(t)) => format!("{k} {t}"),
-                    (None, Some(t)) => format!("fault {t}"),
-                    (Some(k), None) => k,
-                    (None, None) => "fault".into(),
-                };
-                info.faults.push(Fault { at, label });
-            }
-        }
-        if let Some(x) = field("latency_us") {
-            let m = x.as_object().ok_or_else(|| bad("field `latency_us` must be an object".into()))?;
-            // Stages are objects of percentiles; `mlcd run` groups them (`layers.1`, `hop.2`):
-            // a group becomes `layer_1`, `hop_2`, …
-            let mut flat: Vec<(String, String, &serde_json::Map<String, Value>)> = Vec::new();
-            for (stage, pct) in m {
-                let p = pct.as_object().ok_or_else(|| bad(format!("field `latency_us.{stage}` must be an object")))?;
-                if p.values().all(Value::is_object) && !p.is_empty() {
+        for (stage, entry) in file.latency_us.into_iter().flatten() {
+            match entry {
+                Stage::Group(g) if !g.is_empty() => {
                     let prefix = if stage == "layers" { "layer" } else { stage.as_str() };
-                    for (k, inner) in p {
-                        let q = inner
-                            .as_object()
-                            .ok_or_else(|| bad(format!("field `latency_us.{stage}.{k}` must be an object")))?;
-                        flat.push((format!("{prefix}_{k}"), format!("{stage}.{k}"), q));
+                    for (k, p) in g {
+                        stages.push(Latency { stage: format!("{prefix}_{k}"), values: values(p) });
                     }
-                } else {
-                    flat.push((stage.clone(), stage.clone(), p));
                 }
+                Stage::Group(_) => stages.push(Latency { stage, values: Vec::new() }),
+                Stage::Stats(p) => stages.push(Latency { stage, values: values(p) }),
             }
-            let mut stages: Vec<Latency> = Vec::new();
-            for (stage, path, p) in flat {
-                let mut values = Vec::new();
-                for (name, v) in p {
-                    if v.is_null() || name == "count" || name == "mean" {
-                        continue;
-                    }
-                    values.push((name.clone(), num(&format!("latency_us.{path}.{name}"), v)?));
-                }
-                values.sort_by_key(|(n, _)| percentile_rank(n));
-                stages.push(Latency { stage, values });
-            }
-            stages.sort_by_key(|s| stage_rank(&s.stage));
-            info.latency = stages;
         }
+        stages.sort_by_key(|s| stage_rank(&s.stage));
+        info.latency = stages;
         Ok(info)
     }
 

@@ -92,6 +92,7 @@ pub enum TickOutcome {
 
 /// Counts of the strict planner over a run (`plan.json`).
 #[derive(Debug, Clone, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct SolverStats {
     /// Ticks per clarabel status of the first solve (`Solved`, `AlmostSolved`, or the failure).
     pub solver_status: BTreeMap<String, u64>,

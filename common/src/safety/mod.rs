@@ -234,6 +234,7 @@ fn weyl_halfplanes(kappa: f64, lambda: f64) -> [[f64; 3]; 2] {
 /// Which sufficient condition certifies a triangle in `certified` mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub enum SafetyRule {
     /// `(1±k)α_l + (1∓k)α_m ≥ 2λ`, `k = max(κ, 1/κ)`.
     Weyl,
@@ -244,6 +245,7 @@ pub enum SafetyRule {
 /// What a row of the α constraints is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub enum RowKind {
     /// `−α_l ≤ −α_min` (paper eqs. 20–21, upper half).
     BoxLower,
@@ -262,6 +264,7 @@ pub enum RowKind {
 
 /// One linear inequality on α: `Σ_l coeffs[l] α_l ≤ rhs` (α order, length n_pl).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct AlphaRow {
     /// Coefficients over the α vector (α order; the core's is always 0).
     pub coeffs: Vec<f64>,
@@ -281,6 +284,7 @@ pub struct AlphaRow {
 /// The active α constraints of a planner, serialisable: every row of `A_ineq α ≤ B_ineq`
 /// restricted to α (the s columns of eq. 20 are zero), plus how they were derived.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[cfg_attr(feature = "schema", derive(schemars::JsonSchema))]
 pub struct AlphaBounds {
     /// The constraint mode these bounds implement.
     pub mode: ConstraintMode,

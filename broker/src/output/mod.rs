@@ -1,5 +1,22 @@
 //! Output files of a run: written as `NAME.tmp` and renamed into place only when complete,
 //! so a failed or interrupted run never leaves a truncated file under its final name.
+//!
+//! The JSON files have one serde type each, written and read by the same code, and each type
+//! has a JSON Schema (`mlcd schema NAME`, [`schema`]):
+//! - [`summary::Summary`]: `summary.json` of `mlcd sim` and `mlcd run`;
+//! - [`plan::PlanSummary`]: `plan.json` (also `summary.json`'s `plan`);
+//! - [`bench`]: `bench-latency.json`, `bench-sim.json`, `bench-faults.json`,
+//!   `bench-faults-sweep.json`;
+//! - [`summary::ServicesFile`]: `services.json` of `mlcd run`.
+//!
+//! Numbers that can be undefined (the smallest distance of a run without a tick is +∞) are
+//! written as JSON `null` (JSON has no ∞ or NaN) and read back as NaN ([`real`]).
+
+pub mod bench;
+pub mod plan;
+pub mod real;
+pub mod schema;
+pub mod summary;
 
 use std::fs::File;
 use std::io::{BufWriter, Write};

@@ -1,0 +1,204 @@
+//! The benchmark reports: `bench-latency.json` ([`BenchLatencyReport`]), `bench-sim.json`
+//! ([`BenchSimReport`]), `bench-faults.json` ([`BenchFaultsReport`]) and
+//! `bench-faults-sweep.json` ([`BenchFaultsSweepReport`]).
+
+use super::summary::{LatencyUs, NodeProfile, RtSummary, RunLatency};
+use mlcd_common::stats::Quantiles;
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
+
+/// `bench-latency.json` (`mlcd bench latency`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct BenchLatencyReport {
+    /// Scenario name.
+    pub scenario: String,
+    /// Number of agents.
+    pub agents: usize,
+    /// Number of layers.
+    pub layers: u32,
+    /// Planner rate of every run (Hz).
+    pub rate_hz: f64,
+    /// Seconds of each swarm run.
+    pub duration_s: f64,
+    /// SCHED_FIFO, if on.
+    pub rt: Option<RtSummary>,
+    /// The raw iceoryx2 hop, event-driven (and polling).
+    pub raw_hop: Vec<RawHop>,
+    /// The swarm runs: process/thread × event/poll.
+    pub swarm: Vec<SwarmLatency>,
+    /// CPUs of the machine.
+    pub cpus: usize,
+}
+
+/// The raw iceoryx2 hop between two processes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct RawHop {
+    /// Publish → the echo received (µs).
+    pub one_way_us: LatencyUs,
+    /// Publish → the answer received (µs).
+    pub round_trip_us: LatencyUs,
+    /// Ping rate (Hz).
+    pub rate_hz: f64,
+    /// Busy-polling.
+    pub poll: bool,
+}
+
+/// One swarm run of the latency bench.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct SwarmLatency {
+    /// `process-event`, `thread-poll`, …
+    pub label: String,
+    /// Per layer (keys `"1"`, …): hop p50 / the same run's raw hop p50 (target ≤ 2;
+    /// `null` when either is missing).
+    pub hop_p50_over_raw_p50: BTreeMap<String, Option<f64>>,
+    /// `process` / `thread`.
+    pub mode: String,
+    /// Busy-polling.
+    pub poll: bool,
+    /// The run's latency.
+    pub latency_us: RunLatency,
+    /// Agent inputs extrapolated because late.
+    pub stale_inputs: u64,
+    /// Where the time went.
+    pub profile: BTreeMap<String, NodeProfile>,
+    /// Ticks recorded.
+    pub ticks: u64,
+}
+
+/// `bench-sim.json` (`mlcd bench sim`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct BenchSimReport {
+    /// Scenario name.
+    pub scenario: String,
+    /// Number of agents.
+    pub agents: usize,
+    /// Simulated seconds per run.
+    pub duration_s: f64,
+    /// Wall time of every run (s), in run order.
+    pub wall_s: Vec<f64>,
+    /// Wall time statistics over the runs (nearest rank, [`mlcd_common::stats`]).
+    pub wall: Quantiles,
+    /// Fastest run (s).
+    pub min_s: f64,
+    /// Real-time factor of the median run.
+    pub rtf_median: f64,
+}
+
+/// Statistics of a sample, or only `count: 0` when it is empty.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(untagged)]
+pub enum Sample {
+    /// count, mean, p50, p90, p99, max (nearest rank).
+    Stats(Quantiles),
+    /// No sample.
+    Empty {
+        /// 0.
+        count: usize,
+    },
+}
+
+impl Sample {
+    /// The statistics of `v` (NaNs dropped).
+    pub fn of(v: impl IntoIterator<Item = f64>) -> Self {
+        Quantiles::of(v).map_or(Sample::Empty { count: 0 }, Sample::Stats)
+    }
+    /// The statistics, if there were samples.
+    pub fn stats(&self) -> Option<&Quantiles> {
+        match self {
+            Sample::Stats(q) => Some(q),
+            Sample::Empty { .. } => None,
+        }
+    }
+    /// Number of samples.
+    pub fn count(&self) -> usize {
+        match self {
+            Sample::Stats(q) => q.count,
+            Sample::Empty { count } => *count,
+        }
+    }
+}
+
+/// `bench-faults.json` (`mlcd bench faults`): detection latency of agent deaths.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct BenchFaultsReport {
+    /// Scenario name.
+    pub scenario: String,
+    /// `process` / `thread`.
+    pub mode: String,
+    /// Number of agents.
+    pub agents: usize,
+    /// Planner rate (Hz).
+    pub rate_hz: f64,
+    /// Seconds of the run.
+    pub duration_s: f64,
+    /// Faults recorded.
+    pub kills: usize,
+    /// Faults no node acted on.
+    pub undetected: usize,
+    /// Kill → each affected node acted (ms).
+    pub detection_latency_ms: Sample,
+    /// Kill → the first affected node acted (ms).
+    pub first_follower_latency_ms: Sample,
+    /// Kill → the broker confirmed the death (ms).
+    pub broker_detection_ms: Sample,
+    /// Kill → the restarted agent rejoined (ms).
+    pub rejoin_ms: Sample,
+    /// Colliding pairs of the run.
+    pub collisions: usize,
+    /// The run recorded every tick without failure.
+    pub complete: bool,
+    /// CPUs of the machine.
+    pub cpus: usize,
+}
+
+/// `bench-faults-sweep.json` (`mlcd bench faults --sweep`): one run per case.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct BenchFaultsSweepReport {
+    /// Scenario name.
+    pub scenario: String,
+    /// Seconds of each run.
+    pub duration_s: f64,
+    /// `process` / `thread`.
+    pub mode: String,
+    /// `lockstep` / `realtime`.
+    pub clock: String,
+    /// The fault policy.
+    pub policy: String,
+    /// Every case, in order.
+    pub cases: Vec<SweepCase>,
+    /// Runs that exited 0.
+    pub exit_0: usize,
+    /// Runs without a collision.
+    pub collision_free: usize,
+    /// CPUs of the machine.
+    pub cpus: usize,
+}
+
+/// One case of the sweep.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct SweepCase {
+    /// The case (`12`, `random:3@10 seed 4`, …).
+    pub case: String,
+    /// The killed agent's role (`-` for random and chaos cases).
+    pub role: String,
+    /// What the run did.
+    pub result: SweepResult,
+}
+
+/// What one sweep run did, from its exit code and `summary.json` (`null`s when it wrote none).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize, JsonSchema)]
+pub struct SweepResult {
+    /// Exit code of `mlcd run` (−1: killed by a signal or not started).
+    pub exit: i32,
+    /// Colliding pairs.
+    pub collisions: Option<usize>,
+    /// Smallest distance between two vehicles (m).
+    pub min_distance: Option<f64>,
+    /// Largest tracking error of the agents no fault killed (m).
+    pub max_err_live: Option<f64>,
+    /// Agent ids the faults targeted.
+    pub killed: Vec<u32>,
+    /// Wall time of the run (s).
+    pub wall_s: f64,
+}
