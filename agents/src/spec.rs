@@ -325,7 +325,7 @@ mod tests {
 
     #[test]
     fn every_helix67_follower_is_woken_by_exactly_its_interior_leader() {
-        let (_, f) = mlcd_common::scenario::load(None).unwrap();
+        let (_, f) = mlcd_common::load::load(None).unwrap();
         let t = Topology::new(&f);
         for i in 0..f.len() {
             match f.layer[i] {
@@ -344,7 +344,7 @@ mod tests {
 
     #[test]
     fn a_dead_interior_leaders_followers_are_woken_by_its_live_leaders_and_orphans_by_the_planner() {
-        let (_, f) = mlcd_common::scenario::load(None).unwrap();
+        let (_, f) = mlcd_common::load::load(None).unwrap();
         let idx = |id: u32| f.index[&id];
         let mut dead = vec![false; f.len()];
         dead[idx(9)] = true;
@@ -370,7 +370,7 @@ mod tests {
 
     #[test]
     fn bypass_topology_wakes_from_the_new_sources_and_equals_the_plain_one_without_deaths() {
-        let (_, f) = mlcd_common::scenario::load(None).unwrap();
+        let (_, f) = mlcd_common::load::load(None).unwrap();
         let idx = |id: u32| f.index[&id];
         assert_eq!(Topology::bypass(&f, &vec![false; f.len()]), Topology::new(&f));
         // Interior leader 9 dead: its followers read 9's leaders too; the last of those in
@@ -403,7 +403,7 @@ mod tests {
 
     #[test]
     fn wakers_are_leaders_and_list_their_wakees() {
-        let (_, f) = mlcd_common::scenario::load(None).unwrap();
+        let (_, f) = mlcd_common::load::load(None).unwrap();
         let t = Topology::new(&f);
         for i in 0..f.len() {
             for &w in &t.wakers[i] {

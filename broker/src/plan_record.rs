@@ -281,7 +281,7 @@ mod tests {
 
     #[test]
     fn recorder_writes_three_complete_files() {
-        let (sc, f) = mlcd_common::scenario::load(None).expect("loads");
+        let (sc, f) = mlcd_common::load::load(None).expect("loads");
         let mut p = Planner::new(&sc, &f).expect("planner");
         let dir = tmpdir("ok");
         let mut rec = PlanRecorder::create(&dir, &sc, &f, p.bounds()).expect("create");
@@ -321,7 +321,7 @@ mod tests {
 
     #[test]
     fn an_unfinished_record_leaves_no_file_behind() {
-        let (sc, f) = mlcd_common::scenario::load(None).expect("loads");
+        let (sc, f) = mlcd_common::load::load(None).expect("loads");
         let mut p = Planner::new(&sc, &f).expect("planner");
         let dir = tmpdir("abort");
         std::fs::create_dir_all(&dir).expect("mkdir");

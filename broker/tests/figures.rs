@@ -16,7 +16,7 @@ use std::process::Command;
 const ALL: [&str; 6] = ["alpha", "agent-67", "formation", "safety", "tracking", "latency"];
 
 fn formation() -> Formation {
-    mlcd_common::scenario::load(None).expect("embedded helix67 scenario loads").1
+    mlcd_common::load::load(None).expect("embedded helix67 scenario loads").1
 }
 
 /// α_l(t) for boundary leader l (0-based): slow, between about 0.8 and 4.4; the core's is 0.

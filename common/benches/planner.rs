@@ -4,13 +4,14 @@
 //! run per objective/constraint mode, then runs the criterion benchmark of the same tick.
 
 use criterion::{criterion_group, Criterion};
+use mlcd_common::load;
 use mlcd_common::planner::Planner;
-use mlcd_common::scenario::{self, ConstraintMode, Objective, Scenario};
+use mlcd_common::scenario::{ConstraintMode, Objective, Scenario};
 use std::hint::black_box;
 use std::time::Instant;
 
 fn helix67(objective: Objective, constraints: ConstraintMode) -> (Scenario, mlcd_common::formation::Formation) {
-    let (mut sc, f) = match scenario::load(None) {
+    let (mut sc, f) = match load::load(None) {
         Ok(x) => x,
         Err(e) => panic!("embedded scenario does not load: {e}"),
     };

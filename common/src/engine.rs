@@ -244,7 +244,7 @@ mod tests {
 
     #[test]
     fn worker_threads_give_the_one_thread_result_bit_for_bit() {
-        let (sc, f) = crate::scenario::load(None).expect("embedded scenario");
+        let (sc, f) = crate::load::load(None).expect("embedded scenario");
         let rate = sc.planner.rate_hz;
         let mut one = World::new(&sc, &f, &jets(&f, 0, rate)).expect("world").with_threads(1);
         let mut two = World::new(&sc, &f, &jets(&f, 0, rate)).expect("world").with_threads(2);

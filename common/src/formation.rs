@@ -17,7 +17,7 @@
 //! supported on that cell's three leaders.
 
 use crate::jet::{Jet1, Jet3};
-use crate::scenario::{Scenario, ScenarioError};
+use crate::scenario::{AgentSpec, Scenario, ScenarioError};
 use std::collections::BTreeMap;
 
 /// One agent's β row, by dense agent index.
@@ -102,16 +102,34 @@ impl Formation {
     /// Builds the formation of a scenario that passed [`Scenario::validate`], checking the
     /// geometry: degenerate triangles, agents outside every cell, references that disagree
     /// with their β row, coincident agents.
+    ///
+    /// In order: the dense order and the primary leaders ([`Formation::primary_leaders`]),
+    /// the triangle cells ([`Formation::triangle_cells`]), the followers' composed weights
+    /// `w_i = Σ_j β_ij w_j` and references ([`Formation::compose_followers`]), each agent's
+    /// cells ([`Formation::assign_cells`]), each cell's `p_min,j`
+    /// ([`Formation::cell_p_min`]) and Δ ([`Formation::delta_columns`], eqs. 12–14).
     pub fn new(sc: &Scenario) -> Result<Self, ScenarioError> {
-        let mut specs: Vec<_> = sc.agents.iter().collect();
+        let mut specs: Vec<&AgentSpec> = sc.agents.iter().collect();
         specs.sort_by_key(|a| (a.layer, a.id));
+        let mut f = Self::primary_leaders(sc, &specs)?;
+        f.triangles = f.triangle_cells(sc)?;
+        f.compose_followers(sc, &specs)?;
+        f.assign_cells(sc)?;
+        f.cell_p_min(sc)?;
+        f.delta = f.delta_columns();
+        Ok(f)
+    }
+
+    /// The dense order (layer, then id) and the primary leaders in α order — boundary in file
+    /// order, core last — with their references and unit barycentric rows; followers, cells
+    /// and Δ are left empty for the later steps.
+    fn primary_leaders(sc: &Scenario, specs: &[&AgentSpec]) -> Result<Self, ScenarioError> {
         let ids: Vec<u32> = specs.iter().map(|a| a.id).collect();
         let index: BTreeMap<u32, usize> = ids.iter().enumerate().map(|(i, &id)| (id, i)).collect();
         let n = ids.len();
         let layer: Vec<u32> = specs.iter().map(|a| a.layer).collect();
         let n_layers = layer.iter().copied().max().unwrap_or(1);
 
-        // Primary leaders in α order: boundary in file order, core last.
         let mut primary: Vec<usize> =
             sc.agents.iter().filter(|a| a.layer == 1 && !a.core).map(|a| index[&a.id]).collect();
         let boundary = primary.len();
@@ -127,7 +145,6 @@ impl Formation {
         }
 
         let mut reference = vec![[0.0; 3]; n];
-        let mut rows = vec![Row { leaders: vec![], weights: vec![] }; n];
         let mut bary = vec![vec![0.0; n_pl]; n];
         for (i, a) in specs.iter().enumerate() {
             if let Some(l) = alpha_index[i] {
@@ -142,9 +159,28 @@ impl Formation {
                 bary[i][l] = 1.0;
             }
         }
+        Ok(Self {
+            ids,
+            index,
+            layer,
+            n_layers,
+            primary,
+            alpha_index,
+            reference,
+            rows: vec![Row { leaders: vec![], weights: vec![] }; n],
+            bary,
+            delta: Vec::new(),
+            triangles: Vec::new(),
+            cells_of: vec![Vec::new(); n],
+        })
+    }
 
-        // Triangle cells (core, l, l+1), cyclic over the boundary leaders.
-        let core = n_pl - 1;
+    /// Triangle cells (core, l, l+1), cyclic over the boundary leaders (two boundary leaders
+    /// make one triangle), with θ_j and κ_j = cot(θ_j/2); errors on a degenerate (collinear)
+    /// or folded triangle.
+    fn triangle_cells(&self, sc: &Scenario) -> Result<Vec<Triangle>, ScenarioError> {
+        let boundary = self.n_pl() - 1;
+        let core_id = self.ids[self.primary[boundary]];
         let mut triangles = Vec::with_capacity(boundary);
         let mut normal0 = None;
         for l in 0..boundary {
@@ -152,9 +188,9 @@ impl Formation {
             if boundary == 2 && l == 1 {
                 break; // two boundary leaders make one triangle
             }
-            let (al, am) = (reference[primary[l]], reference[primary[m]]);
+            let (al, am) = (self.reference[self.primary[l]], self.reference[self.primary[m]]);
             let nrm = cross(al, am);
-            let (id_l, id_m) = (ids[primary[l]], ids[primary[m]]);
+            let (id_l, id_m) = (self.ids[self.primary[l]], self.ids[self.primary[m]]);
             if norm(nrm) <= 1e-9 * (norm(al) * norm(am)).max(1e-300) {
                 return Err(sc.invalid(format!(
                     "triangle {} (core {core_id}, leaders {id_l}, {id_m}) is degenerate: the three reference positions are collinear",
@@ -176,19 +212,26 @@ impl Formation {
             let kappa = 1.0 / (theta / 2.0).tan();
             triangles.push(Triangle { l, m, members: vec![], p_min: f64::INFINITY, p_min_pair: (0, 0), theta, kappa });
         }
+        Ok(triangles)
+    }
 
+    /// Every follower in dense order (so after its leaders): its β row, its composed weights
+    /// on W1 `w_i = Σ_j β_ij w_j` (paper eqs. 2–3) and its reference `a_i0 = Σ_j β_ij a_j0`;
+    /// a reference given in the file must agree with it.
+    fn compose_followers(&mut self, sc: &Scenario, specs: &[&AgentSpec]) -> Result<(), ScenarioError> {
+        let n_pl = self.n_pl();
         for (i, a) in specs.iter().enumerate() {
-            if alpha_index[i].is_some() {
+            if self.alpha_index[i].is_some() {
                 continue;
             }
-            let leaders: Vec<usize> = a.leaders.iter().map(|l| index[l]).collect();
+            let leaders: Vec<usize> = a.leaders.iter().map(|l| self.index[l]).collect();
             let mut r = [0.0; 3];
             let mut w = vec![0.0; n_pl];
             for (&j, &b) in leaders.iter().zip(&a.weights) {
                 for c in 0..3 {
-                    r[c] += b * reference[j][c];
+                    r[c] += b * self.reference[j][c];
                 }
-                for (wl, bl) in w.iter_mut().zip(&bary[j]) {
+                for (wl, bl) in w.iter_mut().zip(&self.bary[j]) {
                     *wl += b * bl;
                 }
             }
@@ -202,43 +245,56 @@ impl Formation {
                     )));
                 }
             }
-            reference[i] = r;
-            bary[i] = w;
-            rows[i] = Row { leaders, weights: a.weights.clone() };
+            self.reference[i] = r;
+            self.bary[i] = w;
+            self.rows[i] = Row { leaders, weights: a.weights.clone() };
         }
+        Ok(())
+    }
 
-        let mut cells_of = vec![Vec::new(); n];
-        for i in 0..n {
-            for (j, t) in triangles.iter_mut().enumerate() {
-                let inside =
-                    bary[i].iter().enumerate().all(|(q, &w)| q == t.l || q == t.m || q == core || w.abs() <= 1e-12);
+    /// An agent belongs to cell j when its weights are supported on the cell's three
+    /// leaders; an agent in no cell is an error naming the leaders it depends on.
+    fn assign_cells(&mut self, sc: &Scenario) -> Result<(), ScenarioError> {
+        let core = self.n_pl() - 1;
+        for i in 0..self.len() {
+            for (j, t) in self.triangles.iter_mut().enumerate() {
+                let inside = self.bary[i]
+                    .iter()
+                    .enumerate()
+                    .all(|(q, &w)| q == t.l || q == t.m || q == core || w.abs() <= 1e-12);
                 if inside {
                     t.members.push(i);
-                    cells_of[i].push(j);
+                    self.cells_of[i].push(j);
                 }
             }
-            if cells_of[i].is_empty() {
-                let support: Vec<String> = bary[i]
+            if self.cells_of[i].is_empty() {
+                let support: Vec<String> = self.bary[i]
                     .iter()
                     .enumerate()
                     .filter(|(_, w)| w.abs() > 1e-12)
-                    .map(|(q, _)| ids[primary[q]].to_string())
+                    .map(|(q, _)| self.ids[self.primary[q]].to_string())
                     .collect();
                 return Err(sc.invalid(format!(
                     "agent {} is outside every triangle cell: it depends on primary leaders {} which do not form one \
                      cell (core, l, l+1)",
-                    ids[i],
+                    self.ids[i],
                     support.join(", ")
                 )));
             }
         }
-        for (j, t) in triangles.iter_mut().enumerate() {
+        Ok(())
+    }
+
+    /// `p_min,j`: the smallest reference distance between two agents of cell j and the pair
+    /// at it; two agents at one reference position are an error.
+    fn cell_p_min(&mut self, sc: &Scenario) -> Result<(), ScenarioError> {
+        for (j, t) in self.triangles.iter_mut().enumerate() {
             for (x, &a) in t.members.iter().enumerate() {
                 for &b in &t.members[x + 1..] {
-                    let d = dist(reference[a], reference[b]);
+                    let d = dist(self.reference[a], self.reference[b]);
                     if d < t.p_min {
                         t.p_min = d;
-                        t.p_min_pair = (ids[a], ids[b]);
+                        t.p_min_pair = (self.ids[a], self.ids[b]);
                     }
                 }
             }
@@ -251,30 +307,20 @@ impl Formation {
                 )));
             }
         }
+        Ok(())
+    }
 
-        // Δ (eqs. 12–14): N_p = |W_p| = every agent (the layer sets are cumulative).
-        let np = n as f64;
-        let mut delta = vec![[0.0; 3]; n_pl];
+    /// Δ (eqs. 12–14): `Δ[:, l] = a_l0 · (1/N_p) Σ_i w_il`, N_p = |W_p| = every agent (the
+    /// layer sets are cumulative).
+    fn delta_columns(&self) -> Vec<[f64; 3]> {
+        let np = self.len() as f64;
+        let mut delta = vec![[0.0; 3]; self.n_pl()];
         for (l, col) in delta.iter_mut().enumerate() {
-            let mean: f64 = bary.iter().map(|w| w[l]).sum::<f64>() / np;
-            let a = reference[primary[l]];
+            let mean: f64 = self.bary.iter().map(|w| w[l]).sum::<f64>() / np;
+            let a = self.reference[self.primary[l]];
             *col = [a[0] * mean, a[1] * mean, a[2] * mean];
         }
-
-        Ok(Self {
-            ids,
-            index,
-            layer,
-            n_layers,
-            primary,
-            alpha_index,
-            reference,
-            rows,
-            bary,
-            delta,
-            triangles,
-            cells_of,
-        })
+        delta
     }
 
     /// Number of agents N.

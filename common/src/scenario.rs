@@ -1,4 +1,5 @@
-//! Scenario files: the TOML schema, loading and validation.
+//! Scenario files: the TOML schema, parsing and field validation (the bottom layer of the
+//! crate: no formation, no bounds, no faults).
 //!
 //! A scenario is the whole experiment as data: the agents and their leader weights β (the
 //! topology *is* the scenario), the desired trajectory `s(t)`, the safety parameters, the
@@ -6,14 +7,14 @@
 //! `scenarios/README.md`. Unknown fields are rejected.
 //!
 //! [`Scenario::from_toml`] only parses; [`Scenario::validate`] checks the numbers and the
-//! graph and [`crate::formation::Formation::new`] checks the geometry. [`load`] does all
-//! three and is what the commands call.
+//! leader graph. The fault specs are checked by [`crate::faults::validate`], the geometry
+//! by [`crate::formation::Formation::new`] and the α bounds by [`crate::load::check_bounds`]:
+//! [`crate::load::load`] does all of it and is what the commands call.
 
 use crate::quad::VehicleConfig;
 use crate::trajectory::Trajectory;
 use serde::{Deserialize, Serialize};
 use std::collections::{BTreeMap, BTreeSet};
-use std::path::Path;
 
 /// The paper's scenario (N = 67, helix, α ∈ [0.6, 5.0]), embedded in every binary.
 pub const HELIX67_TOML: &str = include_str!("../../scenarios/helix67.toml");
@@ -299,23 +300,6 @@ pub struct Scenario {
     pub origin: String,
 }
 
-/// Loads a scenario from `path` (or the embedded paper scenario when `None`), parses,
-/// validates it and builds its formation, so a scenario that loads is one that can run.
-pub fn load(path: Option<&Path>) -> Result<(Scenario, crate::formation::Formation), ScenarioError> {
-    let sc = match path {
-        None => Scenario::from_toml(HELIX67_TOML, HELIX67_NAME)?,
-        Some(p) => {
-            let file = p.display().to_string();
-            let text = std::fs::read_to_string(p).map_err(|source| ScenarioError::Io { file: file.clone(), source })?;
-            Scenario::from_toml(&text, &file)?
-        }
-    };
-    sc.validate()?;
-    let f = crate::formation::Formation::new(&sc)?;
-    crate::safety::check_bounds(&sc, &f)?;
-    Ok((sc, f))
-}
-
 impl Scenario {
     /// Parses TOML text; `origin` names the file in messages.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self, ScenarioError> {
@@ -345,15 +329,18 @@ impl Scenario {
         (self.scenario.duration * self.planner.rate_hz - 1e-9).ceil().max(1.0) as u64
     }
 
-    /// Checks numbers and the leader graph. Geometry (cells, degenerate triangles) is checked
-    /// by [`crate::formation::Formation::new`], and the α bounds against the safety parameters
-    /// by `safety::check_bounds`; [`load`] runs all three.
+    /// Checks numbers and the leader graph: what the data alone can say. The fault specs
+    /// (`[faults]`) are checked by [`crate::faults::validate`], the geometry (cells,
+    /// degenerate triangles) by [`crate::formation::Formation::new`] and the α bounds by
+    /// [`crate::load::check_bounds`]; [`crate::load::validate`] and [`crate::load::load`] run
+    /// them all.
     pub fn validate(&self) -> Result<(), ScenarioError> {
         self.validate_numbers()?;
         self.validate_graph()
     }
 
-    fn validate_numbers(&self) -> Result<(), ScenarioError> {
+    /// Every number is finite and in range, `vehicle.step` divides the planner period.
+    pub fn validate_numbers(&self) -> Result<(), ScenarioError> {
         let positive = |name: &str, v: f64| -> Result<(), ScenarioError> {
             if !v.is_finite() {
                 Err(self.invalid(format!("field `{name}` is not a finite number ({v})")))
@@ -416,46 +403,12 @@ impl Scenario {
                 return Err(self.invalid(format!("agent {}: `weights` has a non-finite number ({w})", a.id)));
             }
         }
-        self.validate_faults()
-    }
-
-    /// `[faults]`: a known policy, parseable kill specs naming agents of this scenario, a
-    /// positive chaos rate.
-    fn validate_faults(&self) -> Result<(), ScenarioError> {
-        let fc = &self.faults;
-        if let Some(p) = &fc.policy {
-            crate::faults::FaultPolicy::parse(p).map_err(|e| self.invalid(format!("field `faults.policy`: {e}")))?;
-        }
-        crate::faults::Failsafe::of(self).map_err(|e| self.invalid(e))?;
-        for k in &fc.kill {
-            let spec =
-                crate::faults::KillSpec::parse(k).map_err(|e| self.invalid(format!("field `faults.kill`: {e}")))?;
-            if let crate::faults::KillTarget::Agent(id) = spec.target {
-                if !self.agents.iter().any(|a| a.id == id) {
-                    return Err(self.invalid(format!("field `faults.kill`: `{k}`: agent {id} is not in the scenario")));
-                }
-            }
-        }
-        for k in &fc.stop {
-            let spec =
-                crate::faults::StopSpec::parse(k).map_err(|e| self.invalid(format!("field `faults.stop`: {e}")))?;
-            if !self.agents.iter().any(|a| a.id == spec.agent) {
-                return Err(
-                    self.invalid(format!("field `faults.stop`: `{k}`: agent {} is not in the scenario", spec.agent))
-                );
-            }
-        }
-        if let Some(r) = fc.chaos_rate {
-            if !(r.is_finite() && r > 0.0) {
-                return Err(self.invalid(format!(
-                    "field `faults.chaos_rate` must be a positive number of kills per second, got {r}"
-                )));
-            }
-        }
         Ok(())
     }
 
-    fn validate_graph(&self) -> Result<(), ScenarioError> {
+    /// The leader graph: unique ids, convex β rows over existing leaders of the previous
+    /// layers, no cycle, one core, no empty layer.
+    pub fn validate_graph(&self) -> Result<(), ScenarioError> {
         if self.agents.is_empty() {
             return Err(self.invalid("no `[[agents]]`: a scenario needs primary leaders"));
         }

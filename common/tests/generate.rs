@@ -1,9 +1,9 @@
 //! `mlcd generate` (issue 13): generated teams are valid scenarios, respect the fan-out, are
 //! deterministic, and pass the all-pairs certificate in certified mode by construction.
 
+use mlcd_common::certificate::Certificate;
 use mlcd_common::formation::Formation;
 use mlcd_common::generate::{generate, GenTrajectory, GenerateSpec};
-use mlcd_common::safety::{self, Certificate};
 use mlcd_common::scenario::{ConstraintMode, Scenario};
 use proptest::prelude::*;
 use std::collections::BTreeMap;
@@ -14,9 +14,9 @@ fn spec(agents: usize, fanout: usize, boundary: usize) -> GenerateSpec {
 
 fn load(text: &str) -> (Scenario, Formation) {
     let sc = Scenario::from_toml(text, "generated.toml").expect("parses");
-    sc.validate().expect("validates");
+    mlcd_common::load::validate(&sc).expect("validates");
     let f = Formation::new(&sc).expect("formation");
-    safety::check_bounds(&sc, &f).expect("bounds");
+    mlcd_common::load::check_bounds(&sc, &f).expect("bounds");
     (sc, f)
 }
 

@@ -1,9 +1,11 @@
 //! Every pair, exactly (issue 11): the all-pairs certificate against sampled α, the certified
 //! pair rows, and the two-followers-across-an-edge case of the issue.
 
+use mlcd_common::certificate::Certificate;
 use mlcd_common::formation::{dist, Formation};
+use mlcd_common::load;
 use mlcd_common::planner::Planner;
-use mlcd_common::safety::{self, pairs, AlphaBounds, Certificate, RowKind};
+use mlcd_common::safety::{self, pairs, AlphaBounds, RowKind};
 use mlcd_common::scenario::{ConstraintMode, Scenario, HELIX67_TOML};
 use proptest::prelude::*;
 
@@ -21,9 +23,9 @@ impl Rng {
 fn build(text: &str, mode: ConstraintMode) -> (Scenario, Formation) {
     let mut sc = Scenario::from_toml(text, "test.toml").expect("parses");
     sc.planner.constraints = mode;
-    sc.validate().expect("valid");
+    load::validate(&sc).expect("valid");
     let f = Formation::new(&sc).expect("formation");
-    safety::check_bounds(&sc, &f).expect("cells' bounds feasible");
+    load::check_bounds(&sc, &f).expect("cells' bounds feasible");
     (sc, f)
 }
 

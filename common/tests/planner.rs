@@ -3,14 +3,15 @@
 
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::{Jet1, Jet3};
+use mlcd_common::load;
 use mlcd_common::planner::qp::{self, AlphaQp, QpError};
 use mlcd_common::planner::{PlanError, Planner, Prefilter};
 use mlcd_common::safety::{self, AlphaBounds, AlphaRow, RowKind, SIGMA_RTOL};
-use mlcd_common::scenario::{self, ConstraintMode, Objective, Scenario};
+use mlcd_common::scenario::{ConstraintMode, Objective, Scenario};
 use proptest::prelude::*;
 
 fn helix67() -> (Scenario, Formation) {
-    scenario::load(None).expect("the embedded scenario loads")
+    load::load(None).expect("the embedded scenario loads")
 }
 
 fn dot(a: &[f64], b: &[f64]) -> f64 {

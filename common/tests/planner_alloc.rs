@@ -2,9 +2,10 @@
 //! updated in place. A counting global allocator counts the allocations of the measuring
 //! thread only (the test harness's own threads allocate at times of their choosing).
 
+use mlcd_common::load;
 use mlcd_common::planner::{AlphaQp, Planner};
 use mlcd_common::safety::AlphaBounds;
-use mlcd_common::scenario::{self, ConstraintMode};
+use mlcd_common::scenario::ConstraintMode;
 use std::alloc::{GlobalAlloc, Layout, System};
 use std::cell::Cell;
 
@@ -51,7 +52,7 @@ fn count(mut f: impl FnMut()) -> u64 {
 fn planner_ticks_allocate_nothing_beyond_clarabels_timer() {
     const N: u64 = 2000;
     for mode in [ConstraintMode::Paper, ConstraintMode::Certified] {
-        let (mut sc, f) = scenario::load(None).expect("embedded scenario loads");
+        let (mut sc, f) = load::load(None).expect("embedded scenario loads");
         sc.planner.constraints = mode;
         let mut p = Planner::new(&sc, &f).expect("planner builds");
         for k in 0..10 {

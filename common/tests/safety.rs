@@ -1,21 +1,23 @@
 //! Safety: the closed-form σ_min against SVD, the certified constraints against SVD on the
 //! real geometry, the exact worst case over a box, the certificate of helix67 and the
-//! bound-feasibility messages of `scenario::load`.
+//! bound-feasibility messages of `load::load`.
 
+use mlcd_common::certificate::Certificate;
 use mlcd_common::formation::Formation;
+use mlcd_common::load;
 use mlcd_common::safety::{
-    self, sigma_min_closed_form, sigma_min_svd, worst_sigma_box, AlphaBounds, Certificate, RowKind, SafetyRule,
+    self, sigma_min_closed_form, sigma_min_svd, worst_sigma_box, AlphaBounds, RowKind, SafetyRule,
 };
-use mlcd_common::scenario::{self, ConstraintMode, Scenario, ScenarioError, HELIX67_TOML};
+use mlcd_common::scenario::{ConstraintMode, Scenario, ScenarioError, HELIX67_TOML};
 use proptest::prelude::*;
 
 /// helix67 with `edit` applied to its text, parsed, validated, its formation built and its
-/// bounds checked (what `scenario::load` does).
+/// bounds checked (what `load::load` does).
 fn helix_with(edit: impl Fn(String) -> String) -> Result<(Scenario, Formation), ScenarioError> {
     let sc = Scenario::from_toml(&edit(HELIX67_TOML.to_string()), "edited.toml")?;
-    sc.validate()?;
+    load::validate(&sc)?;
     let f = Formation::new(&sc)?;
-    safety::check_bounds(&sc, &f)?;
+    load::check_bounds(&sc, &f)?;
     Ok((sc, f))
 }
 
@@ -71,7 +73,7 @@ fn tri3() -> (Scenario, Formation) {
     let sc = Scenario::from_toml(TRI3, "tri3.toml").expect("parses");
     sc.validate().expect("valid");
     let f = Formation::new(&sc).expect("formation");
-    safety::check_bounds(&sc, &f).expect("bounds feasible");
+    load::check_bounds(&sc, &f).expect("bounds feasible");
     (sc, f)
 }
 
@@ -212,7 +214,7 @@ fn check_certified_by_svd(f: &Formation, b: &AlphaBounds, seed: u64, samples: us
 
 #[test]
 fn certified_constraints_guarantee_sigma_min_on_helix67() {
-    let (mut sc, f) = scenario::load(None).expect("loads");
+    let (mut sc, f) = load::load(None).expect("loads");
     sc.planner.constraints = ConstraintMode::Certified;
     let b = AlphaBounds::new(&sc, &f).expect("bounds");
     assert!(b.rules.iter().all(|r| r.is_some()));
@@ -261,7 +263,7 @@ fn certified_constraints_guarantee_sigma_min_in_obtuse_cells() {
 
 #[test]
 fn helix67_paper_box_is_not_provably_safe_but_certified_is() {
-    let (mut sc, f) = scenario::load(None).expect("loads");
+    let (mut sc, f) = load::load(None).expect("loads");
     let c = Certificate::new(&sc, &f).expect("certificate");
     assert_eq!(c.mode, ConstraintMode::Paper);
     assert!(!c.provably_safe);
@@ -354,7 +356,7 @@ fn paper_box_beyond_containment_is_reported_by_the_certificate() {
 
 #[test]
 fn triangle_sigmas_match_the_svd_of_each_cell() {
-    let (_, f) = scenario::load(None).expect("loads");
+    let (_, f) = load::load(None).expect("loads");
     let alpha = [0.7, 4.2, 1.1, 0.9, 2.5, 3.3, 0.0];
     let s = safety::triangle_sigmas(&f, &alpha);
     for (j, t) in f.triangles.iter().enumerate() {
@@ -365,7 +367,7 @@ fn triangle_sigmas_match_the_svd_of_each_cell() {
 
 #[test]
 fn min_distance_of_the_reference_formation_is_the_smallest_p_min() {
-    let (_, f) = scenario::load(None).expect("loads");
+    let (_, f) = load::load(None).expect("loads");
     let (d, i, j) = safety::min_distance(&f.reference);
     let p_min = f.triangles.iter().map(|t| t.p_min).fold(f64::INFINITY, f64::min);
     assert!(d <= p_min + 1e-12);

@@ -6,10 +6,10 @@ use mlcd_common::scenario::{Scenario, ScenarioError, HELIX67_TOML};
 
 const FILE: &str = "bad.toml";
 
-/// Parses, validates and builds the formation, as `scenario::load` does.
+/// Parses, validates and builds the formation, as `load::load` does.
 fn check(text: &str) -> Result<(), ScenarioError> {
     let sc = Scenario::from_toml(text, FILE)?;
-    sc.validate()?;
+    mlcd_common::load::validate(&sc)?;
     Formation::new(&sc)?;
     Ok(())
 }
@@ -154,6 +154,6 @@ fn malformed_toml_names_the_file() {
 
 #[test]
 fn a_missing_file_is_an_io_error_naming_it() {
-    let err = mlcd_common::scenario::load(Some(std::path::Path::new("/nonexistent/x.toml"))).expect_err("no file");
+    let err = mlcd_common::load::load(Some(std::path::Path::new("/nonexistent/x.toml"))).expect_err("no file");
     assert!(err.to_string().contains("/nonexistent/x.toml"), "{err}");
 }

@@ -76,7 +76,7 @@ fn lockstep_process_and_thread_runs_equal_the_reference_simulation() {
 
 #[test]
 fn process_mode_spawns_one_os_process_per_node_and_follower_inputs_are_only_its_leaders() {
-    let (sc, f) = mlcd_common::scenario::load(None).unwrap();
+    let (sc, f) = mlcd_common::load::load(None).unwrap();
     let n = f.len();
     let ipc = tempdir();
     let out = tempdir();

@@ -106,7 +106,7 @@ mod tests {
 
     #[test]
     fn every_change_of_row_starts_where_the_previous_row_was_and_ends_on_the_new_one() {
-        let (_, f) = mlcd_common::scenario::load(None).unwrap();
+        let (_, f) = mlcd_common::load::load(None).unwrap();
         let i = f.index[&23];
         let n = f.rows[i].leaders.len();
         let jets: Vec<Jet3> = (0..n).map(|k| Jet3::at_rest([k as f64, 2.0 * k as f64, 1.0])).collect();

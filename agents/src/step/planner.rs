@@ -118,7 +118,7 @@ mod tests {
     use super::*;
 
     fn step(lockstep: bool) -> PlannerStep {
-        let (sc, f) = mlcd_common::scenario::load(None).expect("embedded scenario");
+        let (sc, f) = mlcd_common::load::load(None).expect("embedded scenario");
         let planner = Planner::new(&sc, &f).expect("planner");
         PlannerStep::new(planner, lockstep, 2, 10, 100_000_000)
     }

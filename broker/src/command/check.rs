@@ -9,14 +9,16 @@
 
 use crate::error::{CliError, CmdResult};
 use crate::exit_codes;
-use mlcd_common::safety::{self, Certificate, SafetyRule};
+use mlcd_common::certificate::Certificate;
+use mlcd_common::load;
+use mlcd_common::safety::{self, SafetyRule};
 use std::fmt::Write as _;
 
 /// Runs `mlcd check`.
 pub fn run(args: &crate::cli::CheckArgs) -> CmdResult {
     let (sc, f) = super::load_scenario(&args.scenario, None)?;
     // The override may have changed the constraint mode: re-check the bounds for it.
-    safety::check_bounds(&sc, &f)?;
+    load::check_bounds(&sc, &f)?;
     // Issue 9: the failsafe of dead agents' vehicles (a warning, not a failure).
     if let Some(w) = mlcd_common::faults::Failsafe::of(&sc).ok().and_then(|fs| fs.warning()) {
         eprintln!("mlcd: warning: {}: {w}", sc.origin);
@@ -188,11 +190,11 @@ pub fn render(c: &Certificate) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mlcd_common::scenario::{self, ConstraintMode};
+    use mlcd_common::scenario::ConstraintMode;
 
     #[test]
     fn helix67_paper_box_table_gives_the_failing_triangles() {
-        let (mut sc, f) = scenario::load(None).expect("loads");
+        let (mut sc, f) = load::load(None).expect("loads");
         let c = Certificate::new(&sc, &f).expect("certificate");
         let t = render(&c);
         assert!(t.contains("verdict: NOT provably safe with constraints = paper:"), "{t}");

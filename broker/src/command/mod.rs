@@ -14,12 +14,13 @@ pub mod sim;
 use crate::cli::{ConstraintsArg, ObjectiveArg, RunArgs, ScenarioArgs};
 use crate::error::CliError;
 use mlcd_common::formation::Formation;
-use mlcd_common::scenario::{self, ConstraintMode, Objective, Scenario};
+use mlcd_common::load;
+use mlcd_common::scenario::{ConstraintMode, Objective, Scenario};
 
 /// Loads the scenario named on the command line (or the embedded one) and applies the
 /// command-line overrides; every problem is a [`CliError::BadInput`] naming the file.
 pub fn load_scenario(args: &ScenarioArgs, duration: Option<f64>) -> Result<(Scenario, Formation), CliError> {
-    let (mut sc, _) = scenario::load(args.scenario.as_deref())?;
+    let (mut sc, _) = load::load(args.scenario.as_deref())?;
     if let Some(o) = args.objective {
         sc.planner.objective = match o {
             ObjectiveArg::Paper => Objective::Paper,
@@ -39,7 +40,7 @@ pub fn load_scenario(args: &ScenarioArgs, duration: Option<f64>) -> Result<(Scen
         sc.scenario.duration = d;
     }
     // Re-validate after overrides, so an override can never smuggle in a bad value.
-    sc.validate()?;
+    load::validate(&sc)?;
     let f = Formation::new(&sc)?;
     Ok((sc, f))
 }

@@ -8,8 +8,8 @@ use crate::error::{CliError, CmdResult};
 use crate::exit_codes;
 use crate::plan_record::PlanRecorder;
 use indicatif::{ProgressBar, ProgressStyle};
+use mlcd_common::load;
 use mlcd_common::planner::{PlanError, Planner};
-use mlcd_common::safety;
 use std::io::IsTerminal;
 
 /// A progress bar on stderr when it is a terminal, hidden otherwise.
@@ -28,7 +28,7 @@ pub fn progress(len: u64, what: &str) -> ProgressBar {
 /// Runs `mlcd plan`.
 pub fn run(args: &crate::cli::PlanArgs) -> CmdResult {
     let (sc, f) = super::load_run(&args.run)?;
-    safety::check_bounds(&sc, &f)?;
+    load::check_bounds(&sc, &f)?;
     let mut planner = Planner::new(&sc, &f).map_err(|e| match e {
         PlanError::Bounds(_) => CliError::bad(anyhow::anyhow!("{}: {e}", sc.origin)),
         _ => CliError::failed(e),

@@ -292,7 +292,7 @@ impl Latency {
 
 /// Runs one swarm and writes its run directory. Used by `mlcd run` and `mlcd bench latency`.
 pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outcome, CliError> {
-    mlcd_common::safety::check_bounds(sc, f)?;
+    mlcd_common::load::check_bounds(sc, f)?;
     if let Some(rt) = opts.rt {
         let top = mlcd_agents::sched::top_priority(rt, f.n_layers);
         if top > mlcd_agents::sched::MAX_PRIORITY {
@@ -518,7 +518,9 @@ fn fly(
                 }
                 let acked = recorded.checked_sub(1);
                 let t_rec = recorded as f64 / sc.planner.rate_hz;
-                sup.check(f, spec, &mut fleet, &svc, last_plan.as_ref(), acked, start_ns, recorded, t_rec)
+                let cx = supervise::RunContext { f, spec, svc: &svc };
+                let planner = supervise::PlannerState { last_plan: last_plan.as_ref(), acked, start_ns };
+                sup.check(&cx, &mut fleet, supervise::Recorded { tick: recorded, t: t_rec }, planner)
                     .map_err(|e| CliError::failed(anyhow!("fault handling: {e}")))?;
                 if sup.world_ended {
                     let killed = sup
@@ -672,7 +674,9 @@ fn fly(
                 let t_rec = recorded as f64 / sc.planner.rate_hz;
                 let last_plan_tick = last_plan.as_ref().map(|p| p.tick);
                 let since = last_progress.elapsed();
-                match sup.watchdog(f, &mut fleet, &svc, lockstep, since, recorded, t_rec, last_plan_tick) {
+                let cx = supervise::RunContext { f, spec, svc: &svc };
+                let at = supervise::Recorded { tick: recorded, t: t_rec };
+                match sup.watchdog(&cx, &mut fleet, lockstep, since, at, last_plan_tick) {
                     Ok(None) => {}
                     Ok(Some(why)) => {
                         failure = Some(why);

@@ -12,8 +12,8 @@ use crate::record::RunRecorder;
 use mlcd_common::engine::World;
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet3;
+use mlcd_common::load;
 use mlcd_common::planner::{PlanError, Planner};
-use mlcd_common::safety;
 use mlcd_common::scenario::Scenario;
 use serde_json::{json, Value};
 use std::path::Path;
@@ -95,7 +95,7 @@ pub fn simulate_recorded(
     recording: &crate::recording::RecordingOptions,
     progress: bool,
 ) -> Result<Value, CliError> {
-    safety::check_bounds(sc, f)?;
+    load::check_bounds(sc, f)?;
     let started = Instant::now();
     let mut planner = Planner::new(sc, f).map_err(|e| match e {
         PlanError::Bounds(_) => CliError::bad(anyhow::anyhow!("{}: {e}", sc.origin)),

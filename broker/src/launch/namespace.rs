@@ -96,7 +96,7 @@ impl Namespace {
 /// 69-node run — and does nothing more here: no process of the run is left to share a file
 /// with.) Returns how many nodes were still alive (then nothing is removed).
 pub fn remove_dead(ns: &RunNamespace) -> usize {
-    let alive = node_states(ns).0.len();
+    let alive = alive_nodes(ns);
     if alive == 0 {
         remove_files(ns);
     }
@@ -123,20 +123,18 @@ fn clean_nodes(ns: &RunNamespace) -> usize {
     alive
 }
 
-/// Names of the alive and dead nodes of a namespace (supervision; issue 5 polls this).
-pub fn node_states(ns: &RunNamespace) -> (Vec<String>, Vec<String>) {
-    let (mut alive, mut dead) = (Vec::new(), Vec::new());
-    let Ok(cfg) = ns.read_config() else { return (alive, dead) };
-    let name = |d: &Option<iceoryx2::node::NodeDetails>| d.as_ref().map(|d| d.name().as_str().to_string());
+/// How many iceoryx2 nodes of a namespace are alive (`Node::list`; none when its config is
+/// gone).
+fn alive_nodes(ns: &RunNamespace) -> usize {
+    let Ok(cfg) = ns.read_config() else { return 0 };
+    let mut alive = 0;
     let _ = Node::<Svc>::list(&cfg, |state| {
-        match &state {
-            NodeState::Alive(v) => alive.push(name(v.details()).unwrap_or_default()),
-            NodeState::Dead(v) => dead.push(name(v.details()).unwrap_or_default()),
-            _ => {}
+        if let NodeState::Alive(_) = state {
+            alive += 1;
         }
         CallbackProgression::Continue
     });
-    (alive, dead)
+    alive
 }
 
 fn remove_files(ns: &RunNamespace) {

@@ -16,7 +16,7 @@
 
 use super::nodes::{Fleet, Mode};
 use super::services::Services;
-use iceoryx2::node::NodeView;
+use iceoryx2::node::{DeadNodeView, NodeView};
 use iceoryx2::prelude::*;
 use mlcd_agents::ipc::{Profile, Svc};
 use mlcd_agents::planner::Resume;
@@ -48,6 +48,76 @@ pub const READY_TIMEOUT: Duration = Duration::from_secs(60);
 
 /// No tick for this long and no hung node to blame: the run fails, saying what it waits for.
 pub const STALL_TIMEOUT: Duration = Duration::from_secs(90);
+
+/// What the supervisor works with during a run: its formation, its spec, its services.
+pub struct RunContext<'a> {
+    /// The formation.
+    pub f: &'a Formation,
+    /// The run's spec (namespace, limits).
+    pub spec: &'a RunSpec,
+    /// The broker's ports.
+    pub svc: &'a Services,
+}
+
+/// The last tick the broker recorded and its simulated time `t = tick / rate`.
+#[derive(Debug, Clone, Copy)]
+pub struct Recorded {
+    /// The tick.
+    pub tick: u64,
+    /// Its simulated time (s).
+    pub t: f64,
+}
+
+/// What a replacement planner resumes from ([`Resume`]).
+#[derive(Debug, Clone, Copy)]
+pub struct PlannerState<'a> {
+    /// The planner's last plan.
+    pub last_plan: Option<&'a PlanMsg>,
+    /// The last tick the broker acknowledged.
+    pub acked: Option<u64>,
+    /// The run's start (monotonic ns).
+    pub start_ns: u64,
+}
+
+impl PlannerState<'_> {
+    /// Writes the planner's resume file: its last tick, α and α_QP, so its replacement goes on
+    /// where it stopped.
+    fn write_resume(&self, spec: &RunSpec) -> Result<(), String> {
+        let Some(p) = self.last_plan else { return Err("the planner died before publishing a tick".into()) };
+        let resume = Resume {
+            last: p.tick,
+            alpha: p.alpha().to_vec(),
+            alpha_qp: p.alpha_qp().to_vec(),
+            start_ns: self.start_ns,
+            acked: self.acked,
+        };
+        resume.write(&Resume::file(&spec.namespace)).map_err(|e| format!("write the planner resume file: {e}"))
+    }
+}
+
+/// The dead nodes one `Node::list` found, by name, and what listing cost (ms).
+struct DeadList {
+    views: Vec<(String, NodeState<Svc>)>,
+    ms: f64,
+}
+
+/// A death confirmed: fault index, the dead node's iceoryx2 view to clean (none in thread
+/// mode or when it never had a node), what confirmed it, and the listing's cost (ms).
+struct Death {
+    idx: usize,
+    view: Option<DeadNodeView<Svc>>,
+    confirmed_by: &'static str,
+    list_ms: f64,
+}
+
+/// What handling a death left to do.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Handled {
+    /// Go on with the next death.
+    Done,
+    /// Physics died: the run is over, nothing else is handled.
+    WorldEnded,
+}
 
 /// One fault of a run.
 #[derive(Debug, Clone)]
@@ -276,26 +346,49 @@ impl Supervisor {
     }
 
     /// Reaps deaths, confirms them with `Node::list`, notifies, cleans, restarts; completes
-    /// restarts whose replacement is ready. `tick`/`t`: the last recorded tick.
-    #[allow(clippy::too_many_arguments)]
+    /// restarts whose replacement is ready. `at`: the last recorded tick.
     pub fn check(
         &mut self,
-        f: &Formation,
-        spec: &RunSpec,
+        cx: &RunContext,
         fleet: &mut Fleet,
-        svc: &Services,
-        last_plan: Option<&PlanMsg>,
-        acked: Option<u64>,
-        start_ns: u64,
-        tick: u64,
-        t: f64,
+        at: Recorded,
+        planner: PlannerState,
     ) -> Result<(), String> {
+        self.take_deaths(cx.f, fleet, at);
+        self.end_stops(fleet);
+        self.settle_deferred(fleet);
+        let mut listing = self.list_dead(cx.spec, fleet)?;
+        let mut still = Vec::new();
+        for (idx, reaped) in std::mem::take(&mut self.unconfirmed) {
+            let Some(death) = Self::confirm(idx, self.faults[idx].target, reaped, fleet.mode(), listing.as_mut())
+            else {
+                still.push((idx, reaped));
+                continue;
+            };
+            if self.handle_death(cx, fleet, at, &planner, death)? == Handled::WorldEnded {
+                return Ok(());
+            }
+        }
+        self.unconfirmed = still;
+        self.complete_restarts(cx, at)
+    }
+
+    /// The deaths the fleet reaped since the last pass, each matched to the kill that awaits
+    /// it or recorded as a crash, to be confirmed.
+    fn take_deaths(&mut self, f: &Formation, fleet: &mut Fleet, at: Recorded) {
         for (kind, killed) in fleet.take_deaths() {
             let idx = self.faults.iter().position(|r| killed && r.awaits_death(kind));
             let idx = match idx {
                 Some(i) => i,
                 None => {
-                    self.faults.push(FaultRec::new(kind, "crash", tick, t, monotonic_ns(), self.downstream(f, kind)));
+                    self.faults.push(FaultRec::new(
+                        kind,
+                        "crash",
+                        at.tick,
+                        at.t,
+                        monotonic_ns(),
+                        self.downstream(f, kind),
+                    ));
                     self.faults.len() - 1
                 }
             };
@@ -304,186 +397,199 @@ impl Supervisor {
                 self.stopped.remove(k); // a stopped node killed: its stop is over
             }
         }
-        self.end_stops(fleet);
-        self.settle_deferred(fleet);
-        let mut still = Vec::new();
-        // Process mode: iceoryx2 must see the node dead (its liveness lock released by the
-        // kernel, which happens before the parent can reap it). One `Node::list` per pass, at
-        // most every LIST_EVERY. Thread mode: iceoryx2 reports every node of this process
-        // alive, so the thread's kill switch, which reported the crash, is the confirmation.
-        let mut dead_views: Vec<(String, NodeState<Svc>)> = Vec::new();
-        let mut listed = false;
-        let list_ms;
-        if fleet.mode() == Mode::Process
-            && !self.unconfirmed.is_empty()
-            && self.last_list.is_none_or(|l| l.elapsed() >= LIST_EVERY)
+    }
+
+    /// Process mode: iceoryx2 must see the node dead (its liveness lock released by the
+    /// kernel, which happens before the parent can reap it). One `Node::list` per pass, at
+    /// most every [`LIST_EVERY`], and only while deaths await confirmation; `None` when this
+    /// pass does not list. Thread mode never lists: iceoryx2 reports every node of this
+    /// process alive, so the thread's kill switch, which reported the crash, is the
+    /// confirmation.
+    fn list_dead(&mut self, spec: &RunSpec, fleet: &Fleet) -> Result<Option<DeadList>, String> {
+        if fleet.mode() != Mode::Process
+            || self.unconfirmed.is_empty()
+            || self.last_list.is_some_and(|l| l.elapsed() < LIST_EVERY)
         {
-            let t0 = monotonic_ns();
-            let cfg = spec.namespace.config(&spec.limits).map_err(|e| e.to_string())?;
-            let _ = Node::<Svc>::list(&cfg, |state| {
-                if let NodeState::Dead(v) = &state {
-                    if let Some(d) = v.details().as_ref() {
-                        dead_views.push((d.name().as_str().to_string(), state));
-                    }
-                }
-                CallbackProgression::Continue
-            });
-            self.last_list = Some(Instant::now());
-            listed = true;
-            list_ms = (monotonic_ns() - t0) as f64 * 1e-6;
-        } else {
-            list_ms = 0.0;
+            return Ok(None);
         }
-        for (idx, reaped) in std::mem::take(&mut self.unconfirmed) {
-            let target = self.faults[idx].target;
-            let name = target.node_name();
-            let mut confirmed_by = "kill switch";
-            let view = if fleet.mode() == Mode::Thread {
-                None
-            } else {
-                if !listed {
-                    still.push((idx, reaped));
-                    continue;
-                }
-                match dead_views.iter().position(|(n, _)| *n == name) {
-                    Some(i) => {
-                        confirmed_by = "iceoryx2";
-                        match dead_views.swap_remove(i).1 {
-                            NodeState::Dead(v) => Some(v),
-                            _ => None,
-                        }
-                    }
-                    None if reaped.elapsed() < NO_NODE_GRACE => {
-                        still.push((idx, reaped)); // not listed yet: look again
-                        continue;
-                    }
-                    None => {
-                        // Reaped, and iceoryx2 lists no node of that name, dead or alive: the
-                        // process was killed before it created its iceoryx2 node (a kill
-                        // during a restart). Nothing of it to clean; go on with the death.
-                        confirmed_by = "waitpid (no iceoryx2 node yet)";
-                        None
-                    }
-                }
-            };
-            let t1 = monotonic_ns();
-            let cleanup = move |fleet: &mut Fleet| match view {
-                Some(v) => {
-                    let _ = v.try_remove_stale_resources();
-                }
-                None => fleet.release(target),
-            };
-            // A replacement of this target that was not ready yet died with it: its restart
-            // is over, this death's restart takes its place.
-            for a in std::mem::take(&mut self.awaiting) {
-                if self.faults[a].target == target {
-                    self.faults[a].outcome =
-                        Some(format!("its replacement was killed before it was ready (fault {idx} restarts it)"));
-                } else {
-                    self.awaiting.push(a);
+        let t0 = monotonic_ns();
+        let cfg = spec.namespace.config(&spec.limits).map_err(|e| e.to_string())?;
+        let mut views = Vec::new();
+        let _ = Node::<Svc>::list(&cfg, |state| {
+            if let NodeState::Dead(v) = &state {
+                if let Some(d) = v.details().as_ref() {
+                    views.push((d.name().as_str().to_string(), state));
                 }
             }
-            if let NodeKind::Agent(id) = target {
-                if let Some(h) = f.index.get(&id).and_then(|&d| self.hung.get_mut(d)) {
-                    *h = None;
-                }
-            }
-            let r = &mut self.faults[idx];
-            r.detected_ns = Some(t1);
-            r.node_list_ms = list_ms;
-            r.confirmed_by = confirmed_by;
-            if target == NodeKind::Physics {
-                self.world_ended = true;
-                cleanup(fleet);
-                return Ok(());
-            }
-            if target == NodeKind::Probe {
-                cleanup(fleet); // a measurement node: nobody depends on it
-                continue;
-            }
-            let (kind, id) = match target {
-                NodeKind::Agent(id) => (control::AGENT_DEAD, id),
-                _ => (control::PLANNER_DEAD, 0),
-            };
-            self.notice_seq += 1;
-            let seq = self.notice_seq;
-            svc.send_control(ControlMsg { kind, target: id, tick, ns: t1, seq }).map_err(|e| e.to_string())?;
-            r.notice_ns = Some(monotonic_ns());
-            let t2 = monotonic_ns();
-            cleanup(fleet);
-            r.cleanup_ms = (monotonic_ns() - t2) as f64 * 1e-6;
-            self.expected -= 1;
-            let restart = target == NodeKind::Planner || self.policy == FaultPolicy::Restart;
-            if let NodeKind::Agent(id) = target {
-                if let Some(&d) = f.index.get(&id) {
-                    self.dead[d] = true;
-                }
-            } else {
-                self.planner_down = true;
-                let Some(p) = last_plan else { return Err("the planner died before publishing a tick".into()) };
-                let resume = Resume {
-                    last: p.tick,
-                    alpha: p.alpha().to_vec(),
-                    alpha_qp: p.alpha_qp().to_vec(),
-                    start_ns,
-                    acked,
+            CallbackProgression::Continue
+        });
+        self.last_list = Some(Instant::now());
+        Ok(Some(DeadList { views, ms: (monotonic_ns() - t0) as f64 * 1e-6 }))
+    }
+
+    /// Whether the death of fault `idx` (node `target`, reaped at `reaped`) is confirmed by
+    /// this pass, and by what; `None` to look again on a later pass.
+    fn confirm(
+        idx: usize,
+        target: NodeKind,
+        reaped: Instant,
+        mode: Mode,
+        listing: Option<&mut DeadList>,
+    ) -> Option<Death> {
+        if mode == Mode::Thread {
+            return Some(Death { idx, view: None, confirmed_by: "kill switch", list_ms: 0.0 });
+        }
+        let listing = listing?;
+        let name = target.node_name();
+        match listing.views.iter().position(|(n, _)| *n == name) {
+            Some(i) => {
+                let view = match listing.views.swap_remove(i).1 {
+                    NodeState::Dead(v) => Some(v),
+                    _ => None,
                 };
-                resume
-                    .write(&Resume::file(&spec.namespace))
-                    .map_err(|e| format!("write the planner resume file: {e}"))?;
+                Some(Death { idx, view, confirmed_by: "iceoryx2", list_ms: listing.ms })
             }
-            if restart {
-                let hit = fleet.respawn(target).map_err(|e| e.to_string())?;
-                r.respawn_ns = Some(monotonic_ns());
-                self.expected += 1;
-                self.awaiting.push(idx);
-                if hit {
-                    // The deferred kill of a dead target: it hit this replacement as it started.
-                    let now = monotonic_ns();
-                    if let Some(q) = self
-                        .faults
-                        .iter_mut()
-                        .enumerate()
-                        .find(|(j, q)| *j != idx && q.awaits_death(target))
-                        .map(|x| x.1)
-                    {
-                        q.kill_ns = now;
-                        q.outcome = Some(
-                            "the target was dead when the kill was due: it hit the replacement as it started".into(),
-                        );
-                    }
-                }
-            } else {
-                self.settle_deferred(fleet);
+            None if reaped.elapsed() < NO_NODE_GRACE => None, // not listed yet: look again
+            // Reaped, and iceoryx2 lists no node of that name, dead or alive: the process was
+            // killed before it created its iceoryx2 node (a kill during a restart). Nothing of
+            // it to clean; go on with the death.
+            None => {
+                Some(Death { idx, view: None, confirmed_by: "waitpid (no iceoryx2 node yet)", list_ms: listing.ms })
             }
         }
-        self.unconfirmed = still;
-        if !self.awaiting.is_empty() && svc.ready_nodes() >= self.expected {
-            // Every replacement has opened its ports: start it, tell everyone it is back, and
-            // tell it who is still dead.
-            let now = monotonic_ns();
-            svc.send_control(ControlMsg { kind: control::START, target: 0, tick, ns: now, seq: 0 })
-                .map_err(|e| e.to_string())?;
-            for idx in std::mem::take(&mut self.awaiting) {
-                let r = &mut self.faults[idx];
-                r.ready_ns = Some(now);
-                r.ready_seq = self.notice_seq;
-                if let NodeKind::Agent(id) = r.target {
-                    if let Some(&d) = f.index.get(&id) {
-                        self.dead[d] = false;
-                    }
-                    self.notice_seq += 1;
-                    let seq = self.notice_seq;
-                    svc.send_control(ControlMsg { kind: control::AGENT_ALIVE, target: id, tick, ns: now, seq })
-                        .map_err(|e| e.to_string())?;
-                }
+    }
+
+    /// A confirmed death: record it, tell the survivors (`AGENT_DEAD` / `PLANNER_DEAD`), clean
+    /// up after it, and restart what the policy restarts (always the planner, from its resume
+    /// file).
+    fn handle_death(
+        &mut self,
+        cx: &RunContext,
+        fleet: &mut Fleet,
+        at: Recorded,
+        planner: &PlannerState,
+        death: Death,
+    ) -> Result<Handled, String> {
+        let Death { idx, view, confirmed_by, list_ms } = death;
+        let target = self.faults[idx].target;
+        let t1 = monotonic_ns();
+        let cleanup = move |fleet: &mut Fleet| match view {
+            Some(v) => {
+                let _ = v.try_remove_stale_resources();
             }
-            for (d, _) in self.dead.iter().enumerate().filter(|(_, x)| **x) {
+            None => fleet.release(target),
+        };
+        self.drop_replacements_of(target, idx);
+        if let NodeKind::Agent(id) = target {
+            if let Some(h) = cx.f.index.get(&id).and_then(|&d| self.hung.get_mut(d)) {
+                *h = None;
+            }
+        }
+        let r = &mut self.faults[idx];
+        r.detected_ns = Some(t1);
+        r.node_list_ms = list_ms;
+        r.confirmed_by = confirmed_by;
+        if target == NodeKind::Physics {
+            self.world_ended = true;
+            cleanup(fleet);
+            return Ok(Handled::WorldEnded);
+        }
+        if target == NodeKind::Probe {
+            cleanup(fleet); // a measurement node: nobody depends on it
+            return Ok(Handled::Done);
+        }
+        let (kind, id) = match target {
+            NodeKind::Agent(id) => (control::AGENT_DEAD, id),
+            _ => (control::PLANNER_DEAD, 0),
+        };
+        self.notice_seq += 1;
+        let seq = self.notice_seq;
+        cx.svc.send_control(ControlMsg { kind, target: id, tick: at.tick, ns: t1, seq }).map_err(|e| e.to_string())?;
+        r.notice_ns = Some(monotonic_ns());
+        let t2 = monotonic_ns();
+        cleanup(fleet);
+        r.cleanup_ms = (monotonic_ns() - t2) as f64 * 1e-6;
+        self.expected -= 1;
+        let restart = target == NodeKind::Planner || self.policy == FaultPolicy::Restart;
+        if let NodeKind::Agent(id) = target {
+            if let Some(&d) = cx.f.index.get(&id) {
+                self.dead[d] = true;
+            }
+        } else {
+            self.planner_down = true;
+            planner.write_resume(cx.spec)?;
+        }
+        if restart {
+            self.respawn(fleet, target, idx)?;
+        } else {
+            self.settle_deferred(fleet);
+        }
+        Ok(Handled::Done)
+    }
+
+    /// A replacement of `target` that was not ready yet died with it: its restart is over,
+    /// the restart of fault `idx` takes its place.
+    fn drop_replacements_of(&mut self, target: NodeKind, idx: usize) {
+        for a in std::mem::take(&mut self.awaiting) {
+            if self.faults[a].target == target {
+                self.faults[a].outcome =
+                    Some(format!("its replacement was killed before it was ready (fault {idx} restarts it)"));
+            } else {
+                self.awaiting.push(a);
+            }
+        }
+    }
+
+    /// Starts the replacement of `target` (fault `idx`); a kill deferred on the dead target
+    /// hits the replacement as it starts and is recorded so.
+    fn respawn(&mut self, fleet: &mut Fleet, target: NodeKind, idx: usize) -> Result<(), String> {
+        let hit = fleet.respawn(target).map_err(|e| e.to_string())?;
+        self.faults[idx].respawn_ns = Some(monotonic_ns());
+        self.expected += 1;
+        self.awaiting.push(idx);
+        if hit {
+            // The deferred kill of a dead target: it hit this replacement as it started.
+            let now = monotonic_ns();
+            if let Some(q) =
+                self.faults.iter_mut().enumerate().find(|(j, q)| *j != idx && q.awaits_death(target)).map(|x| x.1)
+            {
+                q.kill_ns = now;
+                q.outcome =
+                    Some("the target was dead when the kill was due: it hit the replacement as it started".into());
+            }
+        }
+        Ok(())
+    }
+
+    /// Once every replacement has opened its ports: start it, tell everyone it is back
+    /// (`AGENT_ALIVE`), and tell it who is still dead (`AGENT_DEAD`).
+    fn complete_restarts(&mut self, cx: &RunContext, at: Recorded) -> Result<(), String> {
+        if self.awaiting.is_empty() || cx.svc.ready_nodes() < self.expected {
+            return Ok(());
+        }
+        let (f, svc, tick) = (cx.f, cx.svc, at.tick);
+        let now = monotonic_ns();
+        svc.send_control(ControlMsg { kind: control::START, target: 0, tick, ns: now, seq: 0 })
+            .map_err(|e| e.to_string())?;
+        for idx in std::mem::take(&mut self.awaiting) {
+            let r = &mut self.faults[idx];
+            r.ready_ns = Some(now);
+            r.ready_seq = self.notice_seq;
+            if let NodeKind::Agent(id) = r.target {
+                if let Some(&d) = f.index.get(&id) {
+                    self.dead[d] = false;
+                }
                 self.notice_seq += 1;
                 let seq = self.notice_seq;
-                svc.send_control(ControlMsg { kind: control::AGENT_DEAD, target: f.ids[d], tick, ns: now, seq })
+                svc.send_control(ControlMsg { kind: control::AGENT_ALIVE, target: id, tick, ns: now, seq })
                     .map_err(|e| e.to_string())?;
             }
+        }
+        for (d, _) in self.dead.iter().enumerate().filter(|(_, x)| **x) {
+            self.notice_seq += 1;
+            let seq = self.notice_seq;
+            svc.send_control(ControlMsg { kind: control::AGENT_DEAD, target: f.ids[d], tick, ns: now, seq })
+                .map_err(|e| e.to_string())?;
         }
         Ok(())
     }
@@ -505,7 +611,8 @@ impl Supervisor {
         !self.awaiting.is_empty()
     }
 
-    /// Whether a death is being handled (the broker then polls more often).
+    /// Whether a death is being handled: reaped and not yet confirmed, or its replacement not
+    /// yet ready (the exact protocol then holds every ack, [`super::notice::ack_bound`]).
     pub fn busy(&self) -> bool {
         !self.unconfirmed.is_empty() || !self.awaiting.is_empty()
     }
@@ -596,18 +703,16 @@ impl Supervisor {
     /// - no tick for [`STALL_TIMEOUT`] otherwise: the run fails with what it waits for.
     ///
     /// Returns the failure, if any.
-    #[allow(clippy::too_many_arguments)]
     pub fn watchdog(
         &mut self,
-        f: &Formation,
+        cx: &RunContext,
         fleet: &mut Fleet,
-        svc: &Services,
         lockstep: bool,
         since: Duration,
-        tick: u64,
-        t: f64,
+        at: Recorded,
         last_plan: Option<u64>,
     ) -> Result<Option<String>, String> {
+        let (f, svc, tick, t) = (cx.f, cx.svc, at.tick, at.t);
         let now = monotonic_ns();
         for &a in &self.awaiting {
             let r = &self.faults[a];

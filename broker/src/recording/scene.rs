@@ -216,7 +216,7 @@ mod tests {
 
     #[test]
     fn the_paper_scene_is_json_with_one_sphere_per_vehicle_and_a_cross_per_dead_one() {
-        let (sc, f) = mlcd_common::scenario::load(None).expect("paper scenario");
+        let (sc, f) = mlcd_common::load::load(None).expect("paper scenario");
         let b = SceneBuilder::new(&sc, &f);
         let mut states = vec![VehicleState::Flying; f.len()];
         states[3] = VehicleState::Dead;

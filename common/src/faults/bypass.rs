@@ -94,7 +94,7 @@ mod tests {
     use super::*;
 
     fn reference(f: &Formation, k: u64) -> (Vec<Jet1>, Jet3, Vec<Jet3>) {
-        let (sc, _) = crate::scenario::load(None).unwrap();
+        let (sc, _) = crate::load::load(None).unwrap();
         let mut p = crate::planner::Planner::new(&sc, f).unwrap();
         let mut last = None;
         for t in 0..=k {
@@ -126,7 +126,7 @@ mod tests {
 
     #[test]
     fn without_deaths_every_agent_reads_its_immediate_leaders() {
-        let (_, f) = crate::scenario::load(None).unwrap();
+        let (_, f) = crate::load::load(None).unwrap();
         let none = vec![false; f.len()];
         for i in 0..f.len() {
             let b = BypassPlan::new(&f, i, &none);
@@ -140,7 +140,7 @@ mod tests {
 
     #[test]
     fn a_dead_interior_leader_is_replaced_by_its_own_leaders() {
-        let (_, f) = crate::scenario::load(None).unwrap();
+        let (_, f) = crate::load::load(None).unwrap();
         let id = |x: u32| f.index[&x];
         let mut dead = vec![false; f.len()];
         dead[id(9)] = true;
@@ -160,7 +160,7 @@ mod tests {
 
     #[test]
     fn bypassed_jets_are_bit_identical_to_the_fault_free_composition() {
-        let (_, f) = crate::scenario::load(None).unwrap();
+        let (_, f) = crate::load::load(None).unwrap();
         let (alpha, s, truth) = reference(&f, 37);
         let id = |x: u32| f.index[&x];
         let sets: Vec<Vec<u32>> = vec![

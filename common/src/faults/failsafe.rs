@@ -258,7 +258,7 @@ mod tests {
 
     #[test]
     fn bad_failsafe_fields_are_named() {
-        let (mut sc, _) = crate::scenario::load(None).unwrap();
+        let (mut sc, _) = crate::load::load(None).unwrap();
         sc.faults.failsafe = Some("crash".into());
         assert!(Failsafe::of(&sc).unwrap_err().contains("faults.failsafe"));
         sc.faults.failsafe = Some("hover".into());
@@ -268,12 +268,12 @@ mod tests {
         sc.faults.land_speed = None;
         sc.faults.ground_z = Some(f64::NAN);
         assert!(Failsafe::of(&sc).unwrap_err().contains("faults.ground_z"));
-        assert!(sc.validate().is_err(), "validation rejects it too");
+        assert!(crate::load::validate(&sc).is_err(), "validation rejects it too");
     }
 
     #[test]
     fn the_default_ground_is_below_the_whole_formation() {
-        let (sc, _) = crate::scenario::load(None).unwrap();
+        let (sc, _) = crate::load::load(None).unwrap();
         let fs = Failsafe::of(&sc).unwrap();
         assert_eq!(fs.mode, FailsafeMode::Land);
         for k in 0..sc.ticks() {

@@ -200,7 +200,7 @@ mod tests {
 
     #[test]
     fn reweight_is_refused_where_it_would_stack_a_follower_on_a_leader() {
-        let (_, f) = crate::scenario::load(None).unwrap();
+        let (_, f) = crate::load::load(None).unwrap();
         let id = |x: u32| f.index[&x];
         // Issue 9: with primary leader 2 dead, reweighting interior leader 8 onto the midpoint
         // of 7 and 1 put follower 14 (β 0.6, 0.2, 0.2 on 8, 7, 1) on top of it. The team-wide
@@ -232,7 +232,7 @@ mod tests {
 
     #[test]
     fn a_resumed_planner_continues_exactly_where_the_dead_one_stopped() {
-        let (sc, f) = crate::scenario::load(None).unwrap();
+        let (sc, f) = crate::load::load(None).unwrap();
         let mut a = crate::planner::Planner::new(&sc, &f).unwrap();
         let mut last = None;
         for k in 0..=20 {

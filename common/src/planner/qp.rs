@@ -208,7 +208,7 @@ impl AlphaQp {
         let p = CscMatrix::new_from_triplets(n, n, pi, pj, pv);
         // A = [A_eq (eq. 22); A_ineq (eq. 20 + certified rows)]. Rows with identical coefficients
         // are merged (the smallest right-hand side wins): the set is the same, the KKT system smaller.
-        let rows = merge_parallel_rows(bounds);
+        let rows = bounds.merged_rows();
         let m_ineq = rows.len();
         let m = 4 + m_ineq;
         let (mut ai, mut aj, mut av) = (Vec::new(), Vec::new(), Vec::new());
@@ -324,19 +324,6 @@ impl AlphaQp {
     pub fn m_ineq(&self) -> usize {
         self.m_ineq
     }
-}
-
-/// The rows of `bounds` with rows of identical coefficients merged into the tightest one,
-/// in first-appearance order.
-pub fn merge_parallel_rows(bounds: &AlphaBounds) -> Vec<(Vec<f64>, f64)> {
-    let mut out: Vec<(Vec<f64>, f64)> = Vec::with_capacity(bounds.rows.len());
-    for r in &bounds.rows {
-        match out.iter_mut().find(|(c, _)| *c == r.coeffs) {
-            Some((_, rhs)) => *rhs = rhs.min(r.rhs),
-            None => out.push((r.coeffs.clone(), r.rhs)),
-        }
-    }
-    out
 }
 
 /// A point of the α constraint set (the centroid QP's minimiser at s = 0), or why there is none.

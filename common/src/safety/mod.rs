@@ -1,5 +1,6 @@
-//! Safety: the α bounds, per-triangle singular values, the certificate and the distance
-//! monitor (paper §4; the corrections of `docs/math.md`).
+//! Safety: the α bounds, per-triangle singular values, every pair's worst case and the
+//! distance monitor (paper §4; the corrections of `docs/math.md`). The certificate that
+//! judges a scenario with them is [`crate::certificate`].
 //!
 //! Inside triangle cell j = (core, boundary l, boundary m) the desired positions are an
 //! affine image of the reference ones, `p_i = Q_j a_i0 + b_j` (paper eq. 27). `Q_j` maps
@@ -33,7 +34,7 @@
 pub mod pairs;
 
 use crate::formation::{norm, Formation};
-use crate::scenario::{ConstraintMode, Scenario, ScenarioError};
+use crate::scenario::{ConstraintMode, Scenario};
 use nalgebra::Matrix3;
 pub use pairs::{PairTable, PairWorst};
 use serde::{Deserialize, Serialize};
@@ -231,6 +232,16 @@ fn weyl_halfplanes(kappa: f64, lambda: f64) -> [[f64; 3]; 2] {
     [[-(1.0 + k), -(1.0 - k), -2.0 * lambda], [-(1.0 - k), -(1.0 + k), -2.0 * lambda]]
 }
 
+/// The part of the box `[a₀,a₁]×[b₀,b₁]` of (α_l, α_m) where both Weyl rows of a triangle
+/// (κ, λ) hold, as a convex polygon (empty when they cannot hold in the box).
+pub fn weyl_set(a: [f64; 2], b: [f64; 2], kappa: f64, lambda: f64) -> Vec<[f64; 2]> {
+    let mut poly = rect(a, b);
+    for hp in weyl_halfplanes(kappa, lambda) {
+        poly = clip(&poly, hp);
+    }
+    poly
+}
+
 /// Which sufficient condition certifies a triangle in `certified` mode.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -311,47 +322,30 @@ pub struct AlphaBounds {
 #[error("{0}")]
 pub struct BoundsError(pub String);
 
-fn triangle_name(f: &Formation, j: usize) -> String {
-    let t = &f.triangles[j];
-    let core = f.ids[f.primary[f.n_pl() - 1]];
-    format!("triangle {} (core {core}, leaders {}, {})", j + 1, f.ids[f.primary[t.l]], f.ids[f.primary[t.m]])
+impl AlphaRow {
+    /// A row on one α: `c·α_l ≤ rhs` (α order, length n_pl).
+    fn leader(n_pl: usize, l: usize, c: f64, rhs: f64, kind: RowKind, triangle: Option<usize>) -> Self {
+        let mut coeffs = vec![0.0; n_pl];
+        coeffs[l] = c;
+        Self { coeffs, rhs, kind, triangle, leader: Some(l), pair: None }
+    }
 }
 
-impl AlphaBounds {
-    /// Derives the α constraints of `sc.planner.constraints`.
-    ///
-    /// - α_min = `safety.alpha_min`, else eq. 30: `max_j λ_j`;
-    /// - α_max = `safety.alpha_max`, else eq. 31: `(a_max − 2(δ+ε))/a_0`, `a_0 = max_l ‖a_l0‖`;
-    /// - `paper`: the box rows of eqs. 20–21 only;
-    /// - `certified`: the box, then per triangle the rule (Weyl or box rule) whose safe set keeps
-    ///   the larger area of the triangle's box `[α_min, u_l]×[α_min, u_m]`,
-    ///   `u_l = min(α_max, containment_l)`, then the containment rows, then one row per
-    ///   cross-cell pair that would otherwise come closer than 2(δ+ε) ([`pairs`]).
-    ///
-    /// Errors name the binding bound and triangle when the constraint set is empty in a way
-    /// visible per leader or per triangle (the joint check is [`check_bounds`]).
-    pub fn new(sc: &Scenario, f: &Formation) -> Result<Self, BoundsError> {
-        Self::with_mode(sc, f, sc.planner.constraints)
-    }
+/// The box `[α_min, α_max]` and where each end comes from.
+struct BoxLimits {
+    alpha_min: f64,
+    alpha_min_source: String,
+    alpha_max: f64,
+    alpha_max_source: String,
+    /// 2(δ+ε).
+    margin: f64,
+}
 
-    /// [`AlphaBounds::new`] for an explicit mode: [`AlphaBounds::per_cell`], then in certified
-    /// mode the pair rows of [`pairs::add_pair_rows`] for the cross-cell pairs the cells' rows
-    /// leave below 2(δ+ε) (an error names a pair no such row can fix).
-    pub fn with_mode(sc: &Scenario, f: &Formation, mode: ConstraintMode) -> Result<Self, BoundsError> {
-        let mut b = Self::per_cell(sc, f, mode)?;
-        if mode == ConstraintMode::Certified {
-            pairs::add_pair_rows(sc, f, &mut b)?;
-        }
-        Ok(b)
-    }
-
-    /// The rows that do not depend on pairs: the box, and in certified mode each cell's rule
-    /// and the containment rows (what [`check_bounds`] checks at load).
-    pub fn per_cell(sc: &Scenario, f: &Formation, mode: ConstraintMode) -> Result<Self, BoundsError> {
-        let n_pl = f.n_pl();
-        let nb = n_pl - 1;
+impl BoxLimits {
+    /// α_min = `safety.alpha_min`, else eq. 30 `max_j λ_j`; α_max = `safety.alpha_max`, else
+    /// eq. 31 `(a_max − 2(δ+ε))/a_0`. Errors when the box is not finite, empty or not positive.
+    fn of(sc: &Scenario, f: &Formation, lambda: &[f64]) -> Result<Self, BoundsError> {
         let margin = 2.0 * (sc.safety.delta + sc.safety.epsilon);
-        let lambda = lambdas(sc, f);
         let (alpha_min, alpha_min_source) = match sc.safety.alpha_min {
             Some(v) => (v, "safety.alpha_min".to_string()),
             None => (lambda.iter().copied().fold(0.0, f64::max), "eq. 30".to_string()),
@@ -376,142 +370,192 @@ impl AlphaBounds {
                 sc.safety.a_max
             )));
         }
-        let containment: Vec<f64> =
-            (0..nb).map(|l| (sc.safety.a_max - margin) / norm(f.reference[f.primary[l]])).collect();
+        Ok(Self { alpha_min, alpha_min_source, alpha_max, alpha_max_source, margin })
+    }
+}
 
-        let unit = |l: usize, c: f64| {
-            let mut v = vec![0.0; n_pl];
-            v[l] = c;
-            v
-        };
-        let mut rows = Vec::new();
-        for l in 0..nb {
-            rows.push(AlphaRow {
-                coeffs: unit(l, -1.0),
-                rhs: -alpha_min,
-                kind: RowKind::BoxLower,
-                triangle: None,
-                leader: Some(l),
-                pair: None,
-            });
-        }
-        for l in 0..nb {
-            rows.push(AlphaRow {
-                coeffs: unit(l, 1.0),
-                rhs: alpha_max,
-                kind: RowKind::BoxUpper,
-                triangle: None,
-                leader: Some(l),
-                pair: None,
-            });
-        }
-        let mut lower = vec![alpha_min; n_pl];
-        let mut upper = vec![alpha_max; n_pl];
-        lower[nb] = 0.0;
-        upper[nb] = 0.0;
-        let mut rules = vec![None; f.triangles.len()];
+fn triangle_name(f: &Formation, j: usize) -> String {
+    let t = &f.triangles[j];
+    let core = f.ids[f.primary[f.n_pl() - 1]];
+    format!("triangle {} (core {core}, leaders {}, {})", j + 1, f.ids[f.primary[t.l]], f.ids[f.primary[t.m]])
+}
 
+impl AlphaBounds {
+    /// Derives the α constraints of `sc.planner.constraints`.
+    ///
+    /// - α_min = `safety.alpha_min`, else eq. 30: `max_j λ_j`;
+    /// - α_max = `safety.alpha_max`, else eq. 31: `(a_max − 2(δ+ε))/a_0`, `a_0 = max_l ‖a_l0‖`;
+    /// - `paper`: the box rows of eqs. 20–21 only;
+    /// - `certified`: the box, then per triangle the rule (Weyl or box rule) whose safe set keeps
+    ///   the larger area of the triangle's box `[α_min, u_l]×[α_min, u_m]`,
+    ///   `u_l = min(α_max, containment_l)`, then the containment rows, then one row per
+    ///   cross-cell pair that would otherwise come closer than 2(δ+ε) ([`pairs`]).
+    ///
+    /// Errors name the binding bound and triangle when the constraint set is empty in a way
+    /// visible per leader or per triangle (the joint check is [`crate::load::check_bounds`]).
+    pub fn new(sc: &Scenario, f: &Formation) -> Result<Self, BoundsError> {
+        Self::with_mode(sc, f, sc.planner.constraints)
+    }
+
+    /// [`AlphaBounds::new`] for an explicit mode: [`AlphaBounds::per_cell`], then in certified
+    /// mode the pair rows of [`pairs::add_pair_rows`] for the cross-cell pairs the cells' rows
+    /// leave below 2(δ+ε) (an error names a pair no such row can fix).
+    pub fn with_mode(sc: &Scenario, f: &Formation, mode: ConstraintMode) -> Result<Self, BoundsError> {
+        let mut b = Self::per_cell(sc, f, mode)?;
         if mode == ConstraintMode::Certified {
-            let leader_id = |l: usize| f.ids[f.primary[l]];
-            for l in 0..nb {
-                if containment[l] < upper[l] {
-                    upper[l] = containment[l];
-                }
-                if upper[l] < alpha_min {
-                    return Err(BoundsError(format!(
-                        "containment allows α_{} ≤ {:.4} ((a_max − 2(δ+ε))/‖a_l0‖ = ({} − {margin})/{:.4}) but \
-                         α_min = {alpha_min:.4} ({alpha_min_source})",
-                        leader_id(l),
-                        containment[l],
-                        sc.safety.a_max,
-                        norm(f.reference[f.primary[l]])
-                    )));
-                }
+            pairs::add_pair_rows(sc, f, &mut b)?;
+        }
+        Ok(b)
+    }
+
+    /// The rows that do not depend on pairs: the box, and in certified mode each cell's rule
+    /// and the containment rows (what [`crate::load::check_bounds`] checks at load).
+    pub fn per_cell(sc: &Scenario, f: &Formation, mode: ConstraintMode) -> Result<Self, BoundsError> {
+        let n_pl = f.n_pl();
+        let nb = n_pl - 1;
+        let lambda = lambdas(sc, f);
+        let lim = BoxLimits::of(sc, f, &lambda)?;
+        let containment: Vec<f64> =
+            (0..nb).map(|l| (sc.safety.a_max - lim.margin) / norm(f.reference[f.primary[l]])).collect();
+        let mut b = Self {
+            mode,
+            alpha_min: lim.alpha_min,
+            alpha_min_source: lim.alpha_min_source.clone(),
+            alpha_max: lim.alpha_max,
+            alpha_max_source: lim.alpha_max_source.clone(),
+            lambda,
+            rules: vec![None; f.triangles.len()],
+            containment,
+            lower: vec![lim.alpha_min; n_pl],
+            upper: vec![lim.alpha_max; n_pl],
+            rows: Vec::new(),
+        };
+        b.lower[nb] = 0.0;
+        b.upper[nb] = 0.0;
+        b.push_box_rows(n_pl);
+        if mode == ConstraintMode::Certified {
+            b.clip_upper_by_containment(sc, f, &lim)?;
+            let base_upper = b.upper.clone();
+            for j in 0..f.triangles.len() {
+                b.push_triangle_rule(f, j, &base_upper)?;
             }
-            let base_upper = upper.clone();
-            for (j, t) in f.triangles.iter().enumerate() {
-                let (ul, um) = (base_upper[t.l], base_upper[t.m]);
-                let r = lambda[j] / t.theta.sin();
-                let box_area = (ul - r.max(alpha_min)).max(0.0) * (um - r.max(alpha_min)).max(0.0);
-                let mut poly = rect([alpha_min, ul], [alpha_min, um]);
-                for hp in weyl_halfplanes(t.kappa, lambda[j]) {
-                    poly = clip(&poly, hp);
-                }
-                let weyl_area = area(&poly);
-                // Feasibility separately from area, so a degenerate box (α_min = u_l) still works.
-                let box_feasible = r.max(alpha_min) <= ul.min(um);
-                let weyl_feasible = !poly.is_empty();
-                if !box_feasible && !weyl_feasible {
-                    let binding = if ul <= um { t.l } else { t.m };
-                    let why = if base_upper[binding] < alpha_max { "containment" } else { "α_max" };
-                    return Err(BoundsError(format!(
-                        "{} needs α ≥ {r:.4} by the box rule (λ/sin θ = {:.4}/sin {:.1}°) and the Weyl rows \
-                         (1±k)α_l + (1∓k)α_m ≥ 2λ (k = {:.3}) cannot hold either, but {why} allows α_{} ≤ {:.4}",
-                        triangle_name(f, j),
-                        lambda[j],
-                        t.theta.to_degrees(),
-                        weyl_constant(t.kappa),
-                        leader_id(binding),
-                        base_upper[binding]
-                    )));
-                }
-                // Ties (up to rounding) go to the box rule: it is a per-leader bound.
-                if box_feasible && (!weyl_feasible || box_area >= weyl_area * (1.0 - 1e-9)) {
-                    rules[j] = Some(SafetyRule::BoxRule);
-                    for l in [t.l, t.m] {
-                        rows.push(AlphaRow {
-                            coeffs: unit(l, -1.0),
-                            rhs: -r,
-                            kind: RowKind::BoxRule,
-                            triangle: Some(j),
-                            leader: Some(l),
-                            pair: None,
-                        });
-                        lower[l] = lower[l].max(r);
-                    }
-                } else {
-                    rules[j] = Some(SafetyRule::Weyl);
-                    for hp in weyl_halfplanes(t.kappa, lambda[j]) {
-                        let mut c = vec![0.0; n_pl];
-                        c[t.l] = hp[0];
-                        c[t.m] = hp[1];
-                        rows.push(AlphaRow {
-                            coeffs: c,
-                            rhs: hp[2],
-                            kind: RowKind::Weyl,
-                            triangle: Some(j),
-                            leader: None,
-                            pair: None,
-                        });
-                    }
-                }
+            b.push_containment_rows(n_pl);
+            // A box rule is only chosen when λ/sin θ ≤ u_l, u_m, so every leader's interval
+            // [lower, upper] is non-empty here; the joint check is `load::check_bounds`.
+        }
+        Ok(b)
+    }
+
+    /// The paper's box rows (eqs. 20–21): `−α_l ≤ −α_min` for every boundary leader, then
+    /// `α_l ≤ α_max`.
+    fn push_box_rows(&mut self, n_pl: usize) {
+        let nb = n_pl - 1;
+        for l in 0..nb {
+            self.rows.push(AlphaRow::leader(n_pl, l, -1.0, -self.alpha_min, RowKind::BoxLower, None));
+        }
+        for l in 0..nb {
+            self.rows.push(AlphaRow::leader(n_pl, l, 1.0, self.alpha_max, RowKind::BoxUpper, None));
+        }
+    }
+
+    /// Certified mode: `u_l = min(α_max, (a_max − 2(δ+ε))/‖a_l0‖)`; an error names the leader
+    /// whose containment bound is below α_min.
+    fn clip_upper_by_containment(&mut self, sc: &Scenario, f: &Formation, lim: &BoxLimits) -> Result<(), BoundsError> {
+        for l in 0..f.n_pl() - 1 {
+            if self.containment[l] < self.upper[l] {
+                self.upper[l] = self.containment[l];
             }
-            for (l, &c) in containment.iter().enumerate() {
-                rows.push(AlphaRow {
-                    coeffs: unit(l, 1.0),
-                    rhs: c,
-                    kind: RowKind::Containment,
-                    triangle: None,
-                    leader: Some(l),
+            if self.upper[l] < lim.alpha_min {
+                return Err(BoundsError(format!(
+                    "containment allows α_{} ≤ {:.4} ((a_max − 2(δ+ε))/‖a_l0‖ = ({} − {})/{:.4}) but \
+                     α_min = {:.4} ({})",
+                    f.ids[f.primary[l]],
+                    self.containment[l],
+                    sc.safety.a_max,
+                    lim.margin,
+                    norm(f.reference[f.primary[l]]),
+                    lim.alpha_min,
+                    lim.alpha_min_source
+                )));
+            }
+        }
+        Ok(())
+    }
+
+    /// Certified mode, triangle j: the rule (box rule `α_l, α_m ≥ λ/sin θ` or the two Weyl
+    /// rows) whose safe set keeps the larger area of the box `[α_min, u_l]×[α_min, u_m]`
+    /// (ties to the box rule); an error when neither can hold under `base_upper`.
+    fn push_triangle_rule(&mut self, f: &Formation, j: usize, base_upper: &[f64]) -> Result<(), BoundsError> {
+        let n_pl = f.n_pl();
+        let t = &f.triangles[j];
+        let (alpha_min, alpha_max, lambda) = (self.alpha_min, self.alpha_max, self.lambda[j]);
+        let (ul, um) = (base_upper[t.l], base_upper[t.m]);
+        let r = lambda / t.theta.sin();
+        let box_area = (ul - r.max(alpha_min)).max(0.0) * (um - r.max(alpha_min)).max(0.0);
+        let poly = weyl_set([alpha_min, ul], [alpha_min, um], t.kappa, lambda);
+        let weyl_area = area(&poly);
+        // Feasibility separately from area, so a degenerate box (α_min = u_l) still works.
+        let box_feasible = r.max(alpha_min) <= ul.min(um);
+        let weyl_feasible = !poly.is_empty();
+        if !box_feasible && !weyl_feasible {
+            let binding = if ul <= um { t.l } else { t.m };
+            let why = if base_upper[binding] < alpha_max { "containment" } else { "α_max" };
+            return Err(BoundsError(format!(
+                "{} needs α ≥ {r:.4} by the box rule (λ/sin θ = {:.4}/sin {:.1}°) and the Weyl rows \
+                 (1±k)α_l + (1∓k)α_m ≥ 2λ (k = {:.3}) cannot hold either, but {why} allows α_{} ≤ {:.4}",
+                triangle_name(f, j),
+                lambda,
+                t.theta.to_degrees(),
+                weyl_constant(t.kappa),
+                f.ids[f.primary[binding]],
+                base_upper[binding]
+            )));
+        }
+        // Ties (up to rounding) go to the box rule: it is a per-leader bound.
+        if box_feasible && (!weyl_feasible || box_area >= weyl_area * (1.0 - 1e-9)) {
+            self.rules[j] = Some(SafetyRule::BoxRule);
+            for l in [t.l, t.m] {
+                self.rows.push(AlphaRow::leader(n_pl, l, -1.0, -r, RowKind::BoxRule, Some(j)));
+                self.lower[l] = self.lower[l].max(r);
+            }
+        } else {
+            self.rules[j] = Some(SafetyRule::Weyl);
+            for hp in weyl_halfplanes(t.kappa, lambda) {
+                let mut c = vec![0.0; n_pl];
+                c[t.l] = hp[0];
+                c[t.m] = hp[1];
+                self.rows.push(AlphaRow {
+                    coeffs: c,
+                    rhs: hp[2],
+                    kind: RowKind::Weyl,
+                    triangle: Some(j),
+                    leader: None,
                     pair: None,
                 });
             }
-            // A box rule is only chosen when λ/sin θ ≤ u_l, u_m, so every leader's interval
-            // [lower, upper] is non-empty here; the joint check is `check_bounds`.
         }
-        Ok(Self {
-            mode,
-            alpha_min,
-            alpha_min_source,
-            alpha_max,
-            alpha_max_source,
-            lambda,
-            rules,
-            containment,
-            lower,
-            upper,
-            rows,
-        })
+        Ok(())
+    }
+
+    /// Certified mode: `α_l ≤ (a_max − 2(δ+ε))/‖a_l0‖` for every boundary leader.
+    fn push_containment_rows(&mut self, n_pl: usize) {
+        for l in 0..n_pl - 1 {
+            let c = self.containment[l];
+            self.rows.push(AlphaRow::leader(n_pl, l, 1.0, c, RowKind::Containment, None));
+        }
+    }
+
+    /// The rows of these bounds with rows of identical coefficients merged into the tightest
+    /// one, in first-appearance order (what the QP and the pair analysis use).
+    pub fn merged_rows(&self) -> Vec<(Vec<f64>, f64)> {
+        let mut out: Vec<(Vec<f64>, f64)> = Vec::with_capacity(self.rows.len());
+        for r in &self.rows {
+            match out.iter_mut().find(|(c, _)| *c == r.coeffs) {
+                Some((_, rhs)) => *rhs = rhs.min(r.rhs),
+                None => out.push((r.coeffs.clone(), r.rhs)),
+            }
+        }
+        out
     }
 
     /// True when `alpha` (α order) satisfies every row within `tol` (absolute, on each row).
@@ -525,280 +569,6 @@ impl AlphaBounds {
             .iter()
             .map(|r| r.coeffs.iter().zip(alpha).map(|(c, a)| c * a).sum::<f64>() - r.rhs)
             .fold(0.0, f64::max)
-    }
-}
-
-/// The bound-feasibility check [`crate::scenario::load`] runs: the α constraints of the
-/// scenario's constraint mode must be non-empty (per leader, per triangle, and jointly, the
-/// last by solving the planner's QP once at t = 0).
-///
-/// The pair rows of certified mode are not built here (they cost an all-pairs pass): the
-/// planner builds them ([`AlphaBounds::new`]) and `mlcd check` reports them.
-pub fn check_bounds(sc: &Scenario, f: &Formation) -> Result<(), ScenarioError> {
-    let b = AlphaBounds::per_cell(sc, f, sc.planner.constraints).map_err(|e| sc.invalid(format!("α bounds: {e}")))?;
-    if b.mode == ConstraintMode::Certified {
-        crate::planner::qp::feasible_point(f, &b).map_err(|e| sc.invalid(format!("α bounds: {e}")))?;
-    }
-    Ok(())
-}
-
-/// The certificate of one triangle cell.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct TriangleCertificate {
-    /// 1-based triangle number.
-    pub triangle: usize,
-    /// Id of the core leader.
-    pub core: u32,
-    /// Ids of the two boundary leaders (l, m).
-    pub leaders: [u32; 2],
-    /// Number of agents in the cell.
-    pub agents: usize,
-    /// `p_min,j` (m) and the agent pair at it.
-    pub p_min: f64,
-    /// The agent ids at `p_min`.
-    pub p_min_pair: [u32; 2],
-    /// `λ_j = 2(δ+ε)/p_min,j`.
-    pub lambda: f64,
-    /// θ_j (degrees).
-    pub theta_deg: f64,
-    /// κ_j = cot(θ_j/2).
-    pub kappa: f64,
-    /// The paper box for (α_l, α_m): `[α_min, α_max]` each.
-    pub box_alpha: [f64; 2],
-    /// Exact worst σ_min over the paper box and where (α_l, α_m).
-    pub box_worst_sigma: f64,
-    /// (α_l, α_m) at the worst case.
-    pub box_worst_at: [f64; 2],
-    /// True when the paper box guarantees σ_min ≥ λ_j.
-    pub box_safe: bool,
-    /// The box rule's bound λ_j / sin θ_j.
-    pub box_rule_bound: f64,
-    /// Certified mode (whether or not it is the judged one): the rule used.
-    pub certified_rule: Option<SafetyRule>,
-    /// Certified mode: worst σ_min over the certified set projected on (α_l, α_m).
-    pub certified_worst_sigma: Option<f64>,
-    /// (α_l, α_m) at that worst case.
-    pub certified_worst_at: Option<[f64; 2]>,
-}
-
-/// Containment of one boundary leader.
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct LeaderContainment {
-    /// Agent id.
-    pub id: u32,
-    /// ‖a_l0‖ (m).
-    pub reference_norm: f64,
-    /// `(a_max − 2(δ+ε))/‖a_l0‖`.
-    pub bound: f64,
-    /// True when the paper box's α_max respects it.
-    pub box_contained: bool,
-}
-
-/// The safety certificate of a scenario (`mlcd check`).
-#[derive(Debug, Clone, Serialize, Deserialize)]
-pub struct Certificate {
-    /// Scenario name.
-    pub scenario: String,
-    /// The constraint mode judged.
-    pub mode: ConstraintMode,
-    /// δ (m).
-    pub delta: f64,
-    /// ε (m).
-    pub epsilon: f64,
-    /// a_max (m).
-    pub a_max: f64,
-    /// a_0 = max ‖a_l0‖ (m).
-    pub a0: f64,
-    /// Effective α_min and where it comes from.
-    pub alpha_min: f64,
-    /// Source of α_min.
-    pub alpha_min_source: String,
-    /// Effective α_max.
-    pub alpha_max: f64,
-    /// Source of α_max.
-    pub alpha_max_source: String,
-    /// Per triangle.
-    pub triangles: Vec<TriangleCertificate>,
-    /// Per boundary leader.
-    pub containment: Vec<LeaderContainment>,
-    /// The smallest reference distance over *all* pairs (m) and the agent ids: pairs in
-    /// different cells are not covered by eq. 29 (p_min,j is per cell); the distance monitor
-    /// watches them.
-    pub reference_min_distance: f64,
-    /// The agent ids at `reference_min_distance`.
-    pub reference_min_pair: [u32; 2],
-    /// Every pair over the judged set ([`pairs::analyse`]): the verdict needs all of them.
-    pub pairs: PairTable,
-    /// The active constraints of the judged mode.
-    pub bounds: AlphaBounds,
-    /// What `certified` mode would enforce (also filled when judging `paper`); `None` with
-    /// [`Certificate::certified_error`] when the certified set is empty.
-    pub certified: Option<AlphaBounds>,
-    /// Why the certified set is empty, if it is.
-    pub certified_error: Option<String>,
-    /// The verdict: the configured mode provably keeps agents apart and contained.
-    pub provably_safe: bool,
-    /// Why not, one line per failure.
-    pub reasons: Vec<String>,
-}
-
-impl Certificate {
-    /// Builds the certificate of `sc` in its configured constraint mode.
-    pub fn new(sc: &Scenario, f: &Formation) -> Result<Self, BoundsError> {
-        let paper = AlphaBounds::per_cell(sc, f, ConstraintMode::Paper)?;
-        let (certified, certified_error) = match AlphaBounds::with_mode(sc, f, ConstraintMode::Certified) {
-            Ok(b) => match crate::planner::qp::feasible_point(f, &b) {
-                Ok(_) => (Some(b), None),
-                Err(e) => (None, Some(e.0)),
-            },
-            Err(e) => (None, Some(e.0)),
-        };
-        let mut reasons = Vec::new();
-        let bounds = match sc.planner.constraints {
-            ConstraintMode::Paper => paper.clone(),
-            ConstraintMode::Certified => match &certified {
-                Some(b) => b.clone(),
-                None => {
-                    // The cells' rows exist (else this is bad input); the pairs could not be fixed.
-                    let b = AlphaBounds::per_cell(sc, f, ConstraintMode::Certified)?;
-                    reasons.push(format!("certified set: {}", certified_error.clone().unwrap_or_default()));
-                    b
-                }
-            },
-        };
-        let pairs = pairs::analyse(sc, f, &bounds)?;
-        let name = |id: u32| {
-            let i = f.index[&id];
-            let cs: Vec<String> = f.cells_of[i].iter().map(|c| (c + 1).to_string()).collect();
-            format!("{id} (cell {})", cs.join(", "))
-        };
-        const REASON_PAIRS: usize = 8;
-        for w in pairs.worst.iter().filter(|w| w.distance < pairs.bound * (1.0 - SIGMA_RTOL)).take(REASON_PAIRS) {
-            let a: Vec<String> = w.alpha[..w.alpha.len() - 1].iter().map(|x| format!("{x:.4}")).collect();
-            reasons.push(format!(
-                "agents {} and {}: α = [{}] brings them to {:.4} m < 2(δ+ε) = {} m (reference distance {:.4} m, {})",
-                name(w.agents[0]),
-                name(w.agents[1]),
-                a.join(", "),
-                w.distance,
-                pairs.bound,
-                w.reference_distance,
-                if w.same_cell { "same cell" } else { "different cells" }
-            ));
-        }
-        if pairs.below as usize > REASON_PAIRS {
-            reasons.push(format!(
-                "… and {} more pairs below 2(δ+ε) (see the pair table)",
-                pairs.below as usize - REASON_PAIRS
-            ));
-        }
-        let core = f.ids[f.primary[f.n_pl() - 1]];
-        let mut triangles = Vec::new();
-        let tol = |lam: f64| lam * (1.0 - SIGMA_RTOL);
-        for (j, t) in f.triangles.iter().enumerate() {
-            let lam = bounds.lambda[j];
-            let bx = [paper.alpha_min, paper.alpha_max];
-            let (ws, at) = worst_sigma_box(bx, bx, t.kappa);
-            let box_safe = ws >= tol(lam);
-            let (idl, idm) = (f.ids[f.primary[t.l]], f.ids[f.primary[t.m]]);
-            if bounds.mode == ConstraintMode::Paper && !box_safe {
-                reasons.push(format!(
-                    "triangle {}: α_{idl} = {}, α_{idm} = {} gives σ_min = {ws:.3} < λ = {lam:.3}",
-                    j + 1,
-                    at[0],
-                    at[1]
-                ));
-            }
-            let (mut cw, mut ca, mut crule) = (None, None, None);
-            if let Some((cb, rule)) = certified.as_ref().and_then(|cb| cb.rules[j].map(|r| (cb, r))) {
-                let (la, ua) = ([cb.lower[t.l], cb.upper[t.l]], [cb.lower[t.m], cb.upper[t.m]]);
-                let (s, x) = match rule {
-                    SafetyRule::BoxRule => worst_sigma_box(la, ua, t.kappa),
-                    SafetyRule::Weyl => {
-                        let mut poly = rect(la, ua);
-                        for hp in weyl_halfplanes(t.kappa, lam) {
-                            poly = clip(&poly, hp);
-                        }
-                        worst_sigma_polygon(&poly, t.kappa)
-                    }
-                };
-                if s < tol(lam) && bounds.mode == ConstraintMode::Certified {
-                    reasons.push(format!(
-                        "triangle {}: the certified set still reaches α_{idl} = {:.4}, α_{idm} = {:.4} with σ_min = \
-                         {s:.4} < λ = {lam:.4}",
-                        j + 1,
-                        x[0],
-                        x[1]
-                    ));
-                }
-                cw = Some(s);
-                ca = Some(x);
-                crule = Some(rule);
-            }
-            triangles.push(TriangleCertificate {
-                triangle: j + 1,
-                core,
-                leaders: [idl, idm],
-                agents: t.members.len(),
-                p_min: t.p_min,
-                p_min_pair: [t.p_min_pair.0, t.p_min_pair.1],
-                lambda: lam,
-                theta_deg: t.theta.to_degrees(),
-                kappa: t.kappa,
-                box_alpha: bx,
-                box_worst_sigma: ws,
-                box_worst_at: at,
-                box_safe,
-                box_rule_bound: lam / t.theta.sin(),
-                certified_rule: crule,
-                certified_worst_sigma: cw,
-                certified_worst_at: ca,
-            });
-        }
-        let mut containment = Vec::new();
-        for l in 0..f.n_pl() - 1 {
-            let id = f.ids[f.primary[l]];
-            let c = bounds.containment[l];
-            let box_contained = paper.alpha_max <= c * (1.0 + 1e-12);
-            if bounds.mode == ConstraintMode::Paper && !box_contained {
-                reasons.push(format!(
-                    "leader {id}: α_max = {} puts it {:.3} m from s(t), beyond a_max − 2(δ+ε) = {:.3} m (containment needs \
-                     α_{id} ≤ {c:.4})",
-                    paper.alpha_max,
-                    paper.alpha_max * norm(f.reference[f.primary[l]]),
-                    sc.safety.a_max - 2.0 * (sc.safety.delta + sc.safety.epsilon)
-                ));
-            }
-            containment.push(LeaderContainment {
-                id,
-                reference_norm: norm(f.reference[f.primary[l]]),
-                bound: c,
-                box_contained,
-            });
-        }
-        let (rd, ri, rj) = min_distance(&f.reference);
-        Ok(Self {
-            scenario: sc.scenario.name.clone(),
-            reference_min_distance: rd,
-            reference_min_pair: [f.ids[ri], f.ids[rj]],
-            mode: bounds.mode,
-            delta: sc.safety.delta,
-            epsilon: sc.safety.epsilon,
-            a_max: sc.safety.a_max,
-            a0: f.a0(),
-            alpha_min: bounds.alpha_min,
-            alpha_min_source: bounds.alpha_min_source.clone(),
-            alpha_max: bounds.alpha_max,
-            alpha_max_source: bounds.alpha_max_source.clone(),
-            triangles,
-            containment,
-            pairs,
-            bounds,
-            certified,
-            certified_error,
-            provably_safe: reasons.is_empty(),
-            reasons,
-        })
     }
 }
 

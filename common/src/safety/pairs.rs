@@ -284,7 +284,7 @@ fn small_qp(nb: usize, p: Option<&[Vec<f64>]>, q: &[f64], rows: &[(Vec<f64>, f64
 
 /// The rows of `b` restricted to the boundary α (parallel rows merged).
 fn boundary_rows(b: &AlphaBounds) -> Vec<(Vec<f64>, f64)> {
-    crate::planner::qp::merge_parallel_rows(b)
+    b.merged_rows()
 }
 
 /// The exact `min_A ‖D α‖` and its α (α order, core 0).
