@@ -11,6 +11,7 @@
 
 pub mod agent;
 pub mod barrier;
+pub mod choices;
 pub mod fault;
 pub mod ipc;
 pub mod log;

@@ -85,6 +85,10 @@ pub struct RunSpec {
     /// ([`crate::sched`]); `None`: the default scheduler.
     #[serde(default)]
     pub rt: Option<crate::sched::RtSched>,
+    /// `mlcd replay` (issue 14.4): the realtime run whose recorded choices every node makes
+    /// (`DIR/replay/`, [`crate::choices`]); the clock is then lockstep.
+    #[serde(default)]
+    pub replay: Option<std::path::PathBuf>,
 }
 
 /// Environment variable set on a node the broker restarts after a fault: it rejoins a run

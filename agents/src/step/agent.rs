@@ -10,15 +10,15 @@ use mlcd_common::jet::Jet3;
 use mlcd_common::planner::Prefilter;
 use mlcd_common::wire::{flags, PlanMsg};
 
-/// The pure part of an agent: its jet of a tick from its inputs.
-pub struct AgentStep {
+/// The composition of an agent's jet of a tick from its inputs (eqs. 2 and 4).
+pub struct Composer {
     /// Dense index.
     pub i: usize,
     /// Scratch jets indexed by dense agent (only the leaders' entries are used).
     scratch: Vec<Jet3>,
 }
 
-impl AgentStep {
+impl Composer {
     /// For dense agent `i` of `f`.
     pub fn new(f: &Formation, i: usize) -> Self {
         Self { i, scratch: vec![Jet3::default(); f.len()] }
@@ -51,7 +51,7 @@ impl AgentStep {
 /// `glide = (t since the switch, T_b)`: `p = A + w(t)(B − A)`, with
 /// `p⁽ⁿ⁾ = A⁽ⁿ⁾ + Σₖ C(n,k) w⁽ᵏ⁾ (B − A)⁽ⁿ⁻ᵏ⁾` to snap ([`mlcd_common::faults::blend`]).
 pub fn compose_row(
-    step: &mut AgentStep,
+    step: &mut Composer,
     f: &Formation,
     rw: Option<&[f64]>,
     from: Option<&[f64]>,
@@ -112,7 +112,7 @@ mod tests {
         let jets: Vec<Jet3> = (0..n).map(|k| Jet3::at_rest([k as f64, 2.0 * k as f64, 1.0])).collect();
         let mut live = vec![true; n];
         live[0] = false; // the first leader died: its jet is a ghost
-        let mut step = AgentStep::new(&f, i);
+        let mut step = Composer::new(&f, i);
         let held = step.from_leaders(&f, jets.iter().copied());
         let mut w = vec![0.0; n];
         for x in w.iter_mut().skip(1) {

@@ -143,6 +143,7 @@ fn raw_hop(
         policy: Default::default(),
         probe: false,
         rt: None,
+        replay: None,
     };
     let spec_file = RunSpec::file(&nsp.ns);
     spec.write(&spec_file).map_err(CliError::failed)?;

@@ -340,6 +340,7 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
         policy: opts.faults.policy,
         probe: opts.probe,
         rt: opts.rt,
+        replay: None,
     };
     let spec_file = RunSpec::file(&nsp.ns);
     spec.write(&spec_file).map_err(CliError::failed)?;

@@ -1,0 +1,901 @@
+//! The agent node's pure step (issue 9): every decision of its loop, no IPC.
+//!
+//! The shell ([`crate::agent`]) pushes what its ports received ([`AgentStep::push_jet`],
+//! [`AgentStep::push_plan`], [`AgentStep::push_ack`]) and the fault notices
+//! ([`AgentStep::on_notices`], which answers with the subscriptions to open or close and
+//! whether to rewire the wake-ups), then calls [`AgentStep::advance`]: it returns the jets to
+//! publish, each with its decision as a value ([`Choice`]: the tick, the samples used, held
+//! or not). The rules, per clock:
+//!
+//! - **lockstep**: tick k is composed once every live input brought its sample of tick k
+//!   (a dead leader's ghost replaces its sample; an orphan is paced by the broker's acks,
+//!   `k < W ∨ acked + W ≥ k`); the exact reference composition, bit for bit.
+//! - **realtime**: the target is the newest tick any live input brought; it is composed once
+//!   every live input has it or the input deadline after the first arrival passed; a late
+//!   input's newest jet is extrapolated to t_target (`STALE_INPUT`), a dead one is its ghost.
+//!   A primary leader whose plan is a deadline late holds α (`x ← Φ x + Γ u_last`, s from
+//!   the trajectory) at one tick per period until a plan arrives.
+//! - **replay** (issue 14.4): the recorded [`Event`]s decide instead of the wall clock — each
+//!   tick is composed from exactly the samples the realtime run used (waiting until they have
+//!   arrived), each notice is applied before the tick it was applied before — through the same
+//!   composition code as realtime, so the floating-point operations are the same.
+//!
+//! Notices: `AGENT_DEAD`/`AGENT_ALIVE` update the dead set; `reweight`/`hold` mark the leader
+//! as a ghost source and glide into the new row ([`compose_row`]); `bypass` recomposes the
+//! dead leader from its nearest live ancestors ([`BypassPlan`]) and asks for the new sources'
+//! subscriptions (from tick `next` on) and to close the unneeded ones.
+
+use super::agent::{compose_row, hold_plan, Composer};
+use super::choice::{Choice, Event, Lag, PLAN_INPUT};
+use super::feed::Feed;
+use crate::fault::{Seen, SourceState};
+use crate::ipc::NodeError;
+use crate::spec::{Clock, RunSpec, Topology};
+use mlcd_common::faults::{safe_reweight, BypassPlan, FaultPolicy};
+use mlcd_common::formation::Formation;
+use mlcd_common::jet::{Jet1, Jet3};
+use mlcd_common::planner::Prefilter;
+use mlcd_common::scenario::Scenario;
+use mlcd_common::trajectory::Trajectory;
+use mlcd_common::wire::{control, flags, JetMsg, PlanMsg};
+use std::collections::VecDeque;
+use std::time::Duration;
+
+/// Lockstep wait bound while some source is dead (an orphan paced by acks also polls them at
+/// this rate); replay's wait bound always.
+pub const DEGRADED_WAIT: Duration = Duration::from_millis(5);
+
+/// Duration of the reweight glide in prefilter time constants: `T_b = 5/ω`.
+pub const REWEIGHT_GLIDE_BANDWIDTHS: f64 = 5.0;
+
+/// How an agent step runs: its clock and the run's numbers.
+#[derive(Debug, Clone)]
+pub struct AgentParams {
+    /// lockstep (or replay, which runs under the lockstep clock).
+    pub lockstep: bool,
+    /// The fault policy.
+    pub policy: FaultPolicy,
+    /// Ticks of the run.
+    pub ticks: u64,
+    /// Lockstep window (orphan pacing).
+    pub window: u64,
+    /// Planner period (ns).
+    pub period_ns: u64,
+    /// Realtime input deadline (ns).
+    pub deadline_ns: u64,
+    /// A restarted agent rejoining a run in progress.
+    pub rejoin: bool,
+}
+
+impl AgentParams {
+    /// The parameters of `spec`'s run.
+    pub fn of(spec: &RunSpec, rejoin: bool) -> Self {
+        Self {
+            lockstep: spec.clock == Clock::Lockstep,
+            policy: spec.policy,
+            ticks: spec.ticks,
+            window: spec.window,
+            period_ns: spec.period_ns(),
+            deadline_ns: spec.deadline_ns(),
+            rejoin,
+        }
+    }
+}
+
+/// What the shell must do after notices: ports to open or close, wake-ups to rewire.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Request {
+    /// Subscribe to dense agent `d`'s jets.
+    OpenLeader(usize),
+    /// Drop the subscription to dense agent `d`.
+    CloseLeader(usize),
+    /// Subscribe to the plan.
+    OpenPlan,
+    /// Drop the plan subscription.
+    ClosePlan,
+    /// Subscribe to the broker's acks (a lockstep orphan).
+    OpenAcks,
+    /// Rebuild the wake-up wiring for [`AgentStep::dead`].
+    Rewire,
+}
+
+/// A jet to publish: the message (the shell stamps `publish_ns`), the tick the agent was at
+/// before it (the barrier's range start) and its decision.
+#[derive(Debug, Clone)]
+pub struct Emit {
+    /// The agent's next tick before this publication.
+    pub from: u64,
+    /// The message.
+    pub msg: JetMsg,
+    /// Held α (a primary leader).
+    pub hold: bool,
+    lags: (usize, usize),
+}
+
+/// The publications of one [`AgentStep::advance`] (reused: the hot path allocates nothing).
+#[derive(Debug, Default)]
+pub struct Emitted {
+    /// In publication order.
+    pub emits: Vec<Emit>,
+    lags: Vec<Lag>,
+}
+
+impl Emitted {
+    /// Forgets the last call's publications.
+    pub fn clear(&mut self) {
+        self.emits.clear();
+        self.lags.clear();
+    }
+    /// The inputs of `e` that did not use the sample of its tick.
+    pub fn lags(&self, e: &Emit) -> &[Lag] {
+        &self.lags[e.lags.0..e.lags.1]
+    }
+    /// `e`'s decision as a value.
+    pub fn choice(&self, e: &Emit) -> Choice {
+        Choice { tick: e.msg.tick, hold: e.hold, lags: self.lags(e).to_vec() }
+    }
+    fn lag(&mut self, input: usize, tick: u64, sample: u64) {
+        if sample != tick {
+            let input = if input == usize::MAX { PLAN_INPUT } else { input as u16 };
+            self.lags.push(Lag { input, lag: (tick as i64 - sample as i64) as i32 });
+        }
+    }
+    fn push(&mut self, from: u64, h: Header, flags: u32, jet: &Jet3, hold: bool, lag0: usize) {
+        let msg = JetMsg { tick: h.tick, t: h.t, origin_ns: h.origin_ns, publish_ns: 0, sender: 0, flags, jet: jet.d };
+        self.emits.push(Emit { from, msg, hold, lags: (lag0, self.lags.len()) });
+    }
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Header {
+    tick: u64,
+    t: f64,
+    origin_ns: u64,
+}
+
+fn plan_header(m: &PlanMsg) -> Header {
+    Header { tick: m.tick, t: m.t, origin_ns: m.origin_ns }
+}
+
+/// One leader input (or, with `bypass`, one source) and its fault state.
+#[derive(Debug, Clone)]
+struct Lead {
+    feed: Feed<JetMsg>,
+    dense: usize,
+    state: SourceState,
+}
+
+/// Every decision of an agent node (module docs).
+pub struct AgentStep {
+    f: Formation,
+    i: usize,
+    me: String,
+    p: AgentParams,
+    period_s: f64,
+    omega: f64,
+    blend_s: f64,
+    hold_filter: Prefilter,
+    traj: Trajectory,
+    primary: bool,
+    bypass: bool,
+    plan: Option<Feed<PlanMsg>>,
+    leads: Vec<Lead>,
+    dead: Vec<bool>,
+    bp: BypassPlan,
+    bscratch: Vec<Jet3>,
+    comp: Composer,
+    next: u64,
+    first_seen_ns: Option<u64>,
+    planner_dead: bool,
+    holding: Option<PlanMsg>,
+    acks: bool,
+    acked: Option<u64>,
+    rw: Option<Vec<f64>>,
+    blend_from: Option<u64>,
+    glide_from: Option<Vec<f64>>,
+    orphan: bool,
+    jets: Vec<Jet3>,
+    live: Vec<bool>,
+    picked: Vec<JetMsg>,
+    /// Replay: the recorded decisions still to make.
+    script: Option<VecDeque<Event>>,
+    /// Fault notices acted upon (the node's profile).
+    pub seen: Seen,
+    /// Ticks published.
+    pub published: u64,
+    /// Ticks published with a late input or a held plan.
+    pub stale: u64,
+}
+
+impl AgentStep {
+    /// The step of dense agent `i` of `f` (named `me` in messages). Subscribe to
+    /// [`AgentStep::sources`] before the first [`AgentStep::advance`].
+    pub fn new(sc: &Scenario, f: Formation, i: usize, me: String, p: AgentParams) -> Self {
+        let period_s = 1.0 / sc.planner.rate_hz;
+        let omega = sc.planner.smoothing_bandwidth;
+        let primary = f.alpha_index[i].is_some();
+        let dead = vec![false; f.len()];
+        let keep = p.lockstep;
+        let plan = primary.then(|| {
+            let mut feed = Feed::new("planner".into(), keep);
+            feed.lenient = p.rejoin;
+            feed
+        });
+        let leads = f.rows[i]
+            .leaders
+            .iter()
+            .map(|&j| {
+                let mut feed = Feed::new(format!("agent {}", f.ids[j]), keep);
+                feed.lenient = p.rejoin;
+                Lead { feed, dense: j, state: SourceState::default() }
+            })
+            .collect::<Vec<_>>();
+        let n = leads.len();
+        let bp = BypassPlan::new(&f, i, &dead);
+        let orphan = !primary && Topology::for_policy(&f, &dead, p.policy).wakers[i].is_empty();
+        Self {
+            comp: Composer::new(&f, i),
+            bscratch: vec![Jet3::default(); f.len()],
+            bypass: p.policy == FaultPolicy::Bypass,
+            blend_s: REWEIGHT_GLIDE_BANDWIDTHS / omega,
+            hold_filter: Prefilter::new(omega, period_s),
+            traj: sc.trajectory.clone(),
+            i,
+            me,
+            p,
+            period_s,
+            omega,
+            primary,
+            plan,
+            leads,
+            dead,
+            bp,
+            next: 0,
+            first_seen_ns: None,
+            planner_dead: false,
+            holding: None,
+            acks: false,
+            acked: None,
+            rw: None,
+            blend_from: None,
+            glide_from: None,
+            orphan,
+            jets: Vec::with_capacity(n),
+            live: Vec::with_capacity(n),
+            picked: Vec::with_capacity(n),
+            script: None,
+            seen: Seen::default(),
+            published: 0,
+            stale: 0,
+            f,
+        }
+    }
+
+    /// Replay: make exactly these recorded decisions (in order) instead of the clock's.
+    /// Every input then keeps its messages until the recorded sample is taken.
+    pub fn replay(&mut self, events: Vec<Event>) {
+        for l in &mut self.leads {
+            l.feed.keep = true;
+        }
+        if let Some(p) = &mut self.plan {
+            p.keep = true;
+        }
+        self.script = Some(events.into());
+    }
+
+    /// The subscriptions the step reads now: dense leaders (sources) and whether the plan.
+    pub fn sources(&self) -> (Vec<usize>, bool) {
+        (self.leads.iter().map(|l| l.dense).collect(), self.plan.is_some())
+    }
+
+    /// The dead set the wake-up wiring is built for.
+    pub fn dead(&self) -> &[bool] {
+        &self.dead
+    }
+
+    /// The next tick to publish.
+    pub fn next(&self) -> u64 {
+        self.next
+    }
+
+    /// Whether the step is done with the run's ticks (replay: with its record).
+    pub fn done(&self) -> bool {
+        self.next >= self.p.ticks || self.script.as_ref().is_some_and(|s| s.is_empty())
+    }
+
+    /// Inputs skipped over (realtime).
+    pub fn skipped(&self) -> u64 {
+        if self.primary {
+            self.plan.as_ref().map_or(0, |p| p.skipped)
+        } else {
+            self.leads.iter().map(|l| l.feed.skipped).sum()
+        }
+    }
+
+    /// A jet from dense agent `d` arrived.
+    pub fn push_jet(&mut self, d: usize, m: JetMsg) -> Result<(), NodeError> {
+        let strict = self.p.lockstep && self.script.is_none();
+        match self.leads.iter_mut().find(|l| l.dense == d) {
+            Some(l) => l.feed.push(&self.me, m, strict),
+            None => Ok(()),
+        }
+    }
+
+    /// A plan message arrived.
+    pub fn push_plan(&mut self, m: PlanMsg) -> Result<(), NodeError> {
+        let strict = self.p.lockstep && self.script.is_none();
+        match self.plan.as_mut() {
+            Some(p) => p.push(&self.me, m, strict),
+            None => Ok(()),
+        }
+    }
+
+    /// The broker recorded tick `tick` (a lockstep orphan's pacing).
+    pub fn push_ack(&mut self, tick: u64) {
+        self.acked = Some(tick);
+    }
+
+    /// How long the shell may wait for its next wake-up (`None`: until woken). Degraded
+    /// lockstep (a source is dead): a few ms, so a wake-up lost while the wiring changes
+    /// costs milliseconds, never a stall; realtime hold: one period; replay: a few ms.
+    pub fn timeout(&self) -> Option<Duration> {
+        if self.script.is_some() {
+            Some(DEGRADED_WAIT)
+        } else if self.holding.is_some() {
+            Some(Duration::from_nanos(self.p.period_ns))
+        } else if self.p.lockstep && self.dead.iter().any(|&d| d) {
+            Some(DEGRADED_WAIT)
+        } else {
+            None
+        }
+    }
+
+    /// Fault notices `(kind, target)` from the broker, in arrival order. Returns what the
+    /// shell must open, close or rewire (in that order). Replay ignores the broker's notices:
+    /// it applies the recorded ones where they were applied.
+    pub fn on_notices(&mut self, notices: impl IntoIterator<Item = (u32, u32)>) -> Vec<Request> {
+        if self.script.is_some() {
+            return Vec::new();
+        }
+        self.apply_notices(notices)
+    }
+
+    fn apply_notices(&mut self, notices: impl IntoIterator<Item = (u32, u32)>) -> Vec<Request> {
+        let (f, i, next) = (&self.f, self.i, self.next);
+        let mut rewire = false;
+        for (kind, target) in notices {
+            match kind {
+                control::PLANNER_DEAD if self.primary => {
+                    self.planner_dead = true;
+                    self.seen.push(None, next, "control");
+                }
+                control::AGENT_DEAD | control::AGENT_ALIVE => {
+                    let Some(&d) = f.index.get(&target) else { continue };
+                    if d == i {
+                        continue;
+                    }
+                    let now_dead = kind == control::AGENT_DEAD;
+                    if self.dead[d] != now_dead {
+                        self.dead[d] = now_dead;
+                        rewire = true;
+                    }
+                    if self.bypass {
+                        // Acted upon when it was one of this agent's sources.
+                        if now_dead && self.bp.sources.contains(&d) {
+                            self.seen.push(Some(target), next, "control");
+                        }
+                    } else if let Some(l) = self.leads.iter_mut().find(|l| l.dense == d) {
+                        l.feed.lenient = true;
+                        if now_dead && !l.state.dead {
+                            l.state.dead = true;
+                            self.seen.push(Some(target), next, "control");
+                        } else if !now_dead && l.state.dead {
+                            l.state.dead = false;
+                            l.state.rejoining = true;
+                        }
+                    }
+                }
+                _ => {}
+            }
+        }
+        let mut req = Vec::new();
+        if !rewire {
+            return req;
+        }
+        let keep = self.p.lockstep || self.script.is_some();
+        if self.bypass {
+            // The new sources are read from tick `next` on (in lockstep the broker holds the
+            // clock, so none of them has published it yet); the unneeded ones are closed.
+            let nb = BypassPlan::new(f, i, &self.dead);
+            if nb != self.bp {
+                for l in self.leads.iter().filter(|l| !nb.sources.contains(&l.dense)) {
+                    req.push(Request::CloseLeader(l.dense));
+                }
+                self.leads.retain(|l| nb.sources.contains(&l.dense));
+                for &j in &nb.sources {
+                    if !self.leads.iter().any(|l| l.dense == j) {
+                        let mut feed = Feed::new(format!("agent {}", f.ids[j]), keep);
+                        feed.lenient = true;
+                        feed.skip_to(next);
+                        self.leads.push(Lead { feed, dense: j, state: SourceState::default() });
+                        req.push(Request::OpenLeader(j));
+                    }
+                }
+                if !self.primary && nb.plan && self.plan.is_none() {
+                    let mut feed = Feed::new("planner".into(), keep);
+                    feed.lenient = true;
+                    feed.skip_to(next);
+                    self.plan = Some(feed);
+                    req.push(Request::OpenPlan);
+                } else if !self.primary && !nb.plan && self.plan.is_some() {
+                    self.plan = None;
+                    req.push(Request::ClosePlan);
+                }
+                self.bp = nb;
+            }
+        } else {
+            let new_rw = if self.p.policy == FaultPolicy::Reweight { safe_reweight(f, i, &self.dead) } else { None };
+            if new_rw != self.rw {
+                // Glide from the row flown so far (held or reweighted) into the new one: a
+                // second death in the same row never steps p_des (issue 9).
+                self.glide_from = self.rw.clone();
+                self.blend_from = Some(next);
+            }
+            self.rw = new_rw;
+            self.orphan = !self.primary && Topology::for_policy(f, &self.dead, self.p.policy).wakers[i].is_empty();
+            if self.orphan && self.p.lockstep && !self.acks {
+                // lockstep: pace by the broker's acks, as the planner does (window rule).
+                // Acks already sent are gone; what this agent published is at most a window
+                // ahead of the record, so count its last tick as recorded.
+                self.acks = true;
+                self.acked = next.checked_sub(1);
+                req.push(Request::OpenAcks);
+            }
+            if self.orphan && !self.p.lockstep && self.plan.is_none() {
+                // No live leader left to pace this agent: follow the planner's ticks.
+                let mut feed = Feed::new("planner".into(), keep);
+                feed.lenient = true;
+                self.plan = Some(feed);
+                req.push(Request::OpenPlan);
+            }
+        }
+        req.push(Request::Rewire);
+        req
+    }
+
+    /// Every tick that may be published now (`now_ns`: `CLOCK_MONOTONIC`, realtime), into
+    /// `out` with its decision; replay: every recorded decision whose samples are in, and the
+    /// recorded notices in between (their requests in `req`).
+    pub fn advance(&mut self, now_ns: u64, out: &mut Emitted, req: &mut Vec<Request>) -> Result<(), NodeError> {
+        if self.script.is_some() {
+            return self.advance_replay(out, req);
+        }
+        if self.primary {
+            self.primary_tick(now_ns, out);
+            Ok(())
+        } else if self.bypass && self.p.lockstep {
+            self.bypass_lockstep(out)
+        } else if self.bypass {
+            if let Some((target, _)) = self.realtime_target(now_ns, true) {
+                self.bypass_compose(target, None, out);
+            }
+            Ok(())
+        } else if self.p.lockstep {
+            self.led_lockstep(out)
+        } else {
+            if let Some((target, _)) = self.realtime_target(now_ns, false) {
+                self.led_compose(target, None, out);
+            }
+            Ok(())
+        }
+    }
+
+    fn advance_replay(&mut self, out: &mut Emitted, req: &mut Vec<Request>) -> Result<(), NodeError> {
+        loop {
+            let Some(script) = self.script.as_mut() else { return Ok(()) };
+            let Some(ev) = script.front() else { return Ok(()) };
+            match ev.clone() {
+                Event::Notice { kind, target, .. } => {
+                    script.pop_front();
+                    req.extend(self.apply_notices([(kind, target)]));
+                }
+                Event::Tick(c) => {
+                    let done = if self.primary {
+                        self.primary_replay(&c, out)
+                    } else if self.bypass {
+                        self.bypass_compose(c.tick, Some(&c), out)
+                    } else {
+                        self.led_compose(c.tick, Some(&c), out)
+                    };
+                    if !done {
+                        return Ok(()); // a recorded sample has not arrived yet
+                    }
+                    if let Some(s) = self.script.as_mut() {
+                        s.pop_front();
+                    }
+                }
+            }
+        }
+    }
+
+    // --- primary leaders (eq. 4) -------------------------------------------------------
+
+    fn primary_tick(&mut self, now_ns: u64, out: &mut Emitted) {
+        let Some(plan) = self.plan.as_mut() else { return };
+        if self.p.lockstep {
+            while let Some(m) = plan.queue.pop_front() {
+                if m.tick < self.next {
+                    continue; // a restarted planner repeating a tick already flown
+                }
+                let jet = self.comp.from_plan(&self.f, &m);
+                let lag0 = out.lags.len();
+                out.push(self.next, plan_header(&m), 0, &jet, false, lag0);
+                self.next = m.tick + 1;
+                self.published += 1;
+            }
+        } else if let Some(m) = plan.newest.filter(|m| m.tick >= self.next) {
+            self.holding = None;
+            let jet = self.comp.from_plan(&self.f, &m);
+            let lag0 = out.lags.len();
+            out.push(self.next, plan_header(&m), 0, &jet, false, lag0);
+            self.next = m.tick + 1;
+            self.published += 1;
+        } else if let Some(last) = plan.newest {
+            // The plan is late. Past the deadline (or once the planner is announced dead),
+            // hold α: continue the prefilter with the last QP output, one tick per period.
+            let (period, deadline) = (self.p.period_ns, self.p.deadline_ns);
+            let due = last.origin_ns + (self.next - last.tick) * period;
+            let late = now_ns >= due + deadline - period.min(deadline);
+            if (late || self.planner_dead) && self.next < self.p.ticks {
+                if self.holding.is_none() {
+                    let how = if self.planner_dead { "control" } else { "deadline" };
+                    self.seen.push(None, self.next, how);
+                    self.holding = Some(last);
+                }
+                loop {
+                    let Some(h) = self.holding.as_ref() else { break };
+                    let due = last.origin_ns + (h.tick + 1 - last.tick) * period;
+                    if now_ns < due || h.tick + 1 >= self.p.ticks {
+                        break;
+                    }
+                    self.hold_one(last.tick, out);
+                }
+            }
+        }
+    }
+
+    /// Publishes the held plan's next tick (held from the plan of tick `base`).
+    fn hold_one(&mut self, base: u64, out: &mut Emitted) {
+        let Some(h) = self.holding.as_mut() else { return };
+        hold_plan(h, &self.hold_filter, &self.traj, self.period_s);
+        let m = *h;
+        let jet = self.comp.from_plan(&self.f, &m);
+        let lag0 = out.lags.len();
+        out.lag(usize::MAX, m.tick, base);
+        out.push(self.next, plan_header(&m), flags::HOLD, &jet, true, lag0);
+        self.next = m.tick + 1;
+        self.published += 1;
+        self.stale += 1;
+    }
+
+    fn primary_replay(&mut self, c: &Choice, out: &mut Emitted) -> bool {
+        let base = c.sample(PLAN_INPUT);
+        let Some(plan) = self.plan.as_mut() else { return true };
+        if !c.hold {
+            let Some(m) = plan.take_at(base) else { return false };
+            self.holding = None;
+            let jet = self.comp.from_plan(&self.f, &m);
+            let lag0 = out.lags.len();
+            out.push(self.next, plan_header(&m), 0, &jet, false, lag0);
+            self.next = m.tick + 1;
+            self.published += 1;
+            return true;
+        }
+        if self.holding.is_none() {
+            let Some(m) = plan.take_at(base) else { return false };
+            let how = if self.planner_dead { "control" } else { "deadline" };
+            self.seen.push(None, self.next, how);
+            self.holding = Some(m);
+        }
+        while self.holding.as_ref().is_some_and(|h| h.tick + 1 < c.tick) {
+            if let Some(h) = self.holding.as_mut() {
+                hold_plan(h, &self.hold_filter, &self.traj, self.period_s);
+            }
+        }
+        self.hold_one(base, out);
+        true
+    }
+
+    // --- led agents, reweight/hold (eq. 2) ------------------------------------------------
+
+    fn led_lockstep(&mut self, out: &mut Emitted) -> Result<(), NodeError> {
+        if self.p.rejoin && self.published == 0 {
+            // A restarted agent joins at the newest tick all its leaders have in common.
+            if let Some(k) = self
+                .leads
+                .iter()
+                .map(|l| l.feed.front_tick())
+                .collect::<Option<Vec<u64>>>()
+                .and_then(|v| v.into_iter().max())
+            {
+                self.next = self.next.max(k);
+                for l in self.leads.iter_mut() {
+                    l.feed.skip_to(self.next);
+                }
+            }
+        }
+        loop {
+            let next = self.next;
+            for l in self.leads.iter_mut().filter(|l| l.state.ghosting()) {
+                l.feed.skip_to(next);
+            }
+            let ready = self
+                .leads
+                .iter()
+                .all(|l| l.feed.front_tick() == Some(next) || (l.state.ghosting() && l.feed.newest.is_some()));
+            // An orphan (no live leader) is paced like the planner: by the broker's acks.
+            let w = self.p.window;
+            let paced = !self.orphan || next < w || self.acked.is_some_and(|a| a + w >= next);
+            if !ready || !paced || next >= self.p.ticks {
+                break;
+            }
+            let mut h: Option<Header> = None;
+            self.jets.clear();
+            self.live.clear();
+            for l in self.leads.iter_mut() {
+                if l.feed.front_tick() == Some(next) {
+                    let Some(m) = l.feed.queue.pop_front() else { unreachable!("front checked") };
+                    l.state.got_real();
+                    h.get_or_insert(Header { tick: next, t: m.t, origin_ns: m.origin_ns });
+                    self.jets.push(m.jet3());
+                    self.live.push(true);
+                } else {
+                    let g = l.state.ghost(l.feed.newest.as_ref(), next, self.omega, self.period_s);
+                    self.jets.push(g.unwrap_or_default());
+                    self.live.push(false);
+                }
+            }
+            let h = h.unwrap_or(Header { tick: next, t: next as f64 * self.period_s, origin_ns: 0 });
+            let glide = self.blend_from.map(|k0| (next.saturating_sub(k0) as f64 * self.period_s, self.blend_s));
+            let (jet, flag) = compose_row(
+                &mut self.comp,
+                &self.f,
+                self.rw.as_deref(),
+                self.glide_from.as_deref(),
+                glide,
+                &self.jets,
+                &self.live,
+            );
+            let lag0 = out.lags.len();
+            out.push(next, h, flag, &jet, false, lag0);
+            self.next += 1;
+            self.published += 1;
+        }
+        // A live leader ahead of another means a sample went missing somewhere.
+        let next = self.next;
+        if let Some(l) = self
+            .leads
+            .iter()
+            .find(|l| !l.state.ghosting() && !l.feed.lenient && l.feed.front_tick().is_some_and(|k| k < next))
+        {
+            return Err(NodeError::SampleLost {
+                node: self.me.clone(),
+                from: l.feed.from.clone(),
+                expected: next,
+                got: l.feed.front_tick().unwrap_or(0),
+            });
+        }
+        Ok(())
+    }
+
+    /// Realtime: the newest tick any input brought, once every input has it or the input
+    /// deadline after the first arrival passed. `(target, complete)`.
+    fn realtime_target(&mut self, now_ns: u64, bypass: bool) -> Option<(u64, bool)> {
+        let next = self.next;
+        let orphan = self.orphan;
+        let plan_newest = self.plan.as_ref().and_then(|p| p.newest);
+        let target = if bypass {
+            self.leads.iter().filter_map(|l| l.feed.newest.map(|m| m.tick)).chain(plan_newest.map(|m| m.tick)).max()
+        } else {
+            self.leads
+                .iter()
+                .filter(|l| !l.state.ghosting() || l.feed.newest.is_some_and(|m| m.tick >= next))
+                .filter_map(|l| l.feed.newest.map(|m| m.tick))
+                .chain(plan_newest.filter(|_| orphan).map(|m| m.tick))
+                .max()
+        };
+        let target = target.filter(|&k| k >= next && k < self.p.ticks)?;
+        let seen_ns = *self.first_seen_ns.get_or_insert(now_ns);
+        let (complete, all_present) = if bypass {
+            (
+                self.leads.iter().all(|l| l.feed.newest.is_some_and(|m| m.tick >= target))
+                    && self.plan.as_ref().is_none_or(|p| p.newest.is_some_and(|m| m.tick >= target)),
+                self.leads.iter().all(|l| l.feed.newest.is_some())
+                    && self.plan.as_ref().is_none_or(|p| p.newest.is_some()),
+            )
+        } else {
+            (
+                self.leads.iter().all(|l| l.state.ghosting() || l.feed.newest.is_some_and(|m| m.tick >= target)),
+                self.leads.iter().all(|l| l.feed.newest.is_some()),
+            )
+        };
+        (all_present && (complete || now_ns.saturating_sub(seen_ns) >= self.p.deadline_ns)).then_some((target, complete))
+    }
+
+    /// The sample of lead `l` a tick uses: realtime its newest; replay the recorded one
+    /// (`None`: not arrived yet).
+    fn sample(l: &mut Lead, c: Option<&Choice>) -> Option<JetMsg> {
+        match c {
+            None => l.feed.newest,
+            Some(c) => l.feed.take_at(c.sample(l.dense as u16)),
+        }
+    }
+
+    /// Composes tick `target` of a led agent from its leaders' samples (realtime: the
+    /// newest; replay: the recorded `c`). Returns false (replay) while a sample is missing.
+    fn led_compose(&mut self, target: u64, c: Option<&Choice>, out: &mut Emitted) -> bool {
+        let mut slots = std::mem::take(&mut self.picked);
+        slots.clear();
+        for l in self.leads.iter_mut() {
+            match Self::sample(l, c) {
+                Some(m) => slots.push(m),
+                None => {
+                    self.picked = slots;
+                    return false;
+                }
+            }
+        }
+        let mut flag = 0;
+        self.jets.clear();
+        self.live.clear();
+        let mut h: Option<Header> = None;
+        let lag0 = out.lags.len();
+        for (l, m) in self.leads.iter_mut().zip(slots.iter()) {
+            out.lag(l.dense, target, m.tick);
+            if m.tick >= target && (!l.state.ghosting() || m.tick == target) {
+                l.state.got_real();
+                h.get_or_insert(Header { tick: target, t: m.t, origin_ns: m.origin_ns });
+                self.jets.push(m.jet3());
+                self.live.push(true);
+            } else if l.state.ghosting() {
+                self.jets.push(l.state.ghost(Some(m), target, self.omega, self.period_s).unwrap_or_default());
+                self.live.push(false);
+            } else {
+                flag = flags::STALE_INPUT;
+                self.jets.push(m.jet3().taylor(target as f64 * self.period_s - m.t));
+                self.live.push(true);
+            }
+        }
+        if flag != 0 {
+            self.stale += 1;
+        }
+        let h = h.unwrap_or(Header { tick: target, t: target as f64 * self.period_s, origin_ns: 0 });
+        let glide = self.blend_from.map(|k0| (target.saturating_sub(k0) as f64 * self.period_s, self.blend_s));
+        let (jet, f2) = compose_row(
+            &mut self.comp,
+            &self.f,
+            self.rw.as_deref(),
+            self.glide_from.as_deref(),
+            glide,
+            &self.jets,
+            &self.live,
+        );
+        out.push(self.next, h, flag | f2, &jet, false, lag0);
+        self.next = target + 1;
+        self.first_seen_ns = None;
+        self.published += 1;
+        self.picked = slots;
+        true
+    }
+
+    // --- bypass (issue 9.1) ---------------------------------------------------------------
+
+    /// Lockstep: every tick whose inputs (every source's jet and, if needed, the plan) are in,
+    /// composed exactly.
+    fn bypass_lockstep(&mut self, out: &mut Emitted) -> Result<(), NodeError> {
+        while self.next < self.p.ticks {
+            let k = self.next;
+            for l in self.leads.iter_mut().filter(|l| l.feed.lenient) {
+                l.feed.skip_to(k);
+            }
+            if let Some(p) = self.plan.as_mut() {
+                p.skip_to(k);
+            }
+            let ready = self.leads.iter().all(|l| l.feed.front_tick() == Some(k))
+                && self.plan.as_ref().is_none_or(|p| p.front_tick() == Some(k));
+            if !ready {
+                // A live source ahead of another means a sample went missing somewhere.
+                if let Some(l) =
+                    self.leads.iter().find(|l| !l.feed.lenient && l.feed.front_tick().is_some_and(|t| t < k))
+                {
+                    return Err(NodeError::SampleLost {
+                        node: self.me.clone(),
+                        from: l.feed.from.clone(),
+                        expected: k,
+                        got: l.feed.front_tick().unwrap_or(0),
+                    });
+                }
+                break;
+            }
+            let mut h: Option<Header> = None;
+            for l in self.leads.iter_mut() {
+                let Some(m) = l.feed.queue.pop_front() else { unreachable!("front checked") };
+                h.get_or_insert(Header { tick: k, t: m.t, origin_ns: m.origin_ns });
+                self.bscratch[l.dense] = m.jet3();
+            }
+            let pm = self.plan.as_mut().and_then(|p| p.queue.pop_front());
+            if let Some(m) = &pm {
+                h.get_or_insert(plan_header(m));
+            }
+            let s = pm.map(|m| m.s()).unwrap_or_default();
+            let alpha: &[Jet1] = pm.as_ref().map(|m| m.alpha()).unwrap_or(&[]);
+            let jet = self.bp.compose(&self.f, alpha, &s, &mut self.bscratch);
+            let h = h.unwrap_or(Header { tick: k, t: k as f64 * self.period_s, origin_ns: 0 });
+            let lag0 = out.lags.len();
+            out.push(k, h, 0, &jet, false, lag0);
+            self.next = k + 1;
+            self.published += 1;
+        }
+        Ok(())
+    }
+
+    /// Realtime (and replay): tick `target` from each source's sample (newest, or recorded),
+    /// late ones extrapolated to t_target. Returns false (replay) while a sample is missing.
+    fn bypass_compose(&mut self, target: u64, c: Option<&Choice>, out: &mut Emitted) -> bool {
+        let t = target as f64 * self.period_s;
+        // Replay: every recorded sample must be in before anything is composed.
+        if let Some(c) = c {
+            let jets_in = self.leads.iter_mut().all(|l| l.feed.take_at(c.sample(l.dense as u16)).is_some());
+            let plan_in = self.plan.as_mut().is_none_or(|p| p.take_at(c.sample(PLAN_INPUT)).is_some());
+            if !(jets_in && plan_in) {
+                return false;
+            }
+        }
+        let pick_jet = |f: &Feed<JetMsg>, d: usize| match c {
+            None => f.newest,
+            Some(c) => f.queue.front().copied().filter(|m| m.tick == c.sample(d as u16)),
+        };
+        let mut stale = false;
+        let mut h: Option<Header> = None;
+        let lag0 = out.lags.len();
+        for l in self.leads.iter() {
+            let Some(m) = pick_jet(&l.feed, l.dense) else { unreachable!("all present") };
+            out.lag(l.dense, target, m.tick);
+            if m.tick == target {
+                h.get_or_insert(Header { tick: target, t: m.t, origin_ns: m.origin_ns });
+                self.bscratch[l.dense] = m.jet3();
+            } else {
+                stale = true;
+                self.bscratch[l.dense] = m.jet3().taylor(t - m.t);
+            }
+        }
+        let pm = match (c, self.plan.as_ref()) {
+            (_, None) => None,
+            (None, Some(p)) => p.newest,
+            (Some(c), Some(p)) => p.queue.front().copied().filter(|m| m.tick == c.sample(PLAN_INPUT)),
+        };
+        if let Some(m) = &pm {
+            out.lag(usize::MAX, target, m.tick);
+        }
+        let (alpha, s) = match pm {
+            Some(m) if m.tick == target => (m.alpha().to_vec(), m.s()),
+            Some(m) => {
+                stale = true;
+                let dt = t - m.t;
+                (m.alpha().iter().map(|a| mlcd_common::jet::taylor1(a, dt)).collect(), m.s().taylor(dt))
+            }
+            None => (Vec::new(), Jet3::default()),
+        };
+        if let Some(m) = pm.filter(|m| m.tick == target) {
+            h.get_or_insert(plan_header(&m));
+        }
+        let jet = self.bp.compose(&self.f, &alpha, &s, &mut self.bscratch);
+        let h = h.unwrap_or(Header { tick: target, t, origin_ns: 0 });
+        out.push(self.next, h, if stale { flags::STALE_INPUT } else { 0 }, &jet, false, lag0);
+        self.next = target + 1;
+        self.first_seen_ns = None;
+        self.published += 1;
+        self.stale += u64::from(stale);
+        true
+    }
+}
