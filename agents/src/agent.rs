@@ -209,7 +209,7 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
             let notices = std::mem::take(&mut ctl.notices);
             if let Some(l) = log.as_mut() {
                 for n in &notices {
-                    l.notice(step.next(), n.kind, n.target);
+                    l.notice(step.next(), n.kind, n.target, None);
                 }
             }
             let req = step.on_notices(notices.iter().map(|n| (n.kind, n.target)));

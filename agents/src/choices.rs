@@ -91,8 +91,8 @@ impl ChoiceLog {
     }
 
     /// Records that a notice was applied before tick `at`.
-    pub fn notice(&mut self, at: u64, kind: u32, target: u32) {
-        let (head, body) = choice::encode_notice(at, kind, target);
+    pub fn notice(&mut self, at: u64, kind: u32, target: u32, sample: Option<u64>) {
+        let (head, body) = choice::encode_notice(at, kind, target, sample);
         self.put(&head, &body);
     }
 }
@@ -156,7 +156,7 @@ mod tests {
         {
             let mut a = ChoiceLog::create(&out, "agent-3", 10, 2, 4).expect("create");
             a.tick(0, false, &[]);
-            a.notice(1, 3, 9);
+            a.notice(1, 3, 9, None);
             a.tick(1, true, &[Lag { input: PLAN_INPUT, lag: 1 }]);
             // Killed here: the mapping is not unmapped, the file not cut.
             std::mem::forget(a);

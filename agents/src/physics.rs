@@ -10,6 +10,7 @@ use crate::fault::{Seen, SourceState};
 use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec};
 pub use crate::step::physics::{Wreck, REJOIN_SPEED};
+use crate::step::choice::{Event, Lag};
 use iceoryx2::prelude::*;
 use mlcd_common::engine::World;
 use mlcd_common::faults::{Failsafe, FailsafeMode, FaultPolicy};
@@ -65,6 +66,16 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let _g2 = ws.attach_notification(&ctl_listener).map_err(ipc::ipc_err(&me, "attach the control listener"))?;
     let _g3 = ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?;
     ipc::announce_ready(&node)?;
+    // Realtime: record every decision; replay: make the recorded ones (issue 14.4).
+    let (mut log, script) = crate::choices::setup(spec, &me, n)?;
+    let mut script: Option<std::collections::VecDeque<Event>> = script.map(Into::into);
+    if script.is_some() {
+        // Realtime streams have gaps: keep every message until its recorded use.
+        for b in inputs.iter_mut() {
+            b.lenient = true;
+        }
+    }
+    let mut lags: Vec<Lag> = Vec::new();
 
     let mut world: Option<World> = None;
     let mut desired = vec![Jet3::default(); n];
@@ -76,7 +87,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let mut first_seen_ns: Option<u64> = None;
     let end = loop {
         let degraded = lockstep && states.iter().any(|s| s.ghosting());
-        let timeout = if degraded { Some(crate::agent::DEGRADED_WAIT) } else { None };
+        let timeout = if degraded || script.is_some() { Some(crate::agent::DEGRADED_WAIT) } else { None };
         let (woke, control) = ipc::wait_watching(&node, &ws, spec.poll, timeout, stop, &mut prof, |id| {
             id.has_event_from(&_g2) || id.has_event_from(&_g3)
         })?;
@@ -95,24 +106,16 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         }
         let noticed = !ctl.notices.is_empty();
         for notice in std::mem::take(&mut ctl.notices) {
-            let Some(&d) = f.index.get(&notice.target) else { continue };
-            match notice.kind {
-                control::AGENT_DEAD if !states[d].dead => {
-                    states[d].dead = true;
-                    inputs[d].lenient = true;
-                    seen.push(Some(notice.target), next, "control");
-                    if land {
-                        // From the tick the notice names on (lockstep: `next`), descend.
-                        wreck.land(d, next, inputs[d].newest.map(|m| m.jet3().pos()[2]));
-                    }
-                }
-                control::AGENT_ALIVE if states[d].dead => {
-                    states[d].dead = false;
-                    states[d].rejoining = true;
-                    wreck.clear(d);
-                }
-                _ => {}
+            if script.is_some() {
+                continue; // replay: the recorded notices apply where they applied
             }
+            let d = f.index.get(&notice.target).copied();
+            let sample = d.and_then(|d| inputs[d].newest.map(|m| m.tick));
+            if let Some(l) = log.as_mut() {
+                l.notice(next, notice.kind, notice.target, sample);
+            }
+            let z = d.and_then(|d| inputs[d].newest.map(|m| m.jet3().pos()[2]));
+            apply_notice(&f, (notice.kind, notice.target, z), next, land, &mut states, &mut inputs, &mut wreck, &mut seen);
         }
         if noticed {
             ctl.confirm(&me)?;
@@ -127,7 +130,39 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
             }
             let mut stale = 0u32;
             let (origin_ns, t_k);
-            if lockstep {
+            // Replay: the recorded notices due now, then the samples the tick used.
+            let mut chosen: Option<Vec<Option<JetMsg>>> = None;
+            if let Some(sc) = script.as_mut() {
+                match sc.front().cloned() {
+                    None => break,
+                    Some(Event::Notice { kind, target, sample, .. }) => {
+                        let d = f.index.get(&target).copied();
+                        let z = match (d, sample) {
+                            (Some(d), Some(k)) => match take_at(&mut inputs[d], k) {
+                                Some(m) => Some(m.jet3().pos()[2]),
+                                None => break, // not arrived yet
+                            },
+                            _ => None,
+                        };
+                        apply_notice(&f, (kind, target, z), next, land, &mut states, &mut inputs, &mut wreck, &mut seen);
+                        sc.pop_front();
+                        continue;
+                    }
+                    Some(Event::Tick(c)) => {
+                        if c.tick != next {
+                            return Err(setup(format!("replay: the record steps tick {} where {next} is due", c.tick)));
+                        }
+                        let picked: Vec<Option<JetMsg>> =
+                            inputs.iter_mut().enumerate().map(|(i, b)| take_at(b, c.sample(i as u16))).collect();
+                        if picked.iter().any(Option::is_none) {
+                            break; // a recorded sample has not arrived yet
+                        }
+                        sc.pop_front();
+                        chosen = Some(picked);
+                    }
+                }
+            }
+            if lockstep && chosen.is_none() {
                 for (b, st) in inputs.iter_mut().zip(&states) {
                     if st.ghosting() {
                         b.skip_to(next);
@@ -176,8 +211,10 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                 origin_ns = o;
                 t_k = t;
             } else {
-                // realtime: newest data; all of tick `next`, or the deadline passed.
-                let newest: Vec<Option<JetMsg>> = inputs.iter().map(|b| b.newest).collect();
+                // realtime: newest data; all of tick `next`, or the deadline passed (replay:
+                // the recorded samples).
+                let replayed = chosen.is_some();
+                let newest: Vec<Option<JetMsg>> = chosen.unwrap_or_else(|| inputs.iter().map(|b| b.newest).collect());
                 let Some(lead) = newest
                     .iter()
                     .zip(&states)
@@ -194,12 +231,16 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                 let all_present = newest.iter().all(|m| m.is_some());
                 // Vehicles start on the trajectory of tick 0: wait for all of it.
                 let late_ok = next > 0 && all_present && now.saturating_sub(seen) >= spec.deadline_ns();
-                if !(complete || late_ok) {
+                if !(complete || late_ok || replayed) {
                     break;
                 }
                 let t = next as f64 / spec.scenario.planner.rate_hz;
+                lags.clear();
                 for (i, m) in newest.iter().enumerate() {
                     let Some(m) = m else { unreachable!("all present") };
+                    if m.tick != next {
+                        lags.push(Lag { input: i as u16, lag: (next as i64 - m.tick as i64) as i32 });
+                    }
                     if m.tick == next {
                         if states[i].rejoining {
                             wreck.rejoin(i, next, &desired[i]);
@@ -260,6 +301,9 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
             to_broker
                 .notify_with_custom_event_id(EventId::new(events::DATA))
                 .map_err(ipc::ipc_err(&me, "notify the broker"))?;
+            if let Some(l) = log.as_mut() {
+                l.tick(next, false, &lags);
+            }
             prof.ticks += 1;
             prof.stale += u64::from(stale);
             wakeups_this_tick = 0;
@@ -278,7 +322,47 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         prof.extra = serde_json::json!({ "controller_fault_events": events, "controller_fault_count": w.fault_count });
     }
     prof.extra["faults_seen"] = seen.json();
+    prof.extra["choices_overflow"] = log.as_ref().map_or(0, |l| l.overflow).into();
     prof.cpu_ns = ipc::thread_cpu_ns() - cpu0;
     prof.end = end.into();
     Ok(prof)
+}
+
+/// Applies a fault notice `(kind, target, z)` at tick `next`: a dead agent's vehicle flies its
+/// failsafe from its newest jet (at height `z`), a restarted one glides back.
+#[allow(clippy::too_many_arguments)]
+fn apply_notice(
+    f: &Formation,
+    (kind, target, z): (u32, u32, Option<f64>),
+    next: u64,
+    land: bool,
+    states: &mut [SourceState],
+    inputs: &mut [Inbox<JetMsg>],
+    wreck: &mut Wreck,
+    seen: &mut Seen,
+) {
+    let Some(&d) = f.index.get(&target) else { return };
+    match kind {
+        control::AGENT_DEAD if !states[d].dead => {
+            states[d].dead = true;
+            inputs[d].lenient = true;
+            seen.push(Some(target), next, "control");
+            if land {
+                // From the tick the notice names on (lockstep: `next`), descend.
+                wreck.land(d, next, z);
+            }
+        }
+        control::AGENT_ALIVE if states[d].dead => {
+            states[d].dead = false;
+            states[d].rejoining = true;
+            wreck.clear(d);
+        }
+        _ => {}
+    }
+}
+
+/// Replay: the queued message of tick `k`, dropping older ones; `None` until it arrives.
+fn take_at(b: &mut Inbox<JetMsg>, k: u64) -> Option<JetMsg> {
+    b.skip_to(k);
+    b.queue.front().filter(|m| m.tick == k).copied()
 }

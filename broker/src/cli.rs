@@ -40,6 +40,10 @@ pub enum Command {
     /// Re-render every figure of a run directory from its files.
     #[command(display_order = 5)]
     Report(ReportArgs),
+    /// Re-execute a recorded realtime run in lockstep, every node making the choice it made,
+    /// and write the same CSVs byte for byte (issue 14.4).
+    #[command(display_order = 5)]
+    Replay(ReplayArgs),
     /// Benchmarks that print numbers: `mlcd bench sim`, `mlcd bench latency`.
     #[command(display_order = 6, subcommand)]
     Bench(BenchCommand),
@@ -408,6 +412,20 @@ pub struct ReportArgs {
     /// (default: 67 as in the paper, or the run's last agent when there is no 67).
     #[arg(long)]
     pub agent: Option<u32>,
+}
+
+/// `mlcd replay` (issue 14.4).
+#[derive(Debug, Args)]
+pub struct ReplayArgs {
+    /// The directory of a realtime `mlcd run`.
+    #[arg(value_name = "DIR")]
+    pub dir: PathBuf,
+    /// Where the replay writes its run directory.
+    #[arg(long, value_name = "DIR2")]
+    pub out: PathBuf,
+    /// Run the nodes as processes or threads (default: as the original run did).
+    #[arg(long, value_enum)]
+    pub mode: Option<ModeArg>,
 }
 
 /// `--trajectory` of `mlcd generate`.

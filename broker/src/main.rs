@@ -32,6 +32,7 @@ fn main() {
         Command::Sim(a) => command::sim::run(a),
         Command::Report(a) => command::report::run(a),
         Command::Run(a) => command::run::run(a),
+        Command::Replay(a) => command::replay::run(a),
         Command::Bench(crate_bench) => command::bench::run(crate_bench),
         Command::Node(a) => command::node::run(a),
         Command::Sentinel(a) => Ok(mlcd_broker::launch::sentinel::run(&a.run_id, &a.out, &a.mode)),

@@ -899,3 +899,251 @@ impl AgentStep {
         true
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mlcd_common::jet::JET_ORDERS;
+    use mlcd_common::wire::MAX_PRIMARY;
+
+    const PERIOD: u64 = 100_000_000;
+    const DEADLINE: u64 = 50_000_000;
+
+    fn params(lockstep: bool, policy: FaultPolicy) -> AgentParams {
+        AgentParams {
+            lockstep,
+            policy,
+            ticks: 100,
+            window: 2,
+            period_ns: PERIOD,
+            deadline_ns: DEADLINE,
+            rejoin: false,
+        }
+    }
+
+    fn step(id: u32, lockstep: bool, policy: FaultPolicy) -> (AgentStep, Formation) {
+        let (sc, f) = mlcd_common::scenario::load(None).expect("embedded scenario");
+        let i = f.index[&id];
+        (AgentStep::new(&sc, f.clone(), i, format!("agent-{id}"), params(lockstep, policy)), f)
+    }
+
+    fn jet(tick: u64, from: usize) -> JetMsg {
+        let mut d = [[0.0; 3]; JET_ORDERS];
+        d[0] = [from as f64 + 0.01 * tick as f64, 2.0 * from as f64, 5.0];
+        d[1] = [0.1, 0.0, 0.0];
+        JetMsg { tick, t: tick as f64 * 0.1, origin_ns: 7, publish_ns: 0, sender: 0, flags: 0, jet: d }
+    }
+
+    fn plan(tick: u64, origin_ns: u64) -> PlanMsg {
+        let mut alpha = [[0.0; JET_ORDERS]; MAX_PRIMARY];
+        for a in alpha.iter_mut() {
+            a[0] = 1.0;
+        }
+        PlanMsg {
+            tick,
+            t: tick as f64 * 0.1,
+            origin_ns,
+            n_pl: 7,
+            flags: 0,
+            solve_us: 0.0,
+            s: [[0.0, 0.0, 10.0 + tick as f64 * 0.01], [0.0; 3], [0.0; 3], [0.0; 3], [0.0; 3]],
+            alpha,
+            alpha_qp: [1.0; MAX_PRIMARY],
+        }
+    }
+
+    /// A follower with several leaders: 23 in the paper's formation.
+    fn leaders(f: &Formation, id: u32) -> Vec<usize> {
+        f.rows[f.index[&id]].leaders.clone()
+    }
+
+    fn advance(s: &mut AgentStep, now: u64) -> (Emitted, Vec<Request>) {
+        let (mut out, mut req) = (Emitted::default(), Vec::new());
+        s.advance(now, &mut out, &mut req).expect("advance");
+        (out, req)
+    }
+
+    #[test]
+    fn lockstep_composes_a_tick_once_every_leader_brought_it_exactly() {
+        let (mut s, f) = step(23, true, FaultPolicy::Hold);
+        let ls = leaders(&f, 23);
+        assert!(ls.len() >= 2);
+        for &j in &ls[1..] {
+            s.push_jet(j, jet(0, j)).expect("push");
+        }
+        assert!(advance(&mut s, 0).0.emits.is_empty(), "a leader is missing");
+        s.push_jet(ls[0], jet(0, ls[0])).expect("push");
+        let (out, _) = advance(&mut s, 0);
+        assert_eq!(out.emits.len(), 1);
+        let e = &out.emits[0];
+        let mut c = Composer::new(&f, f.index[&23]);
+        let want = c.from_leaders(&f, ls.iter().map(|&j| jet(0, j).jet3()));
+        assert_eq!((e.msg.tick, e.msg.flags, e.msg.jet), (0, 0, want.d), "the reference composition");
+        assert_eq!(out.choice(e), Choice { tick: 0, hold: false, lags: vec![] });
+        // A gap is a lost sample in lockstep.
+        let err = s.push_jet(ls[0], jet(2, ls[0])).expect_err("gap");
+        assert!(err.to_string().contains("expected tick 1"), "{err}");
+    }
+
+    #[test]
+    fn realtime_waits_for_the_deadline_then_extrapolates_the_late_leader() {
+        let (mut s, f) = step(23, false, FaultPolicy::Hold);
+        let ls = leaders(&f, 23);
+        for &j in &ls {
+            s.push_jet(j, jet(0, j)).expect("push");
+        }
+        assert_eq!(advance(&mut s, 1_000).0.emits.len(), 1, "complete: at once");
+        for &j in &ls[1..] {
+            s.push_jet(j, jet(1, j)).expect("push");
+        }
+        let t0 = 2_000_000;
+        assert!(advance(&mut s, t0).0.emits.is_empty(), "within the deadline: wait");
+        assert!(advance(&mut s, t0 + DEADLINE - 1).0.emits.is_empty());
+        let (out, _) = advance(&mut s, t0 + DEADLINE);
+        assert_eq!(out.emits.len(), 1);
+        let e = &out.emits[0];
+        assert_eq!(e.msg.tick, 1);
+        assert_eq!(e.msg.flags, flags::STALE_INPUT);
+        assert_eq!(out.lags(e), &[Lag { input: ls[0] as u16, lag: 1 }], "the late leader's tick-0 sample");
+        let mut c = Composer::new(&f, f.index[&23]);
+        let want = c.from_leaders(
+            &f,
+            ls.iter().map(|&j| if j == ls[0] { jet(0, j).jet3().taylor(0.1 - 0.0) } else { jet(1, j).jet3() }),
+        );
+        assert_eq!(e.msg.jet, want.d, "extrapolated to t_1, then composed");
+        assert_eq!(s.stale, 1);
+        // Newest data wins: a leader that jumps ahead sets the next target.
+        s.push_jet(ls[0], jet(3, ls[0])).expect("push");
+        for &j in &ls[1..] {
+            s.push_jet(j, jet(3, j)).expect("push");
+        }
+        let (out, _) = advance(&mut s, t0 + 2 * DEADLINE);
+        assert_eq!(out.emits.iter().map(|e| e.msg.tick).collect::<Vec<_>>(), [3], "tick 2 skipped");
+    }
+
+    #[test]
+    fn a_primary_leader_holds_alpha_one_tick_per_period_when_the_plan_is_late() {
+        let (sc, f) = mlcd_common::scenario::load(None).expect("embedded scenario");
+        let id = f.ids[f.primary[0]];
+        let (mut s, _) = step(id, false, FaultPolicy::Hold);
+        s.push_plan(plan(0, 1_000)).expect("push");
+        let (out, _) = advance(&mut s, 1_000);
+        assert_eq!(out.emits.len(), 1);
+        assert!(!out.emits[0].hold);
+        assert_eq!(s.timeout(), None);
+        // Tick 1 was due at 1_000 + PERIOD; past its deadline the leader holds.
+        assert!(advance(&mut s, 1_000 + PERIOD - 1).0.emits.is_empty(), "tick 1 is not due yet");
+        let (out, _) = advance(&mut s, 1_000 + 3 * PERIOD + DEADLINE);
+        let ticks: Vec<u64> = out.emits.iter().map(|e| e.msg.tick).collect();
+        assert_eq!(ticks, [1, 2, 3], "one held tick per period due");
+        assert!(out.emits.iter().all(|e| e.hold && e.msg.flags == flags::HOLD));
+        assert_eq!(out.lags(&out.emits[2]), &[Lag { input: PLAN_INPUT, lag: 3 }], "held from the tick-0 plan");
+        assert_eq!(s.timeout(), Some(Duration::from_nanos(PERIOD)), "holding wakes every period");
+        let mut h = plan(0, 1_000);
+        let filter = Prefilter::new(sc.planner.smoothing_bandwidth, 1.0 / sc.planner.rate_hz);
+        for _ in 0..3 {
+            hold_plan(&mut h, &filter, &sc.trajectory, 1.0 / sc.planner.rate_hz);
+        }
+        let want = Composer::new(&f, f.primary[0]).from_plan(&f, &h);
+        assert_eq!(out.emits[2].msg.jet, want.d, "the held plan's jet");
+        // The plan is back: published at once, hold over.
+        s.push_plan(plan(5, 1_000 + 5 * PERIOD)).expect("push");
+        let (out, _) = advance(&mut s, 1_000 + 5 * PERIOD);
+        assert_eq!((out.emits.len(), out.emits[0].msg.tick, out.emits[0].hold), (1, 5, false));
+    }
+
+    #[test]
+    fn a_dead_leaders_notice_makes_it_a_ghost_source_and_asks_for_rewiring() {
+        let (mut s, f) = step(23, true, FaultPolicy::Hold);
+        let ls = leaders(&f, 23);
+        for &j in &ls {
+            s.push_jet(j, jet(0, j)).expect("push");
+        }
+        assert_eq!(advance(&mut s, 0).0.emits.len(), 1);
+        let dead = f.ids[ls[0]];
+        let req = s.on_notices([(control::AGENT_DEAD, dead)]);
+        assert_eq!(req, [Request::Rewire]);
+        assert!(s.dead()[ls[0]]);
+        assert_eq!(s.timeout(), Some(DEGRADED_WAIT), "degraded lockstep wakes every few ms");
+        assert_eq!(s.seen.0.len(), 1);
+        for &j in &ls[1..] {
+            s.push_jet(j, jet(1, j)).expect("push");
+        }
+        let (out, _) = advance(&mut s, 0);
+        assert_eq!(out.emits.len(), 1, "the dead leader is not waited for");
+        assert_eq!(out.emits[0].msg.flags, flags::HOLD);
+        // The same notice again changes nothing.
+        assert!(s.on_notices([(control::AGENT_DEAD, dead)]).is_empty());
+    }
+
+    #[test]
+    fn bypass_asks_to_read_the_dead_leaders_sources_and_to_close_its_subscription() {
+        let (_, f) = mlcd_common::scenario::load(None).expect("embedded scenario");
+        // A follower of an interior leader (a leader that itself has leaders).
+        let (i, j) = (0..f.len())
+            .flat_map(|i| f.rows[i].leaders.iter().map(move |&j| (i, j)))
+            .find(|&(_, j)| !f.rows[j].leaders.is_empty())
+            .expect("an interior leader");
+        let (mut s, _) = step(f.ids[i], true, FaultPolicy::Bypass);
+        let req = s.on_notices([(control::AGENT_DEAD, f.ids[j])]);
+        let mut dead = vec![false; f.len()];
+        dead[j] = true;
+        let nb = BypassPlan::new(&f, i, &dead);
+        assert!(req.contains(&Request::CloseLeader(j)), "{req:?}");
+        for &src in nb.sources.iter().filter(|&&x| !f.rows[i].leaders.contains(&x)) {
+            assert!(req.contains(&Request::OpenLeader(src)), "{req:?} lacks {src}");
+        }
+        assert_eq!(req.last(), Some(&Request::Rewire));
+        let mut got = s.sources().0;
+        got.sort_unstable();
+        assert_eq!(got, nb.sources, "reads the bypass plan's sources");
+    }
+
+    #[test]
+    fn a_replay_makes_the_recorded_choices_bit_for_bit() {
+        // Realtime: tick 0 on time, tick 1 with a late leader, tick 3 after a skip.
+        let (mut rt, f) = step(23, false, FaultPolicy::Hold);
+        let ls = leaders(&f, 23);
+        let mut all = Vec::new();
+        let mut emits = Vec::new();
+        let push = |s: &mut AgentStep, j: usize, k: u64, all: &mut Vec<(usize, JetMsg)>| {
+            s.push_jet(j, jet(k, j)).expect("push");
+            all.push((j, jet(k, j)));
+        };
+        for &j in &ls {
+            push(&mut rt, j, 0, &mut all);
+        }
+        let record = |out: &Emitted, emits: &mut Vec<(JetMsg, Choice)>| {
+            for e in &out.emits {
+                emits.push((e.msg, out.choice(e)));
+            }
+        };
+        record(&advance(&mut rt, 0).0, &mut emits);
+        for &j in &ls[1..] {
+            push(&mut rt, j, 1, &mut all);
+        }
+        record(&advance(&mut rt, DEADLINE).0, &mut emits);
+        record(&advance(&mut rt, 2 * DEADLINE).0, &mut emits);
+        push(&mut rt, ls[0], 1, &mut all);
+        for &j in &ls {
+            push(&mut rt, j, 2, &mut all);
+            push(&mut rt, j, 3, &mut all);
+        }
+        record(&advance(&mut rt, 3 * DEADLINE).0, &mut emits);
+        assert_eq!(emits.iter().map(|e| e.0.tick).collect::<Vec<_>>(), [0, 1, 3]);
+        // Replay (lockstep clock): every message, in any order; the recorded choices decide.
+        let (mut rp, _) = step(23, true, FaultPolicy::Hold);
+        rp.replay(emits.iter().map(|e| Event::Tick(e.1.clone())).collect());
+        let mut replayed = Vec::new();
+        for (j, m) in &all {
+            rp.push_jet(*j, *m).expect("replay accepts gaps");
+            let (out, _) = advance(&mut rp, 0);
+            replayed.extend(out.emits.iter().map(|e| e.msg));
+        }
+        assert_eq!(replayed.len(), 3);
+        for (a, b) in emits.iter().map(|e| e.0).zip(&replayed) {
+            assert_eq!((a.tick, a.t, a.flags, a.jet), (b.tick, b.t, b.flags, b.jet), "tick {}", a.tick);
+        }
+        assert!(rp.done(), "the record is exhausted");
+    }
+}

@@ -41,6 +41,9 @@ pub enum Event {
         kind: u32,
         /// Its target agent.
         target: u32,
+        /// The tick of the target's newest sample when the notice was applied (physics lands
+        /// a dead agent's vehicle from it).
+        sample: Option<u64>,
     },
 }
 
@@ -83,7 +86,7 @@ pub fn tick_len(n: usize) -> usize {
 }
 
 /// Bytes of a notice record.
-pub const NOTICE_LEN: usize = 16;
+pub const NOTICE_LEN: usize = 24;
 
 /// Encodes a tick record: (head, body). The writer stores the body first, the head last.
 pub fn encode_tick(tick: u64, hold: bool, lags: &[Lag], body: &mut Vec<u8>) -> [u8; 8] {
@@ -96,10 +99,11 @@ pub fn encode_tick(tick: u64, hold: bool, lags: &[Lag], body: &mut Vec<u8>) -> [
 }
 
 /// Encodes a notice record: (head, body).
-pub fn encode_notice(at: u64, kind: u32, target: u32) -> ([u8; 8], [u8; 8]) {
-    let mut body = [0u8; 8];
+pub fn encode_notice(at: u64, kind: u32, target: u32, sample: Option<u64>) -> ([u8; 8], [u8; 16]) {
+    let mut body = [0u8; 16];
     body[..4].copy_from_slice(&kind.to_le_bytes());
-    body[4..].copy_from_slice(&target.to_le_bytes());
+    body[4..8].copy_from_slice(&target.to_le_bytes());
+    body[8..12].copy_from_slice(&sample.map_or(0, |k| k as u32 + 1).to_le_bytes());
     (head(at, KIND_NOTICE, 0, 0), body)
 }
 
@@ -146,7 +150,8 @@ pub fn decode(bytes: &[u8]) -> Result<Vec<Event>, String> {
                 if at + NOTICE_LEN > bytes.len() {
                     return Err(format!("record at byte {at} is cut short"));
                 }
-                out.push(Event::Notice { at: tick, kind: u32_at(bytes, at + 8), target: u32_at(bytes, at + 12) });
+                let sample = u32_at(bytes, at + 16).checked_sub(1).map(u64::from);
+                out.push(Event::Notice { at: tick, kind: u32_at(bytes, at + 8), target: u32_at(bytes, at + 12), sample });
                 at += NOTICE_LEN;
             }
             k => return Err(format!("record at byte {at} has unknown kind {k}")),
@@ -167,7 +172,7 @@ mod tests {
         let h = encode_tick(41, true, &lags, &mut body);
         bytes.extend_from_slice(&h);
         bytes.extend_from_slice(&body);
-        let (h, b) = encode_notice(42, 3, 17);
+        let (h, b) = encode_notice(42, 3, 17, Some(40));
         bytes.extend_from_slice(&h);
         bytes.extend_from_slice(&b);
         let h = encode_tick(42, false, &[], &mut body);
@@ -178,7 +183,7 @@ mod tests {
         assert_eq!(ev.len(), 3);
         let Event::Tick(c) = &ev[0] else { panic!("a tick first") };
         assert_eq!((c.tick, c.hold, c.sample(3), c.sample(PLAN_INPUT), c.sample(5)), (41, true, 39, 42, 41));
-        assert_eq!(ev[1], Event::Notice { at: 42, kind: 3, target: 17 });
+        assert_eq!(ev[1], Event::Notice { at: 42, kind: 3, target: 17, sample: Some(40) });
         assert!(decode(b"not a file at all").is_err());
     }
 }

@@ -263,6 +263,7 @@ fn latency(a: &BenchLatencyArgs) -> CmdResult {
                 log_hz: sc.runtime.log_hz,
                 progress: false,
                 recording: crate::recording::RecordingOptions::off(),
+                replay: None,
                 faults: Default::default(),
                 probe: true,
                 rt: a.rt.sched(),

@@ -126,6 +126,7 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         probe: false,
         rt: None,
         recording: crate::recording::RecordingOptions::off(),
+        replay: None,
         faults: super::run::FaultPlan { policy, kills, stops: Vec::new() },
     };
     eprintln!(

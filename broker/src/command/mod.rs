@@ -7,6 +7,7 @@ pub mod check;
 pub mod generate;
 pub mod node;
 pub mod plan;
+pub mod replay;
 pub mod report;
 pub mod run;
 pub mod sim;

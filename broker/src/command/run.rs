@@ -64,6 +64,8 @@ pub struct RunOptions {
     pub faults: FaultPlan,
     /// run.mcap and the live view (issue 14).
     pub recording: crate::recording::RecordingOptions,
+    /// `mlcd replay` (issue 14.4): the realtime run whose recorded choices the nodes make.
+    pub replay: Option<super::replay::ReplayPlan>,
 }
 
 /// What faults a run injects and how its followers answer them.
@@ -172,6 +174,7 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         rt: args.rt.sched(),
         faults: FaultPlan::resolve(&sc, &f, &args.kill, &args.stop, args.policy.as_deref(), args.chaos, args.seed)?,
         recording: args.record.recording(args.clock == ClockArg::Lockstep, log_hz)?, // issue 14
+        replay: None,
     };
     let agent = super::figure_agent(args.record.agent, &f, &sc)?;
     let outcome = run_swarm(&sc, &f, &opts)?;
@@ -312,6 +315,7 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
     }
     // One run per output directory: a second run into a busy --out is refused.
     let out_lock = OutLock::take(out).map_err(|e| CliError::bad(anyhow!("{e}")))?;
+    super::replay::BrokerChoices::prepare(out)?; // issue 14.4
     let base = mlcd_common::naming::RunNamespace::base_dir();
     let cleaned = namespace::clean_stale(&base);
     let nsp = Namespace::create().map_err(CliError::failed)?;
@@ -325,7 +329,9 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
         }
     };
     let topo = Topology::new(f);
-    let limits = services::limits(sc, f, &topo, LOCKSTEP_WINDOW);
+    // replay (issue 14.4): a window past the realtime run's largest physics lead.
+    let window = opts.replay.as_ref().map_or(LOCKSTEP_WINDOW, |r| r.window);
+    let limits = services::limits(sc, f, &topo, window);
     let cfg = nsp.ns.config(&limits).map_err(CliError::failed)?;
     nsp.ns.write_config(&cfg).map_err(CliError::failed)?;
     let spec = RunSpec {
@@ -335,12 +341,12 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
         clock: opts.clock,
         poll: opts.poll,
         ticks: sc.ticks(),
-        window: LOCKSTEP_WINDOW,
+        window,
         out: out.clone(),
         policy: opts.faults.policy,
         probe: opts.probe,
         rt: opts.rt,
-        replay: None,
+        replay: opts.replay.as_ref().map(|r| r.from.clone()),
     };
     let spec_file = RunSpec::file(&nsp.ns);
     spec.write(&spec_file).map_err(CliError::failed)?;
@@ -464,6 +470,7 @@ fn fly(
         .map_err(|e| CliError::bad(anyhow!("{}: α bounds: {e}", sc.origin)))?;
     let mut recorder = RunRecorder::create(out, sc, f, &bounds, opts.log_hz).map_err(CliError::failed)?;
     recorder.attach(recording); // issue 14
+    let mut choices = super::replay::BrokerChoices::start(spec, opts)?; // issue 14.4
     let mut tick = PlanTick {
         k: 0,
         t: 0.0,
@@ -621,7 +628,9 @@ fn fly(
                     recorder.set_wrecked(i, d); // a dead agent's vehicle leaves the formation
                 }
                 recorder.swarm_tick(f, &sup, &h, &pubs); // issue 14: faults, states, latency
-                recorder.record(&tick, &rec).map_err(CliError::failed)?;
+                if choices.keep(h.tick) {
+                    recorder.record(&tick, &rec).map_err(CliError::failed)?; // issue 14.4: replay records what was
+                }
                 sup.on_tick(f, &rec, &pubs, plan.origin_ns);
                 if !lockstep {
                     sup.watch_jets(f, &svc, &rec, &pubs, hang_lag, hang_age_ns)

@@ -1,0 +1,106 @@
+//! `mlcd replay` (issue 14.4): a realtime run re-executed in lockstep from its recorded
+//! choices writes the same CSVs byte for byte. Real processes (or threads), real iceoryx2,
+//! a real SIGSTOP to make the realtime run late.
+
+use mlcd_tests::swarm::{self, run_id, shm_files};
+use mlcd_tests::{code, json, stderr, tempdir};
+use std::path::Path;
+use std::time::Duration;
+
+const GUARD: Duration = Duration::from_secs(300);
+
+/// The files replay reproduces byte for byte (docs/recording.md, "Replay").
+const COMPARED: [&str; 4] = ["alpha.csv", "plan.csv", "tracking.csv", "agents.csv"];
+
+fn file(dir: &Path, name: &str) -> Vec<u8> {
+    std::fs::read(dir.join(name)).unwrap_or_else(|e| panic!("{}: {e}", dir.join(name).display()))
+}
+
+fn hex13() -> String {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/hex13.toml").display().to_string()
+}
+
+fn realtime(ipc: &Path, out: &Path, mode: &str, extra: &[&str]) {
+    let sc = hex13();
+    let mut args = vec!["run", &sc, "--duration", "4", "--clock", "realtime", "--mode", mode, "--no-figures", "--out"];
+    args.push(out.to_str().unwrap());
+    args.extend_from_slice(extra);
+    let o = swarm::run_guarded(ipc, &args, GUARD);
+    assert_eq!(code(&o), 0, "mlcd run {args:?}:\n{}", stderr(&o));
+}
+
+fn replay(ipc: &Path, from: &Path, out: &Path, extra: &[&str]) -> std::process::Output {
+    let mut args = vec!["replay", from.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    swarm::run_guarded(ipc, &args, GUARD)
+}
+
+fn replays_byte_for_byte(mode: &str) {
+    let ipc = tempdir();
+    let (rt, rp, ls) = (tempdir(), tempdir(), tempdir());
+    // A hang makes the realtime run differ from the lockstep one: a leader goes late, its
+    // followers and physics extrapolate it, the hang detector declares it dead and back.
+    realtime(ipc.path(), rt.path(), mode, &["--stop", "2@1.5+0.6"]);
+    let s = json(rt.path(), "summary.json");
+    assert!(s["runtime"]["stale_inputs"].as_u64().unwrap_or(0) > 0, "the stop made inputs late: {s:#}");
+    let o = replay(ipc.path(), rt.path(), rp.path(), &[]);
+    assert_eq!(code(&o), 0, "mlcd replay:\n{}", stderr(&o));
+    assert_eq!(json(rp.path(), "summary.json")["clock"], "lockstep", "the replay runs under the lockstep clock");
+    for name in COMPARED {
+        assert!(file(rt.path(), name) == file(rp.path(), name), "{mode}: {name} differs from the realtime run's");
+    }
+    // The same scenario in lockstep does not give these bytes: the replay made the choices.
+    let sc = hex13();
+    let mut args = vec!["run", &sc, "--duration", "4", "--mode", mode];
+    args.extend(["--no-figures", "--out", ls.path().to_str().unwrap()]);
+    let o = swarm::run_guarded(ipc.path(), &args, GUARD);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    assert!(file(ls.path(), "agents.csv") != file(rt.path(), "agents.csv"), "the realtime run was not shaped by timing");
+    assert_eq!(swarm::entries(ipc.path()), Vec::<String>::new(), "namespace files left");
+    for dir in [rt.path(), rp.path()] {
+        let id = run_id(dir);
+        assert_eq!(shm_files(&id), Vec::<std::path::PathBuf>::new(), "shared memory of {id} left");
+        swarm::assert_no_orphans(&id);
+    }
+}
+
+#[test]
+fn a_realtime_process_run_with_a_stop_replays_byte_for_byte() {
+    replays_byte_for_byte("process");
+}
+
+#[test]
+fn a_realtime_thread_run_with_a_stop_replays_byte_for_byte() {
+    replays_byte_for_byte("thread");
+}
+
+#[test]
+fn what_is_not_a_recorded_realtime_run_is_refused_with_exit_2() {
+    let ipc = tempdir();
+    let (sim, lock, none, out) = (tempdir(), tempdir(), tempdir(), tempdir());
+    let o = mlcd_tests::run(&["sim", "--duration", "1", "--out", sim.path().to_str().unwrap(), "--no-figures"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let cases: [(&Path, &str); 3] =
+        [(none.path(), "not a run directory"), (sim.path(), "not a swarm run"), (lock.path(), "lockstep run")];
+    let sc = hex13();
+    let mut args = vec!["run", &sc, "--duration", "1", "--mode", "thread"];
+    args.extend(["--no-figures", "--out", lock.path().to_str().unwrap()]);
+    let o = swarm::run_guarded(ipc.path(), &args, GUARD);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    for (dir, why) in cases {
+        let o = replay(ipc.path(), dir, out.path(), &[]);
+        assert_eq!(code(&o), 2, "{}: {}", dir.display(), stderr(&o));
+        assert!(stderr(&o).contains(why), "{}: expected `{why}` in: {}", dir.display(), stderr(&o));
+        assert!(stderr(&o).contains(&dir.display().to_string()), "names the directory: {}", stderr(&o));
+    }
+    // A realtime run whose choices were removed is not a recorded run.
+    let rt = tempdir();
+    realtime(ipc.path(), rt.path(), "thread", &[]);
+    std::fs::remove_file(rt.path().join("replay/physics.0.bin")).expect("remove");
+    let o = replay(ipc.path(), rt.path(), out.path(), &[]);
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains("not recorded for replay"), "{}", stderr(&o));
+    let o = replay(ipc.path(), rt.path(), rt.path(), &[]);
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains("must not overwrite"), "{}", stderr(&o));
+}
