@@ -145,6 +145,7 @@ fn raw_hop(
         policy: Default::default(),
         probe: false,
         rt: None,
+        replay: None,
     };
     let spec_file = RunSpec::file(&nsp.ns);
     spec.write(&spec_file).map_err(CliError::failed)?;
@@ -267,6 +268,7 @@ fn latency(a: &BenchLatencyArgs) -> CmdResult {
                 log_hz: sc.runtime.log_hz,
                 progress: false,
                 recording: crate::recording::RecordingOptions::off(),
+                replay: None,
                 faults: Default::default(),
                 probe: true,
                 rt: a.rt.sched(),
