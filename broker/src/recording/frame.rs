@@ -128,12 +128,34 @@ pub fn num(s: &mut String, x: f64) {
 }
 
 /// A number in JSON with `prec` decimals (`null` when not finite).
+///
+/// `round(|x|·10^prec)` is written as integer digits with the decimal point put in: the same
+/// text as `format!("{x:.prec$}")` except, rarely, in the last digit of an exact tie (the
+/// formatter rounds the binary value exactly), and without the sign of a value that rounds
+/// to zero. The formatter's exact algorithm (Grisu with a bignum Dragon fallback) was most
+/// of the recorder's CPU time (issue 14: every pose is three of these); numbers whose
+/// scaled value is 10¹² or more (where the product loses the digit) still go through it.
 pub fn fixed(s: &mut String, x: f64, prec: usize) {
-    if x.is_finite() {
-        let _ = write!(s, "{x:.prec$}");
-    } else {
+    const POW: [u64; 10] = [1, 10, 100, 1_000, 10_000, 100_000, 1_000_000, 10_000_000, 100_000_000, 1_000_000_000];
+    if !x.is_finite() {
         s.push_str("null");
+        return;
     }
+    if let Some(&p) = POW.get(prec) {
+        let scaled = (x.abs() * p as f64).round();
+        if scaled < 1e12 {
+            let v = scaled as u64;
+            if x < 0.0 && v != 0 {
+                s.push('-');
+            }
+            let _ = write!(s, "{}", v / p);
+            if prec > 0 {
+                let _ = write!(s, ".{:0prec$}", v % p);
+            }
+            return;
+        }
+    }
+    let _ = write!(s, "{x:.prec$}");
 }
 
 /// `{"sec":…,"nsec":…}`.
@@ -271,6 +293,33 @@ pub fn vec3(s: &mut String, p: [f64; 3]) {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn fixed_point_numbers_match_the_formatter_to_the_last_digit() {
+        let mut x = 0.123_456_789_f64;
+        let mut differ = 0;
+        for i in 0..20_000 {
+            // A spread of magnitudes and signs, from 1e-6 to 1e9.
+            x = (x * 7.31 + 0.917).fract();
+            let v = (x - 0.5) * 10f64.powi((i % 16) - 6);
+            for prec in [0, 1, 3, 4, 6] {
+                let mut ours = String::new();
+                fixed(&mut ours, v, prec);
+                let theirs = format!("{v:.prec$}");
+                let (a, b): (f64, f64) = (ours.parse().unwrap(), theirs.parse().unwrap());
+                let tol = 1.01 * 10f64.powi(-(prec as i32)) + 1e-15 * b.abs();
+                assert!((a - b).abs() <= tol, "{v} at {prec}: {ours} vs {theirs}");
+                // Only a tie in the last digit or a negative zero may differ.
+                differ += usize::from(ours != theirs && !(a == 0.0 && b == 0.0));
+            }
+        }
+        assert!(differ <= 20, "{differ} of 100 000 numbers differ from the formatter");
+        let mut s = String::new();
+        fixed(&mut s, -2.5e20, 4);
+        fixed(&mut s, f64::NAN, 4);
+        fixed(&mut s, -1.23456, 4);
+        assert_eq!(s, format!("{:.4}null-1.2346", -2.5e20));
+    }
 
     #[test]
     fn every_message_is_valid_json_even_with_non_finite_numbers() {
