@@ -75,8 +75,7 @@ fn finite(v: u64) -> Option<u64> {
 pub fn read() -> Limits {
     let nofile = getrlimit(Resource::RLIMIT_NOFILE).map_or((None, None), |(s, h)| (finite(s), finite(h)));
     let nproc = getrlimit(Resource::RLIMIT_NPROC).ok().and_then(|(s, _)| finite(s));
-    let shm_free =
-        nix::sys::statvfs::statvfs("/dev/shm").ok().map(|s| s.blocks_available() as u64 * s.fragment_size() as u64);
+    let shm_free = nix::sys::statvfs::statvfs("/dev/shm").ok().map(|s| s.blocks_available() * s.fragment_size());
     Limits { nofile, nproc, user_tasks: user_tasks(), shm_free }
 }
 
