@@ -26,7 +26,8 @@
 //! ```
 //!
 //! The coefficients carry a margin of ≈ 5–10 % over the fit; the limits compared are the soft
-//! `RLIMIT_NOFILE` and `RLIMIT_NPROC` and the free space `statvfs("/dev/shm")`.
+//! `RLIMIT_NOFILE` and `RLIMIT_NPROC` (not for root, whom the kernel exempts from it) and the
+//! free space `statvfs("/dev/shm")`.
 
 use nix::sys::resource::{getrlimit, Resource, RLIM_INFINITY};
 
@@ -74,7 +75,9 @@ fn finite(v: u64) -> Option<u64> {
 /// Reads the limits of this process and the free space of /dev/shm.
 pub fn read() -> Limits {
     let nofile = getrlimit(Resource::RLIMIT_NOFILE).map_or((None, None), |(s, h)| (finite(s), finite(h)));
-    let nproc = getrlimit(Resource::RLIMIT_NPROC).ok().and_then(|(s, _)| finite(s));
+    // The kernel does not enforce RLIMIT_NPROC for real user id 0 (setrlimit(2)).
+    let root = std::fs::metadata("/proc/self").map(|m| std::os::unix::fs::MetadataExt::uid(&m) == 0).unwrap_or(false);
+    let nproc = getrlimit(Resource::RLIMIT_NPROC).ok().and_then(|(s, _)| finite(s)).filter(|_| !root);
     let shm_free = nix::sys::statvfs::statvfs("/dev/shm").ok().map(|s| s.blocks_available() * s.fragment_size());
     Limits { nofile, nproc, user_tasks: user_tasks(), shm_free }
 }
