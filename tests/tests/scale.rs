@@ -182,3 +182,39 @@ fn a_run_beyond_the_open_file_limit_exits_2_before_launching() {
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     assert_nothing_left(ipc.path(), &out);
 }
+
+#[test]
+fn bench_scale_writes_its_table_json_and_figure_and_rejects_bad_sizes() {
+    let out = tempdir();
+    let o = run(&["bench", "scale", "--agents", "5", "--out", out.path().to_str().unwrap()]);
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains("--agents"), "{}", stderr(&o));
+    let o = run(&[
+        "bench",
+        "scale",
+        "--agents",
+        "13,30",
+        "--duration",
+        "1",
+        "--realtime-duration",
+        "1",
+        "--out",
+        out.path().to_str().unwrap(),
+    ]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let r = json(out.path(), "bench-scale.json");
+    let rows = r["rows"].as_array().expect("rows");
+    assert_eq!(rows.len(), 2);
+    for (row, n) in rows.iter().zip([13, 30]) {
+        assert_eq!(row["agents"], n);
+        assert_eq!(row["csv_identical"], true, "{row:#}");
+        assert!(row["sim"]["wall_s"].as_f64().unwrap() > 0.0, "{row:#}");
+        assert!(row["lockstep"]["wall_s"].as_f64().unwrap() > 0.0, "{row:#}");
+        assert!(row["fds_per_node"].as_u64().unwrap() > 10, "{row:#}");
+        assert!(row["rss_mib_per_node"].as_f64().unwrap() > 1.0, "{row:#}");
+        assert!(row["e2e_p99_ms"].as_f64().unwrap() > 0.0, "{row:#}");
+    }
+    let svg = std::fs::read_to_string(out.path().join("bench-scale.svg")).expect("bench-scale.svg");
+    assert!(svg.contains("<svg") && svg.contains("descriptors per node"));
+    assert!(mlcd_tests::stdout(&o).contains("fd/node"), "{}", mlcd_tests::stdout(&o));
+}
