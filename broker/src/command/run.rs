@@ -79,21 +79,28 @@ pub struct FaultPlan {
     pub stops: Vec<StopSpec>,
 }
 
+/// The fault flags of the command line (`--kill`, `--stop`, `--policy`, `--chaos`, `--seed`).
+#[derive(Debug, Clone, Copy, Default)]
+pub struct FaultFlags<'a> {
+    /// `--kill` specs.
+    pub kill: &'a [String],
+    /// `--stop` specs.
+    pub stop: &'a [String],
+    /// `--policy`.
+    pub policy: Option<&'a str>,
+    /// `--chaos` (kills per second).
+    pub chaos: Option<f64>,
+    /// `--seed`.
+    pub seed: Option<u64>,
+}
+
 impl FaultPlan {
     /// The scenario's `[faults]` merged with the command line (command line wins; kills and
     /// stops add up), resolved with the seed. Faults that cannot happen (after the run's last
     /// tick, twice the same target at the same tick, overlapping stops) are refused. Errors
     /// name the field or flag and the spec.
-    #[allow(clippy::too_many_arguments)]
-    pub fn resolve(
-        sc: &Scenario,
-        f: &Formation,
-        kill: &[String],
-        stop: &[String],
-        policy: Option<&str>,
-        chaos: Option<f64>,
-        seed: Option<u64>,
-    ) -> Result<Self, CliError> {
+    pub fn resolve(sc: &Scenario, f: &Formation, asked: &FaultFlags) -> Result<Self, CliError> {
+        let FaultFlags { kill, stop, policy, chaos, seed } = *asked;
         let fc = &sc.faults;
         let policy = match policy.or(fc.policy.as_deref()) {
             Some(p) => FaultPolicy::parse(p).map_err(|e| CliError::bad(anyhow!("--policy: {e}")))?,
@@ -172,7 +179,17 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         progress: true,
         probe: args.probe,
         rt: args.rt.sched(),
-        faults: FaultPlan::resolve(&sc, &f, &args.kill, &args.stop, args.policy.as_deref(), args.chaos, args.seed)?,
+        faults: FaultPlan::resolve(
+            &sc,
+            &f,
+            &FaultFlags {
+                kill: &args.kill,
+                stop: &args.stop,
+                policy: args.policy.as_deref(),
+                chaos: args.chaos,
+                seed: args.seed,
+            },
+        )?,
         recording: args.record.recording(args.clock == ClockArg::Lockstep, log_hz)?, // issue 14
     };
     let agent = super::figure_agent(args.record.agent, &f, &sc)?;
@@ -340,7 +357,8 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
     nsp.ns.install_global().map_err(CliError::failed)?;
 
     let reporter = sentinel.as_ref().and_then(Sentinel::reporter);
-    let result = fly(sc, f, &topo, &spec, &spec_file, opts, &cleaned, reporter);
+    let flight = Flight { sc, f, topo: &topo, spec: &spec, spec_file: &spec_file, opts, cleaned: &cleaned };
+    let result = fly(&flight, reporter);
     if let Some(s) = &sentinel {
         s.output_written();
     }
@@ -355,17 +373,356 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
     result
 }
 
-#[allow(clippy::too_many_arguments)]
-fn fly(
-    sc: &Scenario,
-    f: &Formation,
-    topo: &Topology,
-    spec: &RunSpec,
-    spec_file: &Path,
-    opts: &RunOptions,
-    cleaned: &namespace::CleanReport,
-    reporter: Option<PidReporter>,
-) -> Result<Outcome, CliError> {
+/// The fixed inputs of one swarm run, as [`run_swarm`] prepared them for [`fly`].
+struct Flight<'a> {
+    sc: &'a Scenario,
+    f: &'a Formation,
+    topo: &'a Topology,
+    spec: &'a RunSpec,
+    spec_file: &'a Path,
+    opts: &'a RunOptions,
+    cleaned: &'a namespace::CleanReport,
+}
+
+/// How the run is ending: interrupted (Ctrl-C / SIGTERM) and/or failed, and why.
+#[derive(Debug, Default)]
+struct Ending {
+    interrupted: bool,
+    failure: Option<String>,
+}
+
+impl Ending {
+    /// Neither interrupted nor failed.
+    fn going(&self) -> bool {
+        self.failure.is_none() && !self.interrupted
+    }
+}
+
+/// The broker's WaitSet: one wake-up at a time, the wake notification consumed.
+struct Waiter<'a> {
+    node: &'a Node<Svc>,
+    ws: &'a WaitSet<Svc>,
+    svc: &'a Services,
+    never: StopFlag,
+    prof: Profile,
+}
+
+impl Waiter<'_> {
+    /// Waits for the next event; `true` when the broker was asked to terminate.
+    fn wait(&mut self) -> Result<bool, CliError> {
+        let woke =
+            ipc::wait_once(self.node, self.ws, false, None, &self.never, &mut self.prof).map_err(CliError::failed)?;
+        if woke == Woke::Terminate {
+            return Ok(true);
+        }
+        let _ = self.svc.wake.try_wait(|_| {});
+        Ok(false)
+    }
+}
+
+/// The run's nodes and what watches them.
+struct Crew {
+    fleet: Fleet,
+    sup: Supervisor,
+}
+
+/// The plans received from the planner, matched to the telemetry of their tick; while the
+/// planner is dead (realtime), the primary leaders hold α and so does the record.
+struct PlanQueue {
+    plans: VecDeque<PlanMsg>,
+    last: Option<PlanMsg>,
+    held: Option<PlanMsg>,
+    hold_filter: mlcd_common::planner::Prefilter,
+}
+
+impl PlanQueue {
+    fn new(sc: &Scenario) -> Self {
+        let hold_filter =
+            mlcd_common::planner::Prefilter::new(sc.planner.smoothing_bandwidth, 1.0 / sc.planner.rate_hz);
+        Self { plans: VecDeque::new(), last: None, held: None, hold_filter }
+    }
+
+    /// Takes every plan message that arrived.
+    fn drain(&mut self, svc: &Services) -> Result<(), CliError> {
+        while let Some(p) = svc.plan_sub.receive().map_err(|e| CliError::failed(anyhow!("receive plan: {e:?}")))? {
+            self.plans.push_back(*p.payload());
+            self.last = Some(*p.payload());
+        }
+        Ok(())
+    }
+
+    /// The plan of tick `k` (removed from the queue with every older one), or the held plan
+    /// replayed to `k` when the planner is down in realtime; `None` when there is neither.
+    fn plan_for(&mut self, k: u64, svc: &Services, hold: Option<&Scenario>) -> Result<Option<PlanMsg>, CliError> {
+        // The plan of this tick was published before its telemetry (causality), but it may
+        // have arrived after the last drain: drain again before giving up.
+        if !self.plans.iter().any(|p| p.tick == k) {
+            self.drain(svc)?;
+        }
+        while self.plans.front().is_some_and(|p| p.tick < k) {
+            self.plans.pop_front();
+        }
+        let mut plan = self.plans.front().filter(|p| p.tick == k).copied();
+        if let (None, Some(sc)) = (plan, hold) {
+            // The planner is dead: the primary leaders hold α; so does the record.
+            if let Some(base) = self.held.or(self.last).filter(|p| p.tick < k) {
+                let mut hp = base;
+                while hp.tick < k {
+                    mlcd_agents::agent::hold_plan(&mut hp, &self.hold_filter, &sc.trajectory, 1.0 / sc.planner.rate_hz);
+                }
+                self.held = Some(hp);
+                plan = Some(hp);
+            }
+        } else if plan.is_some() {
+            self.held = None;
+        }
+        if plan.is_some() && self.plans.front().is_some_and(|p| p.tick == k) {
+            self.plans.pop_front();
+        }
+        Ok(plan)
+    }
+}
+
+/// Lockstep acknowledgements: the newest recorded tick not yet acknowledged, held back while
+/// a restarted node joins, a kill is due or a notice is not applied everywhere
+/// ([`crate::launch::notice`]).
+#[derive(Default)]
+struct Acks {
+    unacked: Option<u64>,
+    sent: Option<u64>,
+    applied: crate::launch::notice::Applied,
+}
+
+impl Acks {
+    /// Acknowledges what may be; `Ok(Some(why))` when the notice protocol failed.
+    fn send(
+        &mut self,
+        f: &Formation,
+        sup: &Supervisor,
+        svc: &Services,
+        window: u64,
+    ) -> Result<Option<String>, CliError> {
+        let Some(k) = self.unacked.filter(|_| !sup.restarting()) else { return Ok(None) };
+        let bound = match crate::launch::notice::ack_bound(f, sup, &mut self.applied, svc, window) {
+            Ok(b) => b,
+            Err(e) => return Ok(Some(e)),
+        };
+        if let Some(a) = bound.map(|b| k.min(b)).filter(|&a| self.sent.is_none_or(|s| a > s)) {
+            if a == k {
+                self.unacked = None;
+            }
+            self.sent = Some(a);
+            svc.ack_pub
+                .send_copy(AckMsg { tick: a, ns: monotonic_ns() })
+                .map_err(|e| CliError::failed(anyhow!("send ack: {e:?}")))?;
+            svc.planner_notify.notify().map_err(|e| CliError::failed(anyhow!("notify planner: {e:?}")))?;
+        } else if bound.is_some_and(|b| b >= k) {
+            self.unacked = None;
+        }
+        Ok(None)
+    }
+}
+
+/// Copies a telemetry sample into the recorder's tick record and the agents' publish times;
+/// `Err(why)` when its closest pair names a vehicle outside the slice.
+fn copy_telemetry(
+    h: &mlcd_common::wire::TelemetryHeader,
+    vehicles: &[mlcd_common::wire::VehicleWire],
+    rec: &mut TickRecord,
+    pubs: &mut [(u64, u64)],
+) -> Result<(), String> {
+    let n = rec.vehicles.len().min(vehicles.len());
+    if h.min_pair_a as usize >= n || h.min_pair_b as usize >= n {
+        return Err(format!(
+            "telemetry of tick {} names the closest pair ({}, {}) outside its {n} vehicles",
+            h.tick, h.min_pair_a, h.min_pair_b
+        ));
+    }
+    rec.k = h.tick;
+    rec.t = h.t;
+    rec.err_max = h.err_max;
+    rec.err_mean = h.err_mean;
+    rec.min_distance = h.min_distance;
+    rec.min_pair = (h.min_pair_a, h.min_pair_b);
+    for (i, v) in vehicles.iter().enumerate().take(rec.vehicles.len()) {
+        rec.vehicles[i] = VehicleSample {
+            des: v.des,
+            pos: v.pos,
+            err: v.err,
+            rotors: v.rotors,
+            thrust: v.thrust,
+            faults: v.fault,
+            _pad: 0,
+        };
+        pubs[i] = (v.jet_tick, v.published_ns);
+    }
+    Ok(())
+}
+
+/// Copies a plan message into the recorder's planner tick.
+fn copy_plan(plan: &PlanMsg, tick: &mut PlanTick) {
+    tick.k = plan.tick;
+    tick.t = plan.t;
+    tick.alpha_qp.copy_from_slice(plan.alpha_qp());
+    tick.alpha.copy_from_slice(plan.alpha());
+    tick.s = plan.s();
+    tick.solve_us = plan.solve_us;
+}
+
+/// Waits until every node has opened every port (or the run is interrupted or a node died,
+/// or the readiness guard passed).
+fn await_ready(waiter: &mut Waiter, fleet: &mut Fleet, expected: usize, t_launch: Instant) -> Result<Ending, CliError> {
+    let ready_guard = Duration::from_secs_f64(60.0 + 0.5 * expected as f64);
+    let mut end = Ending::default();
+    while waiter.svc.ready_nodes() < expected {
+        if waiter.wait()? {
+            end.interrupted = true;
+            break;
+        }
+        if let Some(why) = fleet.poll() {
+            end.failure = Some(format!("while starting: {why}"));
+            break;
+        }
+        if t_launch.elapsed() > ready_guard {
+            end.failure = Some(format!(
+                "only {} of {expected} nodes opened their ports within {:.0} s",
+                waiter.svc.ready_nodes(),
+                ready_guard.as_secs_f64()
+            ));
+            break;
+        }
+    }
+    Ok(end)
+}
+
+/// Writes `services.json`: the run's pids and service graph (a warning if it cannot).
+fn write_services(run: &Flight, svc: &Services, kinds: &[mlcd_agents::NodeKind], pids: &[u32]) {
+    let services = ServicesFile {
+        run_id: run.spec.namespace.run_id.clone(),
+        mode: run.opts.mode.name().to_string(),
+        broker_pid: std::process::id(),
+        pids: kinds.iter().zip(pids.iter()).map(|(k, &pid)| NodePid { node: k.node_name(), pid }).collect(),
+        graph: svc.graph(run.f),
+    };
+    if let Err(e) = crate::output::write_json(&run.opts.out, "services.json", &services) {
+        eprintln!("mlcd: warning: {e}: {}", e.source);
+    }
+}
+
+/// Reaps dead children and lets the supervisor handle faults; `Some(why)` when the run must
+/// end (a node failed, or physics is gone: the world ended).
+fn check_crew(
+    run: &Flight,
+    crew: &mut Crew,
+    svc: &Services,
+    plans: &PlanQueue,
+    start_ns: u64,
+    recorded: u64,
+) -> Result<Option<String>, CliError> {
+    if let Some(why) = crew.fleet.poll() {
+        return Ok(Some(why));
+    }
+    let acked = recorded.checked_sub(1);
+    let t_rec = recorded as f64 / run.sc.planner.rate_hz;
+    crew.sup
+        .check(run.f, run.spec, &mut crew.fleet, svc, plans.last.as_ref(), acked, start_ns, recorded, t_rec)
+        .map_err(|e| CliError::failed(anyhow!("fault handling: {e}")))?;
+    if !crew.sup.world_ended {
+        return Ok(None);
+    }
+    let killed = crew
+        .sup
+        .faults
+        .iter()
+        .find(|r| r.target == mlcd_agents::NodeKind::Physics && r.kind == "kill")
+        .map(|r| r.injected_at);
+    Ok(Some(match killed {
+        Some(at) => format!("physics was killed at t = {at:.2} s: the world ended"),
+        None => format!("physics died at t = {t_rec:.2} s: the world ended"),
+    }))
+}
+
+/// What the broker's run loop keeps from tick to tick.
+struct Flow {
+    lockstep: bool,
+    recorded: u64,
+    plans: PlanQueue,
+    rec: TickRecord,
+    tick: PlanTick,
+    /// The planner's publish time of [`Flow::tick`].
+    origin_ns: u64,
+    pubs: Vec<(u64, u64)>,
+    stale_total: u64,
+    dropped_telemetry: u64,
+    acks: Acks,
+    lat: Latency,
+}
+
+/// What became of one telemetry sample.
+enum Matched {
+    /// Record it: its plan is in [`Flow::tick`] (and [`Flow::origin_ns`]).
+    Plan,
+    /// Realtime: skipped (counted as dropped).
+    Dropped,
+    /// The run fails: why.
+    Lost(String),
+}
+
+impl Flow {
+    fn new(run: &Flight) -> Self {
+        let f = run.f;
+        Self {
+            lockstep: run.spec.clock == Clock::Lockstep,
+            recorded: 0,
+            plans: PlanQueue::new(run.sc),
+            rec: TickRecord { vehicles: vec![VehicleSample::default(); f.len()], ..TickRecord::default() },
+            tick: PlanTick {
+                k: 0,
+                t: 0.0,
+                alpha_qp: vec![0.0; f.n_pl()],
+                alpha: vec![[0.0; mlcd_common::jet::JET_ORDERS]; f.n_pl()],
+                s: mlcd_common::jet::Jet3::default(),
+                solve_us: 0.0,
+            },
+            origin_ns: 0,
+            pubs: vec![(0u64, 0u64); f.len()],
+            stale_total: 0,
+            dropped_telemetry: 0,
+            acks: Acks::default(),
+            lat: Latency::new(f.n_layers),
+        }
+    }
+
+    /// Checks that telemetry of tick `k` is the one expected and finds its plan (copied into
+    /// [`Flow::tick`]).
+    fn match_plan(&mut self, run: &Flight, k: u64, svc: &Services, planner_down: bool) -> Result<Matched, CliError> {
+        if k != self.recorded {
+            if self.lockstep || k < self.recorded {
+                return Ok(Matched::Lost(format!("telemetry lost: expected tick {}, received {k}", self.recorded)));
+            }
+            self.dropped_telemetry += k - self.recorded;
+        }
+        let hold = (!self.lockstep && planner_down).then_some(run.sc);
+        match self.plans.plan_for(k, svc, hold)? {
+            Some(p) => {
+                copy_plan(&p, &mut self.tick);
+                self.origin_ns = p.origin_ns;
+                Ok(Matched::Plan)
+            }
+            None if self.lockstep => Ok(Matched::Lost(format!("no plan message for tick {k} (plan samples lost)"))),
+            None => {
+                // realtime under overload: the recorder fell behind the planner; the tick is
+                // counted as dropped, not recorded.
+                self.dropped_telemetry += 1;
+                self.recorded = k + 1;
+                Ok(Matched::Dropped)
+            }
+        }
+    }
+}
+
+fn fly(run: &Flight, reporter: Option<PidReporter>) -> Result<Outcome, CliError> {
+    let (sc, f, spec, opts) = (run.sc, run.f, run.spec, run.opts);
     let out = &opts.out;
     let node_name = NodeName::new(node_names::BROKER).map_err(|e| CliError::failed(anyhow!("{e:?}")))?;
     let node = NodeBuilder::new()
@@ -373,7 +730,7 @@ fn fly(
         .config(&spec.namespace.config(&spec.limits).map_err(CliError::failed)?)
         .create::<Svc>()
         .map_err(|e| CliError::failed(anyhow!("unable to create the broker's iceoryx2 node: {e:?}")))?;
-    let svc = Services::create(&node, spec, f, topo).map_err(CliError::failed)?;
+    let svc = Services::create(&node, spec, f, run.topo).map_err(CliError::failed)?;
     let _barrier = mlcd_agents::barrier::TickBarrier::create(&spec.namespace, f.len())
         .map_err(|e| CliError::failed(anyhow!("unable to create the tick barrier: {e}")))?;
     let ws = WaitSetBuilder::new().create::<Svc>().map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
@@ -386,6 +743,7 @@ fn fly(
     } else {
         Some(ws.attach_interval(supervise::POLL).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?)
     };
+    let mut waiter = Waiter { node: &node, ws: &ws, svc: &svc, never: StopFlag::new(), prof: Profile::default() };
 
     let mut kinds = nodes::kinds(&f.ids);
     if opts.probe {
@@ -393,321 +751,199 @@ fn fly(
     }
     let recording = crate::recording::Recording::start(out, sc, f, &opts.recording)?; // issue 14: before any node starts
     let t_launch = Instant::now();
-    let mut fleet =
-        Fleet::start(opts.mode, spec, spec_file, &out.join("logs"), &kinds, reporter).map_err(CliError::failed)?;
+    let fleet =
+        Fleet::start(opts.mode, spec, run.spec_file, &out.join("logs"), &kinds, reporter).map_err(CliError::failed)?;
     let expected = kinds.len();
-    let mut sup =
-        Supervisor::new(f, opts.faults.policy, opts.faults.kills.clone(), opts.faults.stops.clone(), expected);
+    let sup = Supervisor::new(f, opts.faults.policy, opts.faults.kills.clone(), opts.faults.stops.clone(), expected);
+    let mut crew = Crew { fleet, sup };
     if spec.clock == Clock::Lockstep {
-        sup.exact = Some(sc.planner.rate_hz); // kills take effect at exactly their tick
+        crew.sup.exact = Some(sc.planner.rate_hz); // kills take effect at exactly their tick
     }
-    let mut applied = crate::launch::notice::Applied::default();
-    let mut acked_sent: Option<u64> = None;
-    let mut last_plan: Option<PlanMsg> = None;
-    let mut held: Option<PlanMsg> = None;
-    let start_ns;
-    let mut last_reap = Instant::now();
-    let mut unacked: Option<u64> = None;
-    let never = StopFlag::new();
-    let mut prof = Profile::default();
-    let mut interrupted = false;
-    let mut failure: Option<String> = None;
 
-    // Wait until every node has opened every port.
-    let ready_guard = Duration::from_secs_f64(60.0 + 0.5 * expected as f64);
-    while svc.ready_nodes() < expected {
-        if ipc::wait_once(&node, &ws, false, None, &never, &mut prof).map_err(CliError::failed)? == Woke::Terminate {
-            interrupted = true;
-            break;
-        }
-        let _ = svc.wake.try_wait(|_| {});
-        if let Some(why) = fleet.poll() {
-            failure = Some(format!("while starting: {why}"));
-            break;
-        }
-        if t_launch.elapsed() > ready_guard {
-            failure = Some(format!(
-                "only {} of {expected} nodes opened their ports within {:.0} s",
-                svc.ready_nodes(),
-                ready_guard.as_secs_f64()
-            ));
-            break;
-        }
-    }
+    let mut end = await_ready(&mut waiter, &mut crew.fleet, expected, t_launch)?;
     let startup_s = t_launch.elapsed().as_secs_f64();
-    let graph = svc.graph(f);
-    let pids = fleet.pids();
+    let pids = crew.fleet.pids();
     // OS processes that run nodes: N + 2 children in process mode, the broker in thread mode.
     let processes = if opts.mode == Mode::Process { pids.len() } else { 1 };
-    let services = ServicesFile {
-        run_id: spec.namespace.run_id.clone(),
-        mode: opts.mode.name().to_string(),
-        broker_pid: std::process::id(),
-        pids: kinds.iter().zip(pids.iter()).map(|(k, &pid)| NodePid { node: k.node_name(), pid }).collect(),
-        graph,
-    };
-    if let Err(e) = crate::output::write_json(out, "services.json", &services) {
-        eprintln!("mlcd: warning: {e}: {}", e.source);
-    }
+    write_services(run, &svc, &kinds, &pids);
 
     let bounds = mlcd_common::safety::AlphaBounds::new(sc, f)
         .map_err(|e| CliError::bad(anyhow!("{}: α bounds: {e}", sc.origin)))?;
     let mut recorder = RunRecorder::create(out, sc, f, &bounds, opts.log_hz).map_err(CliError::failed)?;
     recorder.attach(recording); // issue 14
-    let mut tick = PlanTick {
-        k: 0,
-        t: 0.0,
-        alpha_qp: vec![0.0; f.n_pl()],
-        alpha: vec![[0.0; mlcd_common::jet::JET_ORDERS]; f.n_pl()],
-        s: mlcd_common::jet::Jet3::default(),
-        solve_us: 0.0,
-    };
-    let mut lat = Latency::new(f.n_layers);
     let planned = spec.ticks;
-    let mut recorded: u64 = 0;
-    let mut plans: VecDeque<PlanMsg> = VecDeque::new();
-    let mut rec = TickRecord { vehicles: vec![VehicleSample::default(); f.len()], ..TickRecord::default() };
-    let mut pubs = vec![(0u64, 0u64); f.len()];
-    let mut stale_total = 0u64;
-    let mut dropped_telemetry = 0u64;
-    let bar = if opts.progress && failure.is_none() && !interrupted {
+    let mut flow = Flow::new(run);
+    let bar = if opts.progress && end.going() {
         Some(super::plan::progress(planned, &format!("run ({}, {})", opts.mode.name(), opts.clock.name())))
     } else {
         None
     };
     let t_start = Instant::now();
-    let mut last_poll = Instant::now();
-    let lockstep = spec.clock == Clock::Lockstep;
-    let hold_filter = mlcd_common::planner::Prefilter::new(sc.planner.smoothing_bandwidth, 1.0 / sc.planner.rate_hz);
-    if failure.is_none() && !interrupted {
-        start_ns = monotonic_ns();
-        svc.send_control(ControlMsg { kind: control::START, target: 0, tick: 0, ns: start_ns, seq: 0 })
-            .map_err(CliError::failed)?;
-        // The watchdog ([`Supervisor::watchdog`]) looks at the time since the last tick.
-        let mut last_progress = Instant::now();
-        // Realtime hang detection: a jet at least two ticks old, published this long before
-        // the freshest jet of the tick (twice the input deadline, at least 200 ms), belongs
-        // to a hung agent: it missed its deadline twice over.
-        let hang_lag = 2;
-        let hang_age_ns = (2.0 * spec.deadline_ns() as f64).max(2e8) as u64;
-        'run: while recorded < planned {
-            if ipc::wait_once(&node, &ws, false, None, &never, &mut prof).map_err(CliError::failed)? == Woke::Terminate
-            {
-                interrupted = true;
-                break;
-            }
-            let _ = svc.wake.try_wait(|_| {});
-            while let Some(p) = svc.plan_sub.receive().map_err(|e| CliError::failed(anyhow!("receive plan: {e:?}")))? {
-                plans.push_back(*p.payload());
-                last_plan = Some(*p.payload());
-            }
-            if last_reap.elapsed() >= supervise::POLL {
-                last_reap = Instant::now();
-                if let Some(why) = fleet.poll() {
-                    failure = Some(why);
-                    break;
-                }
-                let acked = recorded.checked_sub(1);
-                let t_rec = recorded as f64 / sc.planner.rate_hz;
-                sup.check(f, spec, &mut fleet, &svc, last_plan.as_ref(), acked, start_ns, recorded, t_rec)
-                    .map_err(|e| CliError::failed(anyhow!("fault handling: {e}")))?;
-                if sup.world_ended {
-                    let killed = sup
-                        .faults
-                        .iter()
-                        .find(|r| r.target == mlcd_agents::NodeKind::Physics && r.kind == "kill")
-                        .map(|r| r.injected_at);
-                    failure = Some(match killed {
-                        Some(at) => format!("physics was killed at t = {at:.2} s: the world ended"),
-                        None => format!("physics died at t = {t_rec:.2} s: the world ended"),
-                    });
-                    break;
-                }
-            }
-            while let Some(s) =
-                svc.telemetry_sub.receive().map_err(|e| CliError::failed(anyhow!("receive telemetry: {e:?}")))?
-            {
-                let h = *s.user_header();
-                if h.tick != recorded {
-                    if lockstep || h.tick < recorded {
-                        failure = Some(format!("telemetry lost: expected tick {recorded}, received {}", h.tick));
-                        break 'run;
-                    }
-                    dropped_telemetry += h.tick - recorded;
-                }
-                // The plan of this tick was published before its telemetry (causality), but it
-                // may have arrived after the drain above: drain again before giving up.
-                if !plans.iter().any(|p| p.tick == h.tick) {
-                    while let Some(p) =
-                        svc.plan_sub.receive().map_err(|e| CliError::failed(anyhow!("receive plan: {e:?}")))?
-                    {
-                        plans.push_back(*p.payload());
-                        last_plan = Some(*p.payload());
-                    }
-                }
-                while plans.front().is_some_and(|p| p.tick < h.tick) {
-                    plans.pop_front();
-                }
-                let mut plan = plans.front().filter(|p| p.tick == h.tick).copied();
-                if plan.is_none() && !lockstep && sup.planner_down {
-                    // The planner is dead: the primary leaders hold α; so does the record.
-                    if let Some(base) = held.or(last_plan).filter(|p| p.tick < h.tick) {
-                        let mut hp = base;
-                        while hp.tick < h.tick {
-                            mlcd_agents::agent::hold_plan(
-                                &mut hp,
-                                &hold_filter,
-                                &sc.trajectory,
-                                1.0 / sc.planner.rate_hz,
-                            );
-                        }
-                        held = Some(hp);
-                        plan = Some(hp);
-                    }
-                } else if plan.is_some() {
-                    held = None;
-                }
-                let Some(plan) = plan else {
-                    if lockstep {
-                        failure = Some(format!("no plan message for tick {} (plan samples lost)", h.tick));
-                        break 'run;
-                    }
-                    // realtime under overload: the recorder fell behind the planner; the tick
-                    // is counted as dropped, not recorded.
-                    dropped_telemetry += 1;
-                    recorded = h.tick + 1;
-                    continue;
-                };
-                if plans.front().is_some_and(|p| p.tick == h.tick) {
-                    plans.pop_front();
-                }
-                rec.k = h.tick;
-                rec.t = h.t;
-                rec.err_max = h.err_max;
-                rec.err_mean = h.err_mean;
-                rec.min_distance = h.min_distance;
-                let n_vehicles = f.len().min(s.payload().len());
-                if h.min_pair_a as usize >= n_vehicles || h.min_pair_b as usize >= n_vehicles {
-                    failure = Some(format!(
-                        "telemetry of tick {} names the closest pair ({}, {}) outside its {n_vehicles} vehicles",
-                        h.tick, h.min_pair_a, h.min_pair_b
-                    ));
-                    break 'run;
-                }
-                rec.min_pair = (h.min_pair_a, h.min_pair_b);
-                for (i, v) in s.payload().iter().enumerate().take(f.len()) {
-                    rec.vehicles[i] = VehicleSample {
-                        des: v.des,
-                        pos: v.pos,
-                        err: v.err,
-                        rotors: v.rotors,
-                        thrust: v.thrust,
-                        faults: v.fault,
-                        _pad: 0,
-                    };
-                    pubs[i] = (v.jet_tick, v.published_ns);
-                }
-                drop(s);
-                stale_total += u64::from(h.stale);
-                tick.k = plan.tick;
-                tick.t = plan.t;
-                tick.alpha_qp.copy_from_slice(plan.alpha_qp());
-                tick.alpha.copy_from_slice(plan.alpha());
-                tick.s = plan.s();
-                tick.solve_us = plan.solve_us;
-                for (i, &d) in sup.dead.iter().enumerate() {
-                    recorder.set_wrecked(i, d); // a dead agent's vehicle leaves the formation
-                }
-                recorder.swarm_tick(f, &sup, &h, &pubs); // issue 14: faults, states, latency
-                recorder.record(&tick, &rec).map_err(CliError::failed)?;
-                sup.on_tick(f, &rec, &pubs, plan.origin_ns);
-                if !lockstep {
-                    sup.watch_jets(f, &svc, &rec, &pubs, hang_lag, hang_age_ns)
-                        .map_err(|e| CliError::failed(anyhow!("hang detection: {e}")))?;
-                }
-                sup.inject(f, &mut fleet, &svc, h.tick, h.t)
-                    .map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?;
-                sup.inject_stops(f, &mut fleet, &svc, h.tick, h.t)
-                    .map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?;
-                if h.tick > 0 {
-                    lat.add(f, h.tick, h.origin_ns, h.received_ns, &pubs, h.wakeups);
-                }
-                recorded = h.tick + 1;
-                if lockstep {
-                    unacked = Some(h.tick);
-                }
-                last_progress = Instant::now();
-            }
-            // lockstep: the clock pauses while a restarted node joins (acks are held back), so it
-            // rejoins at the current tick.
-            // Exact faults: acks are also held while a kill is due or a notice is not applied
-            // everywhere (`launch::notice`).
-            if let Some(k) = unacked.filter(|_| !sup.restarting()) {
-                let bound = match crate::launch::notice::ack_bound(f, &sup, &mut applied, &svc, spec.window) {
-                    Ok(b) => b,
-                    Err(e) => {
-                        failure = Some(e);
-                        break;
-                    }
-                };
-                if let Some(a) = bound.map(|b| k.min(b)).filter(|&a| acked_sent.is_none_or(|s| a > s)) {
-                    if a == k {
-                        unacked = None;
-                    }
-                    acked_sent = Some(a);
-                    svc.ack_pub
-                        .send_copy(AckMsg { tick: a, ns: monotonic_ns() })
-                        .map_err(|e| CliError::failed(anyhow!("send ack: {e:?}")))?;
-                    svc.planner_notify.notify().map_err(|e| CliError::failed(anyhow!("notify planner: {e:?}")))?;
-                } else if bound.is_some_and(|b| b >= k) {
-                    unacked = None;
-                }
-            }
-            if let Some(b) = &bar {
-                b.set_position(recorded);
-            }
-            if last_poll.elapsed() > Duration::from_millis(100) {
-                last_poll = Instant::now();
-                let t_rec = recorded as f64 / sc.planner.rate_hz;
-                let last_plan_tick = last_plan.as_ref().map(|p| p.tick);
-                let since = last_progress.elapsed();
-                match sup.watchdog(f, &mut fleet, &svc, lockstep, since, recorded, t_rec, last_plan_tick) {
-                    Ok(None) => {}
-                    Ok(Some(why)) => {
-                        failure = Some(why);
-                        break;
-                    }
-                    Err(e) => return Err(CliError::failed(anyhow!("fault handling: {e}"))),
-                }
-            }
-        }
+    if end.going() {
+        end = fly_ticks(run, &mut waiter, &mut crew, &mut flow, &mut recorder, bar.as_ref())?;
     }
     // A scheduled physics kill ends the world, even when it lands on the last tick (the run
     // loop has nothing left to detect it in): such a run always fails (exit 1).
-    if failure.is_none() && !interrupted {
-        if let Some(r) = sup.faults.iter().find(|r| r.target == mlcd_agents::NodeKind::Physics) {
-            failure = Some(format!("physics was killed at t = {:.2} s: the world ended", r.injected_at));
+    if end.going() {
+        if let Some(r) = crew.sup.faults.iter().find(|r| r.target == mlcd_agents::NodeKind::Physics) {
+            end.failure = Some(format!("physics was killed at t = {:.2} s: the world ended", r.injected_at));
         }
     }
     let wall_s = t_start.elapsed().as_secs_f64();
     if let Some(b) = &bar {
         b.finish_and_clear();
     }
+    let recorded = flow.recorded;
     // Stop every node and wait for them (control STOP; SIGTERM / SIGKILL only as fallback).
     let _ = svc.send_control(ControlMsg { kind: control::STOP, target: 0, tick: recorded, ns: monotonic_ns(), seq: 0 });
-    if opts.mode == Mode::Thread && interrupted {
-        fleet.stop_threads();
+    if opts.mode == Mode::Thread && end.interrupted {
+        crew.fleet.stop_threads();
     }
     let t_stop = Instant::now();
-    fleet.wait_all(Duration::from_secs(5));
+    crew.fleet.wait_all(Duration::from_secs(5));
     let shutdown_s = t_stop.elapsed().as_secs_f64();
-    if failure.is_none() && !interrupted {
-        if let Some(why) = fleet.poll() {
-            failure = Some(why);
+    if end.going() {
+        if let Some(why) = crew.fleet.poll() {
+            end.failure = Some(why);
         }
     }
+    let times = Times { wall_s, startup_s, shutdown_s, processes };
+    let head = run_facts(run, &crew, &flow, &end, &times)?;
+    let summary = recorder.finish(head).map_err(CliError::failed)?;
+    if let Some(why) = end.failure {
+        return Err(CliError::failed(anyhow!("the run failed after {recorded} of {planned} ticks: {why}")));
+    }
+    Ok(Outcome { ticks: recorded, planned, interrupted: end.interrupted, wall_s, processes, summary })
+}
 
-    let profiles = collect_profiles(out, &fleet);
+/// The clock's run: start the nodes' clock, then record every tick that arrives (matching
+/// plan and telemetry, acknowledging in lockstep, injecting faults, watching for stalls)
+/// until every planned tick is recorded or the run ends early.
+fn fly_ticks(
+    run: &Flight,
+    waiter: &mut Waiter,
+    crew: &mut Crew,
+    flow: &mut Flow,
+    recorder: &mut RunRecorder,
+    bar: Option<&indicatif::ProgressBar>,
+) -> Result<Ending, CliError> {
+    let (sc, f, spec) = (run.sc, run.f, run.spec);
+    let svc = waiter.svc;
+    let mut end = Ending::default();
+    let planned = spec.ticks;
+    let start_ns = monotonic_ns();
+    svc.send_control(ControlMsg { kind: control::START, target: 0, tick: 0, ns: start_ns, seq: 0 })
+        .map_err(CliError::failed)?;
+    // The first pass reaps at once (the nodes may have died while the clock started).
+    let mut last_reap = Instant::now().checked_sub(supervise::POLL).unwrap_or_else(Instant::now);
+    let mut last_poll = Instant::now();
+    // The watchdog ([`Supervisor::watchdog`]) looks at the time since the last tick.
+    let mut last_progress = Instant::now();
+    // Realtime hang detection: a jet at least two ticks old, published this long before
+    // the freshest jet of the tick (twice the input deadline, at least 200 ms), belongs
+    // to a hung agent: it missed its deadline twice over.
+    let hang_lag = 2;
+    let hang_age_ns = (2.0 * spec.deadline_ns() as f64).max(2e8) as u64;
+    'run: while flow.recorded < planned {
+        if waiter.wait()? {
+            end.interrupted = true;
+            break;
+        }
+        flow.plans.drain(svc)?;
+        if last_reap.elapsed() >= supervise::POLL {
+            last_reap = Instant::now();
+            if let Some(why) = check_crew(run, crew, svc, &flow.plans, start_ns, flow.recorded)? {
+                end.failure = Some(why);
+                break;
+            }
+        }
+        while let Some(s) =
+            svc.telemetry_sub.receive().map_err(|e| CliError::failed(anyhow!("receive telemetry: {e:?}")))?
+        {
+            let h = *s.user_header();
+            match flow.match_plan(run, h.tick, svc, crew.sup.planner_down)? {
+                Matched::Plan => {}
+                Matched::Dropped => continue,
+                Matched::Lost(why) => {
+                    end.failure = Some(why);
+                    break 'run;
+                }
+            }
+            if let Err(why) = copy_telemetry(&h, s.payload(), &mut flow.rec, &mut flow.pubs) {
+                end.failure = Some(why);
+                break 'run;
+            }
+            drop(s);
+            flow.stale_total += u64::from(h.stale);
+            let sup = &mut crew.sup;
+            for (i, &d) in sup.dead.iter().enumerate() {
+                recorder.set_wrecked(i, d); // a dead agent's vehicle leaves the formation
+            }
+            recorder.swarm_tick(f, sup, &h, &flow.pubs); // issue 14: faults, states, latency
+            recorder.record(&flow.tick, &flow.rec).map_err(CliError::failed)?;
+            sup.on_tick(f, &flow.rec, &flow.pubs, flow.origin_ns);
+            if !flow.lockstep {
+                sup.watch_jets(f, svc, &flow.rec, &flow.pubs, hang_lag, hang_age_ns)
+                    .map_err(|e| CliError::failed(anyhow!("hang detection: {e}")))?;
+            }
+            sup.inject(f, &mut crew.fleet, svc, h.tick, h.t)
+                .map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?;
+            sup.inject_stops(f, &mut crew.fleet, svc, h.tick, h.t)
+                .map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?;
+            if h.tick > 0 {
+                flow.lat.add(f, h.tick, h.origin_ns, h.received_ns, &flow.pubs, h.wakeups);
+            }
+            flow.recorded = h.tick + 1;
+            if flow.lockstep {
+                flow.acks.unacked = Some(h.tick);
+            }
+            last_progress = Instant::now();
+        }
+        // lockstep: the clock pauses while a restarted node joins (acks are held back), so it
+        // rejoins at the current tick.
+        // Exact faults: acks are also held while a kill is due or a notice is not applied
+        // everywhere (`launch::notice`).
+        if let Some(why) = flow.acks.send(f, &crew.sup, svc, spec.window)? {
+            end.failure = Some(why);
+            break;
+        }
+        if let Some(b) = bar {
+            b.set_position(flow.recorded);
+        }
+        // The stall guard.
+        if last_poll.elapsed() > Duration::from_millis(100) {
+            last_poll = Instant::now();
+            let recorded = flow.recorded;
+            let t_rec = recorded as f64 / sc.planner.rate_hz;
+            let last_plan_tick = flow.plans.last.as_ref().map(|p| p.tick);
+            let since = last_progress.elapsed();
+            let Crew { fleet, sup } = crew;
+            match sup.watchdog(f, fleet, svc, flow.lockstep, since, recorded, t_rec, last_plan_tick) {
+                Ok(None) => {}
+                Ok(Some(why)) => {
+                    end.failure = Some(why);
+                    break;
+                }
+                Err(e) => return Err(CliError::failed(anyhow!("fault handling: {e}"))),
+            }
+        }
+    }
+    Ok(end)
+}
+
+/// Wall-clock facts of a swarm run.
+struct Times {
+    wall_s: f64,
+    startup_s: f64,
+    shutdown_s: f64,
+    processes: usize,
+}
+
+/// The swarm run's head of `summary.json`: the same fields as `mlcd sim`'s, plus the swarm's
+/// own (clock, latency, faults, runtime).
+fn run_facts(run: &Flight, crew: &Crew, flow: &Flow, end: &Ending, times: &Times) -> Result<RunFacts, CliError> {
+    let (sc, f, spec, opts) = (run.sc, run.f, run.spec, run.opts);
+    let profiles = collect_profiles(&opts.out, &crew.fleet);
     let controller_fault_events = match profiles
         .iter()
         .find(|p| p.node == node_names::PHYSICS)
@@ -717,7 +953,7 @@ fn fly(
             .map_err(|e| CliError::failed(anyhow!("physics reported unreadable controller faults: {e}")))?,
         None => Vec::new(),
     };
-    let faults = serde_json::from_value(sup.json(f, &profiles, sc.planner.rate_hz))
+    let faults = serde_json::from_value(crew.sup.json(f, &profiles, sc.planner.rate_hz))
         .map_err(|e| CliError::failed(anyhow!("the fault records are not of their type: {e}")))?;
     let failsafe = mlcd_common::faults::Failsafe::of(sc);
     let failsafe_summary = match failsafe.as_ref().map(|fs| fs.json()) {
@@ -726,16 +962,16 @@ fn fly(
         ),
         _ => None,
     };
-    let mut latency_us = lat.summary();
+    let mut latency_us = flow.lat.summary();
     latency_us.raw_hop = raw_hop(&profiles);
-    // The same head as `mlcd sim`, plus the swarm's own fields.
-    let head = RunFacts {
+    let recorded = flow.recorded;
+    Ok(RunFacts {
         mode: opts.mode.name().to_string(),
         ticks: recorded,
-        wall_s,
+        wall_s: times.wall_s,
         controller_fault_events,
         faults,
-        swarm: Some(SwarmFacts { clock: opts.clock.name().to_string(), processes, latency_us }),
+        swarm: Some(SwarmFacts { clock: opts.clock.name().to_string(), processes: times.processes, latency_us }),
         runtime: Some(SwarmRuntime {
             poll: opts.poll,
             rt: opts.rt.map(|r| RtSummary { base: r.base, order: r.order.name().to_string() }),
@@ -743,26 +979,21 @@ fn fly(
             failsafe: failsafe_summary,
             warnings: failsafe.ok().and_then(|fs| fs.warning()).into_iter().collect(),
             run_id: spec.namespace.run_id.clone(),
-            ticks_planned: planned,
-            complete: recorded == planned && failure.is_none() && !interrupted,
-            interrupted,
-            failure: failure.clone(),
-            startup_s,
-            shutdown_s,
+            ticks_planned: spec.ticks,
+            complete: recorded == spec.ticks && end.going(),
+            interrupted: end.interrupted,
+            failure: end.failure.clone(),
+            startup_s: times.startup_s,
+            shutdown_s: times.shutdown_s,
             lockstep_window: spec.window,
-            physics_wakeups_per_tick: crate::latency::count_stats(&lat.wakeups),
-            stale_inputs: stale_total,
-            telemetry_dropped: dropped_telemetry,
-            cleaned_stale_runs: cleaned.removed.clone(),
+            physics_wakeups_per_tick: crate::latency::count_stats(&flow.lat.wakeups),
+            stale_inputs: flow.stale_total,
+            telemetry_dropped: flow.dropped_telemetry,
+            cleaned_stale_runs: run.cleaned.removed.clone(),
             profile: profile_summary(f, &profiles),
             recording: None,
         }),
-    };
-    let summary = recorder.finish(head).map_err(CliError::failed)?;
-    if let Some(why) = failure {
-        return Err(CliError::failed(anyhow!("the run failed after {recorded} of {planned} ticks: {why}")));
-    }
-    Ok(Outcome { ticks: recorded, planned, interrupted, wall_s, processes, summary })
+    })
 }
 
 fn collect_profiles(out: &Path, fleet: &Fleet) -> Vec<Profile> {
