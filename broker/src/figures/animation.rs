@@ -330,39 +330,16 @@ pub fn render(run: &Run, out: &mut Rendered) -> Result<(), FigureError> {
 }
 
 /// The json's `faults` (target and `injected_at`) and `controller_fault_events` (tick, agent;
-/// the first per agent), read leniently: the json was validated by `Info::read`.
+/// the first per agent), as [`crate::figures::data::Info`] read them.
 fn flashes(run: &Run) -> Vec<Flash> {
-    let mut out = Vec::new();
-    let Some(v) = run
-        .info
-        .path
-        .as_ref()
-        .and_then(|p| std::fs::read_to_string(p).ok())
-        .and_then(|t| serde_json::from_str::<serde_json::Value>(&t).ok())
-    else {
-        return out;
-    };
-    for f in v.get("faults").and_then(|x| x.as_array()).into_iter().flatten() {
-        let Some(t) = f.get("injected_at").and_then(serde_json::Value::as_f64) else { continue };
-        let target = f.get("target");
-        let agent = target.and_then(serde_json::Value::as_u64).map(|a| a as u32);
-        let kind = f.get("kind").and_then(serde_json::Value::as_str).unwrap_or("fault");
-        let who = match (agent, target.and_then(serde_json::Value::as_str)) {
-            (Some(a), _) => format!("agent {a}"),
-            (None, Some(n)) => n.to_string(),
-            _ => "?".into(),
-        };
-        out.push(Flash { t, agent, label: format!("{kind} {who}") });
-    }
-    let rate = v.get("rate_hz").and_then(serde_json::Value::as_f64).unwrap_or(0.0);
+    let info = &run.info;
+    let mut out: Vec<Flash> =
+        info.faults.iter().map(|f| Flash { t: f.at, agent: f.agent, label: f.flash.clone() }).collect();
+    let rate = info.rate_hz.unwrap_or(0.0);
     let mut seen = std::collections::BTreeSet::new();
-    for e in v.get("controller_fault_events").and_then(|x| x.as_array()).into_iter().flatten() {
-        let (Some(k), Some(a)) = (e.get("tick").and_then(|x| x.as_u64()), e.get("agent").and_then(|x| x.as_u64()))
-        else {
-            continue;
-        };
+    for &(k, a) in &info.controller_faults {
         if rate > 0.0 && seen.insert(a) {
-            out.push(Flash { t: k as f64 / rate, agent: Some(a as u32), label: format!("controller fault {a}") });
+            out.push(Flash { t: k as f64 / rate, agent: Some(a), label: format!("controller fault {a}") });
         }
     }
     out.sort_by(|a, b| a.t.total_cmp(&b.t));

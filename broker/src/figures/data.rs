@@ -10,7 +10,7 @@
 //! `plan.json` of `mlcd plan`), so every field they use is optional ([`InfoFile`]).
 
 use super::FigureError;
-use crate::output::summary::{FaultTarget, FormationSummary};
+use crate::output::summary::{ControllerFaultEvent, FaultTarget, FormationSummary};
 use serde::Deserialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -147,6 +147,10 @@ pub struct Fault {
     pub at: f64,
     /// A short label: the fault's kind (if given) and target.
     pub label: String,
+    /// The agent it targeted, if an agent.
+    pub agent: Option<u32>,
+    /// The animation's label: `kill agent 3`, `kill planner`, `fault ?`.
+    pub flash: String,
 }
 
 /// Latency percentiles (µs) of one stage, in the order the json gives them.
@@ -175,6 +179,10 @@ struct InfoFile {
     faults: Option<Vec<FaultMark>>,
     #[serde(default)]
     latency_us: Option<BTreeMap<String, Stage>>,
+    #[serde(default)]
+    rate_hz: Option<f64>,
+    #[serde(default)]
+    controller_fault_events: Option<Vec<ControllerFaultEvent>>,
 }
 
 /// `alpha_bounds`: per leader, or one value for all.
@@ -224,6 +232,10 @@ pub struct Info {
     pub faults: Vec<Fault>,
     /// `latency_us`, layers in numeric order, then `end_to_end`, then anything else.
     pub latency: Vec<Latency>,
+    /// Planner rate (Hz), if the file states it.
+    pub rate_hz: Option<f64>,
+    /// `controller_fault_events` as (tick, agent id).
+    pub controller_faults: Vec<(u64, u32)>,
 }
 
 impl Info {
@@ -260,6 +272,8 @@ impl Info {
             collision_distance: file.collision_distance,
             delta: file.delta,
             alpha_bounds: file.alpha_bounds.map(|b| (b.min, b.max)),
+            rate_hz: file.rate_hz,
+            controller_faults: file.controller_fault_events.into_iter().flatten().map(|e| (e.tick, e.agent)).collect(),
             ..Info::default()
         };
         if let Some(f) = file.formation {
@@ -267,6 +281,16 @@ impl Info {
             info.triangles = f.triangles;
         }
         for m in file.faults.into_iter().flatten() {
+            let agent = match &m.target {
+                Some(FaultTarget::Agent(id)) => Some(*id),
+                _ => None,
+            };
+            let who = match &m.target {
+                Some(FaultTarget::Agent(id)) => format!("agent {id}"),
+                Some(FaultTarget::Node(name)) => name.clone(),
+                None => "?".into(),
+            };
+            let flash = format!("{} {who}", m.kind.as_deref().unwrap_or("fault"));
             let target = m.target.map(|t| match t {
                 FaultTarget::Agent(id) => id.to_string(),
                 FaultTarget::Node(name) => name,
@@ -277,7 +301,7 @@ impl Info {
                 (Some(k), None) => k,
                 (None, None) => "fault".into(),
             };
-            info.faults.push(Fault { at: m.injected_at, label });
+            info.faults.push(Fault { at: m.injected_at, label, agent, flash });
         }
         // Stages are maps of percentiles; `mlcd run` groups them (`layers.1`, `hop.2`): a
         // group becomes `layer_1`, `hop_2`, …
@@ -448,7 +472,8 @@ mod tests {
         let (lo, hi) = i.alpha_bounds.unwrap();
         assert_eq!((lo.at(3), hi.at(1), hi.at(2)), (Some(0.6), Some(4.0), None));
         assert_eq!(i.triangles, vec![[7, 1, 2]]);
-        assert_eq!(i.faults, vec![Fault { at: 12.5, label: "kill 3".into() }]);
+        let kill = Fault { at: 12.5, label: "kill 3".into(), agent: Some(3), flash: "kill agent 3".into() };
+        assert_eq!(i.faults, vec![kill]);
         let stages: Vec<&str> = i.latency.iter().map(|l| l.stage.as_str()).collect();
         assert_eq!(stages, vec!["layer_2", "layer_10", "end_to_end"]);
         let e2e: Vec<&str> = i.latency[2].values.iter().map(|(n, _)| n.as_str()).collect();
