@@ -22,9 +22,9 @@
 //! Slot encoding: `tick << 20 | count` in one `AtomicU64`; a slot whose tick is older than
 //! the one arriving is reset by the first arrival of the new tick.
 
+use memmap2::MmapRaw;
 use mlcd_common::naming::{RunNamespace, SHM_DIR};
 use std::fs::{File, OpenOptions};
-use std::os::fd::AsRawFd;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -33,10 +33,9 @@ const COUNT_MASK: u64 = (1 << COUNT_BITS) - 1;
 
 /// The shared per-tick arrival counters of a run: `rings` rings of [`Self::SLOTS`] slots.
 pub struct TickBarrier {
-    ptr: *const AtomicU64,
-    len: usize,
+    /// The shared mapping of the file (memmap2; unmapped on drop).
+    map: MmapRaw,
     rings: usize,
-    _file: File,
 }
 
 /// Which ring: physics', or a dense agent's.
@@ -57,10 +56,6 @@ impl Ring {
     }
 }
 
-// SAFETY: the mapping is only accessed through atomics; it stays mapped for the lifetime of
-// the value.
-unsafe impl Send for TickBarrier {}
-
 impl TickBarrier {
     /// Number of ticks the ring holds (physics is never that far behind the leaves).
     pub const SLOTS: usize = 1024;
@@ -78,21 +73,12 @@ impl TickBarrier {
         if rings == 0 || len % Self::RING_BYTES != 0 {
             return Err(std::io::Error::other(format!("tick barrier file of {len} bytes is not whole rings")));
         }
-        // SAFETY: mapping `len` bytes of a file at least that long, shared, read-write.
-        let p = unsafe {
-            libc::mmap(
-                std::ptr::null_mut(),
-                len,
-                libc::PROT_READ | libc::PROT_WRITE,
-                libc::MAP_SHARED,
-                file.as_raw_fd(),
-                0,
-            )
-        };
-        if p == libc::MAP_FAILED {
-            return Err(std::io::Error::last_os_error());
+        // Shared, read-write, the whole file; the file may be closed once it is mapped.
+        let map = MmapRaw::map_raw(&file)?;
+        if map.len() != len || map.as_ptr().align_offset(std::mem::align_of::<AtomicU64>()) != 0 {
+            return Err(std::io::Error::other("tick barrier mapping has the wrong size or alignment"));
         }
-        Ok(Self { ptr: p as *const AtomicU64, len, rings, _file: file })
+        Ok(Self { map, rings })
     }
 
     /// Creates the barrier of a run of `agents` agents (broker), zeroed: physics' ring and
@@ -111,9 +97,13 @@ impl TickBarrier {
 
     /// The slot of `tick` in ring `r` (< rings).
     fn slot(&self, r: usize, tick: u64) -> &AtomicU64 {
-        // SAFETY: r < rings (checked by the caller) and the index < SLOTS, so the offset is
-        // inside the mapping of rings × SLOTS atomics, which lives as long as self.
-        unsafe { &*self.ptr.add(r * Self::SLOTS + (tick % Self::SLOTS as u64) as usize) }
+        let i = r * Self::SLOTS + (tick % Self::SLOTS as u64) as usize;
+        // SAFETY: the mapping is `rings × SLOTS` 8-byte-aligned `AtomicU64`s (checked in
+        // `map`: page-aligned, whole rings), r < rings (checked by the caller) and the slot
+        // index < SLOTS, so `i` is inside it; it lives as long as `self`, and every process
+        // touches it only through atomics. (There is no safe way to view shared memory as
+        // atomics: this is the one unsafe line of the barrier.)
+        unsafe { &*self.map.as_ptr().cast::<AtomicU64>().add(i) }
     }
 
     /// One more waker of `ring` has published tick `tick`; true when it was the
@@ -151,13 +141,6 @@ impl TickBarrier {
             done |= self.arrive(ring, k, expected);
         }
         done
-    }
-}
-
-impl Drop for TickBarrier {
-    fn drop(&mut self) {
-        // SAFETY: unmapping exactly the mapping made in `map`.
-        unsafe { libc::munmap(self.ptr as *mut libc::c_void, self.len) };
     }
 }
 

@@ -130,7 +130,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
             continue;
         }
         if !was_started {
-            step.start(monotonic_ns(), resume.as_ref()).map_err(setup)?;
+            step.start(monotonic_ns(), resume.as_ref()).map_err(|e| setup(e.to_string()))?;
         }
         let mut rewired = false;
         let noticed = !ctl.notices.is_empty();
@@ -154,7 +154,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         }
         let t0 = monotonic_ns();
         while step.may_publish(monotonic_ns()) {
-            let mut msg = step.tick().map_err(|what| NodeError::Setup { node: me.clone(), what })?;
+            let mut msg = step.tick().map_err(|e| NodeError::Setup { node: me.clone(), what: e.to_string() })?;
             msg.origin_ns = monotonic_ns();
             publisher.send_copy(msg).map_err(ipc::ipc_err(&me, "publish the plan"))?;
             if let Some(n) = &probe_notify {

@@ -92,6 +92,10 @@ pub fn enter(spec: &RunSpec, kind: NodeKind) -> std::io::Result<Option<u32>> {
     Ok(Some(p))
 }
 
+// libc, not nix or std: neither has sched_setscheduler / sched_getscheduler /
+// sched_getparam (nix 0.30's `sched` module has affinity and yield only), so these three
+// syscalls are the crate's remaining `unsafe` besides the barrier's atomic view.
+
 /// SCHED_FIFO at `priority` for the calling thread.
 pub fn set_fifo(priority: u32) -> std::io::Result<()> {
     let param = libc::sched_param { sched_priority: priority as i32 };

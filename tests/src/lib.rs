@@ -222,3 +222,34 @@ pub mod swarm {
         unsafe { libc::kill(pid as libc::pid_t, sig) };
     }
 }
+
+/// SCHED_FIFO in tests: whether this machine grants it, and what mlcd must do either way —
+/// run at the priorities asked for when it is granted, refuse clearly (exit 2, naming the
+/// flag, the reason and the capability it needs) when it is not. A test never passes
+/// silently because SCHED_FIFO is denied.
+pub mod rt {
+    use std::process::Output;
+
+    /// Whether this process may use SCHED_FIFO (tried on a throw-away thread, the way every
+    /// mlcd node tries it: `sched_setscheduler(0, SCHED_FIFO, 1)`).
+    pub fn fifo_allowed() -> bool {
+        std::thread::spawn(|| {
+            let p = libc::sched_param { sched_priority: 1 };
+            // SAFETY: plain syscall on the calling (throw-away) thread with a valid parameter.
+            unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) == 0 }
+        })
+        .join()
+        .unwrap_or(false)
+    }
+
+    /// Asserts that `o` is mlcd refusing `--rt-priority PRIORITY` because SCHED_FIFO is denied:
+    /// exit 2 and one clear message, not a panic, not a run.
+    pub fn assert_refused(o: &Output, priority: u8) {
+        let err = super::stderr(o);
+        assert_eq!(super::code(o), 2, "SCHED_FIFO denied: mlcd must refuse with exit 2, got: {err}");
+        let want = format!("--rt-priority {priority}: unable to switch to SCHED_FIFO");
+        assert!(err.contains(&want), "the refusal must name the flag and what failed: {err}");
+        assert!(err.contains("CAP_SYS_NICE"), "the refusal must say what it needs: {err}");
+        assert!(!err.contains("panicked"), "{err}");
+    }
+}

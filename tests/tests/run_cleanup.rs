@@ -4,7 +4,7 @@
 //! tests/tests/harness_cleanup.rs). Real processes, real signals.
 
 use mlcd_tests::swarm::{self, alive, entries, shm_files, wait_until};
-use mlcd_tests::{code, json, stderr, tempdir};
+use mlcd_tests::{code, json, rt, stderr, tempdir};
 use std::path::Path;
 use std::time::Duration;
 
@@ -96,27 +96,25 @@ fn sigkilled_broker_in_process_mode_leaves_no_orphan_and_the_next_run_cleans_up(
     sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up("process", &[]);
 }
 
-/// Whether this machine lets us use SCHED_FIFO (tried on a throw-away thread).
-fn fifo_allowed() -> bool {
-    std::thread::spawn(|| {
-        let p = libc::sched_param { sched_priority: 1 };
-        // SAFETY: plain syscall on the calling (throw-away) thread with a valid parameter.
-        unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &p) == 0 }
-    })
-    .join()
-    .unwrap_or(false)
-}
-
 #[test]
 fn sigkilled_broker_of_a_busy_polling_run_leaves_no_orphan() {
     // Spinning nodes never block in iceoryx2's WaitSet, so they must look for the SIGTERM
     // that PR_SET_PDEATHSIG sends them themselves — and under SCHED_FIFO yield, or two
     // spinners starve the other 67 (which then never start, let alone stop).
     sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up("process", &["--poll"]);
-    if fifo_allowed() {
+    if rt::fifo_allowed() {
         sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up("process", &["--poll", "--rt-priority", "10"]);
     } else {
-        eprintln!("SCHED_FIFO not allowed here: the --rt-priority half of this test is skipped");
+        // Denied here: the --rt-priority run must be refused up front, leaving nothing.
+        let ipc = tempdir();
+        let out = tempdir();
+        let o = swarm::command(ipc.path(), &["run", "--out", out.path().to_str().unwrap(), "--no-figures"])
+            .args(["--mode", "process", "--poll", "--rt-priority", "10"])
+            .output()
+            .expect("mlcd runs");
+        rt::assert_refused(&o, 10);
+        assert!(!out.path().join("summary.json").exists(), "a refused run writes no summary");
+        assert_eq!(entries(ipc.path()), Vec::<String>::new(), "a refused run creates no namespace");
     }
 }
 

@@ -4,7 +4,7 @@
 //! checks see only its own runs. No test bounds wall time; waits are deadlock guards.
 
 use mlcd_tests::swarm::{self, children_of, cmdline, entries, shm_files, wait_until};
-use mlcd_tests::{code, json, run, stderr, tempdir, without_timing};
+use mlcd_tests::{code, json, rt, run, stderr, tempdir, without_timing};
 use serde_json::Value;
 use std::collections::BTreeSet;
 use std::path::Path;
@@ -220,11 +220,15 @@ fn rt_order_chain_runs_every_stage_at_its_own_fifo_priority() {
         .args(args("chain"))
         .output()
         .expect("mlcd runs");
-    if code(&probe) == 2 && stderr(&probe).contains("unable to switch to SCHED_FIFO") {
-        eprintln!("skipped: this machine does not allow SCHED_FIFO ({})", stderr(&probe).trim());
+    if !rt::fifo_allowed() {
+        // Denied on this machine (checked by the test itself, not inferred from mlcd): mlcd
+        // must refuse clearly, before creating anything.
+        rt::assert_refused(&probe, 10);
+        assert!(!chain.path().join("summary.json").exists(), "a refused run writes no summary");
+        assert_nothing_left(ipc.path(), &[]);
         return;
     }
-    assert_eq!(code(&probe), 0, "{}", stderr(&probe));
+    assert_eq!(code(&probe), 0, "SCHED_FIFO is allowed here, so mlcd must run: {}", stderr(&probe));
     let s = json(chain.path(), "summary.json");
     assert_eq!(s["runtime"]["rt"], serde_json::json!({ "base": 10, "order": "chain" }));
     let prio = |s: &Value, group: &str| s["runtime"]["profile"][group]["fifo_priority"].clone();
@@ -240,6 +244,55 @@ fn rt_order_chain_runs_every_stage_at_its_own_fifo_priority() {
     }
     // Scheduling changes no result.
     assert_eq!(file(chain.path(), "agents.csv"), file(flat.path(), "agents.csv"));
+    assert_nothing_left(ipc.path(), &[]);
+}
+
+#[test]
+fn rt_priority_without_the_right_to_sched_fifo_is_refused_naming_the_flag() {
+    // Exercises the denied path on any machine: as root, run mlcd as `nobody` (no
+    // CAP_SYS_NICE; RLIMIT_RTPRIO decides); otherwise as ourselves. Whatever that user may
+    // do, mlcd must agree with it: run at the priority when SCHED_FIFO is granted, refuse
+    // clearly when not.
+    use std::os::unix::fs::PermissionsExt;
+    use std::os::unix::process::CommandExt;
+    let ipc = tempdir();
+    let out = tempdir();
+    for d in [ipc.path(), out.path()] {
+        std::fs::set_permissions(d, std::fs::Permissions::from_mode(0o777)).expect("chmod");
+    }
+    let root = std::fs::read_to_string("/proc/self/status")
+        .ok()
+        .and_then(|s| s.lines().find(|l| l.starts_with("Uid:")).map(|l| l.split_whitespace().nth(1) == Some("0")))
+        .unwrap_or(false);
+    let mut cmd = swarm::command(ipc.path(), &["run", "--out", out.path().to_str().unwrap(), "--no-figures"]);
+    cmd.args(["--duration", "0.5", "--mode", "thread", "--rt-priority", "10"]);
+    let allowed = if root {
+        const NOBODY: u32 = 65534;
+        cmd.uid(NOBODY).gid(NOBODY);
+        // What `nobody` may do: its RLIMIT_RTPRIO (inherited from us) must allow priority 10.
+        let limit = std::fs::read_to_string("/proc/self/limits")
+            .ok()
+            .and_then(|s| {
+                s.lines().find(|l| l.starts_with("Max realtime priority")).and_then(|l| {
+                    l.split_whitespace()
+                        .nth(3)
+                        .map(|v| if v == "unlimited" { u64::MAX } else { v.parse().unwrap_or(0) })
+                })
+            })
+            .unwrap_or(0);
+        limit >= 10
+    } else {
+        rt::fifo_allowed()
+    };
+    let o = cmd.output().expect("mlcd runs");
+    if allowed {
+        assert_eq!(code(&o), 0, "SCHED_FIFO is allowed for this user, so mlcd must run: {}", stderr(&o));
+        let s = json(out.path(), "summary.json");
+        assert_eq!(s["runtime"]["rt"]["base"], 10);
+    } else {
+        rt::assert_refused(&o, 10);
+        assert!(!out.path().join("summary.json").exists(), "a refused run writes no summary");
+    }
     assert_nothing_left(ipc.path(), &[]);
 }
 

@@ -13,7 +13,7 @@
 
 use super::super::planner::Resume;
 use mlcd_common::jet::JET_ORDERS;
-use mlcd_common::planner::Planner;
+use mlcd_common::planner::{PlanError, Planner};
 use mlcd_common::wire::{PlanMsg, MAX_PRIMARY};
 
 /// The planner's state between wake-ups.
@@ -31,6 +31,17 @@ pub struct PlannerStep {
     pub start_ns: u64,
 }
 
+/// Why a planner step failed: resuming the dead planner's state, or solving a tick.
+#[derive(Debug, thiserror::Error)]
+pub enum PlannerStepError {
+    /// The replacement could not take over the dead planner's α and prefilter state.
+    #[error("resume: {0}")]
+    Resume(PlanError),
+    /// The tick's QP failed.
+    #[error(transparent)]
+    Tick(#[from] PlanError),
+}
+
 impl PlannerStep {
     /// A planner for `ticks` ticks of `period_ns`, lockstep with window `window` or realtime.
     pub fn new(planner: Planner, lockstep: bool, window: u64, ticks: u64, period_ns: u64) -> Self {
@@ -38,7 +49,7 @@ impl PlannerStep {
     }
 
     /// The clock starts at `now_ns`; a replacement planner (`resume`) continues the dead one.
-    pub fn start(&mut self, now_ns: u64, resume: Option<&Resume>) -> Result<(), String> {
+    pub fn start(&mut self, now_ns: u64, resume: Option<&Resume>) -> Result<(), PlannerStepError> {
         self.start_ns = now_ns;
         let Some(r) = resume else { return Ok(()) };
         self.start_ns = r.start_ns;
@@ -46,7 +57,7 @@ impl PlannerStep {
         let due = if self.lockstep { r.last + 1 } else { now_ns.saturating_sub(r.start_ns) / self.period_ns + 1 };
         self.next = due.max(r.last + 1);
         if self.next < self.ticks {
-            self.planner.resume(r.last, &r.alpha, &r.alpha_qp, self.next).map_err(|e| format!("resume: {e}"))?;
+            self.planner.resume(r.last, &r.alpha, &r.alpha_qp, self.next).map_err(PlannerStepError::Resume)?;
         }
         Ok(())
     }
@@ -86,9 +97,9 @@ impl PlannerStep {
 
     /// Solves tick [`next`](Self::next) and returns its message (the shell stamps
     /// `origin_ns` when it publishes), advancing to the next tick.
-    pub fn tick(&mut self) -> Result<PlanMsg, String> {
+    pub fn tick(&mut self) -> Result<PlanMsg, PlannerStepError> {
         let k = self.next;
-        let p = self.planner.tick(k).map_err(|e| e.to_string())?;
+        let p = self.planner.tick(k)?;
         let n = p.alpha.len().min(MAX_PRIMARY);
         let mut msg = PlanMsg {
             tick: k,

@@ -628,10 +628,10 @@ fn fly(
                     sup.watch_jets(f, &svc, &rec, &pubs, hang_lag, hang_age_ns)
                         .map_err(|e| CliError::failed(anyhow!("hang detection: {e}")))?;
                 }
-                sup.inject(f, &mut fleet, &svc, h.tick, h.t)
-                    .map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?;
-                sup.inject_stops(f, &mut fleet, &svc, h.tick, h.t)
-                    .map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?;
+                let cx = supervise::RunContext { f, spec, svc: &svc };
+                let at = supervise::Recorded { tick: h.tick, t: h.t };
+                sup.inject(&cx, &mut fleet, at).map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?;
+                sup.inject_stops(&cx, &mut fleet, at).map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?;
                 if h.tick > 0 {
                     lat.add(f, h.tick, h.origin_ns, h.received_ns, &pubs, h.wakeups);
                 }
@@ -649,7 +649,7 @@ fn fly(
                 let bound = match crate::launch::notice::ack_bound(f, &sup, &mut applied, &svc, spec.window) {
                     Ok(b) => b,
                     Err(e) => {
-                        failure = Some(e);
+                        failure = Some(e.to_string());
                         break;
                     }
                 };

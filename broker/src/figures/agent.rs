@@ -8,7 +8,7 @@
 
 use super::data::{Run, Table};
 use super::draw::{self, Curve, DrawResult, Figure, Legend, TimePanel};
-use super::{FigureError, Rendered, Skipped};
+use super::{FigureError, MissingData, Rendered, Skipped};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
@@ -48,22 +48,24 @@ pub fn render(run: &Run, id: u32, out: &mut Rendered) -> Result<(), FigureError>
     match select(table, id) {
         Ok(rows) => draw::write(&run.dir, &name, &AgentFigure { run, id, rows }, out),
         Err(reason) => {
-            out.skipped.push(skip(reason));
+            out.skipped.push(skip(reason.0));
             Ok(())
         }
     }
 }
 
-fn select(table: &Table, id: u32) -> Result<AgentRows, String> {
+fn select(table: &Table, id: u32) -> Result<AgentRows, MissingData> {
     let file = table.file_name();
     let agent = table.col("agent").ok_or_else(|| format!("{file} has no `agent` column"))?;
     if table.col("t").is_none() {
-        return Err(format!("{file} has no `t` column"));
+        return Err(MissingData(format!("{file} has no `t` column")));
     }
     let mine: Vec<usize> = (0..agent.len()).filter(|&r| agent[r] == f64::from(id)).collect();
     if mine.is_empty() {
         let (lo, hi) = draw::extent(agent.iter().copied()).unwrap_or((f64::NAN, f64::NAN));
-        return Err(format!("{file} has no rows for agent {id} (agents {lo}…{hi} are there; pick one with --agent)"));
+        return Err(MissingData(format!(
+            "{file} has no rows for agent {id} (agents {lo}…{hi} are there; pick one with --agent)"
+        )));
     }
     let cols =
         COLUMNS.iter().filter_map(|&c| table.col(c).map(|v| (c, mine.iter().map(|&r| v[r]).collect()))).collect();

@@ -6,7 +6,7 @@
 
 use super::data::{Run, Table};
 use super::draw::{self, Curve, DrawResult, Figure, Legend, Level, TimePanel};
-use super::{FigureError, Rendered, Skipped};
+use super::{FigureError, MissingData, Rendered, Skipped};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
@@ -26,22 +26,25 @@ pub fn render(run: &Run, out: &mut Rendered) -> Result<(), FigureError> {
     match figure(run, table) {
         Ok(fig) => draw::write(&run.dir, "alpha", &fig, out),
         Err(reason) => {
-            out.skipped.push(skip(reason));
+            out.skipped.push(skip(reason.0));
             Ok(())
         }
     }
 }
 
-fn figure<'a>(run: &'a Run, table: &'a Table) -> Result<AlphaFigure<'a>, String> {
+fn figure<'a>(run: &'a Run, table: &'a Table) -> Result<AlphaFigure<'a>, MissingData> {
     let t = table.col("t").ok_or_else(|| format!("{} has no `t` column", table.file_name()))?;
     if table.rows() == 0 {
-        return Err(format!("{} has no rows", table.file_name()));
+        return Err(MissingData(format!("{} has no rows", table.file_name())));
     }
     let mut alphas = table.indexed("alpha_");
     // The last α is the core leader's (always 0): not plotted.
     alphas.pop();
     if alphas.is_empty() {
-        return Err(format!("{} has no boundary-leader column alpha_1 … alpha_(n_pl−1)", table.file_name()));
+        return Err(MissingData(format!(
+            "{} has no boundary-leader column alpha_1 … alpha_(n_pl−1)",
+            table.file_name()
+        )));
     }
     Ok(AlphaFigure { run, t, alphas })
 }

@@ -8,7 +8,7 @@
 
 use super::data::{Run, Table};
 use super::draw::{self, DrawResult, Figure};
-use super::{FigureError, Rendered, Skipped};
+use super::{FigureError, MissingData, Rendered, Skipped};
 use plotters::coord::Shift;
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
@@ -48,13 +48,13 @@ pub fn render(run: &Run, out: &mut Rendered) -> Result<(), FigureError> {
             draw::write(&run.dir, "formation", &FormationFigure { run, snaps, layers }, out)
         }
         Err(reason) => {
-            out.skipped.push(skip(reason));
+            out.skipped.push(skip(reason.0));
             Ok(())
         }
     }
 }
 
-fn snapshots(run: &Run, table: &Table) -> Result<Vec<Snapshot>, String> {
+fn snapshots(run: &Run, table: &Table) -> Result<Vec<Snapshot>, MissingData> {
     let file = table.file_name();
     let need = |c: &str| table.col(c).ok_or_else(|| format!("{file} has no `{c}` column"));
     let (t, agent, dx, dy) = (need("t")?, need("agent")?, need("des_x")?, need("des_y")?);
@@ -69,7 +69,7 @@ fn snapshots(run: &Run, table: &Table) -> Result<Vec<Snapshot>, String> {
         }
     }
     if by_t.is_empty() {
-        return Err(format!("{file} has no rows"));
+        return Err(MissingData(format!("{file} has no rows")));
     }
     let times: Vec<&Vec<usize>> = by_t.values().collect();
     let stamps: Vec<f64> = times.iter().map(|rows| t[rows[0]]).collect();

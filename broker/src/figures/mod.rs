@@ -34,6 +34,18 @@ mod safety;
 mod tracking;
 
 use std::path::{Path, PathBuf};
+
+/// Why a figure cannot be drawn from the run's files (the figure is skipped with this reason,
+/// which names the file and what it lacks).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("{0}")]
+pub struct MissingData(pub String);
+
+impl From<String> for MissingData {
+    fn from(what: String) -> Self {
+        Self(what)
+    }
+}
 use std::sync::OnceLock;
 
 /// DejaVu Sans (Bitstream Vera licence, `assets/fonts/LICENSE-DejaVu.txt`).

@@ -8,7 +8,6 @@
 //! a namespace with a node still alive is left alone; only a namespace with no node left has
 //! its remaining files removed. Files of a live run are never touched.
 
-use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 use mlcd_agents::ipc::Svc;
 use mlcd_common::naming::{RunNamespace, SHM_DIR};
@@ -39,6 +38,8 @@ pub struct Namespace {
 }
 
 fn try_lock(f: &File) -> bool {
+    // libc, not nix: see `sentinel::flock_nb` (nix's `Flock` guard unlocks on drop, which
+    // would release the lock the sentinel shares; std's `File::try_lock` is newer than the MSRV).
     // SAFETY: flock on a valid, open file descriptor.
     unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) == 0 }
 }
@@ -72,9 +73,11 @@ impl Namespace {
         Ok(Self { ns, _lock: lock })
     }
 
-    /// The lock's file descriptor (shared with the run's sentinel, [`super::sentinel`]).
-    pub fn lock_fd(&self) -> std::os::fd::RawFd {
-        self._lock.as_raw_fd()
+    /// A duplicate of the lock's descriptor (the same open file description, so the same
+    /// lock), shared with the run's sentinel ([`super::sentinel`]).
+    pub fn lock_dup(&self) -> std::io::Result<std::os::fd::OwnedFd> {
+        use std::os::fd::AsFd;
+        self._lock.as_fd().try_clone_to_owned()
     }
 
     /// Removes this run's namespace after every node of it is gone: iceoryx2 leaves one

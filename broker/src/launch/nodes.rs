@@ -7,6 +7,8 @@
 
 use mlcd_agents::ipc::{KillState, KillSwitch};
 use mlcd_agents::{run_node, NodeKind, Profile, RunSpec, StopFlag};
+use nix::sys::signal::Signal;
+use nix::unistd::Pid;
 use std::fs::File;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
@@ -71,11 +73,11 @@ pub struct Started {
 impl Started {
     /// SIGKILL (process mode) or the kill switch (thread mode).
     fn hit(&mut self) {
-        match &self.handle {
-            // SAFETY: kill with a pid we spawned and have not yet reaped.
-            Handle::Process(c) => unsafe {
-                libc::kill(c.id() as libc::pid_t, libc::SIGKILL);
-            },
+        match &mut self.handle {
+            // SIGKILL; an error only when it has already been reaped (then it is dead anyway).
+            Handle::Process(c) => {
+                let _ = c.kill();
+            }
             Handle::Thread(_, switch) => switch.request(),
         }
         self.killed = true;
@@ -94,6 +96,14 @@ impl Started {
     }
 }
 
+/// Sends `sig` to a child we spawned and have not yet reaped (so its pid is still ours); a
+/// failure means it has just exited, which the next poll reaps.
+fn send(c: &Child, sig: Signal) {
+    if let Ok(pid) = i32::try_from(c.id()) {
+        let _ = nix::sys::signal::kill(Pid::from_raw(pid), sig);
+    }
+}
+
 /// Every node of a run.
 pub struct Fleet {
     /// The nodes, planner and physics first.
@@ -106,7 +116,7 @@ pub struct Fleet {
     spec_file: PathBuf,
     logs: PathBuf,
     exe: Option<PathBuf>,
-    broker_pid: libc::pid_t,
+    broker_pid: u32,
     deaths: Vec<(NodeKind, bool)>,
     deferred: Vec<NodeKind>,
     reporter: Option<super::sentinel::PidReporter>,
@@ -151,8 +161,7 @@ impl Fleet {
             spec_file: spec_file.to_path_buf(),
             logs: logs.to_path_buf(),
             exe: if mode == Mode::Process { Some(std::env::current_exe().map_err(LaunchError::Exe)?) } else { None },
-            // SAFETY: getpid has no preconditions.
-            broker_pid: unsafe { libc::getpid() },
+            broker_pid: std::process::id(),
             reporter,
         };
         for &kind in kinds {
@@ -176,12 +185,16 @@ impl Fleet {
                 }
                 cmd.stdin(Stdio::null()).stdout(Stdio::null()).stderr(err);
                 let broker_pid = self.broker_pid;
-                // SAFETY: prctl, getppid and _exit are async-signal-safe.
+                // SAFETY: `pre_exec` is unsafe because the closure runs between fork and exec;
+                // it only makes the async-signal-safe prctl(PR_SET_PDEATHSIG) and getppid
+                // syscalls (through nix) and allocates nothing. A broker that died before the
+                // prctl took effect is no longer the parent: the spawn fails (the child never
+                // runs) instead of leaving an orphan node.
                 unsafe {
                     cmd.pre_exec(move || {
-                        libc::prctl(libc::PR_SET_PDEATHSIG, libc::SIGTERM as libc::c_ulong, 0, 0, 0);
-                        if libc::getppid() != broker_pid {
-                            libc::_exit(3);
+                        nix::sys::prctl::set_pdeathsig(Signal::SIGTERM)?;
+                        if nix::unistd::getppid().as_raw() as u32 != broker_pid {
+                            return Err(nix::errno::Errno::ESRCH.into());
                         }
                         Ok(())
                     });
@@ -252,10 +265,7 @@ impl Fleet {
             return false;
         };
         match &n.handle {
-            // SAFETY: kill with a pid we spawned and have not yet reaped.
-            Handle::Process(c) => unsafe {
-                libc::kill(c.id() as libc::pid_t, libc::SIGSTOP);
-            },
+            Handle::Process(c) => send(c, Signal::SIGSTOP),
             Handle::Thread(_, switch) => switch.pause(until),
         }
         true
@@ -265,10 +275,7 @@ impl Fleet {
     pub fn cont(&mut self, kind: NodeKind) {
         for n in self.nodes.iter_mut().filter(|n| n.kind == kind && n.exit.is_none()) {
             match &n.handle {
-                // SAFETY: kill with a pid we spawned and have not yet reaped.
-                Handle::Process(c) => unsafe {
-                    libc::kill(c.id() as libc::pid_t, libc::SIGCONT);
-                },
+                Handle::Process(c) => send(c, Signal::SIGCONT),
                 Handle::Thread(_, switch) => switch.resume(),
             }
         }
@@ -406,11 +413,10 @@ impl Fleet {
     }
 
     /// Process mode: sends `sig` to every child still running.
-    pub fn signal(&self, sig: libc::c_int) {
+    pub fn signal(&self, sig: Signal) {
         for n in &self.nodes {
             if let (Handle::Process(c), None) = (&n.handle, &n.exit) {
-                // SAFETY: kill with a pid we spawned and have not yet reaped.
-                unsafe { libc::kill(c.id() as libc::pid_t, sig) };
+                send(c, sig);
             }
         }
     }
@@ -419,7 +425,7 @@ impl Fleet {
     /// stragglers get SIGTERM (and the thread stop flag), after `2·grace` SIGKILL.
     pub fn wait_all(&mut self, grace: std::time::Duration) {
         // A stopped node cannot act on STOP (nor on SIGTERM): continue every one first.
-        self.signal(libc::SIGCONT);
+        self.signal(Signal::SIGCONT);
         for n in &self.nodes {
             if let Handle::Thread(_, switch) = &n.handle {
                 switch.resume();
@@ -432,11 +438,11 @@ impl Fleet {
             self.poll();
             if !termed && t0.elapsed() > grace {
                 self.stop_threads();
-                self.signal(libc::SIGTERM);
+                self.signal(Signal::SIGTERM);
                 termed = true;
             }
             if !killed && t0.elapsed() > 2 * grace {
-                self.signal(libc::SIGKILL);
+                self.signal(Signal::SIGKILL);
                 killed = true;
             }
             std::thread::sleep(std::time::Duration::from_millis(5));

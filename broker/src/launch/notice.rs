@@ -53,10 +53,26 @@ fn node_name(code: u32) -> String {
     }
 }
 
+/// Why the broker cannot tell whether a fault notice has been applied everywhere.
+#[derive(Debug, thiserror::Error)]
+pub enum NoticeError {
+    /// The applied-notice subscriber failed.
+    #[error("receive applied notices: {0}")]
+    Receive(String),
+    /// A live node did not answer within [`APPLIED_TIMEOUT`].
+    #[error("{node} has not applied fault notice {seq} within {} s", APPLIED_TIMEOUT.as_secs())]
+    NotApplied {
+        /// The node that did not answer.
+        node: String,
+        /// The notice.
+        seq: u64,
+    },
+}
+
 impl Applied {
     /// Receives every answer available.
-    pub fn drain(&mut self, svc: &Services) -> Result<(), String> {
-        while let Some(s) = svc.applied_sub.receive().map_err(|e| format!("receive applied notices: {e:?}"))? {
+    pub fn drain(&mut self, svc: &Services) -> Result<(), NoticeError> {
+        while let Some(s) = svc.applied_sub.receive().map_err(|e| NoticeError::Receive(format!("{e:?}")))? {
             let m: AppliedMsg = *s.payload();
             let e = self.seen.entry(m.node).or_default();
             *e = (*e).max(m.seq);
@@ -67,7 +83,7 @@ impl Applied {
     /// The first live node (planner unless it is down, physics, every agent not dead) that
     /// has not yet applied notice `seq`; errors once it has been waited for longer than
     /// [`APPLIED_TIMEOUT`].
-    pub fn waiting_for(&mut self, f: &Formation, sup: &Supervisor, seq: u64) -> Result<Option<u32>, String> {
+    pub fn waiting_for(&mut self, f: &Formation, sup: &Supervisor, seq: u64) -> Result<Option<u32>, NoticeError> {
         let mut live = vec![node_code(None, true)];
         if !sup.planner_down {
             live.push(node_code(None, false));
@@ -100,11 +116,7 @@ impl Applied {
                     }
                 };
                 if since.elapsed() > APPLIED_TIMEOUT {
-                    return Err(format!(
-                        "{} has not applied fault notice {seq} within {} s",
-                        node_name(c),
-                        APPLIED_TIMEOUT.as_secs()
-                    ));
+                    return Err(NoticeError::NotApplied { node: node_name(c), seq });
                 }
             }
         }
@@ -122,7 +134,7 @@ pub fn ack_bound(
     applied: &mut Applied,
     svc: &Services,
     window: u64,
-) -> Result<Option<u64>, String> {
+) -> Result<Option<u64>, NoticeError> {
     if sup.exact.is_none() {
         return Ok(Some(u64::MAX));
     }

@@ -19,13 +19,18 @@
 //!   4. exits, which releases both locks.
 //!
 //! The sentinel runs in its own process group (a Ctrl-C meant for the broker does not reach
-//! it) and ignores SIGINT/SIGHUP; it has no iceoryx2 node of its own.
+//! it) and blocks SIGINT/SIGHUP; it has no iceoryx2 node of its own.
 
 use super::namespace::{self, Namespace};
 use mlcd_common::naming::RunNamespace;
+use nix::fcntl::{fcntl, FcntlArg, FdFlag};
+use nix::sys::signal::{kill, sigprocmask, SigSet, SigmaskHow, Signal};
+use nix::sys::socket::{send, MsgFlags};
+use nix::unistd::{setpgid, Pid};
 use std::fs::File;
 use std::io::{BufRead, BufReader};
-use std::os::fd::{AsRawFd, FromRawFd, OwnedFd, RawFd};
+use std::os::fd::{AsFd, AsRawFd, OwnedFd, RawFd};
+use std::os::unix::net::UnixStream;
 use std::os::unix::process::CommandExt;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -35,8 +40,58 @@ use std::time::{Duration, Instant};
 pub const SUMMARY: &str = "summary.json";
 
 fn flock_nb(fd: RawFd) -> bool {
+    // libc, not nix: nix 0.30's only non-deprecated flock is the `Flock` guard, which
+    // unlocks on drop — that would release the lock the sentinel shares (same open file
+    // description); std's `File::try_lock` needs Rust 1.89 (the workspace's MSRV is 1.87).
     // SAFETY: flock on a valid, open file descriptor.
     unsafe { libc::flock(fd, libc::LOCK_EX | libc::LOCK_NB) == 0 }
+}
+
+/// Why a run's output directory cannot be locked. Each names the directory (`--out`).
+#[derive(Debug, thiserror::Error)]
+pub enum OutLockError {
+    /// The directory cannot be opened.
+    #[error("--out {}: unable to open the directory: {source}", dir.display())]
+    Open {
+        /// The directory.
+        dir: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// Another run holds its lock.
+    #[error(
+        "--out {}: another mlcd run is writing into this directory; wait for it to end or choose another --out",
+        dir.display()
+    )]
+    Busy {
+        /// The directory.
+        dir: PathBuf,
+    },
+}
+
+/// Why the run's sentinel cannot be started ("unable to X since Y").
+#[derive(Debug, thiserror::Error)]
+pub enum SentinelError {
+    /// The running executable cannot be found.
+    #[error("unable to find the mlcd executable: {0}")]
+    Exe(std::io::Error),
+    /// The socket pair cannot be created.
+    #[error("unable to create the sentinel's socket: {0}")]
+    Socket(std::io::Error),
+    /// Its log file cannot be created.
+    #[error("unable to create {}: {source}", log.display())]
+    Log {
+        /// The log file.
+        log: PathBuf,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The lock descriptors cannot be duplicated.
+    #[error("unable to share the run's locks with the sentinel: {0}")]
+    Locks(std::io::Error),
+    /// The process cannot be started.
+    #[error("unable to start the sentinel: {0}")]
+    Spawn(std::io::Error),
 }
 
 /// The lock on a run's output directory (see the module doc).
@@ -47,19 +102,18 @@ pub struct OutLock {
 impl OutLock {
     /// Locks `out` (a directory that exists). Err: a message naming the directory, when
     /// another run holds it or it cannot be opened.
-    pub fn take(out: &Path) -> Result<Self, String> {
-        let dir = File::open(out).map_err(|e| format!("--out {}: unable to open the directory: {e}", out.display()))?;
+    pub fn take(out: &Path) -> Result<Self, OutLockError> {
+        let dir = File::open(out).map_err(|source| OutLockError::Open { dir: out.to_path_buf(), source })?;
         if !flock_nb(dir.as_raw_fd()) {
-            return Err(format!(
-                "--out {}: another mlcd run is writing into this directory; wait for it to end or choose another --out",
-                out.display()
-            ));
+            return Err(OutLockError::Busy { dir: out.to_path_buf() });
         }
         Ok(Self { dir })
     }
 
-    fn fd(&self) -> RawFd {
-        self.dir.as_raw_fd()
+    /// A duplicate of the lock's descriptor (the same open file description, so the same
+    /// lock; close-on-exec like every descriptor std opens).
+    fn dup(&self) -> std::io::Result<OwnedFd> {
+        self.dir.as_fd().try_clone_to_owned()
     }
 }
 
@@ -70,32 +124,28 @@ pub struct Sentinel {
     log: PathBuf,
 }
 
-/// A Unix stream socket pair, both ends close-on-exec.
+/// A Unix stream socket pair, both ends close-on-exec (std's `UnixStream::pair`).
 fn socket_pair() -> std::io::Result<(OwnedFd, OwnedFd)> {
-    let mut fds = [0 as RawFd; 2];
-    // SAFETY: socketpair writes two descriptors into the array on success.
-    let r = unsafe { libc::socketpair(libc::AF_UNIX, libc::SOCK_STREAM | libc::SOCK_CLOEXEC, 0, fds.as_mut_ptr()) };
-    if r != 0 {
-        return Err(std::io::Error::last_os_error());
-    }
-    // SAFETY: both descriptors were just created and are owned by nobody else.
-    Ok(unsafe { (OwnedFd::from_raw_fd(fds[0]), OwnedFd::from_raw_fd(fds[1])) })
+    let (a, b) = UnixStream::pair()?;
+    Ok((a.into(), b.into()))
 }
 
 impl Sentinel {
     /// Starts `mlcd sentinel` for the run of `nsp` writing into `out` (locked by `lock`).
     /// Its stderr goes to `<out>/logs/sentinel.log`. `None` (with a warning) when the running
     /// binary is not `mlcd` (a test harness linking the library): nothing to re-execute.
-    pub fn start(nsp: &Namespace, lock: &OutLock, out: &Path, mode: &str) -> Result<Option<Self>, String> {
-        let exe = std::env::current_exe().map_err(|e| format!("unable to find the mlcd executable: {e}"))?;
+    pub fn start(nsp: &Namespace, lock: &OutLock, out: &Path, mode: &str) -> Result<Option<Self>, SentinelError> {
+        let exe = std::env::current_exe().map_err(SentinelError::Exe)?;
         if !exe.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("mlcd")) {
             eprintln!("mlcd: warning: {} is not mlcd: no sentinel for this run", exe.display());
             return Ok(None);
         }
-        let (ours, theirs) = socket_pair().map_err(|e| format!("unable to create the sentinel's socket: {e}"))?;
+        let (ours, theirs) = socket_pair().map_err(SentinelError::Socket)?;
         let log = out.join("logs").join("sentinel.log");
-        let err = File::create(&log).map_err(|e| format!("unable to create {}: {e}", log.display()))?;
-        let keep = [nsp.lock_fd(), lock.fd()];
+        let err = File::create(&log).map_err(|source| SentinelError::Log { log: log.clone(), source })?;
+        // Duplicates of the two lock descriptors, made inheritable in the child only (so no
+        // node started meanwhile inherits them); the parent's copies close with `cmd`.
+        let keep = [nsp.lock_dup().map_err(SentinelError::Locks)?, lock.dup().map_err(SentinelError::Locks)?];
         let mut cmd = Command::new(&exe);
         cmd.arg("sentinel")
             .arg("--run-id")
@@ -107,20 +157,21 @@ impl Sentinel {
             .stdin(Stdio::from(theirs))
             .stdout(Stdio::null())
             .stderr(err);
-        // SAFETY: setpgid and fcntl are async-signal-safe.
+        // SAFETY: `pre_exec` is unsafe because the closure runs between fork and exec; it
+        // only makes the async-signal-safe setpgid and fcntl syscalls (through nix) and
+        // allocates nothing.
         unsafe {
             cmd.pre_exec(move || {
-                libc::setpgid(0, 0);
-                for fd in keep {
+                // Its own process group: a Ctrl-C meant for the broker does not reach it.
+                let _ = setpgid(Pid::from_raw(0), Pid::from_raw(0));
+                for fd in &keep {
                     // The sentinel shares the broker's locks: keep these two across exec.
-                    if libc::fcntl(fd, libc::F_SETFD, 0) != 0 {
-                        return Err(std::io::Error::last_os_error());
-                    }
+                    fcntl(fd, FcntlArg::F_SETFD(FdFlag::empty()))?;
                 }
                 Ok(())
             });
         }
-        let child = cmd.spawn().map_err(|e| format!("unable to start the sentinel: {e}"))?;
+        let child = cmd.spawn().map_err(SentinelError::Spawn)?;
         Ok(Some(Self { child, sock: File::from(ours), log }))
     }
 
@@ -154,11 +205,9 @@ impl Sentinel {
 
 fn say(sock: &File, line: &str) {
     let buf = format!("{line}\n");
-    // SAFETY: send on an open socket of ours; MSG_NOSIGNAL: a dead sentinel is an error
-    // (ignored: the run goes on without it), not a SIGPIPE that would kill the broker.
-    unsafe {
-        libc::send(sock.as_raw_fd(), buf.as_ptr().cast(), buf.len(), libc::MSG_NOSIGNAL);
-    }
+    // MSG_NOSIGNAL: a dead sentinel is an error (ignored: the run goes on without it), not a
+    // SIGPIPE that would kill the broker.
+    let _ = send(sock.as_raw_fd(), buf.as_bytes(), MsgFlags::MSG_NOSIGNAL);
 }
 
 /// Tells the sentinel the pid of every node process the fleet starts.
@@ -210,11 +259,12 @@ fn remove_partial(dir: &Path) -> Vec<PathBuf> {
 /// `mlcd sentinel` (hidden): waits for the broker to finish or die; see the module doc.
 /// Returns the exit code: 0 when the broker finished, 1 when it cleaned up after it.
 pub fn run(run_id: &str, out: &Path, mode: &str) -> i32 {
-    // SAFETY: SIG_IGN is always a valid disposition.
-    unsafe {
-        libc::signal(libc::SIGINT, libc::SIG_IGN);
-        libc::signal(libc::SIGHUP, libc::SIG_IGN);
-    }
+    // SIGINT and SIGHUP blocked (never delivered) rather than ignored: the same effect for
+    // this single-threaded process, and a safe call (a disposition change is `unsafe` in nix).
+    let mut ignored = SigSet::empty();
+    ignored.add(Signal::SIGINT);
+    ignored.add(Signal::SIGHUP);
+    let _ = sigprocmask(SigmaskHow::SIG_BLOCK, Some(&ignored), None);
     let ppid = std::os::unix::process::parent_id();
     let mut pids = Vec::new();
     let mut done = false;
@@ -238,8 +288,9 @@ pub fn run(run_id: &str, out: &Path, mode: &str) -> i32 {
     // 1. The node processes: SIGTERM from PDEATHSIG is on its way; make it prompt.
     let nodes: Vec<u32> = pids.into_iter().filter(|&p| running(p) && is_node_of(p, run_id)).collect();
     for &p in &nodes {
-        // SAFETY: kill with a pid checked just above to be a node of this run.
-        unsafe { libc::kill(p as libc::pid_t, libc::SIGKILL) };
+        if let Ok(pid) = i32::try_from(p) {
+            let _ = kill(Pid::from_raw(pid), Signal::SIGKILL); // checked above: a node of this run
+        }
     }
     let deadline = Instant::now() + Duration::from_millis(1500);
     while nodes.iter().any(|&p| running(p)) && Instant::now() < deadline {

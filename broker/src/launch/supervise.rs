@@ -14,8 +14,9 @@
 //! Then `try_remove_stale_resources` on the dead node's view frees its ports, so a
 //! replacement can open the same services (restart policy; always for the planner).
 
+use super::nodes::LaunchError;
 use super::nodes::{Fleet, Mode};
-use super::services::Services;
+use super::services::{ServiceError, Services};
 use iceoryx2::node::{DeadNodeView, NodeView};
 use iceoryx2::prelude::*;
 use mlcd_agents::ipc::{Profile, Svc};
@@ -24,6 +25,7 @@ use mlcd_agents::{NodeKind, RunSpec, Topology};
 use mlcd_common::faults::StopSpec;
 use mlcd_common::faults::{FaultPolicy, Kill};
 use mlcd_common::formation::Formation;
+use mlcd_common::naming::NamingError;
 use mlcd_common::telemetry::TickRecord;
 use mlcd_common::wire::{control, monotonic_ns, ControlMsg, PlanMsg};
 use serde_json::{json, Value};
@@ -48,6 +50,26 @@ pub const READY_TIMEOUT: Duration = Duration::from_secs(60);
 
 /// No tick for this long and no hung node to blame: the run fails, saying what it waits for.
 pub const STALL_TIMEOUT: Duration = Duration::from_secs(90);
+
+/// Why handling a fault failed; the run then stops with this message (`fault handling: …`).
+#[derive(Debug, thiserror::Error)]
+pub enum FaultHandlingError {
+    /// A control message or a thread-mode wake-up could not be sent.
+    #[error(transparent)]
+    Service(#[from] ServiceError),
+    /// A replacement could not be started.
+    #[error(transparent)]
+    Respawn(#[from] LaunchError),
+    /// The run's iceoryx2 config could not be read to list its nodes.
+    #[error(transparent)]
+    Config(#[from] NamingError),
+    /// The planner died before it published a tick: there is nothing to resume from.
+    #[error("the planner died before publishing a tick")]
+    NoPlan,
+    /// The planner's resume file could not be written.
+    #[error("write the planner resume file: {0}")]
+    Resume(std::io::Error),
+}
 
 /// What the supervisor works with during a run: its formation, its spec, its services.
 pub struct RunContext<'a> {
@@ -82,8 +104,8 @@ pub struct PlannerState<'a> {
 impl PlannerState<'_> {
     /// Writes the planner's resume file: its last tick, α and α_QP, so its replacement goes on
     /// where it stopped.
-    fn write_resume(&self, spec: &RunSpec) -> Result<(), String> {
-        let Some(p) = self.last_plan else { return Err("the planner died before publishing a tick".into()) };
+    fn write_resume(&self, spec: &RunSpec) -> Result<(), FaultHandlingError> {
+        let Some(p) = self.last_plan else { return Err(FaultHandlingError::NoPlan) };
         let resume = Resume {
             last: p.tick,
             alpha: p.alpha().to_vec(),
@@ -91,7 +113,7 @@ impl PlannerState<'_> {
             start_ns: self.start_ns,
             acked: self.acked,
         };
-        resume.write(&Resume::file(&spec.namespace)).map_err(|e| format!("write the planner resume file: {e}"))
+        resume.write(&Resume::file(&spec.namespace)).map_err(FaultHandlingError::Resume)
     }
 }
 
@@ -317,14 +339,8 @@ impl Supervisor {
 
     /// Injects the kills due at sim time `t` (just recorded tick `tick`). Thread mode: the
     /// target's kill switch, and a wake-up so that it dies now ([`Services::wake`]).
-    pub fn inject(
-        &mut self,
-        f: &Formation,
-        fleet: &mut Fleet,
-        svc: &Services,
-        tick: u64,
-        t: f64,
-    ) -> Result<(), String> {
+    pub fn inject(&mut self, cx: &RunContext, fleet: &mut Fleet, at: Recorded) -> Result<(), FaultHandlingError> {
+        let (f, svc, tick, t) = (cx.f, cx.svc, at.tick, at.t);
         while let Some((tick, t)) = self.kills.get(self.next_kill).and_then(|k| self.due(k.at, tick, t)) {
             let k = self.kills[self.next_kill];
             self.next_kill += 1;
@@ -338,7 +354,7 @@ impl Supervisor {
                 continue; // already dead (chaos drew a dead agent): nothing to kill
             }
             if fleet.mode() == Mode::Thread {
-                svc.wake(f, target).map_err(|e| e.to_string())?;
+                svc.wake(f, target)?;
             }
             self.faults.push(FaultRec::new(target, "kill", tick, t, kill_ns, self.downstream(f, target)));
         }
@@ -353,7 +369,7 @@ impl Supervisor {
         fleet: &mut Fleet,
         at: Recorded,
         planner: PlannerState,
-    ) -> Result<(), String> {
+    ) -> Result<(), FaultHandlingError> {
         self.take_deaths(cx.f, fleet, at);
         self.end_stops(fleet);
         self.settle_deferred(fleet);
@@ -405,7 +421,7 @@ impl Supervisor {
     /// pass does not list. Thread mode never lists: iceoryx2 reports every node of this
     /// process alive, so the thread's kill switch, which reported the crash, is the
     /// confirmation.
-    fn list_dead(&mut self, spec: &RunSpec, fleet: &Fleet) -> Result<Option<DeadList>, String> {
+    fn list_dead(&mut self, spec: &RunSpec, fleet: &Fleet) -> Result<Option<DeadList>, FaultHandlingError> {
         if fleet.mode() != Mode::Process
             || self.unconfirmed.is_empty()
             || self.last_list.is_some_and(|l| l.elapsed() < LIST_EVERY)
@@ -413,7 +429,7 @@ impl Supervisor {
             return Ok(None);
         }
         let t0 = monotonic_ns();
-        let cfg = spec.namespace.config(&spec.limits).map_err(|e| e.to_string())?;
+        let cfg = spec.namespace.config(&spec.limits)?;
         let mut views = Vec::new();
         let _ = Node::<Svc>::list(&cfg, |state| {
             if let NodeState::Dead(v) = &state {
@@ -469,7 +485,7 @@ impl Supervisor {
         at: Recorded,
         planner: &PlannerState,
         death: Death,
-    ) -> Result<Handled, String> {
+    ) -> Result<Handled, FaultHandlingError> {
         let Death { idx, view, confirmed_by, list_ms } = death;
         let target = self.faults[idx].target;
         let t1 = monotonic_ns();
@@ -504,7 +520,7 @@ impl Supervisor {
         };
         self.notice_seq += 1;
         let seq = self.notice_seq;
-        cx.svc.send_control(ControlMsg { kind, target: id, tick: at.tick, ns: t1, seq }).map_err(|e| e.to_string())?;
+        cx.svc.send_control(ControlMsg { kind, target: id, tick: at.tick, ns: t1, seq })?;
         r.notice_ns = Some(monotonic_ns());
         let t2 = monotonic_ns();
         cleanup(fleet);
@@ -542,8 +558,8 @@ impl Supervisor {
 
     /// Starts the replacement of `target` (fault `idx`); a kill deferred on the dead target
     /// hits the replacement as it starts and is recorded so.
-    fn respawn(&mut self, fleet: &mut Fleet, target: NodeKind, idx: usize) -> Result<(), String> {
-        let hit = fleet.respawn(target).map_err(|e| e.to_string())?;
+    fn respawn(&mut self, fleet: &mut Fleet, target: NodeKind, idx: usize) -> Result<(), FaultHandlingError> {
+        let hit = fleet.respawn(target)?;
         self.faults[idx].respawn_ns = Some(monotonic_ns());
         self.expected += 1;
         self.awaiting.push(idx);
@@ -563,14 +579,13 @@ impl Supervisor {
 
     /// Once every replacement has opened its ports: start it, tell everyone it is back
     /// (`AGENT_ALIVE`), and tell it who is still dead (`AGENT_DEAD`).
-    fn complete_restarts(&mut self, cx: &RunContext, at: Recorded) -> Result<(), String> {
+    fn complete_restarts(&mut self, cx: &RunContext, at: Recorded) -> Result<(), FaultHandlingError> {
         if self.awaiting.is_empty() || cx.svc.ready_nodes() < self.expected {
             return Ok(());
         }
         let (f, svc, tick) = (cx.f, cx.svc, at.tick);
         let now = monotonic_ns();
-        svc.send_control(ControlMsg { kind: control::START, target: 0, tick, ns: now, seq: 0 })
-            .map_err(|e| e.to_string())?;
+        svc.send_control(ControlMsg { kind: control::START, target: 0, tick, ns: now, seq: 0 })?;
         for idx in std::mem::take(&mut self.awaiting) {
             let r = &mut self.faults[idx];
             r.ready_ns = Some(now);
@@ -581,15 +596,13 @@ impl Supervisor {
                 }
                 self.notice_seq += 1;
                 let seq = self.notice_seq;
-                svc.send_control(ControlMsg { kind: control::AGENT_ALIVE, target: id, tick, ns: now, seq })
-                    .map_err(|e| e.to_string())?;
+                svc.send_control(ControlMsg { kind: control::AGENT_ALIVE, target: id, tick, ns: now, seq })?;
             }
         }
         for (d, _) in self.dead.iter().enumerate().filter(|(_, x)| **x) {
             self.notice_seq += 1;
             let seq = self.notice_seq;
-            svc.send_control(ControlMsg { kind: control::AGENT_DEAD, target: f.ids[d], tick, ns: now, seq })
-                .map_err(|e| e.to_string())?;
+            svc.send_control(ControlMsg { kind: control::AGENT_DEAD, target: f.ids[d], tick, ns: now, seq })?;
         }
         Ok(())
     }
@@ -649,14 +662,8 @@ impl Supervisor {
 
     /// Injects the stops (hangs) due at sim time `t` (just recorded tick `tick`): SIGSTOP, or
     /// in thread mode a pause of the node's thread, rung so that it starts now.
-    pub fn inject_stops(
-        &mut self,
-        f: &Formation,
-        fleet: &mut Fleet,
-        svc: &Services,
-        tick: u64,
-        t: f64,
-    ) -> Result<(), String> {
+    pub fn inject_stops(&mut self, cx: &RunContext, fleet: &mut Fleet, at: Recorded) -> Result<(), FaultHandlingError> {
+        let (f, svc, tick, t) = (cx.f, cx.svc, at.tick, at.t);
         // The node stops before producing the stop's tick, exactly as a kill (`due`).
         while let Some((tick, t)) = self.stops.get(self.next_stop).and_then(|st| self.due(st.at, tick, t)) {
             let st = self.stops[self.next_stop];
@@ -673,7 +680,7 @@ impl Supervisor {
                 continue;
             }
             if fleet.mode() == Mode::Thread {
-                svc.wake(f, target).map_err(|e| e.to_string())?;
+                svc.wake(f, target)?;
             }
             self.faults.push(r);
             self.stopped.push((target, until, self.faults.len() - 1));
@@ -711,7 +718,7 @@ impl Supervisor {
         since: Duration,
         at: Recorded,
         last_plan: Option<u64>,
-    ) -> Result<Option<String>, String> {
+    ) -> Result<Option<String>, FaultHandlingError> {
         let (f, svc, tick, t) = (cx.f, cx.svc, at.tick, at.t);
         let now = monotonic_ns();
         for &a in &self.awaiting {
@@ -744,7 +751,7 @@ impl Supervisor {
                     continue;
                 }
                 if fleet.mode() == Mode::Thread {
-                    svc.wake(f, kind).map_err(|e| e.to_string())?;
+                    svc.wake(f, kind)?;
                 }
                 let mut r = FaultRec::new(kind, "hang", tick, t, ns, self.downstream(f, kind));
                 r.outcome = Some(format!("no progress for {:.1} s (lockstep watchdog): killed", since.as_secs_f64()));
@@ -789,7 +796,7 @@ impl Supervisor {
         pubs: &[(u64, u64)],
         lag: u64,
         min_age_ns: u64,
-    ) -> Result<(), String> {
+    ) -> Result<(), FaultHandlingError> {
         let now = monotonic_ns();
         let freshest = pubs.iter().map(|p| p.1).max().unwrap_or(0);
         // Not judged: deaths being handled, restarts under way, and replacements that have not
@@ -825,8 +832,7 @@ impl Supervisor {
                         tick: rec.k,
                         ns: now,
                         seq: 0,
-                    })
-                    .map_err(|e| e.to_string())?;
+                    })?;
                     let r = &mut self.faults[idx];
                     r.detected_ns = Some(now);
                     r.confirmed_by = "telemetry (jet tick)";
@@ -841,8 +847,7 @@ impl Supervisor {
                         tick: rec.k,
                         ns: now,
                         seq: 0,
-                    })
-                    .map_err(|e| e.to_string())?;
+                    })?;
                     self.dead[i] = false;
                     self.hung[i] = None;
                     self.faults[idx].recovered = Some((rec.k, rec.t, now));

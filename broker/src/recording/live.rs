@@ -123,12 +123,41 @@ fn greet(stream: TcpStream, hello: &[String]) -> Option<Client> {
     Some(Client { ws, subs: BTreeMap::new(), alive: true })
 }
 
+/// Why the live view cannot listen. Each names the address (`--live`).
+#[derive(Debug, thiserror::Error)]
+pub enum LiveBindError {
+    /// The address cannot be bound.
+    #[error("--live {addr}: unable to listen: {source}")]
+    Listen {
+        /// The address.
+        addr: SocketAddr,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The accept thread cannot be started.
+    #[error("--live {addr}: unable to start the accept thread: {source}")]
+    Thread {
+        /// The address.
+        addr: SocketAddr,
+        /// Why.
+        source: std::io::Error,
+    },
+    /// The bound socket cannot be set up.
+    #[error("--live {addr}: {source}")]
+    Socket {
+        /// The address.
+        addr: SocketAddr,
+        /// Why.
+        source: std::io::Error,
+    },
+}
+
 impl LiveServer {
     /// Listens on `addr` and starts accepting clients of `channels`. The error names the address.
-    pub fn bind(addr: SocketAddr, channels: &Channels) -> Result<Self, String> {
-        let listener = TcpListener::bind(addr).map_err(|e| format!("--live {addr}: unable to listen: {e}"))?;
-        let addr = listener.local_addr().map_err(|e| format!("--live {addr}: {e}"))?;
-        listener.set_nonblocking(true).map_err(|e| format!("--live {addr}: {e}"))?;
+    pub fn bind(addr: SocketAddr, channels: &Channels) -> Result<Self, LiveBindError> {
+        let listener = TcpListener::bind(addr).map_err(|source| LiveBindError::Listen { addr, source })?;
+        let addr = listener.local_addr().map_err(|source| LiveBindError::Socket { addr, source })?;
+        listener.set_nonblocking(true).map_err(|source| LiveBindError::Socket { addr, source })?;
         let clients: Arc<Mutex<Vec<Client>>> = Arc::default();
         let stop = Arc::new(AtomicBool::new(false));
         let accepted = Arc::new(AtomicU64::new(0));
@@ -151,7 +180,7 @@ impl LiveServer {
                     }
                 }
             })
-            .map_err(|e| format!("--live {addr}: unable to start the accept thread: {e}"))?;
+            .map_err(|source| LiveBindError::Thread { addr, source })?;
         Ok(Self { addr, clients, stop, accepted, accept: Some(accept), stats: LiveStats::default() })
     }
 

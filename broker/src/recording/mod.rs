@@ -210,7 +210,7 @@ impl Recording {
         }
         let channels = Channels::new(f);
         let live = match opts.live {
-            Some(a) => Some(live::LiveServer::bind(a, &channels).map_err(|e| CliError::bad(anyhow::anyhow!(e)))?),
+            Some(a) => Some(live::LiveServer::bind(a, &channels).map_err(|e| CliError::bad(anyhow::anyhow!("{e}")))?),
             None => None,
         };
         let live_addr = live.as_ref().map(live::LiveServer::addr);

@@ -25,13 +25,32 @@ pub enum FailsafeMode {
     Hover,
 }
 
+/// Why a failsafe name does not parse.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown failsafe `{0}` (expected land or hover)")]
+pub struct FailsafeParseError(pub String);
+
+/// Why a scenario's `[faults]` failsafe fields do not make a failsafe. Each names the field.
+#[derive(Debug, Clone, PartialEq, thiserror::Error)]
+pub enum FailsafeError {
+    /// `faults.failsafe` is not a known mode.
+    #[error("field `faults.failsafe`: {0}")]
+    Mode(#[from] FailsafeParseError),
+    /// `faults.land_speed` is not a positive speed.
+    #[error("field `faults.land_speed` must be a positive speed in m/s, got {0}")]
+    LandSpeed(f64),
+    /// `faults.ground_z` is not finite.
+    #[error("field `faults.ground_z` must be a finite height in m, got {0}")]
+    GroundZ(f64),
+}
+
 impl FailsafeMode {
     /// Parses `land` or `hover`.
-    pub fn parse(s: &str) -> Result<Self, String> {
+    pub fn parse(s: &str) -> Result<Self, FailsafeParseError> {
         match s {
             "land" => Ok(Self::Land),
             "hover" => Ok(Self::Hover),
-            other => Err(format!("unknown failsafe `{other}` (expected land or hover)")),
+            other => Err(FailsafeParseError(other.to_string())),
         }
     }
     /// The name used in files and on the command line.
@@ -74,19 +93,19 @@ impl Failsafe {
     }
 
     /// The scenario's failsafe (`[faults] failsafe`, `land_speed`, `ground_z`, with defaults).
-    pub fn of(sc: &crate::scenario::Scenario) -> Result<Self, String> {
+    pub fn of(sc: &crate::scenario::Scenario) -> Result<Self, FailsafeError> {
         let fc = &sc.faults;
         let mode = match fc.failsafe.as_deref() {
-            Some(m) => FailsafeMode::parse(m).map_err(|e| format!("field `faults.failsafe`: {e}"))?,
+            Some(m) => FailsafeMode::parse(m)?,
             None => FailsafeMode::default(),
         };
         let land_speed = fc.land_speed.unwrap_or(LAND_SPEED);
         if !(land_speed.is_finite() && land_speed > 0.0) {
-            return Err(format!("field `faults.land_speed` must be a positive speed in m/s, got {land_speed}"));
+            return Err(FailsafeError::LandSpeed(land_speed));
         }
         let ground_z = fc.ground_z.unwrap_or_else(|| Self::default_ground_z(sc));
         if !ground_z.is_finite() {
-            return Err(format!("field `faults.ground_z` must be a finite height in m, got {ground_z}"));
+            return Err(FailsafeError::GroundZ(ground_z));
         }
         Ok(Self { mode, land_speed, ground_z })
     }
@@ -260,14 +279,14 @@ mod tests {
     fn bad_failsafe_fields_are_named() {
         let (mut sc, _) = crate::load::load(None).unwrap();
         sc.faults.failsafe = Some("crash".into());
-        assert!(Failsafe::of(&sc).unwrap_err().contains("faults.failsafe"));
+        assert!(Failsafe::of(&sc).unwrap_err().to_string().contains("faults.failsafe"));
         sc.faults.failsafe = Some("hover".into());
         assert!(Failsafe::of(&sc).unwrap().warning().is_some());
         sc.faults.land_speed = Some(0.0);
-        assert!(Failsafe::of(&sc).unwrap_err().contains("faults.land_speed"));
+        assert!(Failsafe::of(&sc).unwrap_err().to_string().contains("faults.land_speed"));
         sc.faults.land_speed = None;
         sc.faults.ground_z = Some(f64::NAN);
-        assert!(Failsafe::of(&sc).unwrap_err().contains("faults.ground_z"));
+        assert!(Failsafe::of(&sc).unwrap_err().to_string().contains("faults.ground_z"));
         assert!(crate::load::validate(&sc).is_err(), "validation rejects it too");
     }
 

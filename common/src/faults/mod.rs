@@ -10,9 +10,12 @@ pub mod policy;
 pub mod schedule;
 
 pub use bypass::BypassPlan;
-pub use failsafe::{blend, glide_weight, Failsafe, FailsafeMode, LandProfile};
-pub use policy::{reweight, reweighted_p_min, safe_reweight, FaultPolicy, HoldExtrapolator};
-pub use schedule::{check_in_run, check_stops, schedule, tick_of, Kill, KillSpec, KillTarget, SplitMix64, StopSpec};
+pub use failsafe::{blend, glide_weight, Failsafe, FailsafeError, FailsafeMode, FailsafeParseError, LandProfile};
+pub use policy::{reweight, reweighted_p_min, safe_reweight, FaultPolicy, FaultPolicyParseError, HoldExtrapolator};
+pub use schedule::{
+    check_in_run, check_stops, schedule, tick_of, FaultCheckError, Kill, KillSpec, KillSpecError, KillTarget,
+    SplitMix64, StopSpec, StopSpecError,
+};
 
 use crate::scenario::{Scenario, ScenarioError};
 
@@ -23,7 +26,7 @@ pub fn validate(sc: &Scenario) -> Result<(), ScenarioError> {
     if let Some(p) = &fc.policy {
         FaultPolicy::parse(p).map_err(|e| sc.invalid(format!("field `faults.policy`: {e}")))?;
     }
-    Failsafe::of(sc).map_err(|e| sc.invalid(e))?;
+    Failsafe::of(sc).map_err(|e| sc.invalid(e.to_string()))?;
     for k in &fc.kill {
         let spec = KillSpec::parse(k).map_err(|e| sc.invalid(format!("field `faults.kill`: {e}")))?;
         if let KillTarget::Agent(id) = spec.target {

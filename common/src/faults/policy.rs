@@ -50,15 +50,20 @@ pub enum FaultPolicy {
     Restart,
 }
 
+/// Why a fault policy name does not parse.
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown fault policy `{0}` (expected bypass, reweight, hold or restart)")]
+pub struct FaultPolicyParseError(pub String);
+
 impl FaultPolicy {
     /// Parses `bypass`, `reweight`, `hold` or `restart`.
-    pub fn parse(s: &str) -> Result<Self, String> {
+    pub fn parse(s: &str) -> Result<Self, FaultPolicyParseError> {
         match s {
             "bypass" => Ok(Self::Bypass),
             "reweight" => Ok(Self::Reweight),
             "hold" => Ok(Self::Hold),
             "restart" => Ok(Self::Restart),
-            other => Err(format!("unknown fault policy `{other}` (expected bypass, reweight, hold or restart)")),
+            other => Err(FaultPolicyParseError(other.to_string())),
         }
     }
     /// The name used in files and on the command line.

@@ -243,9 +243,21 @@ fn settings() -> DefaultSettings<f64> {
     }
 }
 
+/// Why one of the small exact problems of the pair analysis has no solution: clarabel refused
+/// it, or stopped with this status. Shown as the bare reason (callers say which pair).
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+enum SmallQpError {
+    /// Clarabel rejected the problem data.
+    #[error("{0}")]
+    Setup(String),
+    /// Clarabel stopped without a finite solution.
+    #[error("{0}")]
+    Status(String),
+}
+
 /// `min ½xᵀPx + qᵀx` s.t. `A x ≤ b` over the n_b boundary α (P dense n_b × n_b, symmetric;
 /// `None` for an LP). Returns x, or clarabel's status when it found no solution.
-fn small_qp(nb: usize, p: Option<&[Vec<f64>]>, q: &[f64], rows: &[(Vec<f64>, f64)]) -> Result<Vec<f64>, String> {
+fn small_qp(nb: usize, p: Option<&[Vec<f64>]>, q: &[f64], rows: &[(Vec<f64>, f64)]) -> Result<Vec<f64>, SmallQpError> {
     let (mut pi, mut pj, mut pv) = (Vec::new(), Vec::new(), Vec::new());
     if let Some(p) = p {
         for j in 0..nb {
@@ -273,12 +285,13 @@ fn small_qp(nb: usize, p: Option<&[Vec<f64>]>, q: &[f64], rows: &[(Vec<f64>, f64
     }
     let am = CscMatrix::new_from_triplets(rows.len(), nb, ai, aj, av);
     let cones = [SupportedConeT::NonnegativeConeT(rows.len())];
-    let mut solver = DefaultSolver::new(&pm, q, &am, &bv, &cones, settings()).map_err(|e| e.to_string())?;
+    let mut solver =
+        DefaultSolver::new(&pm, q, &am, &bv, &cones, settings()).map_err(|e| SmallQpError::Setup(e.to_string()))?;
     solver.solve();
     let sol = &solver.solution;
     match sol.status {
         SolverStatus::Solved | SolverStatus::AlmostSolved if sol.x.iter().all(|x| x.is_finite()) => Ok(sol.x.clone()),
-        st => Err(format!("{st:?}")),
+        st => Err(SmallQpError::Status(format!("{st:?}"))),
     }
 }
 
@@ -288,7 +301,7 @@ fn boundary_rows(b: &AlphaBounds) -> Vec<(Vec<f64>, f64)> {
 }
 
 /// The exact `min_A ‖D α‖` and its α (α order, core 0).
-fn exact(f: &Formation, rows: &[(Vec<f64>, f64)], c: &[f64]) -> Result<(f64, Vec<f64>), String> {
+fn exact(f: &Formation, rows: &[(Vec<f64>, f64)], c: &[f64]) -> Result<(f64, Vec<f64>), SmallQpError> {
     let nb = c.len();
     let d = pair_matrix(f, c);
     let mut p = vec![vec![0.0; nb]; nb];
