@@ -514,7 +514,7 @@ impl Acks {
         let Some(k) = self.unacked.filter(|_| !sup.restarting()) else { return Ok(None) };
         let bound = match crate::launch::notice::ack_bound(f, sup, &mut self.applied, svc, window) {
             Ok(b) => b,
-            Err(e) => return Ok(Some(e)),
+            Err(e) => return Ok(Some(e.to_string())),
         };
         if let Some(a) = bound.map(|b| k.min(b)).filter(|&a| self.sent.is_none_or(|s| a > s)) {
             if a == k {
@@ -903,9 +903,10 @@ fn fly_ticks(
                 sup.watch_jets(f, svc, &flow.rec, &flow.pubs, hang_lag, hang_age_ns)
                     .map_err(|e| CliError::failed(anyhow!("hang detection: {e}")))?;
             }
-            sup.inject(f, &mut crew.fleet, svc, h.tick, h.t)
-                .map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?;
-            sup.inject_stops(f, &mut crew.fleet, svc, h.tick, h.t)
+            let cx = supervise::RunContext { f, spec, svc };
+            let at = supervise::Recorded { tick: h.tick, t: h.t };
+            sup.inject(&cx, &mut crew.fleet, at).map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?;
+            sup.inject_stops(&cx, &mut crew.fleet, at)
                 .map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?;
             if h.tick > 0 {
                 flow.lat.add(f, h.tick, h.origin_ns, h.received_ns, &flow.pubs, h.wakeups);
@@ -935,7 +936,9 @@ fn fly_ticks(
             let last_plan_tick = flow.plans.last.as_ref().map(|p| p.tick);
             let since = last_progress.elapsed();
             let Crew { fleet, sup } = crew;
-            match sup.watchdog(f, fleet, svc, flow.lockstep, since, recorded, t_rec, last_plan_tick) {
+            let cx = supervise::RunContext { f, spec, svc };
+            let at = supervise::Recorded { tick: recorded, t: t_rec };
+            match sup.watchdog(&cx, fleet, flow.lockstep, since, at, last_plan_tick) {
                 Ok(None) => {}
                 Ok(Some(why)) => {
                     end.failure = Some(why);
