@@ -261,10 +261,15 @@ fn apply(
 ) -> Result<Wiring, NodeError> {
     let buffer = spec.limits.buffer;
     let me = node.name().as_str().to_string();
+    // A replay subscribed to every source it will read at the start, and closes none.
+    let keep = step.replaying();
     for r in req {
         match *r {
+            Request::CloseLeader(_) | Request::ClosePlan if keep => {}
             Request::CloseLeader(d) => ports.leads.retain(|(j, _)| *j != d),
+            Request::OpenLeader(d) if ports.leads.iter().any(|(j, _)| *j == d) => {}
             Request::OpenLeader(d) => ports.leads.push((d, subscribe(node, &topics::desired(f.ids[d]), buffer)?)),
+            Request::OpenPlan if ports.plan.is_some() => {}
             Request::OpenPlan => ports.plan = Some(subscribe(node, &topics::plan(), buffer)?),
             Request::ClosePlan => ports.plan = None,
             Request::OpenAcks => {

@@ -197,6 +197,9 @@ pub struct AgentStep {
     jets: Vec<Jet3>,
     live: Vec<bool>,
     picked: Vec<JetMsg>,
+    /// Replay: sources subscribed but not read now (dense), and the plan likewise.
+    spare: Vec<Option<Feed<JetMsg>>>,
+    spare_plan: Option<Feed<PlanMsg>>,
     /// Replay: the recorded decisions still to make.
     script: Option<VecDeque<Event>>,
     /// Fault notices acted upon (the node's profile).
@@ -263,6 +266,8 @@ impl AgentStep {
             jets: Vec::with_capacity(n),
             live: Vec::with_capacity(n),
             picked: Vec::with_capacity(n),
+            spare: (0..f.len()).map(|_| None).collect(),
+            spare_plan: None,
             script: None,
             seen: Seen::default(),
             published: 0,
@@ -271,21 +276,69 @@ impl AgentStep {
         }
     }
 
-    /// Replay: make exactly these recorded decisions (in order) instead of the clock's.
-    /// Every input then keeps its messages until the recorded sample is taken.
+    /// Replay: make exactly these recorded decisions (in order) instead of the clock's: the
+    /// realtime rules with the recorded samples. Every input keeps its messages until the
+    /// recorded sample is taken, and every source the record will ever read is subscribed
+    /// from the start ([`AgentStep::sources`]): a source opened when a notice is applied
+    /// (bypass) may already have published, under the lockstep clock, the samples the
+    /// realtime run read after it opened (iceoryx2 services keep no history).
     pub fn replay(&mut self, events: Vec<Event>) {
+        self.p.lockstep = false; // the realtime rules decide what a notice opens
         for l in &mut self.leads {
             l.feed.keep = true;
         }
         if let Some(p) = &mut self.plan {
             p.keep = true;
         }
+        // Every dead set the record goes through, and what each makes this agent read.
+        let (f, i) = (&self.f, self.i);
+        let mut dead = self.dead.clone();
+        let (mut need, mut plan) = (vec![false; f.len()], false);
+        let visit = |dead: &[bool], need: &mut [bool], plan: &mut bool| {
+            if self.bypass {
+                let bp = BypassPlan::new(f, i, dead);
+                for &j in &bp.sources {
+                    need[j] = true;
+                }
+                *plan |= bp.plan;
+            } else {
+                *plan |= Topology::for_policy(f, dead, self.p.policy).wakers[i].is_empty();
+            }
+        };
+        visit(&dead, &mut need, &mut plan);
+        for ev in &events {
+            if let Event::Notice { kind, target, .. } = ev {
+                if let Some(&d) = f.index.get(target).filter(|&&d| d != i) {
+                    dead[d] = *kind == control::AGENT_DEAD;
+                    visit(&dead, &mut need, &mut plan);
+                }
+            }
+        }
+        for (j, n) in need.iter().enumerate() {
+            if *n && !self.leads.iter().any(|l| l.dense == j) {
+                let mut feed = Feed::new(format!("agent {}", f.ids[j]), true);
+                feed.lenient = true;
+                self.spare[j] = Some(feed);
+            }
+        }
+        if plan && self.plan.is_none() {
+            let mut feed = Feed::new("planner".into(), true);
+            feed.lenient = true;
+            self.spare_plan = Some(feed);
+        }
         self.script = Some(events.into());
     }
 
-    /// The subscriptions the step reads now: dense leaders (sources) and whether the plan.
+    /// The subscriptions the step reads now (replay: ever): dense leaders (sources) and
+    /// whether the plan.
     pub fn sources(&self) -> (Vec<usize>, bool) {
-        (self.leads.iter().map(|l| l.dense).collect(), self.plan.is_some())
+        let spare = self.spare.iter().enumerate().filter(|(_, s)| s.is_some()).map(|(j, _)| j);
+        (self.leads.iter().map(|l| l.dense).chain(spare).collect(), self.plan.is_some() || self.spare_plan.is_some())
+    }
+
+    /// Whether this step replays a record (the shell then never closes a subscription).
+    pub fn replaying(&self) -> bool {
+        self.script.is_some()
     }
 
     /// The dead set the wake-up wiring is built for.
@@ -317,14 +370,17 @@ impl AgentStep {
         let strict = self.p.lockstep && self.script.is_none();
         match self.leads.iter_mut().find(|l| l.dense == d) {
             Some(l) => l.feed.push(&self.me, m, strict),
-            None => Ok(()),
+            None => match self.spare.get_mut(d).and_then(Option::as_mut) {
+                Some(feed) => feed.push(&self.me, m, false),
+                None => Ok(()),
+            },
         }
     }
 
     /// A plan message arrived.
     pub fn push_plan(&mut self, m: PlanMsg) -> Result<(), NodeError> {
         let strict = self.p.lockstep && self.script.is_none();
-        match self.plan.as_mut() {
+        match self.plan.as_mut().or(self.spare_plan.as_mut()) {
             Some(p) => p.push(&self.me, m, strict),
             None => Ok(()),
         }
@@ -411,10 +467,18 @@ impl AgentStep {
                 for l in self.leads.iter().filter(|l| !nb.sources.contains(&l.dense)) {
                     req.push(Request::CloseLeader(l.dense));
                 }
-                self.leads.retain(|l| nb.sources.contains(&l.dense));
+                let replay = self.script.is_some();
+                for l in std::mem::take(&mut self.leads) {
+                    if nb.sources.contains(&l.dense) {
+                        self.leads.push(l);
+                    } else if replay {
+                        self.spare[l.dense] = Some(l.feed); // still subscribed: keeps receiving
+                    }
+                }
                 for &j in &nb.sources {
                     if !self.leads.iter().any(|l| l.dense == j) {
-                        let mut feed = Feed::new(format!("agent {}", f.ids[j]), keep);
+                        let mut feed =
+                            self.spare[j].take().unwrap_or_else(|| Feed::new(format!("agent {}", f.ids[j]), keep));
                         feed.lenient = true;
                         feed.skip_to(next);
                         self.leads.push(Lead { feed, dense: j, state: SourceState::default() });
@@ -422,13 +486,16 @@ impl AgentStep {
                     }
                 }
                 if !self.primary && nb.plan && self.plan.is_none() {
-                    let mut feed = Feed::new("planner".into(), keep);
+                    let mut feed = self.spare_plan.take().unwrap_or_else(|| Feed::new("planner".into(), keep));
                     feed.lenient = true;
                     feed.skip_to(next);
                     self.plan = Some(feed);
                     req.push(Request::OpenPlan);
                 } else if !self.primary && !nb.plan && self.plan.is_some() {
-                    self.plan = None;
+                    let old = self.plan.take();
+                    if replay {
+                        self.spare_plan = old;
+                    }
                     req.push(Request::ClosePlan);
                 }
                 self.bp = nb;
@@ -453,7 +520,7 @@ impl AgentStep {
             }
             if self.orphan && !self.p.lockstep && self.plan.is_none() {
                 // No live leader left to pace this agent: follow the planner's ticks.
-                let mut feed = Feed::new("planner".into(), keep);
+                let mut feed = self.spare_plan.take().unwrap_or_else(|| Feed::new("planner".into(), keep));
                 feed.lenient = true;
                 self.plan = Some(feed);
                 req.push(Request::OpenPlan);
@@ -491,6 +558,14 @@ impl AgentStep {
     }
 
     fn advance_replay(&mut self, out: &mut Emitted, req: &mut Vec<Request>) -> Result<(), NodeError> {
+        // What a spare source brings before this agent reads it again is never used.
+        let next = self.next;
+        for feed in self.spare.iter_mut().flatten() {
+            feed.skip_to(next);
+        }
+        if let Some(p) = self.spare_plan.as_mut() {
+            p.skip_to(next);
+        }
         loop {
             let Some(script) = self.script.as_mut() else { return Ok(()) };
             let Some(ev) = script.front() else { return Ok(()) };

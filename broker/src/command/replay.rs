@@ -165,15 +165,29 @@ fn load(dir: &Path) -> Result<(RunSpec, Mode, f64, ReplayPlan), CliError> {
         .and_then(Value::as_f64)
         .filter(|h| h.is_finite() && *h > 0.0)
         .ok_or_else(|| bad(format!("{}: field `log_hz`: expected a positive number", run_file.display())))?;
-    // Stops and hangs are replayed (the node's choices carry them); a killed node's choices
-    // end with it, but its followers' bypass subscriptions are opened at the notice and may
-    // miss samples under the lockstep clock: not replayed yet.
+    // Stops, hangs and agent kills are replayed: the nodes' choices carry the lateness, the
+    // notices and where each killed agent stopped. Not (yet): a restarted node (a second
+    // incarnation would have to join at its recorded tick) and the planner's or physics' death.
     let faults = summary.get("faults").and_then(Value::as_array).cloned().unwrap_or_default();
-    if let Some(k) = faults.iter().find(|r| r.get("kind").and_then(Value::as_str).is_some_and(|k| k == "kill")) {
+    if let Some(k) = faults.iter().find(|r| r.get("target").and_then(Value::as_str).is_some()) {
         return Err(bad(format!(
-            "the run has a kill ({}): replaying kills is not supported yet (stops are)",
-            k.get("target").map(Value::to_string).unwrap_or_default()
+            "the run has a fault of the {} ({}): replaying the planner's or physics' death is not supported",
+            k["target"].as_str().unwrap_or_default(),
+            k.get("kind").and_then(Value::as_str).unwrap_or_default()
         )));
+    }
+    if let Ok(rd) = std::fs::read_dir(choices::dir(dir)) {
+        let mut restarted: Vec<String> = rd
+            .flatten()
+            .filter_map(|e| e.file_name().to_str().and_then(|n| n.strip_suffix(".1.bin")).map(str::to_string))
+            .collect();
+        restarted.sort();
+        if !restarted.is_empty() {
+            return Err(bad(format!(
+                "restarted nodes ({}): replaying restarts is not supported yet",
+                restarted.join(", ")
+            )));
+        }
     }
     let broker = one(dir, "broker")?;
     let recorded: BTreeSet<u64> =
