@@ -278,8 +278,7 @@ fn apply(
                     .publish_subscribe::<AckMsg>()
                     .open()
                     .map_err(ipc::ipc_err(&me, "open the ack service"))?;
-                ports.acks =
-                    Some(svc.subscriber_builder().create().map_err(ipc::ipc_err(&me, "subscribe to acks"))?);
+                ports.acks = Some(svc.subscriber_builder().create().map_err(ipc::ipc_err(&me, "subscribe to acks"))?);
             }
             Request::Rewire => wiring = Wiring::build(node, spec, f, i, step.dead(), Some(wiring))?,
         }

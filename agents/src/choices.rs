@@ -56,7 +56,14 @@ impl ChoiceLog {
         // SAFETY: mapping `cap` bytes of a file just sized to `cap`, shared, read-write; the
         // mapping is private to this value and unmapped in `drop`.
         let p = unsafe {
-            libc::mmap(std::ptr::null_mut(), cap, libc::PROT_READ | libc::PROT_WRITE, libc::MAP_SHARED, file.as_raw_fd(), 0)
+            libc::mmap(
+                std::ptr::null_mut(),
+                cap,
+                libc::PROT_READ | libc::PROT_WRITE,
+                libc::MAP_SHARED,
+                file.as_raw_fd(),
+                0,
+            )
         };
         if p == libc::MAP_FAILED {
             return Err(std::io::Error::last_os_error());

@@ -9,8 +9,8 @@
 use crate::fault::{Seen, SourceState};
 use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec};
-pub use crate::step::physics::{Wreck, REJOIN_SPEED};
 use crate::step::choice::{Event, Lag};
+pub use crate::step::physics::{Wreck, REJOIN_SPEED};
 use iceoryx2::prelude::*;
 use mlcd_common::engine::World;
 use mlcd_common::faults::{Failsafe, FailsafeMode, FaultPolicy};
@@ -115,7 +115,16 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                 l.notice(next, notice.kind, notice.target, sample);
             }
             let z = d.and_then(|d| inputs[d].newest.map(|m| m.jet3().pos()[2]));
-            apply_notice(&f, (notice.kind, notice.target, z), next, land, &mut states, &mut inputs, &mut wreck, &mut seen);
+            apply_notice(
+                &f,
+                (notice.kind, notice.target, z),
+                next,
+                land,
+                &mut states,
+                &mut inputs,
+                &mut wreck,
+                &mut seen,
+            );
         }
         if noticed {
             ctl.confirm(&me)?;
@@ -144,7 +153,16 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                             },
                             _ => None,
                         };
-                        apply_notice(&f, (kind, target, z), next, land, &mut states, &mut inputs, &mut wreck, &mut seen);
+                        apply_notice(
+                            &f,
+                            (kind, target, z),
+                            next,
+                            land,
+                            &mut states,
+                            &mut inputs,
+                            &mut wreck,
+                            &mut seen,
+                        );
                         sc.pop_front();
                         continue;
                     }

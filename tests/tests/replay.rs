@@ -1,6 +1,7 @@
 //! `mlcd replay` (issue 14.4): a realtime run re-executed in lockstep from its recorded
-//! choices writes the same CSVs byte for byte. Real processes (or threads), real iceoryx2,
-//! a real SIGSTOP to make the realtime run late.
+//! choices writes the same CSVs byte for byte, faults included. Real processes (or
+//! threads), real iceoryx2, a real SIGKILL (the kill switch in thread mode) and a real
+//! SIGSTOP (a paused thread) to shape the realtime run.
 
 use mlcd_tests::swarm::{self, run_id, shm_files};
 use mlcd_tests::{code, json, stderr, tempdir};
@@ -20,9 +21,14 @@ fn hex13() -> String {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/hex13.toml").display().to_string()
 }
 
+/// Primary leader 1 (leader of followers 8 and 13) killed at 2 s; primary leader 3 (of 9
+/// and 10) stopped at 1.5 s for 1.5 s: its followers and physics extrapolate it, the hang
+/// detector declares it dead and back, the bypass policy rewires around both.
+const FAULTS: [&str; 4] = ["--kill", "1@2", "--stop", "3@1.5+1.5"];
+
 fn realtime(ipc: &Path, out: &Path, mode: &str, extra: &[&str]) {
     let sc = hex13();
-    let mut args = vec!["run", &sc, "--duration", "4", "--clock", "realtime", "--mode", mode, "--no-figures", "--out"];
+    let mut args = vec!["run", &sc, "--duration", "5", "--clock", "realtime", "--mode", mode, "--no-figures", "--out"];
     args.push(out.to_str().unwrap());
     args.extend_from_slice(extra);
     let o = swarm::run_guarded(ipc, &args, GUARD);
@@ -38,24 +44,29 @@ fn replay(ipc: &Path, from: &Path, out: &Path, extra: &[&str]) -> std::process::
 fn replays_byte_for_byte(mode: &str) {
     let ipc = tempdir();
     let (rt, rp, ls) = (tempdir(), tempdir(), tempdir());
-    // A hang makes the realtime run differ from the lockstep one: a leader goes late, its
-    // followers and physics extrapolate it, the hang detector declares it dead and back.
-    realtime(ipc.path(), rt.path(), mode, &["--stop", "2@1.5+0.6"]);
+    realtime(ipc.path(), rt.path(), mode, &FAULTS);
     let s = json(rt.path(), "summary.json");
     assert!(s["runtime"]["stale_inputs"].as_u64().unwrap_or(0) > 0, "the stop made inputs late: {s:#}");
+    let kinds: Vec<&str> = s["faults"].as_array().into_iter().flatten().filter_map(|r| r["kind"].as_str()).collect();
+    assert!(kinds.contains(&"kill") && kinds.contains(&"stop"), "{kinds:?}");
     let o = replay(ipc.path(), rt.path(), rp.path(), &[]);
     assert_eq!(code(&o), 0, "mlcd replay:\n{}", stderr(&o));
     assert_eq!(json(rp.path(), "summary.json")["clock"], "lockstep", "the replay runs under the lockstep clock");
     for name in COMPARED {
         assert!(file(rt.path(), name) == file(rp.path(), name), "{mode}: {name} differs from the realtime run's");
     }
-    // The same scenario in lockstep does not give these bytes: the replay made the choices.
+    // The same faults under the lockstep clock do not give these bytes: the replay made the
+    // realtime run's choices.
     let sc = hex13();
-    let mut args = vec!["run", &sc, "--duration", "4", "--mode", mode];
+    let mut args = vec!["run", &sc, "--duration", "5", "--mode", mode];
+    args.extend(FAULTS);
     args.extend(["--no-figures", "--out", ls.path().to_str().unwrap()]);
     let o = swarm::run_guarded(ipc.path(), &args, GUARD);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
-    assert!(file(ls.path(), "agents.csv") != file(rt.path(), "agents.csv"), "the realtime run was not shaped by timing");
+    assert!(
+        file(ls.path(), "agents.csv") != file(rt.path(), "agents.csv"),
+        "the realtime run was not shaped by timing"
+    );
     assert_eq!(swarm::entries(ipc.path()), Vec::<String>::new(), "namespace files left");
     for dir in [rt.path(), rp.path()] {
         let id = run_id(dir);
@@ -65,12 +76,12 @@ fn replays_byte_for_byte(mode: &str) {
 }
 
 #[test]
-fn a_realtime_process_run_with_a_stop_replays_byte_for_byte() {
+fn a_realtime_process_run_with_a_kill_and_a_stop_replays_byte_for_byte() {
     replays_byte_for_byte("process");
 }
 
 #[test]
-fn a_realtime_thread_run_with_a_stop_replays_byte_for_byte() {
+fn a_realtime_thread_run_with_a_kill_and_a_stop_replays_byte_for_byte() {
     replays_byte_for_byte("thread");
 }
 
@@ -103,4 +114,11 @@ fn what_is_not_a_recorded_realtime_run_is_refused_with_exit_2() {
     let o = replay(ipc.path(), rt.path(), rt.path(), &[]);
     assert_eq!(code(&o), 2, "{}", stderr(&o));
     assert!(stderr(&o).contains("must not overwrite"), "{}", stderr(&o));
+    // A restarted agent is a second incarnation: not replayed (yet), refused.
+    let rs = tempdir();
+    realtime(ipc.path(), rs.path(), "thread", &["--policy", "restart", "--kill", "8@1"]);
+    assert!(rs.path().join("replay/agent-8.1.bin").exists(), "the restarted agent logs its own choices");
+    let o = replay(ipc.path(), rs.path(), out.path(), &[]);
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains("restarted nodes (agent-8)"), "{}", stderr(&o));
 }

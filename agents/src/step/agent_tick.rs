@@ -627,8 +627,7 @@ impl AgentStep {
                     self.seen.push(None, self.next, how);
                     self.holding = Some(last);
                 }
-                loop {
-                    let Some(h) = self.holding.as_ref() else { break };
+                while let Some(h) = self.holding.as_ref() {
                     let due = last.origin_ns + (h.tick + 1 - last.tick) * period;
                     if now_ns < due || h.tick + 1 >= self.p.ticks {
                         break;
@@ -794,7 +793,8 @@ impl AgentStep {
                 self.leads.iter().all(|l| l.feed.newest.is_some()),
             )
         };
-        (all_present && (complete || now_ns.saturating_sub(seen_ns) >= self.p.deadline_ns)).then_some((target, complete))
+        (all_present && (complete || now_ns.saturating_sub(seen_ns) >= self.p.deadline_ns))
+            .then_some((target, complete))
     }
 
     /// The sample of lead `l` a tick uses: realtime its newest; replay the recorded one
@@ -985,15 +985,7 @@ mod tests {
     const DEADLINE: u64 = 50_000_000;
 
     fn params(lockstep: bool, policy: FaultPolicy) -> AgentParams {
-        AgentParams {
-            lockstep,
-            policy,
-            ticks: 100,
-            window: 2,
-            period_ns: PERIOD,
-            deadline_ns: DEADLINE,
-            rejoin: false,
-        }
+        AgentParams { lockstep, policy, ticks: 100, window: 2, period_ns: PERIOD, deadline_ns: DEADLINE, rejoin: false }
     }
 
     fn step(id: u32, lockstep: bool, policy: FaultPolicy) -> (AgentStep, Formation) {

@@ -151,7 +151,12 @@ pub fn decode(bytes: &[u8]) -> Result<Vec<Event>, String> {
                     return Err(format!("record at byte {at} is cut short"));
                 }
                 let sample = u32_at(bytes, at + 16).checked_sub(1).map(u64::from);
-                out.push(Event::Notice { at: tick, kind: u32_at(bytes, at + 8), target: u32_at(bytes, at + 12), sample });
+                out.push(Event::Notice {
+                    at: tick,
+                    kind: u32_at(bytes, at + 8),
+                    target: u32_at(bytes, at + 12),
+                    sample,
+                });
                 at += NOTICE_LEN;
             }
             k => return Err(format!("record at byte {at} has unknown kind {k}")),

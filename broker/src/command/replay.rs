@@ -101,7 +101,10 @@ pub fn run(args: &ReplayArgs) -> CmdResult {
         _ => a == b,
     };
     if same(&args.dir, &args.out) {
-        return Err(CliError::bad(anyhow!("--out {}: the replay must not overwrite the run it replays", args.out.display())));
+        return Err(CliError::bad(anyhow!(
+            "--out {}: the replay must not overwrite the run it replays",
+            args.out.display()
+        )));
     }
     let (spec, mode, log_hz, plan) = load(&args.dir)?;
     let mode = match args.mode {
@@ -110,7 +113,8 @@ pub fn run(args: &ReplayArgs) -> CmdResult {
         None => mode,
     };
     let sc = spec.scenario.clone();
-    let f = Formation::new(&sc).map_err(|e| CliError::bad(anyhow!("{}: the recorded scenario: {e}", args.dir.display())))?;
+    let f = Formation::new(&sc)
+        .map_err(|e| CliError::bad(anyhow!("{}: the recorded scenario: {e}", args.dir.display())))?;
     let opts = RunOptions {
         mode,
         clock: Clock::Lockstep,
@@ -146,7 +150,9 @@ fn load(dir: &Path) -> Result<(RunSpec, Mode, f64, ReplayPlan), CliError> {
         serde_json::from_str(&summary).map_err(|e| bad(format!("summary.json is not a run summary: {e}")))?;
     match summary.get("clock").and_then(Value::as_str) {
         Some("realtime") => {}
-        Some(c) => return Err(bad(format!("a {c} run: only realtime runs are replayed (rerun a lockstep run instead)"))),
+        Some(c) => {
+            return Err(bad(format!("a {c} run: only realtime runs are replayed (rerun a lockstep run instead)")))
+        }
         None => return Err(bad("not a swarm run (summary.json has no clock: `mlcd sim` output?)".into())),
     }
     let run_file = choices::dir(dir).join("run.json");
