@@ -172,8 +172,18 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                         }
                         let picked: Vec<Option<JetMsg>> =
                             inputs.iter_mut().enumerate().map(|(i, b)| take_at(b, c.sample(i as u16))).collect();
-                        if picked.iter().any(Option::is_none) {
-                            break; // a recorded sample has not arrived yet
+                        if let Some(i) = picked.iter().position(Option::is_none) {
+                            // A recorded sample has not arrived yet, or it was lost.
+                            let (b, k) = (&inputs[i], c.sample(i as u16));
+                            if b.newest.is_some_and(|m| m.tick > k) && !b.queue.iter().any(|m| m.tick == k) {
+                                return Err(NodeError::SampleLost {
+                                    node: me.clone(),
+                                    from: b.from.clone(),
+                                    expected: k,
+                                    got: k + 1,
+                                });
+                            }
+                            break;
                         }
                         sc.pop_front();
                         chosen = Some(picked);

@@ -55,6 +55,13 @@ fn replays_byte_for_byte(mode: &str) {
     for name in COMPARED {
         assert!(file(rt.path(), name) == file(rp.path(), name), "{mode}: {name} differs from the realtime run's");
     }
+    // --mode replays the same record in the other mode, to the same bytes.
+    let (other, rp2) = (if mode == "process" { "thread" } else { "process" }, tempdir());
+    let o = replay(ipc.path(), rt.path(), rp2.path(), &["--mode", other]);
+    assert_eq!(code(&o), 0, "mlcd replay --mode {other}:\n{}", stderr(&o));
+    for name in COMPARED {
+        assert!(file(rt.path(), name) == file(rp2.path(), name), "{mode} → {other}: {name} differs");
+    }
     // The same faults under the lockstep clock do not give these bytes: the replay made the
     // realtime run's choices.
     let sc = hex13();
@@ -68,7 +75,7 @@ fn replays_byte_for_byte(mode: &str) {
         "the realtime run was not shaped by timing"
     );
     assert_eq!(swarm::entries(ipc.path()), Vec::<String>::new(), "namespace files left");
-    for dir in [rt.path(), rp.path()] {
+    for dir in [rt.path(), rp.path(), rp2.path()] {
         let id = run_id(dir);
         assert_eq!(shm_files(&id), Vec::<std::path::PathBuf>::new(), "shared memory of {id} left");
         swarm::assert_no_orphans(&id);

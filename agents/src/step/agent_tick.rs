@@ -583,7 +583,13 @@ impl AgentStep {
                         self.led_compose(c.tick, Some(&c), out)
                     };
                     if !done {
-                        return Ok(()); // a recorded sample has not arrived yet
+                        // A recorded sample has not arrived yet, or it never will.
+                        return match self.lost(&c) {
+                            Some((from, k)) => {
+                                Err(NodeError::SampleLost { node: self.me.clone(), from, expected: k, got: k + 1 })
+                            }
+                            None => Ok(()),
+                        };
                     }
                     if let Some(s) = self.script.as_mut() {
                         s.pop_front();
@@ -591,6 +597,17 @@ impl AgentStep {
                 }
             }
         }
+    }
+
+    /// Replay: an input whose recorded sample for `c` was lost (source, sample tick).
+    fn lost(&self, c: &Choice) -> Option<(String, u64)> {
+        let jets =
+            self.leads.iter().map(|l| (&l.feed.from, l.feed.gone(c.sample(l.dense as u16)), c.sample(l.dense as u16)));
+        let plan = self.plan.iter().map(|p| {
+            let k = c.sample(PLAN_INPUT);
+            (&p.from, !c.hold && p.gone(k), k)
+        });
+        jets.chain(plan).find(|x| x.1).map(|(from, _, k)| (from.clone(), k))
     }
 
     // --- primary leaders (eq. 4) -------------------------------------------------------

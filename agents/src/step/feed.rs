@@ -74,6 +74,12 @@ impl<T: Ticked> Feed<T> {
         self.queue.front().map(|m| m.tick())
     }
 
+    /// Whether the message of tick `k` can no longer come (replay): a newer one arrived and
+    /// none of tick `k` is queued — it was lost (a subscriber buffer overflowed).
+    pub fn gone(&self, k: u64) -> bool {
+        self.newest.is_some_and(|m| m.tick() > k) && !self.queue.iter().any(|m| m.tick() == k)
+    }
+
     /// The queued message of tick `k` (replay), dropping the older ones; `None` while it has
     /// not arrived.
     pub fn take_at(&mut self, k: u64) -> Option<T> {

@@ -206,7 +206,21 @@ fn load(dir: &Path) -> Result<(RunSpec, Mode, f64, ReplayPlan), CliError> {
         .max()
         .unwrap_or(0)
         .max(0) as u64;
-    let window = super::run::LOCKSTEP_WINDOW.max(lead + 2);
+    // Held ticks of a primary leader run ahead of the plan they hold from, beyond the
+    // planner's window: the subscriber buffers must hold them too.
+    let mut hold = 0u64;
+    for id in &spec.scenario.agents {
+        for log in choices::read(dir, &format!("agent-{}", id.id)).map_err(bad)? {
+            for e in &log {
+                if let Event::Tick(c) = e {
+                    if c.hold {
+                        hold = hold.max(c.tick - c.sample(mlcd_agents::step::choice::PLAN_INPUT));
+                    }
+                }
+            }
+        }
+    }
+    let window = super::run::LOCKSTEP_WINDOW.max(lead + 2) + hold;
     Ok((spec, mode, log_hz, ReplayPlan { from: dir.to_path_buf(), window, recorded }))
 }
 
