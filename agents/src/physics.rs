@@ -9,8 +9,8 @@
 use crate::fault::{Seen, SourceState};
 use crate::ipc::{self, events, Control, Inbox, NodeError, Profile, StopFlag, Svc, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec};
-pub use crate::step::physics::{Wreck, REJOIN_SPEED};
 use crate::step::choice::{Event, Lag};
+pub use crate::step::physics::{Wreck, REJOIN_SPEED};
 use iceoryx2::prelude::*;
 use mlcd_common::engine::World;
 use mlcd_common::faults::{Failsafe, FailsafeMode, FaultPolicy};
@@ -115,7 +115,16 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                 l.notice(next, notice.kind, notice.target, sample);
             }
             let z = d.and_then(|d| inputs[d].newest.map(|m| m.jet3().pos()[2]));
-            apply_notice(&f, (notice.kind, notice.target, z), next, land, &mut states, &mut inputs, &mut wreck, &mut seen);
+            apply_notice(
+                &f,
+                (notice.kind, notice.target, z),
+                next,
+                land,
+                &mut states,
+                &mut inputs,
+                &mut wreck,
+                &mut seen,
+            );
         }
         if noticed {
             ctl.confirm(&me)?;
@@ -144,7 +153,16 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                             },
                             _ => None,
                         };
-                        apply_notice(&f, (kind, target, z), next, land, &mut states, &mut inputs, &mut wreck, &mut seen);
+                        apply_notice(
+                            &f,
+                            (kind, target, z),
+                            next,
+                            land,
+                            &mut states,
+                            &mut inputs,
+                            &mut wreck,
+                            &mut seen,
+                        );
                         sc.pop_front();
                         continue;
                     }
@@ -154,8 +172,18 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
                         }
                         let picked: Vec<Option<JetMsg>> =
                             inputs.iter_mut().enumerate().map(|(i, b)| take_at(b, c.sample(i as u16))).collect();
-                        if picked.iter().any(Option::is_none) {
-                            break; // a recorded sample has not arrived yet
+                        if let Some(i) = picked.iter().position(Option::is_none) {
+                            // A recorded sample has not arrived yet, or it was lost.
+                            let (b, k) = (&inputs[i], c.sample(i as u16));
+                            if b.newest.is_some_and(|m| m.tick > k) && !b.queue.iter().any(|m| m.tick == k) {
+                                return Err(NodeError::SampleLost {
+                                    node: me.clone(),
+                                    from: b.from.clone(),
+                                    expected: k,
+                                    got: k + 1,
+                                });
+                            }
+                            break;
                         }
                         sc.pop_front();
                         chosen = Some(picked);

@@ -101,7 +101,10 @@ pub fn run(args: &ReplayArgs) -> CmdResult {
         _ => a == b,
     };
     if same(&args.dir, &args.out) {
-        return Err(CliError::bad(anyhow!("--out {}: the replay must not overwrite the run it replays", args.out.display())));
+        return Err(CliError::bad(anyhow!(
+            "--out {}: the replay must not overwrite the run it replays",
+            args.out.display()
+        )));
     }
     let (spec, mode, log_hz, plan) = load(&args.dir)?;
     let mode = match args.mode {
@@ -110,7 +113,8 @@ pub fn run(args: &ReplayArgs) -> CmdResult {
         None => mode,
     };
     let sc = spec.scenario.clone();
-    let f = Formation::new(&sc).map_err(|e| CliError::bad(anyhow!("{}: the recorded scenario: {e}", args.dir.display())))?;
+    let f = Formation::new(&sc)
+        .map_err(|e| CliError::bad(anyhow!("{}: the recorded scenario: {e}", args.dir.display())))?;
     let opts = RunOptions {
         mode,
         clock: Clock::Lockstep,
@@ -146,7 +150,9 @@ fn load(dir: &Path) -> Result<(RunSpec, Mode, f64, ReplayPlan), CliError> {
         serde_json::from_str(&summary).map_err(|e| bad(format!("summary.json is not a run summary: {e}")))?;
     match summary.get("clock").and_then(Value::as_str) {
         Some("realtime") => {}
-        Some(c) => return Err(bad(format!("a {c} run: only realtime runs are replayed (rerun a lockstep run instead)"))),
+        Some(c) => {
+            return Err(bad(format!("a {c} run: only realtime runs are replayed (rerun a lockstep run instead)")))
+        }
         None => return Err(bad("not a swarm run (summary.json has no clock: `mlcd sim` output?)".into())),
     }
     let run_file = choices::dir(dir).join("run.json");
@@ -165,15 +171,29 @@ fn load(dir: &Path) -> Result<(RunSpec, Mode, f64, ReplayPlan), CliError> {
         .and_then(Value::as_f64)
         .filter(|h| h.is_finite() && *h > 0.0)
         .ok_or_else(|| bad(format!("{}: field `log_hz`: expected a positive number", run_file.display())))?;
-    // Stops and hangs are replayed (the node's choices carry them); a killed node's choices
-    // end with it, but its followers' bypass subscriptions are opened at the notice and may
-    // miss samples under the lockstep clock: not replayed yet.
+    // Stops, hangs and agent kills are replayed: the nodes' choices carry the lateness, the
+    // notices and where each killed agent stopped. Not (yet): a restarted node (a second
+    // incarnation would have to join at its recorded tick) and the planner's or physics' death.
     let faults = summary.get("faults").and_then(Value::as_array).cloned().unwrap_or_default();
-    if let Some(k) = faults.iter().find(|r| r.get("kind").and_then(Value::as_str).is_some_and(|k| k == "kill")) {
+    if let Some(k) = faults.iter().find(|r| r.get("target").and_then(Value::as_str).is_some()) {
         return Err(bad(format!(
-            "the run has a kill ({}): replaying kills is not supported yet (stops are)",
-            k.get("target").map(Value::to_string).unwrap_or_default()
+            "the run has a fault of the {} ({}): replaying the planner's or physics' death is not supported",
+            k["target"].as_str().unwrap_or_default(),
+            k.get("kind").and_then(Value::as_str).unwrap_or_default()
         )));
+    }
+    if let Ok(rd) = std::fs::read_dir(choices::dir(dir)) {
+        let mut restarted: Vec<String> = rd
+            .flatten()
+            .filter_map(|e| e.file_name().to_str().and_then(|n| n.strip_suffix(".1.bin")).map(str::to_string))
+            .collect();
+        restarted.sort();
+        if !restarted.is_empty() {
+            return Err(bad(format!(
+                "restarted nodes ({}): replaying restarts is not supported yet",
+                restarted.join(", ")
+            )));
+        }
     }
     let broker = one(dir, "broker")?;
     let recorded: BTreeSet<u64> =
@@ -186,7 +206,21 @@ fn load(dir: &Path) -> Result<(RunSpec, Mode, f64, ReplayPlan), CliError> {
         .max()
         .unwrap_or(0)
         .max(0) as u64;
-    let window = super::run::LOCKSTEP_WINDOW.max(lead + 2);
+    // Held ticks of a primary leader run ahead of the plan they hold from, beyond the
+    // planner's window: the subscriber buffers must hold them too.
+    let mut hold = 0u64;
+    for id in &spec.scenario.agents {
+        for log in choices::read(dir, &format!("agent-{}", id.id)).map_err(bad)? {
+            for e in &log {
+                if let Event::Tick(c) = e {
+                    if c.hold {
+                        hold = hold.max(c.tick - c.sample(mlcd_agents::step::choice::PLAN_INPUT));
+                    }
+                }
+            }
+        }
+    }
+    let window = super::run::LOCKSTEP_WINDOW.max(lead + 2) + hold;
     Ok((spec, mode, log_hz, ReplayPlan { from: dir.to_path_buf(), window, recorded }))
 }
 
