@@ -633,8 +633,10 @@ fn check_crew(
     }
     let acked = recorded.checked_sub(1);
     let t_rec = recorded as f64 / run.sc.planner.rate_hz;
+    let cx = supervise::RunContext { f: run.f, spec: run.spec, svc };
+    let planner = supervise::PlannerState { last_plan: plans.last.as_ref(), acked, start_ns };
     crew.sup
-        .check(run.f, run.spec, &mut crew.fleet, svc, plans.last.as_ref(), acked, start_ns, recorded, t_rec)
+        .check(&cx, &mut crew.fleet, supervise::Recorded { tick: recorded, t: t_rec }, planner)
         .map_err(|e| CliError::failed(anyhow!("fault handling: {e}")))?;
     if !crew.sup.world_ended {
         return Ok(None);
