@@ -300,7 +300,7 @@ mod tests {
 
     #[test]
     fn a_parked_vehicle_stays_on_the_ground_with_its_rotors_stopped_and_is_still_checked() {
-        let (sc, f) = crate::scenario::load(None).expect("embedded scenario");
+        let (sc, f) = crate::load::load(None).expect("embedded scenario");
         let rate = sc.planner.rate_hz;
         // Vehicle b flies 2 m above vehicle a; once parked 0.3 m above a's height, the pair
         // (a, b) is the closest of the team.

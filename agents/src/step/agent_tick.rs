@@ -1006,7 +1006,7 @@ mod tests {
     }
 
     fn step(id: u32, lockstep: bool, policy: FaultPolicy) -> (AgentStep, Formation) {
-        let (sc, f) = mlcd_common::scenario::load(None).expect("embedded scenario");
+        let (sc, f) = mlcd_common::load::load(None).expect("embedded scenario");
         let i = f.index[&id];
         (AgentStep::new(&sc, f.clone(), i, format!("agent-{id}"), params(lockstep, policy)), f)
     }
@@ -1107,7 +1107,7 @@ mod tests {
 
     #[test]
     fn a_primary_leader_holds_alpha_one_tick_per_period_when_the_plan_is_late() {
-        let (sc, f) = mlcd_common::scenario::load(None).expect("embedded scenario");
+        let (sc, f) = mlcd_common::load::load(None).expect("embedded scenario");
         let id = f.ids[f.primary[0]];
         let (mut s, _) = step(id, false, FaultPolicy::Hold);
         s.push_plan(plan(0, 1_000)).expect("push");
@@ -1162,7 +1162,7 @@ mod tests {
 
     #[test]
     fn bypass_asks_to_read_the_dead_leaders_sources_and_to_close_its_subscription() {
-        let (_, f) = mlcd_common::scenario::load(None).expect("embedded scenario");
+        let (_, f) = mlcd_common::load::load(None).expect("embedded scenario");
         // A follower of an interior leader (a leader that itself has leaders).
         let (i, j) = (0..f.len())
             .flat_map(|i| f.rows[i].leaders.iter().map(move |&j| (i, j)))
