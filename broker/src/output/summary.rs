@@ -476,8 +476,8 @@ pub struct NodeProfile {
 pub struct RecordingSummary {
     /// The MCAP file's name, if written.
     pub mcap: Option<String>,
-    /// Its size (bytes).
-    pub mcap_bytes: u64,
+    /// Its size (bytes; `null` without an MCAP file, `--no-mcap`).
+    pub mcap_bytes: Option<u64>,
     /// Frame rate (Hz).
     pub hz: f64,
     /// One frame every this many ticks.
