@@ -111,6 +111,8 @@ fn bench_reports_validate_against_their_schemas() {
     check("bench-latency", &out.path().join("latency"), "bench-latency.json", |v| {
         obj(&mut v["swarm"][0]).remove("latency_us");
     });
+    bench(&["bench", "scale", "--agents", "13", "--duration", "1", "--realtime-duration", "0", "--out", &dir("scale")]);
+    check("bench-scale", &out.path().join("scale"), "bench-scale.json", |v| v["rows"][0]["agents"] = "13".into());
 }
 
 #[test]

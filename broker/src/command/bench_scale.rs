@@ -21,10 +21,10 @@
 use crate::error::{CliError, CmdResult};
 use crate::exit_codes;
 use crate::figures::scale::Series;
+use crate::output::bench::{BenchScaleReport, Row};
+use crate::output::summary::Summary;
 use clap::Args;
 use mlcd_common::generate::{generate, GenerateSpec};
-use serde::Serialize;
-use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
@@ -45,72 +45,6 @@ pub struct BenchScaleArgs {
     /// Where to write the teams, the runs, bench-scale.json and the figure.
     #[arg(long, value_name = "DIR", default_value = "mlcd-bench-scale")]
     pub out: PathBuf,
-}
-
-/// One measured part of a row: its numbers, or why it has none.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct Part {
-    /// The run's exit code (None: not run).
-    pub exit: Option<i32>,
-    /// Why there are no numbers (limits, a failed run).
-    pub skipped: Option<String>,
-    /// Wall time of the ticks (s, the summary's `wall_s`).
-    pub wall_s: Option<f64>,
-    /// Wall time of the whole command (s): start-up, ticks, teardown, outputs.
-    pub command_s: Option<f64>,
-}
-
-/// One team size.
-#[derive(Debug, Clone, Default, Serialize)]
-pub struct Row {
-    /// N.
-    pub agents: usize,
-    /// Layers of the generated team.
-    pub layers: u32,
-    /// `mlcd sim`.
-    pub sim: Part,
-    /// `mlcd run`, lockstep, process mode.
-    pub lockstep: Part,
-    /// Launch → every node ready (s, the summary's `runtime.startup_s`).
-    pub startup_s: Option<f64>,
-    /// Command start → first node process seen (s): the broker's own set-up (namespace,
-    /// services, barrier, recorder) before it launches anything.
-    pub before_launch_s: Option<f64>,
-    /// Command start → every node process alive (s).
-    pub all_spawned_s: Option<f64>,
-    /// The lockstep CSVs equal the sim's byte for byte.
-    pub csv_identical: Option<bool>,
-    /// Descriptors per agent node process (median over them, max over time).
-    pub fds_per_node: Option<u64>,
-    /// The most descriptors of any process of the run.
-    pub fds_max: Option<u64>,
-    /// RSS per agent node process (MiB, median).
-    pub rss_mib_per_node: Option<f64>,
-    /// The largest RSS of any process (MiB).
-    pub rss_mib_max: Option<f64>,
-    /// `mlcd run --clock realtime`.
-    pub realtime: Part,
-    /// End-to-end latency p50 (ms).
-    pub e2e_p50_ms: Option<f64>,
-    /// End-to-end latency p99 (ms).
-    pub e2e_p99_ms: Option<f64>,
-    /// Stale inputs at physics.
-    pub stale_inputs: Option<u64>,
-}
-
-/// `bench-scale.json`.
-#[derive(Debug, Serialize)]
-pub struct BenchScaleReport {
-    /// Simulated seconds of sim and lockstep.
-    pub duration_s: f64,
-    /// Seconds of the realtime run.
-    pub realtime_duration_s: f64,
-    /// Load average (1 min) at the start and at the end.
-    pub loadavg: [f64; 2],
-    /// CPUs of the machine.
-    pub cpus: usize,
-    /// One per size.
-    pub rows: Vec<Row>,
 }
 
 fn loadavg() -> f64 {
@@ -216,7 +150,7 @@ fn why(c: &Child) -> String {
     format!("exit {}: {line}", c.code)
 }
 
-fn summary(dir: &Path) -> Option<Value> {
+fn summary(dir: &Path) -> Option<Summary> {
     serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).ok()?).ok()
 }
 
@@ -269,7 +203,7 @@ fn measure(n: usize, args: &BenchScaleArgs) -> Result<Row, CliError> {
     row.sim.exit = Some(c.code);
     row.sim.command_s = Some(c.seconds);
     match summary(&sim_dir) {
-        Some(s) if c.code == 0 || c.code == 1 => row.sim.wall_s = s["wall_s"].as_f64(),
+        Some(s) if c.code == 0 || c.code == 1 => row.sim.wall_s = Some(s.wall_s),
         _ => row.sim.skipped = Some(why(&c)),
     }
     // 2. lockstep, process mode
@@ -287,8 +221,8 @@ fn measure(n: usize, args: &BenchScaleArgs) -> Result<Row, CliError> {
     row.lockstep.command_s = Some(c.seconds);
     match summary(&ls_dir) {
         Some(s) if c.code == 0 || c.code == 1 => {
-            row.lockstep.wall_s = s["wall_s"].as_f64();
-            row.startup_s = s.pointer("/runtime/startup_s").and_then(Value::as_f64);
+            row.lockstep.wall_s = Some(s.wall_s);
+            row.startup_s = s.runtime.as_ref().and_then(|r| r.swarm()).map(|r| r.startup_s);
             row.csv_identical = Some(same_files(&sim_dir, &ls_dir));
             row.before_launch_s = c.spawn_s.map(|s| s.0);
             row.all_spawned_s = c.spawn_s.map(|s| s.1);
@@ -320,13 +254,11 @@ fn measure(n: usize, args: &BenchScaleArgs) -> Result<Row, CliError> {
         row.realtime.command_s = Some(c.seconds);
         match summary(&rt_dir) {
             Some(s) if c.code == 0 || c.code == 1 => {
-                row.realtime.wall_s = s["wall_s"].as_f64();
-                let q = |p: &str| {
-                    s.pointer(&format!("/latency_us/end_to_end/{p}")).and_then(Value::as_f64).map(|us| us / 1e3)
-                };
-                row.e2e_p50_ms = q("p50");
-                row.e2e_p99_ms = q("p99");
-                row.stale_inputs = s.pointer("/runtime/stale_inputs").and_then(Value::as_u64);
+                row.realtime.wall_s = Some(s.wall_s);
+                let e2e = s.swarm.as_ref().map(|w| &w.latency_us.end_to_end);
+                row.e2e_p50_ms = e2e.and_then(|q| q.p50).map(|us| us / 1e3);
+                row.e2e_p99_ms = e2e.and_then(|q| q.p99).map(|us| us / 1e3);
+                row.stale_inputs = s.runtime.as_ref().and_then(|r| r.swarm()).map(|r| r.stale_inputs);
             }
             _ => row.realtime.skipped = Some(why(&c)),
         }
@@ -418,7 +350,7 @@ pub fn run(args: &BenchScaleArgs) -> CmdResult {
     let report = BenchScaleReport {
         duration_s: args.duration,
         realtime_duration_s: args.realtime_duration,
-        loadavg: [load0, load1],
+        loadavg: vec![load0, load1],
         cpus,
         rows,
     };

@@ -18,12 +18,13 @@ use super::run::{run_swarm, FaultPlan, RunOptions};
 use crate::cli::{ModeArg, ReplayArgs};
 use crate::error::{CliError, CmdResult};
 use crate::launch::nodes::Mode;
+use crate::output::summary::{FaultTarget, Summary};
 use anyhow::anyhow;
 use mlcd_agents::choices::{self, ChoiceLog};
 use mlcd_agents::step::choice::Event;
 use mlcd_agents::{Clock, RunSpec};
 use mlcd_common::formation::Formation;
-use serde_json::{json, Value};
+use serde::{Deserialize, Serialize};
 use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
@@ -36,6 +37,19 @@ pub struct ReplayPlan {
     pub window: u64,
     /// The ticks the realtime broker recorded.
     pub recorded: BTreeSet<u64>,
+}
+
+/// `replay/run.json`: what `mlcd replay` needs of a realtime run besides the nodes' choices.
+/// Written by [`BrokerChoices::start`] and read by [`load`], the same type both ways.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ReplayRun {
+    /// The effective run spec (the scenario after overrides, policy, ticks).
+    pub spec: RunSpec,
+    /// `process` or `thread`.
+    pub mode: String,
+    /// The log rate of the run's CSVs (Hz).
+    pub log_hz: f64,
 }
 
 /// The broker's own choices: which ticks it records.
@@ -71,11 +85,7 @@ impl BrokerChoices {
         }
         let fail = |e: std::io::Error| CliError::failed(anyhow!("unable to record the run's choices: {e}"));
         let log = ChoiceLog::create(&spec.out, "broker", spec.ticks, 0, 0).map_err(fail)?;
-        let run = json!({
-            "spec": spec,
-            "mode": opts.mode.name(),
-            "log_hz": opts.log_hz,
-        });
+        let run = ReplayRun { spec: spec.clone(), mode: opts.mode.name().to_string(), log_hz: opts.log_hz };
         let text = serde_json::to_string(&run).map_err(|e| CliError::failed(anyhow!("{e}")))?;
         crate::record::write_atomic(&choices::dir(&spec.out), "run.json", &text).map_err(CliError::failed)?;
         Ok(Self::Record(log))
@@ -146,9 +156,9 @@ fn load(dir: &Path) -> Result<(RunSpec, Mode, f64, ReplayPlan), CliError> {
     let bad = |what: String| CliError::bad(anyhow!("{}: {what}", dir.display()));
     let summary = std::fs::read_to_string(dir.join("summary.json"))
         .map_err(|e| bad(format!("not a run directory (summary.json: {e})")))?;
-    let summary: Value =
+    let summary: Summary =
         serde_json::from_str(&summary).map_err(|e| bad(format!("summary.json is not a run summary: {e}")))?;
-    match summary.get("clock").and_then(Value::as_str) {
+    match summary.swarm.as_ref().map(|s| s.clock.as_str()) {
         Some("realtime") => {}
         Some(c) => {
             return Err(bad(format!("a {c} run: only realtime runs are replayed (rerun a lockstep run instead)")))
@@ -158,28 +168,25 @@ fn load(dir: &Path) -> Result<(RunSpec, Mode, f64, ReplayPlan), CliError> {
     let run_file = choices::dir(dir).join("run.json");
     let text = std::fs::read_to_string(&run_file)
         .map_err(|e| bad(format!("the run was not recorded for replay ({}: {e})", run_file.display())))?;
-    let run: Value = serde_json::from_str(&text).map_err(|e| bad(format!("{}: {e}", run_file.display())))?;
-    let spec: RunSpec = serde_json::from_value(run.get("spec").cloned().unwrap_or(Value::Null))
-        .map_err(|e| bad(format!("{}: field `spec`: {e}", run_file.display())))?;
-    let mode = match run.get("mode").and_then(Value::as_str) {
-        Some("process") => Mode::Process,
-        Some("thread") => Mode::Thread,
+    let run: ReplayRun = serde_json::from_str(&text).map_err(|e| bad(format!("{}: {e}", run_file.display())))?;
+    let spec = run.spec;
+    let mode = match run.mode.as_str() {
+        "process" => Mode::Process,
+        "thread" => Mode::Thread,
         m => return Err(bad(format!("{}: field `mode`: expected process or thread, got {m:?}", run_file.display()))),
     };
-    let log_hz = run
-        .get("log_hz")
-        .and_then(Value::as_f64)
+    let log_hz = Some(run.log_hz)
         .filter(|h| h.is_finite() && *h > 0.0)
         .ok_or_else(|| bad(format!("{}: field `log_hz`: expected a positive number", run_file.display())))?;
     // Stops, hangs and agent kills are replayed: the nodes' choices carry the lateness, the
     // notices and where each killed agent stopped. Not (yet): a restarted node (a second
     // incarnation would have to join at its recorded tick) and the planner's or physics' death.
-    let faults = summary.get("faults").and_then(Value::as_array).cloned().unwrap_or_default();
-    if let Some(k) = faults.iter().find(|r| r.get("target").and_then(Value::as_str).is_some()) {
+    if let Some((node, kind)) = summary.faults.iter().find_map(|r| match &r.target {
+        FaultTarget::Node(n) => Some((n, &r.kind)),
+        FaultTarget::Agent(_) => None,
+    }) {
         return Err(bad(format!(
-            "the run has a fault of the {} ({}): replaying the planner's or physics' death is not supported",
-            k["target"].as_str().unwrap_or_default(),
-            k.get("kind").and_then(Value::as_str).unwrap_or_default()
+            "the run has a fault of the {node} ({kind}): replaying the planner's or physics' death is not supported"
         )));
     }
     if let Ok(rd) = std::fs::read_dir(choices::dir(dir)) {

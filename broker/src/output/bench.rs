@@ -1,6 +1,7 @@
 //! The benchmark reports: `bench-latency.json` ([`BenchLatencyReport`]), `bench-sim.json`
 //! ([`BenchSimReport`]), `bench-faults.json` ([`BenchFaultsReport`]) and
-//! `bench-faults-sweep.json` ([`BenchFaultsSweepReport`]).
+//! `bench-faults-sweep.json` ([`BenchFaultsSweepReport`]) and `bench-scale.json`
+//! ([`BenchScaleReport`]).
 
 use super::summary::{LatencyUs, NodeProfile, RtSummary, RunLatency};
 use mlcd_common::stats::Quantiles;
@@ -201,4 +202,72 @@ pub struct SweepResult {
     pub killed: Vec<u32>,
     /// Wall time of the run (s).
     pub wall_s: f64,
+}
+
+/// One measured part of a row: its numbers, or why it has none.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct Part {
+    /// The run's exit code (None: not run).
+    pub exit: Option<i32>,
+    /// Why there are no numbers (limits, a failed run).
+    pub skipped: Option<String>,
+    /// Wall time of the ticks (s, the summary's `wall_s`).
+    pub wall_s: Option<f64>,
+    /// Wall time of the whole command (s): start-up, ticks, teardown, outputs.
+    pub command_s: Option<f64>,
+}
+
+/// One team size.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct Row {
+    /// N.
+    pub agents: usize,
+    /// Layers of the generated team.
+    pub layers: u32,
+    /// `mlcd sim`.
+    pub sim: Part,
+    /// `mlcd run`, lockstep, process mode.
+    pub lockstep: Part,
+    /// Launch → every node ready (s, the summary's `runtime.startup_s`).
+    pub startup_s: Option<f64>,
+    /// Command start → first node process seen (s): the broker's own set-up (namespace,
+    /// services, barrier, recorder) before it launches anything.
+    pub before_launch_s: Option<f64>,
+    /// Command start → every node process alive (s).
+    pub all_spawned_s: Option<f64>,
+    /// The lockstep CSVs equal the sim's byte for byte.
+    pub csv_identical: Option<bool>,
+    /// Descriptors per agent node process (median over them, max over time).
+    pub fds_per_node: Option<u64>,
+    /// The most descriptors of any process of the run.
+    pub fds_max: Option<u64>,
+    /// RSS per agent node process (MiB, median).
+    pub rss_mib_per_node: Option<f64>,
+    /// The largest RSS of any process (MiB).
+    pub rss_mib_max: Option<f64>,
+    /// `mlcd run --clock realtime`.
+    pub realtime: Part,
+    /// End-to-end latency p50 (ms).
+    pub e2e_p50_ms: Option<f64>,
+    /// End-to-end latency p99 (ms).
+    pub e2e_p99_ms: Option<f64>,
+    /// Stale inputs at physics.
+    pub stale_inputs: Option<u64>,
+}
+
+/// `bench-scale.json` (`mlcd bench scale`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct BenchScaleReport {
+    /// Simulated seconds of sim and lockstep.
+    pub duration_s: f64,
+    /// Seconds of the realtime run.
+    pub realtime_duration_s: f64,
+    /// Load average (1 min) at the start and at the end (`null`: unreadable).
+    #[serde(with = "super::real::reals")]
+    #[schemars(with = "Vec<Option<f64>>")]
+    pub loadavg: Vec<f64>,
+    /// CPUs of the machine.
+    pub cpus: usize,
+    /// One per size.
+    pub rows: Vec<Row>,
 }

@@ -20,6 +20,8 @@ pub enum OutputFile {
     BenchFaults,
     /// `bench-faults-sweep.json` ([`super::bench::BenchFaultsSweepReport`]).
     BenchFaultsSweep,
+    /// `bench-scale.json` ([`super::bench::BenchScaleReport`]).
+    BenchScale,
 }
 
 impl OutputFile {
@@ -33,6 +35,7 @@ impl OutputFile {
             OutputFile::BenchSim => "bench-sim.json",
             OutputFile::BenchFaults => "bench-faults.json",
             OutputFile::BenchFaultsSweep => "bench-faults-sweep.json",
+            OutputFile::BenchScale => "bench-scale.json",
         }
     }
 
@@ -47,6 +50,7 @@ impl OutputFile {
             OutputFile::BenchSim => schema_for!(bench::BenchSimReport),
             OutputFile::BenchFaults => schema_for!(bench::BenchFaultsReport),
             OutputFile::BenchFaultsSweep => schema_for!(bench::BenchFaultsSweepReport),
+            OutputFile::BenchScale => schema_for!(bench::BenchScaleReport),
         }
     }
 }
