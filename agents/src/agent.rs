@@ -81,7 +81,11 @@ impl Wiring {
 }
 
 /// Subscribes to `service` with this node's name (the broker created the service).
-fn subscribe<T: Ticked>(node: &Node<Svc>, service: &ServiceName, buffer: usize) -> Result<Sub<T>, NodeError> {
+pub(crate) fn subscribe<T: Ticked>(
+    node: &Node<Svc>,
+    service: &ServiceName,
+    buffer: usize,
+) -> Result<Sub<T>, NodeError> {
     let me = node.name().as_str().to_string();
     let port = node
         .service_builder(service)
@@ -96,7 +100,7 @@ fn subscribe<T: Ticked>(node: &Node<Svc>, service: &ServiceName, buffer: usize) 
         .map_err(ipc::ipc_err(&me, format_args!("subscribe to {}", service.as_str())))
 }
 
-type Sub<T> = iceoryx2::port::subscriber::Subscriber<Svc, T, ()>;
+pub(crate) type Sub<T> = iceoryx2::port::subscriber::Subscriber<Svc, T, ()>;
 
 /// The agent's input ports, as the step asked for them.
 struct Ports {

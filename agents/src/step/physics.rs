@@ -1,7 +1,38 @@
-//! The pure part of the physics node (issue 9): what the vehicles of dead and rejoining
-//! agents fly. No IPC: the shell (`crate::physics`) applies it to the jets it received.
+//! The pure part of the physics node (issue 9): every decision of its loop, no IPC.
+//!
+//! The shell (`crate::physics`) pushes what its ports received ([`PhysicsStep::push_jet`])
+//! and the broker's fault notices ([`PhysicsStep::on_notices`], which answers with the
+//! notices as applied, for the choice log), then calls [`PhysicsStep::step`] until it returns
+//! `None`: each call steps one tick of the [`World`] and returns its telemetry (header and
+//! vehicles) and its decision (the inputs whose sample was not the tick's own). The rules:
+//!
+//! - **lockstep**: tick k is stepped once every live agent's jet of tick k is in, with exactly
+//!   those jets (a dead or rejoining agent's ghost replaces its missing sample), through the
+//!   same [`World::advance`] as the reference simulation.
+//! - **realtime**: tick k is stepped when every live agent's newest jet is of tick ≥ k, or the
+//!   input deadline after the first such look passed; a late agent's newest jet m is
+//!   extrapolated to t_k (`m.taylor(t_k − t_m)`: its vehicle keeps flying its last command).
+//!   Vehicles start on the trajectory of tick 0: tick 0 waits for every agent.
+//! - **replay** (issue 14.4): the recorded [`Event`]s decide — each notice is applied before
+//!   the tick it was applied before, each tick uses exactly the recorded samples (waiting
+//!   until they have arrived) — through the realtime code, so the operations are the same.
+//!
+//! Notices: `AGENT_DEAD` makes the agent's stream a ghost source and starts its vehicle's
+//! failsafe ([`Wreck`]: land from the height of its newest jet, or hover); `AGENT_ALIVE`
+//! (restart) ends it and glides back. A landed wreck is parked on the ground, rotors stopped.
 
-use mlcd_common::faults::{blend, glide_weight, Failsafe, HoldExtrapolator, LandProfile};
+use super::choice::{Event, Lag};
+use super::feed::Feed;
+use crate::fault::{Seen, SourceState};
+use crate::ipc::NodeError;
+use crate::spec::{Clock, RunSpec};
+use mlcd_common::engine::World;
+use mlcd_common::faults::{blend, glide_weight, Failsafe, FailsafeMode, FaultPolicy, HoldExtrapolator, LandProfile};
+use mlcd_common::formation::Formation;
+use mlcd_common::jet::Jet3;
+use mlcd_common::scenario::Scenario;
+use mlcd_common::wire::{control, JetMsg, TelemetryHeader, VehicleWire};
+use std::collections::VecDeque;
 
 /// What physics flies for the vehicles of dead and rejoining agents (issue 9): the pure
 /// failsafe rules, per vehicle, in ticks.
@@ -80,6 +111,445 @@ impl Wreck {
         }
         blend(&held, &jet, &g)
     }
+}
+
+/// How a physics step runs: its clock and the run's numbers.
+#[derive(Debug, Clone)]
+pub struct PhysicsParams {
+    /// lockstep (or replay, which runs under the lockstep clock).
+    pub lockstep: bool,
+    /// The fault policy (`restart` never lands a wreck: its agent comes back).
+    pub policy: FaultPolicy,
+    /// Ticks of the run.
+    pub ticks: u64,
+    /// Realtime input deadline (ns).
+    pub deadline_ns: u64,
+}
+
+impl PhysicsParams {
+    /// The parameters of `spec`'s run.
+    pub fn of(spec: &RunSpec) -> Self {
+        Self {
+            lockstep: spec.clock == Clock::Lockstep,
+            policy: spec.policy,
+            ticks: spec.ticks,
+            deadline_ns: spec.deadline_ns(),
+        }
+    }
+}
+
+/// One stepped tick: what to publish and the decision behind it.
+#[derive(Debug)]
+pub struct Stepped<'a> {
+    /// The telemetry header (`wakeups` is 0: the shell counts its wake-ups).
+    pub header: TelemetryHeader,
+    /// Every vehicle at t_k, in dense order.
+    pub vehicles: &'a [VehicleWire],
+    /// The inputs whose sample was not the tick's own (realtime; empty in lockstep).
+    pub lags: &'a [Lag],
+}
+
+/// The samples one tick is stepped from: how many were not the tick's own, the planner's
+/// origin stamp and t_k.
+struct Taken {
+    stale: u32,
+    origin_ns: u64,
+    t: f64,
+}
+
+/// What the replay record says to do next.
+enum Replayed {
+    /// Not replaying: the clock's rules decide.
+    Live,
+    /// The record's next decision waits for samples (or the record is done).
+    Wait,
+    /// A recorded notice was applied.
+    Notice,
+    /// Step the tick from the samples now in `picked`.
+    Tick,
+}
+
+/// Every decision of the physics node (module docs).
+pub struct PhysicsStep {
+    sc: Scenario,
+    f: Formation,
+    me: String,
+    p: PhysicsParams,
+    land: bool,
+    period_s: f64,
+    omega: f64,
+    feeds: Vec<Feed<JetMsg>>,
+    states: Vec<SourceState>,
+    wreck: Wreck,
+    world: Option<World>,
+    desired: Vec<Jet3>,
+    /// (jet tick, publish ns) of the sample each vehicle flew last.
+    used: Vec<(u64, u64)>,
+    picked: Vec<Option<JetMsg>>,
+    lags: Vec<Lag>,
+    tel: Vec<VehicleWire>,
+    next: u64,
+    first_seen_ns: Option<u64>,
+    script: Option<VecDeque<Event>>,
+    /// Fault notices acted upon (the node's profile).
+    pub seen: Seen,
+    /// Ticks stepped.
+    pub ticks: u64,
+    /// Vehicle-ticks flown from a sample not of the tick (late, extrapolated or ghost).
+    pub stale: u64,
+}
+
+impl PhysicsStep {
+    /// The step of the vehicles of `f` (named `me` in messages). Errors: the scenario's
+    /// failsafe is invalid.
+    pub fn new(sc: &Scenario, f: Formation, me: String, p: PhysicsParams) -> Result<Self, NodeError> {
+        let failsafe = Failsafe::of(sc).map_err(|e| NodeError::Setup { node: me.clone(), what: e.to_string() })?;
+        let n = f.len();
+        let period_s = 1.0 / sc.planner.rate_hz;
+        let omega = sc.planner.smoothing_bandwidth;
+        let feeds = f.ids.iter().map(|id| Feed::new(format!("agent {id}"), p.lockstep)).collect();
+        Ok(Self {
+            sc: sc.clone(),
+            land: failsafe.mode == FailsafeMode::Land && p.policy != FaultPolicy::Restart,
+            wreck: Wreck::new(n, failsafe, omega, period_s),
+            period_s,
+            omega,
+            feeds,
+            states: vec![SourceState::default(); n],
+            world: None,
+            desired: vec![Jet3::default(); n],
+            used: vec![(0, 0); n],
+            picked: vec![None; n],
+            lags: Vec::new(),
+            tel: vec![VehicleWire::default(); n],
+            next: 0,
+            first_seen_ns: None,
+            script: None,
+            seen: Seen::default(),
+            ticks: 0,
+            stale: 0,
+            f,
+            me,
+            p,
+        })
+    }
+
+    /// Replay: make exactly these recorded decisions (in order) instead of the clock's.
+    /// Realtime streams have gaps: every input keeps its messages until their recorded use.
+    pub fn replay(&mut self, events: Vec<Event>) {
+        for feed in &mut self.feeds {
+            feed.lenient = true;
+            feed.keep = true;
+        }
+        self.script = Some(events.into());
+    }
+
+    /// Whether the step runs under the lockstep clock (replay included).
+    pub fn lockstep(&self) -> bool {
+        self.p.lockstep
+    }
+
+    /// The next tick to step.
+    pub fn next(&self) -> u64 {
+        self.next
+    }
+
+    /// Lockstep with a dead or rejoining agent: the shell waits a few ms at most and polls
+    /// its control port at every wake-up.
+    pub fn degraded(&self) -> bool {
+        self.p.lockstep && self.states.iter().any(SourceState::ghosting)
+    }
+
+    /// Whether this step replays a record.
+    pub fn replaying(&self) -> bool {
+        self.script.is_some()
+    }
+
+    /// Inputs skipped over (realtime).
+    pub fn skipped(&self) -> u64 {
+        self.feeds.iter().map(|b| b.skipped).sum()
+    }
+
+    /// The world, once the first tick was stepped (its controller-fault events).
+    pub fn world(&self) -> Option<&World> {
+        self.world.as_ref()
+    }
+
+    /// A jet from dense agent `d` arrived. Lockstep: a gap in its ticks is a lost sample.
+    pub fn push_jet(&mut self, d: usize, m: JetMsg) -> Result<(), NodeError> {
+        let strict = self.p.lockstep;
+        match self.feeds.get_mut(d) {
+            Some(feed) => feed.push(&self.me, m, strict),
+            None => Ok(()),
+        }
+    }
+
+    /// Fault notices `(kind, target)` from the broker, in arrival order, applied before the
+    /// next tick. Returns them as applied (with the tick of the target's newest sample, the
+    /// height its vehicle lands from) for the choice log. Replay ignores the broker's
+    /// notices: it applies the recorded ones where they were applied.
+    pub fn on_notices(&mut self, notices: impl IntoIterator<Item = (u32, u32)>) -> Vec<Event> {
+        let mut applied = Vec::new();
+        if self.script.is_some() {
+            return applied;
+        }
+        for (kind, target) in notices {
+            let newest = self.f.index.get(&target).and_then(|&d| self.feeds[d].newest);
+            applied.push(Event::Notice { at: self.next, kind, target, sample: newest.map(|m| m.tick) });
+            self.apply_notice(kind, target, newest.map(|m| m.jet3().pos()[2]));
+        }
+        applied
+    }
+
+    /// A fault notice at tick `next`: a dead agent's vehicle flies its failsafe from its
+    /// newest jet (at height `z`), a restarted one glides back.
+    fn apply_notice(&mut self, kind: u32, target: u32, z: Option<f64>) {
+        let Some(&d) = self.f.index.get(&target) else { return };
+        match kind {
+            control::AGENT_DEAD if !self.states[d].dead => {
+                self.states[d].dead = true;
+                self.feeds[d].lenient = true;
+                self.seen.push(Some(target), self.next, "control");
+                if self.land {
+                    // From the tick the notice names on (lockstep: `next`), descend.
+                    self.wreck.land(d, self.next, z);
+                }
+            }
+            control::AGENT_ALIVE if self.states[d].dead => {
+                self.states[d].dead = false;
+                self.states[d].rejoining = true;
+                self.wreck.clear(d);
+            }
+            _ => {}
+        }
+    }
+
+    /// Steps the next tick if its inputs are ready (module docs): its telemetry and decision,
+    /// or `None` (wait for more input). `now` reads the monotonic clock (ns).
+    pub fn step(&mut self, now: &mut dyn FnMut() -> u64) -> Result<Option<Stepped<'_>>, NodeError> {
+        loop {
+            if self.next >= self.p.ticks {
+                return Ok(None);
+            }
+            let taken = match self.replayed()? {
+                Replayed::Wait => return Ok(None),
+                Replayed::Notice => continue,
+                Replayed::Tick => self.take_newest(true, now),
+                Replayed::Live if self.p.lockstep => self.take_lockstep()?,
+                Replayed::Live => {
+                    for (p, b) in self.picked.iter_mut().zip(&self.feeds) {
+                        *p = b.newest;
+                    }
+                    self.take_newest(false, now)
+                }
+            };
+            let Some(taken) = taken else { return Ok(None) };
+            return self.fly(taken, now).map(Some);
+        }
+    }
+
+    /// Replay: applies the recorded notice due now, or picks the recorded samples of the tick
+    /// due now into `picked`.
+    fn replayed(&mut self) -> Result<Replayed, NodeError> {
+        let Some(sc) = self.script.as_mut() else { return Ok(Replayed::Live) };
+        match sc.front().cloned() {
+            None => Ok(Replayed::Wait),
+            Some(Event::Notice { kind, target, sample, .. }) => {
+                let d = self.f.index.get(&target).copied();
+                let z = match (d, sample) {
+                    (Some(d), Some(k)) => match self.feeds[d].take_at(k) {
+                        Some(m) => Some(m.jet3().pos()[2]),
+                        None => return Ok(Replayed::Wait), // not arrived yet
+                    },
+                    _ => None,
+                };
+                sc.pop_front();
+                self.apply_notice(kind, target, z);
+                Ok(Replayed::Notice)
+            }
+            Some(Event::Tick(c)) => {
+                let next = self.next;
+                if c.tick != next {
+                    return Err(NodeError::Setup {
+                        node: self.me.clone(),
+                        what: format!("replay: the record steps tick {} where {next} is due", c.tick),
+                    });
+                }
+                for (i, (p, b)) in self.picked.iter_mut().zip(self.feeds.iter_mut()).enumerate() {
+                    *p = b.take_at(c.sample(i as u16));
+                }
+                if let Some(i) = self.picked.iter().position(Option::is_none) {
+                    // A recorded sample has not arrived yet, or it was lost.
+                    let (b, k) = (&self.feeds[i], c.sample(i as u16));
+                    if b.gone(k) {
+                        return Err(NodeError::SampleLost {
+                            node: self.me.clone(),
+                            from: b.from.clone(),
+                            expected: k,
+                            got: k + 1,
+                        });
+                    }
+                    return Ok(Replayed::Wait);
+                }
+                sc.pop_front();
+                Ok(Replayed::Tick)
+            }
+        }
+    }
+
+    /// Lockstep: tick `next` from exactly the jets of tick `next` once every live agent's is
+    /// in (a ghost source's missing sample is its ghost). A live stream already past `next`
+    /// lost a sample: an error.
+    fn take_lockstep(&mut self) -> Result<Option<Taken>, NodeError> {
+        let next = self.next;
+        for (b, st) in self.feeds.iter_mut().zip(&self.states) {
+            if st.ghosting() {
+                b.skip_to(next);
+            }
+        }
+        let ready =
+            |b: &Feed<JetMsg>, st: &SourceState| b.front_tick() == Some(next) || (st.ghosting() && b.newest.is_some());
+        if !self.feeds.iter().zip(&self.states).all(|(b, st)| ready(b, st)) {
+            let lost = self
+                .feeds
+                .iter()
+                .zip(&self.states)
+                .find(|(b, st)| !st.ghosting() && !b.lenient && b.front_tick().is_some_and(|k| k < next));
+            if let Some((b, _)) = lost {
+                return Err(NodeError::SampleLost {
+                    node: self.me.clone(),
+                    from: b.from.clone(),
+                    expected: next,
+                    got: b.front_tick().unwrap_or(0),
+                });
+            }
+            return Ok(None);
+        }
+        self.lags.clear();
+        let (mut stale, mut origin_ns, mut t) = (0, 0, next as f64 * self.period_s);
+        for (i, b) in self.feeds.iter_mut().enumerate() {
+            if b.front_tick() == Some(next) {
+                let Some(m) = b.queue.pop_front() else { unreachable!("front_tick is the queue's front") };
+                self.desired[i] = real(&mut self.wreck, &mut self.states[i], i, next, &self.desired[i], &m);
+                self.used[i] = (m.tick, m.publish_ns);
+                origin_ns = m.origin_ns;
+                t = m.t;
+            } else {
+                let Some(g) = self.states[i].ghost(b.newest.as_ref(), next, self.omega, self.period_s) else {
+                    unreachable!("ready checked a sample exists")
+                };
+                self.desired[i] = self.wreck.fly(i, next, g);
+                stale += 1;
+            }
+        }
+        Ok(Some(Taken { stale, origin_ns, t }))
+    }
+
+    /// Realtime (and replay, `replayed`: the recorded samples): tick `next` from the samples
+    /// in `picked` once every live one is of tick ≥ `next`, or the deadline after the first
+    /// look passed; a late sample is extrapolated to t_k, a dead agent's is its ghost.
+    fn take_newest(&mut self, replayed: bool, now: &mut dyn FnMut() -> u64) -> Option<Taken> {
+        let next = self.next;
+        let live = self.picked.iter().zip(&self.states).filter(|(_, st)| !st.ghosting());
+        let lead = live.filter_map(|(m, _)| m.filter(|m| m.tick >= next)).min_by_key(|m| m.tick)?;
+        let now = now();
+        let seen = *self.first_seen_ns.get_or_insert(now);
+        let all_present = self.picked.iter().all(Option::is_some);
+        let complete = all_present
+            && self.picked.iter().zip(&self.states).all(|(m, st)| st.ghosting() || m.is_some_and(|m| m.tick >= next));
+        // Vehicles start on the trajectory of tick 0: wait for all of it.
+        let late_ok = next > 0 && all_present && now.saturating_sub(seen) >= self.p.deadline_ns;
+        if !(complete || late_ok || replayed) {
+            return None;
+        }
+        let t = next as f64 / self.sc.planner.rate_hz;
+        self.lags.clear();
+        let mut stale = 0;
+        for (i, m) in self.picked.iter().enumerate() {
+            let Some(m) = m else { unreachable!("all present") };
+            if m.tick != next {
+                self.lags.push(Lag { input: i as u16, lag: (next as i64 - m.tick as i64) as i32 });
+            }
+            if m.tick == next {
+                self.desired[i] = real(&mut self.wreck, &mut self.states[i], i, next, &self.desired[i], m);
+            } else if self.states[i].ghosting() {
+                let g = self.states[i].ghost(Some(m), next, self.omega, self.period_s).unwrap_or(self.desired[i]);
+                self.desired[i] = self.wreck.fly(i, next, g);
+                stale += 1;
+            } else {
+                self.desired[i] = m.jet3().taylor(t - m.t);
+                stale += 1;
+            }
+            self.used[i] = (m.tick, m.publish_ns);
+        }
+        self.first_seen_ns = None;
+        Some(Taken { stale, origin_ns: if lead.tick == next { lead.origin_ns } else { 0 }, t })
+    }
+
+    /// Flies tick `next` with `desired` (parking the landed wrecks first) and assembles its
+    /// telemetry.
+    fn fly(&mut self, taken: Taken, now: &mut dyn FnMut() -> u64) -> Result<Stepped<'_>, NodeError> {
+        let setup =
+            |e: mlcd_common::engine::WorldError| NodeError::Setup { node: self.me.clone(), what: e.to_string() };
+        let (next, n) = (self.next, self.f.len());
+        let received_ns = now();
+        let w = match self.world.as_mut() {
+            Some(w) => w,
+            None => self.world.insert(World::new(&self.sc, &self.f, &self.desired).map_err(setup)?),
+        };
+        // A landed wreck is parked on the ground, rotors stopped (issue 9 §2).
+        if self.land {
+            for i in 0..n {
+                if self.wreck.landed(i, next) {
+                    w.park(i, self.wreck.ground_z());
+                }
+            }
+        }
+        let rec = w.advance(next, &self.desired).map_err(setup)?;
+        let header = TelemetryHeader {
+            tick: next,
+            t: taken.t,
+            origin_ns: taken.origin_ns,
+            received_ns,
+            done_ns: now(),
+            err_max: rec.err_max,
+            err_mean: rec.err_mean,
+            min_distance: rec.min_distance,
+            n: n as u32,
+            wakeups: 0,
+            stale: taken.stale,
+            min_pair_a: rec.min_pair.0,
+            min_pair_b: rec.min_pair.1,
+            pad: 0,
+        };
+        for (i, (out, v)) in self.tel.iter_mut().zip(&rec.vehicles).enumerate() {
+            *out = VehicleWire {
+                des: v.des,
+                pos: v.pos,
+                err: v.err,
+                rotors: v.rotors,
+                thrust: v.thrust,
+                published_ns: self.used[i].1,
+                jet_tick: self.used[i].0,
+                fault: v.faults,
+                agent: self.f.ids[i],
+            };
+        }
+        self.ticks += 1;
+        self.stale += u64::from(taken.stale);
+        self.next += 1;
+        Ok(Stepped { header, vehicles: &self.tel, lags: &self.lags })
+    }
+}
+
+/// Vehicle `i` flies its agent's jet `m` of tick `k`: a restarted agent's first one starts
+/// the rejoin glide from `held` (what the vehicle flew last).
+fn real(wreck: &mut Wreck, st: &mut SourceState, i: usize, k: u64, held: &Jet3, m: &JetMsg) -> Jet3 {
+    if st.rejoining {
+        wreck.rejoin(i, k, held);
+    }
+    st.got_real();
+    wreck.glide(i, k, m.jet3())
 }
 
 #[cfg(test)]
