@@ -555,8 +555,150 @@ fn real(wreck: &mut Wreck, st: &mut SourceState, i: usize, k: u64, held: &Jet3, 
 #[cfg(test)]
 mod tests {
     use super::*;
-    use mlcd_common::faults::FailsafeMode;
-    use mlcd_common::jet::Jet3;
+
+    const DEADLINE: u64 = 50_000_000;
+
+    fn params(lockstep: bool) -> PhysicsParams {
+        PhysicsParams { lockstep, policy: FaultPolicy::Bypass, ticks: 1000, deadline_ns: DEADLINE }
+    }
+
+    /// The embedded paper scenario's step; `ground`: the ground plane this far below the
+    /// vehicles (a short descent).
+    fn physics(lockstep: bool, ground: Option<f64>) -> (PhysicsStep, Formation) {
+        let (mut sc, f) = mlcd_common::load::load(None).expect("embedded scenario");
+        sc.faults.ground_z = ground.map(|g| Z - g);
+        (PhysicsStep::new(&sc, f.clone(), "physics".into(), params(lockstep)).expect("step"), f)
+    }
+
+    const Z: f64 = 5.0;
+
+    /// Agent `d` hovers at its own grid point; each tick's jet is the same state.
+    fn jet(tick: u64, d: usize) -> JetMsg {
+        let mut m = JetMsg {
+            tick,
+            t: tick as f64 * 0.1,
+            origin_ns: 100 + tick,
+            publish_ns: 0,
+            sender: 0,
+            flags: 0,
+            jet: [[0.0; 3]; mlcd_common::jet::JET_ORDERS],
+        };
+        m.jet[0] = [4.0 * (d % 10) as f64, 4.0 * (d / 10) as f64, Z];
+        m
+    }
+
+    fn push_all(s: &mut PhysicsStep, n: usize, tick: u64, except: &[usize]) {
+        for d in (0..n).filter(|d| !except.contains(d)) {
+            s.push_jet(d, jet(tick, d)).expect("in order");
+        }
+    }
+
+    /// One step at a fixed clock reading: (tick, stale, lags, vehicles) or None.
+    fn step_at(s: &mut PhysicsStep, now: u64) -> Option<(TelemetryHeader, Vec<Lag>, Vec<VehicleWire>)> {
+        let mut clock = move || now;
+        s.step(&mut clock).expect("step").map(|t| (t.header, t.lags.to_vec(), t.vehicles.to_vec()))
+    }
+
+    #[test]
+    fn lockstep_steps_a_tick_once_every_jet_of_it_is_in_with_exactly_those() {
+        let (mut s, f) = physics(true, None);
+        let n = f.len();
+        push_all(&mut s, n, 0, &[7]);
+        assert!(step_at(&mut s, 0).is_none(), "agent 7's jet of tick 0 is missing");
+        push_all(&mut s, n, 1, &[7]);
+        assert!(step_at(&mut s, 0).is_none(), "still missing: tick 1 waits behind tick 0");
+        s.push_jet(7, jet(0, 7)).expect("in order");
+        let (h, lags, v) = step_at(&mut s, 5).expect("tick 0 complete");
+        assert_eq!((h.tick, h.stale, h.origin_ns, h.n as usize), (0, 0, 100, n));
+        assert!(lags.is_empty());
+        for (d, v) in v.iter().enumerate() {
+            assert_eq!((v.des, v.jet_tick, v.agent), (jet(0, d).jet[0], 0, f.ids[d]), "vehicle {d}");
+        }
+        assert!(step_at(&mut s, 5).is_none(), "tick 1 lacks agent 7's jet");
+        assert_eq!((s.next(), s.ticks, s.stale), (1, 1, 0));
+        // A gap in a live stream is a lost sample, never a silent skip.
+        let e = s.push_jet(7, jet(2, 7)).expect_err("tick 1 lost");
+        assert!(e.to_string().contains("expected tick 1, received tick 2"), "{e}");
+    }
+
+    #[test]
+    fn realtime_extrapolates_a_late_input_once_the_deadline_passed() {
+        let (mut s, f) = physics(false, None);
+        let n = f.len();
+        push_all(&mut s, n, 0, &[3]);
+        assert!(step_at(&mut s, 1_000).is_none(), "tick 0 waits for every agent, deadline or not");
+        assert!(step_at(&mut s, 1_000 + 10 * DEADLINE).is_none());
+        s.push_jet(3, jet(0, 3)).expect("first");
+        assert_eq!(step_at(&mut s, 2_000).map(|t| t.0.tick), Some(0));
+        push_all(&mut s, n, 1, &[3]);
+        assert!(step_at(&mut s, 10_000).is_none(), "first look at tick 1: agent 3 is late");
+        assert!(step_at(&mut s, 10_000 + DEADLINE - 1).is_none(), "not yet the deadline");
+        let (h, lags, v) = step_at(&mut s, 10_000 + DEADLINE).expect("deadline passed");
+        assert_eq!((h.tick, h.stale, h.origin_ns), (1, 1, 101));
+        assert_eq!(lags, vec![Lag { input: 3, lag: 1 }]);
+        let late = jet(0, 3).jet3().taylor(0.1);
+        assert_eq!((v[3].des, v[3].jet_tick), (late.pos(), 0), "agent 3's tick-0 jet at t_1");
+        assert_eq!((v[4].des, v[4].jet_tick), (jet(1, 4).jet[0], 1));
+        // A complete tick needs no deadline.
+        push_all(&mut s, n, 2, &[]);
+        let (h, lags, _) = step_at(&mut s, 20_000).expect("complete");
+        assert_eq!((h.tick, h.stale, lags.len()), (2, 0, 0));
+    }
+
+    #[test]
+    fn a_death_notice_starts_the_failsafe_and_lockstep_stops_waiting_for_the_dead() {
+        let (mut s, f) = physics(true, Some(10.0));
+        let (n, d) = (f.len(), 12);
+        push_all(&mut s, n, 0, &[]);
+        step_at(&mut s, 0).expect("tick 0");
+        assert!(!s.degraded());
+        let applied = s.on_notices([(control::AGENT_DEAD, f.ids[d])]);
+        let expect = Event::Notice { at: 1, kind: control::AGENT_DEAD, target: f.ids[d], sample: Some(0) };
+        assert_eq!(applied, vec![expect], "logged with the sample the descent starts from");
+        assert!(s.degraded());
+        assert_eq!(s.seen.0.iter().map(|e| (e.target, e.tick)).collect::<Vec<_>>(), vec![(Some(f.ids[d]), 1)]);
+        let mut z = Z;
+        for k in 1..60 {
+            push_all(&mut s, n, k, &[d]);
+            let (h, _, v) = step_at(&mut s, 0).expect("the dead agent is not waited for");
+            assert_eq!((h.tick, h.stale), (k, 1));
+            assert!(v[d].des[2] <= z && z - v[d].des[2] < 0.06, "tick {k}: a smooth descent, {}", v[d].des[2]);
+            z = v[d].des[2];
+            assert_eq!(v[d].jet_tick, 0, "flies from its last jet");
+            assert_eq!(v[d + 1].des, jet(k, d + 1).jet[0], "the live vehicles fly their jets");
+        }
+        assert!(z < Z - 0.5, "descending: {z}");
+        // A second notice of the same death changes nothing.
+        s.on_notices([(control::AGENT_DEAD, f.ids[d])]);
+        assert_eq!(s.seen.0.len(), 1);
+    }
+
+    #[test]
+    fn a_landed_wreck_is_parked_on_the_ground_with_its_rotors_stopped() {
+        let drop = 0.3;
+        let (mut s, f) = physics(true, Some(drop));
+        let (n, d) = (f.len(), 40);
+        push_all(&mut s, n, 0, &[]);
+        step_at(&mut s, 0).expect("tick 0");
+        s.on_notices([(control::AGENT_DEAD, f.ids[d])]);
+        let mut parked_at = None;
+        for k in 1..400 {
+            push_all(&mut s, n, k, &[d]);
+            let (_, _, v) = step_at(&mut s, 0).expect("tick");
+            let parked = s.world().expect("world").parked();
+            if parked == 0 {
+                assert!(v[d].rotors.iter().any(|w| *w > 0.0), "tick {k}: flying until it landed");
+                continue;
+            }
+            assert_eq!(parked, 1, "only the wreck");
+            parked_at.get_or_insert(k);
+            assert_eq!(v[d].rotors, [0.0; 4], "tick {k}: rotors stopped");
+            assert!((v[d].pos[2] - (Z - drop)).abs() < 1e-9, "tick {k}: on the ground, {}", v[d].pos[2]);
+            assert!(v[d + 1].rotors.iter().all(|w| *w > 0.0), "the others fly on");
+        }
+        let k = parked_at.expect("the wreck was parked");
+        assert!(k > 10, "not before its descent is over: tick {k}");
+    }
 
     fn fs() -> Failsafe {
         Failsafe { mode: FailsafeMode::Land, land_speed: 0.5, ground_z: -10.0 }
