@@ -13,8 +13,8 @@ use std::collections::BTreeSet;
 use std::path::{Path, PathBuf};
 
 use crate::output::summary::{
-    AlphaBox, ControllerFaultEvent, FaultRecord, FormationAgent, FormationSummary, Range, RecordingSummary, Runtime,
-    SimRuntime, Summary, SwarmFacts, SwarmRuntime, TrackingError, VehicleSummary,
+    AlphaBox, ControllerFaultEvent, FaultRecord, FormationAgent, FormationSummary, Range, Runtime, SimRuntime, Summary,
+    SwarmFacts, SwarmRuntime, TrackingError, VehicleSummary,
 };
 use crate::output::Pending;
 pub use crate::output::{write_atomic, RecordError};
@@ -315,14 +315,7 @@ impl RunRecorder {
     /// the vehicles' record (+ the recording's, when on). Returns the summary.
     pub fn finish(mut self, head: RunFacts) -> Result<Summary, RecordError> {
         let recording = match self.recording.take() {
-            Some(r) => {
-                let faults = serde_json::json!({ "faults": &head.faults });
-                let v = r.finish(&faults)?;
-                Some(serde_json::from_value::<RecordingSummary>(v).map_err(|e| RecordError {
-                    path: "summary.json".into(),
-                    source: std::io::Error::other(format!("unable to read the recording's summary since {e}")),
-                })?)
-            }
+            Some(r) => Some(r.finish(&head.faults)?),
             None => None,
         };
         let plan = self.plan.finish()?;

@@ -975,8 +975,7 @@ fn run_facts(run: &Flight, crew: &Crew, flow: &Flow, end: &Ending, times: &Times
             .map_err(|e| CliError::failed(anyhow!("physics reported unreadable controller faults: {e}")))?,
         None => Vec::new(),
     };
-    let faults = serde_json::from_value(crew.sup.json(f, &profiles, sc.planner.rate_hz))
-        .map_err(|e| CliError::failed(anyhow!("the fault records are not of their type: {e}")))?;
+    let faults = crew.sup.records(f, &profiles, sc.planner.rate_hz);
     let failsafe = mlcd_common::faults::Failsafe::of(sc);
     let failsafe_summary = match failsafe.as_ref().map(|fs| fs.json()) {
         Ok(v) if !v.is_null() => Some(

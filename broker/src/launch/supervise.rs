@@ -17,6 +17,9 @@
 use super::nodes::LaunchError;
 use super::nodes::{Fleet, Mode};
 use super::services::{ServiceError, Services};
+use crate::output::summary::{
+    BrokerDetection, Detection, DetectionStats, FaultRecord, FaultTarget, FaultTracking, FaultWindow,
+};
 use iceoryx2::node::{DeadNodeView, NodeView};
 use iceoryx2::prelude::*;
 use mlcd_agents::ipc::{Profile, Svc};
@@ -28,7 +31,7 @@ use mlcd_common::formation::Formation;
 use mlcd_common::naming::NamingError;
 use mlcd_common::telemetry::TickRecord;
 use mlcd_common::wire::{control, monotonic_ns, ControlMsg, PlanMsg};
-use serde_json::{json, Value};
+use serde_json::Value;
 use std::time::{Duration, Instant};
 
 /// How often the supervisor reaps children.
@@ -898,7 +901,7 @@ impl Supervisor {
 
     /// The `faults` array of `summary.json`: each fault with the detection by every node that
     /// acted on it (from the nodes' profiles: `extra.faults_seen`).
-    pub fn json(&self, f: &Formation, profiles: &[Profile], rate_hz: f64) -> Value {
+    pub fn records(&self, f: &Formation, profiles: &[Profile], rate_hz: f64) -> Vec<FaultRecord> {
         let mut out = Vec::new();
         for (n, r) in self.faults.iter().enumerate() {
             let agent = match r.target {
@@ -920,13 +923,13 @@ impl Supervisor {
                     let tick = s.get("tick").and_then(Value::as_u64).unwrap_or(0);
                     let ms = (ns - r.kill_ns) as f64 * 1e-6;
                     lat.push(ms);
-                    detected.push(json!({
-                        "node": p.node,
-                        "at": tick as f64 / rate_hz,
-                        "tick": tick,
-                        "latency_ms": ms,
-                        "how": s.get("how").cloned().unwrap_or(Value::Null),
-                    }));
+                    detected.push(Detection {
+                        node: p.node.clone(),
+                        at: tick as f64 / rate_hz,
+                        tick,
+                        latency_ms: ms,
+                        how: s.get("how").and_then(Value::as_str).map(str::to_string),
+                    });
                     break;
                 }
             }
@@ -936,7 +939,7 @@ impl Supervisor {
             let recovered_at = match r.recovered {
                 Some((_, t, _)) => Some(t),
                 None if r.respawn_ns.is_none() && !detected.is_empty() => {
-                    detected.iter().filter_map(|d| d.get("at").and_then(Value::as_f64)).reduce(f64::max)
+                    detected.iter().map(|d| d.at).reduce(f64::max)
                 }
                 None => None,
             };
@@ -946,33 +949,43 @@ impl Supervisor {
                 NodeKind::Probe => "none (measurement probe)",
                 NodeKind::Agent(_) => self.policy.name(),
             };
-            out.push(json!({
-                "target": match r.target { NodeKind::Agent(id) => json!(id), NodeKind::Planner => json!("planner"), NodeKind::Physics => json!("physics"), NodeKind::Probe => json!("probe") },
-                "kind": r.kind,
-                "injected_at": r.injected_at,
-                "injected_tick": r.tick,
-                "policy": policy,
-                "broker": {
-                    "detected_latency_ms": ms(r.detected_ns),
-                    "confirmed_by": r.confirmed_by,
-                    "node_list_ms": if r.confirmed_by == "iceoryx2" { json!(r.node_list_ms) } else { Value::Null },
-                    "cleanup_ms": r.cleanup_ms,
-                    "notice_latency_ms": ms(r.notice_ns),
+            out.push(FaultRecord {
+                target: match r.target {
+                    NodeKind::Agent(id) => FaultTarget::Agent(id),
+                    NodeKind::Planner => FaultTarget::Node("planner".into()),
+                    NodeKind::Physics => FaultTarget::Node("physics".into()),
+                    NodeKind::Probe => FaultTarget::Node("probe".into()),
                 },
-                "detected_at": detected,
-                "detection_latency_ms": { "p50": q(0.5), "p99": q(0.99), "max": lat.last(), "count": lat.len() },
-                "recovered_at": recovered_at,
-                "rejoin_s": r.recovered.map(|(_, _, ns)| ns.saturating_sub(r.kill_ns) as f64 * 1e-9),
-                "restart_ready_s": ms(r.ready_ns).map(|m| m * 1e-3),
-                "downstream": f.ids.iter().zip(&r.downstream).filter(|(_, d)| **d).map(|(id, _)| *id).collect::<Vec<_>>(),
-                "outcome": r.outcome,
-                "stop_s": r.stop_s,
-                "resumed_latency_s": ms(r.resumed_ns).map(|m| m * 1e-3),
-                "window": { "from_tick": r.tick, "until_tick": self.window_end(n) },
-                "tracking_error": { "max": r.err_max, "max_not_downstream": r.err_max_others },
-                "min_distance": if r.min_distance.is_finite() { json!(r.min_distance) } else { Value::Null },
-            }));
+                kind: r.kind.to_string(),
+                injected_at: r.injected_at,
+                injected_tick: r.tick,
+                policy: policy.to_string(),
+                broker: BrokerDetection {
+                    detected_latency_ms: ms(r.detected_ns),
+                    confirmed_by: r.confirmed_by.to_string(),
+                    node_list_ms: if r.confirmed_by == "iceoryx2" { Some(r.node_list_ms) } else { None },
+                    cleanup_ms: r.cleanup_ms,
+                    notice_latency_ms: ms(r.notice_ns),
+                },
+                detected_at: detected,
+                detection_latency_ms: DetectionStats {
+                    p50: q(0.5),
+                    p99: q(0.99),
+                    max: lat.last().copied(),
+                    count: lat.len(),
+                },
+                recovered_at,
+                rejoin_s: r.recovered.map(|(_, _, ns)| ns.saturating_sub(r.kill_ns) as f64 * 1e-9),
+                restart_ready_s: ms(r.ready_ns).map(|m| m * 1e-3),
+                downstream: f.ids.iter().zip(&r.downstream).filter(|(_, d)| **d).map(|(id, _)| *id).collect(),
+                outcome: r.outcome.clone(),
+                stop_s: r.stop_s,
+                resumed_latency_s: ms(r.resumed_ns).map(|m| m * 1e-3),
+                window: FaultWindow { from_tick: r.tick, until_tick: self.window_end(n) },
+                tracking_error: FaultTracking { max: r.err_max, max_not_downstream: r.err_max_others },
+                min_distance: r.min_distance.is_finite().then_some(r.min_distance),
+            });
         }
-        Value::Array(out)
+        out
     }
 }

@@ -22,6 +22,7 @@ pub mod scene;
 pub mod swarm;
 
 use crate::error::CliError;
+use crate::output::summary::{FaultRecord, FaultTarget, LiveSummary, RecordingSummary};
 use crate::output::RecordError;
 use channels::{Channels, Topic};
 use crossbeam::channel::{bounded, Receiver, RecvTimeoutError, Sender, TrySendError};
@@ -30,7 +31,7 @@ use mlcd_common::formation::Formation;
 use mlcd_common::planner::PlanTick;
 use mlcd_common::scenario::Scenario;
 use mlcd_common::telemetry::TickRecord;
-use serde_json::{json, Value};
+use serde_json::Value;
 use std::net::SocketAddr;
 use std::path::Path;
 use std::thread::JoinHandle;
@@ -363,23 +364,21 @@ impl Recording {
     /// Finishes the recording: the nodes' detections of each fault (from `head.faults`, known
     /// only now) on `/faults/detections` in time order, then the file's summary. Returns
     /// `runtime.recording` of `summary.json`.
-    pub fn finish(mut self, head: &Value) -> Result<Value, RecordError> {
+    pub fn finish(mut self, faults: &[FaultRecord]) -> Result<RecordingSummary, RecordError> {
         // The run is over: nothing is left to slow down, so the last lines wait for room.
         let lossless = std::mem::replace(&mut self.lossless, true);
         let mut det = Vec::new();
-        for fault in head.get("faults").and_then(Value::as_array).into_iter().flatten() {
-            let target = match &fault["target"] {
-                Value::Number(n) => format!("agent {n}"),
-                Value::String(s) => s.clone(),
-                _ => "?".into(),
+        for fault in faults {
+            let target = match &fault.target {
+                FaultTarget::Agent(id) => format!("agent {id}"),
+                FaultTarget::Node(s) => s.clone(),
             };
-            for d in fault.get("detected_at").and_then(Value::as_array).into_iter().flatten() {
-                let t = d.get("at").and_then(Value::as_f64).unwrap_or(0.0);
-                let node = d.get("node").and_then(Value::as_str).unwrap_or("?").to_string();
-                let ms = d.get("latency_ms").and_then(Value::as_f64).unwrap_or(f64::NAN);
-                let how = d.get("how").map(|h| h.to_string()).unwrap_or_default();
-                let message = format!("{node} acted on the death of {target} {ms:.2} ms after the kill ({how})");
-                det.push(LogLine { t, level: Level::Warning, name: node, message });
+            for d in &fault.detected_at {
+                // `how` as JSON text (a quoted string, or null), as the log lines always said.
+                let how = d.how.as_deref().map_or(Value::Null, Value::from).to_string();
+                let message =
+                    format!("{} acted on the death of {target} {:.2} ms after the kill ({how})", d.node, d.latency_ms);
+                det.push(LogLine { t: d.at, level: Level::Warning, name: d.node.clone(), message });
             }
         }
         det.sort_by(|a, b| a.t.total_cmp(&b.t));
@@ -400,23 +399,25 @@ impl Recording {
             None => return Err(RecordError { path: mcap::FILE.into(), source: std::io::Error::other("no recorder") }),
         };
         debug_assert!(finished);
-        Ok(json!({
-            "mcap": if self.mcap { json!(mcap::FILE) } else { Value::Null },
-            "mcap_bytes": stats.bytes,
-            "hz": self.hz,
-            "frame_every_ticks": self.every,
-            "frames": self.frames,
-            "log_lines": self.logs,
-            "detection_lines": detections,
-            "messages": stats.messages,
-            "lossless": lossless,
-            "queue_capacity": QUEUE_CAPACITY,
-            "queue_dropped": self.queue_dropped,
-            "live": match (self.live_addr, stats.live) {
-                (Some(a), Some(l)) => json!({ "addr": a.to_string(), "clients": l.clients, "sent": l.sent, "dropped": l.dropped }),
-                _ => Value::Null,
+        Ok(RecordingSummary {
+            mcap: self.mcap.then(|| mcap::FILE.to_string()),
+            mcap_bytes: stats.bytes,
+            hz: self.hz,
+            frame_every_ticks: self.every,
+            frames: self.frames,
+            log_lines: self.logs,
+            detection_lines: detections,
+            messages: stats.messages,
+            lossless,
+            queue_capacity: QUEUE_CAPACITY as u64,
+            queue_dropped: self.queue_dropped,
+            live: match (self.live_addr, stats.live) {
+                (Some(a), Some(l)) => {
+                    Some(LiveSummary { addr: a.to_string(), clients: l.clients, sent: l.sent, dropped: l.dropped })
+                }
+                _ => None,
             },
-        }))
+        })
     }
 }
 
