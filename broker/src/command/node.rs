@@ -4,13 +4,49 @@
 //!
 //! The process returns from `main` normally (never `process::exit` while iceoryx2 objects
 //! live): every port and the node are dropped and their files removed.
+//!
+//! Orphan guard (issue 13): the broker spawns nodes with `posix_spawn` (no `pre_exec`, so std
+//! need not fork the broker with its thousands of descriptors and mappings), and the node
+//! arms `PR_SET_PDEATHSIG = SIGTERM` itself, first thing, then checks that its parent is
+//! still the broker whose pid is in [`BROKER_PID_ENV`]. A broker that died between the spawn
+//! and the `prctl` is no longer the parent (the node was re-parented): the node exits at once
+//! instead of running as an orphan.
 
 use crate::cli::{NodeArgs, NodeKindArg};
 use crate::error::{CliError, CmdResult};
+use anyhow::anyhow;
 use mlcd_agents::{run_node, NodeKind, RunSpec, StopFlag};
+use nix::sys::signal::Signal;
+
+/// The environment variable through which the broker passes its pid to the nodes it starts.
+pub const BROKER_PID_ENV: &str = "MLCD_BROKER_PID";
+
+/// Arms `PR_SET_PDEATHSIG = SIGTERM` and checks that the parent is still the broker named by
+/// [`BROKER_PID_ENV`]. Without the variable (a node started by hand, or a probe of `mlcd bench`)
+/// there is no broker to follow and nothing is done.
+fn follow_broker() -> Result<(), CliError> {
+    let Some(v) = std::env::var_os(BROKER_PID_ENV) else { return Ok(()) };
+    let broker: i32 = v
+        .to_str()
+        .and_then(|s| s.parse().ok())
+        .filter(|&p| p > 0)
+        .ok_or_else(|| CliError::bad(anyhow!("{BROKER_PID_ENV} = {v:?} is not a process id")))?;
+    nix::sys::prctl::set_pdeathsig(Signal::SIGTERM)
+        .map_err(|e| CliError::failed(anyhow!("unable to set PR_SET_PDEATHSIG: {e}")))?;
+    // After the prctl: a broker that dies from now on sends SIGTERM; one that died before is
+    // no longer our parent.
+    let parent = nix::unistd::getppid().as_raw();
+    if parent != broker {
+        return Err(CliError::failed(anyhow!(
+            "the broker (pid {broker}) that started this node is gone (parent is now pid {parent}); not starting"
+        )));
+    }
+    Ok(())
+}
 
 /// Runs `mlcd node`.
 pub fn run(args: &NodeArgs) -> CmdResult {
+    follow_broker()?;
     let spec = RunSpec::read(&args.spec).map_err(CliError::bad)?;
     let kind = match args.kind {
         NodeKindArg::Planner => NodeKind::Planner,

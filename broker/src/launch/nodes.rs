@@ -1,9 +1,14 @@
 //! Starting the nodes of a run as OS processes (the `mlcd` binary re-executed as the hidden
 //! `mlcd node …`) or as threads of the broker, and supervising them.
 //!
-//! Children get `PR_SET_PDEATHSIG = SIGTERM`: if the broker dies, even by SIGKILL, the
-//! kernel asks every child to terminate; iceoryx2 reports it in their wait loops and they
-//! drop their ports cleanly. A child whose parent is already gone at start exits at once.
+//! Children are started with `posix_spawn` (std's fast path: no `pre_exec`), in their own
+//! process group, with the broker's pid in `MLCD_BROKER_PID`. Each arms
+//! `PR_SET_PDEATHSIG = SIGTERM` first thing (`command::node`): if the broker dies, even by
+//! SIGKILL, the kernel asks every child to terminate; iceoryx2 reports it in their wait loops
+//! and they drop their ports cleanly. A child whose parent is already gone when it arms the
+//! signal exits at once. No descriptor of the broker is inherited: std opens files and
+//! sockets close-on-exec, and so do iceoryx2 and the barrier (checked by
+//! `tests/tests/run_cleanup.rs`'s descriptor test).
 
 use mlcd_agents::ipc::{KillState, KillSwitch};
 use mlcd_agents::{run_node, NodeKind, Profile, RunSpec, StopFlag};
@@ -184,21 +189,13 @@ impl Fleet {
                     cmd.env(mlcd_agents::spec::REJOIN_ENV, "1");
                 }
                 cmd.stdin(Stdio::null()).stdout(Stdio::null()).stderr(err);
-                let broker_pid = self.broker_pid;
-                // SAFETY: `pre_exec` is unsafe because the closure runs between fork and exec;
-                // it only makes the async-signal-safe prctl(PR_SET_PDEATHSIG) and getppid
-                // syscalls (through nix) and allocates nothing. A broker that died before the
-                // prctl took effect is no longer the parent: the spawn fails (the child never
-                // runs) instead of leaving an orphan node.
-                unsafe {
-                    cmd.pre_exec(move || {
-                        nix::sys::prctl::set_pdeathsig(Signal::SIGTERM)?;
-                        if nix::unistd::getppid().as_raw() as u32 != broker_pid {
-                            return Err(nix::errno::Errno::ESRCH.into());
-                        }
-                        Ok(())
-                    });
-                }
+                // No `pre_exec`: std then starts the child with posix_spawn (clone + exec
+                // sharing the broker's memory) instead of a fork copying the broker's
+                // thousands of descriptors and mappings (issue 13). The node arms
+                // PR_SET_PDEATHSIG itself and checks its parent against this pid
+                // (`command::node`). Its own process group: a terminal's Ctrl-C reaches the
+                // broker alone, which stops the nodes in order.
+                cmd.env(crate::command::node::BROKER_PID_ENV, self.broker_pid.to_string()).process_group(0);
                 let child = cmd.spawn().map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
                 if let Some(r) = &self.reporter {
                     r.node_started(child.id());
