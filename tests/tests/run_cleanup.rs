@@ -122,3 +122,68 @@ fn sigkilled_broker_of_a_busy_polling_run_leaves_no_orphan() {
 fn sigkilled_broker_in_thread_mode_leaves_nothing_after_the_next_run() {
     sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up("thread", &[]);
 }
+
+/// The link targets of a process's descriptors 3 and up (`/proc/<pid>/fd`).
+fn fd_targets(pid: u32) -> Vec<String> {
+    let Ok(dir) = std::fs::read_dir(format!("/proc/{pid}/fd")) else { return Vec::new() };
+    dir.flatten()
+        .filter(|e| e.file_name().to_str().and_then(|n| n.parse::<u32>().ok()).is_some_and(|n| n > 2))
+        .filter_map(|e| std::fs::read_link(e.path()).ok())
+        .map(|t| t.display().to_string())
+        .collect()
+}
+
+/// issue 13: iceoryx2 opens its sockets and files without `O_CLOEXEC`; the broker marks every
+/// descriptor close-on-exec before it spawns a node, so no node holds one of the broker's
+/// sockets, pipes or its output-directory lock (an inherited descriptor is the same socket
+/// or pipe inode in both processes; the nodes' own ones are distinct).
+#[test]
+fn node_processes_inherit_no_descriptor_of_the_broker() {
+    let ipc = tempdir();
+    let out = tempdir();
+    let child = start_long_run(ipc.path(), out.path(), "process", &[]);
+    wait_until(GUARD, "every node ready", || out.path().join("services.json").exists());
+    let broker = child.id();
+    // The sockets and the output directory (its lock) the broker holds are in no node.
+    let mine: Vec<String> = fd_targets(broker)
+        .into_iter()
+        .filter(|t| t.starts_with("socket:") || t.starts_with("pipe:") || t == &out.path().display().to_string())
+        .collect();
+    let pids = node_pids(out.path());
+    let shared: Vec<(u32, String)> = pids
+        .iter()
+        .flat_map(|&p| fd_targets(p).into_iter().filter(|t| mine.contains(t)).map(move |t| (p, t)))
+        .collect();
+    swarm::signal(broker, libc::SIGINT);
+    let o = child.wait_with_output().unwrap();
+    assert_eq!(code(&o), 1, "{}", stderr(&o));
+    assert!(!pids.is_empty());
+    assert!(mine.len() > 10, "the broker holds its event sockets: {mine:?}");
+    assert_eq!(shared, Vec::new(), "descriptors the nodes share with the broker");
+}
+
+/// issue 13: a node whose broker is already gone when it arms PR_SET_PDEATHSIG (its parent
+/// is not the pid the broker passed) does not start; a malformed pid is bad input.
+#[test]
+fn a_node_whose_broker_is_gone_does_not_start() {
+    let out = tempdir();
+    let spec = out.path().join("no-spec.json"); // never read: the guard comes first
+    let node = |pid: &str| {
+        std::process::Command::new(mlcd_tests::mlcd())
+            .args(["node", "--spec", spec.to_str().unwrap(), "agent", "1"])
+            .env("MLCD_BROKER_PID", pid)
+            .output()
+            .unwrap()
+    };
+    // pid 1 is never this test's own pid, the node's parent.
+    let o = node("1");
+    assert_eq!(code(&o), 1, "{}", stderr(&o));
+    assert!(stderr(&o).contains("the broker (pid 1) that started this node is gone"), "{}", stderr(&o));
+    let o = node("x1");
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains("MLCD_BROKER_PID"), "{}", stderr(&o));
+    // With its real parent's pid the guard passes and the node goes on to read its spec.
+    let o = node(&std::process::id().to_string());
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains("no-spec.json"), "{}", stderr(&o));
+}

@@ -109,6 +109,30 @@ fn send(c: &Child, sig: Signal) {
     }
 }
 
+/// Marks every descriptor of the broker from 3 up close-on-exec, so no spawned node inherits
+/// one. iceoryx2 opens its service, node and port-tag files and its event sockets without
+/// `O_CLOEXEC`: without this each node held every such descriptor the broker had open when
+/// it was spawned (hundreds at 250 agents, thousands at 1000). The broker itself never
+/// passes a descriptor to a node (the sentinel, started before any node, gets its two lock
+/// descriptors in its own `pre_exec`). One `close_range(3, ~0, CLOSE_RANGE_CLOEXEC)` call
+/// (Linux ≥ 5.11); on older kernels a walk of `/proc/self/fd`.
+fn close_on_exec_all() {
+    // SAFETY: close_range with CLOSE_RANGE_CLOEXEC closes nothing; it only sets the
+    // close-on-exec flag of open descriptors of this process.
+    let r = unsafe { libc::syscall(libc::SYS_close_range, 3u32, u32::MAX, libc::CLOSE_RANGE_CLOEXEC) };
+    if r == 0 {
+        return;
+    }
+    let Ok(dir) = std::fs::read_dir("/proc/self/fd") else { return };
+    let fds: Vec<i32> = dir.flatten().filter_map(|e| e.file_name().to_str().and_then(|n| n.parse().ok())).collect();
+    for fd in fds.into_iter().filter(|&fd| fd > 2) {
+        // SAFETY: the descriptor is only borrowed for the fcntl; one closed meanwhile (the
+        // directory's own) fails with EBADF, which is ignored.
+        let bfd = unsafe { std::os::fd::BorrowedFd::borrow_raw(fd) };
+        let _ = nix::fcntl::fcntl(bfd, nix::fcntl::FcntlArg::F_SETFD(nix::fcntl::FdFlag::FD_CLOEXEC));
+    }
+}
+
 /// Every node of a run.
 pub struct Fleet {
     /// The nodes, planner and physics first.
@@ -196,6 +220,7 @@ impl Fleet {
                 // (`command::node`). Its own process group: a terminal's Ctrl-C reaches the
                 // broker alone, which stops the nodes in order.
                 cmd.env(crate::command::node::BROKER_PID_ENV, self.broker_pid.to_string()).process_group(0);
+                close_on_exec_all();
                 let child = cmd.spawn().map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
                 if let Some(r) = &self.reporter {
                     r.node_started(child.id());
