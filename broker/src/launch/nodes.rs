@@ -115,7 +115,8 @@ fn send(c: &Child, sig: Signal) {
 /// it was spawned (hundreds at 250 agents, thousands at 1000). The broker itself never
 /// passes a descriptor to a node (the sentinel, started before any node, gets its two lock
 /// descriptors in its own `pre_exec`). One `close_range(3, ~0, CLOSE_RANGE_CLOEXEC)` call
-/// (Linux ≥ 5.11); on older kernels a walk of `/proc/self/fd`.
+/// (Linux ≥ 5.11; through libc: nix 0.30 has no `close_range`); on older kernels a walk of
+/// `/proc/self/fd`.
 fn close_on_exec_all() {
     // SAFETY: close_range with CLOSE_RANGE_CLOEXEC closes nothing; it only sets the
     // close-on-exec flag of open descriptors of this process.
