@@ -1,9 +1,14 @@
 //! Starting the nodes of a run as OS processes (the `mlcd` binary re-executed as the hidden
 //! `mlcd node …`) or as threads of the broker, and supervising them.
 //!
-//! Children get `PR_SET_PDEATHSIG = SIGTERM`: if the broker dies, even by SIGKILL, the
-//! kernel asks every child to terminate; iceoryx2 reports it in their wait loops and they
-//! drop their ports cleanly. A child whose parent is already gone at start exits at once.
+//! Children are started with `posix_spawn` (std's fast path: no `pre_exec`), in their own
+//! process group, with the broker's pid in `MLCD_BROKER_PID`. Each arms
+//! `PR_SET_PDEATHSIG = SIGTERM` first thing (`command::node`): if the broker dies, even by
+//! SIGKILL, the kernel asks every child to terminate; iceoryx2 reports it in their wait loops
+//! and they drop their ports cleanly. A child whose parent is already gone when it arms the
+//! signal exits at once. No descriptor of the broker is inherited: std opens files and
+//! sockets close-on-exec, and so do iceoryx2 and the barrier (checked by
+//! `tests/tests/run_cleanup.rs`'s descriptor test).
 
 use mlcd_agents::ipc::{KillState, KillSwitch};
 use mlcd_agents::{run_node, NodeKind, Profile, RunSpec, StopFlag};
@@ -104,6 +109,31 @@ fn send(c: &Child, sig: Signal) {
     }
 }
 
+/// Marks every descriptor of the broker from 3 up close-on-exec, so no spawned node inherits
+/// one. iceoryx2 opens its service, node and port-tag files and its event sockets without
+/// `O_CLOEXEC`: without this each node held every such descriptor the broker had open when
+/// it was spawned (hundreds at 250 agents, thousands at 1000). The broker itself never
+/// passes a descriptor to a node (the sentinel, started before any node, gets its two lock
+/// descriptors in its own `pre_exec`). One `close_range(3, ~0, CLOSE_RANGE_CLOEXEC)` call
+/// (Linux ≥ 5.11; through libc: nix 0.30 has no `close_range`); on older kernels a walk of
+/// `/proc/self/fd`.
+fn close_on_exec_all() {
+    // SAFETY: close_range with CLOSE_RANGE_CLOEXEC closes nothing; it only sets the
+    // close-on-exec flag of open descriptors of this process.
+    let r = unsafe { libc::syscall(libc::SYS_close_range, 3u32, u32::MAX, libc::CLOSE_RANGE_CLOEXEC) };
+    if r == 0 {
+        return;
+    }
+    let Ok(dir) = std::fs::read_dir("/proc/self/fd") else { return };
+    let fds: Vec<i32> = dir.flatten().filter_map(|e| e.file_name().to_str().and_then(|n| n.parse().ok())).collect();
+    for fd in fds.into_iter().filter(|&fd| fd > 2) {
+        // SAFETY: the descriptor is only borrowed for the fcntl; one closed meanwhile (the
+        // directory's own) fails with EBADF, which is ignored.
+        let bfd = unsafe { std::os::fd::BorrowedFd::borrow_raw(fd) };
+        let _ = nix::fcntl::fcntl(bfd, nix::fcntl::FcntlArg::F_SETFD(nix::fcntl::FdFlag::FD_CLOEXEC));
+    }
+}
+
 /// Every node of a run.
 pub struct Fleet {
     /// The nodes, planner and physics first.
@@ -184,21 +214,14 @@ impl Fleet {
                     cmd.env(mlcd_agents::spec::REJOIN_ENV, "1");
                 }
                 cmd.stdin(Stdio::null()).stdout(Stdio::null()).stderr(err);
-                let broker_pid = self.broker_pid;
-                // SAFETY: `pre_exec` is unsafe because the closure runs between fork and exec;
-                // it only makes the async-signal-safe prctl(PR_SET_PDEATHSIG) and getppid
-                // syscalls (through nix) and allocates nothing. A broker that died before the
-                // prctl took effect is no longer the parent: the spawn fails (the child never
-                // runs) instead of leaving an orphan node.
-                unsafe {
-                    cmd.pre_exec(move || {
-                        nix::sys::prctl::set_pdeathsig(Signal::SIGTERM)?;
-                        if nix::unistd::getppid().as_raw() as u32 != broker_pid {
-                            return Err(nix::errno::Errno::ESRCH.into());
-                        }
-                        Ok(())
-                    });
-                }
+                // No `pre_exec`: std then starts the child with posix_spawn (clone + exec
+                // sharing the broker's memory) instead of a fork copying the broker's
+                // thousands of descriptors and mappings (issue 13). The node arms
+                // PR_SET_PDEATHSIG itself and checks its parent against this pid
+                // (`command::node`). Its own process group: a terminal's Ctrl-C reaches the
+                // broker alone, which stops the nodes in order.
+                cmd.env(crate::command::node::BROKER_PID_ENV, self.broker_pid.to_string()).process_group(0);
+                close_on_exec_all();
                 let child = cmd.spawn().map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
                 if let Some(r) = &self.reporter {
                     r.node_started(child.id());
