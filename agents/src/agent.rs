@@ -10,7 +10,7 @@
 //! agents (and physics) whose inputs its publication completes (see [`Topology`]).
 
 use crate::barrier::{Ring, TickBarrier};
-use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Svc, Ticked, Woke};
+use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Svc, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec, Topology};
 use crate::step::agent_tick::{AgentParams, Emitted, Request};
 use iceoryx2::port::notifier::Notifier;
@@ -80,22 +80,7 @@ impl Wiring {
     }
 }
 
-/// Subscribes to `service` with this node's name (the broker created the service).
-fn subscribe<T: Ticked>(node: &Node<Svc>, service: &ServiceName, buffer: usize) -> Result<Sub<T>, NodeError> {
-    let me = node.name().as_str().to_string();
-    let port = node
-        .service_builder(service)
-        .publish_subscribe::<T>()
-        .open()
-        .map_err(ipc::ipc_err(&me, format_args!("open service {}", service.as_str())))?;
-    let pname = PortName::new(&me).map_err(ipc::ipc_err(&me, "name the port"))?;
-    port.subscriber_builder()
-        .buffer_size(buffer)
-        .name(&pname)
-        .create()
-        .map_err(ipc::ipc_err(&me, format_args!("subscribe to {}", service.as_str())))
-}
-
+/// An input port of the agent ([`ipc::subscriber`]).
 type Sub<T> = iceoryx2::port::subscriber::Subscriber<Svc, T, ()>;
 
 /// The agent's input ports, as the step asked for them.
@@ -166,10 +151,10 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     let (leads, plan) = step.sources();
     let mut ports = Ports { leads: Vec::new(), plan: None, acks: None };
     if plan {
-        ports.plan = Some(subscribe(&node, &topics::plan(), buffer)?);
+        ports.plan = Some(ipc::subscriber(&node, &topics::plan(), buffer)?);
     }
     for j in leads {
-        ports.leads.push((j, subscribe(&node, &topics::desired(f.ids[j]), buffer)?));
+        ports.leads.push((j, ipc::subscriber(&node, &topics::desired(f.ids[j]), buffer)?));
     }
     let wake = ipc::listener(&node, &topics::agent_wake(id))?;
     let mut wiring = Wiring::build(&node, spec, &f, i, step.dead(), None)?;
@@ -268,9 +253,9 @@ fn apply(
             Request::CloseLeader(_) | Request::ClosePlan if keep => {}
             Request::CloseLeader(d) => ports.leads.retain(|(j, _)| *j != d),
             Request::OpenLeader(d) if ports.leads.iter().any(|(j, _)| *j == d) => {}
-            Request::OpenLeader(d) => ports.leads.push((d, subscribe(node, &topics::desired(f.ids[d]), buffer)?)),
+            Request::OpenLeader(d) => ports.leads.push((d, ipc::subscriber(node, &topics::desired(f.ids[d]), buffer)?)),
             Request::OpenPlan if ports.plan.is_some() => {}
-            Request::OpenPlan => ports.plan = Some(subscribe(node, &topics::plan(), buffer)?),
+            Request::OpenPlan => ports.plan = Some(ipc::subscriber(node, &topics::plan(), buffer)?),
             Request::ClosePlan => ports.plan = None,
             Request::OpenAcks => {
                 let svc = node

@@ -2,6 +2,7 @@
 //! inboxes that detect lost samples, the control channel, the wait loop and the profile.
 
 use crate::spec::{NodeKind, RunSpec};
+use crate::step::feed::Feed;
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
@@ -9,7 +10,6 @@ use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use mlcd_common::naming::topics;
 use mlcd_common::wire::{control, monotonic_ns, AppliedMsg, ControlMsg, JetMsg, PlanMsg};
-use std::collections::VecDeque;
 use std::fmt::Debug;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
@@ -297,89 +297,70 @@ impl Ticked for PlanMsg {
     }
 }
 
-/// One subscribed input: its queue of received messages and the next tick it must bring.
+/// Subscribes to `service` (opened, never created: the broker creates every service) with a
+/// receive buffer of `buffer` samples; the port is named after the node.
+pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
+    node: &Node<Svc>,
+    service: &ServiceName,
+    buffer: usize,
+) -> Result<Subscriber<Svc, T, ()>, NodeError> {
+    let me = node.name().as_str().to_string();
+    let port = node
+        .service_builder(service)
+        .publish_subscribe::<T>()
+        .open()
+        .map_err(ipc_err(&me, format_args!("open service {}", service.as_str())))?;
+    let pname = PortName::new(&me).map_err(ipc_err(&me, "name the port"))?;
+    port.subscriber_builder()
+        .buffer_size(buffer)
+        .name(&pname)
+        .create()
+        .map_err(ipc_err(&me, format_args!("subscribe to {}", service.as_str())))
+}
+
+/// One subscribed input: the iceoryx2 subscriber and the [`Feed`] its messages go to (the
+/// received queue, the newest message, the lost-sample rule). The feed's fields and methods
+/// are reached through `Deref`.
 pub struct Inbox<T: Ticked> {
-    /// Human name of the source (for messages).
-    pub from: String,
     sub: Subscriber<Svc, T, ()>,
-    next: u64,
-    /// Received, not yet consumed, in tick order.
-    pub queue: VecDeque<T>,
-    /// The newest message seen (realtime).
-    pub newest: Option<T>,
-    /// Realtime: messages skipped over.
-    pub skipped: u64,
-    /// After a fault (the source died, or this node rejoined a run): gaps are accepted and
-    /// messages older than the next tick are dropped instead of being an error.
-    pub lenient: bool,
+    feed: Feed<T>,
 }
 
 impl<T: Ticked> Inbox<T> {
     /// Subscribes to `service` (opened, never created: the broker creates every service).
     pub fn open(node: &Node<Svc>, service: &ServiceName, from: String, buffer: usize) -> Result<Self, NodeError> {
-        let me = node.name().as_str().to_string();
-        let port = node
-            .service_builder(service)
-            .publish_subscribe::<T>()
-            .open()
-            .map_err(ipc_err(&me, format_args!("open service {}", service.as_str())))?;
-        let pname = PortName::new(&me).map_err(ipc_err(&me, "name the port"))?;
-        let sub = port
-            .subscriber_builder()
-            .buffer_size(buffer)
-            .name(&pname)
-            .create()
-            .map_err(ipc_err(&me, format_args!("subscribe to {}", service.as_str())))?;
-        Ok(Self { from, sub, next: 0, queue: VecDeque::new(), newest: None, skipped: 0, lenient: false })
+        Ok(Self { sub: subscriber(node, service, buffer)?, feed: Feed::new(from, false) })
     }
 
-    /// Receives everything available. Lockstep (`strict`): every tick must follow the last
-    /// one, or the samples in between were lost and this is an error. Realtime: gaps are
-    /// counted and only the newest message matters.
+    /// Receives everything available into the feed ([`Feed::push`]). Lockstep (`strict`):
+    /// every tick must follow the last one, or the samples in between were lost and this is
+    /// an error; every message is queued. Realtime: gaps are counted and only the newest
+    /// message matters. Returns how many messages were received.
     pub fn drain(&mut self, node: &str, strict: bool) -> Result<usize, NodeError> {
+        self.feed.keep = strict;
         let mut n = 0;
-        loop {
-            let sample = self.sub.receive().map_err(ipc_err(node, format_args!("receive from {}", self.from)))?;
-            let Some(sample) = sample else { break };
+        while let Some(sample) =
+            self.sub.receive().map_err(ipc_err(node, format_args!("receive from {}", self.feed.from)))?
+        {
             let m = *sample.payload();
             drop(sample);
             n += 1;
-            if self.lenient && m.tick() < self.next {
-                continue;
-            }
-            if m.tick() != self.next && !self.lenient {
-                if strict || m.tick() < self.next {
-                    return Err(NodeError::SampleLost {
-                        node: node.to_string(),
-                        from: self.from.clone(),
-                        expected: self.next,
-                        got: m.tick(),
-                    });
-                }
-                self.skipped += m.tick() - self.next;
-            }
-            self.next = m.tick() + 1;
-            self.newest = Some(m);
-            if strict {
-                self.queue.push_back(m);
-            }
+            self.feed.push(node, m, strict)?;
         }
         Ok(n)
     }
+}
 
-    /// Drops queued messages older than `tick` and, when lenient, expects nothing older.
-    pub fn skip_to(&mut self, tick: u64) {
-        while self.queue.front().is_some_and(|m| m.tick() < tick) {
-            self.queue.pop_front();
-        }
-        if self.lenient {
-            self.next = self.next.max(tick);
-        }
+impl<T: Ticked> std::ops::Deref for Inbox<T> {
+    type Target = Feed<T>;
+    fn deref(&self) -> &Feed<T> {
+        &self.feed
     }
+}
 
-    /// The tick of the oldest unconsumed message (lockstep).
-    pub fn front_tick(&self) -> Option<u64> {
-        self.queue.front().map(|m| m.tick())
+impl<T: Ticked> std::ops::DerefMut for Inbox<T> {
+    fn deref_mut(&mut self) -> &mut Feed<T> {
+        &mut self.feed
     }
 }
 

@@ -2,7 +2,7 @@
 //! the newest one, and the rule that detects lost samples. The shell receives from the
 //! iceoryx2 subscriber and pushes each message here; the pure steps read it.
 //!
-//! The rule (the same as [`crate::ipc::Inbox::drain`]): every message must bring the tick
+//! The rule (also the physics node's, through [`crate::ipc::Inbox::drain`]): every message must bring the tick
 //! after the previous one. Lockstep (`strict`): a gap is a lost sample, an error. Realtime:
 //! gaps are counted as skipped and only the newest message matters. After a fault
 //! (`lenient`: the source died, or this node rejoined a run) gaps are accepted and messages
