@@ -10,8 +10,8 @@
 //! writes the next file). At a clean end the file is cut to what was written.
 
 use crate::step::choice::{self, Lag};
+use memmap2::MmapMut;
 use std::fs::{File, OpenOptions};
-use std::os::fd::AsRawFd;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{fence, Ordering};
 
@@ -27,7 +27,8 @@ pub fn file(out: &Path, node: &str, n: u32) -> PathBuf {
 
 /// A node's choice log, mapped.
 pub struct ChoiceLog {
-    ptr: *mut u8,
+    /// The shared mapping of the file (memmap2; dropped before the file is cut at the end).
+    map: Option<MmapMut>,
     cap: usize,
     at: usize,
     file: File,
@@ -53,22 +54,11 @@ impl ChoiceLog {
             + (ticks as usize).saturating_mul(choice::tick_len(inputs))
             + notices.saturating_mul(choice::NOTICE_LEN);
         file.set_len(cap as u64)?;
-        // SAFETY: mapping `cap` bytes of a file just sized to `cap`, shared, read-write; the
-        // mapping is private to this value and unmapped in `drop`.
-        let p = unsafe {
-            libc::mmap(
-                std::ptr::null_mut(),
-                cap,
-                libc::PROT_READ | libc::PROT_WRITE,
-                libc::MAP_SHARED,
-                file.as_raw_fd(),
-                0,
-            )
-        };
-        if p == libc::MAP_FAILED {
-            return Err(std::io::Error::last_os_error());
-        }
-        let mut log = Self { ptr: p as *mut u8, cap, at: 0, file, body: Vec::new(), overflow: 0 };
+        // SAFETY: the file was just created (`create_new`) by this node and sized to `cap`;
+        // nothing else maps or resizes it while this value lives (it is cut only in `drop`,
+        // after the mapping is gone).
+        let map = unsafe { MmapMut::map_mut(&file)? };
+        let mut log = Self { map: Some(map), cap, at: 0, file, body: Vec::new(), overflow: 0 };
         log.put(&choice::file_head(), &[]);
         Ok(log)
     }
@@ -80,12 +70,11 @@ impl ChoiceLog {
             self.overflow += 1;
             return;
         }
-        // SAFETY: [at, at + len) lies inside the mapping (checked above); nothing else writes it.
-        unsafe {
-            std::ptr::copy_nonoverlapping(body.as_ptr(), self.ptr.add(self.at + head.len()), body.len());
-            fence(Ordering::Release);
-            std::ptr::copy_nonoverlapping(head.as_ptr(), self.ptr.add(self.at), head.len());
-        }
+        let Some(map) = self.map.as_mut() else { return };
+        let at = self.at;
+        map[at + head.len()..at + len].copy_from_slice(body);
+        fence(Ordering::Release);
+        map[at..at + head.len()].copy_from_slice(head);
         self.at += len;
     }
 
@@ -106,8 +95,7 @@ impl ChoiceLog {
 
 impl Drop for ChoiceLog {
     fn drop(&mut self) {
-        // SAFETY: unmapping the mapping made in `create`, once.
-        unsafe { libc::munmap(self.ptr as *mut libc::c_void, self.cap) };
+        drop(self.map.take());
         let _ = self.file.set_len(self.at as u64);
     }
 }

@@ -481,6 +481,34 @@ pub fn listener(node: &Node<Svc>, service: &ServiceName) -> Result<Listener<Svc>
     ev.listener_builder().create().map_err(ipc_err(&me, format_args!("listen to {}", service.as_str())))
 }
 
+/// The attachments of a node's WaitSet made by [`attach_wakers`] (detached on drop).
+pub struct Wakers<'w, 'a> {
+    _wake: WaitSetGuard<'w, 'a, Svc>,
+    _ctl: WaitSetGuard<'w, 'a, Svc>,
+    _interval: WaitSetGuard<'w, 'static, Svc>,
+}
+
+/// The WaitSet of a node that wakes on its own listener `wake` (new data), the control
+/// listener `ctl` and the [`SAFETY_INTERVAL`]: attaches all three; they last as long as the
+/// returned guards.
+pub fn attach_wakers<'w, 'a>(
+    node: &str,
+    ws: &'w WaitSet<Svc>,
+    wake: &'a Listener<Svc>,
+    ctl: &'a Listener<Svc>,
+) -> Result<Wakers<'w, 'a>, NodeError> {
+    Ok(Wakers {
+        _wake: ws.attach_notification(wake).map_err(ipc_err(node, "attach my listener"))?,
+        _ctl: ws.attach_notification(ctl).map_err(ipc_err(node, "attach the control listener"))?,
+        _interval: ws.attach_interval(SAFETY_INTERVAL).map_err(ipc_err(node, "attach the safety interval"))?,
+    })
+}
+
+/// A new WaitSet of node `node`.
+pub fn wait_set(node: &str) -> Result<WaitSet<Svc>, NodeError> {
+    WaitSetBuilder::new().create::<Svc>().map_err(ipc_err(node, "create the WaitSet"))
+}
+
 /// Tells the broker this node has opened every port.
 pub fn announce_ready(node: &Node<Svc>) -> Result<(), NodeError> {
     let me = node.name().as_str().to_string();
@@ -499,20 +527,9 @@ pub enum Woke {
 }
 
 /// One wait of a node's loop: blocks on the WaitSet (or, with `poll`, only checks it), and
-/// maps iceoryx2's termination request and the stop flag to [`Woke::Terminate`].
-pub fn wait_once(
-    node: &Node<Svc>,
-    ws: &WaitSet<Svc>,
-    poll: bool,
-    timeout: Option<Duration>,
-    stop: &StopFlag,
-    prof: &mut Profile,
-) -> Result<Woke, NodeError> {
-    wait_watching(node, ws, poll, timeout, stop, prof, |_| false).map(|(w, _)| w)
-}
-
-/// [`wait_once`] that also says whether a `watched` attachment (the control listener, the
-/// safety interval) fired, so the hot path polls control only when needed.
+/// maps iceoryx2's termination request and the stop flag to [`Woke::Terminate`]. Also says
+/// whether a `watched` attachment (the control listener, the safety interval) fired, so the
+/// hot path polls control only when needed (`|_| false` when nothing is watched).
 pub fn wait_watching(
     node: &Node<Svc>,
     ws: &WaitSet<Svc>,

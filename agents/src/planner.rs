@@ -98,10 +98,8 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let ack_sub = acks.subscriber_builder().create().map_err(ipc::ipc_err(&me, "subscribe to acks"))?;
     let wake = ipc::listener(&node, &topics::planner_wake())?;
     let (mut ctl, ctl_listener) = Control::open(&node, mlcd_common::wire::node_code(None, false))?;
-    let ws = WaitSetBuilder::new().create::<Svc>().map_err(ipc::ipc_err(&me, "create the WaitSet"))?;
-    let _g1 = ws.attach_notification(&wake).map_err(ipc::ipc_err(&me, "attach my listener"))?;
-    let _g2 = ws.attach_notification(&ctl_listener).map_err(ipc::ipc_err(&me, "attach the control listener"))?;
-    let _g3 = ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?;
+    let ws = ipc::wait_set(&me)?;
+    let _guards = ipc::attach_wakers(&me, &ws, &wake, &ctl_listener)?;
     ipc::announce_ready(&node)?;
 
     let mut prof = Profile { node: me.clone(), ..Profile::default() };
@@ -116,7 +114,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         // How long may we sleep? realtime: until the next tick is due.
         let timeout = step.sleep_ns(monotonic_ns(), ctl.started).map(Duration::from_nanos);
         if timeout != Some(Duration::ZERO)
-            && ipc::wait_once(&node, &ws, spec.poll, timeout, stop, &mut prof)? == Woke::Terminate
+            && ipc::wait_watching(&node, &ws, spec.poll, timeout, stop, &mut prof, |_| false)?.0 == Woke::Terminate
         {
             break "terminated";
         }

@@ -4,9 +4,8 @@
 //! the raw iceoryx2 hop at the same rate, under the same load, in the same run — the floor
 //! the swarm's per-hop latency is compared with.
 
-use crate::ipc::{self, Control, NodeError, Profile, StopFlag, Svc, Woke};
+use crate::ipc::{self, Control, NodeError, Profile, StopFlag, Woke};
 use crate::spec::{NodeKind, RunSpec};
-use iceoryx2::prelude::*;
 use mlcd_common::naming::topics;
 use mlcd_common::wire::{monotonic_ns, PlanMsg};
 
@@ -16,30 +15,17 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let kind = NodeKind::Probe;
     let me = kind.node_name();
     let node = ipc::create_node(spec, kind)?;
-    let plan = node
-        .service_builder(&topics::plan())
-        .publish_subscribe::<PlanMsg>()
-        .open()
-        .map_err(ipc::ipc_err(&me, "open the plan service"))?;
-    let pname = PortName::new(&me).map_err(ipc::ipc_err(&me, "name the port"))?;
-    let sub = plan
-        .subscriber_builder()
-        .buffer_size(spec.limits.buffer)
-        .name(&pname)
-        .create()
-        .map_err(ipc::ipc_err(&me, "subscribe to the plan"))?;
+    let sub = ipc::subscriber::<PlanMsg>(&node, &topics::plan(), spec.limits.buffer)?;
     let wake = ipc::listener(&node, &topics::probe(0))?;
     let (mut ctl, ctl_listener) = Control::open(&node, u32::MAX)?;
-    let ws = WaitSetBuilder::new().create::<Svc>().map_err(ipc::ipc_err(&me, "create the WaitSet"))?;
-    let _g1 = ws.attach_notification(&wake).map_err(ipc::ipc_err(&me, "attach my listener"))?;
-    let _g2 = ws.attach_notification(&ctl_listener).map_err(ipc::ipc_err(&me, "attach the control listener"))?;
-    let _g3 = ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?;
+    let ws = ipc::wait_set(&me)?;
+    let _guards = ipc::attach_wakers(&me, &ws, &wake, &ctl_listener)?;
     ipc::announce_ready(&node)?;
     let mut prof = Profile { node: me.clone(), ..Profile::default() };
     let cpu0 = ipc::thread_cpu_ns();
     let mut hops: Vec<u64> = Vec::with_capacity(spec.ticks as usize);
     let end = loop {
-        if ipc::wait_once(&node, &ws, spec.poll, None, stop, &mut prof)? == Woke::Terminate {
+        if ipc::wait_watching(&node, &ws, spec.poll, None, stop, &mut prof, |_| false)?.0 == Woke::Terminate {
             break "terminated";
         }
         let now = monotonic_ns();

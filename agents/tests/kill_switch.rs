@@ -64,7 +64,7 @@ fn a_killed_thread_abandons_its_node_until_released() {
         let mut prof = Profile::default();
         let mut wakes = 0;
         loop {
-            if ipc::wait_once(&node, &ws, false, None, &stop, &mut prof)? == Woke::Terminate {
+            if ipc::wait_watching(&node, &ws, false, None, &stop, &mut prof, |_| false)?.0 == Woke::Terminate {
                 return Ok(wakes);
             }
             wakes += 1;

@@ -91,6 +91,19 @@ pub fn without_timing(mut v: serde_json::Value) -> serde_json::Value {
     v
 }
 
+/// `agents.csv` of run directory `out`, its rows by agent id (the header dropped; the agent
+/// id is the second column).
+pub fn agent_rows(out: &Path) -> std::collections::BTreeMap<u32, Vec<String>> {
+    let text = std::fs::read_to_string(out.join("agents.csv"))
+        .unwrap_or_else(|e| panic!("{}: {e}", out.join("agents.csv").display()));
+    let mut m: std::collections::BTreeMap<u32, Vec<String>> = std::collections::BTreeMap::new();
+    for line in text.lines().skip(1) {
+        let id: u32 = line.split(',').nth(1).and_then(|x| x.parse().ok()).expect("agent column");
+        m.entry(id).or_default().push(line.to_string());
+    }
+    m
+}
+
 /// Swarm-test helpers: isolated iceoryx2 namespaces, processes, leftovers.
 pub mod swarm {
     use std::path::{Path, PathBuf};
@@ -102,6 +115,22 @@ pub mod swarm {
         let mut c = Command::new(super::mlcd());
         c.args(args).env("MLCD_IPC_DIR", ipc_dir);
         c
+    }
+
+    /// The run after a killed one: a short thread-mode `mlcd run` with namespaces under
+    /// `ipc_dir` must succeed, report exactly `cleaned` as the stale runs it removed, and leave
+    /// no namespace file behind. Returns its output directory.
+    pub fn assert_next_run_cleans(ipc_dir: &Path, cleaned: &[String]) -> tempfile::TempDir {
+        let next = super::tempdir();
+        let dir = next.path().to_str().expect("a UTF-8 temporary directory");
+        let o = command(ipc_dir, &["run", "--mode", "thread", "--duration", "1", "--no-figures", "--out", dir])
+            .output()
+            .expect("run mlcd");
+        assert_eq!(super::code(&o), 0, "{}", super::stderr(&o));
+        let s = super::json(next.path(), "summary.json");
+        assert_eq!(s["runtime"]["cleaned_stale_runs"], serde_json::json!(cleaned));
+        assert_eq!(entries(ipc_dir), Vec::<String>::new(), "namespace files left");
+        next
     }
 
     /// Starts `mlcd ARGS…` in the background (stdout/stderr captured).

@@ -15,7 +15,7 @@
 //! `mlcd_common::faults::bypass` unit tests.
 
 use mlcd_tests::swarm::{self, entries, shm_files};
-use mlcd_tests::{code, json, stderr, tempdir};
+use mlcd_tests::{agent_rows as rows, code, json, stderr, tempdir};
 use serde_json::Value;
 use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
@@ -33,17 +33,6 @@ fn run(ipc: &Path, out: &Path, duration: &str, extra: &[&str]) -> (Output, Value
     let o = swarm::run_guarded(ipc, &args, GUARD);
     let s = json(out, "summary.json");
     (o, s)
-}
-
-/// agents.csv rows by agent id (the header dropped).
-fn rows(out: &Path) -> BTreeMap<u32, Vec<String>> {
-    let text = std::fs::read_to_string(out.join("agents.csv")).expect("agents.csv");
-    let mut m: BTreeMap<u32, Vec<String>> = BTreeMap::new();
-    for line in text.lines().skip(1) {
-        let id: u32 = line.split(',').nth(1).and_then(|x| x.parse().ok()).expect("agent column");
-        m.entry(id).or_default().push(line.to_string());
-    }
-    m
 }
 
 /// The fault-free run, once per test binary.

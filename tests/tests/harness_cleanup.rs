@@ -146,17 +146,7 @@ fn broker_and_sentinel_both_sigkilled_the_next_run_cleans_up() {
     wait_until(GUARD, "the sentinel to die", || !alive(sentinel));
     std::thread::sleep(Duration::from_millis(500));
     assert!(entries(ipc.path()).iter().any(|e| e.starts_with(&id)), "{:?}", entries(ipc.path()));
-    let next = tempdir();
-    let o = swarm::command(
-        ipc.path(),
-        &["run", "--mode", "thread", "--duration", "1", "--no-figures", "--out", next.path().to_str().unwrap()],
-    )
-    .output()
-    .unwrap();
-    assert_eq!(code(&o), 0, "{}", stderr(&o));
-    let s = json(next.path(), "summary.json");
-    assert_eq!(s["runtime"]["cleaned_stale_runs"], serde_json::json!([id.clone()]));
-    assert_eq!(entries(ipc.path()), Vec::<String>::new());
+    swarm::assert_next_run_cleans(ipc.path(), std::slice::from_ref(&id));
     assert!(shm_files(&id).is_empty());
 }
 

@@ -147,39 +147,14 @@ fn a_lockstep_swarm_recording_equals_the_simulation_and_logs_a_kill_with_latency
     let (sim, out) = (tempdir(), tempdir());
     let sc = scenario("hex13.toml");
     let sc = sc.to_str().unwrap();
-    let o = run(&[
-        "sim",
-        sc,
-        "--duration",
-        "4",
-        "--mcap-hz",
-        "2",
-        "--agent",
-        "8",
-        "--out",
-        sim.path().to_str().unwrap(),
-        "--no-figures",
-    ]);
+    // The reference and the swarm record the same 4 s, 2 Hz frames, agent 8's view.
+    let shared = ["--duration", "4", "--mcap-hz", "2", "--agent", "8", "--no-figures"];
+    let sim_dir = sim.path().to_str().unwrap();
+    let o = run(&[&["sim", sc, "--out", sim_dir][..], &shared].concat());
     assert_eq!(code(&o), 0, "{}", stderr(&o));
-    let args = [
-        "run",
-        sc,
-        "--duration",
-        "4",
-        "--mcap-hz",
-        "2",
-        "--agent",
-        "8",
-        "--mode",
-        "thread",
-        "--kill",
-        "7@2",
-        "--policy",
-        "hold",
-        "--out",
-        out.path().to_str().unwrap(),
-        "--no-figures",
-    ];
+    let out_dir = out.path().to_str().unwrap();
+    let run_args = ["run", sc, "--mode", "thread", "--kill", "7@2", "--policy", "hold", "--out", out_dir];
+    let args = [&run_args[..], &shared].concat();
     let o = swarm::run_guarded(ipc.path(), &args, GUARD);
     assert!(code(&o) <= 1, "{}", String::from_utf8_lossy(&o.stderr));
     let (a, b) = (read_mcap(sim.path()), read_mcap(out.path()));

@@ -76,17 +76,7 @@ fn sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up(mode: &str, extr
         entries(ipc.path()).is_empty() && shm_files(&id).is_empty()
     });
     // ... so the next run has nothing left to clean.
-    let next = tempdir();
-    let o = swarm::command(
-        ipc.path(),
-        &["run", "--mode", "thread", "--duration", "1", "--no-figures", "--out", next.path().to_str().unwrap()],
-    )
-    .output()
-    .unwrap();
-    assert_eq!(code(&o), 0, "{}", stderr(&o));
-    let s = json(next.path(), "summary.json");
-    assert_eq!(s["runtime"]["cleaned_stale_runs"], serde_json::json!([]));
-    assert_eq!(entries(ipc.path()), Vec::<String>::new(), "namespace files left");
+    let next = swarm::assert_next_run_cleans(ipc.path(), &[]);
     assert!(shm_files(&id).is_empty(), "shared memory of the killed run left: {:?}", shm_files(&id));
     assert!(shm_files(&swarm::run_id(next.path())).is_empty());
 }

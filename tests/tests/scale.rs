@@ -12,7 +12,7 @@
 //! deadlock guards, never timing assertions.
 
 use mlcd_tests::swarm::{self, entries, shm_files};
-use mlcd_tests::{code, json, run, stderr, tempdir, without_timing};
+use mlcd_tests::{agent_rows as rows, code, json, run, stderr, tempdir, without_timing};
 use serde_json::Value;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -31,37 +31,22 @@ fn file(dir: &Path, name: &str) -> Vec<u8> {
 
 /// `mlcd sim gen250 --duration D --log-hz 10` (the fault-free reference).
 fn sim(out: &Path, duration: &str) {
-    let o = run(&[
-        "sim",
-        &gen250(),
-        "--duration",
-        duration,
-        "--log-hz",
-        "10",
-        "--out",
-        out.to_str().unwrap(),
-        "--no-figures",
-        "--no-mcap",
-    ]);
+    let sc = gen250();
+    let o = run(&outputs(vec!["sim", &sc], duration, out));
     assert_eq!(code(&o), 0, "{}", stderr(&o));
+}
+
+/// `cmd` followed by what the reference and the runs share: the duration, 10 Hz logs into
+/// `out`, no figures, no MCAP.
+fn outputs<'a>(mut cmd: Vec<&'a str>, duration: &'a str, out: &'a Path) -> Vec<&'a str> {
+    let out = out.to_str().expect("a UTF-8 temporary directory");
+    cmd.extend_from_slice(&["--duration", duration, "--log-hz", "10", "--out", out, "--no-figures", "--no-mcap"]);
+    cmd
 }
 
 fn run250(ipc: &Path, out: &Path, duration: &str, extra: &[&str]) -> Value {
     let sc = gen250();
-    let mut args = vec![
-        "run",
-        &sc,
-        "--mode",
-        "process",
-        "--duration",
-        duration,
-        "--log-hz",
-        "10",
-        "--out",
-        out.to_str().unwrap(),
-        "--no-figures",
-        "--no-mcap",
-    ];
+    let mut args = outputs(vec!["run", &sc, "--mode", "process"], duration, out);
     args.extend_from_slice(extra);
     let o = swarm::run_guarded(ipc, &args, GUARD);
     assert_eq!(code(&o), 0, "mlcd run gen250 {extra:?} failed:\n{}", stderr(&o));
@@ -74,17 +59,6 @@ fn assert_nothing_left(ipc: &Path, out: &Path) {
     assert_eq!(entries(ipc), Vec::<String>::new(), "namespace files left");
     assert_eq!(shm_files(&id), Vec::<PathBuf>::new(), "shared memory of run {id} left in /dev/shm");
     swarm::assert_no_orphans(&id);
-}
-
-/// agents.csv rows by agent id (the header dropped).
-fn rows(out: &Path) -> BTreeMap<u32, Vec<String>> {
-    let text = std::fs::read_to_string(out.join("agents.csv")).expect("agents.csv");
-    let mut m: BTreeMap<u32, Vec<String>> = BTreeMap::new();
-    for line in text.lines().skip(1) {
-        let id: u32 = line.split(',').nth(1).and_then(|x| x.parse().ok()).expect("agent column");
-        m.entry(id).or_default().push(line.to_string());
-    }
-    m
 }
 
 #[test]

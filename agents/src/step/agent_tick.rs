@@ -613,25 +613,19 @@ impl AgentStep {
     // --- primary leaders (eq. 4) -------------------------------------------------------
 
     fn primary_tick(&mut self, now_ns: u64, out: &mut Emitted) {
-        let Some(plan) = self.plan.as_mut() else { return };
         if self.p.lockstep {
-            while let Some(m) = plan.queue.pop_front() {
+            while let Some(m) = self.plan.as_mut().and_then(|p| p.queue.pop_front()) {
                 if m.tick < self.next {
                     continue; // a restarted planner repeating a tick already flown
                 }
-                let jet = self.comp.from_plan(&self.f, &m);
-                let lag0 = out.lags.len();
-                out.push(self.next, plan_header(&m), 0, &jet, false, lag0);
-                self.next = m.tick + 1;
-                self.published += 1;
+                self.publish_plan(&m, out);
             }
-        } else if let Some(m) = plan.newest.filter(|m| m.tick >= self.next) {
+            return;
+        }
+        let Some(plan) = self.plan.as_ref() else { return };
+        if let Some(m) = plan.newest.filter(|m| m.tick >= self.next) {
             self.holding = None;
-            let jet = self.comp.from_plan(&self.f, &m);
-            let lag0 = out.lags.len();
-            out.push(self.next, plan_header(&m), 0, &jet, false, lag0);
-            self.next = m.tick + 1;
-            self.published += 1;
+            self.publish_plan(&m, out);
         } else if let Some(last) = plan.newest {
             // The plan is late. Past the deadline (or once the planner is announced dead),
             // hold α: continue the prefilter with the last QP output, one tick per period.
@@ -655,6 +649,15 @@ impl AgentStep {
         }
     }
 
+    /// Publishes the plan message `m` as this leader's tick (eq. 4, no flags).
+    fn publish_plan(&mut self, m: &PlanMsg, out: &mut Emitted) {
+        let jet = self.comp.from_plan(&self.f, m);
+        let lag0 = out.lags.len();
+        out.push(self.next, plan_header(m), 0, &jet, false, lag0);
+        self.next = m.tick + 1;
+        self.published += 1;
+    }
+
     /// Publishes the held plan's next tick (held from the plan of tick `base`).
     fn hold_one(&mut self, base: u64, out: &mut Emitted) {
         let Some(h) = self.holding.as_mut() else { return };
@@ -675,11 +678,7 @@ impl AgentStep {
         if !c.hold {
             let Some(m) = plan.take_at(base) else { return false };
             self.holding = None;
-            let jet = self.comp.from_plan(&self.f, &m);
-            let lag0 = out.lags.len();
-            out.push(self.next, plan_header(&m), 0, &jet, false, lag0);
-            self.next = m.tick + 1;
-            self.published += 1;
+            self.publish_plan(&m, out);
             return true;
         }
         if self.holding.is_none() {
@@ -746,17 +745,7 @@ impl AgentStep {
                     self.live.push(false);
                 }
             }
-            let h = h.unwrap_or(Header { tick: next, t: next as f64 * self.period_s, origin_ns: 0 });
-            let glide = self.blend_from.map(|k0| (next.saturating_sub(k0) as f64 * self.period_s, self.blend_s));
-            let (jet, flag) = compose_row(
-                &mut self.comp,
-                &self.f,
-                self.rw.as_deref(),
-                self.glide_from.as_deref(),
-                glide,
-                &self.jets,
-                &self.live,
-            );
+            let (h, jet, flag) = self.compose_gathered(next, h);
             let lag0 = out.lags.len();
             out.push(next, h, flag, &jet, false, lag0);
             self.next += 1;
@@ -814,6 +803,24 @@ impl AgentStep {
             .then_some((target, complete))
     }
 
+    /// Composes the row of tick `tick` from the gathered `jets`/`live` (paper eq. 2, gliding
+    /// into a new row after a fault: [`compose_row`]); the header defaults to the tick's own
+    /// time when no live source gave one. Returns the header, the jet and its flags.
+    fn compose_gathered(&mut self, tick: u64, h: Option<Header>) -> (Header, Jet3, u32) {
+        let h = h.unwrap_or(Header { tick, t: tick as f64 * self.period_s, origin_ns: 0 });
+        let glide = self.blend_from.map(|k0| (tick.saturating_sub(k0) as f64 * self.period_s, self.blend_s));
+        let (jet, flag) = compose_row(
+            &mut self.comp,
+            &self.f,
+            self.rw.as_deref(),
+            self.glide_from.as_deref(),
+            glide,
+            &self.jets,
+            &self.live,
+        );
+        (h, jet, flag)
+    }
+
     /// The sample of lead `l` a tick uses: realtime its newest; replay the recorded one
     /// (`None`: not arrived yet).
     fn sample(l: &mut Lead, c: Option<&Choice>) -> Option<JetMsg> {
@@ -861,17 +868,7 @@ impl AgentStep {
         if flag != 0 {
             self.stale += 1;
         }
-        let h = h.unwrap_or(Header { tick: target, t: target as f64 * self.period_s, origin_ns: 0 });
-        let glide = self.blend_from.map(|k0| (target.saturating_sub(k0) as f64 * self.period_s, self.blend_s));
-        let (jet, f2) = compose_row(
-            &mut self.comp,
-            &self.f,
-            self.rw.as_deref(),
-            self.glide_from.as_deref(),
-            glide,
-            &self.jets,
-            &self.live,
-        );
+        let (h, jet, f2) = self.compose_gathered(target, h);
         out.push(self.next, h, flag | f2, &jet, false, lag0);
         self.next = target + 1;
         self.first_seen_ns = None;

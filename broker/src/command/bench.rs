@@ -97,7 +97,9 @@ pub fn probe_node(spec: &RunSpec, _role: u32) -> CmdResult {
     ports.publisher.send_copy(ProbeMsg::default()).map_err(dbg("probe send"))?;
     ports.notifier.notify().map_err(dbg("probe notify"))?;
     loop {
-        if ipc::wait_once(&node, &ws, spec.poll, None, &stop, &mut prof).map_err(CliError::failed)? == Woke::Terminate {
+        if ipc::wait_watching(&node, &ws, spec.poll, None, &stop, &mut prof, |_| false).map_err(CliError::failed)?.0
+            == Woke::Terminate
+        {
             break;
         }
         let _ = ports.listener.try_wait(|_| {});
@@ -130,9 +132,7 @@ fn raw_hop(
 ) -> Result<RawHop, CliError> {
     let nsp = Namespace::create().map_err(CliError::failed)?;
     let topo = Topology::new(f);
-    let limits = crate::launch::services::limits(sc, f, &topo, 1);
-    let cfg = nsp.ns.config(&limits).map_err(CliError::failed)?;
-    nsp.ns.write_config(&cfg).map_err(CliError::failed)?;
+    let (limits, cfg) = super::run::configure(&nsp, sc, f, &topo, 1)?;
     let spec = RunSpec {
         scenario: sc.clone(),
         namespace: nsp.ns.clone(),
@@ -175,7 +175,7 @@ fn raw_hop(
         let mut hello = false;
         while !hello {
             let timeout = Some(Duration::from_millis(100));
-            if ipc::wait_once(&node, &ws, false, timeout, &stop, &mut prof).map_err(CliError::failed)?
+            if ipc::wait_watching(&node, &ws, false, timeout, &stop, &mut prof, |_| false).map_err(CliError::failed)?.0
                 == Woke::Terminate
             {
                 break;
@@ -201,8 +201,9 @@ fn raw_hop(
             }
             let mut got = false;
             while !got {
-                if ipc::wait_once(&node, &ws, poll, Some(Duration::from_secs(1)), &stop, &mut prof)
+                if ipc::wait_watching(&node, &ws, poll, Some(Duration::from_secs(1)), &stop, &mut prof, |_| false)
                     .map_err(CliError::failed)?
+                    .0
                     == Woke::Terminate
                 {
                     return Err(CliError::failed(anyhow!("interrupted")));

@@ -343,9 +343,7 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
     let topo = Topology::new(f);
     // replay (issue 14.4): a window past the realtime run's largest physics lead.
     let window = opts.replay.as_ref().map_or(LOCKSTEP_WINDOW, |r| r.window);
-    let limits = services::limits(sc, f, &topo, window);
-    let cfg = nsp.ns.config(&limits).map_err(CliError::failed)?;
-    nsp.ns.write_config(&cfg).map_err(CliError::failed)?;
+    let (limits, _) = configure(&nsp, sc, f, &topo, window)?;
     let spec = RunSpec {
         scenario: sc.clone(),
         namespace: nsp.ns.clone(),
@@ -419,8 +417,9 @@ struct Waiter<'a> {
 impl Waiter<'_> {
     /// Waits for the next event; `true` when the broker was asked to terminate.
     fn wait(&mut self) -> Result<bool, CliError> {
-        let woke =
-            ipc::wait_once(self.node, self.ws, false, None, &self.never, &mut self.prof).map_err(CliError::failed)?;
+        let woke = ipc::wait_watching(self.node, self.ws, false, None, &self.never, &mut self.prof, |_| false)
+            .map_err(CliError::failed)?
+            .0;
         if woke == Woke::Terminate {
             return Ok(true);
         }
@@ -1087,4 +1086,20 @@ fn raw_hop(profiles: &[Profile]) -> Option<LatencyUs> {
         let _ = h.record(v.max(1));
     }
     Some(crate::latency::us_stats(&h))
+}
+
+/// The service limits of a run of `sc` with a lockstep window of `window` ticks
+/// ([`services::limits`]), written into the namespace's iceoryx2 config file that every node
+/// reads. Returns the limits and the config.
+pub(crate) fn configure(
+    nsp: &Namespace,
+    sc: &Scenario,
+    f: &Formation,
+    topo: &Topology,
+    window: u64,
+) -> Result<(mlcd_common::naming::ServiceLimits, iceoryx2::config::Config), CliError> {
+    let limits = services::limits(sc, f, topo, window);
+    let cfg = nsp.ns.config(&limits).map_err(CliError::failed)?;
+    nsp.ns.write_config(&cfg).map_err(CliError::failed)?;
+    Ok((limits, cfg))
 }

@@ -179,49 +179,61 @@ fn array(s: &mut String, xs: impl IntoIterator<Item = f64>) {
     s.push(']');
 }
 
+/// Opens an object with its time: `{"t":t`.
+fn open(s: &mut String, t: f64) {
+    s.push_str("{\"t\":");
+    num(s, t);
+}
+
+/// `,"name":` (the names are plain identifiers: nothing to escape).
+fn key(s: &mut String, name: &str) {
+    s.push_str(",\"");
+    s.push_str(name);
+    s.push_str("\":");
+}
+
+/// `,"name":x`.
+fn field(s: &mut String, name: &str, x: f64) {
+    key(s, name);
+    num(s, x);
+}
+
+/// `,"name":[x,…]`.
+fn field_array(s: &mut String, name: &str, xs: impl IntoIterator<Item = f64>) {
+    key(s, name);
+    array(s, xs);
+}
+
 /// `/tracking`.
 pub fn tracking(s: &mut String, fr: &Frame) {
-    s.push_str("{\"t\":");
-    num(s, fr.t);
-    s.push_str(",\"err_max\":");
-    num(s, fr.err_max);
-    s.push_str(",\"err_mean\":");
-    num(s, fr.err_mean);
-    s.push_str(",\"min_distance\":");
-    num(s, fr.min_distance);
+    open(s, fr.t);
+    field(s, "err_max", fr.err_max);
+    field(s, "err_mean", fr.err_mean);
+    field(s, "min_distance", fr.min_distance);
     s.push('}');
 }
 
 /// `/alpha`.
 pub fn alpha(s: &mut String, fr: &Frame) {
-    s.push_str("{\"t\":");
-    num(s, fr.t);
-    s.push_str(",\"raw\":");
-    array(s, fr.alpha_raw.iter().copied());
-    s.push_str(",\"smoothed\":");
-    array(s, fr.alpha.iter().copied());
+    open(s, fr.t);
+    field_array(s, "raw", fr.alpha_raw.iter().copied());
+    field_array(s, "smoothed", fr.alpha.iter().copied());
     s.push('}');
 }
 
 /// `/triangles`: σ_min(Q_j) (eq. 29) of the smoothed α, λ_j and the margin.
 pub fn triangles(s: &mut String, t: f64, sigma: &[f64], lambda: &[f64]) {
-    s.push_str("{\"t\":");
-    num(s, t);
-    s.push_str(",\"sigma_min\":");
-    array(s, sigma.iter().copied());
-    s.push_str(",\"lambda\":");
-    array(s, lambda.iter().copied());
-    s.push_str(",\"margin\":");
-    array(s, sigma.iter().zip(lambda).map(|(a, b)| a - b));
+    open(s, t);
+    field_array(s, "sigma_min", sigma.iter().copied());
+    field_array(s, "lambda", lambda.iter().copied());
+    field_array(s, "margin", sigma.iter().zip(lambda).map(|(a, b)| a - b));
     s.push('}');
 }
 
 /// `/planner`.
 pub fn planner(s: &mut String, fr: &Frame) {
-    s.push_str("{\"t\":");
-    num(s, fr.t);
-    s.push_str(",\"solve_us\":");
-    num(s, fr.solve_us);
+    open(s, fr.t);
+    field(s, "solve_us", fr.solve_us);
     s.push_str(",\"status\":");
     string(s, fr.planner_status);
     s.push('}');
@@ -229,14 +241,10 @@ pub fn planner(s: &mut String, fr: &Frame) {
 
 /// `/latency`.
 pub fn latency(s: &mut String, t: f64, l: &TickLatency) {
-    s.push_str("{\"t\":");
-    num(s, t);
-    s.push_str(",\"layer_us\":");
-    array(s, l.layer_us.iter().copied());
-    s.push_str(",\"hop_us\":");
-    array(s, l.hop_us.iter().copied());
-    s.push_str(",\"end_to_end_us\":");
-    num(s, l.end_to_end_us);
+    open(s, t);
+    field_array(s, "layer_us", l.layer_us.iter().copied());
+    field_array(s, "hop_us", l.hop_us.iter().copied());
+    field(s, "end_to_end_us", l.end_to_end_us);
     s.push('}');
 }
 
@@ -252,10 +260,8 @@ pub fn pose(s: &mut String, log_ns: u64, p: [f64; 3]) {
 
 /// `/agent/ID/state`.
 pub fn agent_state(s: &mut String, t: f64, v: &VehicleSample, state: VehicleState) {
-    s.push_str("{\"t\":");
-    num(s, t);
-    s.push_str(",\"error\":");
-    num(s, v.err);
+    open(s, t);
+    field(s, "error", v.err);
     s.push_str(",\"thrust\":");
     fixed(s, v.thrust, 6);
     s.push_str(",\"rotors\":[");
@@ -281,12 +287,18 @@ pub fn log(s: &mut String, l: &LogLine) {
 
 /// `{"x":…,"y":…,"z":…}` at 0.1 mm.
 pub fn vec3(s: &mut String, p: [f64; 3]) {
-    s.push_str("{\"x\":");
-    fixed(s, p[0], 4);
-    s.push_str(",\"y\":");
-    fixed(s, p[1], 4);
-    s.push_str(",\"z\":");
-    fixed(s, p[2], 4);
+    fixed_object(s, &["x", "y", "z"], &p, 4);
+}
+
+/// `{"k0":v0,"k1":v1,…}`, each value with `digits` decimals ([`fixed`]); the keys are plain
+/// identifiers (nothing to escape).
+pub fn fixed_object(s: &mut String, keys: &[&str], values: &[f64], digits: usize) {
+    for (i, (k, &v)) in keys.iter().zip(values).enumerate() {
+        s.push_str(if i == 0 { "{\"" } else { ",\"" });
+        s.push_str(k);
+        s.push_str("\":");
+        fixed(s, v, digits);
+    }
     s.push('}');
 }
 

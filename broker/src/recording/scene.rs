@@ -10,7 +10,7 @@
 //! - `trajectory`: s(t) over the whole run (sampled once, ≤ 240 points), and a marker at s(t_k);
 //! - `containment`: the ball ‖p − s(t)‖ ≤ a_max every vehicle must stay in.
 
-use super::frame::{fixed, string, time, vec3, Frame, VehicleState};
+use super::frame::{fixed, fixed_object, string, time, vec3, Frame, VehicleState};
 use mlcd_common::formation::Formation;
 use mlcd_common::scenario::Scenario;
 use std::fmt::Write;
@@ -45,15 +45,7 @@ pub struct SceneBuilder {
 const IDENTITY: &str = "{\"position\":{\"x\":0,\"y\":0,\"z\":0},\"orientation\":{\"x\":0,\"y\":0,\"z\":0,\"w\":1}}";
 
 fn colour(s: &mut String, c: [f64; 3], a: f64) {
-    s.push_str("{\"r\":");
-    fixed(s, c[0], 3);
-    s.push_str(",\"g\":");
-    fixed(s, c[1], 3);
-    s.push_str(",\"b\":");
-    fixed(s, c[2], 3);
-    s.push_str(",\"a\":");
-    fixed(s, a, 3);
-    s.push('}');
+    fixed_object(s, &["r", "g", "b", "a"], &[c[0], c[1], c[2], a], 3);
 }
 
 fn pose_at(s: &mut String, p: [f64; 3]) {
