@@ -14,7 +14,6 @@
 use mlcd_tests::swarm::{self, entries, shm_files};
 use mlcd_tests::{agent_rows as rows, code, json, run, stderr, tempdir, without_timing};
 use serde_json::Value;
-use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 use std::process::Command;
 use std::time::Duration;
