@@ -7,7 +7,7 @@
 //! agent's newest jet is extrapolated to t_k (its vehicle keeps flying its last command).
 //! The rules are [`PhysicsStep`]'s; this module is its iceoryx2 shell.
 
-use crate::agent::{subscribe, Sub};
+use crate::agent::Sub;
 use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Svc, Woke};
 use crate::spec::{NodeKind, RunSpec};
 use crate::step::choice::Event;
@@ -36,7 +36,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
 
     let mut inputs: Vec<Sub<JetMsg>> = Vec::with_capacity(n);
     for &id in &f.ids {
-        inputs.push(subscribe(&node, &topics::desired(id), spec.limits.buffer)?);
+        inputs.push(ipc::subscriber(&node, &topics::desired(id), spec.limits.buffer)?);
     }
     if stop.rejoin() {
         return Err(setup("physics cannot rejoin a run: its death ends the world".into()));
