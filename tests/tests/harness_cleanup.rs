@@ -94,6 +94,13 @@ fn sigkilled_broker_leaves_nothing_within_2_s(mode: &str, clock: &str) {
     assert_eq!(s["runtime"]["complete"], false);
     assert_eq!(s["runtime"]["broker_died"], true);
     assert!(s["runtime"]["failure"].as_str().unwrap().contains("died before the run ended"), "{s:#}");
+    // The sentinel's summary is a typed file too: it validates against its schema (issue 12).
+    let o = mlcd_tests::run(&["schema", "summary-incomplete"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let schema: serde_json::Value = serde_json::from_str(&mlcd_tests::stdout(&o)).expect("a JSON Schema");
+    let v = jsonschema::validator_for(&schema).expect("a valid JSON Schema");
+    let errors: Vec<String> = v.iter_errors(&s).map(|e| e.to_string()).collect();
+    assert!(errors.is_empty(), "the sentinel's summary.json does not validate: {errors:?}");
     let log = std::fs::read_to_string(out.path().join("logs/sentinel.log")).unwrap();
     assert!(log.contains(&format!("cleaned run {id}")), "{log}");
 }

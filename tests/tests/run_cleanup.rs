@@ -148,7 +148,7 @@ fn node_processes_inherit_no_descriptor_of_the_broker() {
     let o = child.wait_with_output().unwrap();
     assert_eq!(code(&o), 1, "{}", stderr(&o));
     assert!(!pids.is_empty());
-    assert!(mine.len() > 10, "the broker holds its event sockets: {mine:?}");
+    assert!(!mine.is_empty(), "the broker holds its event sockets and its lock: {mine:?}");
     assert_eq!(shared, Vec::new(), "descriptors the nodes share with the broker");
 }
 

@@ -22,6 +22,7 @@
 //! it) and blocks SIGINT/SIGHUP; it has no iceoryx2 node of its own.
 
 use super::namespace::{self, Namespace};
+use crate::output::summary::{IncompleteRuntime, IncompleteSummary};
 use mlcd_common::naming::RunNamespace;
 use nix::fcntl::{fcntl, FcntlArg, FdFlag};
 use nix::sys::signal::{kill, sigprocmask, SigSet, SigmaskHow, Signal};
@@ -312,20 +313,22 @@ pub fn run(run_id: &str, out: &Path, mode: &str) -> i32 {
         return 1;
     }
     let removed = remove_partial(out);
-    let summary = serde_json::json!({
-        "mode": mode,
-        "complete": false,
-        "runtime": {
-            "run_id": run_id,
-            "complete": false,
-            "interrupted": false,
-            "failure": format!("the broker (pid {ppid}) died before the run ended; \
-                                the sentinel removed its namespace and {} partial files", removed.len()),
-            "broker_died": true,
-            "nodes_killed_by_sentinel": nodes.len(),
-            "iceoryx2_nodes_left_alive": alive,
+    let summary = IncompleteSummary {
+        mode: mode.to_string(),
+        complete: false,
+        runtime: IncompleteRuntime {
+            run_id: run_id.to_string(),
+            complete: false,
+            interrupted: false,
+            failure: format!(
+                "the broker (pid {ppid}) died before the run ended; the sentinel removed its namespace and {} partial files",
+                removed.len()
+            ),
+            broker_died: true,
+            nodes_killed_by_sentinel: nodes.len(),
+            iceoryx2_nodes_left_alive: alive,
         },
-    });
+    };
     if let Err(e) = crate::output::write_json(out, SUMMARY, &summary) {
         eprintln!("mlcd sentinel: unable to write {}: {e}", out.join(SUMMARY).display());
     }

@@ -8,6 +8,9 @@ use schemars::{schema_for, Schema};
 pub enum OutputFile {
     /// `summary.json` of `mlcd sim` / `mlcd run` ([`super::summary::Summary`]).
     Summary,
+    /// `summary.json` of a run whose broker died, written by its sentinel
+    /// ([`super::summary::IncompleteSummary`]).
+    SummaryIncomplete,
     /// `plan.json` of `mlcd plan` / `sim` / `run` ([`super::plan::PlanSummary`]).
     Plan,
     /// `services.json` of `mlcd run` ([`super::summary::ServicesFile`]).
@@ -29,6 +32,7 @@ impl OutputFile {
     pub fn file_name(self) -> &'static str {
         match self {
             OutputFile::Summary => "summary.json",
+            OutputFile::SummaryIncomplete => "summary.json",
             OutputFile::Plan => "plan.json",
             OutputFile::Services => "services.json",
             OutputFile::BenchLatency => "bench-latency.json",
@@ -44,6 +48,7 @@ impl OutputFile {
         use super::{bench, plan, summary};
         match self {
             OutputFile::Summary => schema_for!(summary::Summary),
+            OutputFile::SummaryIncomplete => schema_for!(summary::IncompleteSummary),
             OutputFile::Plan => schema_for!(plan::PlanSummary),
             OutputFile::Services => schema_for!(summary::ServicesFile),
             OutputFile::BenchLatency => schema_for!(bench::BenchLatencyReport),

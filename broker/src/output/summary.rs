@@ -66,6 +66,39 @@ pub struct Summary {
     pub formation: FormationSummary,
 }
 
+/// `summary.json` of a run whose broker died (SIGKILL) before it ended, written by the
+/// sentinel (`launch::sentinel`): the run is incomplete, and why.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct IncompleteSummary {
+    /// The swarm's mode: `process` / `thread`.
+    pub mode: String,
+    /// Always `false`: the run did not end.
+    pub complete: bool,
+    /// What the sentinel found and did.
+    pub runtime: IncompleteRuntime,
+}
+
+/// `runtime` of an [`IncompleteSummary`].
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct IncompleteRuntime {
+    /// The run's id (its namespace).
+    pub run_id: String,
+    /// Always `false`.
+    pub complete: bool,
+    /// Always `false`: nobody interrupted it, its broker died.
+    pub interrupted: bool,
+    /// Why the run is incomplete.
+    pub failure: String,
+    /// Always `true`.
+    pub broker_died: bool,
+    /// Node processes the sentinel killed.
+    pub nodes_killed_by_sentinel: usize,
+    /// iceoryx2 nodes of the run still alive when the sentinel gave up waiting.
+    pub iceoryx2_nodes_left_alive: usize,
+}
+
 /// The facts only a swarm run (`mlcd run`) has.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct SwarmFacts {
