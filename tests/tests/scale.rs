@@ -183,8 +183,7 @@ fn bench_scale_writes_its_table_json_and_figure_and_rejects_bad_sizes() {
         assert_eq!(row["csv_identical"], true, "{row:#}");
         assert!(row["sim"]["wall_s"].as_f64().unwrap() > 0.0, "{row:#}");
         assert!(row["lockstep"]["wall_s"].as_f64().unwrap() > 0.0, "{row:#}");
-        // Sampled every 200 ms: in a run this short a node may be seen only at its start,
-        // before it opened its ports (it inherits no descriptor of the broker, issue 13).
+        // A node inherits no descriptor of the broker (issue 13): what it holds is its own.
         assert!(row["fds_per_node"].as_u64().unwrap() >= 3, "{row:#}");
         assert!(row["rss_mib_per_node"].as_f64().unwrap() > 1.0, "{row:#}");
         assert!(row["e2e_p99_ms"].as_f64().unwrap() > 0.0, "{row:#}");

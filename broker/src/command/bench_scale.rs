@@ -115,6 +115,7 @@ fn spawn(args: &[String], watch: bool) -> Result<Child, CliError> {
         }
         s
     });
+    let mut seen = 0usize;
     let status = loop {
         if let Some(st) = child.try_wait().map_err(|e| CliError::failed(anyhow::anyhow!("waiting for mlcd: {e}")))? {
             break st;
@@ -128,6 +129,7 @@ fn spawn(args: &[String], watch: bool) -> Result<Child, CliError> {
             if kids.len() > most {
                 (most, most_at) = (kids.len(), now);
             }
+            seen = kids.len();
             for pid in kids {
                 if let Some((fds, rss, agent)) = sample(pid) {
                     let e = procs.entry(pid).or_insert((0, 0, agent));
@@ -137,7 +139,9 @@ fn spawn(args: &[String], watch: bool) -> Result<Child, CliError> {
                 }
             }
         }
-        std::thread::sleep(Duration::from_millis(200));
+        // A short run of a small team is over in a few hundred ms: sample it often; a /proc
+        // pass over a thousand nodes takes long enough on its own.
+        std::thread::sleep(Duration::from_millis(if seen < 300 { 20 } else { 200 }));
     };
     let stderr = reader.join().unwrap_or_default();
     let spawn_s = first.map(|f| (f, most_at));
