@@ -264,7 +264,21 @@ fn rt_priority_without_the_right_to_sched_fifo_is_refused_naming_the_flag() {
         .ok()
         .and_then(|s| s.lines().find(|l| l.starts_with("Uid:")).map(|l| l.split_whitespace().nth(1) == Some("0")))
         .unwrap_or(false);
-    let mut cmd = swarm::command(ipc.path(), &["run", "--out", out.path().to_str().unwrap(), "--no-figures"]);
+    // `nobody` must be able to reach the binary: the checkout may sit in a directory only
+    // root can enter (a CI clone under a 0700 temporary directory), so run a copy of it.
+    let bin = tempdir();
+    let exe = if root {
+        std::fs::set_permissions(bin.path(), std::fs::Permissions::from_mode(0o755)).expect("chmod");
+        let exe = bin.path().join("mlcd");
+        std::fs::copy(mlcd_tests::mlcd(), &exe).expect("copy the mlcd binary");
+        std::fs::set_permissions(&exe, std::fs::Permissions::from_mode(0o755)).expect("chmod");
+        exe
+    } else {
+        mlcd_tests::mlcd()
+    };
+    let mut cmd = std::process::Command::new(exe);
+    cmd.env("MLCD_IPC_DIR", ipc.path());
+    cmd.args(["run", "--out", out.path().to_str().unwrap(), "--no-figures"]);
     cmd.args(["--duration", "0.5", "--mode", "thread", "--rt-priority", "10"]);
     let allowed = if root {
         const NOBODY: u32 = 65534;
@@ -325,8 +339,10 @@ fn bench_latency_measures_the_raw_hop_and_every_swarm_configuration() {
     assert_eq!(labels, ["process-event", "process-poll", "thread-event", "thread-poll"].into());
     for s in r["swarm"].as_array().unwrap() {
         let lat = &s["latency_us"];
-        assert!(lat["end_to_end"]["count"].as_u64().unwrap() > 100, "{}: {lat}", s["label"]);
-        assert!(lat["raw_hop"]["count"].as_u64().unwrap() > 100, "{}: the in-run probe ran", s["label"]);
+        // Realtime for 2 s: how many ticks arrive depends on the machine (15 polling threads on
+        // 2 cores drop some); what must hold is that every configuration measured them.
+        assert!(lat["end_to_end"]["count"].as_u64().unwrap() >= 20, "{}: {lat}", s["label"]);
+        assert!(lat["raw_hop"]["count"].as_u64().unwrap() >= 20, "{}: the in-run probe ran", s["label"]);
         for l in 1..=layers {
             let ratio = s["hop_p50_over_raw_p50"][l.to_string()].as_f64();
             assert!(ratio.is_some_and(|x| x > 0.0), "{} layer {l}: {ratio:?}", s["label"]);
