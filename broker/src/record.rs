@@ -62,6 +62,9 @@ pub struct VehicleRecorder {
     rotor: Extent,
     faults: u64,
     ticks: u64,
+    /// Scratch for the collision check: the tick's positions and the grid.
+    positions: Vec<[f64; 3]>,
+    pairs: mlcd_common::spatial::PairFinder,
 }
 
 impl VehicleRecorder {
@@ -92,6 +95,8 @@ impl VehicleRecorder {
             rotor: Extent::new(),
             faults: 0,
             ticks: 0,
+            positions: Vec::new(),
+            pairs: mlcd_common::spatial::PairFinder::new(),
         })
     }
 
@@ -118,13 +123,12 @@ impl VehicleRecorder {
             self.min_distance_t = r.t;
         }
         if r.min_distance < self.collision_distance {
-            let v = &r.vehicles;
-            for a in 0..v.len() {
-                for b in a + 1..v.len() {
-                    if dist(v[a].pos, v[b].pos) < self.collision_distance {
-                        self.collisions.insert((self.ids[a], self.ids[b]));
-                    }
-                }
+            // Every pair closer than the collision distance, on a grid (no O(N²) pass): the
+            // same pairs as the all-pairs loop, since `pairs_within` tests `|a − b| < d`.
+            self.positions.clear();
+            self.positions.extend(r.vehicles.iter().map(|v| v.pos));
+            for (a, b) in self.pairs.within(&self.positions, self.collision_distance) {
+                self.collisions.insert((self.ids[a], self.ids[b]));
             }
         }
         let log = r.k.is_multiple_of(self.log_every);

@@ -16,7 +16,11 @@
 //! threads (crossbeam), each over a contiguous chunk of vehicles, and the controller faults of
 //! the chunks are appended in chunk order: the result is identical to the one-thread pass,
 //! bit for bit (tested). Teams below [`World::MIN_VEHICLES_PER_THREAD`] per thread stay on the
-//! calling thread. The closest pair is found on a grid ([`crate::spatial`]), O(N) per tick.
+//! calling thread. The closest pair of the tick's recorded positions is found on a grid
+//! ([`crate::spatial::PairFinder`], kept across ticks: O(N log N), no allocation per tick);
+//! with worker threads it runs on a scoped thread of its own while the vehicles are stepped
+//! (it only reads the positions copied at t_k), so the one serial pass of a tick besides the
+//! sampling overlaps the integration. The calling thread steps the first chunk itself.
 //!
 //! Parking (issue 9 §2): the vehicle of a dead agent that landed under failsafe `land` is
 //! parked by [`World::park`]: from then on it is no longer integrated, its rotor speeds and
@@ -75,6 +79,7 @@ pub struct World {
     record: TickRecord,
     positions: Vec<[f64; 3]>,
     faults_pending: Vec<u32>,
+    pairs: crate::spatial::PairFinder,
     threads: usize,
     /// The first controller faults of the run (at most [`World::MAX_FAULT_EVENTS`]).
     pub fault_events: Vec<FaultEvent>,
@@ -116,6 +121,7 @@ impl World {
             record,
             positions: vec![[0.0; 3]; f.len()],
             faults_pending: vec![0; f.len()],
+            pairs: crate::spatial::PairFinder::new(),
             threads: std::thread::available_parallelism()
                 .map_or(1, |n| n.get())
                 .min(f.len() / Self::MIN_VEHICLES_PER_THREAD)
@@ -191,20 +197,25 @@ impl World {
         };
         let n = self.vehicles.len();
         let faults: Vec<(usize, ControllerFault)> = if self.threads <= 1 || n < 2 {
+            self.closest_pair();
             step_chunk(0, &mut self.vehicles, desired)
         } else {
             let chunk = n.div_ceil(self.threads);
-            let parts = crossbeam::thread::scope(|scope| {
-                let handles: Vec<_> = self
-                    .vehicles
-                    .chunks_mut(chunk)
-                    .zip(desired.chunks(chunk))
-                    .enumerate()
-                    .map(|(c, (vs, js))| scope.spawn(move |_| step_chunk(c * chunk, vs, js)))
-                    .collect();
-                handles.into_iter().map(|h| h.join()).collect::<Vec<_>>()
+            let (positions, pairs) = (&self.positions, &mut self.pairs);
+            let (closest, parts) = crossbeam::thread::scope(|scope| {
+                let closest = scope.spawn(move |_| pairs.closest(positions));
+                let mut chunks = self.vehicles.chunks_mut(chunk).zip(desired.chunks(chunk)).enumerate();
+                let first = chunks.next();
+                let handles: Vec<_> =
+                    chunks.map(|(c, (vs, js))| scope.spawn(move |_| step_chunk(c * chunk, vs, js))).collect();
+                let mut parts = vec![Ok(first.map(|(_, (vs, js))| step_chunk(0, vs, js)).unwrap_or_default())];
+                parts.extend(handles.into_iter().map(|h| h.join()));
+                (closest.join(), parts)
             })
             .map_err(|_| WorldError::Worker)?;
+            let (dmin, a, b) = closest.map_err(|_| WorldError::Worker)?;
+            self.record.min_distance = dmin;
+            self.record.min_pair = (a as u32, b as u32);
             let mut all = Vec::new();
             for part in parts {
                 all.extend(part.map_err(|_| WorldError::Worker)?);
@@ -246,9 +257,13 @@ impl World {
         for (p, v) in self.positions.iter_mut().zip(&r.vehicles) {
             *p = v.pos;
         }
-        let (dmin, a, b) = crate::spatial::closest_pair(&self.positions);
-        r.min_distance = dmin;
-        r.min_pair = (a as u32, b as u32);
+    }
+
+    /// The closest pair of the positions recorded at t_k, into the record.
+    fn closest_pair(&mut self) {
+        let (dmin, a, b) = self.pairs.closest(&self.positions);
+        self.record.min_distance = dmin;
+        self.record.min_pair = (a as u32, b as u32);
     }
 }
 
