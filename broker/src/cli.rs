@@ -408,6 +408,10 @@ pub struct SimArgs {
     /// What the run records and plots.
     #[command(flatten)]
     pub record: RecordArgs,
+    /// Vehicle worker threads (issue 13; default: the machine's cores, one per 128 vehicles at
+    /// most). Any number gives the same bytes; 1 runs everything on the calling thread.
+    #[arg(long, value_name = "N")]
+    pub threads: Option<usize>,
 }
 
 /// `mlcd report`.

@@ -27,7 +27,8 @@ pub fn run(args: &crate::cli::SimArgs) -> CmdResult {
     let out = &args.run.out;
     super::create_out_dir(out)?;
     let recording = args.record.recording(true, log_hz)?;
-    let summary = simulate_recorded(&sc, &f, out, log_hz, &recording, true)?;
+    let threads = check_threads(args.threads)?;
+    let summary = simulate_recorded(&sc, &f, out, log_hz, &recording, threads, true)?;
     if !args.record.no_figures {
         let r = crate::figures::render_dir(out, agent).map_err(CliError::failed)?;
         for s in r.skipped.iter().filter(|s| s.figure != "latency") {
@@ -36,6 +37,14 @@ pub fn run(args: &crate::cli::SimArgs) -> CmdResult {
     }
     print_summary(&summary, out);
     Ok(verdict(&summary))
+}
+
+/// `--threads N`: at least 1 (None: the default).
+pub fn check_threads(threads: Option<usize>) -> Result<Option<usize>, CliError> {
+    match threads {
+        Some(0) => Err(CliError::bad(anyhow::anyhow!("--threads must be at least 1 (1: no worker threads)"))),
+        t => Ok(t),
+    }
 }
 
 /// Exit code of a finished run: 1 if vehicles collided, left containment or faulted.
@@ -75,16 +84,19 @@ pub fn print_summary(s: &Summary, out: &Path) {
 /// Runs the whole scenario in this process and writes the run directory `out` (without
 /// `run.mcap`). Returns the summary that was written to `summary.json`.
 pub fn simulate(sc: &Scenario, f: &Formation, out: &Path, log_hz: f64, progress: bool) -> Result<Summary, CliError> {
-    simulate_recorded(sc, f, out, log_hz, &crate::recording::RecordingOptions::off(), progress)
+    simulate_recorded(sc, f, out, log_hz, &crate::recording::RecordingOptions::off(), None, progress)
 }
 
-/// [`simulate`], also recording `run.mcap` / the live view as `recording` says.
+/// [`simulate`], also recording `run.mcap` / the live view as `recording` says, with
+/// `threads` vehicle worker threads at most (None: [`World`]'s default; the bytes written do
+/// not depend on it).
 pub fn simulate_recorded(
     sc: &Scenario,
     f: &Formation,
     out: &Path,
     log_hz: f64,
     recording: &crate::recording::RecordingOptions,
+    threads: Option<usize>,
     progress: bool,
 ) -> Result<Summary, CliError> {
     load::check_bounds(sc, f)?;
@@ -104,7 +116,13 @@ pub fn simulate_recorded(
         f.desired_jets(&tick.alpha, &tick.s, &mut desired);
         let w = match world.as_mut() {
             Some(w) => w,
-            None => world.insert(World::new(sc, f, &desired).map_err(CliError::failed)?),
+            None => {
+                let w = World::new(sc, f, &desired).map_err(CliError::failed)?;
+                world.insert(match threads {
+                    Some(t) => w.with_threads(t),
+                    None => w,
+                })
+            }
         };
         let record = w.advance(k, &desired).map_err(CliError::failed)?;
         rec.record(tick, record).map_err(CliError::failed)?;
