@@ -14,6 +14,7 @@
 //! | gen250, process mode        | broker 1809, physics 1812 | 571–616      | 21.6 MB            |
 //! | helix67, thread mode        | the one process: 4768 |                  | 4.6 MB             |
 //! | gen250, thread mode         | the one process: 16 912 |                |                    |
+//! | gen100 / gen250 / gen280, thread mode (issue 13, re-measured) | 6 506 / 17 115 / 19 145 | | |
 //!
 //! Each service a node uses keeps its static-config file open, and physics and the broker use
 //! one per agent (jets, telemetry, control), so per N agents:
@@ -24,6 +25,18 @@
 //! tasks (RLIMIT_NPROC counts threads): N + 16, plus what the user already runs
 //! /dev/shm:      bytes ≈ N (64 KiB + 112 B · N)          (allocated pages, not apparent size)
 //! ```
+//!
+//! Thread mode, per agent at 250 agents (`ls -l /proc/PID/fd` at the run's peak, grouped by
+//! what iceoryx2 opened; every agent thread has its own iceoryx2 node, and each node keeps
+//! what it opened): 12.5 service static configs + 12.5 dynamic configs (every service opened:
+//! its own and its leaders' `desired` 4.9, `wake` events of itself and of those it wakes 3.8,
+//! control event + pub-sub, applied 3), 10.5 port tags (one per port), 10.0 connection
+//! segments and 7.0 data segments (a publisher and its subscribers in the same process each
+//! map them), 4.9 event sockets + 4.9 event-management segments, 5 for the node itself (monitor,
+//! its context and lock, details, the WaitSet's epoll), 1 log file: ≈ 68. The growth per agent
+//! rises slowly with the depth (≈ 65 at 100 agents, 4 layers; ≈ 68 at 250–280, 5 layers), so
+//! 400 + 70 N stays an upper bound (4–14 % above what was measured); 280 agents is the largest
+//! thread-mode team under this machine's 20 000 open files (measured: 19 145 at the peak).
 //!
 //! The coefficients carry a margin of ≈ 5–10 % over the fit; the limits compared are the soft
 //! `RLIMIT_NOFILE` and `RLIMIT_NPROC` (not for root, whom the kernel exempts from it) and the
