@@ -361,3 +361,52 @@ impl RunRecorder {
         Ok(summary)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use mlcd_common::telemetry::VehicleSample;
+
+    /// The collision pairs found on the grid are the all-pairs loop's: a team squeezed into a
+    /// small box, so that many pairs (and chains of them) are closer than 2ε.
+    #[test]
+    fn collision_pairs_on_the_grid_are_the_all_pairs_ones() {
+        let (sc, f) = mlcd_common::load::load(None).expect("embedded scenario");
+        let dir = tempfile::tempdir().expect("tempdir");
+        let mut rec = VehicleRecorder::create(dir.path(), &sc, &f, sc.runtime.log_hz).expect("recorder");
+        let d = 2.0 * sc.safety.epsilon;
+        let mut brute = BTreeSet::new();
+        for k in 0..5u64 {
+            let pos: Vec<[f64; 3]> = (0..f.len())
+                .map(|i| {
+                    let x = ((i * 37 + k as usize * 11) % 101) as f64 / 101.0;
+                    let y = ((i * 53 + k as usize * 7) % 89) as f64 / 89.0;
+                    [3.0 * x, 3.0 * y, 10.0 + 0.2 * ((i % 5) as f64)]
+                })
+                .collect();
+            for a in 0..pos.len() {
+                for b in a + 1..pos.len() {
+                    if dist(pos[a], pos[b]) < d {
+                        brute.insert((f.ids[a], f.ids[b]));
+                    }
+                }
+            }
+            let (dmin, a, b) = mlcd_common::spatial::closest_pair(&pos);
+            let vehicles = pos.iter().map(|&p| VehicleSample { des: p, pos: p, ..VehicleSample::default() }).collect();
+            let r = TickRecord {
+                k,
+                t: k as f64 / sc.planner.rate_hz,
+                vehicles,
+                err_max: 0.0,
+                err_mean: 0.0,
+                min_distance: dmin,
+                min_pair: (a as u32, b as u32),
+            };
+            rec.record(&r, &Jet3::at_rest([1.5, 1.5, 10.0])).expect("record");
+        }
+        assert!(brute.len() > 20, "the test squeezes many pairs together: {}", brute.len());
+        assert_eq!(rec.collisions, brute);
+        let v = rec.finish().expect("finish");
+        assert_eq!(v.collisions, brute.len());
+    }
+}
