@@ -52,7 +52,7 @@ pub enum Command {
     #[command(display_order = 7)]
     Generate(GenerateArgs),
     /// Print the JSON Schema of an output file: summary, plan, services, bench-latency,
-    /// bench-sim, bench-faults, bench-faults-sweep (issue 12).
+    /// bench-sim, bench-faults, bench-faults-sweep (issue 12), bench-zenoh (issue 15).
     #[command(display_order = 8)]
     Schema(crate::command::schema::SchemaArgs),
     /// Internal: run one node of a swarm (the broker re-executes itself with this).
@@ -165,6 +165,10 @@ pub enum BenchCommand {
     /// and lockstep wall time, start-up, descriptors and RSS per node, realtime latency;
     /// prints a table, writes bench-scale.json and a log–log figure.
     Scale(crate::command::bench_scale::BenchScaleArgs),
+    /// The raw zenoh round trip over a link (issue 15): `--role pong` echoes, `--role ping`
+    /// measures p50/p99/max; prints a table, `--json FILE` writes the ping's report.
+    #[cfg(feature = "hosts")]
+    Zenoh(crate::command::bench_zenoh::BenchZenohArgs),
 }
 
 /// `--rt-priority` and `--rt-order`, shared by `mlcd run` and `mlcd bench latency`.

@@ -1,5 +1,8 @@
 //! Shared helpers for the end-to-end tests: find (or build) the real `mlcd` binary and run it.
 
+pub mod netns;
+pub mod relay;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 

@@ -38,6 +38,8 @@ pub fn run(cmd: &BenchCommand) -> CmdResult {
         BenchCommand::Sim(a) => super::bench_sim::run(a),
         BenchCommand::Faults(a) => super::bench_faults::run(a),
         BenchCommand::Scale(a) => super::bench_scale::run(a),
+        #[cfg(feature = "hosts")]
+        BenchCommand::Zenoh(a) => super::bench_zenoh::run(a),
     }
 }
 

@@ -4,6 +4,8 @@ pub mod bench;
 pub mod bench_faults;
 pub mod bench_scale;
 pub mod bench_sim;
+#[cfg(feature = "hosts")]
+pub mod bench_zenoh;
 pub mod check;
 pub mod generate;
 pub mod node;

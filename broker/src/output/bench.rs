@@ -271,3 +271,42 @@ pub struct BenchScaleReport {
     /// One per size.
     pub rows: Vec<Row>,
 }
+
+/// The ping side's report of `mlcd bench zenoh --json FILE` (issue 15): the raw zenoh round
+/// trip over one link, one ping in flight at a time.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct BenchZenohReport {
+    /// Key expression prefix (`KEY/ping`, `KEY/pong`).
+    pub key: String,
+    /// Endpoint the ping connected to.
+    pub connect: Option<String>,
+    /// Endpoint the ping listened on.
+    pub listen: Option<String>,
+    /// Payload bytes per sample.
+    pub size_b: u64,
+    /// Pause between the start of two pings (ms).
+    pub interval_ms: f64,
+    /// A ping not answered within this time is lost (ms).
+    pub timeout_ms: u64,
+    /// Pings measured.
+    #[schemars(range(min = 1))]
+    pub sent: u64,
+    /// Pings answered in time.
+    pub answered: u64,
+    /// Pings not answered in time.
+    pub lost: u64,
+    /// Answers that came after their ping was given up on.
+    pub late: u64,
+    /// Pings answered after the last lost one (all of them when none was lost): more than 0
+    /// after a cut means the link recovered.
+    pub answered_after_last_loss: u64,
+    /// Longest time without an answer during the measurement (s).
+    pub longest_gap_s: f64,
+    /// Time until the pong first answered (s).
+    pub connect_s: f64,
+    /// Wall time of the measurement (s).
+    pub wall_s: f64,
+    /// Ping put → its answer received (µs), answered pings only.
+    pub round_trip_us: LatencyUs,
+}

@@ -25,6 +25,8 @@ pub enum OutputFile {
     BenchFaultsSweep,
     /// `bench-scale.json` ([`super::bench::BenchScaleReport`]).
     BenchScale,
+    /// `bench-zenoh.json`, the ping's `--json` of `mlcd bench zenoh` ([`super::bench::BenchZenohReport`]).
+    BenchZenoh,
 }
 
 impl OutputFile {
@@ -40,6 +42,7 @@ impl OutputFile {
             OutputFile::BenchFaults => "bench-faults.json",
             OutputFile::BenchFaultsSweep => "bench-faults-sweep.json",
             OutputFile::BenchScale => "bench-scale.json",
+            OutputFile::BenchZenoh => "bench-zenoh.json",
         }
     }
 
@@ -56,6 +59,7 @@ impl OutputFile {
             OutputFile::BenchFaults => schema_for!(bench::BenchFaultsReport),
             OutputFile::BenchFaultsSweep => schema_for!(bench::BenchFaultsSweepReport),
             OutputFile::BenchScale => schema_for!(bench::BenchScaleReport),
+            OutputFile::BenchZenoh => schema_for!(bench::BenchZenohReport),
         }
     }
 }

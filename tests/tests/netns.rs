@@ -1,0 +1,265 @@
+//! The separate-hosts harness (issue 15): test hosts in their own network and mount
+//! namespaces ([`mlcd_tests::netns::TestHost`]), the delaying TCP relay
+//! ([`mlcd_tests::relay::Relay`]) and the raw zenoh round trip (`mlcd bench zenoh`) between them.
+//!
+//! Needs root, iproute2 and util-linux (CI runs as root; `.ci/run` installs the tools): a test
+//! that cannot set its hosts up fails saying so, it does not skip. After every test no
+//! namespace, veth or process of it is left ([`finish`]).
+
+use mlcd_tests::netns::{link_exists, netns_exists, TestHost};
+use mlcd_tests::relay::{Delay, Relay, SplitMix64};
+use mlcd_tests::{code, run, stderr, stdout, tempdir};
+use serde_json::Value;
+use std::io::{Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::time::{Duration, Instant};
+
+const GUARD: Duration = Duration::from_secs(120);
+const PORT: u16 = 7447;
+
+/// Drops the hosts and checks that nothing of them is left: namespace, veth, process.
+fn finish(hosts: Vec<TestHost>) {
+    let gone: Vec<(String, String, Vec<i32>)> =
+        hosts.iter().map(|h| (h.netns().to_string(), h.veth().to_string(), h.pids())).collect();
+    drop(hosts);
+    for (ns, veth, pids) in gone {
+        assert!(!netns_exists(&ns), "the namespace {ns} is left");
+        assert!(!link_exists(&veth), "the veth {veth} is left");
+        for p in pids {
+            assert!(!std::path::Path::new(&format!("/proc/{p}")).exists(), "process {p} of {ns} is left");
+        }
+    }
+}
+
+/// Starts `mlcd bench zenoh --role pong --listen tcp/ADDR:7447` in `host`.
+fn pong(host: &TestHost, key: &str) -> mlcd_tests::netns::HostProcess {
+    host.spawn_mlcd(&["bench", "zenoh", "--role", "pong", "--listen", &host.endpoint(PORT), "--key", key])
+}
+
+/// Runs the ping in `host` towards `endpoint` and returns its JSON report, checked against
+/// `mlcd schema bench-zenoh`.
+fn ping(host: &TestHost, endpoint: &str, key: &str, extra: &[&str]) -> Value {
+    let dir = tempdir();
+    let json = dir.path().join("bench-zenoh.json");
+    let json_s = json.to_str().expect("utf-8 path");
+    let mut args = vec!["bench", "zenoh", "--role", "ping", "--connect", endpoint, "--key", key, "--json", json_s];
+    args.extend_from_slice(extra);
+    let p = host.spawn_mlcd(&args);
+    let o = p.wait_output(GUARD).unwrap_or_else(|| panic!("the ping in {} did not end within {GUARD:?}", host.name()));
+    assert_eq!(code(&o), 0, "ping from {} to {endpoint}: {}\n{}", host.name(), stdout(&o), stderr(&o));
+    eprintln!("{}", stdout(&o));
+    let text = std::fs::read_to_string(&json).unwrap_or_else(|e| panic!("{}: {e}", json.display()));
+    let v: Value = serde_json::from_str(&text).unwrap_or_else(|e| panic!("{}: {e}", json.display()));
+    let o = run(&["schema", "bench-zenoh"]);
+    assert_eq!(code(&o), 0, "mlcd schema bench-zenoh: {}", stderr(&o));
+    let schema: Value = serde_json::from_str(&stdout(&o)).expect("the schema is JSON");
+    let validator = jsonschema::validator_for(&schema).expect("a valid JSON Schema");
+    let errors: Vec<String> = validator.iter_errors(&v).map(|e| format!("{}: {e}", e.instance_path())).collect();
+    assert!(errors.is_empty(), "bench-zenoh.json does not validate: {errors:?}");
+    v
+}
+
+fn f(v: &Value, path: &str) -> f64 {
+    v.pointer(path).and_then(Value::as_f64).unwrap_or_else(|| panic!("{path} missing in {v}"))
+}
+
+#[test]
+fn relay_delays_every_chunk_and_keeps_the_order() {
+    // An echo server on loopback, the relay in front of it with 2 ms ± 0.5 ms.
+    let echo = TcpListener::bind("127.0.0.1:0").expect("bind the echo server");
+    let target = echo.local_addr().expect("echo address");
+    std::thread::spawn(move || {
+        if let Ok((mut s, _)) = echo.accept() {
+            let mut buf = [0u8; 4096];
+            while let Ok(n) = s.read(&mut buf) {
+                if n == 0 || s.write_all(&buf[..n]).is_err() {
+                    break;
+                }
+            }
+        }
+    });
+    let delay = Delay::new(Duration::from_millis(2), Duration::from_micros(500));
+    let relay =
+        Relay::start("127.0.0.1:0".parse::<SocketAddr>().expect("addr"), target, delay).expect("start the relay");
+    let mut c = TcpStream::connect(relay.addr()).expect("connect to the relay");
+    c.set_nodelay(true).expect("nodelay");
+    c.set_read_timeout(Some(Duration::from_secs(10))).expect("timeout");
+    let mut rtts = Vec::new();
+    // Messages one at a time, then a burst written back to back: both must come back intact
+    // and in order.
+    for i in 0u32..50 {
+        let t0 = Instant::now();
+        c.write_all(&i.to_le_bytes()).expect("write");
+        let mut b = [0u8; 4];
+        c.read_exact(&mut b).expect("read the echo");
+        assert_eq!(u32::from_le_bytes(b), i, "message {i} came back wrong");
+        rtts.push(t0.elapsed());
+    }
+    let burst: Vec<u8> = (0u32..2000).flat_map(u32::to_le_bytes).collect();
+    for chunk in burst.chunks(40) {
+        c.write_all(chunk).expect("write the burst");
+    }
+    let mut back = vec![0u8; burst.len()];
+    c.read_exact(&mut back).expect("read the burst");
+    assert!(back == burst, "the burst came back out of order or altered");
+    let st = relay.stats();
+    assert_eq!(st.connections, 1);
+    assert_eq!(st.out_of_order, 0);
+    assert_eq!(st.bytes[0], 50 * 4 + burst.len() as u64, "bytes client → target");
+    assert_eq!(st.bytes[1], st.bytes[0], "bytes target → client");
+    let min = st.min_applied.expect("chunks were relayed");
+    assert!(min >= Duration::from_micros(1500), "a chunk was delayed only {min:?} (2 ms − 0.5 ms at least)");
+    // Each round trip crosses the relay twice: ≥ 2 × 1.5 ms.
+    let rtt_min = rtts.iter().min().copied().unwrap_or_default();
+    assert!(rtt_min >= Duration::from_millis(3), "round trip {rtt_min:?} < 2 × 1.5 ms");
+    // The jitter is seeded: the same seed draws the same delays, another seed others, all
+    // within 2 ms ± 0.5 ms.
+    let draws = |seed: u64| {
+        let mut r = SplitMix64::new(seed);
+        (0..100).map(|_| Delay { seed, ..delay }.draw(&mut r)).collect::<Vec<_>>()
+    };
+    assert_eq!(draws(7), draws(7));
+    assert_ne!(draws(7), draws(8));
+    assert!(draws(7).iter().all(|d| *d >= Duration::from_micros(1500) && *d <= Duration::from_micros(2500)));
+}
+
+#[test]
+fn dev_shm_is_private_to_each_host() {
+    let (a, b) = (TestHost::new("a"), TestHost::new("b"));
+    let name = format!("mlcd-netns-probe-{}", std::process::id());
+    let o = a.run("sh", &["-c", &format!("echo a > /dev/shm/{name} && mkdir -p /tmp/mlcd-ipc/{name}")]);
+    assert!(o.status.success(), "writing in a's /dev/shm: {}", String::from_utf8_lossy(&o.stderr));
+    assert!(a.shm_files().contains(&name), "a does not see its own file: {:?}", a.shm_files());
+    assert!(!b.shm_files().contains(&name), "b sees a's /dev/shm file");
+    assert!(!std::path::Path::new("/dev/shm").join(&name).exists(), "the root namespace sees a's /dev/shm file");
+    assert!(a.path("/tmp/mlcd-ipc").join(&name).is_dir(), "a does not see its /tmp/mlcd-ipc");
+    assert!(!b.path("/tmp/mlcd-ipc").join(&name).exists(), "b sees a's /tmp/mlcd-ipc");
+    assert!(!std::path::Path::new("/tmp/mlcd-ipc").join(&name).exists(), "root sees a's /tmp/mlcd-ipc");
+    // The processes of a host run in its network namespace, with its address only.
+    let o = b.run("ip", &["-o", "-4", "addr", "show"]);
+    let addrs = String::from_utf8_lossy(&o.stdout).into_owned();
+    assert!(addrs.contains(&b.addr().to_string()) && !addrs.contains(&a.addr().to_string()), "b's addresses: {addrs}");
+    finish(vec![a, b]);
+}
+
+#[test]
+fn zenoh_round_trip_between_two_hosts_over_the_veth() {
+    let (a, b) = (TestHost::new("a"), TestHost::new("b"));
+    let _pong = pong(&a, "veth");
+    let v = ping(&b, &a.endpoint(PORT), "veth", &["--count", "300"]);
+    assert_eq!(v["sent"], 300);
+    assert_eq!(v["answered"], 300, "every ping answered over the veth: {v}");
+    assert_eq!(v["lost"], 0);
+    let p50 = f(&v, "/round_trip_us/p50");
+    assert!(
+        p50 > 0.0 && p50 <= f(&v, "/round_trip_us/p99") && f(&v, "/round_trip_us/p99") <= f(&v, "/round_trip_us/max")
+    );
+    eprintln!("veth round trip: p50 {p50} µs, p99 {} µs", f(&v, "/round_trip_us/p99"));
+    // The pong has no host in common with b but the link: through b's address only.
+    finish(vec![a, b]);
+}
+
+#[test]
+fn relay_delay_of_2ms_adds_about_4ms_to_the_round_trip() {
+    let (a, b) = (TestHost::new("a"), TestHost::new("b"));
+    let _pong = pong(&a, "delay");
+    let direct = ping(&b, &a.endpoint(PORT), "delay", &["--count", "300"]);
+    let target = SocketAddr::from((a.addr(), PORT));
+    let delay = Delay::new(Duration::from_millis(2), Duration::from_micros(500));
+    let relay = Relay::start(SocketAddr::from((b.gateway(), 0)), target, delay).expect("start the relay");
+    let delayed = ping(&b, &relay.endpoint(), "delay", &["--count", "300"]);
+    let (d0, d1) = (f(&direct, "/round_trip_us/p50"), f(&delayed, "/round_trip_us/p50"));
+    eprintln!("round trip p50: direct {d0} µs, through the relay (2 ms ± 0.5 ms) {d1} µs: +{} µs", d1 - d0);
+    // Applied: each way crosses the relay once, ≥ 1.5 ms each, about 2 ms.
+    assert!(d1 - d0 >= 3000.0, "the relay's delay is not applied: +{} µs", d1 - d0);
+    assert!(d1 - d0 <= 12_000.0, "far more than 2 × 2 ms added: +{} µs", d1 - d0);
+    assert!(f(&delayed, "/round_trip_us/p50") >= 3000.0);
+    // In order, nothing lost: every ping answered in time, no late answer.
+    assert_eq!(delayed["answered"], 300, "{delayed}");
+    assert_eq!(delayed["late"], 0, "{delayed}");
+    let st = relay.stats();
+    assert!(st.connections >= 1 && st.chunks[0] >= 300 && st.chunks[1] >= 300, "{st:?}");
+    assert_eq!(st.out_of_order, 0);
+    assert!(st.min_applied.is_some_and(|m| m >= Duration::from_micros(1500)), "{st:?}");
+    // Where the kernel has netem, the same delay on the veth itself (this kernel may not).
+    if b.try_netem(Duration::from_millis(2), Duration::from_micros(500)) {
+        let netem = ping(&b, &a.endpoint(PORT), "delay", &["--count", "300"]);
+        let d2 = f(&netem, "/round_trip_us/p50");
+        eprintln!("netem 2 ms ± 0.5 ms on b's link (one way): p50 {d2} µs");
+        assert!(d2 - d0 >= 1500.0, "netem's delay is not applied: +{} µs", d2 - d0);
+    } else {
+        eprintln!("this kernel has no netem qdisc: the relay was used");
+    }
+    drop(relay);
+    finish(vec![a, b]);
+}
+
+#[test]
+fn link_down_for_2s_then_up_the_ping_recovers() {
+    let (a, b) = (TestHost::new("a"), TestHost::new("b"));
+    let _pong = pong(&a, "cut");
+    let dir = tempdir();
+    let json = dir.path().join("bench-zenoh.json");
+    let json_s = json.to_str().expect("utf-8 path");
+    let args = [
+        "bench",
+        "zenoh",
+        "--role",
+        "ping",
+        "--connect",
+        &a.endpoint(PORT),
+        "--key",
+        "cut",
+        "--count",
+        "800",
+        "--interval-ms",
+        "10",
+        "--timeout-ms",
+        "300",
+        "--json",
+        json_s,
+    ];
+    let p = b.spawn_mlcd(&args);
+    // Wait until the ping measures (its first answers), then cut b's link for 2 s.
+    std::thread::sleep(Duration::from_millis(1500));
+    b.link_down();
+    std::thread::sleep(Duration::from_secs(2));
+    b.link_up();
+    let o = p.wait_output(GUARD).expect("the ping ends");
+    assert_eq!(code(&o), 0, "{}\n{}", stdout(&o), stderr(&o));
+    let v: Value = serde_json::from_str(&std::fs::read_to_string(&json).expect("bench-zenoh.json")).expect("json");
+    eprintln!("{}", stdout(&o));
+    assert!(v["lost"].as_u64().is_some_and(|l| l > 0), "the cut lost no ping: is the link really cut? {v}");
+    assert!(f(&v, "/longest_gap_s") >= 1.5, "no gap of about 2 s without answers: {v}");
+    assert!(
+        v["answered_after_last_loss"].as_u64().is_some_and(|n| n >= 50),
+        "the ping did not recover after the link came back: {v}"
+    );
+    finish(vec![a, b]);
+}
+
+#[test]
+fn a_panicking_test_leaves_no_namespace_veth_or_process() {
+    let mut names = None;
+    let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+        let h = TestHost::new("doomed");
+        // A process and its grandchild, as a daemon and its nodes would be.
+        let p = h.spawn("sh", &["-c", "sleep 300 & exec sleep 301"]);
+        std::thread::sleep(Duration::from_millis(200));
+        let pids = h.pids();
+        names = Some((h.netns().to_string(), h.veth().to_string(), pids.clone()));
+        std::mem::forget(p); // even a leaked handle must not leave the process behind
+        assert!(pids.len() >= 2, "the host runs its two processes: {pids:?}");
+        panic!("the test fails here");
+    }));
+    assert!(r.is_err());
+    let (ns, veth, pids) = names.expect("the host was set up");
+    assert!(!netns_exists(&ns), "the namespace {ns} is left");
+    assert!(!link_exists(&veth), "the veth {veth} is left");
+    std::thread::sleep(Duration::from_millis(100));
+    for p in pids {
+        let stat = std::fs::read_to_string(format!("/proc/{p}/stat")).unwrap_or_default();
+        // Gone, or a zombie of the leaked handle waiting to be reaped (no longer running).
+        assert!(stat.is_empty() || stat.contains(") Z "), "process {p} of {ns} is left: {stat}");
+    }
+}
