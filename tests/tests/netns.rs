@@ -19,16 +19,23 @@ const PORT: u16 = 7447;
 
 /// Drops the hosts and checks that nothing of them is left: namespace, veth, process.
 fn finish(hosts: Vec<TestHost>) {
-    let gone: Vec<(String, String, Vec<i32>)> =
+    let made: Vec<(String, String, Vec<i32>)> =
         hosts.iter().map(|h| (h.netns().to_string(), h.veth().to_string(), h.pids())).collect();
     drop(hosts);
-    for (ns, veth, pids) in gone {
+    for (ns, veth, pids) in made {
         assert!(!netns_exists(&ns), "the namespace {ns} is left");
         assert!(!link_exists(&veth), "the veth {veth} is left");
         for p in pids {
-            assert!(!std::path::Path::new(&format!("/proc/{p}")).exists(), "process {p} of {ns} is left");
+            assert!(gone(p), "process {p} of {ns} is left");
         }
     }
+}
+
+/// Whether process `p` no longer runs: gone, or a zombie that a handle the test still holds
+/// will reap (not an orphan: it runs nothing).
+fn gone(p: i32) -> bool {
+    let stat = std::fs::read_to_string(format!("/proc/{p}/stat")).unwrap_or_default();
+    stat.is_empty() || stat.rsplit(')').next().is_some_and(|rest| rest.trim_start().starts_with('Z'))
 }
 
 /// Starts `mlcd bench zenoh --role pong --listen tcp/ADDR:7447` in `host`.
@@ -258,8 +265,7 @@ fn a_panicking_test_leaves_no_namespace_veth_or_process() {
     assert!(!link_exists(&veth), "the veth {veth} is left");
     std::thread::sleep(Duration::from_millis(100));
     for p in pids {
-        let stat = std::fs::read_to_string(format!("/proc/{p}/stat")).unwrap_or_default();
-        // Gone, or a zombie of the leaked handle waiting to be reaped (no longer running).
-        assert!(stat.is_empty() || stat.contains(") Z "), "process {p} of {ns} is left: {stat}");
+        // Gone, or a zombie of the leaked handle (no longer running).
+        assert!(gone(p), "process {p} of {ns} is left");
     }
 }

@@ -11,8 +11,9 @@
 //! after the last loss (the link recovered).
 //!
 //! Payload: bytes 0‥8 the sequence number (little endian), byte 8 the kind (0 ping, 1 end),
-//! zero padding up to `--size`. The ping ends by sending an *end* sample, on which the pong
-//! exits 0.
+//! zero padding up to `--size`. The ping ends by sending an *end* sample; the pong prints how
+//! many it echoed for that ping and goes on serving the next ping (until it is killed), or with
+//! `--once` exits 0.
 //!
 //! The session is a zenoh peer that talks only to the given endpoints: multicast scouting and
 //! gossip are off, so nothing is discovered and no traffic goes anywhere else. Samples are
@@ -69,6 +70,9 @@ pub struct BenchZenohArgs {
     /// Key expression prefix (`KEY/ping`, `KEY/pong`): lets several pairs share a network.
     #[arg(long, value_name = "KEY", default_value = "mlcd/bench/zenoh")]
     pub key: String,
+    /// Pong: exit 0 when the first ping ends (default: serve pings until killed).
+    #[arg(long)]
+    pub once: bool,
     /// Also write the ping's report as JSON to FILE (`mlcd schema bench-zenoh`).
     #[arg(long, value_name = "FILE")]
     pub json: Option<PathBuf>,
@@ -185,13 +189,16 @@ fn pong(a: &BenchZenohArgs, session: &zenoh::Session) -> CmdResult {
         let s = rx.recv().map_err(zfail("receive a ping"))?;
         let bytes = s.payload().to_bytes();
         if bytes.len() >= HEADER && bytes[8] == KIND_END {
-            break;
+            println!("  echoed {echoed} pings; the ping ended");
+            if a.once {
+                return Ok(exit_codes::SUCCESS);
+            }
+            echoed = 0;
+            continue;
         }
         tx.put(bytes.into_owned()).wait().map_err(zfail("put a pong"))?;
         echoed += 1;
     }
-    println!("  echoed {echoed} pings; the ping ended");
-    Ok(exit_codes::SUCCESS)
 }
 
 fn payload(seq: u64, kind: u8, size: usize) -> Vec<u8> {
