@@ -174,6 +174,42 @@ impl HostProcess {
             }
         }
     }
+    /// Its standard output (piped by [`TestHost::spawn`]), to read while it runs; afterwards
+    /// [`HostProcess::wait_output`] has none.
+    pub fn take_stdout(&mut self) -> Option<std::process::ChildStdout> {
+        self.child.as_mut().and_then(|c| c.stdout.take())
+    }
+    /// Reads its standard output until a line contains `needle`, up to `timeout`; the lines
+    /// read so far, or `Err` with them when the line did not come (it ended, or time ran out).
+    /// The rest of the output is drained in the background (so it never blocks on a full pipe).
+    pub fn wait_for_line(&mut self, needle: &str, timeout: Duration) -> Result<Vec<String>, Vec<String>> {
+        use std::io::BufRead;
+        let Some(out) = self.take_stdout() else { return Err(Vec::new()) };
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            for line in std::io::BufReader::new(out).lines() {
+                let Ok(line) = line else { break };
+                if tx.send(line).is_err() {
+                    // Nobody listens any more: keep draining.
+                    continue;
+                }
+            }
+        });
+        let (t0, mut seen) = (Instant::now(), Vec::new());
+        loop {
+            let left = timeout.saturating_sub(t0.elapsed());
+            match rx.recv_timeout(left) {
+                Ok(line) => {
+                    let hit = line.contains(needle);
+                    seen.push(line);
+                    if hit {
+                        return Ok(seen);
+                    }
+                }
+                Err(_) => return Err(seen),
+            }
+        }
+    }
     /// Whether it has ended (reaping it if so), without waiting.
     pub fn try_wait(&mut self) -> Option<std::process::ExitStatus> {
         self.child.as_mut().and_then(|c| c.try_wait().ok().flatten())
@@ -485,4 +521,17 @@ impl Drop for TestHost {
             }
         }
     }
+}
+
+/// The text of a hosts file for `mlcd run --hosts FILE` (issue 15's format): `placement`
+/// (e.g. `"auto"`) and one `[[hosts]]` table per `(name, endpoint)`, in order (the first host
+/// runs the broker, planner and physics unless placed otherwise). Pass a relay's endpoint to
+/// put a delay on the way to that host.
+pub fn hosts_file(placement: &str, hosts: &[(&str, &str)]) -> String {
+    let q = |s: &str| format!("\"{}\"", s.replace('\\', "\\\\").replace('"', "\\\""));
+    let mut t = format!("placement = {}\n", q(placement));
+    for (name, endpoint) in hosts {
+        t.push_str(&format!("\n[[hosts]]\nname = {}\nendpoint = {}\n", q(name), q(endpoint)));
+    }
+    t
 }

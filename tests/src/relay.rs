@@ -47,9 +47,9 @@ impl Delay {
 pub struct RelayStats {
     /// Connections accepted.
     pub connections: u64,
-    /// Chunks delivered.
+    /// Chunks delivered (counted as their write starts).
     pub chunks: [u64; 2],
-    /// Bytes delivered.
+    /// Bytes delivered (likewise).
     pub bytes: [u64; 2],
     /// Smallest delay applied to a chunk (read → written), over both directions.
     pub min_applied: Option<Duration>,
@@ -227,19 +227,22 @@ fn direction(sh: &Arc<Shared>, mut from: TcpStream, mut to: TcpStream, delay: De
         let mut next = 0u64;
         while let Ok(c) = rx.recv() {
             std::thread::sleep(c.due.saturating_duration_since(Instant::now()));
+            // Counted before it is written, so that a reader who got the bytes sees them counted.
+            {
+                let applied = c.read_at.elapsed();
+                let mut st = sh.stats.lock().unwrap_or_else(|p| p.into_inner());
+                st.chunks[dir] += 1;
+                st.bytes[dir] += c.bytes.len() as u64;
+                st.min_applied = Some(st.min_applied.map_or(applied, |m| m.min(applied)));
+                st.max_applied = Some(st.max_applied.map_or(applied, |m| m.max(applied)));
+                if c.seq != next {
+                    st.out_of_order += 1;
+                }
+                next = c.seq + 1;
+            }
             if to.write_all(&c.bytes).is_err() {
                 break;
             }
-            let applied = c.read_at.elapsed();
-            let mut st = sh.stats.lock().unwrap_or_else(|p| p.into_inner());
-            st.chunks[dir] += 1;
-            st.bytes[dir] += c.bytes.len() as u64;
-            st.min_applied = Some(st.min_applied.map_or(applied, |m| m.min(applied)));
-            st.max_applied = Some(st.max_applied.map_or(applied, |m| m.max(applied)));
-            if c.seq != next {
-                st.out_of_order += 1;
-            }
-            next = c.seq + 1;
         }
         // The source closed: pass the end on (half close), so the other side sees EOF.
         let _ = to.shutdown(Shutdown::Write);

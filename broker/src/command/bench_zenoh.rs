@@ -289,6 +289,8 @@ fn ping(a: &BenchZenohArgs, session: &zenoh::Session) -> CmdResult {
     for _ in 0..a.warmup {
         p.ping(timeout)?;
     }
+    // (A line of its own: a test waits for it before it cuts the link.)
+    println!("  the pong answered after {connect_s:.3} s; measuring");
     let interval = Duration::from_secs_f64(a.interval_ms / 1000.0);
     let mut hist = crate::latency::ns_histogram();
     let (mut lost, mut answered, mut answered_after_loss) = (0u64, 0u64, 0u64);
