@@ -63,6 +63,9 @@ fn ping(host: &TestHost, endpoint: &str, key: &str, extra: &[&str]) -> Value {
     let validator = jsonschema::validator_for(&schema).expect("a valid JSON Schema");
     let errors: Vec<String> = validator.iter_errors(&v).map(|e| format!("{}: {e}", e.instance_path())).collect();
     assert!(errors.is_empty(), "bench-zenoh.json does not validate: {errors:?}");
+    let mut broken = v.clone();
+    broken["sent"] = "three hundred".into();
+    assert!(!validator.is_valid(&broken), "a broken bench-zenoh.json validates");
     v
 }
 
@@ -280,4 +283,21 @@ fn hosts_file_is_the_issue_format() {
         t,
         "placement = \"auto\"\n\n[[hosts]]\nname = \"a\"\nendpoint = \"tcp/127.0.0.1:7447\"\n\n[[hosts]]\nname = \"b\"\nendpoint = \"tcp/127.0.0.1:7448\"\n"
     );
+}
+
+#[test]
+fn bench_zenoh_refuses_bad_flags_with_exit_2() {
+    for (args, names) in [
+        (&["bench", "zenoh", "--connect", "nope"][..], "--connect \"nope\""),
+        (&["bench", "zenoh", "--connect", "udp/127.0.0.1:7447"][..], "only tcp/"),
+        (&["bench", "zenoh", "--connect", "tcp/127.0.0.1:7447", "--size", "3"][..], "--size 3"),
+        (&["bench", "zenoh", "--connect", "tcp/127.0.0.1:7447", "--count", "0"][..], "--count"),
+        (&["bench", "zenoh", "--connect", "tcp/127.0.0.1:7447", "--key", "a/*"][..], "--key"),
+        (&["bench", "zenoh", "--role", "ping"][..], "--connect"),
+    ] {
+        let o = run(args);
+        assert_eq!(code(&o), 2, "{args:?}: {}", stderr(&o));
+        assert!(stderr(&o).contains(names), "{args:?}: the message does not name {names}: {}", stderr(&o));
+        assert!(!stderr(&o).contains("panicked"), "{args:?}: {}", stderr(&o));
+    }
 }
