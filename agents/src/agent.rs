@@ -145,8 +145,8 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     let mut step = AgentStep::new(&spec.scenario, f.clone(), i, me.clone(), AgentParams::of(spec, rejoin));
     let inputs = if spec.policy == FaultPolicy::Bypass { f.len() + 1 } else { f.rows[i].leaders.len() + 1 };
     let (mut log, script) = crate::choices::setup(spec, &me, inputs)?;
-    if let Some(events) = script {
-        step.replay(events);
+    if let Some(incarnations) = script {
+        step.replay(&spec.scenario, incarnations);
     }
     let (leads, plan) = step.sources();
     let mut ports = Ports { leads: Vec::new(), plan: None, acks: None };

@@ -101,20 +101,21 @@ impl Drop for ChoiceLog {
 }
 
 /// A node's choices: in a realtime run, its log to write; in a replay (`spec.replay`), the
-/// decisions to make. `inputs`: the most inputs one of its ticks may use.
+/// decisions to make, one list per incarnation (a restarted node's replacement made the
+/// second, and so on). `inputs`: the most inputs one of its ticks may use.
+#[allow(clippy::type_complexity)]
 pub fn setup(
     spec: &crate::spec::RunSpec,
     node: &str,
     inputs: usize,
-) -> Result<(Option<ChoiceLog>, Option<Vec<choice::Event>>), crate::ipc::NodeError> {
+) -> Result<(Option<ChoiceLog>, Option<Vec<Vec<choice::Event>>>), crate::ipc::NodeError> {
     let setup = |what: String| crate::ipc::NodeError::Setup { node: node.to_string(), what };
     if let Some(from) = &spec.replay {
-        let mut logs = read(from, node).map_err(|e| setup(format!("replay: {e}")))?;
-        return match logs.len() {
-            0 => Err(setup(format!("replay: {} has no choices of {node}", dir(from).display()))),
-            1 => Ok((None, logs.pop())),
-            n => Err(setup(format!("replay: {node} ran {n} times (restarted); replaying restarts is not supported"))),
-        };
+        let logs = read(from, node).map_err(|e| setup(format!("replay: {e}")))?;
+        if logs.is_empty() {
+            return Err(setup(format!("replay: {} has no choices of {node}", dir(from).display())));
+        }
+        return Ok((None, Some(logs)));
     }
     if spec.clock != crate::spec::Clock::Realtime {
         return Ok((None, None));

@@ -62,8 +62,15 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     ipc::announce_ready(&node)?;
     // Realtime: record every decision; replay: make the recorded ones (issue 14.4).
     let (mut log, script) = crate::choices::setup(spec, &me, n)?;
-    if let Some(events) = script {
-        step.replay(events);
+    if let Some(mut incarnations) = script {
+        // Physics is never restarted (its death ends the world): one incarnation.
+        if incarnations.len() != 1 {
+            return Err(NodeError::Setup {
+                node: me.clone(),
+                what: format!("replay: {} incarnations of physics recorded, a run has one", incarnations.len()),
+            });
+        }
+        step.replay(incarnations.pop().unwrap_or_default());
     }
 
     let mut prof = Profile { node: me.clone(), ..Profile::default() };

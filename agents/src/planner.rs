@@ -7,6 +7,7 @@
 
 use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Svc, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec, Topology};
+use crate::step::choice;
 use crate::step::planner::PlannerStep;
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
@@ -110,6 +111,13 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     } else {
         None
     };
+    // issue 14.4: a realtime planner logs its one timing choice, the tick a replacement
+    // resumes at (`planner.N.bin`, N ≥ 1); a replay makes the recorded restarts.
+    let (mut log, script) = crate::choices::setup(spec, &me, 0)?;
+    if let Some(incarnations) = script {
+        let (sc, f) = (spec.scenario.clone(), f.clone());
+        step.replay(choice::resumes(&incarnations), Box::new(move || Planner::new(&sc, &f)));
+    }
     let end = loop {
         // How long may we sleep? realtime: until the next tick is due.
         let timeout = step.sleep_ns(monotonic_ns(), ctl.started).map(Duration::from_nanos);
@@ -129,6 +137,9 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
         }
         if !was_started {
             step.start(monotonic_ns(), resume.as_ref()).map_err(|e| setup(e.to_string()))?;
+            if let (Some(l), Some(r)) = (log.as_mut(), resume.as_ref()) {
+                l.notice(step.next, choice::RESUMED, 0, Some(r.last));
+            }
         }
         let mut rewired = false;
         let noticed = !ctl.notices.is_empty();

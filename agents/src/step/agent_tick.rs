@@ -202,6 +202,10 @@ pub struct AgentStep {
     spare_plan: Option<Feed<PlanMsg>>,
     /// Replay: the recorded decisions still to make.
     script: Option<VecDeque<Event>>,
+    /// Replay of a restarted agent: the later incarnations' records (each replacement's),
+    /// and the scenario to start each one's fresh step from.
+    rebirths: VecDeque<Vec<Event>>,
+    rebirth_sc: Option<Box<Scenario>>,
     /// Fault notices acted upon (the node's profile).
     pub seen: Seen,
     /// Ticks published.
@@ -269,6 +273,8 @@ impl AgentStep {
             spare: (0..f.len()).map(|_| None).collect(),
             spare_plan: None,
             script: None,
+            rebirths: VecDeque::new(),
+            rebirth_sc: None,
             seen: Seen::default(),
             published: 0,
             stale: 0,
@@ -282,7 +288,14 @@ impl AgentStep {
     /// from the start ([`AgentStep::sources`]): a source opened when a notice is applied
     /// (bypass) may already have published, under the lockstep clock, the samples the
     /// realtime run read after it opened (iceoryx2 services keep no history).
-    pub fn replay(&mut self, events: Vec<Event>) {
+    ///
+    /// `incarnations`: one record per incarnation of the agent (a restarted agent's
+    /// replacement made the second). When one record is done the next incarnation takes
+    /// over as its replacement started: a fresh step (`rejoin`, built from `sc`) that keeps
+    /// the messages received so far ([`AgentStep::reincarnate`]).
+    pub fn replay(&mut self, sc: &Scenario, incarnations: Vec<Vec<Event>>) {
+        let mut incarnations: VecDeque<Vec<Event>> = incarnations.into();
+        let events = incarnations.pop_front().unwrap_or_default();
         self.p.lockstep = false; // the realtime rules decide what a notice opens
         for l in &mut self.leads {
             l.feed.keep = true;
@@ -290,9 +303,9 @@ impl AgentStep {
         if let Some(p) = &mut self.plan {
             p.keep = true;
         }
-        // Every dead set the record goes through, and what each makes this agent read.
+        // Every dead set the records go through (each incarnation starts with none dead),
+        // and what each makes this agent read.
         let (f, i) = (&self.f, self.i);
-        let mut dead = self.dead.clone();
         let (mut need, mut plan) = (vec![false; f.len()], false);
         let visit = |dead: &[bool], need: &mut [bool], plan: &mut bool| {
             if self.bypass {
@@ -305,28 +318,85 @@ impl AgentStep {
                 *plan |= Topology::for_policy(f, dead, self.p.policy).wakers[i].is_empty();
             }
         };
-        visit(&dead, &mut need, &mut plan);
-        for ev in &events {
-            if let Event::Notice { kind, target, .. } = ev {
-                if let Some(&d) = f.index.get(target).filter(|&&d| d != i) {
-                    dead[d] = *kind == control::AGENT_DEAD;
-                    visit(&dead, &mut need, &mut plan);
+        for record in std::iter::once(&events).chain(&incarnations) {
+            let mut dead = vec![false; f.len()];
+            visit(&dead, &mut need, &mut plan);
+            for ev in record {
+                if let Event::Notice { kind, target, .. } = ev {
+                    if let Some(&d) = f.index.get(target).filter(|&&d| d != i) {
+                        dead[d] = *kind == control::AGENT_DEAD;
+                        visit(&dead, &mut need, &mut plan);
+                    }
                 }
             }
         }
+        // A replacement reads its own leaders from its first tick on (not only a bypass's
+        // sources): those feeds must survive the earlier incarnations too.
+        if !incarnations.is_empty() {
+            for &j in &f.rows[i].leaders {
+                need[j] = true;
+            }
+            plan |= self.primary;
+        }
         for (j, n) in need.iter().enumerate() {
-            if *n && !self.leads.iter().any(|l| l.dense == j) {
+            if *n && !self.leads.iter().any(|l| l.dense == j) && self.spare[j].is_none() {
                 let mut feed = Feed::new(format!("agent {}", f.ids[j]), true);
                 feed.lenient = true;
                 self.spare[j] = Some(feed);
             }
         }
-        if plan && self.plan.is_none() {
+        if plan && self.plan.is_none() && self.spare_plan.is_none() {
             let mut feed = Feed::new("planner".into(), true);
             feed.lenient = true;
             self.spare_plan = Some(feed);
         }
         self.script = Some(events.into());
+        self.rebirth_sc = (!incarnations.is_empty()).then(|| Box::new(sc.clone()));
+        self.rebirths = incarnations;
+    }
+
+    /// Replay: the previous incarnation's record is done (it was killed there); its
+    /// replacement takes over with a fresh step, exactly as it started in the realtime run
+    /// (`rejoin`: lenient feeds, no state carried over), and the messages this node has
+    /// received so far (its subscriptions live on). Counters (published, stale, faults
+    /// seen) add up. Returns false when there is no later incarnation.
+    fn reincarnate(&mut self) -> bool {
+        let (Some(events), Some(sc)) = (self.rebirths.pop_front(), self.rebirth_sc.take()) else { return false };
+        let p = AgentParams { rejoin: true, ..self.p.clone() };
+        let mut fresh = AgentStep::new(&sc, self.f.clone(), self.i, self.me.clone(), p);
+        let later: Vec<Vec<Event>> = std::iter::once(events).chain(std::mem::take(&mut self.rebirths)).collect();
+        fresh.replay(&sc, later);
+        // The messages received so far, by source.
+        let mut old = std::mem::take(&mut self.spare);
+        for l in self.leads.drain(..) {
+            old[l.dense] = Some(l.feed);
+        }
+        for l in &mut fresh.leads {
+            if let Some(mut feed) = old[l.dense].take() {
+                feed.lenient = true;
+                feed.keep = true;
+                l.feed = feed;
+            }
+        }
+        for (j, feed) in old.into_iter().enumerate() {
+            if let Some(mut feed) = feed {
+                feed.lenient = true;
+                fresh.spare[j] = Some(feed);
+            }
+        }
+        if let Some(mut feed) = self.plan.take().or(self.spare_plan.take()) {
+            feed.lenient = true;
+            feed.keep = true;
+            match fresh.plan.as_mut() {
+                Some(p) => *p = feed,
+                None => fresh.spare_plan = Some(feed),
+            }
+        }
+        fresh.seen.0.append(&mut self.seen.0);
+        fresh.published += self.published;
+        fresh.stale += self.stale;
+        *self = fresh;
+        true
     }
 
     /// The subscriptions the step reads now (replay: ever): dense leaders (sources) and
@@ -353,7 +423,7 @@ impl AgentStep {
 
     /// Whether the step is done with the run's ticks (replay: with its record).
     pub fn done(&self) -> bool {
-        self.next >= self.p.ticks || self.script.as_ref().is_some_and(|s| s.is_empty())
+        self.next >= self.p.ticks || (self.script.as_ref().is_some_and(|s| s.is_empty()) && self.rebirths.is_empty())
     }
 
     /// Inputs skipped over (realtime).
@@ -568,7 +638,14 @@ impl AgentStep {
         }
         loop {
             let Some(script) = self.script.as_mut() else { return Ok(()) };
-            let Some(ev) = script.front() else { return Ok(()) };
+            let Some(ev) = script.front() else {
+                // This incarnation's record is done; a restarted agent's replacement goes on.
+                if self.reincarnate() {
+                    req.push(Request::Rewire);
+                    continue;
+                }
+                return Ok(());
+            };
             match ev.clone() {
                 Event::Notice { kind, target, .. } => {
                     script.pop_front();
@@ -1214,7 +1291,8 @@ mod tests {
         assert_eq!(emits.iter().map(|e| e.0.tick).collect::<Vec<_>>(), [0, 1, 3]);
         // Replay (lockstep clock): every message, in any order; the recorded choices decide.
         let (mut rp, _) = step(23, true, FaultPolicy::Hold);
-        rp.replay(emits.iter().map(|e| Event::Tick(e.1.clone())).collect());
+        let sc = mlcd_common::load::load(None).expect("embedded scenario").0;
+        rp.replay(&sc, vec![emits.iter().map(|e| Event::Tick(e.1.clone())).collect()]);
         let mut replayed = Vec::new();
         for (j, m) in &all {
             rp.push_jet(*j, *m).expect("replay accepts gaps");

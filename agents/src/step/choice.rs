@@ -28,6 +28,28 @@ pub struct Lag {
 /// The plan's input index in a [`Lag`].
 pub const PLAN_INPUT: u16 = u16::MAX;
 
+/// The kind of the planner's one notice record (not a control kind): a restarted planner
+/// resumed at tick `at` from the plan of tick `sample` (the dead planner's last,
+/// `Resume::last`). Its only timing choice: in realtime `at = max(last + 1, the tick due
+/// when it started)`.
+pub const RESUMED: u32 = 0x4d4c_5200;
+
+/// The planner's restarts in a record of its incarnations ([`crate::choices::read`]):
+/// `(last, at)` per replacement, in order — the plan of tick `last` was the dead planner's
+/// last, the replacement published from tick `at` on (the ticks between are held).
+pub fn resumes(incarnations: &[Vec<Event>]) -> Vec<(u64, u64)> {
+    incarnations
+        .iter()
+        .skip(1)
+        .filter_map(|log| {
+            log.iter().find_map(|e| match e {
+                Event::Notice { at, kind: RESUMED, sample: Some(last), .. } => Some((*last, *at)),
+                _ => None,
+            })
+        })
+        .collect()
+}
+
 /// One decision of a node.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Event {

@@ -10,6 +10,12 @@
 //! Resume: a replacement planner starts at `max(last + 1, due)` (lockstep: `last + 1`;
 //! realtime: the tick due now) from the dead planner's α prefilter state and QP output
 //! (`Planner::resume`), so α is C⁴ across the restart.
+//!
+//! Replay (issue 14.4): the planner is never killed, but it makes the restarts the realtime
+//! run recorded ([`PlannerStep::replay`]): after publishing the plan of tick `last` it
+//! skips to the recorded resume tick `at` and continues from a fresh planner resumed exactly
+//! as the replacement was, `resume(last, x_last, u_last, at)` (the ticks between are held by
+//! the primary leaders and the record).
 
 use super::super::planner::Resume;
 use mlcd_common::jet::JET_ORDERS;
@@ -29,7 +35,15 @@ pub struct PlannerStep {
     pub acked: Option<u64>,
     /// When the run's clock started (`CLOCK_MONOTONIC` ns); 0 until [`PlannerStep::start`].
     pub start_ns: u64,
+    /// Replay: the recorded restarts `(last, at)` still to make, a fresh planner for each,
+    /// and the last plan published (what the replacement resumed from).
+    resumes: std::collections::VecDeque<(u64, u64)>,
+    fresh: Option<Fresh>,
+    last_sent: Option<PlanMsg>,
 }
+
+/// Builds a fresh planner (a replacement's, in a replay).
+pub type Fresh = Box<dyn Fn() -> Result<Planner, PlanError>>;
 
 /// Why a planner step failed: resuming the dead planner's state, or solving a tick.
 #[derive(Debug, thiserror::Error)]
@@ -45,7 +59,47 @@ pub enum PlannerStepError {
 impl PlannerStep {
     /// A planner for `ticks` ticks of `period_ns`, lockstep with window `window` or realtime.
     pub fn new(planner: Planner, lockstep: bool, window: u64, ticks: u64, period_ns: u64) -> Self {
-        Self { planner, lockstep, window, ticks, period_ns: period_ns.max(1), next: 0, acked: None, start_ns: 0 }
+        Self {
+            planner,
+            lockstep,
+            window,
+            ticks,
+            period_ns: period_ns.max(1),
+            next: 0,
+            acked: None,
+            start_ns: 0,
+            resumes: Default::default(),
+            fresh: None,
+            last_sent: None,
+        }
+    }
+
+    /// Replay: make the recorded restarts `(last, at)` (in order, [`super::choice::resumes`]),
+    /// each from a planner `fresh` builds.
+    pub fn replay(&mut self, resumes: Vec<(u64, u64)>, fresh: Fresh) {
+        self.resumes = resumes.into();
+        self.fresh = Some(fresh);
+    }
+
+    /// Replay: once the plan of a recorded restart's `last` tick is published, continue as
+    /// its replacement did. A replacement killed before it published anything (the next
+    /// restart resumes from the same `last`) is passed over.
+    fn replay_resume(&mut self) -> Result<(), PlannerStepError> {
+        while let Some(&(last, at)) = self.resumes.front() {
+            let Some(m) = self.last_sent.filter(|m| m.tick == last && self.next == last + 1) else { return Ok(()) };
+            self.resumes.pop_front();
+            if self.resumes.front().is_some_and(|&(l2, _)| l2 < at) {
+                continue;
+            }
+            let Some(fresh) = self.fresh.as_ref() else { return Ok(()) };
+            let mut planner = fresh().map_err(PlannerStepError::Resume)?;
+            self.next = at.max(last + 1);
+            if self.next < self.ticks {
+                planner.resume(last, m.alpha(), m.alpha_qp(), self.next).map_err(PlannerStepError::Resume)?;
+            }
+            self.planner = planner;
+        }
+        Ok(())
     }
 
     /// The clock starts at `now_ns`; a replacement planner (`resume`) continues the dead one.
@@ -115,6 +169,10 @@ impl PlannerStep {
         msg.alpha[..n].copy_from_slice(&p.alpha[..n]);
         msg.alpha_qp[..n].copy_from_slice(&p.alpha_qp[..n]);
         self.next += 1;
+        if !self.resumes.is_empty() {
+            self.last_sent = Some(msg);
+            self.replay_resume()?;
+        }
         Ok(msg)
     }
 

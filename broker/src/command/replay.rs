@@ -37,6 +37,9 @@ pub struct ReplayPlan {
     pub window: u64,
     /// The ticks the realtime broker recorded.
     pub recorded: BTreeSet<u64>,
+    /// The planner's restarts `(last, at)`: the dead planner's last plan was of tick `last`,
+    /// its replacement published from tick `at` on; the record held α in between.
+    pub gaps: Vec<(u64, u64)>,
 }
 
 /// `replay/run.json`: what `mlcd replay` needs of a realtime run besides the nodes' choices.
@@ -178,29 +181,30 @@ fn load(dir: &Path) -> Result<(RunSpec, Mode, f64, ReplayPlan), CliError> {
     let log_hz = Some(run.log_hz)
         .filter(|h| h.is_finite() && *h > 0.0)
         .ok_or_else(|| bad(format!("{}: field `log_hz`: expected a positive number", run_file.display())))?;
-    // Stops, hangs and agent kills are replayed: the nodes' choices carry the lateness, the
-    // notices and where each killed agent stopped. Not (yet): a restarted node (a second
-    // incarnation would have to join at its recorded tick) and the planner's or physics' death.
+    // Stops, hangs, agent kills and restarts, and the planner's kills are replayed: the
+    // nodes' choices carry the lateness, the notices, where each killed incarnation stopped
+    // and where its replacement (agent or planner) took over. Not physics: its death ends
+    // the world (the run fails, exit 1), there is nothing after it to replay.
     if let Some((node, kind)) = summary.faults.iter().find_map(|r| match &r.target {
-        FaultTarget::Node(n) => Some((n, &r.kind)),
-        FaultTarget::Agent(_) => None,
+        FaultTarget::Node(n) if n != "planner" => Some((n, &r.kind)),
+        _ => None,
     }) {
         return Err(bad(format!(
-            "the run has a fault of the {node} ({kind}): replaying the planner's or physics' death is not supported"
+            "the run has a fault of {node} ({kind}): {} is not replayed",
+            if node == "physics" { "physics' death ends the world, it" } else { "a measurement node" }
         )));
     }
-    if let Ok(rd) = std::fs::read_dir(choices::dir(dir)) {
-        let mut restarted: Vec<String> = rd
-            .flatten()
-            .filter_map(|e| e.file_name().to_str().and_then(|n| n.strip_suffix(".1.bin")).map(str::to_string))
-            .collect();
-        restarted.sort();
-        if !restarted.is_empty() {
-            return Err(bad(format!(
-                "restarted nodes ({}): replaying restarts is not supported yet",
-                restarted.join(", ")
-            )));
-        }
+    let planner = choices::read(dir, "planner").map_err(bad)?;
+    if planner.is_empty() {
+        return Err(bad("the run was not recorded for replay (no replay/planner.0.bin)".into()));
+    }
+    let gaps = mlcd_agents::step::choice::resumes(&planner);
+    if gaps.len() + 1 != planner.len() {
+        return Err(bad(format!(
+            "the planner ran {} times but {} of its replacements recorded where they resumed",
+            planner.len(),
+            gaps.len()
+        )));
     }
     let broker = one(dir, "broker")?;
     let recorded: BTreeSet<u64> =
@@ -228,7 +232,7 @@ fn load(dir: &Path) -> Result<(RunSpec, Mode, f64, ReplayPlan), CliError> {
         }
     }
     let window = super::run::LOCKSTEP_WINDOW.max(lead + 2) + hold;
-    Ok((spec, mode, log_hz, ReplayPlan { from: dir.to_path_buf(), window, recorded }))
+    Ok((spec, mode, log_hz, ReplayPlan { from: dir.to_path_buf(), window, recorded, gaps }))
 }
 
 /// The single incarnation of `node`'s choices.
@@ -238,6 +242,6 @@ fn one(dir: &Path, node: &str) -> Result<Vec<Event>, CliError> {
     match logs.len() {
         0 => Err(bad(format!("the run was not recorded for replay (no replay/{node}.0.bin)"))),
         1 => Ok(logs.pop().unwrap_or_default()),
-        n => Err(bad(format!("{node} ran {n} times (restarted): replaying restarts is not supported yet"))),
+        n => Err(bad(format!("{node} ran {n} times: it is never restarted"))),
     }
 }

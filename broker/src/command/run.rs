@@ -441,13 +441,24 @@ struct PlanQueue {
     last: Option<PlanMsg>,
     held: Option<PlanMsg>,
     hold_filter: mlcd_common::planner::Prefilter,
+    /// issue 14.4, replay: the realtime run's planner restarts `(last, at)` — the record holds
+    /// α from the plan of `last` over the ticks between — and those plans.
+    gaps: Vec<(u64, u64)>,
+    bases: Vec<PlanMsg>,
 }
 
 impl PlanQueue {
-    fn new(sc: &Scenario) -> Self {
+    fn new(sc: &Scenario, gaps: Vec<(u64, u64)>) -> Self {
         let hold_filter =
             mlcd_common::planner::Prefilter::new(sc.planner.smoothing_bandwidth, 1.0 / sc.planner.rate_hz);
-        Self { plans: VecDeque::new(), last: None, held: None, hold_filter }
+        Self { plans: VecDeque::new(), last: None, held: None, hold_filter, gaps, bases: Vec::new() }
+    }
+
+    /// Replay: the plan the realtime record held α from at tick `k`, if `k` fell between a
+    /// dead planner's last plan and its replacement's first.
+    fn gap_base(&self, k: u64) -> Option<PlanMsg> {
+        let &(last, _) = self.gaps.iter().find(|g| g.0 < k && k < g.1)?;
+        self.bases.iter().find(|b| b.tick == last).copied()
     }
 
     /// Takes every plan message that arrived.
@@ -455,6 +466,9 @@ impl PlanQueue {
         while let Some(p) = svc.plan_sub.receive().map_err(|e| CliError::failed(anyhow!("receive plan: {e:?}")))? {
             self.plans.push_back(*p.payload());
             self.last = Some(*p.payload());
+            if self.gaps.iter().any(|g| g.0 == p.payload().tick) {
+                self.bases.push(*p.payload());
+            }
         }
         Ok(())
     }
@@ -473,7 +487,11 @@ impl PlanQueue {
         let mut plan = self.plans.front().filter(|p| p.tick == k).copied();
         if let (None, Some(sc)) = (plan, hold) {
             // The planner is dead: the primary leaders hold α; so does the record.
-            if let Some(base) = self.held.or(self.last).filter(|p| p.tick < k) {
+            let base = match self.gap_base(k) {
+                Some(b) => self.held.filter(|h| h.tick >= b.tick).or(Some(b)),
+                None => self.held.or(self.last),
+            };
+            if let Some(base) = base.filter(|p| p.tick < k) {
                 let mut hp = base;
                 while hp.tick < k {
                     mlcd_agents::agent::hold_plan(&mut hp, &self.hold_filter, &sc.trajectory, 1.0 / sc.planner.rate_hz);
@@ -688,7 +706,7 @@ impl Flow {
             choices,
             lockstep: run.spec.clock == Clock::Lockstep,
             recorded: 0,
-            plans: PlanQueue::new(run.sc),
+            plans: PlanQueue::new(run.sc, run.opts.replay.as_ref().map(|r| r.gaps.clone()).unwrap_or_default()),
             rec: TickRecord { vehicles: vec![VehicleSample::default(); f.len()], ..TickRecord::default() },
             tick: PlanTick {
                 k: 0,
@@ -716,7 +734,8 @@ impl Flow {
             }
             self.dropped_telemetry += k - self.recorded;
         }
-        let hold = (!self.lockstep && planner_down).then_some(run.sc);
+        // A replay holds where the realtime record held (issue 14.4).
+        let hold = ((!self.lockstep && planner_down) || self.plans.gap_base(k).is_some()).then_some(run.sc);
         match self.plans.plan_for(k, svc, hold)? {
             Some(p) => {
                 copy_plan(&p, &mut self.tick);
