@@ -41,18 +41,29 @@ fn read_mcap(dir: &Path) -> Read {
     Read { by_topic, channels, order }
 }
 
-fn documented_topics(ids: &[u32]) -> BTreeSet<String> {
-    let mut t: BTreeSet<String> =
-        ["/scene", "/tracking", "/alpha", "/triangles", "/planner", "/latency", "/log", "/faults/detections"]
-            .iter()
-            .map(|s| s.to_string())
-            .collect();
-    for id in ids {
-        for k in ["pose", "desired", "state"] {
-            t.insert(format!("/agent/{id}/{k}"));
-        }
-    }
-    t
+/// docs/recording.md, "Channels": the same list for every team (the agents are arrays).
+const DOCUMENTED: [&str; 11] = [
+    "/scene",
+    "/tracking",
+    "/alpha",
+    "/triangles",
+    "/planner",
+    "/latency",
+    "/log",
+    "/faults/detections",
+    "/agents/pose",
+    "/agents/desired",
+    "/agents/state",
+];
+
+fn documented_topics() -> BTreeSet<String> {
+    DOCUMENTED.iter().map(|s| s.to_string()).collect()
+}
+
+/// Agent `id`'s entry in the per-agent arrays of `/agents/state` message `st`.
+fn slot(st: &Value, id: u32) -> usize {
+    let ids = st["ids"].as_array().expect("ids");
+    ids.iter().position(|x| x.as_u64() == Some(u64::from(id))).unwrap_or_else(|| panic!("agent {id} in {ids:?}"))
 }
 
 #[test]
@@ -63,22 +74,25 @@ fn a_short_sim_records_every_documented_channel_at_the_mcap_rate_in_time_order()
     let o = run(&["sim", "--duration", "6", "--mcap-hz", "2", "--out", out, "--no-figures"]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let r = read_mcap(dir.path());
-    let ids: Vec<u32> = (1..=67).collect();
     let topics: BTreeSet<String> = r.channels.keys().cloned().collect();
-    assert_eq!(topics, documented_topics(&ids));
+    assert_eq!(topics, documented_topics());
     assert_eq!(r.channels["/scene"], ("foxglove.SceneUpdate".into(), "jsonschema".into(), "json".into()));
-    assert_eq!(r.channels["/agent/67/pose"].0, "foxglove.PoseInFrame");
+    assert_eq!(r.channels["/agents/pose"].0, "foxglove.PosesInFrame");
+    assert_eq!(r.channels["/agents/desired"].0, "foxglove.PosesInFrame");
+    assert_eq!(r.channels["/agents/state"].0, "mlcd.AgentStates");
     assert_eq!(r.channels["/log"].0, "foxglove.Log");
     assert_eq!(r.channels["/alpha"].0, "mlcd.Alpha");
     let count = |t: &str| r.by_topic.get(t).map_or(0, Vec::len);
-    for t in ["/scene", "/tracking", "/alpha", "/triangles", "/planner", "/agent/1/pose", "/agent/67/state"] {
+    for t in
+        ["/scene", "/tracking", "/alpha", "/triangles", "/planner", "/agents/pose", "/agents/desired", "/agents/state"]
+    {
         assert_eq!(count(t), 12, "{t}");
     }
     // A fault-free single-process run has no latency, faults or detections.
     assert_eq!(count("/latency"), 0);
     assert_eq!(count("/log"), 0);
     assert_eq!(count("/faults/detections"), 0);
-    assert_eq!(r.order.len(), 12 * (5 + 3 * 67));
+    assert_eq!(r.order.len(), 12 * 8, "8 messages a frame, whatever the team's size");
     // Log times: t_k in ns, strictly increasing per channel, never decreasing over the file.
     let scene_times: Vec<u64> = r.by_topic["/scene"].iter().map(|(t, _)| *t).collect();
     assert_eq!(scene_times, (0..12).map(|i| i * 500_000_000).collect::<Vec<u64>>());
@@ -107,9 +121,19 @@ fn a_short_sim_records_every_documented_channel_at_the_mcap_rate_in_time_order()
     assert_eq!(tri["lambda"].as_array().map(Vec::len), Some(6));
     let alpha = &r.by_topic["/alpha"][0].1;
     assert_eq!(alpha["raw"].as_array().map(Vec::len), Some(7));
-    let st = &r.by_topic["/agent/67/state"][0].1;
-    assert_eq!(st["rotors"].as_array().map(Vec::len), Some(4));
-    assert_eq!(st["state"], "flying");
+    // The team's numbers: an array per field, one entry per agent, ids 1..=67 in order.
+    let st = &r.by_topic["/agents/state"][0].1;
+    assert_eq!(st["ids"], serde_json::json!((1..=67).collect::<Vec<u32>>()));
+    for k in ["error", "thrust", "rotors", "faults", "state"] {
+        assert_eq!(st[k].as_array().map(Vec::len), Some(67), "/agents/state.{k}");
+    }
+    assert_eq!(st["rotors"][66].as_array().map(Vec::len), Some(4));
+    assert!(st["state"].as_array().into_iter().flatten().all(|s| s == "flying"), "{st}");
+    // The poses are where the scene draws the vehicles.
+    let poses = &r.by_topic["/agents/pose"][3].1;
+    assert_eq!(poses["poses"].as_array().map(Vec::len), Some(67));
+    assert_eq!(poses["frame_id"], "world");
+    assert_eq!(poses["poses"][5]["position"], e[0]["spheres"][5]["pose"]["position"]);
     let s = json(dir.path(), "summary.json");
     let rec = &s["runtime"]["recording"];
     assert_eq!(rec["frames"], 12);
@@ -162,7 +186,7 @@ fn a_lockstep_swarm_recording_equals_the_simulation_and_logs_a_kill_with_latency
     let before = |r: &Read, topic: &str| -> Vec<(u64, Value)> {
         r.by_topic[topic].iter().filter(|(t, _)| *t < 2_000_000_000).cloned().collect()
     };
-    for topic in ["/agent/1/pose", "/agent/8/desired", "/agent/13/pose"] {
+    for topic in ["/agents/pose", "/agents/desired"] {
         assert_eq!(before(&a, topic), before(&b, topic), "{topic}");
     }
     assert_eq!(b.by_topic["/scene"].len(), 8);
@@ -177,8 +201,9 @@ fn a_lockstep_swarm_recording_equals_the_simulation_and_logs_a_kill_with_latency
     assert!((1_900_000_000..=2_200_000_000).contains(t_kill), "kill logged at {t_kill} ns");
     assert!(log.iter().any(|(_, v)| v["message"].as_str().is_some_and(|m| m.starts_with("detected: agent 7"))));
     assert!(log.windows(2).all(|w| w[0].0 <= w[1].0));
-    let last = &b.by_topic["/agent/7/state"].last().expect("agent 7 states").1;
-    assert_eq!(last["state"], "dead");
+    let last = &b.by_topic["/agents/state"].last().expect("agent states").1;
+    assert_eq!(last["state"][slot(last, 7)], "dead");
+    assert_eq!(last["state"][slot(last, 8)], "flying");
     let dets = b.by_topic.get("/faults/detections").cloned().unwrap_or_default();
     assert!(!dets.is_empty(), "the followers' detections of the kill");
     assert!(dets.windows(2).all(|w| w[0].0 <= w[1].0));
@@ -256,7 +281,7 @@ fn the_live_view_streams_the_scene_to_a_foxglove_websocket_client() {
     let adv = text(&mut ws);
     assert_eq!(adv["op"], "advertise");
     let chans = adv["channels"].as_array().expect("channels");
-    assert_eq!(chans.len(), 8 + 3 * 13);
+    assert_eq!(chans.len(), DOCUMENTED.len());
     let scene = chans.iter().find(|c| c["topic"] == "/scene").expect("a /scene channel");
     assert_eq!(scene["schemaName"], "foxglove.SceneUpdate");
     assert_eq!(scene["encoding"], "json");

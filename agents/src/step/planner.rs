@@ -251,4 +251,43 @@ mod tests {
         assert_eq!(x.alpha, y.alpha, "the replacement continues exactly");
         assert_eq!(x.alpha_qp, y.alpha_qp);
     }
+
+    #[test]
+    fn a_replay_skips_the_dead_planners_gap_and_resumes_as_its_replacement_did() {
+        // Realtime: ticks 0..=4, the planner dies; its replacement starts 6.5 periods after
+        // the clock, so it resumes at tick 7 from the plan of tick 4.
+        let mut a = step(false);
+        a.start(0, None).expect("start");
+        let mut last = None;
+        for _ in 0..5 {
+            last = Some(a.tick().expect("tick"));
+        }
+        let last = last.expect("five ticks");
+        let r = Resume {
+            last: 4,
+            alpha: last.alpha().to_vec(),
+            alpha_qp: last.alpha_qp().to_vec(),
+            start_ns: 0,
+            acked: None,
+        };
+        let mut b = step(false);
+        b.start(650_000_000, Some(&r)).expect("resume");
+        assert_eq!(b.next, 7, "the tick due when the replacement started");
+        let realtime: Vec<PlanMsg> = (0..3).map(|_| b.tick().expect("tick")).collect();
+        // Replay (lockstep): never killed, the same plans, the recorded restart.
+        let (sc, f) = mlcd_common::load::load(None).expect("embedded scenario");
+        let mut c = step(true);
+        c.replay(vec![(4, 7)], Box::new(move || Planner::new(&sc, &f)));
+        c.start(0, None).expect("start");
+        c.acked = Some(100);
+        let mut sent = Vec::new();
+        while c.may_publish(0) {
+            sent.push(c.tick().expect("tick"));
+        }
+        assert_eq!(sent.iter().map(|m| m.tick).collect::<Vec<_>>(), [0, 1, 2, 3, 4, 7, 8, 9], "no plan in the gap");
+        assert_eq!(sent[4].alpha, last.alpha, "the same plan before the death");
+        for (x, y) in realtime.iter().zip(&sent[5..]) {
+            assert_eq!((x.tick, x.alpha, x.alpha_qp), (y.tick, y.alpha, y.alpha_qp), "tick {}", x.tick);
+        }
+    }
 }

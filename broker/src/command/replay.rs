@@ -190,8 +190,12 @@ fn load(dir: &Path) -> Result<(RunSpec, Mode, f64, ReplayPlan), CliError> {
         _ => None,
     }) {
         return Err(bad(format!(
-            "the run has a fault of {node} ({kind}): {} is not replayed",
-            if node == "physics" { "physics' death ends the world, it" } else { "a measurement node" }
+            "the run has a fault of {node} ({kind}): {}",
+            if node == "physics" {
+                "physics' death ends the world (the run failed there), it is not replayed"
+            } else {
+                "a measurement node's faults are not replayed"
+            }
         )));
     }
     let planner = choices::read(dir, "planner").map_err(bad)?;

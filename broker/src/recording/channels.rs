@@ -9,8 +9,6 @@
 //! The schemas below are written for this project and describe exactly the fields we emit.
 //! They follow the Foxglove schema reference (field names, `{sec, nsec}` times, enum numbers).
 
-use mlcd_common::formation::Formation;
-
 /// One channel of the recording.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Channel {
@@ -41,29 +39,31 @@ pub enum Topic {
     Log,
     /// `/faults/detections`: when each node acted on each fault (known at the end of a run).
     Detections,
-    /// `/agent/ID/pose`: actual position (dense agent index).
-    Pose(usize),
-    /// `/agent/ID/desired`: desired position.
-    Desired(usize),
-    /// `/agent/ID/state`: error, thrust, rotor speeds.
-    State(usize),
+    /// `/agents/pose`: every agent's actual position.
+    Poses,
+    /// `/agents/desired`: every agent's desired position.
+    Desired,
+    /// `/agents/state`: every agent's error, thrust, rotor speeds, faults and state.
+    States,
 }
 
-/// The channel list of a run of formation `f`. Channel `i` of [`Channels::list`] has the
-/// recording-wide id `i + 1` (MCAP channel ids and WebSocket channel ids alike).
+/// The channel list of a run. Channel `i` of [`Channels::list`] has the recording-wide id
+/// `i + 1` (MCAP channel ids and WebSocket channel ids alike).
 #[derive(Debug, Clone)]
 pub struct Channels {
     list: Vec<Channel>,
-    n: usize,
 }
 
-/// Index of the first per-agent channel.
-const FIXED: usize = 8;
+impl Default for Channels {
+    fn default() -> Self {
+        Self::new()
+    }
+}
 
 impl Channels {
-    /// Every channel of a run of `f`.
-    pub fn new(f: &Formation) -> Self {
-        let mut list = vec![
+    /// Every channel of a run (the same list for every team: the agents are arrays).
+    pub fn new() -> Self {
+        let list = vec![
             ch("/scene", "foxglove.SceneUpdate", SCENE_UPDATE),
             ch("/tracking", "mlcd.Tracking", TRACKING),
             ch("/alpha", "mlcd.Alpha", ALPHA),
@@ -72,14 +72,11 @@ impl Channels {
             ch("/latency", "mlcd.Latency", LATENCY),
             ch("/log", "foxglove.Log", LOG),
             ch("/faults/detections", "foxglove.Log", LOG),
+            ch("/agents/pose", "foxglove.PosesInFrame", POSES_IN_FRAME),
+            ch("/agents/desired", "foxglove.PosesInFrame", POSES_IN_FRAME),
+            ch("/agents/state", "mlcd.AgentStates", AGENT_STATES),
         ];
-        debug_assert_eq!(list.len(), FIXED);
-        for id in &f.ids {
-            list.push(ch(&format!("/agent/{id}/pose"), "foxglove.PoseInFrame", POSE_IN_FRAME));
-            list.push(ch(&format!("/agent/{id}/desired"), "foxglove.PoseInFrame", POSE_IN_FRAME));
-            list.push(ch(&format!("/agent/{id}/state"), "mlcd.AgentState", AGENT_STATE));
-        }
-        Self { list, n: f.len() }
+        Self { list }
     }
 
     /// Every channel, in id order (id = index + 1).
@@ -98,9 +95,9 @@ impl Channels {
             Topic::Latency => 5,
             Topic::Log => 6,
             Topic::Detections => 7,
-            Topic::Pose(i) => FIXED + 3 * i.min(self.n.saturating_sub(1)),
-            Topic::Desired(i) => FIXED + 3 * i.min(self.n.saturating_sub(1)) + 1,
-            Topic::State(i) => FIXED + 3 * i.min(self.n.saturating_sub(1)) + 2,
+            Topic::Poses => 8,
+            Topic::Desired => 9,
+            Topic::States => 10,
         }
     }
 }
@@ -123,12 +120,12 @@ pub const SCENE_UPDATE: &str = r##"{"title":"foxglove.SceneUpdate","type":"objec
 "arrows":{"type":"array"},"cubes":{"type":"array","items":{"$ref":"#/$defs/Shape"}},"spheres":{"type":"array","items":{"$ref":"#/$defs/Shape"}},"cylinders":{"type":"array"},"lines":{"type":"array","items":{"$ref":"#/$defs/Line"}},"triangles":{"type":"array","items":{"$ref":"#/$defs/Triangles"}},"texts":{"type":"array"},"models":{"type":"array"}}}},
 "properties":{"deletions":{"type":"array"},"entities":{"type":"array","items":{"$ref":"#/$defs/Entity"}}}}"##;
 
-/// `foxglove.PoseInFrame`.
-pub const POSE_IN_FRAME: &str = r##"{"title":"foxglove.PoseInFrame","type":"object","$defs":{
+/// `foxglove.PosesInFrame`: one pose per agent, in dense order.
+pub const POSES_IN_FRAME: &str = r##"{"title":"foxglove.PosesInFrame","type":"object","$defs":{
 "Vector3":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"}}},
 "Quaternion":{"type":"object","properties":{"x":{"type":"number"},"y":{"type":"number"},"z":{"type":"number"},"w":{"type":"number"}}}},
 "properties":{"timestamp":{"type":"object","properties":{"sec":{"type":"integer"},"nsec":{"type":"integer"}}},"frame_id":{"type":"string"},
-"pose":{"type":"object","properties":{"position":{"$ref":"#/$defs/Vector3"},"orientation":{"$ref":"#/$defs/Quaternion"}}}}}"##;
+"poses":{"type":"array","description":"one per agent, in the order of /agents/state.ids","items":{"type":"object","properties":{"position":{"$ref":"#/$defs/Vector3"},"orientation":{"$ref":"#/$defs/Quaternion"}}}}}}"##;
 
 /// `foxglove.Log`.
 pub const LOG: &str = r##"{"title":"foxglove.Log","type":"object","properties":{
@@ -162,8 +159,11 @@ pub const LATENCY: &str = r##"{"title":"mlcd.Latency","type":"object","propertie
 "hop_us":{"type":"array","items":{"type":"number"},"description":"largest hop of layer L: an agent's publish − its latest input's publish (µs)"},
 "end_to_end_us":{"type":"number","description":"planner publish → physics had every jet (µs)"}}}"##;
 
-/// `mlcd.AgentState`.
-pub const AGENT_STATE: &str = r##"{"title":"mlcd.AgentState","type":"object","properties":{"t":{"type":"number"},
-"error":{"type":"number","description":"‖p_desired − p‖ (m)"},"thrust":{"type":"number","description":"N"},
-"rotors":{"type":"array","items":{"type":"number"},"description":"rotor speeds ω1..ω4 (rad/s)"},
-"faults":{"type":"integer","description":"controller faults this tick"},"state":{"type":"string","description":"flying | faulted | dead | restarting"}}}"##;
+/// `mlcd.AgentStates`: an array per field, one entry per agent (dense order, `ids`).
+pub const AGENT_STATES: &str = r##"{"title":"mlcd.AgentStates","type":"object","properties":{"t":{"type":"number"},
+"ids":{"type":"array","items":{"type":"integer"},"description":"agent id of each entry (the order of every array here and of /agents/pose, /agents/desired)"},
+"error":{"type":"array","items":{"type":"number"},"description":"‖p_desired − p‖ per agent (m)"},
+"thrust":{"type":"array","items":{"type":"number"},"description":"thrust per agent (N)"},
+"rotors":{"type":"array","items":{"type":"array","items":{"type":"number"}},"description":"rotor speeds ω1..ω4 per agent (rad/s)"},
+"faults":{"type":"array","items":{"type":"integer"},"description":"controller faults this tick per agent"},
+"state":{"type":"array","items":{"type":"string"},"description":"flying | faulted | dead | restarting, per agent"}}}"##;

@@ -22,7 +22,7 @@ pub enum VehicleState {
 }
 
 impl VehicleState {
-    /// The word in `/agent/ID/state.state`.
+    /// The word in `/agents/state.state[i]`.
     pub fn name(self) -> &'static str {
         match self {
             VehicleState::Flying => "flying",
@@ -248,30 +248,69 @@ pub fn latency(s: &mut String, t: f64, l: &TickLatency) {
     s.push('}');
 }
 
-/// `/agent/ID/pose` or `/agent/ID/desired`: a `foxglove.PoseInFrame` in frame `world`
-/// (identity orientation: the record carries positions only).
-pub fn pose(s: &mut String, log_ns: u64, p: [f64; 3]) {
+/// `/agents/pose` or `/agents/desired`: a `foxglove.PosesInFrame` in frame `world`, one
+/// pose per vehicle (`pick` its actual or desired position; identity orientation: the record
+/// carries positions only).
+pub fn poses(s: &mut String, log_ns: u64, vehicles: &[VehicleSample], pick: impl Fn(&VehicleSample) -> [f64; 3]) {
     s.push_str("{\"timestamp\":");
     time(s, log_ns);
-    s.push_str(",\"frame_id\":\"world\",\"pose\":{\"position\":");
-    vec3(s, p);
-    s.push_str(",\"orientation\":{\"x\":0,\"y\":0,\"z\":0,\"w\":1}}}");
-}
-
-/// `/agent/ID/state`.
-pub fn agent_state(s: &mut String, t: f64, v: &VehicleSample, state: VehicleState) {
-    open(s, t);
-    field(s, "error", v.err);
-    s.push_str(",\"thrust\":");
-    fixed(s, v.thrust, 6);
-    s.push_str(",\"rotors\":[");
-    for (i, w) in v.rotors.iter().enumerate() {
+    s.push_str(",\"frame_id\":\"world\",\"poses\":[");
+    for (i, v) in vehicles.iter().enumerate() {
         if i > 0 {
             s.push(',');
         }
-        fixed(s, *w, 4);
+        s.push_str("{\"position\":");
+        vec3(s, pick(v));
+        s.push_str(",\"orientation\":{\"x\":0,\"y\":0,\"z\":0,\"w\":1}}");
     }
-    let _ = write!(s, "],\"faults\":{},\"state\":\"{}\"}}", v.faults, state.name());
+    s.push_str("]}");
+}
+
+/// `/agents/state`: an array per field, one entry per vehicle (ids in `ids`).
+pub fn agent_states(s: &mut String, t: f64, ids: &[u32], vehicles: &[VehicleSample], states: &[VehicleState]) {
+    open(s, t);
+    s.push_str(",\"ids\":[");
+    for (i, id) in ids.iter().enumerate() {
+        if i > 0 {
+            s.push(',');
+        }
+        let _ = write!(s, "{id}");
+    }
+    s.push(']');
+    field_array(s, "error", vehicles.iter().map(|v| v.err));
+    s.push_str(",\"thrust\":[");
+    for (i, v) in vehicles.iter().enumerate() {
+        if i > 0 {
+            s.push(',');
+        }
+        fixed(s, v.thrust, 6);
+    }
+    s.push_str("],\"rotors\":[");
+    for (i, v) in vehicles.iter().enumerate() {
+        s.push_str(if i > 0 { ",[" } else { "[" });
+        for (j, w) in v.rotors.iter().enumerate() {
+            if j > 0 {
+                s.push(',');
+            }
+            fixed(s, *w, 4);
+        }
+        s.push(']');
+    }
+    s.push_str("],\"faults\":[");
+    for (i, v) in vehicles.iter().enumerate() {
+        if i > 0 {
+            s.push(',');
+        }
+        let _ = write!(s, "{}", v.faults);
+    }
+    s.push_str("],\"state\":[");
+    for i in 0..vehicles.len() {
+        if i > 0 {
+            s.push(',');
+        }
+        let _ = write!(s, "\"{}\"", states.get(i).copied().unwrap_or_default().name());
+    }
+    s.push_str("]}");
 }
 
 /// `foxglove.Log` (`/log`, `/faults/detections`).
@@ -356,9 +395,10 @@ mod tests {
         out.push(std::mem::take(&mut s));
         latency(&mut s, 1.5, &TickLatency { layer_us: vec![10.0], hop_us: vec![5.0], end_to_end_us: 20.0 });
         out.push(std::mem::take(&mut s));
-        pose(&mut s, 1_500_000_000, [1.0, -2.0, 3.0]);
+        let w = VehicleSample { pos: [1.0, -2.0, 3.0], ..v };
+        poses(&mut s, 1_500_000_000, &[v, w], |v| v.pos);
         out.push(std::mem::take(&mut s));
-        agent_state(&mut s, 1.5, &v, VehicleState::Dead);
+        agent_states(&mut s, 1.5, &[4, 9], &[w, v], &[VehicleState::Flying, VehicleState::Dead]);
         out.push(std::mem::take(&mut s));
         log(
             &mut s,
@@ -372,10 +412,14 @@ mod tests {
         let p: serde_json::Value = serde_json::from_str(&out[5]).unwrap();
         assert_eq!(p["timestamp"]["sec"], 1);
         assert_eq!(p["timestamp"]["nsec"], 500_000_000);
-        assert_eq!(p["pose"]["position"]["y"], -2.0);
+        assert_eq!(p["poses"][1]["position"]["y"], -2.0);
+        assert_eq!(p["poses"].as_array().map(Vec::len), Some(2));
         let st: serde_json::Value = serde_json::from_str(&out[6]).unwrap();
-        assert!(st["error"].is_null());
-        assert_eq!(st["state"], "dead");
+        assert!(st["error"][1].is_null());
+        assert_eq!(st["ids"], serde_json::json!([4, 9]));
+        assert_eq!(st["state"], serde_json::json!(["flying", "dead"]));
+        assert_eq!(st["rotors"][1], serde_json::json!([620.0, 620.0, 620.0, 620.0]));
+        assert_eq!(st["thrust"][0], 4.5);
         let a: serde_json::Value = serde_json::from_str(&out[1]).unwrap();
         assert!(a["raw"][1].is_null());
         let l: serde_json::Value = serde_json::from_str(&out[7]).unwrap();

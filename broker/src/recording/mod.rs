@@ -158,14 +158,13 @@ impl Worker {
             frame::latency(&mut self.buf, fr.t, l);
             self.emit(Topic::Latency, ns)?;
         }
-        for (i, v) in fr.vehicles.iter().enumerate() {
-            frame::pose(&mut self.buf, ns, v.pos);
-            self.emit(Topic::Pose(i), ns)?;
-            frame::pose(&mut self.buf, ns, v.des);
-            self.emit(Topic::Desired(i), ns)?;
-            frame::agent_state(&mut self.buf, fr.t, v, fr.states.get(i).copied().unwrap_or_default());
-            self.emit(Topic::State(i), ns)?;
-        }
+        // The team in three messages (an array per agent), not three per agent.
+        frame::poses(&mut self.buf, ns, &fr.vehicles, |v| v.pos);
+        self.emit(Topic::Poses, ns)?;
+        frame::poses(&mut self.buf, ns, &fr.vehicles, |v| v.des);
+        self.emit(Topic::Desired, ns)?;
+        frame::agent_states(&mut self.buf, fr.t, &self.f.ids, &fr.vehicles, &fr.states);
+        self.emit(Topic::States, ns)?;
         Ok(())
     }
 
@@ -209,7 +208,7 @@ impl Recording {
         if !opts.mcap && opts.live.is_none() {
             return Ok(None);
         }
-        let channels = Channels::new(f);
+        let channels = Channels::new();
         let live = match opts.live {
             Some(a) => Some(live::LiveServer::bind(a, &channels).map_err(|e| CliError::bad(anyhow::anyhow!("{e}")))?),
             None => None,

@@ -40,6 +40,11 @@ pub struct SceneBuilder {
     cells: Vec<[usize; 3]>,
     /// The `points` array of s(t), pre-rendered.
     trajectory: String,
+    /// What never changes in a vehicle's shapes, pre-rendered ([`shape_tail`]): its sphere's
+    /// size and colour per layer (flying) and per fault state, its cube's per layer.
+    sphere_tails: Vec<String>,
+    state_tails: [String; 3],
+    cube_tails: Vec<String>,
 }
 
 const IDENTITY: &str = "{\"position\":{\"x\":0,\"y\":0,\"z\":0},\"orientation\":{\"x\":0,\"y\":0,\"z\":0,\"w\":1}}";
@@ -55,13 +60,24 @@ fn pose_at(s: &mut String, p: [f64; 3]) {
 }
 
 fn shape(s: &mut String, p: [f64; 3], size: f64, c: [f64; 3], a: f64) {
+    shape_with(s, p, &shape_tail(size, c, a));
+}
+
+/// The end of a shape after its pose: `,"size":…,"color":…}`.
+fn shape_tail(size: f64, c: [f64; 3], a: f64) -> String {
+    let mut s = String::from(",\"size\":");
+    vec3(&mut s, [size; 3]);
+    s.push_str(",\"color\":");
+    colour(&mut s, c, a);
+    s.push('}');
+    s
+}
+
+/// A shape at `p` whose size and colour were pre-rendered ([`shape_tail`]).
+fn shape_with(s: &mut String, p: [f64; 3], tail: &str) {
     s.push_str("{\"pose\":");
     pose_at(s, p);
-    s.push_str(",\"size\":");
-    vec3(s, [size; 3]);
-    s.push_str(",\"color\":");
-    colour(s, c, a);
-    s.push('}');
+    s.push_str(tail);
 }
 
 /// Which primitive arrays an entity has; the others are written empty.
@@ -110,31 +126,49 @@ impl SceneBuilder {
             }
             vec3(&mut trajectory, sc.trajectory.jet(t).pos());
         }
-        Self { layers: f.layer.clone(), epsilon: sc.safety.epsilon, a_max: sc.safety.a_max, cells, trajectory }
+        let eps = sc.safety.epsilon;
+        let sphere_tails = LAYER_COLOURS.iter().map(|&c| shape_tail(2.0 * eps, c, 0.9)).collect();
+        let cube_tails = LAYER_COLOURS.iter().map(|&c| shape_tail(0.5 * eps, c, 0.45)).collect();
+        let state_tails =
+            [[0.9, 0.05, 0.05], [0.95, 0.85, 0.1], [0.25, 0.25, 0.25]].map(|c| shape_tail(2.0 * eps, c, 1.0));
+        Self {
+            layers: f.layer.clone(),
+            epsilon: eps,
+            a_max: sc.safety.a_max,
+            cells,
+            trajectory,
+            sphere_tails,
+            state_tails,
+            cube_tails,
+        }
+    }
+
+    /// The colour slot of vehicle `i`'s layer ([`layer_colour`]).
+    fn slot(&self, i: usize) -> usize {
+        (self.layers.get(i).copied().unwrap_or(1).max(1) as usize - 1) % LAYER_COLOURS.len()
     }
 
     /// The `foxglove.SceneUpdate` JSON of `fr`, into `s`.
     pub fn build(&self, s: &mut String, log_ns: u64, fr: &Frame) {
-        let mut spheres = String::new();
-        let mut cubes = String::new();
+        let mut spheres = String::with_capacity(160 * fr.vehicles.len());
+        let mut cubes = String::with_capacity(160 * fr.vehicles.len());
         let mut crosses = String::new();
         for (i, v) in fr.vehicles.iter().enumerate() {
             let state = fr.states.get(i).copied().unwrap_or_default();
-            let (c, a) = match state {
-                VehicleState::Flying => (layer_colour(self.layers.get(i).copied().unwrap_or(1)), 0.9),
-                VehicleState::Faulted => ([0.9, 0.05, 0.05], 1.0),
-                VehicleState::Restarting => ([0.95, 0.85, 0.1], 1.0),
-                VehicleState::Dead => ([0.25, 0.25, 0.25], 1.0),
+            let tail = match state {
+                VehicleState::Flying => &self.sphere_tails[self.slot(i)],
+                VehicleState::Faulted => &self.state_tails[0],
+                VehicleState::Restarting => &self.state_tails[1],
+                VehicleState::Dead => &self.state_tails[2],
             };
             if !spheres.is_empty() {
                 spheres.push(',');
             }
-            shape(&mut spheres, v.pos, 2.0 * self.epsilon, c, a);
+            shape_with(&mut spheres, v.pos, tail);
             if !cubes.is_empty() {
                 cubes.push(',');
             }
-            let lc = layer_colour(self.layers.get(i).copied().unwrap_or(1));
-            shape(&mut cubes, v.des, 0.5 * self.epsilon, lc, 0.45);
+            shape_with(&mut cubes, v.des, &self.cube_tails[self.slot(i)]);
             if state == VehicleState::Dead {
                 let r = 2.0 * self.epsilon;
                 let p = v.pos;
