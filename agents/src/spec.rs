@@ -183,6 +183,50 @@ pub struct Topology {
     pub max_wakers: Vec<usize>,
 }
 
+/// Transitive leaders of every agent as rows of bits (bit `l` of row `i`: `l` is an ancestor
+/// of `i`), built in dense order, where leaders precede their followers. N²/64 words: at
+/// 1000 agents 16 KiB a topology rather than the 1 MB of a `Vec<Vec<bool>>`, and a row is
+/// merged 64 agents at a time (every agent node derives its topology at start-up, issue 13).
+struct Ancestry {
+    words: usize,
+    bits: Vec<u64>,
+}
+
+impl Ancestry {
+    fn new(n: usize) -> Self {
+        let words = n.div_ceil(64);
+        Self { words, bits: vec![0; n * words] }
+    }
+
+    /// Makes `l` (`l < i`) and every ancestor of `l` an ancestor of `i`.
+    fn add(&mut self, i: usize, l: usize) {
+        assert!(l < i, "leader {l} does not precede its follower {i} in dense order");
+        let w = self.words;
+        let (head, tail) = self.bits.split_at_mut(i * w);
+        let row = &mut tail[..w];
+        for (a, &b) in row.iter_mut().zip(&head[l * w..(l + 1) * w]) {
+            *a |= b;
+        }
+        row[l / 64] |= 1 << (l % 64);
+    }
+
+    /// Whether `l` is an ancestor of `i`.
+    fn has(&self, i: usize, l: usize) -> bool {
+        (self.bits[i * self.words + l / 64] >> (l % 64)) & 1 == 1
+    }
+
+    /// Calls `visit` with every ancestor of `i`, ascending.
+    fn for_each(&self, i: usize, mut visit: impl FnMut(usize)) {
+        for (k, &word) in self.bits[i * self.words..(i + 1) * self.words].iter().enumerate() {
+            let mut rest = word;
+            while rest != 0 {
+                visit(k * 64 + rest.trailing_zeros() as usize);
+                rest &= rest - 1;
+            }
+        }
+    }
+}
+
 impl Topology {
     /// Derives the topology of a formation.
     pub fn new(f: &Formation) -> Self {
@@ -197,19 +241,14 @@ impl Topology {
     /// planner's ticks (`planner_wakees`).
     pub fn live(f: &Formation, dead: &[bool]) -> Self {
         let n = f.len();
-        let mut ancestors = vec![vec![false; n]; n];
+        let mut ancestors = Ancestry::new(n);
         for i in 0..n {
             if dead[i] {
                 continue;
             }
             for &l in &f.rows[i].leaders {
-                if dead[l] {
-                    continue;
-                }
-                ancestors[i][l] = true;
-                let (head, tail) = ancestors.split_at_mut(i);
-                for (a, &b) in tail[0].iter_mut().zip(&head[l]) {
-                    *a |= b;
+                if !dead[l] {
+                    ancestors.add(i, l);
                 }
             }
         }
@@ -225,7 +264,7 @@ impl Topology {
                     continue;
                 }
                 live_followers[l] += 1;
-                let implied = leaders.iter().any(|&m| m != l && !dead[m] && ancestors[m][l]);
+                let implied = leaders.iter().any(|&m| m != l && !dead[m] && ancestors.has(m, l));
                 if !implied {
                     wakers[i].push(l);
                     wakees[l].push(i);
@@ -259,18 +298,20 @@ impl Topology {
     /// by the planner; physics by the live agents nobody reads. With no deaths this is
     /// exactly [`Topology::new`].
     pub fn bypass(f: &Formation, dead: &[bool]) -> Self {
+        if !dead.contains(&true) {
+            // Without deaths every plan's sources are the agent's own leaders: the plain
+            // topology (asserted by the tests), without N plans of O(N) each (issue 13: every
+            // agent node derives its topology at start-up).
+            return Self::live(f, dead);
+        }
         let n = f.len();
         let plans: Vec<Option<BypassPlan>> = (0..n).map(|i| (!dead[i]).then(|| BypassPlan::new(f, i, dead))).collect();
         // Sources precede their readers in dense order (they are ancestors in the β graph).
-        let mut ancestors = vec![vec![false; n]; n];
+        let mut ancestors = Ancestry::new(n);
         for i in 0..n {
             let Some(p) = &plans[i] else { continue };
             for &l in &p.sources {
-                ancestors[i][l] = true;
-                let (head, tail) = ancestors.split_at_mut(i);
-                for (a, &b) in tail[0].iter_mut().zip(&head[l]) {
-                    *a |= b;
-                }
+                ancestors.add(i, l);
             }
         }
         let mut wakers = vec![Vec::new(); n];
@@ -280,7 +321,7 @@ impl Topology {
             let Some(p) = &plans[i] else { continue };
             for &l in &p.sources {
                 read[l] = true;
-                if !p.sources.iter().any(|&m| m != l && ancestors[m][l]) {
+                if !p.sources.iter().any(|&m| m != l && ancestors.has(m, l)) {
                     wakers[i].push(l);
                     wakees[l].push(i);
                 }
@@ -302,18 +343,20 @@ impl Topology {
     /// Transitive followers and transitive leaders of every agent (service sizing).
     fn bounds(f: &Formation) -> (Vec<usize>, Vec<usize>) {
         let n = f.len();
-        let mut anc = vec![vec![false; n]; n];
+        let mut anc = Ancestry::new(n);
         for i in 0..n {
             for &l in &f.rows[i].leaders {
-                anc[i][l] = true;
-                let (head, tail) = anc.split_at_mut(i);
-                for (a, &b) in tail[0].iter_mut().zip(&head[l]) {
-                    *a |= b;
-                }
+                anc.add(i, l);
             }
         }
-        let readers = (0..n).map(|j| (0..n).filter(|&i| anc[i][j]).count()).collect();
-        let wakers = (0..n).map(|i| anc[i].iter().filter(|&&x| x).count()).collect();
+        let mut readers = vec![0usize; n];
+        let mut wakers = vec![0usize; n];
+        for (i, w) in wakers.iter_mut().enumerate() {
+            anc.for_each(i, |j| {
+                readers[j] += 1;
+                *w += 1;
+            });
+        }
         (readers, wakers)
     }
 
@@ -403,6 +446,66 @@ mod tests {
         }
         // The core leader may be read by every agent below it.
         assert_eq!(t.max_readers[f.primary[f.n_pl() - 1]], f.len() - f.n_pl());
+    }
+
+    /// The topology rules evaluated the slow, obvious way: ancestors by walking up the read
+    /// graph from each agent.
+    fn naive_ancestors(n: usize, reads: &dyn Fn(usize) -> Vec<usize>) -> Vec<std::collections::BTreeSet<usize>> {
+        let mut anc = vec![std::collections::BTreeSet::new(); n];
+        for (i, a) in anc.iter_mut().enumerate() {
+            let mut stack = reads(i);
+            while let Some(l) = stack.pop() {
+                if a.insert(l) {
+                    stack.extend(reads(l));
+                }
+            }
+        }
+        anc
+    }
+
+    #[test]
+    fn bit_row_ancestry_matches_a_naive_walk_on_a_generated_250_agent_team_with_and_without_deaths() {
+        let path = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/gen250.toml");
+        let (_, f) = mlcd_common::load::load(Some(&path)).unwrap();
+        let n = f.len();
+        let leaders = |i: usize| f.rows[i].leaders.clone();
+        let anc = naive_ancestors(n, &leaders);
+        let t = Topology::new(&f);
+        for i in 0..n {
+            assert_eq!(t.max_wakers[i], anc[i].len(), "transitive leaders of {}", f.ids[i]);
+            assert_eq!(t.max_readers[i], (0..n).filter(|&j| anc[j].contains(&i)).count());
+            let want: Vec<usize> = leaders(i)
+                .into_iter()
+                .filter(|&l| !leaders(i).iter().any(|&m| m != l && anc[m].contains(&l)))
+                .collect::<std::collections::BTreeSet<_>>()
+                .into_iter()
+                .collect();
+            assert_eq!(t.wakers[i], want, "wakers of {}", f.ids[i]);
+        }
+        assert!(
+            t.wakers.iter().any(|w| w.len() > 1) && t.max_wakers.iter().any(|&w| w > 64),
+            "a team that tests rows of several words"
+        );
+        // Some agents of every layer dead: bypass against the naive walk of the read graph.
+        let mut dead = vec![false; n];
+        for i in (0..n).step_by(7) {
+            dead[i] = true;
+        }
+        let plans: Vec<Option<BypassPlan>> =
+            (0..n).map(|i| (!dead[i]).then(|| BypassPlan::new(&f, i, &dead))).collect();
+        let sources = |i: usize| plans[i].as_ref().map(|p| p.sources.clone()).unwrap_or_default();
+        let anc = naive_ancestors(n, &sources);
+        let t = Topology::bypass(&f, &dead);
+        for i in 0..n {
+            let want: Vec<usize> = sources(i)
+                .into_iter()
+                .filter(|&l| !sources(i).iter().any(|&m| m != l && anc[m].contains(&l)))
+                .collect();
+            let mut got = t.wakers[i].clone();
+            got.sort_unstable();
+            assert_eq!(got, want, "bypass wakers of {}", f.ids[i]);
+        }
+        assert_eq!(Topology::bypass(&f, &vec![false; n]), Topology::live(&f, &vec![false; n]));
     }
 
     #[test]

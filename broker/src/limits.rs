@@ -21,7 +21,7 @@
 //! ```text
 //! process mode:  fds(largest process) ≈ 100 + 7.5 N      (broker, physics: 59 + 7.0 N fitted)
 //! thread mode:   fds(the process)     ≈ 400 + 70 N       (320 + 66.4 N fitted)
-//! tasks (RLIMIT_NPROC counts threads): N + 16, plus what the user already runs
+//! tasks (RLIMIT_NPROC counts threads): N + 16 + 8 spawner threads, plus what the user already runs
 //! /dev/shm:      bytes ≈ N (64 KiB + 112 B · N)          (allocated pages, not apparent size)
 //! ```
 //!
@@ -65,7 +65,12 @@ pub fn need(agents: usize, thread_mode: bool) -> Need {
     } else {
         (100 + 15 * n / 2, "physics or the broker")
     };
-    Need { fds, fds_process, tasks: n + 16, shm_bytes: n * (64 * 1024 + 112 * n) }
+    Need {
+        fds,
+        fds_process,
+        tasks: n + 16 + crate::launch::nodes::SPAWNERS as u64,
+        shm_bytes: n * (64 * 1024 + 112 * n),
+    }
 }
 
 fn finite(v: u64) -> Option<u64> {

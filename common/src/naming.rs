@@ -17,8 +17,19 @@ use std::time::Duration;
 
 /// Environment variable that overrides the base directory of all run namespaces.
 pub const BASE_DIR_ENV: &str = "MLCD_IPC_DIR";
-/// Default base directory of all run namespaces.
-pub const DEFAULT_BASE_DIR: &str = "/tmp/mlcd-ipc";
+/// Default base directory of all run namespaces: on tmpfs (issue 13). iceoryx2 creates its
+/// service, node and port-tag files under the root and `fsync`s each; on a disk filesystem
+/// (ext4 `/tmp`) that cost 7–10 ms a file under load, i.e. most of a 1000-agent start-up. On
+/// tmpfs `fsync` is free and nothing touches a disk. Counted in the /dev/shm check of
+/// `broker/src/limits.rs`.
+pub const DEFAULT_BASE_DIR: &str = "/dev/shm/mlcd-ipc";
+/// Expired connections a subscriber keeps (iceoryx2's default 128): connections of a
+/// publisher that went away while samples of it were still borrowed or unread. mlcd services
+/// have at most `1 + SPARE` publishers and subscribers borrow at most 2 samples, so a few
+/// suffice. iceoryx2 allocates (and the kernel zeroes) `buffer + max_publishers` connection
+/// slots per subscriber at creation: with 128, physics's 1000 subscribers cost ≈ 0.5 MiB each
+/// (≈ 500 MiB of page faults at start-up, issue 13).
+pub const EXPIRED_CONNECTION_BUFFER: usize = 8;
 /// Directory holding iceoryx2's shared-memory files.
 pub const SHM_DIR: &str = "/dev/shm";
 
@@ -79,7 +90,7 @@ pub struct RunNamespace {
 }
 
 impl RunNamespace {
-    /// The base directory: `$MLCD_IPC_DIR` or `/tmp/mlcd-ipc`.
+    /// The base directory: `$MLCD_IPC_DIR` or [`DEFAULT_BASE_DIR`] (`/dev/shm/mlcd-ipc`).
     pub fn base_dir() -> PathBuf {
         std::env::var_os(BASE_DIR_ENV).map(PathBuf::from).unwrap_or_else(|| PathBuf::from(DEFAULT_BASE_DIR))
     }
@@ -142,6 +153,8 @@ impl RunNamespace {
         ps.max_publishers = limits.max_publishers;
         ps.max_nodes = limits.max_nodes;
         ps.subscriber_max_buffer_size = limits.buffer;
+        ps.subscriber_expired_connection_buffer =
+            EXPIRED_CONNECTION_BUFFER.max(ps.subscriber_max_borrowed_samples).max(limits.max_publishers);
         let ev = &mut cfg.defaults.event;
         ev.max_listeners = limits.max_listeners;
         ev.max_notifiers = limits.max_notifiers;
@@ -290,6 +303,12 @@ mod tests {
         assert_eq!(cfg.global.creation_timeout, Duration::from_secs(10));
         assert_eq!(cfg.defaults.publish_subscribe.max_subscribers, 70);
         assert_eq!(cfg.defaults.event.max_listeners, 70);
+        assert_eq!(cfg.defaults.publish_subscribe.subscriber_expired_connection_buffer, EXPIRED_CONNECTION_BUFFER);
+    }
+
+    #[test]
+    fn default_base_dir_is_on_tmpfs() {
+        assert!(StdPath::new(DEFAULT_BASE_DIR).starts_with(SHM_DIR));
     }
 
     #[test]

@@ -1,8 +1,8 @@
 //! Starting the nodes of a run as OS processes (the `mlcd` binary re-executed as the hidden
 //! `mlcd node …`) or as threads of the broker, and supervising them.
 //!
-//! Children are started with `posix_spawn` (std's fast path: no `pre_exec`), in their own
-//! process group, with the broker's pid in `MLCD_BROKER_PID`. Each arms
+//! Children are started with `posix_spawn` (std's fast path: no `pre_exec`), from a pool of
+//! [`SPAWNERS`] threads that overlap the spawns (issue 13), in their own process group, with the broker's pid in `MLCD_BROKER_PID`. Each arms
 //! `PR_SET_PDEATHSIG = SIGTERM` first thing (`command::node`): if the broker dies, even by
 //! SIGKILL, the kernel asks every child to terminate; iceoryx2 reports it in their wait loops
 //! and they drop their ports cleanly. A child whose parent is already gone when it arms the
@@ -20,6 +20,9 @@ use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::thread::JoinHandle;
+
+/// Threads that start node processes at once ([`Fleet::spawn_parallel`]).
+pub const SPAWNERS: usize = 8;
 
 /// How the nodes run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -134,6 +137,134 @@ fn close_on_exec_all() {
     }
 }
 
+/// How a node process is started: `exe node --spec FILE <kind>`, stderr to
+/// `<logs>/<node>.log`.
+struct ProcessSpawner {
+    exe: PathBuf,
+    spec_file: PathBuf,
+    logs: PathBuf,
+    broker_pid: u32,
+    reporter: Option<super::sentinel::PidReporter>,
+}
+
+impl ProcessSpawner {
+    fn spawn(&self, kind: NodeKind, rejoin: bool) -> Result<Started, LaunchError> {
+        let name = kind.node_name();
+        let suffix = if rejoin { ".restarted" } else { "" };
+        let log = self.logs.join(format!("{name}{suffix}.log"));
+        let err = File::create(&log).map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
+        let mut cmd = Command::new(&self.exe);
+        cmd.arg("node").arg("--spec").arg(&self.spec_file).args(node_args(kind));
+        if rejoin {
+            cmd.env(mlcd_agents::spec::REJOIN_ENV, "1");
+        }
+        cmd.stdin(Stdio::null()).stdout(Stdio::null()).stderr(err);
+        // No `pre_exec`: std then starts the child with posix_spawn (clone + exec sharing the
+        // broker's memory) instead of a fork copying the broker's thousands of descriptors and
+        // mappings (issue 13). The node arms PR_SET_PDEATHSIG itself and checks its parent
+        // against this pid (`command::node`). Its own process group: a terminal's Ctrl-C
+        // reaches the broker alone, which stops the nodes in order.
+        cmd.env(crate::command::node::BROKER_PID_ENV, self.broker_pid.to_string()).process_group(0);
+        close_on_exec_all();
+        let child = cmd.spawn().map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
+        if let Some(r) = &self.reporter {
+            r.node_started(child.id());
+        }
+        Ok(Started { kind, handle: Handle::Process(child), log: Some(log), exit: None, killed: false })
+    }
+}
+
+/// Process mode's start-up (issue 13): [`SPAWNERS`] threads that start node processes at
+/// once. One start is a `posix_spawn` whose parent waits until the child has exec'd, plus the
+/// creation of its log file; on a machine busy with the nodes started before, that wait is the
+/// child's time in the run queue (≈ 2–70 ms), so one spawning thread made a 1000-process
+/// start-up ≈ 20 s long. Several threads overlap those waits.
+///
+/// The threads live as long as the [`Fleet`]: `PR_SET_PDEATHSIG` fires when the *thread* that
+/// started a child ends, not the process, so a spawner thread that ended would SIGTERM every
+/// node it started. They block on their job queue until the fleet is dropped (after every
+/// node has ended).
+struct SpawnPool {
+    jobs: Option<std::sync::mpsc::Sender<(usize, NodeKind)>>,
+    done: std::sync::mpsc::Receiver<(usize, Result<Started, LaunchError>)>,
+    threads: Vec<JoinHandle<()>>,
+}
+
+impl SpawnPool {
+    fn new(procs: Arc<ProcessSpawner>, workers: usize) -> Result<Self, LaunchError> {
+        let (jobs, queue) = std::sync::mpsc::channel::<(usize, NodeKind)>();
+        let queue = Arc::new(std::sync::Mutex::new(queue));
+        let (done_tx, done) = std::sync::mpsc::channel();
+        let mut threads = Vec::with_capacity(workers);
+        for k in 0..workers {
+            let (procs, queue, done_tx) = (procs.clone(), queue.clone(), done_tx.clone());
+            let h = std::thread::Builder::new()
+                .name(format!("mlcd-spawn-{k}"))
+                .spawn(move || loop {
+                    // A poisoned queue only means another spawner panicked; the queue is intact.
+                    let job = queue.lock().unwrap_or_else(|e| e.into_inner()).recv();
+                    let Ok((i, kind)) = job else { break };
+                    if done_tx.send((i, procs.spawn(kind, false))).is_err() {
+                        break;
+                    }
+                })
+                .map_err(|source| LaunchError::Spawn { node: "(spawner thread)".into(), source })?;
+            threads.push(h);
+        }
+        Ok(Self { jobs: Some(jobs), done, threads })
+    }
+
+    /// Starts every node of `kinds`; returns them in the order of `kinds`. On a failure the
+    /// nodes started already are killed and reaped (they would wait for a run that never
+    /// comes) and the first error is returned.
+    fn start_all(&self, kinds: &[NodeKind]) -> Result<Vec<Started>, LaunchError> {
+        let gone = || LaunchError::Spawn {
+            node: "(spawner thread)".into(),
+            source: std::io::Error::other("a spawner thread ended early"),
+        };
+        let jobs = self.jobs.as_ref().ok_or_else(gone)?;
+        for (i, &kind) in kinds.iter().enumerate() {
+            jobs.send((i, kind)).map_err(|_| gone())?;
+        }
+        let mut slots: Vec<Option<Started>> = (0..kinds.len()).map(|_| None).collect();
+        let mut first_err = None;
+        for _ in 0..kinds.len() {
+            match self.done.recv() {
+                Ok((i, Ok(n))) => slots[i] = Some(n),
+                Ok((_, Err(e))) => {
+                    first_err.get_or_insert(e);
+                }
+                Err(_) => {
+                    first_err.get_or_insert(gone());
+                    break;
+                }
+            }
+        }
+        let mut nodes: Vec<Started> = slots.into_iter().flatten().collect();
+        match first_err {
+            None => Ok(nodes),
+            Some(e) => {
+                for n in &mut nodes {
+                    n.hit();
+                    if let Handle::Process(c) = &mut n.handle {
+                        let _ = c.wait();
+                    }
+                }
+                Err(e)
+            }
+        }
+    }
+}
+
+impl Drop for SpawnPool {
+    fn drop(&mut self) {
+        self.jobs = None; // the threads' queue ends
+        for h in self.threads.drain(..) {
+            let _ = h.join();
+        }
+    }
+}
+
 /// Every node of a run.
 pub struct Fleet {
     /// The nodes, planner and physics first.
@@ -143,13 +274,11 @@ pub struct Fleet {
     pub profiles: Vec<Profile>,
     mode: Mode,
     spec: RunSpec,
-    spec_file: PathBuf,
-    logs: PathBuf,
-    exe: Option<PathBuf>,
-    broker_pid: u32,
+    /// Process mode: how a node process is started, and the threads that start them.
+    procs: Option<Arc<ProcessSpawner>>,
+    pool: Option<SpawnPool>,
     deaths: Vec<(NodeKind, bool)>,
     deferred: Vec<NodeKind>,
-    reporter: Option<super::sentinel::PidReporter>,
 }
 
 /// The node list of a run: planner, physics, then every agent in dense order.
@@ -180,6 +309,20 @@ impl Fleet {
         kinds: &[NodeKind],
         reporter: Option<super::sentinel::PidReporter>,
     ) -> Result<Self, LaunchError> {
+        let procs = match mode {
+            Mode::Process => Some(Arc::new(ProcessSpawner {
+                exe: std::env::current_exe().map_err(LaunchError::Exe)?,
+                spec_file: spec_file.to_path_buf(),
+                logs: logs.to_path_buf(),
+                broker_pid: std::process::id(),
+                reporter,
+            })),
+            Mode::Thread => None,
+        };
+        let pool = match &procs {
+            Some(p) if kinds.len() > 1 => Some(SpawnPool::new(p.clone(), SPAWNERS.min(kinds.len()))?),
+            _ => None,
+        };
         let mut fleet = Self {
             nodes: Vec::with_capacity(kinds.len()),
             stop: StopFlag::new(),
@@ -188,57 +331,33 @@ impl Fleet {
             deferred: Vec::new(),
             mode,
             spec: spec.clone(),
-            spec_file: spec_file.to_path_buf(),
-            logs: logs.to_path_buf(),
-            exe: if mode == Mode::Process { Some(std::env::current_exe().map_err(LaunchError::Exe)?) } else { None },
-            broker_pid: std::process::id(),
-            reporter,
+            procs,
+            pool,
         };
-        for &kind in kinds {
-            let started = fleet.spawn(kind, false)?;
-            fleet.nodes.push(started);
+        if let Some(pool) = &fleet.pool {
+            fleet.nodes = pool.start_all(kinds)?;
+        } else {
+            for &kind in kinds {
+                let started = fleet.spawn(kind, false)?;
+                fleet.nodes.push(started);
+            }
         }
         Ok(fleet)
     }
 
     fn spawn(&self, kind: NodeKind, rejoin: bool) -> Result<Started, LaunchError> {
+        if let Some(p) = &self.procs {
+            return p.spawn(kind, rejoin);
+        }
         let name = kind.node_name();
-        Ok(match self.mode {
-            Mode::Process => {
-                let suffix = if rejoin { ".restarted" } else { "" };
-                let log = self.logs.join(format!("{name}{suffix}.log"));
-                let err = File::create(&log).map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
-                let mut cmd = Command::new(self.exe.as_ref().map(|p| p.as_os_str()).unwrap_or_default());
-                cmd.arg("node").arg("--spec").arg(&self.spec_file).args(node_args(kind));
-                if rejoin {
-                    cmd.env(mlcd_agents::spec::REJOIN_ENV, "1");
-                }
-                cmd.stdin(Stdio::null()).stdout(Stdio::null()).stderr(err);
-                // No `pre_exec`: std then starts the child with posix_spawn (clone + exec
-                // sharing the broker's memory) instead of a fork copying the broker's
-                // thousands of descriptors and mappings (issue 13). The node arms
-                // PR_SET_PDEATHSIG itself and checks its parent against this pid
-                // (`command::node`). Its own process group: a terminal's Ctrl-C reaches the
-                // broker alone, which stops the nodes in order.
-                cmd.env(crate::command::node::BROKER_PID_ENV, self.broker_pid.to_string()).process_group(0);
-                close_on_exec_all();
-                let child = cmd.spawn().map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
-                if let Some(r) = &self.reporter {
-                    r.node_started(child.id());
-                }
-                Started { kind, handle: Handle::Process(child), log: Some(log), exit: None, killed: false }
-            }
-            Mode::Thread => {
-                let spec = self.spec.clone();
-                let switch = Arc::new(KillSwitch::default());
-                let stop = self.stop.for_thread(switch.clone(), rejoin);
-                let h = std::thread::Builder::new()
-                    .name(name.clone())
-                    .spawn(move || run_node(&spec, kind, &stop))
-                    .map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
-                Started { kind, handle: Handle::Thread(Some(h), switch), log: None, exit: None, killed: false }
-            }
-        })
+        let spec = self.spec.clone();
+        let switch = Arc::new(KillSwitch::default());
+        let stop = self.stop.for_thread(switch.clone(), rejoin);
+        let h = std::thread::Builder::new()
+            .name(name.clone())
+            .spawn(move || run_node(&spec, kind, &stop))
+            .map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
+        Ok(Started { kind, handle: Handle::Thread(Some(h), switch), log: None, exit: None, killed: false })
     }
 
     /// How the nodes run.
