@@ -15,14 +15,26 @@
 //! | helix67, thread mode        | the one process: 4768 |                  | 4.6 MB             |
 //! | gen250, thread mode         | the one process: 16 912 |                |                    |
 //!
-//! Each service a node uses keeps its static-config file open, and physics and the broker use
-//! one per agent (jets, telemetry, control), so per N agents:
+//! Re-measured in process mode once spawn stopped handing the broker's descriptors to every
+//! node and the namespace root moved to tmpfs (issue 13; realtime runs, `ls /proc/PID/fd`,
+//! `du`):
+//!
+//! | run                   | broker | physics | agent node | /dev/shm: segments + namespace root |
+//! |-----------------------|--------|---------|------------|-------------------------------------|
+//! | gen100, process mode  |        | 538     | 48         |                                     |
+//! | gen250, process mode  | 1 810  | 1 288   | 47–92      | 21.6 MB + 4.1 MB                    |
+//! | gen1000, process mode |        | 5 038   | 46–48      |                                     |
+//!
+//! An agent node's descriptors depend on its fan-out, not on N (≈ 50–90), so they are not
+//! checked. Each service a process uses keeps its files open: the broker holds every service
+//! of the run (≈ 7.2 N), physics one subscriber per agent (≈ 5.0 N + 40). So per N agents:
 //!
 //! ```text
-//! process mode:  fds(largest process) ≈ 100 + 7.5 N      (broker, physics: 59 + 7.0 N fitted)
+//! process mode:  fds(largest process) ≈ 100 + 7.5 N      (the broker: 7.2 N measured)
 //! thread mode:   fds(the process)     ≈ 400 + 70 N       (320 + 66.4 N fitted)
 //! tasks (RLIMIT_NPROC counts threads): N + 16 + 8 spawner threads, plus what the user already runs
-//! /dev/shm:      bytes ≈ N (64 KiB + 112 B · N)          (allocated pages, not apparent size)
+//! /dev/shm:      bytes ≈ N (80 KiB + 112 B · N)          (allocated pages, not apparent size;
+//!                                                         16 KiB of it the namespace root)
 //! ```
 //!
 //! The coefficients carry a margin of ≈ 5–10 % over the fit; the limits compared are the soft
@@ -186,7 +198,10 @@ mod tests {
         assert!(need(250, false).fds >= 1812 && need(250, false).fds < 2200);
         assert!(need(250, true).fds >= 16_912 && need(250, true).fds < 19_000);
         assert!(need(67, true).fds >= 4768);
-        assert!(need(250, false).shm_bytes >= 21_624 * 1024);
+        // Segments and the namespace root (on tmpfs since issue 13): 21 624 + 4 060 KiB.
+        assert!(need(250, false).shm_bytes >= (21_624 + 4_060) * 1024);
+        // Process mode's largest process is the broker: 1810 at 250; physics 5038 at 1000.
+        assert!(need(1000, false).fds >= 5038 && need(250, false).fds >= 1810);
     }
 
     #[test]
