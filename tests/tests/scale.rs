@@ -192,3 +192,54 @@ fn bench_scale_writes_its_table_json_and_figure_and_rejects_bad_sizes() {
     assert!(svg.contains("<svg") && svg.contains("descriptors per node"));
     assert!(mlcd_tests::stdout(&o).contains("fd/node"), "{}", mlcd_tests::stdout(&o));
 }
+
+/// The default namespace root (no `MLCD_IPC_DIR`) is on tmpfs (issue 13: iceoryx2 `fsync`s
+/// every file it creates there), every node process is started (by the broker's spawner
+/// threads) and lives through the run, and the run leaves nothing in `/dev/shm/mlcd-ipc`.
+#[test]
+fn without_mlcd_ipc_dir_the_namespace_lives_on_tmpfs_and_is_removed() {
+    let dir = tempdir();
+    let out = dir.path().join("out");
+    let hex13 = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/hex13.toml");
+    let args = [
+        "run",
+        hex13.to_str().unwrap(),
+        "--clock",
+        "realtime",
+        "--duration",
+        "3",
+        "--no-figures",
+        "--no-mcap",
+        "--out",
+        out.to_str().unwrap(),
+    ];
+    let child = swarm::command(dir.path(), &args)
+        .env_remove("MLCD_IPC_DIR")
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .expect("mlcd starts");
+    let mut specs = Vec::new();
+    swarm::wait_until(Duration::from_secs(120), "the run's 15 node processes", || {
+        let kids: Vec<Vec<String>> = swarm::children_of(child.id())
+            .into_iter()
+            .map(swarm::cmdline)
+            .filter(|c| c.iter().any(|a| a == "node"))
+            .collect();
+        specs = kids.iter().filter_map(|c| c.iter().position(|a| a == "--spec").map(|i| c[i + 1].clone())).collect();
+        specs.len() == 15
+    });
+    assert!(specs.iter().all(|s| s.starts_with("/dev/shm/mlcd-ipc/")), "node specs not on tmpfs: {specs:?}");
+    let o = child.wait_with_output().expect("mlcd ends");
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let s = json(&out, "summary.json");
+    assert_eq!(s["runtime"]["complete"], true);
+    assert_eq!(s["processes"], 15, "planner + physics + 13 agent processes");
+    let id = swarm::run_id(&out);
+    assert!(!id.is_empty());
+    let left: Vec<String> =
+        entries(Path::new("/dev/shm/mlcd-ipc")).into_iter().filter(|e| e.starts_with(&id)).collect();
+    assert_eq!(left, Vec::<String>::new(), "namespace files of run {id} left in /dev/shm/mlcd-ipc");
+    assert_eq!(shm_files(&id), Vec::<PathBuf>::new(), "shared memory of run {id} left in /dev/shm");
+    swarm::assert_no_orphans(&id);
+}
