@@ -482,10 +482,8 @@ mod tests {
                 .collect();
             assert_eq!(t.wakers[i], want, "wakers of {}", f.ids[i]);
         }
-        assert!(
-            t.wakers.iter().any(|w| w.len() > 1) && t.max_wakers.iter().any(|&w| w > 64),
-            "a team that tests rows of several words"
-        );
+        // Rows of several words: agents far down the dense order with ancestors in word 0.
+        assert!((128..n).any(|i| anc[i].iter().any(|&l| l < 64)), "a team that tests rows of several words");
         // Some agents of every layer dead: bypass against the naive walk of the read graph.
         let mut dead = vec![false; n];
         for i in (0..n).step_by(7) {
