@@ -81,7 +81,7 @@ pub fn need(agents: usize, thread_mode: bool) -> Need {
         fds,
         fds_process,
         tasks: n + 16 + crate::launch::nodes::SPAWNERS as u64,
-        shm_bytes: n * (64 * 1024 + 112 * n),
+        shm_bytes: n * (80 * 1024 + 112 * n),
     }
 }
 
