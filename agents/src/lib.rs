@@ -13,6 +13,8 @@ pub mod agent;
 pub mod barrier;
 pub mod choices;
 pub mod fault;
+#[cfg(feature = "hosts")]
+pub mod gateway;
 pub mod ipc;
 pub mod log;
 pub mod physics;

@@ -55,6 +55,10 @@ pub enum Command {
     /// bench-sim, bench-faults, bench-faults-sweep (issue 12).
     #[command(display_order = 8)]
     Schema(crate::command::schema::SchemaArgs),
+    /// The daemon of one machine of a swarm across hosts (issue 15): listens on a zenoh
+    /// endpoint, starts the nodes a broker's `mlcd run --hosts FILE` places here.
+    #[command(display_order = 9)]
+    Host(HostArgs),
     /// Internal: run one node of a swarm (the broker re-executes itself with this).
     #[command(hide = true)]
     Node(NodeArgs),
@@ -62,6 +66,17 @@ pub enum Command {
     /// (`broker/src/launch/sentinel.rs`).
     #[command(hide = true)]
     Sentinel(SentinelArgs),
+}
+
+/// `mlcd host` (issue 15, docs/hosts.md).
+#[derive(Debug, Args)]
+pub struct HostArgs {
+    /// The zenoh endpoint to listen on (default `tcp/0.0.0.0:7447`).
+    #[arg(long, value_name = "ENDPOINT")]
+    pub listen: Option<String>,
+    /// The host's name in hosts files (default: the hostname).
+    #[arg(long, value_name = "NAME")]
+    pub name: Option<String>,
 }
 
 /// `mlcd sentinel` (hidden).
@@ -147,6 +162,10 @@ pub struct RunCmdArgs {
     /// floor the per-hop latency is compared with (same rate, same load, same run).
     #[arg(long)]
     pub probe: bool,
+    /// Across hosts (issue 15): run the nodes on the `mlcd host` daemons of this TOML file
+    /// (`[[hosts]]` name + endpoint, `placement`; docs/hosts.md).
+    #[arg(long, value_name = "FILE")]
+    pub hosts: Option<PathBuf>,
 }
 
 /// `mlcd bench …`.

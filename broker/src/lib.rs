@@ -12,6 +12,7 @@ pub mod command;
 pub mod error;
 pub mod exit_codes;
 pub mod figures;
+pub mod hosts;
 pub mod latency;
 pub mod launch;
 pub mod limits;

@@ -35,6 +35,7 @@ fn main() {
         Command::Replay(a) => command::replay::run(a),
         Command::Bench(crate_bench) => command::bench::run(crate_bench),
         Command::Schema(a) => command::schema::run(a),
+        Command::Host(a) => mlcd_broker::hosts::hook::host(a),
         Command::Node(a) => command::node::run(a),
         Command::Sentinel(a) => Ok(mlcd_broker::launch::sentinel::run(&a.run_id, &a.out, &a.mode)),
     };

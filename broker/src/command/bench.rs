@@ -270,6 +270,7 @@ fn latency(a: &BenchLatencyArgs) -> CmdResult {
                 progress: false,
                 recording: crate::recording::RecordingOptions::off(),
                 replay: None,
+                hosts: None,
                 faults: Default::default(),
                 probe: true,
                 rt: a.rt.sched(),

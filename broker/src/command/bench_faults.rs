@@ -120,6 +120,7 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         rt: None,
         recording: crate::recording::RecordingOptions::off(),
         replay: None,
+        hosts: None,
         faults: super::run::FaultPlan { policy, kills, stops: Vec::new() },
     };
     eprintln!(

@@ -137,6 +137,7 @@ pub fn run(args: &ReplayArgs) -> CmdResult {
         faults: FaultPlan { policy: spec.policy, kills: Vec::new(), stops: Vec::new() },
         recording: crate::recording::RecordingOptions::off(),
         replay: Some(plan),
+        hosts: None,
     };
     let outcome = run_swarm(&sc, &f, &opts)?;
     println!(

@@ -68,6 +68,8 @@ pub struct RunOptions {
     pub recording: crate::recording::RecordingOptions,
     /// `mlcd replay` (issue 14.4): the realtime run whose recorded choices the nodes make.
     pub replay: Option<super::replay::ReplayPlan>,
+    /// `--hosts FILE` (issue 15): the nodes run on these hosts ([`crate::hosts`]).
+    pub hosts: Option<PathBuf>,
 }
 
 /// What faults a run injects and how its followers answer them.
@@ -194,7 +196,11 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         )?,
         recording: args.record.recording(args.clock == ClockArg::Lockstep, log_hz)?, // issue 14
         replay: None,
+        hosts: args.hosts.clone(),
     };
+    if args.hosts.is_some() && (args.probe || args.mode == ModeArg::Thread) {
+        return Err(CliError::bad(anyhow!("--hosts runs process-mode nodes without the in-run probe: drop --mode thread / --probe")));
+    }
     let agent = super::figure_agent(args.record.agent, &f, &sc)?;
     let outcome = run_swarm(&sc, &f, &opts)?;
     if !args.record.no_figures {
@@ -432,6 +438,8 @@ impl Waiter<'_> {
 struct Crew {
     fleet: Fleet,
     sup: Supervisor,
+    /// `--hosts` (issue 15): the hosts that run the nodes.
+    remote: Option<crate::hosts::hook::Remote>,
 }
 
 /// The plans received from the planner, matched to the telemetry of their tick; while the
@@ -630,6 +638,9 @@ fn check_crew(
     if let Some(why) = crew.fleet.poll() {
         return Ok(Some(why));
     }
+    if let Some(why) = crate::hosts::hook::failure(&crew.remote) {
+        return Ok(Some(why));
+    }
     let acked = recorded.checked_sub(1);
     let t_rec = recorded as f64 / run.sc.planner.rate_hz;
     let cx = supervise::RunContext { f: run.f, spec: run.spec, svc };
@@ -765,11 +776,14 @@ fn fly(run: &Flight, reporter: Option<PidReporter>) -> Result<Outcome, CliError>
     }
     let recording = crate::recording::Recording::start(out, sc, f, &opts.recording)?; // issue 14: before any node starts
     let t_launch = Instant::now();
+    // issue 15: with --hosts every node runs on a host; the hosts' readiness counts here.
+    let remote = crate::hosts::hook::start(opts.hosts.as_deref(), f, spec)?;
+    let local = if remote.is_some() { &[][..] } else { &kinds[..] };
     let fleet =
-        Fleet::start(opts.mode, spec, run.spec_file, &out.join("logs"), &kinds, reporter).map_err(CliError::failed)?;
+        Fleet::start(opts.mode, spec, run.spec_file, &out.join("logs"), local, reporter).map_err(CliError::failed)?;
     let expected = kinds.len();
     let sup = Supervisor::new(f, opts.faults.policy, opts.faults.kills.clone(), opts.faults.stops.clone(), expected);
-    let mut crew = Crew { fleet, sup };
+    let mut crew = Crew { fleet, sup, remote };
     if spec.clock == Clock::Lockstep {
         crew.sup.exact = Some(sc.planner.rate_hz); // kills take effect at exactly their tick
     }
@@ -816,6 +830,9 @@ fn fly(run: &Flight, reporter: Option<PidReporter>) -> Result<Outcome, CliError>
     }
     let t_stop = Instant::now();
     crew.fleet.wait_all(Duration::from_secs(5));
+    for h in crate::hosts::hook::finish(&mut crew.remote, out) {
+        eprintln!("mlcd: warning: host {h} did not report the end of its part");
+    }
     let shutdown_s = t_stop.elapsed().as_secs_f64();
     if end.going() {
         if let Some(why) = crew.fleet.poll() {
@@ -936,7 +953,7 @@ fn fly_ticks(
             let t_rec = recorded as f64 / sc.planner.rate_hz;
             let last_plan_tick = flow.plans.last.as_ref().map(|p| p.tick);
             let since = last_progress.elapsed();
-            let Crew { fleet, sup } = crew;
+            let Crew { fleet, sup, .. } = crew;
             let cx = supervise::RunContext { f, spec, svc };
             let at = supervise::Recorded { tick: recorded, t: t_rec };
             match sup.watchdog(&cx, fleet, flow.lockstep, since, at, last_plan_tick) {
@@ -1012,6 +1029,7 @@ fn run_facts(run: &Flight, crew: &Crew, flow: &Flow, end: &Ending, times: &Times
             cleaned_stale_runs: run.cleaned.removed.clone(),
             profile: profile_summary(f, &profiles),
             recording: None,
+            hosts: crate::hosts::hook::summary(&crew.remote, f),
         }),
     })
 }

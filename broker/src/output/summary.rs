@@ -430,6 +430,35 @@ pub struct FailsafeSummary {
     pub ground_z: f64,
 }
 
+/// `runtime.hosts` of a run across hosts (issue 15, docs/hosts.md).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct HostsSummary {
+    /// The hosts file.
+    pub file: String,
+    /// `auto`, `layer` or `ranges`.
+    pub placement: String,
+    /// Every host, in file order.
+    pub hosts: Vec<HostSummary>,
+    /// How many leader → follower edges crossed between hosts.
+    pub crossing_edges: usize,
+}
+
+/// One host of a run across hosts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct HostSummary {
+    /// Its name.
+    pub name: String,
+    /// Its zenoh endpoint.
+    pub endpoint: String,
+    /// The nodes it ran (iceoryx2 node names).
+    pub nodes: Vec<String>,
+    /// The leader → follower edges from a leader here to a follower on another host:
+    /// `[leader id, follower id]`.
+    pub edges_out: Vec<[u32; 2]>,
+}
+
 /// `runtime` of a swarm run: how it went.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
 pub struct SwarmRuntime {
@@ -472,6 +501,9 @@ pub struct SwarmRuntime {
     /// `run.mcap` / the live view, when on.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub recording: Option<RecordingSummary>,
+    /// Across hosts (`mlcd run --hosts`, issue 15): where the nodes ran; absent on one host.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub hosts: Option<HostsSummary>,
 }
 
 /// Where the time of one kind of node went.

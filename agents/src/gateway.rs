@@ -1,0 +1,825 @@
+//! The gateway (issue 15): carries a run's samples between the iceoryx2 services of one
+//! *site* (the broker's machine, or one `mlcd host`) and the other sites, over zenoh.
+//!
+//! Every site has the run's whole service set created (each in its own namespace, on its own
+//! machine); a node runs on exactly one site. For every service edge whose publisher and
+//! subscriber sit on different sites the publisher's gateway takes the samples out of the
+//! local service and puts them, as the payload's raw bytes, on the key expression
+//!
+//! ```text
+//! mlcd/<run id>/to/<destination site>/<topic>
+//!     topic = desired/<agent id> | plan | telemetry | ack | control | applied
+//! ```
+//!
+//! (reliable, congestion control `Block`: lockstep never loses a sample). The destination's
+//! gateway publishes them into its local service and then does exactly what the remote
+//! publisher would have done for the local listeners ([`Topology`]): an agent's jet counts
+//! the arrival on the barrier ring of each local wakee with several wakers and rings the
+//! last, rings single-waker wakees directly, and counts a leaf's arrival on physics' ring; a
+//! plan rings the local primary leaders; telemetry rings the broker; an ack rings the
+//! planner; control rings every node. So agents keep reading only their immediate leaders
+//! and never learn where those run, and the tick barrier works across sites: each site's
+//! ring of a node counts the arrivals of local wakers and those its gateway forwards.
+//!
+//! The outbound side is woken by the wake-ups local publishers send to nodes that are not
+//! here (the gateway is the listener of those services on this site). A ring of a remote
+//! node whose wakers are partly here would never complete with the local arrivals alone, so
+//! the gateway pre-counts the remote wakers' arrivals on it ([`prefill`]): the last local
+//! waker then completes the ring and wakes the gateway.
+//!
+//! Order: zenoh keeps the order of one session's samples on a link; the outbound side
+//! drains its subscribers against causal order (telemetry, the agents from the last dense
+//! index down, the plan) and sends the batch in causal order (tick, then plan < agents in
+//! dense order < telemetry), so a follower's wake-up never overtakes the leader samples it
+//! needs. A sample from a remote *implied* leader (one that is an ancestor of another of the
+//! follower's leaders, so it wakes nobody) also rings its local followers: its link may
+//! be slower than the waker's, and a wake-up too many costs only a look.
+
+use crate::barrier::{Ring, TickBarrier};
+use crate::ipc::{self, events, ipc_err, NodeError, Svc};
+use crate::spec::{RunSpec, Topology};
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use mlcd_common::formation::Formation;
+use mlcd_common::naming::topics;
+use mlcd_common::wire::{AckMsg, AppliedMsg, ControlMsg, JetMsg, PlanMsg, TelemetryHeader, VehicleWire};
+use std::collections::BTreeSet;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{mpsc, Arc};
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+use zenoh::qos::CongestionControl;
+use zenoh::Wait;
+
+/// The broker's site: it holds only the broker's ports.
+pub const BROKER_SITE: usize = 0;
+
+/// Where every node of a run is: site 0 is the broker's, sites 1.. are the hosts in file order.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct Sites {
+    /// Site names: `broker`, then the host names.
+    pub names: Vec<String>,
+    /// Dense agent → its site.
+    pub agent: Vec<usize>,
+    /// The planner's site.
+    pub planner: usize,
+    /// Physics' site.
+    pub physics: usize,
+}
+
+/// One kind of sample a gateway carries.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord, Hash)]
+pub enum Topic {
+    /// Dense agent i's desired jet.
+    Desired(usize),
+    /// The plan.
+    Plan,
+    /// Physics telemetry.
+    Telemetry,
+    /// Broker → planner acks.
+    Ack,
+    /// Broker → every node control.
+    Control,
+    /// Node → broker fault notices applied.
+    Applied,
+}
+
+impl Sites {
+    /// The site of the node that publishes `t`.
+    pub fn publisher(&self, t: Topic) -> Option<usize> {
+        match t {
+            Topic::Desired(i) => self.agent.get(i).copied(),
+            Topic::Plan => Some(self.planner),
+            Topic::Telemetry => Some(self.physics),
+            Topic::Ack | Topic::Control => Some(BROKER_SITE),
+            // Every node publishes applied notices.
+            Topic::Applied => None,
+        }
+    }
+
+    /// The sites whose nodes subscribe to `t`.
+    pub fn consumers(&self, f: &Formation, topo: &Topology, t: Topic) -> BTreeSet<usize> {
+        let mut s = BTreeSet::new();
+        match t {
+            Topic::Desired(i) => {
+                s.insert(self.physics);
+                s.extend(topo.followers[i].iter().map(|&j| self.agent[j]));
+            }
+            Topic::Plan => {
+                s.insert(BROKER_SITE);
+                s.extend((0..f.len()).filter(|&j| f.alpha_index[j].is_some()).map(|j| self.agent[j]));
+            }
+            Topic::Telemetry | Topic::Applied => {
+                s.insert(BROKER_SITE);
+            }
+            Topic::Ack => {
+                s.insert(self.planner);
+            }
+            Topic::Control => {
+                s.extend(self.node_sites());
+            }
+        }
+        s
+    }
+
+    /// The sites that run at least one node.
+    pub fn node_sites(&self) -> BTreeSet<usize> {
+        let mut s: BTreeSet<usize> = self.agent.iter().copied().collect();
+        s.insert(self.planner);
+        s.insert(self.physics);
+        s
+    }
+
+    /// The key suffix of `t` (agent ids, not dense indices, travel).
+    pub fn topic_key(f: &Formation, t: Topic) -> String {
+        match t {
+            Topic::Desired(i) => format!("desired/{}", f.ids[i]),
+            Topic::Plan => "plan".into(),
+            Topic::Telemetry => "telemetry".into(),
+            Topic::Ack => "ack".into(),
+            Topic::Control => "control".into(),
+            Topic::Applied => "applied".into(),
+        }
+    }
+
+    /// The topic of a key suffix.
+    pub fn parse_topic(f: &Formation, s: &str) -> Option<Topic> {
+        Some(match s {
+            "plan" => Topic::Plan,
+            "telemetry" => Topic::Telemetry,
+            "ack" => Topic::Ack,
+            "control" => Topic::Control,
+            "applied" => Topic::Applied,
+            _ => Topic::Desired(*f.index.get(&s.strip_prefix("desired/")?.parse::<u32>().ok()?)?),
+        })
+    }
+}
+
+/// The key expression prefix of everything sent to site `site` of run `run_id`.
+pub fn site_prefix(run_id: &str, site_name: &str) -> String {
+    format!("mlcd/{run_id}/to/{site_name}")
+}
+
+/// The wire structs are `#[repr(C)]` of 8-byte and paired 4-byte fields (no padding,
+/// asserted by their sizes below): every bit pattern is a valid value, so their bytes can
+/// travel as they are.
+pub trait Pod: Copy + 'static {}
+impl Pod for JetMsg {}
+impl Pod for PlanMsg {}
+impl Pod for AckMsg {}
+impl Pod for ControlMsg {}
+impl Pod for AppliedMsg {}
+impl Pod for TelemetryHeader {}
+impl Pod for VehicleWire {}
+const _: () = assert!(std::mem::size_of::<JetMsg>() == 8 * 4 + 4 * 2 + 8 * 3 * mlcd_common::jet::JET_ORDERS);
+const _: () = assert!(std::mem::size_of::<AckMsg>() == 16);
+const _: () = assert!(std::mem::size_of::<ControlMsg>() == 32);
+const _: () = assert!(std::mem::size_of::<AppliedMsg>() == 24);
+const _: () = assert!(std::mem::size_of::<VehicleWire>() == 120);
+const _: () = assert!(std::mem::size_of::<TelemetryHeader>() == 88);
+
+/// The bytes of a wire struct.
+pub fn bytes_of<T: Pod>(v: &T) -> &[u8] {
+    // SAFETY: `T` is one of the padding-free wire structs ([`Pod`]): all its bytes are
+    // initialised; the slice borrows `v` for its lifetime.
+    unsafe { std::slice::from_raw_parts((v as *const T).cast::<u8>(), std::mem::size_of::<T>()) }
+}
+
+/// A wire struct from exactly its bytes (`None` for a wrong length).
+pub fn from_bytes<T: Pod>(b: &[u8]) -> Option<T> {
+    if b.len() != std::mem::size_of::<T>() {
+        return None;
+    }
+    // SAFETY: the length is checked; every bit pattern is a valid `T` ([`Pod`]); the read
+    // is unaligned-safe.
+    Some(unsafe { std::ptr::read_unaligned(b.as_ptr().cast::<T>()) })
+}
+
+/// What a gateway needs.
+pub struct GatewaySpec {
+    /// The run spec of this site (its own namespace).
+    pub spec: RunSpec,
+    /// Where every node is.
+    pub sites: Sites,
+    /// This site.
+    pub me: usize,
+    /// The session samples for this site arrive on.
+    pub inbound: zenoh::Session,
+    /// Destination site → the session to put its samples on.
+    pub outbound: Vec<zenoh::Session>,
+    /// How long to wait for every destination's subscriber.
+    pub match_timeout: Duration,
+}
+
+/// A running gateway: two threads, stopped and joined on [`Gateway::stop`] or drop.
+pub struct Gateway {
+    stop: Arc<AtomicBool>,
+    threads: Vec<JoinHandle<Result<(), NodeError>>>,
+}
+
+fn zerr<E: std::fmt::Display>(what: impl std::fmt::Display) -> impl FnOnce(E) -> NodeError {
+    let what = what.to_string();
+    move |e| NodeError::Setup { node: "gateway".into(), what: format!("{what}: {e}") }
+}
+
+impl Gateway {
+    /// Starts both directions and returns once every port is open and every zenoh
+    /// publisher has its remote subscriber (so nothing sent from now on can be lost).
+    pub fn start(g: GatewaySpec) -> Result<Self, NodeError> {
+        let f = Formation::new(&g.spec.scenario).map_err(zerr("the scenario's formation"))?;
+        let topo = Topology::new(&f);
+        let g = Arc::new(g);
+        let f = Arc::new(f);
+        let topo = Arc::new(topo);
+        let stop = Arc::new(AtomicBool::new(false));
+        let key = format!("{}/**", site_prefix(&g.spec.namespace.run_id, &g.sites.names[g.me]));
+        let sub = g.inbound.declare_subscriber(key.clone()).wait().map_err(zerr(format_args!("subscribe to {key}")))?;
+        let (ready_tx, ready_rx) = mpsc::channel::<Result<(), NodeError>>();
+        let mut threads = Vec::new();
+        {
+            let (g, f, topo, stop, tx) = (g.clone(), f.clone(), topo.clone(), stop.clone(), ready_tx.clone());
+            threads.push(
+                std::thread::Builder::new()
+                    .name("gateway-in".into())
+                    .spawn(move || inbound(&g, &f, &topo, sub, &stop, tx))
+                    .map_err(zerr("start the inbound gateway thread"))?,
+            );
+        }
+        {
+            let (g, f, topo, stop, tx) = (g.clone(), f.clone(), topo.clone(), stop.clone(), ready_tx);
+            threads.push(
+                std::thread::Builder::new()
+                    .name("gateway-out".into())
+                    .spawn(move || outbound(&g, &f, &topo, &stop, tx))
+                    .map_err(zerr("start the outbound gateway thread"))?,
+            );
+        }
+        let mut gw = Gateway { stop, threads };
+        for _ in 0..2 {
+            let r = ready_rx
+                .recv_timeout(g.match_timeout + Duration::from_secs(10))
+                .unwrap_or_else(|_| Err(NodeError::Setup { node: "gateway".into(), what: "did not start".into() }));
+            if let Err(e) = r {
+                let _ = gw.stop();
+                return Err(e);
+            }
+        }
+        Ok(gw)
+    }
+
+    /// Stops both threads; the first error either of them met.
+    pub fn stop(&mut self) -> Result<(), NodeError> {
+        self.stop.store(true, Ordering::SeqCst);
+        let mut first = Ok(());
+        for t in self.threads.drain(..) {
+            let r = t.join().unwrap_or_else(|_| Err(NodeError::Setup { node: "gateway".into(), what: "panicked".into() }));
+            if first.is_ok() {
+                first = r;
+            }
+        }
+        first
+    }
+}
+
+impl Drop for Gateway {
+    fn drop(&mut self) {
+        let _ = self.stop();
+    }
+}
+
+fn node_for(g: &GatewaySpec, name: &str) -> Result<Node<Svc>, NodeError> {
+    g.spec.namespace.install_global().map_err(zerr("install the run's config"))?;
+    let cfg = g.spec.namespace.config(&g.spec.limits).map_err(zerr("the run's config"))?;
+    let n = NodeName::new(name).map_err(ipc_err(name, "name the node"))?;
+    NodeBuilder::new().name(&n).config(&cfg).create::<Svc>().map_err(ipc_err(name, "create the iceoryx2 node"))
+}
+
+fn open_pub<T: std::fmt::Debug + ZeroCopySend + 'static>(
+    node: &Node<Svc>,
+    svc: &ServiceName,
+) -> Result<Publisher<Svc, T, ()>, NodeError> {
+    let me = node.name().as_str().to_string();
+    let f = node
+        .service_builder(svc)
+        .publish_subscribe::<T>()
+        .open()
+        .map_err(ipc_err(&me, format_args!("open service {}", svc.as_str())))?;
+    f.publisher_builder().create().map_err(ipc_err(&me, format_args!("publish on {}", svc.as_str())))
+}
+
+/// The inbound ports of a site: a publisher per service fed from other sites, and the
+/// notifiers of the local listeners.
+struct Inbound {
+    desired: Vec<Option<Publisher<Svc, JetMsg, ()>>>,
+    plan: Option<Publisher<Svc, PlanMsg, ()>>,
+    telemetry: Option<Publisher<Svc, [VehicleWire], TelemetryHeader>>,
+    ack: Option<Publisher<Svc, AckMsg, ()>>,
+    control: Option<(Publisher<Svc, ControlMsg, ()>, Notifier<Svc>)>,
+    applied: Option<Publisher<Svc, AppliedMsg, ()>>,
+    agent_wake: Vec<Option<Notifier<Svc>>>,
+    physics_wake: Option<Notifier<Svc>>,
+    broker_wake: Option<Notifier<Svc>>,
+    planner_wake: Option<Notifier<Svc>>,
+    barrier: Option<TickBarrier>,
+}
+
+fn inbound(
+    g: &GatewaySpec,
+    f: &Formation,
+    topo: &Topology,
+    sub: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
+    stop: &AtomicBool,
+    ready: mpsc::Sender<Result<(), NodeError>>,
+) -> Result<(), NodeError> {
+    let setup = || -> Result<(Node<Svc>, Inbound), NodeError> {
+        let node = node_for(g, "gateway-in")?;
+        let s = &g.sites;
+        let me = g.me;
+        let remote_here = |t: Topic| {
+            s.publisher(t).is_some_and(|p| p != me) && s.consumers(f, topo, t).contains(&me)
+        };
+        let mut desired = Vec::with_capacity(f.len());
+        for i in 0..f.len() {
+            desired.push(if remote_here(Topic::Desired(i)) { Some(open_pub(&node, &topics::desired(f.ids[i]))?) } else { None });
+        }
+        let plan = if remote_here(Topic::Plan) { Some(open_pub(&node, &topics::plan())?) } else { None };
+        let telemetry = if remote_here(Topic::Telemetry) {
+            let svc = node
+                .service_builder(&topics::telemetry())
+                .publish_subscribe::<[VehicleWire]>()
+                .user_header::<TelemetryHeader>()
+                .open()
+                .map_err(ipc_err("gateway-in", "open the telemetry service"))?;
+            Some(
+                svc.publisher_builder()
+                    .initial_max_slice_len(f.len())
+                    .create()
+                    .map_err(ipc_err("gateway-in", "publish telemetry"))?,
+            )
+        } else {
+            None
+        };
+        let ack = if remote_here(Topic::Ack) { Some(open_pub(&node, &topics::ack())?) } else { None };
+        let control = if me != BROKER_SITE {
+            Some((open_pub(&node, &topics::control())?, ipc::notifier(&node, &topics::control())?))
+        } else {
+            None
+        };
+        let applied = if me == BROKER_SITE { Some(open_pub(&node, &topics::applied())?) } else { None };
+        let mut agent_wake = Vec::with_capacity(f.len());
+        for i in 0..f.len() {
+            agent_wake.push(if s.agent[i] == me { Some(ipc::notifier(&node, &topics::agent_wake(f.ids[i]))?) } else { None });
+        }
+        let physics_wake = if s.physics == me { Some(ipc::notifier(&node, &topics::physics_wake())?) } else { None };
+        let broker_wake = if me == BROKER_SITE { Some(ipc::notifier(&node, &topics::broker_wake())?) } else { None };
+        let planner_wake = if s.planner == me { Some(ipc::notifier(&node, &topics::planner_wake())?) } else { None };
+        let barrier = if me != BROKER_SITE {
+            Some(TickBarrier::open(&g.spec.namespace).map_err(zerr("open the tick barrier"))?)
+        } else {
+            None
+        };
+        let ports = Inbound {
+            desired,
+            plan,
+            telemetry,
+            ack,
+            control,
+            applied,
+            agent_wake,
+            physics_wake,
+            broker_wake,
+            planner_wake,
+            barrier,
+        };
+        Ok((node, ports))
+    };
+    let (_node, p) = match setup() {
+        Ok(x) => x,
+        Err(e) => {
+            let msg = e.to_string();
+            let _ = ready.send(Err(e));
+            return Err(NodeError::Setup { node: "gateway-in".into(), what: msg });
+        }
+    };
+    let _ = ready.send(Ok(()));
+    drop(ready);
+    let prefix = format!("{}/", site_prefix(&g.spec.namespace.run_id, &g.sites.names[g.me]));
+    let data = EventId::new(events::DATA);
+    let ring = |n: &Option<Notifier<Svc>>| {
+        if let Some(n) = n {
+            // A node that just died cannot be woken: counted by its own supervisor, not here.
+            let _ = n.notify_with_custom_event_id(data);
+        }
+    };
+    while !stop.load(Ordering::SeqCst) {
+        let sample = match sub.recv_timeout(Duration::from_millis(100)) {
+            Ok(Some(s)) => s,
+            Ok(None) => continue,
+            Err(_) => break, // the session closed
+        };
+        let key = sample.key_expr().as_str();
+        let Some(topic) = key.strip_prefix(&prefix).and_then(|k| Sites::parse_topic(f, k)) else {
+            tracing::warn!("gateway: unknown key {key}");
+            continue;
+        };
+        let bytes = sample.payload().to_bytes();
+        let bad = || NodeError::Setup { node: "gateway-in".into(), what: format!("malformed sample on {key}") };
+        match topic {
+            Topic::Desired(i) => {
+                let m: JetMsg = from_bytes(&bytes).ok_or_else(bad)?;
+                if let Some(publ) = &p.desired[i] {
+                    publ.send_copy(m).map_err(ipc_err("gateway-in", format_args!("publish agent {}", f.ids[i])))?;
+                }
+                // What agent i would have done here: its local wakees, physics, and (see the
+                // module doc) its local followers it does not wake.
+                for &w in &topo.wakees[i] {
+                    if g.sites.agent[w] != g.me {
+                        continue;
+                    }
+                    let k = topo.wakers[w].len() as u64;
+                    let last = match &p.barrier {
+                        Some(b) if k > 1 => b.arrive(Ring::Agent(w), m.tick, k),
+                        _ => true,
+                    };
+                    if last {
+                        ring(&p.agent_wake[w]);
+                    }
+                }
+                for &w in &topo.followers[i] {
+                    if g.sites.agent[w] == g.me && !topo.wakees[i].contains(&w) {
+                        ring(&p.agent_wake[w]);
+                    }
+                }
+                if g.sites.physics == g.me && topo.physics_wakers.contains(&i) {
+                    let leaves = topo.physics_wakers.len() as u64;
+                    let last = match &p.barrier {
+                        Some(b) if leaves > 1 => b.arrive(Ring::Physics, m.tick, leaves),
+                        _ => true,
+                    };
+                    if last {
+                        ring(&p.physics_wake);
+                    }
+                }
+            }
+            Topic::Plan => {
+                let m: PlanMsg = from_bytes(&bytes).ok_or_else(bad)?;
+                if let Some(publ) = &p.plan {
+                    publ.send_copy(m).map_err(ipc_err("gateway-in", "publish the plan"))?;
+                }
+                for &w in &topo.planner_wakees {
+                    if g.sites.agent[w] == g.me {
+                        ring(&p.agent_wake[w]);
+                    }
+                }
+            }
+            Topic::Telemetry => {
+                let hs = std::mem::size_of::<TelemetryHeader>();
+                let vs = std::mem::size_of::<VehicleWire>();
+                if bytes.len() < hs || (bytes.len() - hs) % vs != 0 {
+                    return Err(bad());
+                }
+                let h: TelemetryHeader = from_bytes(&bytes[..hs]).ok_or_else(bad)?;
+                let n = (bytes.len() - hs) / vs;
+                if let Some(publ) = &p.telemetry {
+                    let mut s = publ.loan_slice_uninit(n).map_err(ipc_err("gateway-in", "loan telemetry"))?;
+                    *s.user_header_mut() = h;
+                    let body = &bytes[hs..];
+                    let s = s.write_from_fn(|i| from_bytes(&body[i * vs..(i + 1) * vs]).unwrap_or_default());
+                    s.send().map_err(ipc_err("gateway-in", "publish telemetry"))?;
+                }
+                ring(&p.broker_wake);
+            }
+            Topic::Ack => {
+                let m: AckMsg = from_bytes(&bytes).ok_or_else(bad)?;
+                if let Some(publ) = &p.ack {
+                    publ.send_copy(m).map_err(ipc_err("gateway-in", "publish an ack"))?;
+                }
+                ring(&p.planner_wake);
+            }
+            Topic::Control => {
+                let m: ControlMsg = from_bytes(&bytes).ok_or_else(bad)?;
+                if let Some((publ, n)) = &p.control {
+                    publ.send_copy(m).map_err(ipc_err("gateway-in", "publish control"))?;
+                    let _ = n.notify_with_custom_event_id(EventId::new(events::CONTROL));
+                }
+            }
+            Topic::Applied => {
+                let m: AppliedMsg = from_bytes(&bytes).ok_or_else(bad)?;
+                if let Some(publ) = &p.applied {
+                    publ.send_copy(m).map_err(ipc_err("gateway-in", "publish an applied notice"))?;
+                }
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Pre-counts, on this site's ring of every remote node, the arrivals of its wakers that are
+/// not here, for ticks `from..to` (see the module doc).
+pub fn prefill(b: &TickBarrier, sites: &Sites, topo: &Topology, me: usize, from: u64, to: u64) {
+    let n = sites.agent.len();
+    for w in 0..n {
+        if sites.agent[w] == me {
+            continue;
+        }
+        let k = topo.wakers[w].len();
+        let local = topo.wakers[w].iter().filter(|&&l| sites.agent[l] == me).count();
+        if k > 1 && local > 0 && local < k {
+            for t in from..to {
+                for _ in 0..(k - local) {
+                    b.arrive(Ring::Agent(w), t, k as u64);
+                }
+            }
+        }
+    }
+    if sites.physics != me {
+        let leaves = topo.physics_wakers.len();
+        let local = topo.physics_wakers.iter().filter(|&&l| sites.agent[l] == me).count();
+        if leaves > 1 && local > 0 && local < leaves {
+            for t in from..to {
+                for _ in 0..(leaves - local) {
+                    b.arrive(Ring::Physics, t, leaves as u64);
+                }
+            }
+        }
+    }
+}
+
+/// How far ahead of the newest forwarded tick the rings are pre-counted.
+const PREFILL_AHEAD: u64 = (TickBarrier::SLOTS / 2) as u64;
+
+enum Source {
+    Jet(usize, Subscriber<Svc, JetMsg, ()>),
+    Plan(Subscriber<Svc, PlanMsg, ()>),
+    Telemetry(Subscriber<Svc, [VehicleWire], TelemetryHeader>),
+    Ack(Subscriber<Svc, AckMsg, ()>),
+    Control(Subscriber<Svc, ControlMsg, ()>),
+    Applied(Subscriber<Svc, AppliedMsg, ()>),
+}
+
+fn outbound(
+    g: &GatewaySpec,
+    f: &Formation,
+    topo: &Topology,
+    stop: &AtomicBool,
+    ready: mpsc::Sender<Result<(), NodeError>>,
+) -> Result<(), NodeError> {
+    let me = g.me;
+    let s = &g.sites;
+    type Pubs = Vec<(Topic, Vec<zenoh::pubsub::Publisher<'static>>)>;
+    let setup = || -> Result<(Node<Svc>, Vec<Source>, Vec<Listener<Svc>>, Pubs, Option<TickBarrier>), NodeError> {
+        let node = node_for(g, "gateway-out")?;
+        let name = "gateway-out";
+        let buf = g.spec.limits.buffer;
+        let mut topics_out = Vec::new();
+        for i in 0..f.len() {
+            topics_out.push(Topic::Desired(i));
+        }
+        topics_out.extend([Topic::Plan, Topic::Telemetry, Topic::Ack, Topic::Control, Topic::Applied]);
+        let mut sources = Vec::new();
+        let mut pubs: Pubs = Vec::new();
+        for t in topics_out {
+            let here = match s.publisher(t) {
+                Some(p) => p == me,
+                None => me != BROKER_SITE, // applied: every node site sends to the broker
+            };
+            if !here {
+                continue;
+            }
+            let dests: Vec<usize> = s.consumers(f, topo, t).into_iter().filter(|&d| d != me).collect();
+            if dests.is_empty() {
+                continue;
+            }
+            let src = match t {
+                Topic::Desired(i) => Source::Jet(i, ipc::subscriber(&node, &topics::desired(f.ids[i]), buf)?),
+                Topic::Plan => Source::Plan(ipc::subscriber(&node, &topics::plan(), buf.max(64))?),
+                Topic::Telemetry => {
+                    let svc = node
+                        .service_builder(&topics::telemetry())
+                        .publish_subscribe::<[VehicleWire]>()
+                        .user_header::<TelemetryHeader>()
+                        .open()
+                        .map_err(ipc_err(name, "open the telemetry service"))?;
+                    let pn = PortName::new(name).map_err(ipc_err(name, "name the port"))?;
+                    Source::Telemetry(
+                        svc.subscriber_builder()
+                            .buffer_size(buf.max(64))
+                            .name(&pn)
+                            .create()
+                            .map_err(ipc_err(name, "subscribe to telemetry"))?,
+                    )
+                }
+                Topic::Ack => Source::Ack(ipc::subscriber(&node, &topics::ack(), buf)?),
+                Topic::Control => Source::Control(ipc::subscriber(&node, &topics::control(), buf)?),
+                Topic::Applied => Source::Applied(ipc::subscriber(&node, &topics::applied(), 4 * (f.len() + 2))?),
+            };
+            sources.push(src);
+            let mut v = Vec::new();
+            for d in dests {
+                let key = format!("{}/{}", site_prefix(&g.spec.namespace.run_id, &s.names[d]), Sites::topic_key(f, t));
+                let p = g.outbound[d]
+                    .declare_publisher(key.clone())
+                    .congestion_control(CongestionControl::Block)
+                    .wait()
+                    .map_err(zerr(format_args!("declare the zenoh publisher {key}")))?;
+                v.push(p);
+            }
+            pubs.push((t, v));
+        }
+        // Wake-ups of nodes that are not here: this gateway is their listener on this site.
+        let mut listeners = Vec::new();
+        for i in 0..f.len() {
+            if s.agent[i] != me {
+                listeners.push(ipc::listener(&node, &topics::agent_wake(f.ids[i]))?);
+            }
+        }
+        if s.physics != me {
+            listeners.push(ipc::listener(&node, &topics::physics_wake())?);
+        }
+        if me != BROKER_SITE {
+            listeners.push(ipc::listener(&node, &topics::broker_wake())?);
+        } else {
+            listeners.push(ipc::listener(&node, &topics::control())?);
+            if s.planner != me {
+                listeners.push(ipc::listener(&node, &topics::planner_wake())?);
+            }
+        }
+        let barrier = if me != BROKER_SITE {
+            let b = TickBarrier::open(&g.spec.namespace).map_err(zerr("open the tick barrier"))?;
+            prefill(&b, s, topo, me, 0, PREFILL_AHEAD);
+            Some(b)
+        } else {
+            None
+        };
+        // Every destination's subscriber must be known before anything is sent.
+        let deadline = Instant::now() + g.match_timeout;
+        for (t, v) in &pubs {
+            for p in v {
+                loop {
+                    let matched = p.matching_status().wait().map(|m| m.matching()).unwrap_or(false);
+                    if matched {
+                        break;
+                    }
+                    if Instant::now() > deadline {
+                        return Err(NodeError::Setup {
+                            node: name.into(),
+                            what: format!(
+                                "no subscriber of {} ({t:?}) within {:.0} s: is that site connected?",
+                                p.key_expr(),
+                                g.match_timeout.as_secs_f64()
+                            ),
+                        });
+                    }
+                    std::thread::sleep(Duration::from_millis(10));
+                }
+            }
+        }
+        Ok((node, sources, listeners, pubs, barrier))
+    };
+    let (_node, sources, listeners, pubs, barrier) = match setup() {
+        Ok(x) => x,
+        Err(e) => {
+            let msg = e.to_string();
+            let _ = ready.send(Err(e));
+            return Err(NodeError::Setup { node: "gateway-out".into(), what: msg });
+        }
+    };
+    let ws = ipc::wait_set("gateway-out")?;
+    let mut guards = Vec::new();
+    for l in &listeners {
+        guards.push(ws.attach_notification(l).map_err(ipc_err("gateway-out", "attach a listener"))?);
+    }
+    let _interval =
+        ws.attach_interval(Duration::from_millis(50)).map_err(ipc_err("gateway-out", "attach the interval"))?;
+    let _ = ready.send(Ok(()));
+    drop(ready);
+    let put = |t: Topic, bytes: &[u8]| -> Result<(), NodeError> {
+        if let Some((_, v)) = pubs.iter().find(|(x, _)| *x == t) {
+            for p in v {
+                p.put(bytes.to_vec()).wait().map_err(zerr(format_args!("put on {}", p.key_expr())))?;
+            }
+        }
+        Ok(())
+    };
+    let n = f.len();
+    let mut prefilled = PREFILL_AHEAD;
+    let mut batch: Vec<(u64, usize, Topic, Vec<u8>)> = Vec::new();
+    while !stop.load(Ordering::SeqCst) {
+        let r = ws
+            .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_millis(100))
+            .map_err(ipc_err("gateway-out", "wait"))?;
+        if matches!(r, ipc::WaitSetRunResult::TerminationRequest | ipc::WaitSetRunResult::Interrupt) {
+            // The broker or daemon handles the signal; the gateway stops with its stop flag.
+            // The WaitSet now returns at once: do not spin.
+            std::thread::sleep(Duration::from_millis(5));
+        }
+        for l in &listeners {
+            let _ = l.try_wait(|_| {});
+        }
+        // Drain against causal order, send in causal order (module doc).
+        batch.clear();
+        for src in sources.iter().rev() {
+            match src {
+                Source::Control(sub) => {
+                    while let Some(x) = sub.receive().map_err(ipc_err("gateway-out", "receive control"))? {
+                        put(Topic::Control, bytes_of(x.payload()))?;
+                    }
+                }
+                Source::Ack(sub) => {
+                    while let Some(x) = sub.receive().map_err(ipc_err("gateway-out", "receive acks"))? {
+                        put(Topic::Ack, bytes_of(x.payload()))?;
+                    }
+                }
+                Source::Applied(sub) => {
+                    while let Some(x) = sub.receive().map_err(ipc_err("gateway-out", "receive applied"))? {
+                        put(Topic::Applied, bytes_of(x.payload()))?;
+                    }
+                }
+                Source::Telemetry(sub) => {
+                    while let Some(x) = sub.receive().map_err(ipc_err("gateway-out", "receive telemetry"))? {
+                        let h = *x.user_header();
+                        let mut b = bytes_of(&h).to_vec();
+                        for v in x.payload() {
+                            b.extend_from_slice(bytes_of(v));
+                        }
+                        batch.push((h.tick, n + 1, Topic::Telemetry, b));
+                    }
+                }
+                Source::Jet(i, sub) => {
+                    while let Some(x) = sub.receive().map_err(ipc_err("gateway-out", "receive a jet"))? {
+                        let m = *x.payload();
+                        batch.push((m.tick, 1 + i, Topic::Desired(*i), bytes_of(&m).to_vec()));
+                    }
+                }
+                Source::Plan(sub) => {
+                    while let Some(x) = sub.receive().map_err(ipc_err("gateway-out", "receive the plan"))? {
+                        let m = *x.payload();
+                        batch.push((m.tick, 0, Topic::Plan, bytes_of(&m).to_vec()));
+                    }
+                }
+            }
+        }
+        batch.sort_by_key(|(tick, stage, _, _)| (*tick, *stage));
+        for (tick, _, t, b) in &batch {
+            put(*t, b)?;
+            if let Some(bar) = &barrier {
+                if *tick + PREFILL_AHEAD > prefilled {
+                    prefill(bar, s, topo, me, prefilled, tick + PREFILL_AHEAD);
+                    prefilled = tick + PREFILL_AHEAD;
+                }
+            }
+        }
+    }
+    drop(guards);
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wire_structs_round_trip_through_their_bytes() {
+        let m = AckMsg { tick: 7, ns: 99 };
+        let back: AckMsg = from_bytes(bytes_of(&m)).unwrap();
+        assert_eq!((back.tick, back.ns), (7, 99));
+        assert!(from_bytes::<AckMsg>(&[0u8; 15]).is_none());
+    }
+
+    #[test]
+    fn topic_keys_name_agent_ids_and_parse_back() {
+        let (_, f) = mlcd_common::load::load(None).unwrap();
+        for t in [Topic::Desired(5), Topic::Plan, Topic::Telemetry, Topic::Ack, Topic::Control, Topic::Applied] {
+            assert_eq!(Sites::parse_topic(&f, &Sites::topic_key(&f, t)), Some(t));
+        }
+        assert_eq!(Sites::topic_key(&f, Topic::Desired(5)), format!("desired/{}", f.ids[5]));
+        assert_eq!(Sites::parse_topic(&f, "desired/99999"), None);
+    }
+
+    #[test]
+    fn prefill_completes_a_mixed_ring_with_the_local_arrivals() {
+        let (_, f) = mlcd_common::load::load(None).unwrap();
+        let topo = Topology::new(&f);
+        // An interior leader (three wakers) on site 2, one of its wakers on site 1 with it.
+        let w = (0..f.len()).find(|&i| topo.wakers[i].len() == 3).unwrap();
+        let mut agent = vec![2usize; f.len()];
+        agent[topo.wakers[w][0]] = 1;
+        let sites = Sites { names: vec!["broker".into(), "a".into(), "b".into()], agent, planner: 1, physics: 1 };
+        let ns = mlcd_common::naming::RunNamespace::from_id(
+            std::path::Path::new("/tmp"),
+            &format!("gwtest{}", std::process::id()),
+        );
+        let b = TickBarrier::create(&ns, f.len()).unwrap();
+        prefill(&b, &sites, &topo, 1, 0, 4);
+        // Site 1's one local waker is the last arrival of every prefilled tick.
+        for t in 0..4 {
+            assert!(b.arrive(Ring::Agent(w), t, 3), "tick {t}");
+        }
+        assert!(!b.arrive(Ring::Agent(w), 4, 3), "tick 4 was not prefilled");
+        drop(b);
+        std::fs::remove_file(TickBarrier::path(&ns)).unwrap();
+    }
+}

@@ -1,0 +1,348 @@
+//! `mlcd host`: the daemon of one machine (docs/hosts.md).
+//!
+//! It listens on its zenoh endpoint, holds the liveliness token `mlcd/host/<name>`, answers
+//! the handshake and spawn requests. For each run it makes its own iceoryx2 namespace (the
+//! run id with the site appended, so that daemons sharing one machine in tests never meet),
+//! creates every service and the tick barrier, starts the gateway and its nodes with the
+//! broker's own launch code (`mlcd node …`, children of the daemon), reports readiness and
+//! node exits on `mlcd/run/<run>/report/<name>`, and when the nodes have ended — after the
+//! broker's STOP, or at once when the broker's liveliness token goes — removes everything
+//! of the run (nodes, /dev/shm, namespace) and reports `Done` with the nodes' profiles.
+//! The nodes' logs stay on the host, in `<ipc base>/<run>s<site>.out/logs/`, until the next run
+//! started there removes them.
+
+use super::protocol::{self, Hello, HelloReply, Report, SpawnReply, SpawnRequest};
+use crate::cli::HostArgs;
+use crate::error::CmdResult;
+use crate::error::CliError;
+use crate::launch::nodes::{Fleet, Mode};
+use crate::launch::services::Services;
+use anyhow::anyhow;
+use iceoryx2::prelude::*;
+use mlcd_agents::gateway::{Gateway, GatewaySpec};
+use mlcd_agents::ipc::Svc;
+use mlcd_agents::{NodeKind, RunSpec, Topology};
+use mlcd_common::formation::Formation;
+use mlcd_common::naming::RunNamespace;
+use std::os::fd::AsRawFd;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+static TERMINATE: AtomicBool = AtomicBool::new(false);
+
+extern "C" fn on_signal(_: libc::c_int) {
+    TERMINATE.store(true, Ordering::SeqCst);
+}
+
+/// SIGTERM / SIGINT end the daemon (its runs are stopped and cleaned first).
+fn install_handlers() {
+    // SAFETY: the handler only stores to an atomic (async-signal-safe).
+    unsafe {
+        libc::signal(libc::SIGTERM, on_signal as *const () as libc::sighandler_t);
+        libc::signal(libc::SIGINT, on_signal as *const () as libc::sighandler_t);
+    }
+}
+
+fn hostname() -> String {
+    std::fs::read_to_string("/proc/sys/kernel/hostname").map(|s| s.trim().to_string()).unwrap_or_else(|_| "host".into())
+}
+
+/// The default listen endpoint.
+pub const DEFAULT_LISTEN: &str = "tcp/0.0.0.0:7447";
+
+/// `mlcd host`.
+pub fn run(args: &HostArgs) -> CmdResult {
+    let name = args.name.clone().unwrap_or_else(hostname);
+    if name.is_empty() || name == "broker" || !name.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)) {
+        return Err(CliError::bad(anyhow!("--name `{name}`: use letters, digits, - _ . (and not `broker`)")));
+    }
+    let listen = args.listen.clone().unwrap_or_else(|| DEFAULT_LISTEN.to_string());
+    if !listen.starts_with("tcp/") {
+        return Err(CliError::bad(anyhow!("--listen `{listen}`: expected a zenoh TCP endpoint such as tcp/0.0.0.0:7447")));
+    }
+    let cfg = protocol::config(std::slice::from_ref(&listen), &[]).map_err(CliError::bad)?;
+    let session = zenoh::open(cfg).wait().map_err(|e| CliError::bad(anyhow!("--listen {listen}: {e}")))?;
+    let _token = session
+        .liveliness()
+        .declare_token(protocol::host_token(&name))
+        .wait()
+        .map_err(|e| CliError::failed(anyhow!("declare the liveliness token: {e}")))?;
+    let queries = session
+        .declare_queryable(format!("mlcd/host/{name}/*"))
+        .wait()
+        .map_err(|e| CliError::failed(anyhow!("declare the queryable: {e}")))?;
+    install_handlers();
+    println!("mlcd host {name}: listening on {listen} (protocol {}, mlcd {})", protocol::protocol(), protocol::VERSION);
+    let hello_key = protocol::hello_key(&name);
+    let spawn_key = protocol::spawn_key(&name);
+    let mut runs: Vec<(Arc<AtomicBool>, std::thread::JoinHandle<()>)> = Vec::new();
+    while !TERMINATE.load(Ordering::SeqCst) {
+        // iceoryx2 installs its own handlers with the first node of a run: ours win again.
+        install_handlers();
+        runs.retain(|(_, h)| !h.is_finished());
+        let q = match queries.recv_timeout(Duration::from_millis(100)) {
+            Ok(Some(q)) => q,
+            Ok(None) => continue,
+            Err(_) => break,
+        };
+        let key = q.key_expr().as_str().to_string();
+        let body = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
+        let answer = if key == hello_key {
+            let mine = HelloReply { name: name.clone(), protocol: protocol::protocol(), version: protocol::VERSION.into() };
+            if let Ok(h) = serde_json::from_slice::<Hello>(&body) {
+                eprintln!("mlcd host {name}: hello from a broker (protocol {}, mlcd {})", h.protocol, h.version);
+            }
+            serde_json::to_vec(&mine).unwrap_or_default()
+        } else if key == spawn_key {
+            let reply = match serde_json::from_slice::<SpawnRequest>(&body) {
+                Err(e) => SpawnReply::Refused(format!("host {name}: malformed spawn request: {e}")),
+                Ok(req) if req.protocol != protocol::protocol() => SpawnReply::Refused(format!(
+                    "host {name} speaks protocol {}, the broker {}",
+                    protocol::protocol(),
+                    req.protocol
+                )),
+                Ok(req) => {
+                    let stop = Arc::new(AtomicBool::new(false));
+                    let (tx, rx) = std::sync::mpsc::channel();
+                    let (s2, n2, st2) = (session.clone(), name.clone(), stop.clone());
+                    match std::thread::Builder::new()
+                        .name(format!("run-{}", req.spec.namespace.run_id))
+                        .spawn(move || host_run(&s2, &n2, req, &st2, tx))
+                    {
+                        Ok(h) => {
+                            runs.push((stop, h));
+                            rx.recv_timeout(Duration::from_secs(120)).unwrap_or_else(|_| {
+                                SpawnReply::Refused(format!("host {name}: the run did not start within 120 s"))
+                            })
+                        }
+                        Err(e) => SpawnReply::Refused(format!("host {name}: cannot start a run thread: {e}")),
+                    }
+                }
+            };
+            serde_json::to_vec(&reply).unwrap_or_default()
+        } else {
+            continue;
+        };
+        if let Err(e) = q.reply(q.key_expr().clone(), answer).wait() {
+            eprintln!("mlcd host {name}: unable to answer {key}: {e}");
+        }
+    }
+    for (stop, _) in &runs {
+        stop.store(true, Ordering::SeqCst);
+    }
+    for (_, h) in runs {
+        let _ = h.join();
+    }
+    eprintln!("mlcd host {name}: stopped");
+    Ok(crate::exit_codes::SUCCESS)
+}
+
+/// A run's namespace lock on this host (the same protocol as the broker's: flock on
+/// `<base>/<id>.lock`, so that another run's stale-namespace cleaner leaves it alone).
+struct HostLock {
+    _file: std::fs::File,
+    path: PathBuf,
+}
+
+impl HostLock {
+    fn take(ns: &RunNamespace) -> std::io::Result<Self> {
+        std::fs::create_dir_all(&ns.base)?;
+        let path = ns.lock_file();
+        let tmp = path.with_extension("lock.tmp");
+        let f = std::fs::File::create(&tmp)?;
+        // SAFETY: flock on a valid, open descriptor.
+        if unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+            return Err(std::io::Error::other("another run holds this namespace"));
+        }
+        std::fs::rename(&tmp, &path)?;
+        Ok(Self { _file: f, path })
+    }
+}
+
+impl Drop for HostLock {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_file(&self.path);
+    }
+}
+
+/// Everything a host run holds; dropped in order by [`host_run`].
+struct Part {
+    fleet: Fleet,
+    gateway: Gateway,
+    svc: Services,
+    _node: Node<Svc>,
+    _barrier: mlcd_agents::barrier::TickBarrier,
+    _peers: Option<zenoh::Session>,
+}
+
+fn start_part(
+    session: &zenoh::Session,
+    req: &SpawnRequest,
+    ns: &RunNamespace,
+) -> Result<(Part, RunSpec, Vec<String>), String> {
+    let f = Formation::new(&req.spec.scenario).map_err(|e| e.to_string())?;
+    let topo = Topology::new(&f);
+    let mut spec = req.spec.clone();
+    spec.namespace = ns.clone();
+    spec.out = ns.base.join(format!("{}.out", ns.run_id));
+    let _ = std::fs::remove_dir_all(&spec.out);
+    for d in [spec.out.clone(), spec.out.join("logs"), spec.out.join("profile")] {
+        std::fs::create_dir_all(&d).map_err(|e| format!("unable to create {}: {e}", d.display()))?;
+    }
+    let cfg = ns.config(&spec.limits).map_err(|e| e.to_string())?;
+    ns.write_config(&cfg).map_err(|e| e.to_string())?;
+    let spec_file = RunSpec::file(ns);
+    spec.write(&spec_file).map_err(|e| e.to_string())?;
+    let node_name = NodeName::new("host").map_err(|e| format!("{e:?}"))?;
+    let node = NodeBuilder::new()
+        .name(&node_name)
+        .config(&cfg)
+        .create::<Svc>()
+        .map_err(|e| format!("unable to create the host's iceoryx2 node: {e:?}"))?;
+    let svc = Services::create(&node, &spec, &f, &topo).map_err(|e| e.to_string())?;
+    let barrier = mlcd_agents::barrier::TickBarrier::create(ns, f.len())
+        .map_err(|e| format!("unable to create the tick barrier: {e}"))?;
+    // Other hosts: one more session that connects to their daemons (they listen).
+    let others: Vec<String> = (1..req.endpoints.len())
+        .filter(|&k| k != req.site && req.sites.node_sites().contains(&k))
+        .map(|k| req.endpoints[k].clone())
+        .collect();
+    let peers = if others.is_empty() {
+        None
+    } else {
+        let c = protocol::config(&[], &others).map_err(|e| e.to_string())?;
+        Some(zenoh::open(c).wait().map_err(|e| format!("unable to connect to the other hosts: {e}"))?)
+    };
+    let outbound = (0..req.sites.names.len())
+        .map(|k| if k == 0 || k == req.site { session.clone() } else { peers.clone().unwrap_or_else(|| session.clone()) })
+        .collect();
+    let gateway = Gateway::start(GatewaySpec {
+        spec: spec.clone(),
+        sites: req.sites.clone(),
+        me: req.site,
+        inbound: session.clone(),
+        outbound,
+        match_timeout: Duration::from_secs(30),
+    })
+    .map_err(|e| e.to_string())?;
+    let mut kinds = Vec::new();
+    if req.sites.planner == req.site {
+        kinds.push(NodeKind::Planner);
+    }
+    if req.sites.physics == req.site {
+        kinds.push(NodeKind::Physics);
+    }
+    kinds.extend((0..f.len()).filter(|&i| req.sites.agent[i] == req.site).map(|i| NodeKind::Agent(f.ids[i])));
+    let fleet = Fleet::start(Mode::Process, &spec, &spec_file, &spec.out.join("logs"), &kinds, None)
+        .map_err(|e| e.to_string())?;
+    let names = kinds.iter().map(|k| k.node_name()).collect();
+    Ok((Part { fleet, gateway, svc, _node: node, _barrier: barrier, _peers: peers }, spec, names))
+}
+
+fn put_report(session: &zenoh::Session, key: &str, r: &Report) {
+    if let Ok(b) = serde_json::to_vec(r) {
+        let _ = session.put(key, b).congestion_control(zenoh::qos::CongestionControl::Block).wait();
+    }
+}
+
+/// One run on this host: start, report, watch, clean up.
+fn host_run(
+    session: &zenoh::Session,
+    name: &str,
+    req: SpawnRequest,
+    stop: &AtomicBool,
+    reply: std::sync::mpsc::Sender<SpawnReply>,
+) {
+    let run_id = req.spec.namespace.run_id.clone();
+    let ns = RunNamespace::from_id(&RunNamespace::base_dir(), &format!("{run_id}s{}", req.site));
+    let report = protocol::report_key(&run_id, name);
+    let lock = match HostLock::take(&ns) {
+        Ok(l) => l,
+        Err(e) => {
+            let _ = reply.send(SpawnReply::Refused(format!("host {name}: namespace {}: {e}", ns.run_id)));
+            return;
+        }
+    };
+    // The broker's liveliness: its token going away ends this part at once.
+    let broker_alive = session.liveliness().declare_subscriber(protocol::broker_token(&run_id)).history(true).wait();
+    let (mut part, spec, nodes) = match start_part(session, &req, &ns) {
+        Ok(x) => x,
+        Err(e) => {
+            let _ = reply.send(SpawnReply::Refused(format!("host {name}: {e}")));
+            crate::launch::namespace::remove_dead(&ns);
+            let _ = std::fs::remove_file(ns.config_file());
+            let _ = std::fs::remove_file(RunSpec::file(&ns));
+            drop(lock);
+            return;
+        }
+    };
+    let _ = reply.send(SpawnReply::Started { nodes, out: spec.out.display().to_string() });
+    let mut ready = 0;
+    let mut seen_broker = false;
+    let t0 = Instant::now();
+    let mut lost_broker = false;
+    while part.fleet.running() > 0 {
+        let _ = part.svc.wake.try_wait(|_| {});
+        let now_ready = part.svc.ready_nodes();
+        if now_ready != ready {
+            ready = now_ready;
+            put_report(session, &report, &Report::Ready(ready));
+        }
+        let before: Vec<bool> = part.fleet.nodes.iter().map(|n| n.exit.is_some()).collect();
+        let failure = part.fleet.poll();
+        for (n, was) in part.fleet.nodes.iter().zip(before) {
+            if !was {
+                if let Some(Err(how)) = &n.exit {
+                    put_report(session, &report, &Report::Exited { node: n.kind.node_name(), how: how.clone() });
+                }
+            }
+        }
+        if let Some(why) = failure {
+            eprintln!("mlcd host {name}: {why}");
+        }
+        if let Ok(sub) = &broker_alive {
+            while let Ok(Some(s)) = sub.try_recv() {
+                match s.kind() {
+                    zenoh::sample::SampleKind::Put => seen_broker = true,
+                    zenoh::sample::SampleKind::Delete => lost_broker = true,
+                }
+            }
+        }
+        // A broker that never showed its token within a while is gone too.
+        if !seen_broker && t0.elapsed() > Duration::from_secs(30) {
+            lost_broker = true;
+        }
+        if lost_broker || stop.load(Ordering::SeqCst) {
+            eprintln!("mlcd host {name}: the broker of run {run_id} is gone: stopping its nodes");
+            part.fleet.signal(nix::sys::signal::Signal::SIGTERM);
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    part.fleet.wait_all(Duration::from_secs(3));
+    let mut profiles = Vec::new();
+    if let Ok(rd) = std::fs::read_dir(spec.out.join("profile")) {
+        for e in rd.flatten() {
+            if let (Some(n), Ok(t)) = (e.file_name().to_str().map(String::from), std::fs::read_to_string(e.path())) {
+                profiles.push((n, t));
+            }
+        }
+    }
+    let Part { fleet, mut gateway, svc, _node, _barrier, _peers } = part;
+    if let Err(e) = gateway.stop() {
+        eprintln!("mlcd host {name}: gateway: {e}");
+    }
+    drop((fleet, gateway, svc, _node, _barrier));
+    let left = crate::launch::namespace::remove_dead(&ns);
+    let _ = std::fs::remove_file(ns.config_file());
+    let _ = std::fs::remove_file(RunSpec::file(&ns));
+    let _ = std::fs::remove_file(mlcd_agents::barrier::TickBarrier::path(&ns));
+    drop(lock);
+    if !lost_broker {
+        put_report(session, &report, &Report::Done { profiles, left });
+    }
+    drop(_peers);
+}

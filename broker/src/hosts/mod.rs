@@ -1,0 +1,95 @@
+//! The swarm across hosts over zenoh (issue 15; docs/hosts.md): the hosts file and the
+//! placement ([`file`]), what broker and daemons say ([`protocol`]), the `mlcd host` daemon
+//! ([`daemon`]) and the broker's side of a run ([`remote`]). The samples themselves cross
+//! in `mlcd_agents::gateway`. [`hook`] is all `mlcd run` calls, with or without the cargo
+//! feature `hosts`.
+
+#[cfg(feature = "hosts")]
+pub mod daemon;
+#[cfg(feature = "hosts")]
+pub mod file;
+#[cfg(feature = "hosts")]
+pub mod protocol;
+#[cfg(feature = "hosts")]
+pub mod remote;
+
+/// The calls `mlcd run` and `mlcd host` make; without the `hosts` feature they refuse.
+pub mod hook {
+    use crate::error::CliError;
+    use mlcd_agents::RunSpec;
+    use mlcd_common::formation::Formation;
+    use std::path::Path;
+
+    /// The broker's side of a run across hosts.
+    #[cfg(feature = "hosts")]
+    pub type Remote = super::remote::Remote;
+    /// The broker's side of a run across hosts (this build has none).
+    #[cfg(not(feature = "hosts"))]
+    pub type Remote = std::convert::Infallible;
+
+    /// `--hosts FILE`: reads the file, places the nodes, shakes hands with every host and
+    /// starts the run there and the broker's gateway. `None` without `--hosts`.
+    #[cfg(feature = "hosts")]
+    pub fn start(hosts: Option<&Path>, f: &Formation, spec: &RunSpec) -> Result<Option<Remote>, CliError> {
+        let Some(path) = hosts else { return Ok(None) };
+        let file = super::file::HostsFile::read(path)?;
+        let sites = file.place(f)?;
+        let mut r = Remote::connect(file, sites)?;
+        r.spawn(spec)?;
+        Ok(Some(r))
+    }
+
+    /// `--hosts FILE` in a build without the `hosts` feature: refused.
+    #[cfg(not(feature = "hosts"))]
+    pub fn start(hosts: Option<&Path>, _f: &Formation, _spec: &RunSpec) -> Result<Option<Remote>, CliError> {
+        match hosts {
+            None => Ok(None),
+            Some(p) => Err(CliError::bad(anyhow::anyhow!(
+                "--hosts {}: this mlcd was built without the `hosts` feature (zenoh)",
+                p.display()
+            ))),
+        }
+    }
+
+    /// A remote node death or a lost host, if any (the run then ends: liveness).
+    pub fn failure(r: &Option<Remote>) -> Option<String> {
+        #[cfg(feature = "hosts")]
+        return r.as_ref().and_then(|r| r.failure());
+        #[cfg(not(feature = "hosts"))]
+        return r.as_ref().map(|r| match *r {});
+    }
+
+    /// After the run: waits for the hosts' parts to end and copies their nodes' profiles
+    /// into `out/profile/`; the hosts that did not report within the guard.
+    pub fn finish(r: &mut Option<Remote>, out: &Path) -> Vec<String> {
+        #[cfg(feature = "hosts")]
+        return r.as_mut().map(|r| r.finish(out, std::time::Duration::from_secs(15))).unwrap_or_default();
+        #[cfg(not(feature = "hosts"))]
+        return r.as_mut().map(|r| match *r {}).unwrap_or_else(|| {
+            let _ = out;
+            Vec::new()
+        });
+    }
+
+    /// `runtime.hosts` of `summary.json` (`None` on one host).
+    pub fn summary(r: &Option<Remote>, f: &Formation) -> Option<crate::output::summary::HostsSummary> {
+        #[cfg(feature = "hosts")]
+        return r.as_ref().map(|r| r.summary(f));
+        #[cfg(not(feature = "hosts"))]
+        return r.as_ref().map(|r| {
+            let _ = f;
+            match *r {}
+        });
+    }
+
+    /// `mlcd host`.
+    pub fn host(args: &crate::cli::HostArgs) -> crate::error::CmdResult {
+        #[cfg(feature = "hosts")]
+        return super::daemon::run(args);
+        #[cfg(not(feature = "hosts"))]
+        return Err(CliError::bad(anyhow::anyhow!(
+            "mlcd host{}: this mlcd was built without the `hosts` feature (zenoh)",
+            args.name.as_deref().map(|n| format!(" --name {n}")).unwrap_or_default()
+        )));
+    }
+}

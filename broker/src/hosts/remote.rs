@@ -1,0 +1,351 @@
+//! The broker's side of a run across hosts: handshake, spawn, readiness, reports, the end.
+//!
+//! Readiness: the broker counts the nodes that opened every port as the subscribers of its
+//! control service ([`Services::ready_nodes`]). Remote nodes subscribe on their own host, so
+//! a thread here stands in for them: when the hosts report `n` nodes ready in all, it holds
+//! `n − 1` extra control subscribers (the gateway's own forwarding subscriber is the n-th)
+//! and rings the broker, so the broker's start-up wait needs no change.
+
+use super::file::HostsFile;
+use super::protocol::{self, Hello, HelloReply, Report, SpawnReply, SpawnRequest};
+use crate::error::CliError;
+use anyhow::anyhow;
+use iceoryx2::port::subscriber::Subscriber;
+use iceoryx2::prelude::*;
+use mlcd_agents::gateway::{Gateway, GatewaySpec, Sites};
+use mlcd_agents::ipc::{self, events, Svc};
+use mlcd_agents::RunSpec;
+use mlcd_common::naming::topics;
+use mlcd_common::wire::ControlMsg;
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+use zenoh::Wait;
+
+/// How long a host may take to answer the handshake.
+pub const HELLO_TIMEOUT: Duration = Duration::from_secs(10);
+
+/// What the hosts told the broker so far.
+#[derive(Debug, Default)]
+pub struct Reports {
+    /// Per host (site − 1): nodes ready.
+    pub ready: Vec<usize>,
+    /// Node deaths the hosts reported: (host, node, how).
+    pub exits: Vec<(String, String, String)>,
+    /// Per host: its profiles once it is done.
+    pub done: Vec<Option<Vec<(String, String)>>>,
+    /// Hosts whose liveliness token went away.
+    pub lost: Vec<String>,
+}
+
+/// A connected set of hosts.
+pub struct Remote {
+    /// The hosts file.
+    pub file: HostsFile,
+    /// Where every node runs.
+    pub sites: Sites,
+    session: zenoh::Session,
+    /// What the hosts reported.
+    pub reports: Arc<Mutex<Reports>>,
+    token: Option<zenoh::liveliness::LivelinessToken>,
+    gateway: Option<Gateway>,
+    stop: Arc<AtomicBool>,
+    watcher: Option<std::thread::JoinHandle<()>>,
+    /// The nodes each host started.
+    pub nodes: Vec<Vec<String>>,
+}
+
+impl Remote {
+    /// Connects to every host of the file and checks its protocol; an unreachable host or one
+    /// of another protocol is bad input (exit 2) naming the file, the host and the versions.
+    pub fn connect(file: HostsFile, sites: Sites) -> Result<Self, CliError> {
+        let endpoints: Vec<String> = file.hosts.iter().map(|h| h.endpoint.clone()).collect();
+        let cfg = protocol::config(&[], &endpoints).map_err(CliError::bad)?;
+        let session = zenoh::open(cfg).wait().map_err(|e| CliError::bad(anyhow!("{}: {e}", file.path.display())))?;
+        let hello = serde_json::to_vec(&Hello { protocol: protocol::protocol(), version: protocol::VERSION.into() })
+            .map_err(CliError::failed)?;
+        for (k, h) in file.hosts.iter().enumerate() {
+            let t0 = Instant::now();
+            let reply: HelloReply = loop {
+                let replies = session
+                    .get(protocol::hello_key(&h.name))
+                    .payload(hello.clone())
+                    .timeout(Duration::from_secs(2))
+                    .wait()
+                    .map_err(|e| CliError::failed(anyhow!("query host {}: {e}", h.name)))?;
+                let got = replies.recv_timeout(Duration::from_secs(2)).ok().flatten().and_then(|r| {
+                    r.result().ok().and_then(|s| serde_json::from_slice::<HelloReply>(&s.payload().to_bytes()).ok())
+                });
+                if let Some(r) = got {
+                    break r;
+                }
+                if t0.elapsed() > HELLO_TIMEOUT {
+                    return Err(CliError::bad(anyhow!(
+                        "{}: hosts[{k}]: host `{}` at {} did not answer within {:.0} s (is `mlcd host --name {} --listen {}` running there, and the port open?)",
+                        file.path.display(),
+                        h.name,
+                        h.endpoint,
+                        HELLO_TIMEOUT.as_secs_f64(),
+                        h.name,
+                        h.endpoint
+                    )));
+                }
+                std::thread::sleep(Duration::from_millis(50));
+            };
+            if reply.protocol != protocol::protocol() {
+                return Err(CliError::bad(anyhow!(
+                    "{}: hosts[{k}]: host `{}` at {} runs mlcd {} (protocol {}), this broker mlcd {} (protocol {}): install the same mlcd on every host",
+                    file.path.display(),
+                    h.name,
+                    h.endpoint,
+                    reply.version,
+                    reply.protocol,
+                    protocol::VERSION,
+                    protocol::protocol()
+                )));
+            }
+        }
+        let n = file.hosts.len();
+        let reports = Reports { ready: vec![0; n], done: vec![None; n], ..Reports::default() };
+        Ok(Self {
+            file,
+            sites,
+            session,
+            reports: Arc::new(Mutex::new(reports)),
+            token: None,
+            gateway: None,
+            stop: Arc::new(AtomicBool::new(false)),
+            watcher: None,
+            nodes: vec![Vec::new(); n],
+        })
+    }
+
+    /// Starts the run on every host that has nodes and the broker's own gateway; returns once
+    /// every host answered (the nodes are then starting; readiness comes as reports).
+    pub fn spawn(&mut self, spec: &RunSpec) -> Result<(), CliError> {
+        let run_id = spec.namespace.run_id.clone();
+        self.token = Some(
+            self.session
+                .liveliness()
+                .declare_token(protocol::broker_token(&run_id))
+                .wait()
+                .map_err(|e| CliError::failed(anyhow!("declare the broker's liveliness token: {e}")))?,
+        );
+        self.start_watcher(spec)?;
+        let mut endpoints = vec![String::new()];
+        endpoints.extend(self.file.hosts.iter().map(|h| h.endpoint.clone()));
+        let used = self.sites.node_sites();
+        let mut pending = Vec::new();
+        for (k, h) in self.file.hosts.iter().enumerate() {
+            if !used.contains(&(k + 1)) {
+                continue;
+            }
+            let req = SpawnRequest {
+                protocol: protocol::protocol(),
+                spec: spec.clone(),
+                sites: self.sites.clone(),
+                site: k + 1,
+                endpoints: endpoints.clone(),
+            };
+            let body = serde_json::to_vec(&req).map_err(CliError::failed)?;
+            let replies = self
+                .session
+                .get(protocol::spawn_key(&h.name))
+                .payload(body)
+                .timeout(Duration::from_secs(150))
+                .wait()
+                .map_err(|e| CliError::failed(anyhow!("spawn on host {}: {e}", h.name)))?;
+            pending.push((k, replies));
+        }
+        // Our gateway now: the hosts' gateways wait for its subscriber, and it for theirs.
+        let outbound = vec![self.session.clone(); self.sites.names.len()];
+        self.gateway = Some(
+            Gateway::start(GatewaySpec {
+                spec: spec.clone(),
+                sites: self.sites.clone(),
+                me: mlcd_agents::gateway::BROKER_SITE,
+                inbound: self.session.clone(),
+                outbound,
+                match_timeout: Duration::from_secs(30),
+            })
+            .map_err(CliError::failed)?,
+        );
+        for (k, replies) in pending {
+            let name = &self.file.hosts[k].name;
+            let r = replies
+                .recv_timeout(Duration::from_secs(150))
+                .ok()
+                .flatten()
+                .and_then(|r| r.result().ok().and_then(|s| serde_json::from_slice::<SpawnReply>(&s.payload().to_bytes()).ok()));
+            match r {
+                Some(SpawnReply::Started { nodes, .. }) => self.nodes[k] = nodes,
+                Some(SpawnReply::Refused(why)) => return Err(CliError::failed(anyhow!("host {name} refused the run: {why}"))),
+                None => return Err(CliError::failed(anyhow!("host {name} did not answer the spawn request"))),
+            }
+        }
+        Ok(())
+    }
+
+    fn start_watcher(&mut self, spec: &RunSpec) -> Result<(), CliError> {
+        let run_id = spec.namespace.run_id.clone();
+        let reports_sub = self
+            .session
+            .declare_subscriber(format!("mlcd/run/{run_id}/report/*"))
+            .wait()
+            .map_err(|e| CliError::failed(anyhow!("subscribe to the hosts' reports: {e}")))?;
+        let alive = self
+            .session
+            .liveliness()
+            .declare_subscriber("mlcd/host/*")
+            .history(true)
+            .wait()
+            .map_err(|e| CliError::failed(anyhow!("watch the hosts' liveliness: {e}")))?;
+        let names: Vec<String> = self.file.hosts.iter().map(|h| h.name.clone()).collect();
+        let reports = self.reports.clone();
+        let stop = self.stop.clone();
+        let spec = spec.clone();
+        let h = std::thread::Builder::new()
+            .name("hosts".into())
+            .spawn(move || {
+                let node = match hosts_node(&spec) {
+                    Ok(n) => n,
+                    Err(e) => {
+                        eprintln!("mlcd: hosts: {e}");
+                        return;
+                    }
+                };
+                let wake = ipc::notifier(&node, &topics::broker_wake()).ok();
+                let mut proxies: Vec<Subscriber<Svc, ControlMsg, ()>> = Vec::new();
+                while !stop.load(Ordering::SeqCst) {
+                    while let Ok(Some(s)) = alive.try_recv() {
+                        if s.kind() == zenoh::sample::SampleKind::Delete {
+                            let host = s.key_expr().as_str().trim_start_matches("mlcd/host/").to_string();
+                            if names.contains(&host) {
+                                let mut r = reports.lock().unwrap_or_else(|e| e.into_inner());
+                                r.lost.push(host);
+                            }
+                        }
+                    }
+                    let s = match reports_sub.recv_timeout(Duration::from_millis(50)) {
+                        Ok(Some(s)) => s,
+                        Ok(None) => continue,
+                        Err(_) => break,
+                    };
+                    let host = s.key_expr().as_str().rsplit('/').next().unwrap_or_default().to_string();
+                    let Some(k) = names.iter().position(|n| *n == host) else { continue };
+                    let Ok(rep) = serde_json::from_slice::<Report>(&s.payload().to_bytes()) else { continue };
+                    let mut r = reports.lock().unwrap_or_else(|e| e.into_inner());
+                    match rep {
+                        Report::Ready(n) => {
+                            r.ready[k] = n;
+                            let want = r.ready.iter().sum::<usize>().saturating_sub(1);
+                            while proxies.len() < want {
+                                match ipc::subscriber::<ControlMsg>(&node, &topics::control(), 1) {
+                                    Ok(p) => proxies.push(p),
+                                    Err(e) => {
+                                        eprintln!("mlcd: hosts: {e}");
+                                        break;
+                                    }
+                                }
+                            }
+                            proxies.truncate(want);
+                            if let Some(w) = &wake {
+                                let _ = w.notify_with_custom_event_id(EventId::new(events::READY));
+                            }
+                        }
+                        Report::Exited { node, how } => r.exits.push((host, node, how)),
+                        Report::Done { profiles, left } => {
+                            if left > 0 {
+                                eprintln!("mlcd: warning: host {host} kept its namespace: {left} nodes still alive");
+                            }
+                            r.done[k] = Some(profiles);
+                        }
+                    }
+                }
+                drop(proxies);
+            })
+            .map_err(|e| CliError::failed(anyhow!("start the hosts thread: {e}")))?;
+        self.watcher = Some(h);
+        Ok(())
+    }
+
+    /// Waits (at most `guard`) until every host that ran nodes reported its part done, and
+    /// writes their profiles into `out/profile/`. Returns the hosts that did not.
+    pub fn finish(&mut self, out: &Path, guard: Duration) -> Vec<String> {
+        let used = self.sites.node_sites();
+        let t0 = Instant::now();
+        loop {
+            let r = self.reports.lock().unwrap_or_else(|e| e.into_inner());
+            let missing: Vec<String> = (0..self.file.hosts.len())
+                .filter(|&k| used.contains(&(k + 1)) && r.done[k].is_none() && !r.lost.contains(&self.file.hosts[k].name))
+                .map(|k| self.file.hosts[k].name.clone())
+                .collect();
+            if missing.is_empty() || t0.elapsed() > guard {
+                for p in r.done.iter().flatten().flatten() {
+                    let _ = std::fs::write(out.join("profile").join(&p.0), &p.1);
+                }
+                return missing;
+            }
+            drop(r);
+            std::thread::sleep(Duration::from_millis(20));
+        }
+    }
+
+    /// `runtime.hosts` of `summary.json`.
+    pub fn summary(&self, f: &mlcd_common::formation::Formation) -> crate::output::summary::HostsSummary {
+        use crate::output::summary::{HostSummary, HostsSummary};
+        let edges = super::file::crossing_edges(f, &self.sites);
+        let hosts = self
+            .file
+            .hosts
+            .iter()
+            .enumerate()
+            .map(|(k, h)| HostSummary {
+                name: h.name.clone(),
+                endpoint: h.endpoint.clone(),
+                nodes: self.nodes[k].clone(),
+                edges_out: edges
+                    .iter()
+                    .filter(|(l, _)| self.sites.agent[f.index[l]] == k + 1)
+                    .map(|&(l, fo)| [l, fo])
+                    .collect(),
+            })
+            .collect();
+        HostsSummary {
+            file: self.file.path.display().to_string(),
+            placement: self.file.placement.name().to_string(),
+            hosts,
+            crossing_edges: edges.len(),
+        }
+    }
+
+    /// The first node death or lost host the hosts reported, if any.
+    pub fn failure(&self) -> Option<String> {
+        let r = self.reports.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some((h, n, how)) = r.exits.first() {
+            return Some(format!("node {n} on host {h} {how}"));
+        }
+        r.lost.first().map(|h| format!("host {h} is gone (its liveliness token went away)"))
+    }
+}
+
+/// The iceoryx2 node of the hosts thread (named `hosts`).
+fn hosts_node(spec: &RunSpec) -> Result<Node<Svc>, String> {
+    let cfg = spec.namespace.config(&spec.limits).map_err(|e| e.to_string())?;
+    let name = NodeName::new("hosts").map_err(|e| format!("{e:?}"))?;
+    NodeBuilder::new().name(&name).config(&cfg).create::<Svc>().map_err(|e| format!("{e:?}"))
+}
+
+impl Drop for Remote {
+    fn drop(&mut self) {
+        if let Some(mut g) = self.gateway.take() {
+            let _ = g.stop();
+        }
+        self.stop.store(true, Ordering::SeqCst);
+        if let Some(h) = self.watcher.take() {
+            let _ = h.join();
+        }
+        self.token = None;
+    }
+}

@@ -1,0 +1,189 @@
+//! The swarm across hosts over zenoh (issue 15), plain variant: every `mlcd host` daemon runs
+//! on 127.0.0.1 with a free port, each with its own iceoryx2 base directory; only zenoh
+//! carries samples between the broker and the hosts. (The separate-hosts variant, network
+//! namespaces with private /dev/shm, is tests/tests/netns.rs.) Needs nothing special.
+
+use mlcd_tests::swarm::{alive, assert_no_orphans, entries, shm_files, wait_until};
+use mlcd_tests::{code, json, mlcd, run, stderr, tempdir};
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A free TCP port on loopback (bound, then released for the daemon).
+fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a free port");
+    l.local_addr().expect("local address").port()
+}
+
+/// One `mlcd host` daemon on 127.0.0.1 with its own namespace base directory.
+struct Host {
+    name: String,
+    endpoint: String,
+    child: Child,
+    ipc: tempfile::TempDir,
+}
+
+impl Host {
+    fn start(name: &str, env: &[(&str, &str)]) -> Self {
+        let ipc = tempdir();
+        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+        let mut c = Command::new(mlcd());
+        c.args(["host", "--name", name, "--listen", &endpoint])
+            .env("MLCD_IPC_DIR", ipc.path())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null());
+        for (k, v) in env {
+            c.env(k, v);
+        }
+        let mut child = c.spawn().expect("start mlcd host");
+        // It prints one line once it listens.
+        let out = child.stdout.take().expect("stdout");
+        let mut line = String::new();
+        BufReader::new(out).read_line(&mut line).expect("the daemon's first line");
+        assert!(line.contains("listening on"), "mlcd host said {line:?}");
+        Host { name: name.into(), endpoint, child, ipc }
+    }
+
+    fn pid(&self) -> u32 {
+        self.child.id()
+    }
+}
+
+impl Drop for Host {
+    fn drop(&mut self) {
+        // SAFETY: kill(2) on the daemon this test started.
+        unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
+        let t0 = Instant::now();
+        while self.child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(10) {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn hosts_file(dir: &Path, placement: &str, hosts: &[&Host]) -> PathBuf {
+    let mut t = format!("placement = \"{placement}\"\n");
+    for h in hosts {
+        t += &format!("[[hosts]]\nname = \"{}\"\nendpoint = \"{}\"\n", h.name, h.endpoint);
+    }
+    let p = dir.join("hosts.toml");
+    std::fs::write(&p, t).expect("write the hosts file");
+    p
+}
+
+fn file(dir: &Path, name: &str) -> Vec<u8> {
+    std::fs::read(dir.join(name)).unwrap_or_else(|e| panic!("{}: {e}", dir.join(name).display()))
+}
+
+/// `mlcd run --hosts FILE ARGS…` under a deadlock guard, namespaces under `ipc`.
+fn run_hosts(ipc: &Path, out: &Path, hosts: &Path, args: &[&str]) -> std::process::Output {
+    let mut c = Command::new(mlcd());
+    c.args(["run", "--hosts", hosts.to_str().unwrap(), "--no-figures", "--out", out.to_str().unwrap()])
+        .args(args)
+        .env("MLCD_IPC_DIR", ipc)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    let mut child = c.spawn().expect("start mlcd run");
+    let t0 = Instant::now();
+    while child.try_wait().expect("waitable").is_none() {
+        if t0.elapsed() > Duration::from_secs(300) {
+            let _ = child.kill();
+            panic!("deadlock guard: mlcd run --hosts did not end within 300 s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.wait_with_output().expect("output")
+}
+
+/// Lockstep across the hosts equals `mlcd sim` byte for byte; every host cleaned up.
+fn lockstep_equals_sim(scenario: Option<&str>, placement: &str, names: &[&str], duration: &str) {
+    let hosts: Vec<Host> = names.iter().map(|n| Host::start(n, &[])).collect();
+    let refs: Vec<&Host> = hosts.iter().collect();
+    let (sim, out, ipc, dir) = (tempdir(), tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), placement, &refs);
+    let mut sim_args = vec!["sim", "--duration", duration, "--no-figures", "--out", sim.path().to_str().unwrap()];
+    let mut args = vec!["--duration", duration];
+    if let Some(s) = scenario {
+        sim_args.insert(1, s);
+        args.insert(0, s);
+    }
+    let o = run(&sim_args);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let o = run_hosts(ipc.path(), out.path(), &hf, &args);
+    assert_eq!(code(&o), 0, "mlcd run --hosts failed: {}", stderr(&o));
+    for name in ["alpha.csv", "plan.csv", "tracking.csv", "agents.csv"] {
+        let reference = file(sim.path(), name);
+        assert!(!reference.is_empty());
+        assert!(file(out.path(), name) == reference, "{name}: the run across {names:?} ({placement}) differs from mlcd sim");
+    }
+    let s = json(out.path(), "summary.json");
+    assert_eq!(s["runtime"]["complete"], true);
+    let h = &s["runtime"]["hosts"];
+    assert_eq!(h["placement"], placement);
+    assert_eq!(h["hosts"].as_array().map(Vec::len), Some(names.len()));
+    let all_nodes: usize = h["hosts"].as_array().unwrap().iter().map(|x| x["nodes"].as_array().unwrap().len()).sum();
+    assert_eq!(all_nodes, s["agents"].as_u64().unwrap() as usize + 2, "every node ran on exactly one host");
+    assert!(h["crossing_edges"].as_u64().unwrap() > 0);
+    // Profiles came back from the hosts.
+    assert!(out.path().join("profile/physics.json").exists());
+    // Nothing left: the broker's namespace, every host's namespace, /dev/shm, processes.
+    let run_id = s["runtime"]["run_id"].as_str().unwrap().to_string();
+    assert_eq!(entries(ipc.path()), Vec::<String>::new(), "broker namespace files left");
+    for host in &hosts {
+        wait_until(Duration::from_secs(20), "the host's cleanup", || {
+            entries(host.ipc.path()).iter().all(|e| e.ends_with(".out"))
+        });
+        assert!(alive(host.pid()), "the daemon {} outlives the run", host.name);
+    }
+    assert_eq!(shm_files(&run_id), Vec::<PathBuf>::new(), "shared memory left");
+    for k in 1..=names.len() {
+        assert_eq!(shm_files(&format!("{run_id}s{k}")), Vec::<PathBuf>::new(), "host {k}'s shared memory left");
+    }
+    assert_no_orphans(&run_id);
+}
+
+#[test]
+fn lockstep_across_two_hosts_by_layer_equals_the_reference_simulation() {
+    lockstep_equals_sim(None, "layer", &["a", "b"], "2");
+}
+
+#[test]
+fn lockstep_across_three_hosts_auto_equals_the_reference_simulation() {
+    let hex13 = concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/hex13.toml");
+    lockstep_equals_sim(Some(hex13), "auto", &["a", "b", "c"], "3");
+}
+
+#[test]
+fn a_host_of_another_protocol_is_refused_with_exit_2_naming_it_and_both_versions() {
+    let a = Host::start("a", &[]);
+    let b = Host::start("b", &[("MLCD_HOST_PROTOCOL", "999")]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "auto", &[&a, &b]);
+    let o = run_hosts(ipc.path(), out.path(), &hf, &["--duration", "1"]);
+    let e = stderr(&o);
+    assert_eq!(code(&o), 2, "{e}");
+    assert!(e.contains("hosts.toml: hosts[1]: host `b`") && e.contains("protocol 999") && e.contains("protocol 1"), "{e}");
+    // Nothing was started anywhere.
+    for h in [&a, &b] {
+        assert_eq!(entries(h.ipc.path()), Vec::<String>::new());
+    }
+}
+
+#[test]
+fn an_unreachable_host_and_a_bad_hosts_file_are_bad_input() {
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let p = dir.path().join("hosts.toml");
+    // Nobody listens on this port.
+    std::fs::write(&p, format!("[[hosts]]\nname = \"a\"\nendpoint = \"tcp/127.0.0.1:{}\"\n", free_port())).unwrap();
+    let o = run_hosts(ipc.path(), out.path(), &p, &["--duration", "1"]);
+    let e = stderr(&o);
+    assert_eq!(code(&o), 2, "{e}");
+    assert!(e.contains("hosts.toml: hosts[0]: host `a`") && e.contains("did not answer"), "{e}");
+    std::fs::write(&p, "placement = \"auto\"\n[[hosts]]\nname = \"a\"\nendpoint = \"tcp/127.0.0.1:1\"\n[placement.ranges]\n")
+        .unwrap();
+    let o = run_hosts(ipc.path(), out.path(), &p, &["--duration", "1"]);
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains("hosts.toml"), "{}", stderr(&o));
+}
