@@ -202,6 +202,8 @@ pub fn from_bytes<T: Pod>(b: &[u8]) -> Option<T> {
 pub struct GatewaySpec {
     /// The run spec of this site (its own namespace).
     pub spec: RunSpec,
+    /// The run's id in key expressions: the broker's (a host's namespace id differs).
+    pub run_id: String,
     /// Where every node is.
     pub sites: Sites,
     /// This site.
@@ -212,6 +214,9 @@ pub struct GatewaySpec {
     pub outbound: Vec<zenoh::Session>,
     /// How long to wait for every destination's subscriber.
     pub match_timeout: Duration,
+    /// Called once this site's inbound subscriber is declared (before the wait for the
+    /// other sites' subscribers): a host answers the broker's spawn request there.
+    pub on_subscribed: Option<Box<dyn FnOnce() + Send + Sync>>,
 }
 
 /// A running gateway: two threads, stopped and joined on [`Gateway::stop`] or drop.
@@ -228,15 +233,19 @@ fn zerr<E: std::fmt::Display>(what: impl std::fmt::Display) -> impl FnOnce(E) ->
 impl Gateway {
     /// Starts both directions and returns once every port is open and every zenoh
     /// publisher has its remote subscriber (so nothing sent from now on can be lost).
-    pub fn start(g: GatewaySpec) -> Result<Self, NodeError> {
+    pub fn start(mut g: GatewaySpec) -> Result<Self, NodeError> {
         let f = Formation::new(&g.spec.scenario).map_err(zerr("the scenario's formation"))?;
         let topo = Topology::new(&f);
+        let on_subscribed = g.on_subscribed.take();
         let g = Arc::new(g);
         let f = Arc::new(f);
         let topo = Arc::new(topo);
         let stop = Arc::new(AtomicBool::new(false));
-        let key = format!("{}/**", site_prefix(&g.spec.namespace.run_id, &g.sites.names[g.me]));
+        let key = format!("{}/**", site_prefix(&g.run_id, &g.sites.names[g.me]));
         let sub = g.inbound.declare_subscriber(key.clone()).wait().map_err(zerr(format_args!("subscribe to {key}")))?;
+        if let Some(cb) = on_subscribed {
+            cb();
+        }
         let (ready_tx, ready_rx) = mpsc::channel::<Result<(), NodeError>>();
         let mut threads = Vec::new();
         {
@@ -406,7 +415,7 @@ fn inbound(
     };
     let _ = ready.send(Ok(()));
     drop(ready);
-    let prefix = format!("{}/", site_prefix(&g.spec.namespace.run_id, &g.sites.names[g.me]));
+    let prefix = format!("{}/", site_prefix(&g.run_id, &g.sites.names[g.me]));
     let data = EventId::new(events::DATA);
     let ring = |n: &Option<Notifier<Svc>>| {
         if let Some(n) = n {
@@ -619,7 +628,7 @@ fn outbound(
             sources.push(src);
             let mut v = Vec::new();
             for d in dests {
-                let key = format!("{}/{}", site_prefix(&g.spec.namespace.run_id, &s.names[d]), Sites::topic_key(f, t));
+                let key = format!("{}/{}", site_prefix(&g.run_id, &s.names[d]), Sites::topic_key(f, t));
                 let p = g.outbound[d]
                     .declare_publisher(key.clone())
                     .congestion_control(CongestionControl::Block)

@@ -26,7 +26,14 @@ struct Host {
 
 impl Host {
     fn start(name: &str, env: &[(&str, &str)]) -> Self {
-        let ipc = tempdir();
+        Self::start_with(name, env, tempdir())
+    }
+
+    fn start_in(name: &str, ipc: tempfile::TempDir) -> Self {
+        Self::start_with(name, &[], ipc)
+    }
+
+    fn start_with(name: &str, env: &[(&str, &str)], ipc: tempfile::TempDir) -> Self {
         let endpoint = format!("tcp/127.0.0.1:{}", free_port());
         let mut c = Command::new(mlcd());
         c.args(["host", "--name", name, "--listen", &endpoint])
@@ -132,9 +139,7 @@ fn lockstep_equals_sim(scenario: Option<&str>, placement: &str, names: &[&str], 
     let run_id = s["runtime"]["run_id"].as_str().unwrap().to_string();
     assert_eq!(entries(ipc.path()), Vec::<String>::new(), "broker namespace files left");
     for host in &hosts {
-        wait_until(Duration::from_secs(20), "the host's cleanup", || {
-            entries(host.ipc.path()).iter().all(|e| e.ends_with(".out"))
-        });
+        wait_until(Duration::from_secs(20), "the host's cleanup", || entries(host.ipc.path()).is_empty());
         assert!(alive(host.pid()), "the daemon {} outlives the run", host.name);
     }
     assert_eq!(shm_files(&run_id), Vec::<PathBuf>::new(), "shared memory left");
@@ -186,4 +191,45 @@ fn an_unreachable_host_and_a_bad_hosts_file_are_bad_input() {
     let o = run_hosts(ipc.path(), out.path(), &p, &["--duration", "1"]);
     assert_eq!(code(&o), 2, "{}", stderr(&o));
     assert!(stderr(&o).contains("hosts.toml"), "{}", stderr(&o));
+}
+
+#[test]
+fn a_killed_host_daemon_ends_the_run_with_a_failure_naming_it_and_its_leftovers_are_cleaned() {
+    let a = Host::start("a", &[]);
+    let mut b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let mut c = Command::new(mlcd());
+    c.args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--duration", "60", "--out"])
+        .arg(out.path())
+        .env("MLCD_IPC_DIR", ipc.path())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    let mut broker = c.spawn().expect("start mlcd run");
+    // services.json is written once every node is ready; then the clock runs.
+    wait_until(Duration::from_secs(120), "the run to start", || out.path().join("services.json").exists());
+    let run_id = mlcd_tests::swarm::run_id(out.path());
+    std::thread::sleep(Duration::from_millis(500));
+    let _ = b.child.kill(); // SIGKILL: its nodes die with it (PR_SET_PDEATHSIG)
+    let _ = b.child.wait();
+    let t0 = Instant::now();
+    while broker.try_wait().expect("waitable").is_none() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the run hangs on a lost host");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let o = broker.wait_with_output().expect("output");
+    let e = stderr(&o);
+    assert_eq!(code(&o), 1, "{e}");
+    assert!(e.contains("host b"), "{e}");
+    let s = json(out.path(), "summary.json");
+    assert_eq!(s["runtime"]["complete"], false);
+    // Host a stopped and cleaned its part; a new daemon on b's machine cleans what b left.
+    wait_until(Duration::from_secs(20), "host a's cleanup", || entries(a.ipc.path()).is_empty());
+    assert_eq!(shm_files(&format!("{run_id}s1")), Vec::<PathBuf>::new());
+    let ipc_b = std::mem::replace(&mut b.ipc, tempdir());
+    let b2 = Host::start_in("b", ipc_b);
+    assert_eq!(shm_files(&format!("{run_id}s2")), Vec::<PathBuf>::new(), "b's shared memory survived a new daemon");
+    assert_eq!(entries(b2.ipc.path()).iter().filter(|e| e.ends_with(".lock")).count(), 0);
+    assert_eq!(shm_files(&run_id), Vec::<PathBuf>::new());
+    assert_no_orphans(&run_id);
 }

@@ -8,8 +8,8 @@
 //! node exits on `mlcd/run/<run>/report/<name>`, and when the nodes have ended — after the
 //! broker's STOP, or at once when the broker's liveliness token goes — removes everything
 //! of the run (nodes, /dev/shm, namespace) and reports `Done` with the nodes' profiles.
-//! The nodes' logs stay on the host, in `<ipc base>/<run>s<site>.out/logs/`, until the next run
-//! started there removes them.
+//! The nodes' logs stay on the host, in `<ipc base>/<run>s<site>.out/logs/`, when some node
+//! failed (or the broker went away); after a clean run that directory is removed.
 
 use super::protocol::{self, Hello, HelloReply, Report, SpawnReply, SpawnRequest};
 use crate::cli::HostArgs;
@@ -75,6 +75,11 @@ pub fn run(args: &HostArgs) -> CmdResult {
         .wait()
         .map_err(|e| CliError::failed(anyhow!("declare the queryable: {e}")))?;
     install_handlers();
+    // What a killed daemon (or its nodes) left here: dead runs' namespaces and /dev/shm.
+    let cleaned = crate::launch::namespace::clean_stale(&RunNamespace::base_dir());
+    if !cleaned.removed.is_empty() {
+        eprintln!("mlcd host {name}: removed what dead runs left: {}", cleaned.removed.join(", "));
+    }
     println!("mlcd host {name}: listening on {listen} (protocol {}, mlcd {})", protocol::protocol(), protocol::VERSION);
     let hello_key = protocol::hello_key(&name);
     let spawn_key = protocol::spawn_key(&name);
@@ -182,7 +187,8 @@ fn start_part(
     session: &zenoh::Session,
     req: &SpawnRequest,
     ns: &RunNamespace,
-) -> Result<(Part, RunSpec, Vec<String>), String> {
+    reply: std::sync::mpsc::Sender<SpawnReply>,
+) -> Result<(Part, RunSpec), String> {
     let f = Formation::new(&req.spec.scenario).map_err(|e| e.to_string())?;
     let topo = Topology::new(&f);
     let mut spec = req.spec.clone();
@@ -219,15 +225,6 @@ fn start_part(
     let outbound = (0..req.sites.names.len())
         .map(|k| if k == 0 || k == req.site { session.clone() } else { peers.clone().unwrap_or_else(|| session.clone()) })
         .collect();
-    let gateway = Gateway::start(GatewaySpec {
-        spec: spec.clone(),
-        sites: req.sites.clone(),
-        me: req.site,
-        inbound: session.clone(),
-        outbound,
-        match_timeout: Duration::from_secs(30),
-    })
-    .map_err(|e| e.to_string())?;
     let mut kinds = Vec::new();
     if req.sites.planner == req.site {
         kinds.push(NodeKind::Planner);
@@ -236,10 +233,25 @@ fn start_part(
         kinds.push(NodeKind::Physics);
     }
     kinds.extend((0..f.len()).filter(|&i| req.sites.agent[i] == req.site).map(|i| NodeKind::Agent(f.ids[i])));
+    let names = kinds.iter().map(|k| k.node_name()).collect();
+    let started = SpawnReply::Started { nodes: names, out: spec.out.display().to_string() };
+    // The broker hears back as soon as our subscriber exists; its gateway starts then.
+    let gateway = Gateway::start(GatewaySpec {
+        spec: spec.clone(),
+        run_id: req.spec.namespace.run_id.clone(),
+        sites: req.sites.clone(),
+        me: req.site,
+        inbound: session.clone(),
+        outbound,
+        match_timeout: Duration::from_secs(30),
+        on_subscribed: Some(Box::new(move || {
+            let _ = reply.send(started);
+        })),
+    })
+    .map_err(|e| e.to_string())?;
     let fleet = Fleet::start(Mode::Process, &spec, &spec_file, &spec.out.join("logs"), &kinds, None)
         .map_err(|e| e.to_string())?;
-    let names = kinds.iter().map(|k| k.node_name()).collect();
-    Ok((Part { fleet, gateway, svc, _node: node, _barrier: barrier, _peers: peers }, spec, names))
+    Ok((Part { fleet, gateway, svc, _node: node, _barrier: barrier, _peers: peers }, spec))
 }
 
 fn put_report(session: &zenoh::Session, key: &str, r: &Report) {
@@ -268,10 +280,13 @@ fn host_run(
     };
     // The broker's liveliness: its token going away ends this part at once.
     let broker_alive = session.liveliness().declare_subscriber(protocol::broker_token(&run_id)).history(true).wait();
-    let (mut part, spec, nodes) = match start_part(session, &req, &ns) {
+    let (mut part, spec) = match start_part(session, &req, &ns, reply.clone()) {
         Ok(x) => x,
         Err(e) => {
+            eprintln!("mlcd host {name}: run {run_id}: {e}");
+            // Refused if the broker still waits for the answer, else reported.
             let _ = reply.send(SpawnReply::Refused(format!("host {name}: {e}")));
+            put_report(session, &report, &Report::Failed(format!("host {name}: {e}")));
             crate::launch::namespace::remove_dead(&ns);
             let _ = std::fs::remove_file(ns.config_file());
             let _ = std::fs::remove_file(RunSpec::file(&ns));
@@ -279,7 +294,6 @@ fn host_run(
             return;
         }
     };
-    let _ = reply.send(SpawnReply::Started { nodes, out: spec.out.display().to_string() });
     let mut ready = 0;
     let mut seen_broker = false;
     let t0 = Instant::now();
@@ -330,6 +344,13 @@ fn host_run(
                 profiles.push((n, t));
             }
         }
+    }
+    // The nodes' files: removed when every node ended cleanly, else kept for their logs.
+    let clean = part.fleet.nodes.iter().all(|n| matches!(n.exit, Some(Ok(()))));
+    if clean && !lost_broker {
+        let _ = std::fs::remove_dir_all(&spec.out);
+    } else {
+        eprintln!("mlcd host {name}: run {run_id}: the nodes' logs are kept in {}", spec.out.display());
     }
     let Part { fleet, mut gateway, svc, _node, _barrier, _peers } = part;
     if let Err(e) = gateway.stop() {

@@ -112,6 +112,8 @@ pub enum Report {
         /// How (exit status or signal).
         how: String,
     },
+    /// The host's part could not start (after it answered the spawn request).
+    Failed(String),
     /// The host's part is over and cleaned up: the profiles of its nodes (file name, JSON).
     Done {
         /// `profile/<node>.json` files.

@@ -158,19 +158,6 @@ impl Remote {
                 .map_err(|e| CliError::failed(anyhow!("spawn on host {}: {e}", h.name)))?;
             pending.push((k, replies));
         }
-        // Our gateway now: the hosts' gateways wait for its subscriber, and it for theirs.
-        let outbound = vec![self.session.clone(); self.sites.names.len()];
-        self.gateway = Some(
-            Gateway::start(GatewaySpec {
-                spec: spec.clone(),
-                sites: self.sites.clone(),
-                me: mlcd_agents::gateway::BROKER_SITE,
-                inbound: self.session.clone(),
-                outbound,
-                match_timeout: Duration::from_secs(30),
-            })
-            .map_err(CliError::failed)?,
-        );
         for (k, replies) in pending {
             let name = &self.file.hosts[k].name;
             let r = replies
@@ -184,6 +171,21 @@ impl Remote {
                 None => return Err(CliError::failed(anyhow!("host {name} did not answer the spawn request"))),
             }
         }
+        // Our gateway now: the hosts' gateways wait for its subscriber, and it for theirs.
+        let outbound = vec![self.session.clone(); self.sites.names.len()];
+        self.gateway = Some(
+            Gateway::start(GatewaySpec {
+                spec: spec.clone(),
+                run_id: spec.namespace.run_id.clone(),
+                sites: self.sites.clone(),
+                me: mlcd_agents::gateway::BROKER_SITE,
+                inbound: self.session.clone(),
+                outbound,
+                match_timeout: Duration::from_secs(30),
+                on_subscribed: None,
+            })
+            .map_err(CliError::failed)?,
+        );
         Ok(())
     }
 
@@ -255,6 +257,10 @@ impl Remote {
                             }
                         }
                         Report::Exited { node, how } => r.exits.push((host, node, how)),
+                        Report::Failed(why) => {
+                            eprintln!("mlcd: {why}");
+                            r.exits.push((host, "(start-up)".into(), why));
+                        }
                         Report::Done { profiles, left } => {
                             if left > 0 {
                                 eprintln!("mlcd: warning: host {host} kept its namespace: {left} nodes still alive");
