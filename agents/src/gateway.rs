@@ -284,7 +284,8 @@ impl Gateway {
         self.stop.store(true, Ordering::SeqCst);
         let mut first = Ok(());
         for t in self.threads.drain(..) {
-            let r = t.join().unwrap_or_else(|_| Err(NodeError::Setup { node: "gateway".into(), what: "panicked".into() }));
+            let r =
+                t.join().unwrap_or_else(|_| Err(NodeError::Setup { node: "gateway".into(), what: "panicked".into() }));
             if first.is_ok() {
                 first = r;
             }
@@ -347,12 +348,14 @@ fn inbound(
         let node = node_for(g, "gateway-in")?;
         let s = &g.sites;
         let me = g.me;
-        let remote_here = |t: Topic| {
-            s.publisher(t).is_some_and(|p| p != me) && s.consumers(f, topo, t).contains(&me)
-        };
+        let remote_here = |t: Topic| s.publisher(t).is_some_and(|p| p != me) && s.consumers(f, topo, t).contains(&me);
         let mut desired = Vec::with_capacity(f.len());
         for i in 0..f.len() {
-            desired.push(if remote_here(Topic::Desired(i)) { Some(open_pub(&node, &topics::desired(f.ids[i]))?) } else { None });
+            desired.push(if remote_here(Topic::Desired(i)) {
+                Some(open_pub(&node, &topics::desired(f.ids[i]))?)
+            } else {
+                None
+            });
         }
         let plan = if remote_here(Topic::Plan) { Some(open_pub(&node, &topics::plan())?) } else { None };
         let telemetry = if remote_here(Topic::Telemetry) {
@@ -380,7 +383,11 @@ fn inbound(
         let applied = if me == BROKER_SITE { Some(open_pub(&node, &topics::applied())?) } else { None };
         let mut agent_wake = Vec::with_capacity(f.len());
         for i in 0..f.len() {
-            agent_wake.push(if s.agent[i] == me { Some(ipc::notifier(&node, &topics::agent_wake(f.ids[i]))?) } else { None });
+            agent_wake.push(if s.agent[i] == me {
+                Some(ipc::notifier(&node, &topics::agent_wake(f.ids[i]))?)
+            } else {
+                None
+            });
         }
         let physics_wake = if s.physics == me { Some(ipc::notifier(&node, &topics::physics_wake())?) } else { None };
         let broker_wake = if me == BROKER_SITE { Some(ipc::notifier(&node, &topics::broker_wake())?) } else { None };

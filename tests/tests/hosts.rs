@@ -123,7 +123,10 @@ fn lockstep_equals_sim(scenario: Option<&str>, placement: &str, names: &[&str], 
     for name in ["alpha.csv", "plan.csv", "tracking.csv", "agents.csv"] {
         let reference = file(sim.path(), name);
         assert!(!reference.is_empty());
-        assert!(file(out.path(), name) == reference, "{name}: the run across {names:?} ({placement}) differs from mlcd sim");
+        assert!(
+            file(out.path(), name) == reference,
+            "{name}: the run across {names:?} ({placement}) differs from mlcd sim"
+        );
     }
     let s = json(out.path(), "summary.json");
     assert_eq!(s["runtime"]["complete"], true);
@@ -133,8 +136,10 @@ fn lockstep_equals_sim(scenario: Option<&str>, placement: &str, names: &[&str], 
     let all_nodes: usize = h["hosts"].as_array().unwrap().iter().map(|x| x["nodes"].as_array().unwrap().len()).sum();
     assert_eq!(all_nodes, s["agents"].as_u64().unwrap() as usize + 2, "every node ran on exactly one host");
     assert!(h["crossing_edges"].as_u64().unwrap() > 0);
-    // Profiles came back from the hosts.
-    assert!(out.path().join("profile/physics.json").exists());
+    // The nodes' profiles came back from the hosts.
+    for node in ["physics", "planner", "agents_layer_1"] {
+        assert!(s["runtime"]["profile"][node].is_object(), "no profile of {node} came back");
+    }
     // Nothing left: the broker's namespace, every host's namespace, /dev/shm, processes.
     let run_id = s["runtime"]["run_id"].as_str().unwrap().to_string();
     assert_eq!(entries(ipc.path()), Vec::<String>::new(), "broker namespace files left");
@@ -169,7 +174,10 @@ fn a_host_of_another_protocol_is_refused_with_exit_2_naming_it_and_both_versions
     let o = run_hosts(ipc.path(), out.path(), &hf, &["--duration", "1"]);
     let e = stderr(&o);
     assert_eq!(code(&o), 2, "{e}");
-    assert!(e.contains("hosts.toml: hosts[1]: host `b`") && e.contains("protocol 999") && e.contains("protocol 1"), "{e}");
+    assert!(
+        e.contains("hosts.toml: hosts[1]: host `b`") && e.contains("protocol 999") && e.contains("protocol 1"),
+        "{e}"
+    );
     // Nothing was started anywhere.
     for h in [&a, &b] {
         assert_eq!(entries(h.ipc.path()), Vec::<String>::new());
@@ -186,8 +194,11 @@ fn an_unreachable_host_and_a_bad_hosts_file_are_bad_input() {
     let e = stderr(&o);
     assert_eq!(code(&o), 2, "{e}");
     assert!(e.contains("hosts.toml: hosts[0]: host `a`") && e.contains("did not answer"), "{e}");
-    std::fs::write(&p, "placement = \"auto\"\n[[hosts]]\nname = \"a\"\nendpoint = \"tcp/127.0.0.1:1\"\n[placement.ranges]\n")
-        .unwrap();
+    std::fs::write(
+        &p,
+        "placement = \"auto\"\n[[hosts]]\nname = \"a\"\nendpoint = \"tcp/127.0.0.1:1\"\n[placement.ranges]\n",
+    )
+    .unwrap();
     let o = run_hosts(ipc.path(), out.path(), &p, &["--duration", "1"]);
     assert_eq!(code(&o), 2, "{}", stderr(&o));
     assert!(stderr(&o).contains("hosts.toml"), "{}", stderr(&o));

@@ -199,7 +199,9 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         hosts: args.hosts.clone(),
     };
     if args.hosts.is_some() && (args.probe || args.mode == ModeArg::Thread) {
-        return Err(CliError::bad(anyhow!("--hosts runs process-mode nodes without the in-run probe: drop --mode thread / --probe")));
+        return Err(CliError::bad(anyhow!(
+            "--hosts runs process-mode nodes without the in-run probe: drop --mode thread / --probe"
+        )));
     }
     let agent = super::figure_agent(args.record.agent, &f, &sc)?;
     let outcome = run_swarm(&sc, &f, &opts)?;
@@ -792,7 +794,7 @@ fn fly(run: &Flight, reporter: Option<PidReporter>) -> Result<Outcome, CliError>
     let startup_s = t_launch.elapsed().as_secs_f64();
     let pids = crew.fleet.pids();
     // OS processes that run nodes: N + 2 children in process mode, the broker in thread mode.
-    let processes = if opts.mode == Mode::Process { pids.len() } else { 1 };
+    let processes = if opts.mode == Mode::Process { pids.len() } else { 1 } + crate::hosts::hook::nodes(&crew.remote);
     write_services(run, &svc, &kinds, &pids);
 
     let bounds = mlcd_common::safety::AlphaBounds::new(sc, f)

@@ -13,8 +13,8 @@
 
 use super::protocol::{self, Hello, HelloReply, Report, SpawnReply, SpawnRequest};
 use crate::cli::HostArgs;
-use crate::error::CmdResult;
 use crate::error::CliError;
+use crate::error::CmdResult;
 use crate::launch::nodes::{Fleet, Mode};
 use crate::launch::services::Services;
 use anyhow::anyhow;
@@ -61,7 +61,9 @@ pub fn run(args: &HostArgs) -> CmdResult {
     }
     let listen = args.listen.clone().unwrap_or_else(|| DEFAULT_LISTEN.to_string());
     if !listen.starts_with("tcp/") {
-        return Err(CliError::bad(anyhow!("--listen `{listen}`: expected a zenoh TCP endpoint such as tcp/0.0.0.0:7447")));
+        return Err(CliError::bad(anyhow!(
+            "--listen `{listen}`: expected a zenoh TCP endpoint such as tcp/0.0.0.0:7447"
+        )));
     }
     let cfg = protocol::config(std::slice::from_ref(&listen), &[]).map_err(CliError::bad)?;
     let session = zenoh::open(cfg).wait().map_err(|e| CliError::bad(anyhow!("--listen {listen}: {e}")))?;
@@ -96,7 +98,8 @@ pub fn run(args: &HostArgs) -> CmdResult {
         let key = q.key_expr().as_str().to_string();
         let body = q.payload().map(|p| p.to_bytes().into_owned()).unwrap_or_default();
         let answer = if key == hello_key {
-            let mine = HelloReply { name: name.clone(), protocol: protocol::protocol(), version: protocol::VERSION.into() };
+            let mine =
+                HelloReply { name: name.clone(), protocol: protocol::protocol(), version: protocol::VERSION.into() };
             if let Ok(h) = serde_json::from_slice::<Hello>(&body) {
                 eprintln!("mlcd host {name}: hello from a broker (protocol {}, mlcd {})", h.protocol, h.version);
             }
@@ -222,9 +225,16 @@ fn start_part(
         let c = protocol::config(&[], &others).map_err(|e| e.to_string())?;
         Some(zenoh::open(c).wait().map_err(|e| format!("unable to connect to the other hosts: {e}"))?)
     };
-    let outbound = (0..req.sites.names.len())
-        .map(|k| if k == 0 || k == req.site { session.clone() } else { peers.clone().unwrap_or_else(|| session.clone()) })
-        .collect();
+    let outbound =
+        (0..req.sites.names.len())
+            .map(|k| {
+                if k == 0 || k == req.site {
+                    session.clone()
+                } else {
+                    peers.clone().unwrap_or_else(|| session.clone())
+                }
+            })
+            .collect();
     let mut kinds = Vec::new();
     if req.sites.planner == req.site {
         kinds.push(NodeKind::Planner);

@@ -191,8 +191,9 @@ impl HostsFile {
                 for (host, spec) in ranges {
                     let field = format!("placement.ranges.{host}");
                     host_index(&field, &host)?;
-                    let ids = parse_ids(&spec)
-                        .ok_or_else(|| bad(path, &field, format_args!("`{spec}`: expected ids and ranges like \"1-19, 25\"")))?;
+                    let ids = parse_ids(&spec).ok_or_else(|| {
+                        bad(path, &field, format_args!("`{spec}`: expected ids and ranges like \"1-19, 25\""))
+                    })?;
                     m.insert(host, ids);
                 }
                 Placement::Ranges(m)
@@ -224,7 +225,10 @@ impl HostsFile {
                             return Err(bad(
                                 &self.path,
                                 &field,
-                                format_args!("agent {id} is placed on `{}` and on `{host}`: ranges overlap", self.hosts[o].name),
+                                format_args!(
+                                    "agent {id} is placed on `{}` and on `{host}`: ranges overlap",
+                                    self.hosts[o].name
+                                ),
                             ));
                         }
                         at[i] = Some(k);
@@ -327,7 +331,9 @@ endpoint = "tcp/127.0.0.1:7448"
         // A follower sits with the leader that wakes it unless its subtree was cut.
         let topo = Topology::new(&f);
         let split = (0..f.len())
-            .filter(|&i| topo.wakers[i].first().is_some_and(|&w| s.agent[w] != s.agent[i]) && f.alpha_index[i].is_none())
+            .filter(|&i| {
+                topo.wakers[i].first().is_some_and(|&w| s.agent[w] != s.agent[i]) && f.alpha_index[i].is_none()
+            })
             .count();
         assert!(split <= 3 + 1, "auto split {split} waker edges");
         // Fewer crossing edges than placing by layer.

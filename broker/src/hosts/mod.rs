@@ -82,6 +82,14 @@ pub mod hook {
         });
     }
 
+    /// How many node processes the hosts run (0 on one host).
+    pub fn nodes(r: &Option<Remote>) -> usize {
+        #[cfg(feature = "hosts")]
+        return r.as_ref().map_or(0, |r| r.nodes.iter().map(Vec::len).sum());
+        #[cfg(not(feature = "hosts"))]
+        return r.as_ref().map_or(0, |r| match *r {});
+    }
+
     /// `mlcd host`.
     pub fn host(args: &crate::cli::HostArgs) -> crate::error::CmdResult {
         #[cfg(feature = "hosts")]

@@ -160,14 +160,14 @@ impl Remote {
         }
         for (k, replies) in pending {
             let name = &self.file.hosts[k].name;
-            let r = replies
-                .recv_timeout(Duration::from_secs(150))
-                .ok()
-                .flatten()
-                .and_then(|r| r.result().ok().and_then(|s| serde_json::from_slice::<SpawnReply>(&s.payload().to_bytes()).ok()));
+            let r = replies.recv_timeout(Duration::from_secs(150)).ok().flatten().and_then(|r| {
+                r.result().ok().and_then(|s| serde_json::from_slice::<SpawnReply>(&s.payload().to_bytes()).ok())
+            });
             match r {
                 Some(SpawnReply::Started { nodes, .. }) => self.nodes[k] = nodes,
-                Some(SpawnReply::Refused(why)) => return Err(CliError::failed(anyhow!("host {name} refused the run: {why}"))),
+                Some(SpawnReply::Refused(why)) => {
+                    return Err(CliError::failed(anyhow!("host {name} refused the run: {why}")))
+                }
                 None => return Err(CliError::failed(anyhow!("host {name} did not answer the spawn request"))),
             }
         }
@@ -284,7 +284,9 @@ impl Remote {
         loop {
             let r = self.reports.lock().unwrap_or_else(|e| e.into_inner());
             let missing: Vec<String> = (0..self.file.hosts.len())
-                .filter(|&k| used.contains(&(k + 1)) && r.done[k].is_none() && !r.lost.contains(&self.file.hosts[k].name))
+                .filter(|&k| {
+                    used.contains(&(k + 1)) && r.done[k].is_none() && !r.lost.contains(&self.file.hosts[k].name)
+                })
                 .map(|k| self.file.hosts[k].name.clone())
                 .collect();
             if missing.is_empty() || t0.elapsed() > guard {
