@@ -494,7 +494,7 @@ fn inbound(
             Topic::Telemetry => {
                 let hs = std::mem::size_of::<TelemetryHeader>();
                 let vs = std::mem::size_of::<VehicleWire>();
-                if bytes.len() < hs || (bytes.len() - hs) % vs != 0 {
+                if bytes.len() < hs || !(bytes.len() - hs).is_multiple_of(vs) {
                     return Err(bad());
                 }
                 let h: TelemetryHeader = from_bytes(&bytes[..hs]).ok_or_else(bad)?;
@@ -576,6 +576,12 @@ enum Source {
     Applied(Subscriber<Svc, AppliedMsg, ()>),
 }
 
+/// Every topic sent from here, with a zenoh publisher per destination site.
+type Pubs = Vec<(Topic, Vec<zenoh::pubsub::Publisher<'static>>)>;
+
+/// The outbound side's node, sources, wake-up listeners, publishers and barrier.
+type OutPorts = (Node<Svc>, Vec<Source>, Vec<Listener<Svc>>, Pubs, Option<TickBarrier>);
+
 fn outbound(
     g: &GatewaySpec,
     f: &Formation,
@@ -585,8 +591,7 @@ fn outbound(
 ) -> Result<(), NodeError> {
     let me = g.me;
     let s = &g.sites;
-    type Pubs = Vec<(Topic, Vec<zenoh::pubsub::Publisher<'static>>)>;
-    let setup = || -> Result<(Node<Svc>, Vec<Source>, Vec<Listener<Svc>>, Pubs, Option<TickBarrier>), NodeError> {
+    let setup = || -> Result<OutPorts, NodeError> {
         let node = node_for(g, "gateway-out")?;
         let name = "gateway-out";
         let buf = g.spec.limits.buffer;

@@ -136,6 +136,17 @@ fn lockstep_equals_sim(scenario: Option<&str>, placement: &str, names: &[&str], 
     let all_nodes: usize = h["hosts"].as_array().unwrap().iter().map(|x| x["nodes"].as_array().unwrap().len()).sum();
     assert_eq!(all_nodes, s["agents"].as_u64().unwrap() as usize + 2, "every node ran on exactly one host");
     assert!(h["crossing_edges"].as_u64().unwrap() > 0);
+    // runtime.hosts is typed: the summary validates against `mlcd schema summary`, and a
+    // host entry with a field of the wrong type does not.
+    let o = run(&["schema", "summary"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let schema: serde_json::Value = serde_json::from_str(&mlcd_tests::stdout(&o)).expect("a JSON Schema");
+    let v = jsonschema::validator_for(&schema).expect("a valid JSON Schema");
+    let errors: Vec<String> = v.iter_errors(&s).map(|e| e.to_string()).collect();
+    assert!(errors.is_empty(), "summary.json does not validate: {errors:?}");
+    let mut broken = s.clone();
+    broken["runtime"]["hosts"]["hosts"][0]["nodes"] = serde_json::json!(7);
+    assert!(v.iter_errors(&broken).next().is_some(), "the schema does not type runtime.hosts");
     // The nodes' profiles came back from the hosts.
     for node in ["physics", "planner", "agents_layer_1"] {
         assert!(s["runtime"]["profile"][node].is_object(), "no profile of {node} came back");
@@ -242,5 +253,48 @@ fn a_killed_host_daemon_ends_the_run_with_a_failure_naming_it_and_its_leftovers_
     assert_eq!(shm_files(&format!("{run_id}s2")), Vec::<PathBuf>::new(), "b's shared memory survived a new daemon");
     assert_eq!(entries(b2.ipc.path()).iter().filter(|e| e.ends_with(".lock")).count(), 0);
     assert_eq!(shm_files(&run_id), Vec::<PathBuf>::new());
+    assert_no_orphans(&run_id);
+}
+
+#[test]
+fn a_remote_agent_killed_is_reported_by_its_host_and_ends_the_run_with_a_failure() {
+    let a = Host::start("a", &[]);
+    let b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let mut c = Command::new(mlcd());
+    c.args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--duration", "60", "--out"])
+        .arg(out.path())
+        .env("MLCD_IPC_DIR", ipc.path())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    let mut broker = c.spawn().expect("start mlcd run");
+    wait_until(Duration::from_secs(120), "the run to start", || out.path().join("services.json").exists());
+    let run_id = mlcd_tests::swarm::run_id(out.path());
+    // A follower on host b (layer placement: the last layer is there), a child of b's daemon.
+    let victim = mlcd_tests::swarm::children_of(b.pid())
+        .into_iter()
+        .find(|&p| mlcd_tests::swarm::cmdline(p).iter().any(|a| a == "agent"))
+        .expect("an agent process under host b's daemon");
+    mlcd_tests::swarm::signal(victim, libc::SIGKILL);
+    let t0 = Instant::now();
+    while broker.try_wait().expect("waitable").is_none() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the run hangs on a remote death");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let o = broker.wait_with_output().expect("output");
+    let e = stderr(&o);
+    assert_eq!(code(&o), 1, "{e}");
+    assert!(e.contains("on host b") && e.contains("killed"), "{e}");
+    // Both hosts stopped and cleaned their parts; the daemons live on.
+    for h in [&a, &b] {
+        wait_until(Duration::from_secs(20), "the host's cleanup", || {
+            entries(h.ipc.path()).iter().all(|e| e.ends_with(".out"))
+        });
+        assert!(alive(h.pid()));
+    }
+    for k in 1..=2 {
+        assert_eq!(shm_files(&format!("{run_id}s{k}")), Vec::<PathBuf>::new());
+    }
     assert_no_orphans(&run_id);
 }
