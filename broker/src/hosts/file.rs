@@ -328,16 +328,19 @@ endpoint = "tcp/127.0.0.1:7448"
         assert_eq!((s.planner, s.physics), (1, 1));
         let on_a = s.agent.iter().filter(|&&x| x == 1).count();
         assert_eq!(on_a, f.len().div_ceil(2));
-        // A follower sits with the leader that wakes it unless its subtree was cut.
+        // A led agent sits with the leader that wakes it unless its subtree was cut: far
+        // fewer waker edges cross than by layer (where every follower's does), and fewer
+        // leader → follower edges in all.
         let topo = Topology::new(&f);
-        let split = (0..f.len())
-            .filter(|&i| {
-                topo.wakers[i].first().is_some_and(|&w| s.agent[w] != s.agent[i]) && f.alpha_index[i].is_none()
-            })
-            .count();
-        assert!(split <= 3 + 1, "auto split {split} waker edges");
-        // Fewer crossing edges than placing by layer.
+        let split = |s: &Sites| {
+            (0..f.len())
+                .filter(|&i| {
+                    f.alpha_index[i].is_none() && topo.wakers[i].first().is_some_and(|&w| s.agent[w] != s.agent[i])
+                })
+                .count()
+        };
         let by_layer = file(&MINIMAL.replace("\"auto\"", "\"layer\"")).unwrap().place(&f).unwrap();
+        assert!(2 * split(&s) < split(&by_layer), "auto split {} waker edges, layer {}", split(&s), split(&by_layer));
         assert!(crossing_edges(&f, &s).len() < crossing_edges(&f, &by_layer).len());
     }
 
