@@ -1,0 +1,300 @@
+//! The swarm across hosts over zenoh (issue 15), plain variant: every `mlcd host` daemon runs
+//! on 127.0.0.1 with a free port, each with its own iceoryx2 base directory; only zenoh
+//! carries samples between the broker and the hosts. (The separate-hosts variant, network
+//! namespaces with private /dev/shm, is tests/tests/netns.rs.) Needs nothing special.
+
+use mlcd_tests::swarm::{alive, assert_no_orphans, entries, shm_files, wait_until};
+use mlcd_tests::{code, json, mlcd, run, stderr, tempdir};
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A free TCP port on loopback (bound, then released for the daemon).
+fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a free port");
+    l.local_addr().expect("local address").port()
+}
+
+/// One `mlcd host` daemon on 127.0.0.1 with its own namespace base directory.
+struct Host {
+    name: String,
+    endpoint: String,
+    child: Child,
+    ipc: tempfile::TempDir,
+}
+
+impl Host {
+    fn start(name: &str, env: &[(&str, &str)]) -> Self {
+        Self::start_with(name, env, tempdir())
+    }
+
+    fn start_in(name: &str, ipc: tempfile::TempDir) -> Self {
+        Self::start_with(name, &[], ipc)
+    }
+
+    fn start_with(name: &str, env: &[(&str, &str)], ipc: tempfile::TempDir) -> Self {
+        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+        let mut c = Command::new(mlcd());
+        c.args(["host", "--name", name, "--listen", &endpoint])
+            .env("MLCD_IPC_DIR", ipc.path())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null());
+        for (k, v) in env {
+            c.env(k, v);
+        }
+        let mut child = c.spawn().expect("start mlcd host");
+        // It prints one line once it listens.
+        let out = child.stdout.take().expect("stdout");
+        let mut line = String::new();
+        BufReader::new(out).read_line(&mut line).expect("the daemon's first line");
+        assert!(line.contains("listening on"), "mlcd host said {line:?}");
+        Host { name: name.into(), endpoint, child, ipc }
+    }
+
+    fn pid(&self) -> u32 {
+        self.child.id()
+    }
+}
+
+impl Drop for Host {
+    fn drop(&mut self) {
+        // SAFETY: kill(2) on the daemon this test started.
+        unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
+        let t0 = Instant::now();
+        while self.child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(10) {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn hosts_file(dir: &Path, placement: &str, hosts: &[&Host]) -> PathBuf {
+    let mut t = format!("placement = \"{placement}\"\n");
+    for h in hosts {
+        t += &format!("[[hosts]]\nname = \"{}\"\nendpoint = \"{}\"\n", h.name, h.endpoint);
+    }
+    let p = dir.join("hosts.toml");
+    std::fs::write(&p, t).expect("write the hosts file");
+    p
+}
+
+fn file(dir: &Path, name: &str) -> Vec<u8> {
+    std::fs::read(dir.join(name)).unwrap_or_else(|e| panic!("{}: {e}", dir.join(name).display()))
+}
+
+/// `mlcd run --hosts FILE ARGS…` under a deadlock guard, namespaces under `ipc`.
+fn run_hosts(ipc: &Path, out: &Path, hosts: &Path, args: &[&str]) -> std::process::Output {
+    let mut c = Command::new(mlcd());
+    c.args(["run", "--hosts", hosts.to_str().unwrap(), "--no-figures", "--out", out.to_str().unwrap()])
+        .args(args)
+        .env("MLCD_IPC_DIR", ipc)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped());
+    let mut child = c.spawn().expect("start mlcd run");
+    let t0 = Instant::now();
+    while child.try_wait().expect("waitable").is_none() {
+        if t0.elapsed() > Duration::from_secs(300) {
+            let _ = child.kill();
+            panic!("deadlock guard: mlcd run --hosts did not end within 300 s");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.wait_with_output().expect("output")
+}
+
+/// Lockstep across the hosts equals `mlcd sim` byte for byte; every host cleaned up.
+fn lockstep_equals_sim(scenario: Option<&str>, placement: &str, names: &[&str], duration: &str) {
+    let hosts: Vec<Host> = names.iter().map(|n| Host::start(n, &[])).collect();
+    let refs: Vec<&Host> = hosts.iter().collect();
+    let (sim, out, ipc, dir) = (tempdir(), tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), placement, &refs);
+    let mut sim_args = vec!["sim", "--duration", duration, "--no-figures", "--out", sim.path().to_str().unwrap()];
+    let mut args = vec!["--duration", duration];
+    if let Some(s) = scenario {
+        sim_args.insert(1, s);
+        args.insert(0, s);
+    }
+    let o = run(&sim_args);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let o = run_hosts(ipc.path(), out.path(), &hf, &args);
+    assert_eq!(code(&o), 0, "mlcd run --hosts failed: {}", stderr(&o));
+    for name in ["alpha.csv", "plan.csv", "tracking.csv", "agents.csv"] {
+        let reference = file(sim.path(), name);
+        assert!(!reference.is_empty());
+        assert!(
+            file(out.path(), name) == reference,
+            "{name}: the run across {names:?} ({placement}) differs from mlcd sim"
+        );
+    }
+    let s = json(out.path(), "summary.json");
+    assert_eq!(s["runtime"]["complete"], true);
+    let h = &s["runtime"]["hosts"];
+    assert_eq!(h["placement"], placement);
+    assert_eq!(h["hosts"].as_array().map(Vec::len), Some(names.len()));
+    let all_nodes: usize = h["hosts"].as_array().unwrap().iter().map(|x| x["nodes"].as_array().unwrap().len()).sum();
+    assert_eq!(all_nodes, s["agents"].as_u64().unwrap() as usize + 2, "every node ran on exactly one host");
+    assert!(h["crossing_edges"].as_u64().unwrap() > 0);
+    // runtime.hosts is typed: the summary validates against `mlcd schema summary`, and a
+    // host entry with a field of the wrong type does not.
+    let o = run(&["schema", "summary"]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let schema: serde_json::Value = serde_json::from_str(&mlcd_tests::stdout(&o)).expect("a JSON Schema");
+    let v = jsonschema::validator_for(&schema).expect("a valid JSON Schema");
+    let errors: Vec<String> = v.iter_errors(&s).map(|e| e.to_string()).collect();
+    assert!(errors.is_empty(), "summary.json does not validate: {errors:?}");
+    let mut broken = s.clone();
+    broken["runtime"]["hosts"]["hosts"][0]["nodes"] = serde_json::json!(7);
+    assert!(v.iter_errors(&broken).next().is_some(), "the schema does not type runtime.hosts");
+    // The nodes' profiles came back from the hosts.
+    for node in ["physics", "planner", "agents_layer_1"] {
+        assert!(s["runtime"]["profile"][node].is_object(), "no profile of {node} came back");
+    }
+    // Nothing left: the broker's namespace, every host's namespace, /dev/shm, processes.
+    let run_id = s["runtime"]["run_id"].as_str().unwrap().to_string();
+    assert_eq!(entries(ipc.path()), Vec::<String>::new(), "broker namespace files left");
+    for host in &hosts {
+        wait_until(Duration::from_secs(20), "the host's cleanup", || entries(host.ipc.path()).is_empty());
+        assert!(alive(host.pid()), "the daemon {} outlives the run", host.name);
+    }
+    assert_eq!(shm_files(&run_id), Vec::<PathBuf>::new(), "shared memory left");
+    for k in 1..=names.len() {
+        assert_eq!(shm_files(&format!("{run_id}s{k}")), Vec::<PathBuf>::new(), "host {k}'s shared memory left");
+    }
+    assert_no_orphans(&run_id);
+}
+
+#[test]
+fn lockstep_across_two_hosts_by_layer_equals_the_reference_simulation() {
+    lockstep_equals_sim(None, "layer", &["a", "b"], "2");
+}
+
+#[test]
+fn lockstep_across_three_hosts_auto_equals_the_reference_simulation() {
+    let hex13 = concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/hex13.toml");
+    lockstep_equals_sim(Some(hex13), "auto", &["a", "b", "c"], "3");
+}
+
+#[test]
+fn a_host_of_another_protocol_is_refused_with_exit_2_naming_it_and_both_versions() {
+    let a = Host::start("a", &[]);
+    let b = Host::start("b", &[("MLCD_HOST_PROTOCOL", "999")]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "auto", &[&a, &b]);
+    let o = run_hosts(ipc.path(), out.path(), &hf, &["--duration", "1"]);
+    let e = stderr(&o);
+    assert_eq!(code(&o), 2, "{e}");
+    assert!(
+        e.contains("hosts.toml: hosts[1]: host `b`") && e.contains("protocol 999") && e.contains("protocol 1"),
+        "{e}"
+    );
+    // Nothing was started anywhere.
+    for h in [&a, &b] {
+        assert_eq!(entries(h.ipc.path()), Vec::<String>::new());
+    }
+}
+
+#[test]
+fn an_unreachable_host_and_a_bad_hosts_file_are_bad_input() {
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let p = dir.path().join("hosts.toml");
+    // Nobody listens on this port.
+    std::fs::write(&p, format!("[[hosts]]\nname = \"a\"\nendpoint = \"tcp/127.0.0.1:{}\"\n", free_port())).unwrap();
+    let o = run_hosts(ipc.path(), out.path(), &p, &["--duration", "1"]);
+    let e = stderr(&o);
+    assert_eq!(code(&o), 2, "{e}");
+    assert!(e.contains("hosts.toml: hosts[0]: host `a`") && e.contains("did not answer"), "{e}");
+    std::fs::write(
+        &p,
+        "placement = \"auto\"\n[[hosts]]\nname = \"a\"\nendpoint = \"tcp/127.0.0.1:1\"\n[placement.ranges]\n",
+    )
+    .unwrap();
+    let o = run_hosts(ipc.path(), out.path(), &p, &["--duration", "1"]);
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains("hosts.toml"), "{}", stderr(&o));
+}
+
+#[test]
+fn a_killed_host_daemon_ends_the_run_with_a_failure_naming_it_and_its_leftovers_are_cleaned() {
+    let a = Host::start("a", &[]);
+    let mut b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let mut c = Command::new(mlcd());
+    c.args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--duration", "60", "--out"])
+        .arg(out.path())
+        .env("MLCD_IPC_DIR", ipc.path())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    let mut broker = c.spawn().expect("start mlcd run");
+    // services.json is written once every node is ready; then the clock runs.
+    wait_until(Duration::from_secs(120), "the run to start", || out.path().join("services.json").exists());
+    let run_id = mlcd_tests::swarm::run_id(out.path());
+    std::thread::sleep(Duration::from_millis(500));
+    let _ = b.child.kill(); // SIGKILL: its nodes die with it (PR_SET_PDEATHSIG)
+    let _ = b.child.wait();
+    let t0 = Instant::now();
+    while broker.try_wait().expect("waitable").is_none() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the run hangs on a lost host");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let o = broker.wait_with_output().expect("output");
+    let e = stderr(&o);
+    assert_eq!(code(&o), 1, "{e}");
+    assert!(e.contains("host b"), "{e}");
+    let s = json(out.path(), "summary.json");
+    assert_eq!(s["runtime"]["complete"], false);
+    // Host a stopped and cleaned its part; a new daemon on b's machine cleans what b left.
+    wait_until(Duration::from_secs(20), "host a's cleanup", || entries(a.ipc.path()).is_empty());
+    assert_eq!(shm_files(&format!("{run_id}s1")), Vec::<PathBuf>::new());
+    let ipc_b = std::mem::replace(&mut b.ipc, tempdir());
+    let b2 = Host::start_in("b", ipc_b);
+    assert_eq!(shm_files(&format!("{run_id}s2")), Vec::<PathBuf>::new(), "b's shared memory survived a new daemon");
+    assert_eq!(entries(b2.ipc.path()).iter().filter(|e| e.ends_with(".lock")).count(), 0);
+    assert_eq!(shm_files(&run_id), Vec::<PathBuf>::new());
+    assert_no_orphans(&run_id);
+}
+
+#[test]
+fn a_remote_agent_killed_is_reported_by_its_host_and_ends_the_run_with_a_failure() {
+    let a = Host::start("a", &[]);
+    let b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let mut c = Command::new(mlcd());
+    c.args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--duration", "60", "--out"])
+        .arg(out.path())
+        .env("MLCD_IPC_DIR", ipc.path())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    let mut broker = c.spawn().expect("start mlcd run");
+    wait_until(Duration::from_secs(120), "the run to start", || out.path().join("services.json").exists());
+    let run_id = mlcd_tests::swarm::run_id(out.path());
+    // A follower on host b (layer placement: the last layer is there), a child of b's daemon.
+    let victim = mlcd_tests::swarm::children_of(b.pid())
+        .into_iter()
+        .find(|&p| mlcd_tests::swarm::cmdline(p).iter().any(|a| a == "agent"))
+        .expect("an agent process under host b's daemon");
+    mlcd_tests::swarm::signal(victim, libc::SIGKILL);
+    let t0 = Instant::now();
+    while broker.try_wait().expect("waitable").is_none() {
+        assert!(t0.elapsed() < Duration::from_secs(60), "the run hangs on a remote death");
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let o = broker.wait_with_output().expect("output");
+    let e = stderr(&o);
+    assert_eq!(code(&o), 1, "{e}");
+    assert!(e.contains("on host b") && e.contains("killed"), "{e}");
+    // Both hosts stopped and cleaned their parts; the daemons live on.
+    for h in [&a, &b] {
+        wait_until(Duration::from_secs(20), "the host's cleanup", || {
+            entries(h.ipc.path()).iter().all(|e| e.ends_with(".out"))
+        });
+        assert!(alive(h.pid()));
+    }
+    for k in 1..=2 {
+        assert_eq!(shm_files(&format!("{run_id}s{k}")), Vec::<PathBuf>::new());
+    }
+    assert_no_orphans(&run_id);
+}
