@@ -59,28 +59,9 @@ pub struct RelayStats {
     pub out_of_order: u64,
 }
 
-/// SplitMix64: a small, well-mixed, seedable generator (deterministic jitter).
-#[derive(Debug, Clone)]
-pub struct SplitMix64(u64);
-
-impl SplitMix64 {
-    /// A stream from `seed`.
-    pub fn new(seed: u64) -> Self {
-        Self(seed)
-    }
-    /// The next 64 random bits.
-    pub fn next_u64(&mut self) -> u64 {
-        self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
-        let mut z = self.0;
-        z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-        z ^ (z >> 31)
-    }
-    /// Uniform in [0, 1).
-    pub fn next_f64(&mut self) -> f64 {
-        (self.next_u64() >> 11) as f64 / (1u64 << 53) as f64
-    }
-}
+/// The seedable generator of the jitter: the fault schedules' SplitMix64 (mlcd-common), so
+/// the relay's delays are drawn exactly as `random:` kill specs are.
+pub use mlcd_common::faults::SplitMix64;
 
 impl Delay {
     /// The delay of the next chunk from `rng`: `delay + (2u − 1)·jitter`, u uniform in [0, 1).

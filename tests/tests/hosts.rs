@@ -104,6 +104,20 @@ fn run_hosts(ipc: &Path, out: &Path, hosts: &Path, args: &[&str]) -> std::proces
     child.wait_with_output().expect("output")
 }
 
+/// Starts a 60 s lockstep `mlcd run --hosts HF` (stderr piped) and returns once its clock runs:
+/// `services.json` is written when every node is ready.
+fn start_long_run(hf: &Path, out: &Path, ipc: &Path) -> Child {
+    let mut c = Command::new(mlcd());
+    c.args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--duration", "60", "--out"])
+        .arg(out)
+        .env("MLCD_IPC_DIR", ipc)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped());
+    let broker = c.spawn().expect("start mlcd run");
+    wait_until(Duration::from_secs(120), "the run to start", || out.join("services.json").exists());
+    broker
+}
+
 /// Lockstep across the hosts equals `mlcd sim` byte for byte; every host cleaned up.
 fn lockstep_equals_sim(scenario: Option<&str>, placement: &str, names: &[&str], duration: &str) {
     let hosts: Vec<Host> = names.iter().map(|n| Host::start(n, &[])).collect();
@@ -221,15 +235,7 @@ fn a_killed_host_daemon_ends_the_run_with_a_failure_naming_it_and_its_leftovers_
     let mut b = Host::start("b", &[]);
     let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
     let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let mut c = Command::new(mlcd());
-    c.args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--duration", "60", "--out"])
-        .arg(out.path())
-        .env("MLCD_IPC_DIR", ipc.path())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped());
-    let mut broker = c.spawn().expect("start mlcd run");
-    // services.json is written once every node is ready; then the clock runs.
-    wait_until(Duration::from_secs(120), "the run to start", || out.path().join("services.json").exists());
+    let mut broker = start_long_run(&hf, out.path(), ipc.path());
     let run_id = mlcd_tests::swarm::run_id(out.path());
     std::thread::sleep(Duration::from_millis(500));
     let _ = b.child.kill(); // SIGKILL: its nodes die with it (PR_SET_PDEATHSIG)
@@ -262,14 +268,7 @@ fn a_remote_agent_killed_is_reported_by_its_host_and_ends_the_run_with_a_failure
     let b = Host::start("b", &[]);
     let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
     let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let mut c = Command::new(mlcd());
-    c.args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--duration", "60", "--out"])
-        .arg(out.path())
-        .env("MLCD_IPC_DIR", ipc.path())
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped());
-    let mut broker = c.spawn().expect("start mlcd run");
-    wait_until(Duration::from_secs(120), "the run to start", || out.path().join("services.json").exists());
+    let mut broker = start_long_run(&hf, out.path(), ipc.path());
     let run_id = mlcd_tests::swarm::run_id(out.path());
     // A follower on host b (layer placement: the last layer is there), a child of b's daemon.
     let victim = mlcd_tests::swarm::children_of(b.pid())
