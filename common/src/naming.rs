@@ -179,6 +179,30 @@ impl RunNamespace {
         toml::from_str(&text).map_err(|e| err(e.to_string()))
     }
 
+    /// Creates the base directory and then `make`s the run's first file in it (its lock
+    /// file), again if a run that just ended removed the empty default base in between
+    /// ([`Self::remove_base_if_empty`]); once that file exists the base is not empty.
+    pub fn in_base<T>(&self, mut make: impl FnMut() -> std::io::Result<T>) -> std::io::Result<T> {
+        let mut tries = 0;
+        loop {
+            std::fs::create_dir_all(&self.base)?;
+            match make() {
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound && tries < 8 => tries += 1,
+                done => return done,
+            }
+        }
+    }
+
+    /// Removes the default base directory ([`DEFAULT_BASE_DIR`], on /dev/shm) when the last
+    /// run in it has ended, so that a finished run leaves nothing in /dev/shm (`rmdir` fails
+    /// on a directory that still holds another run's files, and a base given by
+    /// [`BASE_DIR_ENV`] belongs to whoever set it and is left alone).
+    pub fn remove_base_if_empty(&self) {
+        if self.base == StdPath::new(DEFAULT_BASE_DIR) {
+            let _ = std::fs::remove_dir(&self.base);
+        }
+    }
+
     /// Installs the run's config file as this process's global iceoryx2 config, so that even
     /// iceoryx2's internal fallbacks stay inside the run. Only the first call in a process
     /// takes effect (iceoryx2 allows one global config per process); it returns whether the
@@ -320,6 +344,29 @@ mod tests {
         let back = ns.read_config().unwrap();
         assert_eq!(back, cfg);
         std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn in_base_recreates_a_vanished_base_and_only_the_default_base_is_removed() {
+        let dir = std::env::temp_dir().join(format!("mlcd-naming-base-{}", std::process::id()));
+        let ns = RunNamespace::from_id(&dir, "r3");
+        let mut first = true;
+        // The base vanishes between its creation and the first file: in_base tries again.
+        let f = ns
+            .in_base(|| {
+                if std::mem::take(&mut first) {
+                    std::fs::remove_dir(&dir)?;
+                }
+                std::fs::File::create(ns.lock_file())
+            })
+            .unwrap();
+        drop(f);
+        assert!(ns.lock_file().exists());
+        std::fs::remove_file(ns.lock_file()).unwrap();
+        // Not the default base: left alone even when empty.
+        ns.remove_base_if_empty();
+        assert!(dir.exists());
+        std::fs::remove_dir(&dir).unwrap();
     }
 
     #[test]

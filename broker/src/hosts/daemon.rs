@@ -23,9 +23,9 @@ use mlcd_agents::gateway::{Gateway, GatewaySpec};
 use mlcd_agents::ipc::Svc;
 use mlcd_agents::{NodeKind, RunSpec, Topology};
 use mlcd_common::formation::Formation;
-use mlcd_common::naming::RunNamespace;
+use mlcd_common::naming::{RunNamespace, DEFAULT_BASE_DIR};
 use std::os::fd::AsRawFd;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -157,10 +157,9 @@ struct HostLock {
 
 impl HostLock {
     fn take(ns: &RunNamespace) -> std::io::Result<Self> {
-        std::fs::create_dir_all(&ns.base)?;
         let path = ns.lock_file();
         let tmp = path.with_extension("lock.tmp");
-        let f = std::fs::File::create(&tmp)?;
+        let f = ns.in_base(|| std::fs::File::create(&tmp))?;
         // SAFETY: flock on a valid, open descriptor.
         if unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
             return Err(std::io::Error::other("another run holds this namespace"));
@@ -173,6 +172,11 @@ impl HostLock {
 impl Drop for HostLock {
     fn drop(&mut self) {
         let _ = std::fs::remove_file(&self.path);
+        // The default base on /dev/shm goes with the last run in it (rmdir of a non-empty
+        // directory fails), as the broker's does.
+        if let Some(base) = self.path.parent().filter(|b| *b == Path::new(DEFAULT_BASE_DIR)) {
+            let _ = std::fs::remove_dir(base);
+        }
     }
 }
 

@@ -48,11 +48,6 @@ impl Namespace {
     /// Creates a fresh namespace under the base directory and locks it.
     pub fn create() -> Result<Self, NamespaceError> {
         let ns = RunNamespace::new_unique();
-        std::fs::create_dir_all(&ns.base).map_err(|source| NamespaceError::Io {
-            what: "create the namespace directory",
-            path: ns.base.clone(),
-            source,
-        })?;
         // Lock under a temporary name, then rename: a cleaner never sees an unlocked lock file
         // of a run that is being born.
         let path = ns.lock_file();
@@ -61,7 +56,7 @@ impl Namespace {
             let path = path.to_path_buf();
             move |source| NamespaceError::Io { what, path, source }
         };
-        let lock = File::create(&tmp).map_err(io("create the lock file", &tmp))?;
+        let lock = ns.in_base(|| File::create(&tmp)).map_err(io("create the lock file", &tmp))?;
         if !try_lock(&lock) {
             return Err(NamespaceError::Io {
                 what: "lock",
@@ -154,6 +149,7 @@ fn remove_files(ns: &RunNamespace) {
     for p in [ns.config_file(), mlcd_agents::RunSpec::file(ns), resume, ns.lock_file()] {
         let _ = std::fs::remove_file(p);
     }
+    ns.remove_base_if_empty();
 }
 
 /// What [`clean_stale`] did.
