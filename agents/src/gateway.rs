@@ -300,26 +300,6 @@ impl Drop for Gateway {
     }
 }
 
-fn node_for(g: &GatewaySpec, name: &str) -> Result<Node<Svc>, NodeError> {
-    g.spec.namespace.install_global().map_err(zerr("install the run's config"))?;
-    let cfg = g.spec.namespace.config(&g.spec.limits).map_err(zerr("the run's config"))?;
-    let n = NodeName::new(name).map_err(ipc_err(name, "name the node"))?;
-    NodeBuilder::new().name(&n).config(&cfg).create::<Svc>().map_err(ipc_err(name, "create the iceoryx2 node"))
-}
-
-fn open_pub<T: std::fmt::Debug + ZeroCopySend + 'static>(
-    node: &Node<Svc>,
-    svc: &ServiceName,
-) -> Result<Publisher<Svc, T, ()>, NodeError> {
-    let me = node.name().as_str().to_string();
-    let f = node
-        .service_builder(svc)
-        .publish_subscribe::<T>()
-        .open()
-        .map_err(ipc_err(&me, format_args!("open service {}", svc.as_str())))?;
-    f.publisher_builder().create().map_err(ipc_err(&me, format_args!("publish on {}", svc.as_str())))
-}
-
 /// The inbound ports of a site: a publisher per service fed from other sites, and the
 /// notifiers of the local listeners.
 struct Inbound {
@@ -345,19 +325,19 @@ fn inbound(
     ready: mpsc::Sender<Result<(), NodeError>>,
 ) -> Result<(), NodeError> {
     let setup = || -> Result<(Node<Svc>, Inbound), NodeError> {
-        let node = node_for(g, "gateway-in")?;
+        let node = ipc::create_named_node(&g.spec, "gateway-in")?;
         let s = &g.sites;
         let me = g.me;
         let remote_here = |t: Topic| s.publisher(t).is_some_and(|p| p != me) && s.consumers(f, topo, t).contains(&me);
         let mut desired = Vec::with_capacity(f.len());
         for i in 0..f.len() {
             desired.push(if remote_here(Topic::Desired(i)) {
-                Some(open_pub(&node, &topics::desired(f.ids[i]))?)
+                Some(ipc::publisher(&node, &topics::desired(f.ids[i]))?)
             } else {
                 None
             });
         }
-        let plan = if remote_here(Topic::Plan) { Some(open_pub(&node, &topics::plan())?) } else { None };
+        let plan = if remote_here(Topic::Plan) { Some(ipc::publisher(&node, &topics::plan())?) } else { None };
         let telemetry = if remote_here(Topic::Telemetry) {
             let svc = node
                 .service_builder(&topics::telemetry())
@@ -374,13 +354,13 @@ fn inbound(
         } else {
             None
         };
-        let ack = if remote_here(Topic::Ack) { Some(open_pub(&node, &topics::ack())?) } else { None };
+        let ack = if remote_here(Topic::Ack) { Some(ipc::publisher(&node, &topics::ack())?) } else { None };
         let control = if me != BROKER_SITE {
-            Some((open_pub(&node, &topics::control())?, ipc::notifier(&node, &topics::control())?))
+            Some((ipc::publisher(&node, &topics::control())?, ipc::notifier(&node, &topics::control())?))
         } else {
             None
         };
-        let applied = if me == BROKER_SITE { Some(open_pub(&node, &topics::applied())?) } else { None };
+        let applied = if me == BROKER_SITE { Some(ipc::publisher(&node, &topics::applied())?) } else { None };
         let mut agent_wake = Vec::with_capacity(f.len());
         for i in 0..f.len() {
             agent_wake.push(if s.agent[i] == me {
@@ -592,7 +572,7 @@ fn outbound(
     let me = g.me;
     let s = &g.sites;
     let setup = || -> Result<OutPorts, NodeError> {
-        let node = node_for(g, "gateway-out")?;
+        let node = ipc::create_named_node(&g.spec, "gateway-out")?;
         let name = "gateway-out";
         let buf = g.spec.limits.buffer;
         let mut topics_out = Vec::new();

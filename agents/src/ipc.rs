@@ -273,12 +273,16 @@ pub fn thread_cpu_ns() -> u64 {
 /// config as the process-global one (a no-op after the first node of a process), so that no
 /// iceoryx2 fallback can ever touch the global namespace.
 pub fn create_node(spec: &RunSpec, kind: NodeKind) -> Result<Node<Svc>, NodeError> {
-    let name = kind.node_name();
-    let setup = |what: String| NodeError::Setup { node: name.clone(), what };
+    create_named_node(spec, &kind.node_name())
+}
+
+/// [`create_node`] for a node of the run that is no [`NodeKind`] (a host's gateway nodes).
+pub fn create_named_node(spec: &RunSpec, name: &str) -> Result<Node<Svc>, NodeError> {
+    let setup = |what: String| NodeError::Setup { node: name.to_string(), what };
     spec.namespace.install_global().map_err(|e| setup(e.to_string()))?;
     let cfg = spec.namespace.config(&spec.limits).map_err(|e| setup(e.to_string()))?;
-    let node_name = NodeName::new(&name).map_err(ipc_err(&name, "name the node"))?;
-    NodeBuilder::new().name(&node_name).config(&cfg).create::<Svc>().map_err(ipc_err(&name, "create the iceoryx2 node"))
+    let node_name = NodeName::new(name).map_err(ipc_err(name, "name the node"))?;
+    NodeBuilder::new().name(&node_name).config(&cfg).create::<Svc>().map_err(ipc_err(name, "create the iceoryx2 node"))
 }
 
 /// A message with a tick number.
@@ -295,6 +299,20 @@ impl Ticked for PlanMsg {
     fn tick(&self) -> u64 {
         self.tick
     }
+}
+
+/// Publishes on `service` (opened, never created: the broker creates every service).
+pub fn publisher<T: Debug + ZeroCopySend + 'static>(
+    node: &Node<Svc>,
+    service: &ServiceName,
+) -> Result<Publisher<Svc, T, ()>, NodeError> {
+    let me = node.name().as_str().to_string();
+    let port = node
+        .service_builder(service)
+        .publish_subscribe::<T>()
+        .open()
+        .map_err(ipc_err(&me, format_args!("open service {}", service.as_str())))?;
+    port.publisher_builder().create().map_err(ipc_err(&me, format_args!("publish on {}", service.as_str())))
 }
 
 /// Subscribes to `service` (opened, never created: the broker creates every service) with a
