@@ -132,7 +132,7 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
         return Err(NodeError::Setup { node: me, what: format!("agent {id} is not in the scenario") });
     };
     let rejoin = stop.rejoin();
-    let node = ipc::create_node(spec, kind)?;
+    let node = ipc::create_node(spec, kind, stop)?;
     let buffer = spec.limits.buffer;
     let lockstep = spec.clock == Clock::Lockstep;
 
@@ -159,7 +159,7 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     let wake = ipc::listener(&node, &topics::agent_wake(id))?;
     let mut wiring = Wiring::build(&node, spec, &f, i, step.dead(), None)?;
     let (mut ctl, ctl_listener) = Control::open(&node, node_code(Some(id), false))?;
-    let ws = WaitSetBuilder::new().create::<Svc>().map_err(ipc::ipc_err(&me, "create the WaitSet"))?;
+    let ws = ipc::wait_set(&me, ipc::signal_mode(stop))?;
     let deadline = Duration::from_nanos(spec.deadline_ns());
     let _g_in = if lockstep { ws.attach_notification(&wake) } else { ws.attach_deadline(&wake, deadline) }
         .map_err(ipc::ipc_err(&me, "attach my wake-up listener"))?;

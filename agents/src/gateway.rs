@@ -325,7 +325,7 @@ fn inbound(
     ready: mpsc::Sender<Result<(), NodeError>>,
 ) -> Result<(), NodeError> {
     let setup = || -> Result<(Node<Svc>, Inbound), NodeError> {
-        let node = ipc::create_named_node(&g.spec, "gateway-in")?;
+        let node = ipc::create_named_node(&g.spec, "gateway-in", SignalHandlingMode::Disabled)?;
         let s = &g.sites;
         let me = g.me;
         let remote_here = |t: Topic| s.publisher(t).is_some_and(|p| p != me) && s.consumers(f, topo, t).contains(&me);
@@ -572,7 +572,7 @@ fn outbound(
     let me = g.me;
     let s = &g.sites;
     let setup = || -> Result<OutPorts, NodeError> {
-        let node = ipc::create_named_node(&g.spec, "gateway-out")?;
+        let node = ipc::create_named_node(&g.spec, "gateway-out", SignalHandlingMode::Disabled)?;
         let name = "gateway-out";
         let buf = g.spec.limits.buffer;
         let mut topics_out = Vec::new();
@@ -688,7 +688,7 @@ fn outbound(
             return Err(NodeError::Setup { node: "gateway-out".into(), what: msg });
         }
     };
-    let ws = ipc::wait_set("gateway-out")?;
+    let ws = ipc::wait_set("gateway-out", SignalHandlingMode::Disabled)?;
     let mut guards = Vec::new();
     for l in &listeners {
         guards.push(ws.attach_notification(l).map_err(ipc_err("gateway-out", "attach a listener"))?);
@@ -713,8 +713,9 @@ fn outbound(
             .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_millis(100))
             .map_err(ipc_err("gateway-out", "wait"))?;
         if matches!(r, ipc::WaitSetRunResult::TerminationRequest | ipc::WaitSetRunResult::Interrupt) {
-            // The broker or daemon handles the signal; the gateway stops with its stop flag.
-            // The WaitSet now returns at once: do not spin.
+            // A signal woke the wait (EINTR): the broker or daemon handles it (the gateway's
+            // WaitSet does not: [`ipc::signal_mode`]) and stops the gateway through its stop
+            // flag. Do not spin meanwhile.
             std::thread::sleep(Duration::from_millis(5));
         }
         for l in &listeners {

@@ -269,20 +269,43 @@ pub fn thread_cpu_ns() -> u64 {
         .unwrap_or(0)
 }
 
+/// Who answers SIGINT/SIGTERM for a node: the node itself when it is alone in its process,
+/// nobody when it shares one.
+///
+/// iceoryx2 keeps one process-wide "last signal" that the first
+/// `termination_requested()` call *consumes*: a WaitSet or node in
+/// [`SignalHandlingMode::HandleTerminationRequests`] that runs beside the broker would swallow
+/// the Ctrl-C meant for the broker (which then flies on to the end, exit 0). So a thread-mode
+/// node, and a host's gateway, are [`SignalHandlingMode::Disabled`]: the process's owner (the
+/// broker's waiter, the host daemon) takes the signal and stops them through their stop flag.
+pub fn signal_mode(stop: &StopFlag) -> SignalHandlingMode {
+    if stop.is_thread() {
+        SignalHandlingMode::Disabled
+    } else {
+        SignalHandlingMode::HandleTerminationRequests
+    }
+}
+
 /// Creates the node's iceoryx2 node inside the run's namespace. First it installs the run's
 /// config as the process-global one (a no-op after the first node of a process), so that no
-/// iceoryx2 fallback can ever touch the global namespace.
-pub fn create_node(spec: &RunSpec, kind: NodeKind) -> Result<Node<Svc>, NodeError> {
-    create_named_node(spec, &kind.node_name())
+/// iceoryx2 fallback can ever touch the global namespace. Its signal handling follows
+/// [`signal_mode`].
+pub fn create_node(spec: &RunSpec, kind: NodeKind, stop: &StopFlag) -> Result<Node<Svc>, NodeError> {
+    create_named_node(spec, &kind.node_name(), signal_mode(stop))
 }
 
 /// [`create_node`] for a node of the run that is no [`NodeKind`] (a host's gateway nodes).
-pub fn create_named_node(spec: &RunSpec, name: &str) -> Result<Node<Svc>, NodeError> {
+pub fn create_named_node(spec: &RunSpec, name: &str, signals: SignalHandlingMode) -> Result<Node<Svc>, NodeError> {
     let setup = |what: String| NodeError::Setup { node: name.to_string(), what };
     spec.namespace.install_global().map_err(|e| setup(e.to_string()))?;
     let cfg = spec.namespace.config(&spec.limits).map_err(|e| setup(e.to_string()))?;
     let node_name = NodeName::new(name).map_err(ipc_err(name, "name the node"))?;
-    NodeBuilder::new().name(&node_name).config(&cfg).create::<Svc>().map_err(ipc_err(name, "create the iceoryx2 node"))
+    NodeBuilder::new()
+        .name(&node_name)
+        .config(&cfg)
+        .signal_handling_mode(signals)
+        .create::<Svc>()
+        .map_err(ipc_err(name, "create the iceoryx2 node"))
 }
 
 /// A message with a tick number.
@@ -522,9 +545,9 @@ pub fn attach_wakers<'w, 'a>(
     })
 }
 
-/// A new WaitSet of node `node`.
-pub fn wait_set(node: &str) -> Result<WaitSet<Svc>, NodeError> {
-    WaitSetBuilder::new().create::<Svc>().map_err(ipc_err(node, "create the WaitSet"))
+/// A new WaitSet of node `node`, handling signals as `signals` says ([`signal_mode`]).
+pub fn wait_set(node: &str, signals: SignalHandlingMode) -> Result<WaitSet<Svc>, NodeError> {
+    WaitSetBuilder::new().signal_handling_mode(signals).create::<Svc>().map_err(ipc_err(node, "create the WaitSet"))
 }
 
 /// Tells the broker this node has opened every port.

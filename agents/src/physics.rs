@@ -8,7 +8,7 @@
 //! The rules are [`PhysicsStep`]'s; this module is its iceoryx2 shell.
 
 use crate::agent::Sub;
-use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Svc, Woke};
+use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Woke};
 use crate::spec::{NodeKind, RunSpec};
 use crate::step::choice::Event;
 pub use crate::step::physics::{PhysicsParams, PhysicsStep, Wreck, REJOIN_SPEED};
@@ -32,7 +32,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let setup = |what: String| NodeError::Setup { node: me.clone(), what };
     let f = Formation::new(&spec.scenario).map_err(|e| setup(e.to_string()))?;
     let n = f.len();
-    let node = ipc::create_node(spec, kind)?;
+    let node = ipc::create_node(spec, kind, stop)?;
 
     let mut inputs: Vec<Sub<JetMsg>> = Vec::with_capacity(n);
     for &id in &f.ids {
@@ -53,7 +53,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let to_broker = ipc::notifier(&node, &topics::broker_wake())?;
     let wake = ipc::listener(&node, &topics::physics_wake())?;
     let (mut ctl, ctl_listener) = Control::open(&node, mlcd_common::wire::node_code(None, true))?;
-    let ws = WaitSetBuilder::new().create::<Svc>().map_err(ipc::ipc_err(&me, "create the WaitSet"))?;
+    let ws = ipc::wait_set(&me, ipc::signal_mode(stop))?;
     let deadline = Duration::from_nanos(spec.deadline_ns());
     let _g1 = if step.lockstep() { ws.attach_notification(&wake) } else { ws.attach_deadline(&wake, deadline) }
         .map_err(ipc::ipc_err(&me, "attach my listener"))?;

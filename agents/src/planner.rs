@@ -63,7 +63,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     }
     let planner = Planner::new(&spec.scenario, &f).map_err(|e| setup(e.to_string()))?;
     let mut step = PlannerStep::new(planner, spec.clock == Clock::Lockstep, spec.window, spec.ticks, spec.period_ns());
-    let node = ipc::create_node(spec, kind)?;
+    let node = ipc::create_node(spec, kind, stop)?;
 
     let plan = node
         .service_builder(&topics::plan())
@@ -99,7 +99,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let ack_sub = acks.subscriber_builder().create().map_err(ipc::ipc_err(&me, "subscribe to acks"))?;
     let wake = ipc::listener(&node, &topics::planner_wake())?;
     let (mut ctl, ctl_listener) = Control::open(&node, mlcd_common::wire::node_code(None, false))?;
-    let ws = ipc::wait_set(&me)?;
+    let ws = ipc::wait_set(&me, ipc::signal_mode(stop))?;
     let _guards = ipc::attach_wakers(&me, &ws, &wake, &ctl_listener)?;
     ipc::announce_ready(&node)?;
 

@@ -14,11 +14,11 @@ use mlcd_common::wire::{monotonic_ns, PlanMsg};
 pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let kind = NodeKind::Probe;
     let me = kind.node_name();
-    let node = ipc::create_node(spec, kind)?;
+    let node = ipc::create_node(spec, kind, stop)?;
     let sub = ipc::subscriber::<PlanMsg>(&node, &topics::plan(), spec.limits.buffer)?;
     let wake = ipc::listener(&node, &topics::probe(0))?;
     let (mut ctl, ctl_listener) = Control::open(&node, u32::MAX)?;
-    let ws = ipc::wait_set(&me)?;
+    let ws = ipc::wait_set(&me, ipc::signal_mode(stop))?;
     let _guards = ipc::attach_wakers(&me, &ws, &wake, &ctl_listener)?;
     ipc::announce_ready(&node)?;
     let mut prof = Profile { node: me.clone(), ..Profile::default() };

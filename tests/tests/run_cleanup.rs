@@ -33,14 +33,41 @@ fn sigint_stops_every_node_thread_writes_what_was_gathered_and_exits_1() {
     sigint_stops_every_node_writes_what_was_gathered_and_exits_1("thread");
 }
 
+/// iceoryx2 keeps one "last signal" per process, and the first wait that looks at it consumes
+/// it. The kernel hands a process-directed SIGINT to any thread; here it goes to node thread
+/// `agent-8` on purpose. Before the nodes sharing the broker's process left signals to the
+/// broker (`ipc::signal_mode`), that thread's WaitSet took the Ctrl-C, agent 8 ended on its
+/// own and the broker flew on to the end (exit 0): CI saw it once in 70 tries.
+#[test]
+fn sigint_landing_on_a_node_thread_still_stops_the_whole_run() {
+    sigint_run("thread", |broker| {
+        let tid = thread_named(broker, "agent-8").expect("node thread agent-8 in the broker");
+        // SAFETY: tgkill with a live tid of our child; it only queues a signal.
+        let r = unsafe { libc::syscall(libc::SYS_tgkill, broker as libc::pid_t, tid as libc::pid_t, libc::SIGINT) };
+        assert_eq!(r, 0, "tgkill");
+    });
+}
+
+/// The tid of the thread of `pid` whose name (`comm`) is `name`.
+fn thread_named(pid: u32, name: &str) -> Option<u32> {
+    std::fs::read_dir(format!("/proc/{pid}/task")).ok()?.flatten().find_map(|t| {
+        let comm = std::fs::read_to_string(t.path().join("comm")).ok()?;
+        (comm.trim() == name).then(|| t.file_name().to_str()?.parse().ok())?
+    })
+}
+
 fn sigint_stops_every_node_writes_what_was_gathered_and_exits_1(mode: &str) {
+    sigint_run(mode, |broker| swarm::signal(broker, libc::SIGINT));
+}
+
+fn sigint_run(mode: &str, interrupt: impl FnOnce(u32)) {
     let ipc = tempdir();
     let out = tempdir();
     let child = start_long_run(ipc.path(), out.path(), mode, &[]);
     wait_until(GUARD, "every node ready", || out.path().join("services.json").exists());
     let pids = node_pids(out.path());
     std::thread::sleep(Duration::from_millis(500));
-    swarm::signal(child.id(), libc::SIGINT);
+    interrupt(child.id());
     let o = child.wait_with_output().unwrap();
     assert_eq!(code(&o), 1, "an interrupted run exits 1:\n{}", stderr(&o));
     assert!(stderr(&o).contains("interrupted"), "{}", stderr(&o));

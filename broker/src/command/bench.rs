@@ -88,12 +88,12 @@ fn probe_ports(node: &Node<Svc>, tx: u32, rx: u32, create: bool) -> Result<Probe
 /// The echo side of the raw hop (`mlcd node probe 0`): answers every ping with a pong that
 /// carries the ping's one-way latency, until the pinger sends `seq = u64::MAX`.
 pub fn probe_node(spec: &RunSpec, _role: u32) -> CmdResult {
-    let node = ipc::create_node(spec, mlcd_agents::NodeKind::Agent(0)).map_err(CliError::failed)?;
+    let stop = StopFlag::new();
+    let node = ipc::create_node(spec, mlcd_agents::NodeKind::Agent(0), &stop).map_err(CliError::failed)?;
     let ports = probe_ports(&node, 1, 0, false)?;
     let ws = WaitSetBuilder::new().create::<Svc>().map_err(dbg("WaitSet"))?;
     let _g = ws.attach_notification(&ports.listener).map_err(dbg("WaitSet"))?;
     let _i = ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(dbg("WaitSet"))?;
-    let stop = StopFlag::new();
     let mut prof = Profile::default();
     // Ready: answer a first pong with seq 0 announce.
     ports.publisher.send_copy(ProbeMsg::default()).map_err(dbg("probe send"))?;

@@ -338,11 +338,17 @@ impl Remote {
     }
 }
 
-/// The iceoryx2 node of the hosts thread (named `hosts`).
+/// The iceoryx2 node of the hosts thread (named `hosts`). It shares the broker's process, so
+/// it leaves SIGINT/SIGTERM to the broker's waiter ([`mlcd_agents::ipc::signal_mode`]).
 fn hosts_node(spec: &RunSpec) -> Result<Node<Svc>, String> {
     let cfg = spec.namespace.config(&spec.limits).map_err(|e| e.to_string())?;
     let name = NodeName::new("hosts").map_err(|e| format!("{e:?}"))?;
-    NodeBuilder::new().name(&name).config(&cfg).create::<Svc>().map_err(|e| format!("{e:?}"))
+    NodeBuilder::new()
+        .name(&name)
+        .config(&cfg)
+        .signal_handling_mode(SignalHandlingMode::Disabled)
+        .create::<Svc>()
+        .map_err(|e| format!("{e:?}"))
 }
 
 impl Drop for Remote {
