@@ -315,7 +315,9 @@ fn bad_fault_options_exit_2_naming_the_field() {
 fn realtime_deaths_are_detected_and_benchmarked() {
     // `mlcd bench faults`: a realtime run with kills (SIGKILL, or the kill switch in thread
     // mode); every fault detected, the latency numbers written (their size is measured, not
-    // asserted).
+    // asserted). The kills fall at duration·i/(kills+1): over 8 s at 2, 4 and 6 s, so the
+    // last replacement has 2 s of realtime to start and rejoin (over 4 s, 1 s was too little
+    // on a loaded 2-core machine: a process-mode rejoin was missed once).
     let ipc = tempdir();
     let sc = scenario("hex13.toml");
     for mode in ["process", "thread"] {
@@ -327,7 +329,7 @@ fn realtime_deaths_are_detected_and_benchmarked() {
                 "faults",
                 sc.to_str().unwrap(),
                 "--duration",
-                "4",
+                "8",
                 "--kills",
                 "3",
                 "--mode",
