@@ -139,7 +139,14 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
     let mut broker = Vec::new();
     let mut rejoin = Vec::new();
     let mut undetected = 0;
+    let mut other_faults = std::collections::BTreeMap::<String, usize>::new();
+    let mut kills = 0;
     for fr in faults {
+        if fr.kind != "kill" {
+            *other_faults.entry(fr.kind.clone()).or_default() += 1;
+            continue;
+        }
+        kills += 1;
         if fr.detected_at.is_empty() {
             undetected += 1;
         }
@@ -157,7 +164,8 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
         agents: f.len(),
         rate_hz: sc.planner.rate_hz,
         duration_s: duration,
-        kills: faults.len(),
+        kills,
+        other_faults,
         undetected,
         detection_latency_ms: Sample::of(per_node),
         first_follower_latency_ms: Sample::of(first),
@@ -183,7 +191,7 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
     };
     println!(
         "fault detection, {} kills, realtime {} Hz, {} agents, {} mode (ms from the kill)",
-        faults.len(),
+        report.kills,
         sc.planner.rate_hz,
         f.len(),
         mode.name()
@@ -195,6 +203,10 @@ pub fn run(a: &BenchFaultsArgs) -> CmdResult {
     row(how, &report.broker_detection_ms);
     row("restarted agent rejoined", &report.rejoin_ms);
     println!("  undetected faults: {undetected}; collisions: {}", report.collisions);
+    if !report.other_faults.is_empty() {
+        let list: Vec<String> = report.other_faults.iter().map(|(k, n)| format!("{n} {k}")).collect();
+        println!("  other faults the run saw (not in the rows above): {}", list.join(", "));
+    }
     Ok(crate::exit_codes::SUCCESS)
 }
 

@@ -133,9 +133,13 @@ pub struct BenchFaultsReport {
     pub rate_hz: f64,
     /// Seconds of the run.
     pub duration_s: f64,
-    /// Faults recorded.
+    /// The injected kills recorded (the latency samples below are theirs).
     pub kills: usize,
-    /// Faults no node acted on.
+    /// Other faults the run saw besides them, kind → count (e.g. `hang`: the supervisor found
+    /// an agent that missed its deadline twice over, which a heavily loaded machine can cause).
+    #[serde(default)]
+    pub other_faults: std::collections::BTreeMap<String, usize>,
+    /// Injected kills no node acted on.
     pub undetected: usize,
     /// Kill → each affected node acted (ms).
     pub detection_latency_ms: Sample,
