@@ -301,3 +301,99 @@ fn bench_zenoh_refuses_bad_flags_with_exit_2() {
         assert!(!stderr(&o).contains("panicked"), "{args:?}: {}", stderr(&o));
     }
 }
+
+/// Starts `mlcd host --name NAME --listen tcp/ADDR:7447` in `host` and waits for its
+/// "listening" line.
+fn daemon(host: &TestHost) -> mlcd_tests::netns::HostProcess {
+    let mut d = host.spawn_mlcd(&["host", "--name", host.name(), "--listen", &host.endpoint(PORT)]);
+    if let Err(seen) = d.wait_for_line("listening on", GUARD) {
+        panic!("mlcd host in {} did not listen: {seen:?}", host.name());
+    }
+    d
+}
+
+/// `mlcd run --hosts HF ARGS…` from the root namespace (the broker's site: it reaches every
+/// host over the bridge), namespaces under `ipc`, under a deadlock guard.
+fn run_across(
+    hf: &std::path::Path,
+    ipc: &std::path::Path,
+    out: &std::path::Path,
+    args: &[&str],
+) -> std::process::Output {
+    let mut c = std::process::Command::new(mlcd_tests::mlcd());
+    c.args(["run", "--hosts"]).arg(hf).args(["--no-figures", "--out"]).arg(out).args(args);
+    c.env("MLCD_IPC_DIR", ipc).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped());
+    let mut child = c.spawn().expect("start mlcd run");
+    let t0 = Instant::now();
+    while child.try_wait().expect("waitable").is_none() {
+        if t0.elapsed() > GUARD {
+            let _ = child.kill();
+            panic!("deadlock guard: mlcd run --hosts did not end within {GUARD:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.wait_with_output().expect("output")
+}
+
+/// Lockstep with every node on separate hosts (own netns, private /dev/shm; only zenoh over
+/// the veth between them) writes the same CSVs as `mlcd sim`; afterwards no host has a file
+/// of the run in its /dev/shm or a process but its daemon.
+fn lockstep_in_separate_hosts(scenario: Option<&str>, placement: &str, names: &[&str], duration: &str) {
+    let hosts: Vec<TestHost> = names.iter().map(|n| TestHost::new(n)).collect();
+    let daemons: Vec<_> = hosts.iter().map(daemon).collect();
+    let (sim, out, ipc, dir) = (tempdir(), tempdir(), tempdir(), tempdir());
+    let eps: Vec<String> = hosts.iter().map(|h| h.endpoint(PORT)).collect();
+    let entries: Vec<(&str, &str)> = hosts.iter().zip(&eps).map(|(h, e)| (h.name(), e.as_str())).collect();
+    let hf = dir.path().join("hosts.toml");
+    std::fs::write(&hf, hosts_file(placement, &entries)).expect("write the hosts file");
+    let sim_out = sim.path().to_str().expect("utf-8");
+    let mut sim_args = vec!["sim", "--duration", duration, "--no-figures", "--out", sim_out];
+    let mut args = vec!["--duration", duration];
+    if let Some(s) = scenario {
+        sim_args.insert(1, s);
+        args.insert(0, s);
+    }
+    let o = run(&sim_args);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let o = run_across(&hf, ipc.path(), out.path(), &args);
+    assert_eq!(code(&o), 0, "mlcd run --hosts across {names:?} failed: {}", stderr(&o));
+    for name in ["alpha.csv", "plan.csv", "tracking.csv", "agents.csv"] {
+        let reference = std::fs::read(sim.path().join(name)).expect("the reference CSV");
+        assert!(!reference.is_empty());
+        let got = std::fs::read(out.path().join(name)).expect("the run's CSV");
+        assert!(
+            got == reference,
+            "{name}: the run across separate hosts {names:?} ({placement}) differs from mlcd sim"
+        );
+    }
+    let s = mlcd_tests::json(out.path(), "summary.json");
+    assert_eq!(s["runtime"]["complete"], true);
+    let h = &s["runtime"]["hosts"]["hosts"];
+    for (k, host) in hosts.iter().enumerate() {
+        assert_eq!(h[k]["name"], host.name());
+        assert!(h[k]["nodes"].as_array().is_some_and(|n| !n.is_empty()), "host {} ran no node: {h}", host.name());
+    }
+    assert!(s["runtime"]["hosts"]["crossing_edges"].as_u64().is_some_and(|c| c > 0));
+    // Each host's part ends and cleans its private /dev/shm; only the daemon lives on.
+    let run_id = s["runtime"]["run_id"].as_str().expect("run_id").to_string();
+    for (host, d) in hosts.iter().zip(&daemons) {
+        mlcd_tests::swarm::wait_until(Duration::from_secs(20), "the host's cleanup", || {
+            host.shm_files().iter().all(|f| !f.contains(&run_id)) && host.pids() == vec![d.id()]
+        });
+        assert_eq!(host.shm_files(), Vec::<String>::new(), "{}'s /dev/shm after the run", host.name());
+    }
+    assert!(mlcd_tests::swarm::entries(ipc.path()).is_empty(), "the broker's namespace is left");
+    drop(daemons);
+    finish(hosts);
+}
+
+#[test]
+fn lockstep_across_two_separate_hosts_by_layer_equals_the_reference_simulation() {
+    lockstep_in_separate_hosts(None, "layer", &["a", "b"], "2");
+}
+
+#[test]
+fn lockstep_across_three_separate_hosts_auto_equals_the_reference_simulation() {
+    let hex13 = concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/hex13.toml");
+    lockstep_in_separate_hosts(Some(hex13), "auto", &["a", "b", "c"], "3");
+}
