@@ -253,6 +253,11 @@ pub struct BenchLatencyArgs {
     /// Skip the polling variants (they keep both cores busy).
     #[arg(long)]
     pub no_poll: bool,
+    /// Across hosts (issue 15): one realtime run on the `mlcd host` daemons of this hosts
+    /// file with the probe; reports the cross-host hop, the local hop and the raw zenoh round
+    /// trip to every host (`bench-latency-hosts.json`).
+    #[arg(long, value_name = "FILE")]
+    pub hosts: Option<PathBuf>,
 }
 
 /// `mlcd node` (hidden).

@@ -297,3 +297,92 @@ fn a_remote_agent_killed_is_reported_by_its_host_and_ends_the_run_with_a_failure
     }
     assert_no_orphans(&run_id);
 }
+
+/// The JSON Schema `mlcd schema NAME` prints, as a validator.
+fn validator(name: &str) -> jsonschema::Validator {
+    let o = run(&["schema", name]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let schema: serde_json::Value = serde_json::from_str(&mlcd_tests::stdout(&o)).expect("a JSON Schema");
+    jsonschema::validator_for(&schema).expect("a valid JSON Schema")
+}
+
+fn p50(v: &serde_json::Value) -> f64 {
+    v["p50"].as_f64().unwrap_or_else(|| panic!("no p50 in {v}"))
+}
+
+#[test]
+fn realtime_across_two_hosts_with_the_probe_completes_and_records_stale_inputs_and_hops_by_host() {
+    let a = Host::start("a", &[]);
+    let b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "auto", &[&a, &b]);
+    let o = run_hosts(ipc.path(), out.path(), &hf, &["--clock", "realtime", "--duration", "10", "--probe"]);
+    assert_eq!(code(&o), 0, "a realtime run across two hosts failed: {}", stderr(&o));
+    let s = json(out.path(), "summary.json");
+    let r = &s["runtime"];
+    assert_eq!(r["complete"], true, "{r}");
+    assert_eq!(s["clock"], "realtime");
+    assert_eq!(s["ticks"], r["ticks_planned"]);
+    assert!(r["stale_inputs"].as_u64().is_some(), "stale inputs not recorded: {r}");
+    let lat = &s["latency_us"];
+    // Every tick's hops are split by host: cross + local = all hops of the run.
+    let all: u64 = lat["hop"].as_object().expect("hops per layer").values().map(|h| h["count"].as_u64().unwrap()).sum();
+    let (cross, local) = (&lat["cross_host_hop"], &lat["local_hop"]);
+    let (nc, nl) = (cross["count"].as_u64().unwrap_or(0), local["count"].as_u64().unwrap_or(0));
+    assert!(nc > 0 && nl > 0, "hops across and within hosts: {lat}");
+    assert_eq!(nc + nl, all, "the split hops do not add up to the run's hops: {lat}");
+    assert!(p50(cross) > 0.0 && p50(local) > 0.0 && p50(&lat["end_to_end"]) > 0.0);
+    // The probe ran on the planner's host (a) and its raw iceoryx2 hop came back.
+    assert!(lat["raw_hop"]["count"].as_u64().is_some_and(|n| n > 0), "no probe hop: {lat}");
+    let nodes = &r["hosts"]["hosts"][0]["nodes"];
+    assert!(nodes.as_array().unwrap().iter().any(|n| n == "probe"), "the probe is not on the planner's host: {nodes}");
+    let errors: Vec<String> = validator("summary").iter_errors(&s).map(|e| e.to_string()).collect();
+    assert!(errors.is_empty(), "summary.json does not validate: {errors:?}");
+    let run_id = r["run_id"].as_str().unwrap().to_string();
+    for h in [&a, &b] {
+        wait_until(Duration::from_secs(20), "the host's cleanup", || entries(h.ipc.path()).is_empty());
+    }
+    for k in 1..=2 {
+        assert_eq!(shm_files(&format!("{run_id}s{k}")), Vec::<PathBuf>::new());
+    }
+    assert_no_orphans(&run_id);
+}
+
+#[test]
+fn bench_latency_hosts_reports_the_cross_host_hop_the_local_hop_and_the_raw_zenoh_round_trip() {
+    let a = Host::start("a", &[]);
+    let b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let mut c = Command::new(mlcd());
+    c.args(["bench", "latency", "--hosts", hf.to_str().unwrap(), "--rate", "20", "--duration", "4"])
+        .args(["--samples", "300", "--out", out.path().to_str().unwrap()])
+        .env("MLCD_IPC_DIR", ipc.path());
+    let o = c.output().expect("run mlcd bench latency --hosts");
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let table = mlcd_tests::stdout(&o);
+    assert!(table.contains("cross-host hop") && table.contains("raw zenoh round trip → b"), "{table}");
+    let v = json(out.path(), "bench-latency-hosts.json");
+    let val = validator("bench-latency-hosts");
+    let errors: Vec<String> = val.iter_errors(&v).map(|e| e.to_string()).collect();
+    assert!(errors.is_empty(), "bench-latency-hosts.json does not validate: {errors:?}");
+    let mut broken = v.clone();
+    broken["cross_host_hop"] = serde_json::json!("fast");
+    assert!(!val.is_valid(&broken), "the schema does not type cross_host_hop");
+    assert_eq!(v["placement"], "layer");
+    assert!(v["crossing_edges"].as_u64().is_some_and(|n| n > 0));
+    assert!(v["cross_host_hop"]["count"].as_u64().is_some_and(|n| n > 0), "{v}");
+    assert!(v["local_hop"]["count"].as_u64().is_some_and(|n| n > 0), "{v}");
+    let links = v["raw_zenoh"].as_array().expect("raw_zenoh");
+    assert_eq!(links.iter().map(|l| l["host"].as_str().unwrap()).collect::<Vec<_>>(), ["a", "b"]);
+    for l in links {
+        assert_eq!(l["round_trip_us"]["count"], 300, "{l}");
+        assert_eq!(l["lost"], 0, "{l}");
+    }
+    // The ratio is the report's own numbers.
+    let one_way = v["raw_zenoh_one_way_p50_us"].as_f64().expect("one-way p50");
+    let ratio = v["cross_p50_over_raw_zenoh_one_way_p50"].as_f64().expect("ratio");
+    assert!((ratio - p50(&v["cross_host_hop"]) / one_way).abs() < 1e-9);
+    assert!(v["raw_iceoryx2_hop"]["count"].as_u64().is_some_and(|n| n > 0), "{v}");
+    eprintln!("{table}");
+}

@@ -239,6 +239,15 @@ fn raw_hop(
 }
 
 fn latency(a: &BenchLatencyArgs) -> CmdResult {
+    if let Some(hosts) = &a.hosts {
+        #[cfg(feature = "hosts")]
+        return super::bench_latency_hosts::run(a, hosts);
+        #[cfg(not(feature = "hosts"))]
+        return Err(CliError::bad(anyhow!(
+            "--hosts {}: this mlcd was built without the `hosts` feature (zenoh)",
+            hosts.display()
+        )));
+    }
     super::set_rt_priority(a.rt.rt_priority)?;
     let (mut sc, _) = super::load_scenario(&a.scenario, Some(a.duration))?;
     if !a.rate.is_finite() || a.rate <= 0.0 {

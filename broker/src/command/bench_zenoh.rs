@@ -369,3 +369,61 @@ fn ping(a: &BenchZenohArgs, session: &zenoh::Session) -> CmdResult {
     }
     Ok(if answered == 0 { exit_codes::RUN_FAILED } else { exit_codes::SUCCESS })
 }
+
+/// The key prefix under which the `mlcd host` daemon `name` answers raw pings on its own
+/// session (issue 15, `mlcd bench latency --hosts`): `KEY/ping` is echoed on `KEY/pong`, so a
+/// broker measures the raw zenoh round trip to that host over the link the run uses.
+pub fn host_key(name: &str) -> String {
+    format!("mlcd/host/{name}/zenoh")
+}
+
+/// Echoes every sample of `KEY/ping` on `KEY/pong` (express) from zenoh's receive task, for
+/// as long as the returned subscriber lives: the daemon's always-on pong.
+pub fn serve_pong(session: &zenoh::Session, key: &str) -> zenoh::Result<zenoh::pubsub::Subscriber<()>> {
+    let tx = session.declare_publisher(format!("{key}/pong")).express(true).wait()?;
+    session
+        .declare_subscriber(format!("{key}/ping"))
+        .callback(move |s| {
+            let _ = tx.put(s.payload().clone()).wait();
+        })
+        .wait()
+}
+
+/// The raw zenoh round trips to a pong on `key` through `session`: waits up to `wait` for a
+/// first answer, sends `warmup` unmeasured pings, then measures `count`, one in flight
+/// (64-byte samples, each lost after `timeout`). `(round trips, lost)`.
+pub fn round_trips(
+    session: &zenoh::Session,
+    key: &str,
+    count: u32,
+    warmup: u32,
+    timeout: Duration,
+    wait: Duration,
+) -> Result<(crate::output::summary::LatencyUs, u64), CliError> {
+    let tx = session
+        .declare_publisher(format!("{key}/ping"))
+        .express(true)
+        .wait()
+        .map_err(zfail("declare the ping publisher"))?;
+    let rx = session.declare_subscriber(format!("{key}/pong")).wait().map_err(zfail("declare the pong subscriber"))?;
+    let mut p = Pinger { tx, rx, size: 64, next_seq: 0, late: 0 };
+    let t0 = Instant::now();
+    while !matches!(p.ping(Duration::from_millis(200))?, Outcome::Answered(_)) {
+        if t0.elapsed() > wait {
+            return Err(CliError::failed(anyhow!("no pong answered on {key} within {wait:?}")));
+        }
+    }
+    for _ in 0..warmup {
+        p.ping(timeout)?;
+    }
+    let (mut hist, mut lost) = (crate::latency::ns_histogram(), 0u64);
+    for _ in 0..count {
+        match p.ping(timeout)? {
+            Outcome::Answered(ns) => {
+                let _ = hist.record(ns);
+            }
+            Outcome::Lost => lost += 1,
+        }
+    }
+    Ok((crate::latency::us_stats(&hist), lost))
+}

@@ -2,6 +2,8 @@
 
 pub mod bench;
 pub mod bench_faults;
+#[cfg(feature = "hosts")]
+pub mod bench_latency_hosts;
 pub mod bench_scale;
 pub mod bench_sim;
 #[cfg(feature = "hosts")]

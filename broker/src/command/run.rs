@@ -198,10 +198,8 @@ pub fn run(args: &RunCmdArgs) -> CmdResult {
         replay: None,
         hosts: args.hosts.clone(),
     };
-    if args.hosts.is_some() && (args.probe || args.mode == ModeArg::Thread) {
-        return Err(CliError::bad(anyhow!(
-            "--hosts runs process-mode nodes without the in-run probe: drop --mode thread / --probe"
-        )));
+    if args.hosts.is_some() && args.mode == ModeArg::Thread {
+        return Err(CliError::bad(anyhow!("--hosts runs process-mode nodes: drop --mode thread")));
     }
     let agent = super::figure_agent(args.record.agent, &f, &sc)?;
     let outcome = run_swarm(&sc, &f, &opts)?;
@@ -258,6 +256,20 @@ struct Latency {
     hops: Vec<Histogram<u64>>,
     e2e: Histogram<u64>,
     wakeups: Histogram<u64>,
+    /// issue 15, across hosts: where each agent and the planner run, and the hops split by
+    /// whether the input (the last leader jet, or the plan of a primary leader) crossed hosts.
+    placed: Option<HopSites>,
+}
+
+/// issue 15: the hops of a run across hosts, split by where the hop's input was published.
+struct HopSites {
+    /// Dense agent → its site; the planner's site.
+    agent: Vec<usize>,
+    planner: usize,
+    /// Input published on another host (`latency_us.cross_host_hop`).
+    cross: Histogram<u64>,
+    /// Input published on the follower's own host (`latency_us.local_hop`).
+    local: Histogram<u64>,
 }
 
 impl Latency {
@@ -267,7 +279,18 @@ impl Latency {
             hops: (0..n_layers).map(|_| crate::latency::ns_histogram()).collect(),
             e2e: crate::latency::ns_histogram(),
             wakeups: crate::latency::ns_histogram(),
+            placed: None,
         }
+    }
+
+    /// issue 15: split the hops by host from now on (`sites`: dense agent → site, planner's site).
+    fn place(&mut self, sites: Option<(Vec<usize>, usize)>) {
+        self.placed = sites.map(|(agent, planner)| HopSites {
+            agent,
+            planner,
+            cross: crate::latency::ns_histogram(),
+            local: crate::latency::ns_histogram(),
+        });
     }
 
     /// Planner publish → layer L's last agent published; per agent: its publish − its last
@@ -284,12 +307,16 @@ impl Latency {
             }
             let l = (f.layer[i] - 1) as usize;
             layer_max[l] = layer_max[l].max(p.saturating_sub(origin));
-            let input = if f.rows[i].leaders.is_empty() {
-                origin
-            } else {
-                f.rows[i].leaders.iter().map(|&j| pubs[j].1).max().unwrap_or(origin)
-            };
-            let _ = self.hops[l].record(p.saturating_sub(input).max(1));
+            // The last input: the leader jet published last (its dense index), or the plan.
+            let last = f.rows[i].leaders.iter().copied().max_by_key(|&j| pubs[j].1);
+            let input = last.map_or(origin, |j| pubs[j].1);
+            let hop = p.saturating_sub(input).max(1);
+            let _ = self.hops[l].record(hop);
+            if let Some(ps) = self.placed.as_mut() {
+                let from = last.map_or(ps.planner, |j| ps.agent[j]);
+                let h = if from == ps.agent[i] { &mut ps.local } else { &mut ps.cross };
+                let _ = h.record(hop);
+            }
         }
         for (h, v) in self.layers.iter_mut().zip(layer_max) {
             let _ = h.record(v.max(1));
@@ -307,6 +334,8 @@ impl Latency {
             hop: per_layer(&self.hops),
             end_to_end: crate::latency::us_stats(&self.e2e),
             raw_hop: None,
+            cross_host_hop: self.placed.as_ref().map(|p| crate::latency::us_stats(&p.cross)),
+            local_hop: self.placed.as_ref().map(|p| crate::latency::us_stats(&p.local)),
         }
     }
 }
@@ -823,6 +852,7 @@ fn fly(run: &Flight, reporter: Option<PidReporter>) -> Result<Outcome, CliError>
     let planned = spec.ticks;
     let choices = super::replay::BrokerChoices::start(spec, opts)?; // issue 14.4
     let mut flow = Flow::new(run, choices);
+    flow.lat.place(crate::hosts::hook::hop_sites(&crew.remote)); // issue 15
     let bar = if opts.progress && end.going() {
         Some(super::plan::progress(planned, &format!("run ({}, {})", opts.mode.name(), opts.clock.name())))
     } else {

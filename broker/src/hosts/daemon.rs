@@ -76,6 +76,9 @@ pub fn run(args: &HostArgs) -> CmdResult {
         .declare_queryable(format!("mlcd/host/{name}/*"))
         .wait()
         .map_err(|e| CliError::failed(anyhow!("declare the queryable: {e}")))?;
+    // issue 15 (hostperf): raw pings for `mlcd bench latency --hosts`, answered on this session.
+    let _pong = crate::command::bench_zenoh::serve_pong(&session, &crate::command::bench_zenoh::host_key(&name))
+        .map_err(|e| CliError::failed(anyhow!("declare the raw ping echo: {e}")))?;
     install_handlers();
     // What a killed daemon (or its nodes) left here: dead runs' namespaces and /dev/shm.
     let cleaned = crate::launch::namespace::clean_stale(&RunNamespace::base_dir());
@@ -242,6 +245,10 @@ fn start_part(
     let mut kinds = Vec::new();
     if req.sites.planner == req.site {
         kinds.push(NodeKind::Planner);
+        // issue 15 (hostperf): the in-run probe sits with the planner that wakes it.
+        if spec.probe {
+            kinds.push(NodeKind::Probe);
+        }
     }
     if req.sites.physics == req.site {
         kinds.push(NodeKind::Physics);

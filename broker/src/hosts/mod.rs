@@ -82,6 +82,14 @@ pub mod hook {
         });
     }
 
+    /// issue 15 latency: dense agent → site and the planner's site (`None` on one host).
+    pub fn hop_sites(r: &Option<Remote>) -> Option<(Vec<usize>, usize)> {
+        #[cfg(feature = "hosts")]
+        return r.as_ref().map(|r| (r.sites.agent.clone(), r.sites.planner));
+        #[cfg(not(feature = "hosts"))]
+        return r.as_ref().map(|r| match *r {});
+    }
+
     /// How many node processes the hosts run (0 on one host).
     pub fn nodes(r: &Option<Remote>) -> usize {
         #[cfg(feature = "hosts")]

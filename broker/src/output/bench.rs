@@ -310,3 +310,66 @@ pub struct BenchZenohReport {
     /// Ping put → its answer received (µs), answered pings only.
     pub round_trip_us: LatencyUs,
 }
+
+/// `bench-latency-hosts.json` (`mlcd bench latency --hosts FILE`, issue 15): for one realtime
+/// run across hosts, the cross-host hop next to the local hop, and the raw zenoh round trip to
+/// every host right after it, over the same links.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct BenchLatencyHostsReport {
+    /// Scenario name.
+    pub scenario: String,
+    /// Number of agents.
+    pub agents: usize,
+    /// Planner rate of the run (Hz).
+    pub rate_hz: f64,
+    /// Seconds of the run.
+    pub duration_s: f64,
+    /// The hosts file.
+    pub hosts_file: String,
+    /// `auto`, `layer` or `ranges`.
+    pub placement: String,
+    /// Leader → follower edges that crossed hosts.
+    pub crossing_edges: usize,
+    /// Hops whose input was published on another host: the leader's jet (or the plan)
+    /// published on host a → the follower's jet published on host b (µs, one way).
+    pub cross_host_hop: LatencyUs,
+    /// Hops whose input was published on the follower's own host (µs).
+    pub local_hop: LatencyUs,
+    /// Planner publish → physics had every jet (µs).
+    pub end_to_end: LatencyUs,
+    /// The in-run probe's raw iceoryx2 hop on the planner's host (µs, one way).
+    pub raw_iceoryx2_hop: Option<LatencyUs>,
+    /// The raw zenoh round trip from the broker to each host, measured right after the run.
+    pub raw_zenoh: Vec<ZenohLink>,
+    /// The raw zenoh one-way hop the target compares with: the smallest round-trip p50 / 2
+    /// over the hosts (µs).
+    pub raw_zenoh_one_way_p50_us: Option<f64>,
+    /// cross_host_hop p50 / raw_zenoh_one_way_p50_us (target ≤ 3).
+    pub cross_p50_over_raw_zenoh_one_way_p50: Option<f64>,
+    /// cross_host_hop p50 − local_hop p50 (µs): what crossing a host costs a hop.
+    pub crossing_cost_p50_us: Option<f64>,
+    /// Agent inputs extrapolated because late.
+    pub stale_inputs: u64,
+    /// Ticks recorded.
+    pub ticks: u64,
+    /// What the one-way times mean (one clock or several).
+    pub clock: String,
+    /// CPUs of the machine.
+    pub cpus: usize,
+}
+
+/// The raw zenoh round trip from the broker to one host (`mlcd bench zenoh`'s ping against the
+/// daemon's always-on pong).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ZenohLink {
+    /// The host's name.
+    pub host: String,
+    /// Its endpoint.
+    pub endpoint: String,
+    /// Round trips (µs).
+    pub round_trip_us: LatencyUs,
+    /// Pings not answered in time.
+    pub lost: u64,
+}

@@ -27,6 +27,8 @@ pub enum OutputFile {
     BenchScale,
     /// `bench-zenoh.json`, the ping's `--json` of `mlcd bench zenoh` ([`super::bench::BenchZenohReport`]).
     BenchZenoh,
+    /// `bench-latency-hosts.json`, `mlcd bench latency --hosts` ([`super::bench::BenchLatencyHostsReport`]).
+    BenchLatencyHosts,
 }
 
 impl OutputFile {
@@ -43,6 +45,7 @@ impl OutputFile {
             OutputFile::BenchFaultsSweep => "bench-faults-sweep.json",
             OutputFile::BenchScale => "bench-scale.json",
             OutputFile::BenchZenoh => "bench-zenoh.json",
+            OutputFile::BenchLatencyHosts => "bench-latency-hosts.json",
         }
     }
 
@@ -60,6 +63,7 @@ impl OutputFile {
             OutputFile::BenchFaultsSweep => schema_for!(bench::BenchFaultsSweepReport),
             OutputFile::BenchScale => schema_for!(bench::BenchScaleReport),
             OutputFile::BenchZenoh => schema_for!(bench::BenchZenohReport),
+            OutputFile::BenchLatencyHosts => schema_for!(bench::BenchLatencyHostsReport),
         }
     }
 }

@@ -408,6 +408,17 @@ pub struct RunLatency {
     /// The in-run probe's raw one-way iceoryx2 hop (`--probe`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub raw_hop: Option<LatencyUs>,
+    /// issue 15, runs across hosts only: the hops whose input (the leader jet published last,
+    /// or the plan for a primary leader) was published on another host — one-way, publish on
+    /// host a → the follower's own publish on host b, both stamped with `CLOCK_MONOTONIC`
+    /// (comparable only when the hosts share one clock: namespaces of one machine, or
+    /// machines whose monotonic clocks are synchronised; see README "Across hosts").
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cross_host_hop: Option<LatencyUs>,
+    /// issue 15, runs across hosts only: the hops whose input was published on the
+    /// follower's own host.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub local_hop: Option<LatencyUs>,
 }
 
 /// SCHED_FIFO of the nodes.

@@ -1,0 +1,164 @@
+//! `mlcd bench latency --hosts FILE` (issue 15): the latency of a swarm across hosts next to
+//! the transport's own floors, for one run.
+//!
+//! 1. One realtime run (process mode, event-driven, with the in-run probe on the planner's
+//!    host) on the `mlcd host` daemons of the file. Each agent's hop is its jet's publish time
+//!    minus the publish time of its last input (the leader jet published last, or the plan for
+//!    a primary leader); the run splits the hops by whether that input was published on
+//!    another host (`cross_host_hop`) or on the follower's own (`local_hop`). Both times are
+//!    `CLOCK_MONOTONIC` stamps taken on different hosts: one-way latencies only when the hosts
+//!    share one monotonic clock (namespaces of one machine, as in the tests) — on separate
+//!    machines the difference also holds the offset between their clocks (README "Across
+//!    hosts").
+//! 2. Right after it, over the same links, the raw zenoh round trip from the broker to every
+//!    host: `mlcd bench zenoh`'s ping against the pong each daemon always serves
+//!    ([`super::bench_zenoh::host_key`]); its one-way hop is the round trip / 2 (one clock).
+//!
+//! Prints a table and writes `bench-latency-hosts.json` (`mlcd schema bench-latency-hosts`).
+//! The target: the cross-host hop p50 within 3× the raw zenoh one-way p50.
+
+use crate::cli::BenchLatencyArgs;
+use crate::error::{CliError, CmdResult};
+use crate::hosts::file::HostsFile;
+use crate::launch::nodes::Mode;
+use crate::output::bench::{BenchLatencyHostsReport, ZenohLink};
+use crate::output::summary::LatencyUs;
+use anyhow::anyhow;
+use mlcd_agents::Clock;
+use std::path::Path;
+use std::time::Duration;
+use zenoh::Wait;
+
+/// What the one-way numbers mean.
+const CLOCK_NOTE: &str = "one-way hops are differences of CLOCK_MONOTONIC stamps taken on two hosts: \
+exact when the hosts share one machine's clock (network namespaces of one machine); across real \
+machines they also hold the offset between the two monotonic clocks";
+
+/// Runs `mlcd bench latency --hosts FILE`.
+pub fn run(a: &BenchLatencyArgs, hosts: &Path) -> CmdResult {
+    super::set_rt_priority(a.rt.rt_priority)?;
+    let (mut sc, _) = super::load_scenario(&a.scenario, Some(a.duration))?;
+    if !a.rate.is_finite() || a.rate <= 0.0 {
+        return Err(CliError::bad(anyhow!("--rate must be a positive number of Hz, got {}", a.rate)));
+    }
+    if a.samples == 0 || a.samples > u64::from(u32::MAX) {
+        return Err(CliError::bad(anyhow!("--samples must be 1 … {}, got {}", u32::MAX, a.samples)));
+    }
+    sc.planner.rate_hz = a.rate;
+    if sc.vehicle.step * a.rate > 1.0 {
+        sc.vehicle.step = 1.0 / a.rate;
+    }
+    sc.validate()?;
+    let f = mlcd_common::formation::Formation::new(&sc)?;
+    // The file is read (and refused) before anything runs; the run reads it again.
+    let file = HostsFile::read(hosts)?;
+    super::create_out_dir(&a.out)?;
+    eprintln!(
+        "mlcd bench: swarm across the hosts of {}, realtime at {} Hz for {} s",
+        hosts.display(),
+        a.rate,
+        a.duration
+    );
+    let opts = super::run::RunOptions {
+        mode: Mode::Process,
+        clock: Clock::Realtime,
+        poll: false,
+        out: a.out.join("hosts-run"),
+        log_hz: sc.runtime.log_hz,
+        progress: false,
+        recording: crate::recording::RecordingOptions::off(),
+        replay: None,
+        hosts: Some(hosts.to_path_buf()),
+        faults: Default::default(),
+        probe: true,
+        rt: a.rt.sched(),
+    };
+    let o = super::run::run_swarm(&sc, &f, &opts)?;
+    let (Some(swarm), Some(rt)) = (o.summary.swarm.as_ref(), o.summary.runtime.as_ref().and_then(|r| r.swarm())) else {
+        return Err(CliError::failed(anyhow!("the run across hosts wrote no latency")));
+    };
+    let lat = &swarm.latency_us;
+    let (Some(cross), Some(local)) = (lat.cross_host_hop.clone(), lat.local_hop.clone()) else {
+        return Err(CliError::failed(anyhow!("the run across hosts split no hop by host")));
+    };
+    let summary_hosts = rt.hosts.as_ref();
+    eprintln!("mlcd bench: raw zenoh round trips to every host ({} pings each)", a.samples);
+    let raw = raw_zenoh(&file, a.samples as u32)?;
+    let one_way = raw.iter().filter_map(|l| l.round_trip_us.p50).map(|p| p / 2.0).min_by(f64::total_cmp);
+    let ratio = match (cross.p50, one_way) {
+        (Some(c), Some(z)) if z > 0.0 => Some(c / z),
+        _ => None,
+    };
+    let report = BenchLatencyHostsReport {
+        scenario: sc.scenario.name.clone(),
+        agents: f.len(),
+        rate_hz: a.rate,
+        duration_s: a.duration,
+        hosts_file: hosts.display().to_string(),
+        placement: summary_hosts.map(|h| h.placement.clone()).unwrap_or_default(),
+        crossing_edges: summary_hosts.map_or(0, |h| h.crossing_edges),
+        crossing_cost_p50_us: cross.p50.zip(local.p50).map(|(c, l)| c - l),
+        cross_host_hop: cross,
+        local_hop: local,
+        end_to_end: lat.end_to_end.clone(),
+        raw_iceoryx2_hop: lat.raw_hop.clone(),
+        raw_zenoh: raw,
+        raw_zenoh_one_way_p50_us: one_way,
+        cross_p50_over_raw_zenoh_one_way_p50: ratio,
+        stale_inputs: rt.stale_inputs,
+        ticks: o.ticks,
+        clock: CLOCK_NOTE.into(),
+        cpus: std::thread::available_parallelism().map(|n| n.get()).unwrap_or(0),
+    };
+    crate::output::write_json(&a.out, "bench-latency-hosts.json", &report)
+        .map_err(|e| CliError::failed(anyhow!("write bench-latency-hosts.json: {e}")))?;
+    print_table(&report);
+    Ok(crate::exit_codes::SUCCESS)
+}
+
+/// Pings every host's daemon pong from one session connected to every endpoint of the file.
+fn raw_zenoh(file: &HostsFile, count: u32) -> Result<Vec<ZenohLink>, CliError> {
+    let endpoints: Vec<String> = file.hosts.iter().map(|h| h.endpoint.clone()).collect();
+    let cfg = crate::hosts::protocol::config(&[], &endpoints).map_err(CliError::failed)?;
+    let session = zenoh::open(cfg).wait().map_err(|e| CliError::failed(anyhow!("zenoh: open a session: {e}")))?;
+    let mut links = Vec::new();
+    for h in &file.hosts {
+        let key = super::bench_zenoh::host_key(&h.name);
+        let (rtt, lost) =
+            super::bench_zenoh::round_trips(&session, &key, count, 20, Duration::from_secs(1), Duration::from_secs(10))
+                .map_err(|e| {
+                    CliError::failed(anyhow!("raw zenoh round trip to host {} ({}): {}", h.name, h.endpoint, e))
+                })?;
+        links.push(ZenohLink { host: h.name.clone(), endpoint: h.endpoint.clone(), round_trip_us: rtt, lost });
+    }
+    let _ = session.close().wait();
+    Ok(links)
+}
+
+fn print_table(r: &BenchLatencyHostsReport) {
+    let g = |x: Option<f64>| x.map_or_else(|| "-".into(), |x| format!("{x:.0}"));
+    let row = |name: &str, l: &LatencyUs| {
+        println!("  {name:<34} {:>9} {:>9} {:>9} {:>8}", g(l.p50), g(l.p99), g(l.max), l.count);
+    };
+    println!(
+        "latency across hosts at {} Hz, {} agents, placement {} ({} crossing edges), {} ticks, {} stale inputs",
+        r.rate_hz, r.agents, r.placement, r.crossing_edges, r.ticks, r.stale_inputs
+    );
+    println!("  {:<34} {:>9} {:>9} {:>9} {:>8}", "(µs)", "p50", "p99", "max", "count");
+    row("cross-host hop (one way)", &r.cross_host_hop);
+    row("local hop (one way)", &r.local_hop);
+    if let Some(p) = &r.raw_iceoryx2_hop {
+        row("raw iceoryx2 hop (probe, one way)", p);
+    }
+    for l in &r.raw_zenoh {
+        row(&format!("raw zenoh round trip → {}", l.host), &l.round_trip_us);
+    }
+    row("end to end", &r.end_to_end);
+    println!(
+        "  cross-host hop p50 / raw zenoh one-way p50 ({} µs) = {} (target ≤ 3); crossing costs {} µs at p50",
+        g(r.raw_zenoh_one_way_p50_us),
+        r.cross_p50_over_raw_zenoh_one_way_p50.map_or_else(|| "-".into(), |x| format!("{x:.2}")),
+        g(r.crossing_cost_p50_us)
+    );
+    println!("  ({CLOCK_NOTE})");
+}
