@@ -397,3 +397,100 @@ fn lockstep_across_three_separate_hosts_auto_equals_the_reference_simulation() {
     let hex13 = concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/hex13.toml");
     lockstep_in_separate_hosts(Some(hex13), "auto", &["a", "b", "c"], "3");
 }
+
+/// `mlcd bench latency --hosts HF` from the root namespace: its `bench-latency-hosts.json`
+/// and the run's `summary.json`.
+fn bench_across(hf: &std::path::Path) -> (Value, Value) {
+    let (out, ipc) = (tempdir(), tempdir());
+    let mut c = std::process::Command::new(mlcd_tests::mlcd());
+    c.args(["bench", "latency", "--hosts"]).arg(hf).args(["--rate", "20", "--duration", "4", "--samples", "200"]);
+    c.arg("--out").arg(out.path()).env("MLCD_IPC_DIR", ipc.path());
+    let o = c.output().expect("run mlcd bench latency --hosts");
+    assert_eq!(code(&o), 0, "mlcd bench latency --hosts: {}", stderr(&o));
+    eprintln!("{}", stdout(&o));
+    (
+        mlcd_tests::json(out.path(), "bench-latency-hosts.json"),
+        mlcd_tests::json(&out.path().join("hosts-run"), "summary.json"),
+    )
+}
+
+/// How many times the critical path planner → layer 1 → … → layer L → physics goes from
+/// host `from` to host `to`, from the run's own placement (every layer on one host).
+fn crossings_on_the_path(summary: &Value, from: &str, to: &str) -> usize {
+    let hosts = summary["runtime"]["hosts"]["hosts"].as_array().expect("runtime.hosts");
+    let site = |node: &str| -> String {
+        let h = hosts.iter().find(|h| h["nodes"].as_array().is_some_and(|n| n.iter().any(|x| x == node)));
+        h.and_then(|h| h["name"].as_str()).unwrap_or_else(|| panic!("{node} ran on no host")).to_string()
+    };
+    let agents = summary["formation"]["agents"].as_array().expect("formation.agents");
+    let layers = agents.iter().filter_map(|a| a["layer"].as_u64()).max().expect("layers");
+    let mut path = vec![site("planner")];
+    for l in 1..=layers {
+        let on: std::collections::BTreeSet<String> = agents
+            .iter()
+            .filter(|a| a["layer"].as_u64() == Some(l))
+            .map(|a| site(&format!("agent-{}", a["id"])))
+            .collect();
+        assert_eq!(on.len(), 1, "layer {l} is split over hosts {on:?}: the path is not one line");
+        path.extend(on);
+    }
+    path.push(site("physics"));
+    path.windows(2).filter(|w| w[0] == from && w[1] == to).count()
+}
+
+#[test]
+fn a_relay_delay_of_2ms_grows_the_latency_by_about_the_delay_per_crossing_on_the_path() {
+    let (a, b) = (TestHost::new("a"), TestHost::new("b"));
+    let _daemons = (daemon(&a), daemon(&b));
+    let dir = tempdir();
+    let write = |b_endpoint: &str| {
+        let p = dir.path().join(format!("hosts-{}.toml", b_endpoint.len()));
+        let a_ep = a.endpoint(PORT);
+        std::fs::write(&p, hosts_file("layer", &[("a", &a_ep), ("b", b_endpoint)])).expect("write the hosts file");
+        p
+    };
+    let (direct, _) = bench_across(&write(&b.endpoint(PORT)));
+    // Everything that goes to b's daemon (from the broker and from a) goes through the relay;
+    // what b sends to a goes straight to a's daemon.
+    let delay = Delay::new(Duration::from_millis(2), Duration::from_micros(500));
+    let relay = Relay::start(SocketAddr::from((b.gateway(), 0)), SocketAddr::from((b.addr(), PORT)), delay)
+        .expect("start the relay");
+    let (delayed, summary) = bench_across(&write(&relay.endpoint()));
+    assert_eq!(relay.stats().out_of_order, 0);
+    // Layer placement: leaders and planner/physics on a, the followers on b, which lead nobody:
+    // every crossing edge goes a → b, through the relay.
+    let edges_b = &summary["runtime"]["hosts"]["hosts"][1]["edges_out"];
+    assert_eq!(edges_b.as_array().map(Vec::len), Some(0), "b leads someone on a: {edges_b}");
+    let crossings = crossings_on_the_path(&summary, "a", "b");
+    assert!(crossings >= 1, "no delayed crossing on the path");
+    let d = 2000.0; // µs
+    let g = |v: &Value, k: &str| f(v, &format!("/{k}/p50"));
+    let (e0, e1) = (g(&direct, "end_to_end"), g(&delayed, "end_to_end"));
+    let (c0, c1) = (g(&direct, "cross_host_hop"), g(&delayed, "cross_host_hop"));
+    let (l0, l1) = (g(&direct, "local_hop"), g(&delayed, "local_hop"));
+    eprintln!(
+        "through the relay (2 ms ± 0.5 ms, {crossings} delayed crossing(s) on the path): end to end p50 \
+         {e0:.0} → {e1:.0} µs (+{:.0}), cross-host hop p50 {c0:.0} → {c1:.0} µs (+{:.0}), local hop p50 \
+         {l0:.0} → {l1:.0} µs",
+        e1 - e0,
+        c1 - c0
+    );
+    let want = d * crossings as f64;
+    assert!(
+        (0.5 * want..=2.0 * want).contains(&(e1 - e0)),
+        "end to end grew by {:.0} µs, expected about {want:.0} µs ({crossings} × 2 ms), within [0.5, 2]×",
+        e1 - e0
+    );
+    // Each cross-host hop crosses the relay once.
+    assert!(
+        (0.5 * d..=2.0 * d).contains(&(c1 - c0)),
+        "the cross-host hop grew by {:.0} µs, expected about 2000 µs, within [0.5, 2]×",
+        c1 - c0
+    );
+    // The raw zenoh round trip to b crosses the relay both ways; to a it does not.
+    let z = |v: &Value, k: usize| f(v, &format!("/raw_zenoh/{k}/round_trip_us/p50"));
+    assert!(z(&delayed, 1) - z(&direct, 1) >= 2.0 * 1500.0, "the relay did not delay b's round trip");
+    drop(relay);
+    drop(_daemons);
+    finish(vec![a, b]);
+}
