@@ -84,7 +84,20 @@ pub fn run(a: &BenchLatencyArgs, hosts: &Path) -> CmdResult {
     let summary_hosts = rt.hosts.as_ref();
     eprintln!("mlcd bench: raw zenoh round trips to every host ({} pings each)", a.samples);
     let raw = raw_zenoh(&file, a.samples as u32)?;
-    let one_way = raw.iter().filter_map(|l| l.round_trip_us.p50).map(|p| p / 2.0).min_by(f64::total_cmp);
+    // The links the crossing edges use end at the followers' hosts.
+    let receiving: std::collections::BTreeSet<String> = summary_hosts
+        .map(|h| {
+            let followers: std::collections::BTreeSet<String> =
+                h.hosts.iter().flat_map(|x| x.edges_out.iter().map(|e| format!("agent-{}", e[1]))).collect();
+            h.hosts.iter().filter(|x| x.nodes.iter().any(|n| followers.contains(n))).map(|x| x.name.clone()).collect()
+        })
+        .unwrap_or_default();
+    let one_way = raw
+        .iter()
+        .filter(|l| receiving.contains(&l.host))
+        .filter_map(|l| l.round_trip_us.p50)
+        .map(|p| p / 2.0)
+        .min_by(f64::total_cmp);
     let ratio = match (cross.p50, one_way) {
         (Some(c), Some(z)) if z > 0.0 => Some(c / z),
         _ => None,

@@ -43,6 +43,11 @@ use std::time::{Duration, Instant};
 /// sized to hold it (`runtime.subscriber_buffer` is raised to `window + 1` if smaller).
 pub const LOCKSTEP_WINDOW: u64 = 2;
 
+/// Lockstep across hosts (issue 15): a tick's round trip crosses zenoh several times (leader
+/// → follower, physics → broker → planner), so the planner may run further ahead and the
+/// sites keep working while samples travel. The outputs do not depend on the window.
+pub const HOSTS_LOCKSTEP_WINDOW: u64 = 8;
+
 /// Everything `run` needs, independent of clap (bench uses it too).
 #[derive(Debug, Clone)]
 pub struct RunOptions {
@@ -379,7 +384,8 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
     };
     let topo = Topology::new(f);
     // replay (issue 14.4): a window past the realtime run's largest physics lead.
-    let window = opts.replay.as_ref().map_or(LOCKSTEP_WINDOW, |r| r.window);
+    let own = if opts.hosts.is_some() { HOSTS_LOCKSTEP_WINDOW } else { LOCKSTEP_WINDOW };
+    let window = opts.replay.as_ref().map_or(own, |r| r.window);
     let (limits, _) = configure(&nsp, sc, f, &topo, window)?;
     let spec = RunSpec {
         scenario: sc.clone(),

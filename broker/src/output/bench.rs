@@ -342,8 +342,8 @@ pub struct BenchLatencyHostsReport {
     pub raw_iceoryx2_hop: Option<LatencyUs>,
     /// The raw zenoh round trip from the broker to each host, measured right after the run.
     pub raw_zenoh: Vec<ZenohLink>,
-    /// The raw zenoh one-way hop the target compares with: the smallest round-trip p50 / 2
-    /// over the hosts (µs).
+    /// The raw zenoh one-way hop the target compares with: round-trip p50 / 2 to the hosts
+    /// that receive crossing edges (the smallest of them; µs).
     pub raw_zenoh_one_way_p50_us: Option<f64>,
     /// cross_host_hop p50 / raw_zenoh_one_way_p50_us (target ≤ 3).
     pub cross_p50_over_raw_zenoh_one_way_p50: Option<f64>,
