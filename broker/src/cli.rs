@@ -52,7 +52,7 @@ pub enum Command {
     #[command(display_order = 7)]
     Generate(GenerateArgs),
     /// Print the JSON Schema of an output file: summary, plan, services, bench-latency,
-    /// bench-sim, bench-faults, bench-faults-sweep (issue 12), bench-zenoh (issue 15).
+    /// bench-sim, bench-faults, bench-faults-sweep (issue 12), bench-zenoh, bench-latency-hosts (issue 15).
     #[command(display_order = 8)]
     Schema(crate::command::schema::SchemaArgs),
     /// The daemon of one machine of a swarm across hosts (issue 15): listens on a zenoh
