@@ -78,7 +78,7 @@ pub fn run(a: &BenchLatencyArgs, hosts: &Path) -> CmdResult {
         return Err(CliError::failed(anyhow!("the run across hosts wrote no latency")));
     };
     let lat = &swarm.latency_us;
-    let (Some(cross), Some(local)) = (lat.cross_host_hop.clone(), lat.local_hop.clone()) else {
+    let (Some(cross), Some(local)) = (lat.cross_host_hop, lat.local_hop) else {
         return Err(CliError::failed(anyhow!("the run across hosts split no hop by host")));
     };
     let summary_hosts = rt.hosts.as_ref();
@@ -113,8 +113,8 @@ pub fn run(a: &BenchLatencyArgs, hosts: &Path) -> CmdResult {
         crossing_cost_p50_us: cross.p50.zip(local.p50).map(|(c, l)| c - l),
         cross_host_hop: cross,
         local_hop: local,
-        end_to_end: lat.end_to_end.clone(),
-        raw_iceoryx2_hop: lat.raw_hop.clone(),
+        end_to_end: lat.end_to_end,
+        raw_iceoryx2_hop: lat.raw_hop,
         raw_zenoh: raw,
         raw_zenoh_one_way_p50_us: one_way,
         cross_p50_over_raw_zenoh_one_way_p50: ratio,
