@@ -403,7 +403,7 @@ fn lockstep_across_three_separate_hosts_auto_equals_the_reference_simulation() {
 fn bench_across(hf: &std::path::Path) -> (Value, Value) {
     let (out, ipc) = (tempdir(), tempdir());
     let mut c = std::process::Command::new(mlcd_tests::mlcd());
-    c.args(["bench", "latency", "--hosts"]).arg(hf).args(["--rate", "40", "--duration", "4", "--samples", "200"]);
+    c.args(["bench", "latency", "--hosts"]).arg(hf).args(["--rate", "50", "--duration", "3", "--samples", "200"]);
     c.arg("--out").arg(out.path()).env("MLCD_IPC_DIR", ipc.path());
     let o = c.output().expect("run mlcd bench latency --hosts");
     assert_eq!(code(&o), 0, "mlcd bench latency --hosts: {}", stderr(&o));
