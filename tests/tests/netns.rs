@@ -15,6 +15,15 @@ use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::time::{Duration, Instant};
 
 const GUARD: Duration = Duration::from_secs(120);
+
+/// The tests whose assertions are about delays (the relay's, the link's) take this lock, so
+/// that they do not run at once in this binary: the relay's threads and the pings share the
+/// same two cores, and a second delay test running meanwhile shows up as extra delay.
+static DELAY_TESTS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn delay_test() -> std::sync::MutexGuard<'static, ()> {
+    DELAY_TESTS.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
 const PORT: u16 = 7447;
 
 /// Drops the hosts and checks that nothing of them is left: namespace, veth, process.
@@ -171,6 +180,7 @@ fn zenoh_round_trip_between_two_hosts_over_the_veth() {
 
 #[test]
 fn relay_delay_of_2ms_adds_about_4ms_to_the_round_trip() {
+    let _serial = delay_test();
     let (a, b) = (TestHost::new("a"), TestHost::new("b"));
     let _pong = pong(&a, "delay");
     let direct = ping(&b, &a.endpoint(PORT), "delay", &["--count", "300"]);
@@ -206,6 +216,7 @@ fn relay_delay_of_2ms_adds_about_4ms_to_the_round_trip() {
 
 #[test]
 fn link_down_for_2s_then_up_the_ping_recovers() {
+    let _serial = delay_test();
     let (a, b) = (TestHost::new("a"), TestHost::new("b"));
     let _pong = pong(&a, "cut");
     let dir = tempdir();
@@ -440,6 +451,7 @@ fn crossings_on_the_path(summary: &Value, from: &str, to: &str) -> usize {
 
 #[test]
 fn a_relay_delay_of_2ms_grows_the_latency_by_about_the_delay_per_crossing_on_the_path() {
+    let _serial = delay_test();
     let (a, b) = (TestHost::new("a"), TestHost::new("b"));
     let _daemons = (daemon(&a), daemon(&b));
     let dir = tempdir();
