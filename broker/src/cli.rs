@@ -52,7 +52,7 @@ pub enum Command {
     #[command(display_order = 7)]
     Generate(GenerateArgs),
     /// Print the JSON Schema of an output file: summary, plan, services, bench-latency,
-    /// bench-sim, bench-faults, bench-faults-sweep (issue 12), bench-zenoh (issue 15).
+    /// bench-sim, bench-faults, bench-faults-sweep (issue 12), bench-zenoh, bench-latency-hosts (issue 15).
     #[command(display_order = 8)]
     Schema(crate::command::schema::SchemaArgs),
     /// The daemon of one machine of a swarm across hosts (issue 15): listens on a zenoh
@@ -253,6 +253,11 @@ pub struct BenchLatencyArgs {
     /// Skip the polling variants (they keep both cores busy).
     #[arg(long)]
     pub no_poll: bool,
+    /// Across hosts (issue 15): one realtime run on the `mlcd host` daemons of this hosts
+    /// file with the probe; reports the cross-host hop, the local hop and the raw zenoh round
+    /// trip to every host (`bench-latency-hosts.json`).
+    #[arg(long, value_name = "FILE")]
+    pub hosts: Option<PathBuf>,
 }
 
 /// `mlcd node` (hidden).

@@ -15,6 +15,15 @@ use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::time::{Duration, Instant};
 
 const GUARD: Duration = Duration::from_secs(120);
+
+/// The tests whose assertions are about delays (the relay's, the link's) take this lock, so
+/// that they do not run at once in this binary: the relay's threads and the pings share the
+/// same two cores, and a second delay test running meanwhile shows up as extra delay.
+static DELAY_TESTS: std::sync::Mutex<()> = std::sync::Mutex::new(());
+
+fn delay_test() -> std::sync::MutexGuard<'static, ()> {
+    DELAY_TESTS.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
 const PORT: u16 = 7447;
 
 /// Drops the hosts and checks that nothing of them is left: namespace, veth, process.
@@ -171,6 +180,7 @@ fn zenoh_round_trip_between_two_hosts_over_the_veth() {
 
 #[test]
 fn relay_delay_of_2ms_adds_about_4ms_to_the_round_trip() {
+    let _serial = delay_test();
     let (a, b) = (TestHost::new("a"), TestHost::new("b"));
     let _pong = pong(&a, "delay");
     let direct = ping(&b, &a.endpoint(PORT), "delay", &["--count", "300"]);
@@ -206,6 +216,7 @@ fn relay_delay_of_2ms_adds_about_4ms_to_the_round_trip() {
 
 #[test]
 fn link_down_for_2s_then_up_the_ping_recovers() {
+    let _serial = delay_test();
     let (a, b) = (TestHost::new("a"), TestHost::new("b"));
     let _pong = pong(&a, "cut");
     let dir = tempdir();
@@ -300,4 +311,198 @@ fn bench_zenoh_refuses_bad_flags_with_exit_2() {
         assert!(stderr(&o).contains(names), "{args:?}: the message does not name {names}: {}", stderr(&o));
         assert!(!stderr(&o).contains("panicked"), "{args:?}: {}", stderr(&o));
     }
+}
+
+/// Starts `mlcd host --name NAME --listen tcp/ADDR:7447` in `host` and waits for its
+/// "listening" line.
+fn daemon(host: &TestHost) -> mlcd_tests::netns::HostProcess {
+    let mut d = host.spawn_mlcd(&["host", "--name", host.name(), "--listen", &host.endpoint(PORT)]);
+    if let Err(seen) = d.wait_for_line("listening on", GUARD) {
+        panic!("mlcd host in {} did not listen: {seen:?}", host.name());
+    }
+    d
+}
+
+/// `mlcd run --hosts HF ARGS…` from the root namespace (the broker's site: it reaches every
+/// host over the bridge), namespaces under `ipc`, under a deadlock guard.
+fn run_across(
+    hf: &std::path::Path,
+    ipc: &std::path::Path,
+    out: &std::path::Path,
+    args: &[&str],
+) -> std::process::Output {
+    let mut c = std::process::Command::new(mlcd_tests::mlcd());
+    c.args(["run", "--hosts"]).arg(hf).args(["--no-figures", "--out"]).arg(out).args(args);
+    c.env("MLCD_IPC_DIR", ipc).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped());
+    let mut child = c.spawn().expect("start mlcd run");
+    let t0 = Instant::now();
+    while child.try_wait().expect("waitable").is_none() {
+        if t0.elapsed() > GUARD {
+            let _ = child.kill();
+            panic!("deadlock guard: mlcd run --hosts did not end within {GUARD:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.wait_with_output().expect("output")
+}
+
+/// Lockstep with every node on separate hosts (own netns, private /dev/shm; only zenoh over
+/// the veth between them) writes the same CSVs as `mlcd sim`; afterwards no host has a file
+/// of the run in its /dev/shm or a process but its daemon.
+fn lockstep_in_separate_hosts(scenario: Option<&str>, placement: &str, names: &[&str], duration: &str) {
+    let hosts: Vec<TestHost> = names.iter().map(|n| TestHost::new(n)).collect();
+    let daemons: Vec<_> = hosts.iter().map(daemon).collect();
+    let (sim, out, ipc, dir) = (tempdir(), tempdir(), tempdir(), tempdir());
+    let eps: Vec<String> = hosts.iter().map(|h| h.endpoint(PORT)).collect();
+    let entries: Vec<(&str, &str)> = hosts.iter().zip(&eps).map(|(h, e)| (h.name(), e.as_str())).collect();
+    let hf = dir.path().join("hosts.toml");
+    std::fs::write(&hf, hosts_file(placement, &entries)).expect("write the hosts file");
+    let sim_out = sim.path().to_str().expect("utf-8");
+    let mut sim_args = vec!["sim", "--duration", duration, "--no-figures", "--out", sim_out];
+    let mut args = vec!["--duration", duration];
+    if let Some(s) = scenario {
+        sim_args.insert(1, s);
+        args.insert(0, s);
+    }
+    let o = run(&sim_args);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let o = run_across(&hf, ipc.path(), out.path(), &args);
+    assert_eq!(code(&o), 0, "mlcd run --hosts across {names:?} failed: {}", stderr(&o));
+    for name in ["alpha.csv", "plan.csv", "tracking.csv", "agents.csv"] {
+        let reference = std::fs::read(sim.path().join(name)).expect("the reference CSV");
+        assert!(!reference.is_empty());
+        let got = std::fs::read(out.path().join(name)).expect("the run's CSV");
+        assert!(
+            got == reference,
+            "{name}: the run across separate hosts {names:?} ({placement}) differs from mlcd sim"
+        );
+    }
+    let s = mlcd_tests::json(out.path(), "summary.json");
+    assert_eq!(s["runtime"]["complete"], true);
+    let h = &s["runtime"]["hosts"]["hosts"];
+    for (k, host) in hosts.iter().enumerate() {
+        assert_eq!(h[k]["name"], host.name());
+        assert!(h[k]["nodes"].as_array().is_some_and(|n| !n.is_empty()), "host {} ran no node: {h}", host.name());
+    }
+    assert!(s["runtime"]["hosts"]["crossing_edges"].as_u64().is_some_and(|c| c > 0));
+    // Each host's part ends and cleans its private /dev/shm; only the daemon lives on.
+    let run_id = s["runtime"]["run_id"].as_str().expect("run_id").to_string();
+    for (host, d) in hosts.iter().zip(&daemons) {
+        mlcd_tests::swarm::wait_until(Duration::from_secs(20), "the host's cleanup", || {
+            host.shm_files().iter().all(|f| !f.contains(&run_id)) && host.pids() == vec![d.id()]
+        });
+        assert_eq!(host.shm_files(), Vec::<String>::new(), "{}'s /dev/shm after the run", host.name());
+    }
+    assert!(mlcd_tests::swarm::entries(ipc.path()).is_empty(), "the broker's namespace is left");
+    drop(daemons);
+    finish(hosts);
+}
+
+#[test]
+fn lockstep_across_two_separate_hosts_by_layer_equals_the_reference_simulation() {
+    lockstep_in_separate_hosts(None, "layer", &["a", "b"], "2");
+}
+
+#[test]
+fn lockstep_across_three_separate_hosts_auto_equals_the_reference_simulation() {
+    let hex13 = concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/hex13.toml");
+    lockstep_in_separate_hosts(Some(hex13), "auto", &["a", "b", "c"], "3");
+}
+
+/// `mlcd bench latency --hosts HF` from the root namespace: its `bench-latency-hosts.json`
+/// and the run's `summary.json`.
+fn bench_across(hf: &std::path::Path) -> (Value, Value) {
+    let (out, ipc) = (tempdir(), tempdir());
+    let mut c = std::process::Command::new(mlcd_tests::mlcd());
+    c.args(["bench", "latency", "--hosts"]).arg(hf).args(["--rate", "50", "--duration", "3", "--samples", "200"]);
+    c.arg("--out").arg(out.path()).env("MLCD_IPC_DIR", ipc.path());
+    let o = c.output().expect("run mlcd bench latency --hosts");
+    assert_eq!(code(&o), 0, "mlcd bench latency --hosts: {}", stderr(&o));
+    eprintln!("{}", stdout(&o));
+    (
+        mlcd_tests::json(out.path(), "bench-latency-hosts.json"),
+        mlcd_tests::json(&out.path().join("hosts-run"), "summary.json"),
+    )
+}
+
+/// How many times the critical path planner → layer 1 → … → layer L → physics goes from
+/// host `from` to host `to`, from the run's own placement (every layer on one host).
+fn crossings_on_the_path(summary: &Value, from: &str, to: &str) -> usize {
+    let hosts = summary["runtime"]["hosts"]["hosts"].as_array().expect("runtime.hosts");
+    let site = |node: &str| -> String {
+        let h = hosts.iter().find(|h| h["nodes"].as_array().is_some_and(|n| n.iter().any(|x| x == node)));
+        h.and_then(|h| h["name"].as_str()).unwrap_or_else(|| panic!("{node} ran on no host")).to_string()
+    };
+    let agents = summary["formation"]["agents"].as_array().expect("formation.agents");
+    let layers = agents.iter().filter_map(|a| a["layer"].as_u64()).max().expect("layers");
+    let mut path = vec![site("planner")];
+    for l in 1..=layers {
+        let on: std::collections::BTreeSet<String> = agents
+            .iter()
+            .filter(|a| a["layer"].as_u64() == Some(l))
+            .map(|a| site(&format!("agent-{}", a["id"])))
+            .collect();
+        assert_eq!(on.len(), 1, "layer {l} is split over hosts {on:?}: the path is not one line");
+        path.extend(on);
+    }
+    path.push(site("physics"));
+    path.windows(2).filter(|w| w[0] == from && w[1] == to).count()
+}
+
+#[test]
+fn a_relay_delay_of_2ms_grows_the_latency_by_about_the_delay_per_crossing_on_the_path() {
+    let _serial = delay_test();
+    let (a, b) = (TestHost::new("a"), TestHost::new("b"));
+    let _daemons = (daemon(&a), daemon(&b));
+    let dir = tempdir();
+    let write = |b_endpoint: &str| {
+        let p = dir.path().join(format!("hosts-{}.toml", b_endpoint.len()));
+        let a_ep = a.endpoint(PORT);
+        std::fs::write(&p, hosts_file("layer", &[("a", &a_ep), ("b", b_endpoint)])).expect("write the hosts file");
+        p
+    };
+    let (direct, _) = bench_across(&write(&b.endpoint(PORT)));
+    // Everything that goes to b's daemon (from the broker and from a) goes through the relay;
+    // what b sends to a goes straight to a's daemon.
+    let delay = Delay::new(Duration::from_millis(2), Duration::from_micros(500));
+    let relay = Relay::start(SocketAddr::from((b.gateway(), 0)), SocketAddr::from((b.addr(), PORT)), delay)
+        .expect("start the relay");
+    let (delayed, summary) = bench_across(&write(&relay.endpoint()));
+    assert_eq!(relay.stats().out_of_order, 0);
+    // Layer placement: leaders and planner/physics on a, the followers on b, which lead nobody:
+    // every crossing edge goes a → b, through the relay.
+    let edges_b = &summary["runtime"]["hosts"]["hosts"][1]["edges_out"];
+    assert_eq!(edges_b.as_array().map(Vec::len), Some(0), "b leads someone on a: {edges_b}");
+    let crossings = crossings_on_the_path(&summary, "a", "b");
+    assert!(crossings >= 1, "no delayed crossing on the path");
+    let d = 2000.0; // µs
+    let g = |v: &Value, k: &str| f(v, &format!("/{k}/p50"));
+    let (e0, e1) = (g(&direct, "end_to_end"), g(&delayed, "end_to_end"));
+    let (c0, c1) = (g(&direct, "cross_host_hop"), g(&delayed, "cross_host_hop"));
+    let (l0, l1) = (g(&direct, "local_hop"), g(&delayed, "local_hop"));
+    eprintln!(
+        "through the relay (2 ms ± 0.5 ms, {crossings} delayed crossing(s) on the path): end to end p50 \
+         {e0:.0} → {e1:.0} µs (+{:.0}), cross-host hop p50 {c0:.0} → {c1:.0} µs (+{:.0}), local hop p50 \
+         {l0:.0} → {l1:.0} µs",
+        e1 - e0,
+        c1 - c0
+    );
+    let want = d * crossings as f64;
+    assert!(
+        (0.5 * want..=2.0 * want).contains(&(e1 - e0)),
+        "end to end grew by {:.0} µs, expected about {want:.0} µs ({crossings} × 2 ms), within [0.5, 2]×",
+        e1 - e0
+    );
+    // Each cross-host hop crosses the relay once.
+    assert!(
+        (0.5 * d..=2.0 * d).contains(&(c1 - c0)),
+        "the cross-host hop grew by {:.0} µs, expected about 2000 µs, within [0.5, 2]×",
+        c1 - c0
+    );
+    // The raw zenoh round trip to b crosses the relay both ways; to a it does not.
+    let z = |v: &Value, k: usize| f(v, &format!("/raw_zenoh/{k}/round_trip_us/p50"));
+    assert!(z(&delayed, 1) - z(&direct, 1) >= 2.0 * 1500.0, "the relay did not delay b's round trip");
+    drop(relay);
+    drop(_daemons);
+    finish(vec![a, b]);
 }
