@@ -12,15 +12,18 @@
 //! with the jets it received over iceoryx2, which is why a lockstep run reproduces the
 //! reference simulation bit for bit.
 //!
-//! Vehicles are independent between ticks, so large teams are stepped on scoped worker
-//! threads (crossbeam), each over a contiguous chunk of vehicles, and the controller faults of
-//! the chunks are appended in chunk order: the result is identical to the one-thread pass,
-//! bit for bit (tested). Teams below [`World::MIN_VEHICLES_PER_THREAD`] per thread stay on the
-//! calling thread. The closest pair of the tick's recorded positions is found on a grid
-//! ([`crate::spatial::PairFinder`], kept across ticks: O(N log N), no allocation per tick);
-//! with worker threads it runs on a scoped thread of its own while the vehicles are stepped
-//! (it only reads the positions copied at t_k), so the one serial pass of a tick besides the
-//! sampling overlaps the integration. The calling thread steps the first chunk itself.
+//! Vehicles are independent between ticks, so large teams are split into contiguous chunks
+//! (about [`World::CHUNKS_PER_THREAD`] per thread) and each tick is one run of a
+//! [`crate::pool::Pool`]: persistent worker threads, parked between ticks, and the calling
+//! thread claim the tick's tasks in order — sample every chunk at t_k, the closest pair of the
+//! sampled positions on a grid ([`crate::spatial::PairFinder`], kept across ticks: O(N log N),
+//! no allocation per tick), step every chunk to t_{k+1} — so the sampling and the closest pair
+//! run beside the integration and a thread that is slower or descheduled leaves its chunks to
+//! the others. Each task writes only its chunk's slot; the samples, the error sums
+//! (`err_max = max_i e_i`, `err_mean = (Σ_i e_i)/N`, summed in the team's order) and the
+//! controller faults are merged in the team's order afterwards: the result is identical to
+//! the one-thread pass, bit for bit (tested). Teams below [`World::MIN_VEHICLES_PER_THREAD`]
+//! per thread stay on the calling thread (one chunk, no worker).
 //!
 //! Parking (issue 9 §2): the vehicle of a dead agent that landed under failsafe `land` is
 //! parked by [`World::park`]: from then on it is no longer integrated, its rotor speeds and
@@ -30,9 +33,11 @@
 
 use crate::formation::{dist, Formation};
 use crate::jet::Jet3;
+use crate::pool::{lock, Pool};
 use crate::quad::{ControllerFault, Vehicle};
 use crate::scenario::Scenario;
 use crate::telemetry::{TickRecord, VehicleSample};
+use std::sync::{Condvar, Mutex, RwLock};
 
 /// Why the world could not be built.
 #[derive(Debug, thiserror::Error)]
@@ -48,6 +53,9 @@ pub enum WorldError {
     /// A vehicle worker thread panicked (a bug: the vehicle step itself never panics).
     #[error("a vehicle worker thread panicked")]
     Worker,
+    /// The worker threads could not be started.
+    #[error("unable to start the vehicle worker threads: {0}")]
+    Spawn(String),
     /// The number of desired jets does not match the team.
     #[error("expected {expected} desired jets, got {got}")]
     Jets {
@@ -69,18 +77,168 @@ pub struct FaultEvent {
     pub fault: ControllerFault,
 }
 
+/// One tick's inputs, published before the pool runs.
+#[derive(Debug, Clone, Copy, Default)]
+struct TickInput {
+    t_k: f64,
+}
+
+/// A contiguous chunk of vehicles, only ever locked by the one task that works on it.
+struct Chunk {
+    vehicles: Vec<Vehicle>,
+    /// Faulted steps per vehicle since its last sample.
+    pending: Vec<u32>,
+}
+
+/// What a chunk's tasks produced this tick.
+#[derive(Default)]
+struct ChunkOut {
+    samples: Vec<VehicleSample>,
+    positions: Vec<[f64; 3]>,
+    /// (global index, fault) in vehicle and step order.
+    faults: Vec<(usize, ControllerFault)>,
+}
+
+/// The closest-pair task's finder and result.
+struct Closest {
+    pairs: crate::spatial::PairFinder,
+    positions: Vec<[f64; 3]>,
+    result: (f64, usize, usize),
+}
+
+/// The world's tick as a [`crate::pool::Job`] of `2m + 1` tasks over its `m` chunks:
+///
+/// ```text
+/// 0 … m−1     sample chunk c at t_k (record its vehicles against their jets, copy positions)
+/// m           the closest pair of the positions sampled at t_k (grid, spatial::PairFinder)
+/// m+1 … 2m    step chunk c: every vehicle follows its jet's Taylor extrapolation to t_{k+1}
+/// ```
+///
+/// Tasks are claimed in that order, so every sample task is claimed (and is running or done)
+/// before any later one; tasks from m on wait until all samples are done. Each task writes
+/// only its chunk's slot and does per vehicle exactly the floating-point operations of the
+/// one-thread pass, so the tick's result does not depend on which thread ran what.
+struct TickJob {
+    chunk: usize,
+    chunks: Vec<(Mutex<Chunk>, Mutex<ChunkOut>)>,
+    jets: RwLock<Vec<Jet3>>,
+    input: Mutex<TickInput>,
+    closest: Mutex<Closest>,
+    /// Sample tasks done this tick.
+    sampled: Mutex<usize>,
+    sampled_cv: Condvar,
+    steps: usize,
+    h: f64,
+}
+
+impl TickJob {
+    fn sample(&self, c: usize) {
+        struct Counted<'a>(&'a TickJob);
+        impl Drop for Counted<'_> {
+            fn drop(&mut self) {
+                let mut n = lock(&self.0.sampled);
+                *n += 1;
+                if *n == self.0.chunks.len() {
+                    self.0.sampled_cv.notify_all();
+                }
+            }
+        }
+        let _counted = Counted(self);
+        let (chunk, out) = &self.chunks[c];
+        let (mut chunk, mut out) = (lock(chunk), lock(out));
+        let jets = self.jets.read().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let base = c * self.chunk;
+        let out = &mut *out;
+        out.samples.clear();
+        out.positions.clear();
+        let chunk = &mut *chunk;
+        for (o, v) in chunk.vehicles.iter().enumerate() {
+            let jet = &jets[base + o];
+            let pos = v.position();
+            out.samples.push(VehicleSample {
+                des: jet.pos(),
+                pos,
+                err: dist(pos, jet.pos()),
+                rotors: v.rotor_speeds(),
+                thrust: v.thrust(),
+                faults: std::mem::take(&mut chunk.pending[o]),
+                _pad: 0,
+            });
+            out.positions.push(pos);
+        }
+    }
+
+    fn wait_sampled(&self) {
+        let mut n = lock(&self.sampled);
+        while *n < self.chunks.len() {
+            n = self.sampled_cv.wait(n).unwrap_or_else(std::sync::PoisonError::into_inner);
+        }
+    }
+
+    fn closest(&self) {
+        let mut cl = lock(&self.closest);
+        let cl = &mut *cl;
+        cl.positions.clear();
+        for (_, out) in &self.chunks {
+            cl.positions.extend_from_slice(&lock(out).positions);
+        }
+        cl.result = cl.pairs.closest(&cl.positions);
+    }
+
+    fn step(&self, c: usize) {
+        let TickInput { t_k } = *lock(&self.input);
+        let (steps, h) = (self.steps, self.h);
+        let (chunk, out) = &self.chunks[c];
+        let mut chunk = lock(chunk);
+        let jets = self.jets.read().unwrap_or_else(std::sync::PoisonError::into_inner);
+        let base = c * self.chunk;
+        let mut faults = Vec::new();
+        for (o, v) in chunk.vehicles.iter_mut().enumerate() {
+            if v.is_parked() {
+                continue;
+            }
+            let jet = &jets[base + o];
+            let follow = |tau: f64| jet.taylor(tau - t_k);
+            for s in 0..steps {
+                let t = t_k + s as f64 * h;
+                if let Err(fault) = v.step(t, h, &follow) {
+                    faults.push((base + o, fault));
+                }
+            }
+        }
+        drop(jets);
+        let mut out = lock(out);
+        out.faults.clear();
+        out.faults.append(&mut faults);
+    }
+}
+
+impl crate::pool::Job for TickJob {
+    fn tasks(&self) -> usize {
+        2 * self.chunks.len() + 1
+    }
+
+    fn run(&self, task: usize) {
+        let m = self.chunks.len();
+        if task < m {
+            self.sample(task);
+            return;
+        }
+        self.wait_sampled();
+        if task == m {
+            self.closest();
+        } else {
+            self.step(task - m - 1);
+        }
+    }
+}
+
 /// All vehicles of the team.
 pub struct World {
     ids: Vec<u32>,
-    vehicles: Vec<Vehicle>,
     rate_hz: f64,
-    h: f64,
-    steps: usize,
     record: TickRecord,
-    positions: Vec<[f64; 3]>,
-    faults_pending: Vec<u32>,
-    pairs: crate::spatial::PairFinder,
-    threads: usize,
+    pool: Pool<TickJob>,
     /// The first controller faults of the run (at most [`World::MAX_FAULT_EVENTS`]).
     pub fault_events: Vec<FaultEvent>,
     /// Total number of faulted steps.
@@ -94,11 +252,75 @@ impl World {
     /// Fewer vehicles than this per worker thread are not worth a thread.
     pub const MIN_VEHICLES_PER_THREAD: usize = 128;
 
-    /// Steps the vehicles on `threads` worker threads at most (1: on the calling thread).
-    /// The default is the machine's parallelism, limited by [`Self::MIN_VEHICLES_PER_THREAD`].
-    pub fn with_threads(mut self, threads: usize) -> Self {
-        self.threads = threads.max(1);
-        self
+    /// Chunks per thread: small enough that a thread that is descheduled (the machine is
+    /// shared) or slower leaves its remaining chunks to the others.
+    pub const CHUNKS_PER_THREAD: usize = 16;
+
+    /// Fewest vehicles in a chunk (with worker threads).
+    pub const MIN_CHUNK: usize = 32;
+
+    /// Steps the vehicles on `threads` threads at most (1: on the calling thread; the
+    /// calling thread is one of them). The default is the machine's parallelism, limited by
+    /// [`Self::MIN_VEHICLES_PER_THREAD`]. Errors: the worker threads could not be started.
+    pub fn with_threads(self, threads: usize) -> Result<Self, WorldError> {
+        let threads = threads.max(1);
+        if threads == self.pool.workers() + 1 {
+            return Ok(self);
+        }
+        let World { ids, rate_hz, record, pool, fault_events, fault_count } = self;
+        let mut vehicles = Vec::with_capacity(ids.len());
+        let mut pending = Vec::with_capacity(ids.len());
+        for (chunk, _) in &pool.job().chunks {
+            let mut c = lock(chunk);
+            vehicles.append(&mut c.vehicles);
+            pending.append(&mut c.pending);
+        }
+        let (steps, h) = (pool.job().steps, pool.job().h);
+        drop(pool);
+        let pool = Self::pool(vehicles, pending, steps, h, threads)?;
+        Ok(World { ids, rate_hz, record, pool, fault_events, fault_count })
+    }
+
+    /// The chunks and the pool of `threads − 1` workers over `vehicles`.
+    fn pool(
+        mut vehicles: Vec<Vehicle>,
+        mut pending: Vec<u32>,
+        steps: usize,
+        h: f64,
+        threads: usize,
+    ) -> Result<Pool<TickJob>, WorldError> {
+        let n = vehicles.len();
+        let chunk =
+            if threads <= 1 { n.max(1) } else { n.div_ceil(threads * Self::CHUNKS_PER_THREAD).max(Self::MIN_CHUNK) };
+        let mut chunks = Vec::with_capacity(n.div_ceil(chunk));
+        while !vehicles.is_empty() {
+            let rest = vehicles.split_off(chunk.min(vehicles.len()));
+            let rest_pending = pending.split_off(chunk.min(pending.len()));
+            let out = ChunkOut {
+                samples: Vec::with_capacity(vehicles.len()),
+                positions: Vec::with_capacity(vehicles.len()),
+                faults: Vec::new(),
+            };
+            chunks.push((Mutex::new(Chunk { vehicles, pending }), Mutex::new(out)));
+            vehicles = rest;
+            pending = rest_pending;
+        }
+        let job = TickJob {
+            chunk,
+            chunks,
+            jets: RwLock::new(vec![Jet3::default(); n]),
+            input: Mutex::new(TickInput::default()),
+            closest: Mutex::new(Closest {
+                pairs: crate::spatial::PairFinder::new(),
+                positions: Vec::with_capacity(n),
+                result: (f64::INFINITY, 0, 0),
+            }),
+            sampled: Mutex::new(0),
+            sampled_cv: Condvar::new(),
+            steps,
+            h,
+        };
+        Pool::new(job, threads - 1, "mlcd-vehicles").map_err(|e| WorldError::Spawn(e.to_string()))
     }
 
     /// Puts every vehicle on its trajectory, from the desired jets of tick 0.
@@ -112,20 +334,16 @@ impl World {
             vehicles.push(v);
         }
         let record = TickRecord { vehicles: vec![VehicleSample::default(); f.len()], ..TickRecord::default() };
+        let threads = std::thread::available_parallelism()
+            .map_or(1, |n| n.get())
+            .min(f.len() / Self::MIN_VEHICLES_PER_THREAD)
+            .max(1);
+        let pool = Self::pool(vehicles, vec![0; f.len()], sc.steps_per_tick(), sc.vehicle.step, threads)?;
         Ok(World {
             ids: f.ids.clone(),
-            vehicles,
             rate_hz: sc.planner.rate_hz,
-            h: sc.vehicle.step,
-            steps: sc.steps_per_tick(),
             record,
-            positions: vec![[0.0; 3]; f.len()],
-            faults_pending: vec![0; f.len()],
-            pairs: crate::spatial::PairFinder::new(),
-            threads: std::thread::available_parallelism()
-                .map_or(1, |n| n.get())
-                .min(f.len() / Self::MIN_VEHICLES_PER_THREAD)
-                .max(1),
+            pool,
             fault_events: Vec::new(),
             fault_count: 0,
         })
@@ -133,35 +351,44 @@ impl World {
 
     /// Number of vehicles.
     pub fn len(&self) -> usize {
-        self.vehicles.len()
+        self.ids.len()
     }
 
     /// True when there are no vehicles.
     pub fn is_empty(&self) -> bool {
-        self.vehicles.is_empty()
+        self.ids.is_empty()
     }
 
     /// Parks vehicle `i` (dense index) on the ground plane at `ground_z` with its rotors
     /// stopped ([`Vehicle::park`]); it is not integrated any more. Idempotent; an index out
     /// of range is ignored (false).
     pub fn park(&mut self, i: usize, ground_z: f64) -> bool {
-        match self.vehicles.get_mut(i) {
-            Some(v) => {
-                v.park(ground_z);
-                true
-            }
+        let job = self.pool.job();
+        match job.chunks.get(i / job.chunk) {
+            Some((chunk, _)) => match lock(chunk).vehicles.get_mut(i % job.chunk) {
+                Some(v) => {
+                    v.park(ground_z);
+                    true
+                }
+                None => false,
+            },
             None => false,
         }
     }
 
     /// How many vehicles are parked.
     pub fn parked(&self) -> usize {
-        self.vehicles.iter().filter(|v| v.is_parked()).count()
+        self.pool.job().chunks.iter().map(|(c, _)| lock(c).vehicles.iter().filter(|v| v.is_parked()).count()).sum()
     }
 
-    /// The vehicles (read-only).
-    pub fn vehicles(&self) -> &[Vehicle] {
-        &self.vehicles
+    /// A copy of every vehicle, in the formation's dense order.
+    pub fn vehicles(&self) -> Vec<Vehicle> {
+        self.pool.job().chunks.iter().flat_map(|(c, _)| lock(c).vehicles.clone()).collect()
+    }
+
+    /// Worker threads besides the calling thread.
+    pub fn workers(&self) -> usize {
+        self.pool.workers()
     }
 
     /// t_k = k / rate, the one formula every node uses for tick times.
@@ -170,100 +397,52 @@ impl World {
     }
 
     /// Records every vehicle at t_k against the tick's desired jets, then integrates every
-    /// vehicle to t_{k+1} following its jet's Taylor extrapolation.
+    /// vehicle to t_{k+1} following its jet's Taylor extrapolation (the tasks of `TickJob`,
+    /// on the pool; the faults and the record are then merged in the team's order).
     pub fn advance(&mut self, k: u64, desired: &[Jet3]) -> Result<&TickRecord, WorldError> {
-        if desired.len() != self.vehicles.len() {
-            return Err(WorldError::Jets { expected: self.vehicles.len(), got: desired.len() });
+        if desired.len() != self.ids.len() {
+            return Err(WorldError::Jets { expected: self.ids.len(), got: desired.len() });
         }
         let t_k = Self::tick_time(k, self.rate_hz);
-        self.sample(k, t_k, desired);
-        let (steps, h) = (self.steps, self.h);
-        // Each chunk steps its vehicles and returns its faults (global index, fault) in order.
-        let step_chunk = |base: usize, vs: &mut [Vehicle], js: &[Jet3]| -> Vec<(usize, ControllerFault)> {
-            let mut faults = Vec::new();
-            for (o, (v, jet)) in vs.iter_mut().zip(js).enumerate() {
-                if v.is_parked() {
-                    continue;
-                }
-                let follow = |tau: f64| jet.taylor(tau - t_k);
-                for s in 0..steps {
-                    let t = t_k + s as f64 * h;
-                    if let Err(fault) = v.step(t, h, &follow) {
-                        faults.push((base + o, fault));
-                    }
-                }
-            }
-            faults
-        };
-        let n = self.vehicles.len();
-        let faults: Vec<(usize, ControllerFault)> = if self.threads <= 1 || n < 2 {
-            self.closest_pair();
-            step_chunk(0, &mut self.vehicles, desired)
-        } else {
-            let chunk = n.div_ceil(self.threads);
-            let (positions, pairs) = (&self.positions, &mut self.pairs);
-            let (closest, parts) = crossbeam::thread::scope(|scope| {
-                let closest = scope.spawn(move |_| pairs.closest(positions));
-                let mut chunks = self.vehicles.chunks_mut(chunk).zip(desired.chunks(chunk)).enumerate();
-                let first = chunks.next();
-                let handles: Vec<_> =
-                    chunks.map(|(c, (vs, js))| scope.spawn(move |_| step_chunk(c * chunk, vs, js))).collect();
-                let mut parts = vec![Ok(first.map(|(_, (vs, js))| step_chunk(0, vs, js)).unwrap_or_default())];
-                parts.extend(handles.into_iter().map(|h| h.join()));
-                (closest.join(), parts)
-            })
-            .map_err(|_| WorldError::Worker)?;
-            let (dmin, a, b) = closest.map_err(|_| WorldError::Worker)?;
-            self.record.min_distance = dmin;
-            self.record.min_pair = (a as u32, b as u32);
-            let mut all = Vec::new();
-            for part in parts {
-                all.extend(part.map_err(|_| WorldError::Worker)?);
-            }
-            all
-        };
+        {
+            let job = self.pool.job();
+            job.jets.write().unwrap_or_else(std::sync::PoisonError::into_inner).copy_from_slice(desired);
+            *lock(&job.input) = TickInput { t_k };
+            *lock(&job.sampled) = 0;
+        }
+        self.pool.run().map_err(|_| WorldError::Worker)?;
+        let job = self.pool.job();
+        let r = &mut self.record;
+        r.k = k;
+        r.t = t_k;
+        let mut faults = Vec::new();
+        let mut at = 0;
+        for (_, out) in &job.chunks {
+            let out = lock(out);
+            r.vehicles[at..at + out.samples.len()].copy_from_slice(&out.samples);
+            at += out.samples.len();
+            faults.extend_from_slice(&out.faults);
+        }
+        let (mut err_max, mut err_sum) = (0.0f64, 0.0);
+        for v in &r.vehicles {
+            err_max = err_max.max(v.err);
+            err_sum += v.err;
+        }
+        r.err_max = err_max;
+        r.err_mean = err_sum / self.ids.len().max(1) as f64;
+        let (dmin, a, b) = lock(&job.closest).result;
+        r.min_distance = dmin;
+        r.min_pair = (a as u32, b as u32);
         for (i, fault) in faults {
-            self.faults_pending[i] += 1;
+            if let Some((c, _)) = job.chunks.get(i / job.chunk) {
+                lock(c).pending[i % job.chunk] += 1;
+            }
             self.fault_count += 1;
             if self.fault_events.len() < Self::MAX_FAULT_EVENTS {
                 self.fault_events.push(FaultEvent { k, agent: self.ids[i], fault });
             }
         }
         Ok(&self.record)
-    }
-
-    fn sample(&mut self, k: u64, t_k: f64, desired: &[Jet3]) {
-        let r = &mut self.record;
-        r.k = k;
-        r.t = t_k;
-        let (mut err_max, mut err_sum) = (0.0f64, 0.0);
-        for (i, (v, jet)) in self.vehicles.iter().zip(desired).enumerate() {
-            let pos = v.position();
-            let err = dist(pos, jet.pos());
-            err_max = err_max.max(err);
-            err_sum += err;
-            r.vehicles[i] = VehicleSample {
-                des: jet.pos(),
-                pos,
-                err,
-                rotors: v.rotor_speeds(),
-                thrust: v.thrust(),
-                faults: std::mem::take(&mut self.faults_pending[i]),
-                _pad: 0,
-            };
-        }
-        r.err_max = err_max;
-        r.err_mean = err_sum / self.vehicles.len().max(1) as f64;
-        for (p, v) in self.positions.iter_mut().zip(&r.vehicles) {
-            *p = v.pos;
-        }
-    }
-
-    /// The closest pair of the positions recorded at t_k, into the record.
-    fn closest_pair(&mut self) {
-        let (dmin, a, b) = self.pairs.closest(&self.positions);
-        self.record.min_distance = dmin;
-        self.record.min_pair = (a as u32, b as u32);
     }
 }
 
@@ -288,9 +467,9 @@ mod tests {
     fn worker_threads_give_the_one_thread_result_bit_for_bit() {
         let (sc, f) = crate::load::load(None).expect("embedded scenario");
         let rate = sc.planner.rate_hz;
-        let mut one = World::new(&sc, &f, &jets(&f, 0, rate)).expect("world").with_threads(1);
-        let mut two = World::new(&sc, &f, &jets(&f, 0, rate)).expect("world").with_threads(2);
-        let mut three = World::new(&sc, &f, &jets(&f, 0, rate)).expect("world").with_threads(3);
+        let mut one = World::new(&sc, &f, &jets(&f, 0, rate)).expect("world").with_threads(1).expect("threads");
+        let mut two = World::new(&sc, &f, &jets(&f, 0, rate)).expect("world").with_threads(2).expect("threads");
+        let mut three = World::new(&sc, &f, &jets(&f, 0, rate)).expect("world").with_threads(3).expect("threads");
         for k in 0..50 {
             let d = jets(&f, k, rate);
             let a = one.advance(k, &d).expect("one thread").clone();
@@ -326,8 +505,8 @@ mod tests {
             d[b].d[0][2] += 2.0;
             d
         };
-        let mut w = World::new(&sc, &f, &jets(0)).expect("world").with_threads(1);
-        let mut free = World::new(&sc, &f, &jets(0)).expect("world").with_threads(1);
+        let mut w = World::new(&sc, &f, &jets(0)).expect("world").with_threads(1).expect("threads");
+        let mut free = World::new(&sc, &f, &jets(0)).expect("world").with_threads(1).expect("threads");
         for k in 0..5 {
             w.advance(k, &jets(k)).expect("advance");
             free.advance(k, &jets(k)).expect("advance");

@@ -39,6 +39,7 @@ pub mod load;
 #[cfg(feature = "ipc")]
 pub mod naming;
 pub mod planner;
+pub mod pool;
 pub mod quad;
 pub mod safety;
 pub mod scenario;

@@ -119,7 +119,7 @@ pub fn simulate_recorded(
             None => {
                 let w = World::new(sc, f, &desired).map_err(CliError::failed)?;
                 world.insert(match threads {
-                    Some(t) => w.with_threads(t),
+                    Some(t) => w.with_threads(t).map_err(CliError::failed)?,
                     None => w,
                 })
             }
