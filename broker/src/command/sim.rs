@@ -14,10 +14,23 @@ use mlcd_common::engine::World;
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet3;
 use mlcd_common::load;
-use mlcd_common::planner::{PlanError, Planner};
+use mlcd_common::planner::{PlanError, PlanTick, Planner};
 use mlcd_common::scenario::Scenario;
+use mlcd_common::telemetry::TickRecord;
 use std::path::Path;
 use std::time::Instant;
+
+/// Ticks the loop may run ahead of the recorder thread.
+const WRITER_QUEUE: usize = 2;
+
+/// `dst = src`, reusing `dst`'s buffer.
+fn copy_record(dst: &mut TickRecord, src: &TickRecord) {
+    let TickRecord { k, t, vehicles, err_max, err_mean, min_distance, min_pair } = src;
+    dst.vehicles.clear();
+    dst.vehicles.extend_from_slice(vehicles);
+    (dst.k, dst.t, dst.err_max, dst.err_mean, dst.min_distance, dst.min_pair) =
+        (*k, *t, *err_max, *err_mean, *min_distance, *min_pair);
+}
 
 /// Runs `mlcd sim`.
 pub fn run(args: &crate::cli::SimArgs) -> CmdResult {
@@ -111,29 +124,65 @@ pub fn simulate_recorded(
     let pb = if progress { super::plan::progress(ticks, "sim") } else { indicatif::ProgressBar::hidden() };
     let mut desired = vec![Jet3::default(); f.len()];
     let mut world: Option<World> = None;
-    for k in 0..ticks {
-        let tick = planner.tick(k).map_err(CliError::failed)?;
-        f.desired_jets(&tick.alpha, &tick.s, &mut desired);
-        let w = match world.as_mut() {
-            Some(w) => w,
-            None => {
-                let w = World::new(sc, f, &desired).map_err(CliError::failed)?;
-                world.insert(match threads {
-                    Some(t) => w.with_threads(t).map_err(CliError::failed)?,
-                    None => w,
-                })
+    // The recorder (CSV formatting, the summary's accumulators, the MCAP frames) runs on a
+    // thread of its own, one tick behind the vehicles: the loop hands it a copy of each
+    // tick's plan and record (the record buffers come back to be reused, no allocation per
+    // tick after the first few) and goes on with the next tick. It records the same ticks in
+    // the same order as the loop did itself, so the files are the same bytes.
+    let (to_writer, from_loop) = crossbeam::channel::bounded::<(PlanTick, TickRecord)>(WRITER_QUEUE);
+    let (to_loop, spare) = crossbeam::channel::bounded::<TickRecord>(WRITER_QUEUE + 2);
+    let (looped, rec) = std::thread::scope(|scope| {
+        let writer = std::thread::Builder::new().name("mlcd-sim-writer".into()).spawn_scoped(scope, move || {
+            for (plan, tick) in from_loop {
+                rec.record(&plan, &tick)?;
+                let _ = to_loop.try_send(tick);
             }
+            Ok::<RunRecorder, crate::record::RecordError>(rec)
+        });
+        let writer = match writer {
+            Ok(w) => w,
+            Err(e) => return (Err(CliError::failed(e)), None),
         };
-        let record = w.advance(k, &desired).map_err(CliError::failed)?;
-        rec.record(tick, record).map_err(CliError::failed)?;
-        if k % 100 == 0 {
-            pb.set_position(k);
-            let wall = started.elapsed().as_secs_f64();
-            if wall > 0.0 {
-                pb.set_message(format!("sim t = {:.0} s, RTF {:.0}", tick.t, tick.t / wall));
+        let looped = (|| -> Result<(), CliError> {
+            for k in 0..ticks {
+                let tick = planner.tick(k).map_err(CliError::failed)?;
+                f.desired_jets(&tick.alpha, &tick.s, &mut desired);
+                let w = match world.as_mut() {
+                    Some(w) => w,
+                    None => {
+                        let w = World::new(sc, f, &desired).map_err(CliError::failed)?;
+                        world.insert(match threads {
+                            Some(t) => w.with_threads(t).map_err(CliError::failed)?,
+                            None => w,
+                        })
+                    }
+                };
+                let record = w.advance(k, &desired).map_err(CliError::failed)?;
+                let mut copy = spare.try_recv().unwrap_or_default();
+                copy_record(&mut copy, record);
+                if to_writer.send((tick.clone(), copy)).is_err() {
+                    // The writer stopped on an error: it is returned by the join below.
+                    return Ok(());
+                }
+                if k % 100 == 0 {
+                    pb.set_position(k);
+                    let wall = started.elapsed().as_secs_f64();
+                    if wall > 0.0 {
+                        pb.set_message(format!("sim t = {:.0} s, RTF {:.0}", tick.t, tick.t / wall));
+                    }
+                }
             }
-        }
-    }
+            Ok(())
+        })();
+        drop(to_writer);
+        let rec = match writer.join() {
+            Ok(r) => r.map_err(CliError::failed),
+            Err(_) => Err(CliError::failed(anyhow::anyhow!("the recorder thread panicked"))),
+        };
+        (looped, Some(rec))
+    });
+    looped?;
+    let rec = rec.ok_or_else(|| CliError::failed(anyhow::anyhow!("the recorder thread did not start")))??;
     pb.finish_and_clear();
     let wall_s = started.elapsed().as_secs_f64();
     let controller_fault_events = world
