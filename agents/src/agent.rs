@@ -211,10 +211,15 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
         }
         let out = Out { publisher: &publisher, wiring: &wiring, poll: spec.poll, me: &me, id };
         for e in &emitted.emits {
-            notify_errors += out.publish(e.from, &e.msg)?;
+            out.send(&e.msg)?;
             if let Some(l) = log.as_mut() {
                 l.tick(e.msg.tick, e.hold, emitted.lags(e));
             }
+        }
+        // One ring per wakee for everything this wake-up published (a lockstep agent that
+        // found several ticks ready, a realtime one that skipped): the wakee drains it all.
+        if let (Some(first), Some(last)) = (emitted.emits.first(), emitted.emits.last()) {
+            notify_errors += out.ring(first.from.min(last.msg.tick), last.msg.tick);
         }
         prof.compute_ns += monotonic_ns() - t0;
     };
@@ -284,16 +289,21 @@ struct Out<'a> {
 }
 
 impl Out<'_> {
-    /// Publishes a jet and rings whom it completes. Returns how many notifications failed
-    /// (a follower that just died): counted, never fatal.
-    fn publish(&self, from: u64, m: &JetMsg) -> Result<u64, NodeError> {
+    /// Publishes a jet (stamped with its send time and this agent's id).
+    fn send(&self, m: &JetMsg) -> Result<(), NodeError> {
         let msg = JetMsg { publish_ns: monotonic_ns(), sender: self.id, ..*m };
-        let h = &msg;
         self.publisher.send_copy(msg).map_err(ipc::ipc_err(self.me, "publish my desired jet"))?;
+        Ok(())
+    }
+
+    /// Rings whom the ticks `from..=to` just published complete: a wakee with several wakers
+    /// only if this agent is the last of them for one of those ticks (the barrier ring),
+    /// once whatever the number of ticks. Returns how many notifications failed (a follower
+    /// that just died): counted, never fatal.
+    fn ring(&self, from: u64, to: u64) -> u64 {
         let w = self.wiring;
-        // Ring a wakee with several wakers only if this is the last of them for the tick.
         let last = |ring: Ring, expected: u64| match &w.barrier {
-            Some(b) if expected > 1 => b.arrive_range(ring, from, h.tick, expected),
+            Some(b) if expected > 1 => b.arrive_range(ring, from, to, expected),
             _ => true,
         };
         let mut failed = 0;
@@ -310,7 +320,7 @@ impl Out<'_> {
                 failed += 1;
             }
         }
-        Ok(failed)
+        failed
     }
 }
 

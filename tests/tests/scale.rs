@@ -71,6 +71,9 @@ fn the_250_agent_team_in_process_mode_equals_the_reference_simulation() {
     assert_eq!(s["ticks"], 30);
     assert_eq!(s["runtime"]["complete"], true);
     assert_eq!(s["processes"], 252, "planner + physics + 250 agent processes");
+    // No scripted fault: the planner may run 16 ticks ahead and the agents batch the ticks
+    // they find ready (issue 13, tick cost); the bytes are still the simulation's.
+    assert_eq!(s["runtime"]["lockstep_window"], 16);
     for name in ["alpha.csv", "plan.csv", "tracking.csv", "agents.csv"] {
         let want = file(reference.path(), name);
         assert!(!want.is_empty());
@@ -87,6 +90,7 @@ fn a_dead_leader_of_the_250_agent_team_is_bypassed_exactly() {
     sim(reference.path(), "10");
     let s = run250(ipc.path(), out.path(), "10", &["--kill", "10@2"]);
     assert_eq!(s["runtime"]["fault_policy"], "bypass");
+    assert_eq!(s["runtime"]["lockstep_window"], 2, "a scripted kill keeps the exact harness's window");
     assert_eq!(s["collisions"], 0, "min distance {}", s["min_distance"]);
     let faults = s["faults"].as_array().expect("faults");
     assert_eq!(faults.len(), 1, "{faults:#?}");

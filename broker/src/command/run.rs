@@ -43,6 +43,27 @@ use std::time::{Duration, Instant};
 /// sized to hold it (`runtime.subscriber_buffer` is raised to `window + 1` if smaller).
 pub const LOCKSTEP_WINDOW: u64 = 2;
 
+/// Lockstep without scripted faults (issue 13, tick cost): the planner may run this far ahead.
+/// A node that finds several ticks ready when it is scheduled composes and publishes them all
+/// in one wake-up and rings each wakee once for them, so at 1 000 processes on two cores the
+/// wake-ups (context switches, the dominant cost) per agent tick fall from ≈ 1.13 to ≈ 0.73
+/// and the CPU per agent tick by about a third (README, "Lockstep and realtime tick cost").
+/// The data flow is the same, so the bytes are: lockstep stays equal to `mlcd sim`.
+pub const LOCKSTEP_BATCH_WINDOW: u64 = 16;
+
+/// The lockstep window of a run: [`LOCKSTEP_BATCH_WINDOW`] unless the run scripts faults
+/// (`--kill`, `--stop`, `--chaos`: the exact fault harness holds the planner's acks to put a
+/// kill at its tick, and kills before `window / rate` cannot be held) or spans hosts; then
+/// [`LOCKSTEP_WINDOW`]. Realtime runs keep [`LOCKSTEP_WINDOW`] (it only sizes their buffers).
+pub fn lockstep_window(opts: &RunOptions) -> u64 {
+    let faults = !opts.faults.kills.is_empty() || !opts.faults.stops.is_empty();
+    if opts.clock == Clock::Lockstep && !faults && opts.hosts.is_none() {
+        LOCKSTEP_BATCH_WINDOW
+    } else {
+        LOCKSTEP_WINDOW
+    }
+}
+
 /// Everything `run` needs, independent of clap (bench uses it too).
 #[derive(Debug, Clone)]
 pub struct RunOptions {
@@ -350,7 +371,10 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
     };
     let topo = Topology::new(f);
     // replay (issue 14.4): a window past the realtime run's largest physics lead.
-    let window = opts.replay.as_ref().map_or(LOCKSTEP_WINDOW, |r| r.window);
+    let window = match &opts.replay {
+        Some(r) => r.window,
+        None => lockstep_window(opts),
+    };
     let (limits, _) = configure(&nsp, sc, f, &topo, window)?;
     let spec = RunSpec {
         scenario: sc.clone(),
