@@ -9,8 +9,8 @@
 //!    (launch → every node ready, `runtime.startup_s`), the whole command's wall time, and
 //!    whether its CSVs equal the sim's byte for byte; while it runs, the descriptors and RSS
 //!    of every node process are sampled from /proc every 200 ms (the maximum per process);
-//! 3. `mlcd run --clock realtime` for `--realtime-duration` s: end-to-end p50/p99 and the
-//!    stale inputs at physics.
+//! 3. `mlcd run --clock realtime` for `--realtime-duration` s (with `--rt-priority BASE`:
+//!    under SCHED_FIFO): end-to-end p50/p99 and the stale inputs at physics.
 //!
 //! A size that does not fit this machine's limits ([`crate::limits`]) or whose run fails is
 //! a row that says why; the benchmark goes on. It prints a table and writes
@@ -42,6 +42,10 @@ pub struct BenchScaleArgs {
     /// Simulated (= wall) seconds of the realtime run (0: skip it).
     #[arg(long, value_name = "SECONDS", default_value_t = 10.0)]
     pub realtime_duration: f64,
+    /// Run the realtime runs under SCHED_FIFO at this base priority (`mlcd run --rt-priority`;
+    /// needs root or CAP_SYS_NICE). Default: the normal scheduler, as the targets ask.
+    #[arg(long, value_name = "PRIORITY", value_parser = clap::value_parser!(u8).range(1..=99))]
+    pub rt_priority: Option<u8>,
     /// Where to write the teams, the runs, bench-scale.json and the figure.
     #[arg(long, value_name = "DIR", default_value = "mlcd-bench-scale")]
     pub out: PathBuf,
@@ -241,7 +245,7 @@ fn measure(n: usize, args: &BenchScaleArgs) -> Result<Row, CliError> {
     // 3. realtime
     if args.realtime_duration > 0.0 {
         let rt_dir = dir.join("realtime");
-        let a = vec![
+        let mut a = vec![
             "run".to_string(),
             sc.clone(),
             "--clock".into(),
@@ -253,6 +257,9 @@ fn measure(n: usize, args: &BenchScaleArgs) -> Result<Row, CliError> {
             "--no-figures".into(),
             "--no-mcap".into(),
         ];
+        if let Some(p) = args.rt_priority {
+            a.extend(["--rt-priority".to_string(), p.to_string()]);
+        }
         let c = spawn(&a, false)?;
         row.realtime.exit = Some(c.code);
         row.realtime.command_s = Some(c.seconds);
@@ -274,7 +281,7 @@ fn opt(v: Option<f64>, digits: usize) -> String {
     v.map_or("—".into(), |x| format!("{x:.digits$}"))
 }
 
-fn print_row(r: &Row) {
+fn print_row(r: &Row, duration_s: f64) {
     let int = |v: Option<u64>| v.map_or("—".into(), |x| x.to_string());
     println!(
         "  {:>6} {:>3} {:>9} {:>9} {:>9} {:>9} {:>5} {:>7} {:>7} {:>8} {:>8} {:>8} {:>7}",
@@ -297,8 +304,9 @@ fn print_row(r: &Row) {
     {
         println!(
             "         lockstep command {c:.2} s = set-up before launch ≈ {b:.2} s, spawn → all alive ≈ {:.2} s, \
-             launch → all ready {st:.2} s, ticks {w:.2} s, teardown and outputs ≈ {:.2} s",
+             launch → all ready {st:.2} s, ticks {w:.2} s ({:.3} s per simulated s), teardown and outputs ≈ {:.2} s",
             (a - b).max(0.0),
+            w / duration_s,
             (c - b - st - w).max(0.0)
         );
     }
@@ -324,8 +332,11 @@ pub fn run(args: &BenchScaleArgs) -> CmdResult {
     let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
     let load0 = loadavg();
     println!(
-        "mlcd bench scale: N = {:?}, sim and lockstep {} s simulated, realtime {} s; {cpus} CPUs, load average {load0:.2}",
-        args.agents, args.duration, args.realtime_duration
+        "mlcd bench scale: N = {:?}, sim and lockstep {} s simulated, realtime {} s{}; {cpus} CPUs, load average {load0:.2}",
+        args.agents,
+        args.duration,
+        args.realtime_duration,
+        args.rt_priority.map_or(String::new(), |p| format!(" under SCHED_FIFO {p} (--rt-priority)"))
     );
     println!(
         "  {:>6} {:>3} {:>9} {:>9} {:>9} {:>9} {:>5} {:>7} {:>7} {:>8} {:>8} {:>8} {:>7}",
@@ -346,7 +357,7 @@ pub fn run(args: &BenchScaleArgs) -> CmdResult {
     let mut rows = Vec::new();
     for &n in &args.agents {
         let r = measure(n, args)?;
-        print_row(&r);
+        print_row(&r, args.duration);
         rows.push(r);
     }
     let load1 = loadavg();
