@@ -800,8 +800,9 @@ fn fly(run: &Flight, reporter: Option<PidReporter>) -> Result<Outcome, CliError>
     // issue 15: with --hosts every node runs on a host; the hosts' readiness counts here.
     let remote = crate::hosts::hook::start(opts.hosts.as_deref(), f, spec)?;
     let local = if remote.is_some() { &[][..] } else { &kinds[..] };
-    let fleet =
+    let mut fleet =
         Fleet::start(opts.mode, spec, run.spec_file, &out.join("logs"), local, reporter).map_err(CliError::failed)?;
+    crate::hosts::hook::attach(&remote, &mut fleet);
     let expected = kinds.len();
     let sup = Supervisor::new(f, opts.faults.policy, opts.faults.kills.clone(), opts.faults.stops.clone(), expected);
     let mut crew = Crew { fleet, sup, remote };
@@ -851,6 +852,7 @@ fn fly(run: &Flight, reporter: Option<PidReporter>) -> Result<Outcome, CliError>
     }
     let t_stop = Instant::now();
     crew.fleet.wait_all(Duration::from_secs(5));
+    crate::hosts::hook::end(&crew.remote);
     for h in crate::hosts::hook::finish(&mut crew.remote, out) {
         eprintln!("mlcd: warning: host {h} did not report the end of its part");
     }

@@ -11,13 +11,14 @@
 //! The nodes' logs stay on the host, in `<ipc base>/<run>s<site>.out/logs/`, when some node
 //! failed (or the broker went away); after a clean run that directory is removed.
 
-use super::protocol::{self, Hello, HelloReply, Report, SpawnReply, SpawnRequest};
+use super::protocol::{self, Command, Hello, HelloReply, Report, SpawnReply, SpawnRequest};
 use crate::cli::HostArgs;
 use crate::error::CliError;
 use crate::error::CmdResult;
 use crate::launch::nodes::{Fleet, Mode};
 use crate::launch::services::Services;
 use anyhow::anyhow;
+use iceoryx2::node::NodeView;
 use iceoryx2::prelude::*;
 use mlcd_agents::gateway::{Gateway, GatewaySpec};
 use mlcd_agents::ipc::Svc;
@@ -308,21 +309,34 @@ fn host_run(
             return;
         }
     };
+    // The broker's commands: fault injection on our nodes, restarts, the end of the run.
+    let commands = session.declare_subscriber(protocol::command_key(&run_id, name)).wait();
+    if let Err(e) = &commands {
+        eprintln!("mlcd host {name}: run {run_id}: unable to subscribe to the broker's commands: {e}");
+    }
     let mut ready = 0;
     let mut seen_broker = false;
     let t0 = Instant::now();
     let mut lost_broker = false;
-    while part.fleet.running() > 0 {
+    // A node died by a signal (a fault): the part then lives until the broker's `End`, so that
+    // a restart can still come even when every node here is dead.
+    let mut died = false;
+    let mut ended = false;
+    while part.fleet.running() > 0 || (died && !ended) {
         let _ = part.svc.wake.try_wait(|_| {});
-        let now_ready = part.svc.ready_nodes();
-        if now_ready != ready {
-            ready = now_ready;
-            put_report(session, &report, &Report::Ready(ready));
+        if let Ok(sub) = &commands {
+            while let Ok(Some(s)) = sub.try_recv() {
+                match serde_json::from_slice::<Command>(&s.payload().to_bytes()) {
+                    Ok(c) => obey(&mut part.fleet, c, &mut ended, name),
+                    Err(e) => eprintln!("mlcd host {name}: run {run_id}: malformed command: {e}"),
+                }
+            }
         }
         let before: Vec<bool> = part.fleet.nodes.iter().map(|n| n.exit.is_some()).collect();
         let failure = part.fleet.poll();
+        let deaths = part.fleet.take_deaths();
         for (n, was) in part.fleet.nodes.iter().zip(before) {
-            if !was {
+            if !was && !deaths.iter().any(|d| d.0 == n.kind) {
                 if let Some(Err(how)) = &n.exit {
                     put_report(session, &report, &Report::Exited { node: n.kind.node_name(), how: how.clone() });
                 }
@@ -330,6 +344,32 @@ fn host_run(
         }
         if let Some(why) = failure {
             eprintln!("mlcd host {name}: {why}");
+        }
+        if !deaths.is_empty() {
+            died = true;
+            let listed = clean_dead(&spec, &deaths);
+            // The ready count without the dead first, so the broker never counts a dead node
+            // as ready when it waits for a replacement.
+            ready = part.svc.ready_nodes();
+            put_report(session, &report, &Report::Ready(ready));
+            for (kind, _) in &deaths {
+                let how = part
+                    .fleet
+                    .nodes
+                    .iter()
+                    .rev()
+                    .find(|n| n.kind == *kind)
+                    .and_then(|n| n.exit.clone())
+                    .and_then(|e| e.err())
+                    .unwrap_or_else(|| "killed".into());
+                let listed = listed.contains(kind);
+                put_report(session, &report, &Report::Died { node: *kind, how, listed });
+            }
+        }
+        let now_ready = part.svc.ready_nodes();
+        if now_ready != ready {
+            ready = now_ready;
+            put_report(session, &report, &Report::Ready(ready));
         }
         if let Ok(sub) = &broker_alive {
             while let Ok(Some(s)) = sub.try_recv() {
@@ -350,6 +390,7 @@ fn host_run(
         }
         std::thread::sleep(Duration::from_millis(10));
     }
+    drop(commands);
     part.fleet.wait_all(Duration::from_secs(3));
     let mut profiles = Vec::new();
     if let Ok(rd) = std::fs::read_dir(spec.out.join("profile")) {
@@ -380,4 +421,52 @@ fn host_run(
         put_report(session, &report, &Report::Done { profiles, left });
     }
     drop(_peers);
+}
+
+/// Carries out one of the broker's commands on this host's nodes.
+fn obey(fleet: &mut Fleet, c: Command, ended: &mut bool, name: &str) {
+    match c {
+        Command::Kill(k) => {
+            fleet.kill(k);
+        }
+        Command::Stop(k) => {
+            // The broker times the stop and sends `Cont`; `until` only bounds thread mode.
+            fleet.stop(k, Instant::now() + Duration::from_secs(3600));
+        }
+        Command::Cont(k) => fleet.cont(k),
+        Command::Respawn(k) => {
+            if let Err(e) = fleet.respawn(k) {
+                // The broker's restart guard names the node that never became ready.
+                eprintln!("mlcd host {name}: unable to restart {}: {e}", k.node_name());
+            }
+        }
+        Command::End => *ended = true,
+    }
+}
+
+/// Confirms dead nodes with iceoryx2 (`Node::list` on this host's namespace: the kernel
+/// released their liveness locks) and removes their stale resources, so that a replacement
+/// can open the same ports and nothing of them stays in /dev/shm. Looks for at most 200 ms;
+/// returns the nodes iceoryx2 listed dead (one killed before it created its iceoryx2 node is
+/// never listed).
+fn clean_dead(spec: &RunSpec, deaths: &[(NodeKind, bool)]) -> Vec<NodeKind> {
+    let Ok(cfg) = spec.namespace.config(&spec.limits) else { return Vec::new() };
+    let mut listed = Vec::new();
+    let t0 = Instant::now();
+    while listed.len() < deaths.len() && t0.elapsed() < Duration::from_millis(200) {
+        let _ = Node::<Svc>::list(&cfg, |state| {
+            if let NodeState::Dead(v) = state {
+                let n = v.details().as_ref().map(|d| d.name().as_str().to_string());
+                if let Some(k) = deaths.iter().map(|d| d.0).find(|k| Some(k.node_name()) == n && !listed.contains(k)) {
+                    let _ = v.try_remove_stale_resources();
+                    listed.push(k);
+                }
+            }
+            CallbackProgression::Continue
+        });
+        if listed.len() < deaths.len() {
+            std::thread::sleep(Duration::from_millis(10));
+        }
+    }
+    listed
 }

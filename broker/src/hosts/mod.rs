@@ -51,12 +51,34 @@ pub mod hook {
         }
     }
 
-    /// A remote node death or a lost host, if any (the run then ends: liveness).
+    /// A remote node that failed (not a fault: an error exit), or physics' host lost: the
+    /// run then ends.
     pub fn failure(r: &Option<Remote>) -> Option<String> {
         #[cfg(feature = "hosts")]
         return r.as_ref().and_then(|r| r.failure());
         #[cfg(not(feature = "hosts"))]
         return r.as_ref().map(|r| match *r {});
+    }
+
+    /// Hands the fleet the hosts' nodes: `--kill`, `--stop`, `--chaos`, the watchdog and the
+    /// restarts reach them through their daemons; their deaths come back as faults.
+    pub fn attach(r: &Option<Remote>, fleet: &mut crate::launch::nodes::Fleet) {
+        #[cfg(feature = "hosts")]
+        if let Some(r) = r {
+            fleet.attach_remote(Box::new(r.orders()), &r.kinds());
+        }
+        #[cfg(not(feature = "hosts"))]
+        let _ = (r.as_ref().map(|r| match *r {}), fleet);
+    }
+
+    /// After the broker's STOP: tells the hosts the run is over.
+    pub fn end(r: &Option<Remote>) {
+        #[cfg(feature = "hosts")]
+        if let Some(r) = r {
+            r.end();
+        }
+        #[cfg(not(feature = "hosts"))]
+        let _ = r.as_ref().map(|r| match *r {});
     }
 
     /// After the run: waits for the hosts' parts to end and copies their nodes' profiles

@@ -5,7 +5,9 @@
 //! - `mlcd/host/<name>/hello` — queryable: [`Hello`] in, [`HelloReply`] out (the handshake);
 //! - `mlcd/host/<name>/spawn` — queryable: [`SpawnRequest`] in, [`SpawnReply`] out;
 //! - `mlcd/run/<run>/broker` — the broker's liveliness token while the run lives;
-//! - `mlcd/run/<run>/report/<name>` — the host's [`Report`]s (ready, exits, done);
+//! - `mlcd/run/<run>/report/<name>` — the host's [`Report`]s (ready, exits, deaths, done);
+//! - `mlcd/run/<run>/command/<name>` — the broker's [`Command`]s to the host (fault injection
+//!   on its nodes, restarts, the end of the run);
 //! - `mlcd/<run>/to/<site>/…` — the gateways' samples ([`mlcd_agents::gateway`]).
 //!
 //! Every session has multicast scouting and gossip off and talks only to the endpoints it is
@@ -13,7 +15,7 @@
 
 use anyhow::anyhow;
 use mlcd_agents::gateway::Sites;
-use mlcd_agents::RunSpec;
+use mlcd_agents::{NodeKind, RunSpec};
 
 /// The protocol version: a host and a broker of different versions refuse each other.
 pub const PROTOCOL: u32 = 1;
@@ -48,6 +50,28 @@ pub fn broker_token(run_id: &str) -> String {
 /// A host's reports of a run.
 pub fn report_key(run_id: &str, host: &str) -> String {
     format!("mlcd/run/{run_id}/report/{host}")
+}
+
+/// The broker's commands to a host during a run.
+pub fn command_key(run_id: &str, host: &str) -> String {
+    format!("mlcd/run/{run_id}/command/{host}")
+}
+
+/// Broker → host, on [`command_key`]: what to do to one of its nodes, or the end of the run.
+#[derive(Debug, Clone, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum Command {
+    /// SIGKILL the node (`--kill`, `--chaos`, the lockstep hang watchdog).
+    Kill(NodeKind),
+    /// SIGSTOP the node (`--stop`).
+    Stop(NodeKind),
+    /// SIGCONT the node (the end of a `--stop`).
+    Cont(NodeKind),
+    /// Start the node again with REJOIN set (restart policy, the planner), after its dead
+    /// predecessor was cleaned on the host.
+    Respawn(NodeKind),
+    /// The broker sent STOP: the host's part ends once its nodes have (a part whose nodes
+    /// all died waits for this instead of ending at once, so a restart can still come).
+    End,
 }
 
 /// Broker → host: who am I.
@@ -105,7 +129,19 @@ pub enum SpawnReply {
 pub enum Report {
     /// This many of the host's nodes have opened every port.
     Ready(usize),
-    /// A node ended before the run did (its name and how).
+    /// A node died by a signal (SIGKILL from a `Command::Kill`, or a crash): a fault the run
+    /// survives per its policy. Sent once the host has confirmed the death with iceoryx2 and
+    /// removed the dead node's resources (a replacement can open the same ports), and after
+    /// the `Ready` count without it.
+    Died {
+        /// The node.
+        node: NodeKind,
+        /// How (the signal).
+        how: String,
+        /// The host confirmed it dead with iceoryx2's `Node::list` (else: reaped only).
+        listed: bool,
+    },
+    /// A node ended with an error before the run did (its name and how): the run fails.
     Exited {
         /// The node.
         node: String,

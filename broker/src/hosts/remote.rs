@@ -7,13 +7,16 @@
 //! and rings the broker, so the broker's start-up wait needs no change.
 
 use super::file::HostsFile;
+use super::protocol::Command;
 use super::protocol::{self, Hello, HelloReply, Report, SpawnReply, SpawnRequest};
 use crate::error::CliError;
+use crate::launch::nodes::{RemoteNodes, RemoteOrder};
 use anyhow::anyhow;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use mlcd_agents::gateway::{Gateway, GatewaySpec, Sites};
 use mlcd_agents::ipc::{self, events, Svc};
+use mlcd_agents::NodeKind;
 use mlcd_agents::RunSpec;
 use mlcd_common::naming::topics;
 use mlcd_common::wire::ControlMsg;
@@ -37,6 +40,65 @@ pub struct Reports {
     pub done: Vec<Option<Vec<(String, String)>>>,
     /// Hosts whose liveliness token went away.
     pub lost: Vec<String>,
+    /// Per host: when it was lost (since the spawn) and the nodes alive there then.
+    pub losses: Vec<Option<(f64, Vec<NodeKind>)>>,
+    /// Node deaths by a signal (faults) not yet taken by the fleet, with what confirmed them.
+    pub died: Vec<(NodeKind, &'static str)>,
+    /// Per host: its nodes (and replacements) as the broker last knew them alive.
+    pub alive: Vec<Vec<NodeKind>>,
+}
+
+/// The fleet's way to the nodes on the hosts ([`RemoteNodes`]): orders go out on each host's
+/// command key, deaths come in through the hosts thread.
+pub struct Orders {
+    session: zenoh::Session,
+    run_id: String,
+    names: Vec<String>,
+    site_of: Vec<(NodeKind, usize)>,
+    reports: Arc<Mutex<Reports>>,
+}
+
+impl Orders {
+    fn host(&self, kind: NodeKind) -> Option<usize> {
+        self.site_of.iter().find(|s| s.0 == kind).map(|s| s.1 - 1)
+    }
+
+    /// Sends `c` to host `k` (reliable, in order).
+    fn send(&self, k: usize, c: &Command) -> Result<(), String> {
+        let b = serde_json::to_vec(c).map_err(|e| e.to_string())?;
+        self.session
+            .put(protocol::command_key(&self.run_id, &self.names[k]), b)
+            .congestion_control(zenoh::qos::CongestionControl::Block)
+            .wait()
+            .map_err(|e| format!("host {}: {e}", self.names[k]))
+    }
+}
+
+impl RemoteNodes for Orders {
+    fn order(&mut self, kind: NodeKind, order: RemoteOrder) -> Result<(), String> {
+        let Some(k) = self.host(kind) else { return Err(format!("{} runs on no host", kind.node_name())) };
+        let mut r = self.reports.lock().unwrap_or_else(|e| e.into_inner());
+        if r.lost.contains(&self.names[k]) {
+            return Err(format!("its host {} is gone", self.names[k]));
+        }
+        if order == RemoteOrder::Respawn {
+            r.alive[k].push(kind);
+        }
+        drop(r);
+        self.send(
+            k,
+            &match order {
+                RemoteOrder::Kill => Command::Kill(kind),
+                RemoteOrder::Stop => Command::Stop(kind),
+                RemoteOrder::Cont => Command::Cont(kind),
+                RemoteOrder::Respawn => Command::Respawn(kind),
+            },
+        )
+    }
+
+    fn deaths(&mut self) -> Vec<(NodeKind, &'static str)> {
+        std::mem::take(&mut self.reports.lock().unwrap_or_else(|e| e.into_inner()).died)
+    }
 }
 
 /// A connected set of hosts.
@@ -54,6 +116,9 @@ pub struct Remote {
     watcher: Option<std::thread::JoinHandle<()>>,
     /// The nodes each host started.
     pub nodes: Vec<Vec<String>>,
+    /// Every node's kind and site.
+    site_of: Vec<(NodeKind, usize)>,
+    run_id: String,
 }
 
 impl Remote {
@@ -107,7 +172,13 @@ impl Remote {
             }
         }
         let n = file.hosts.len();
-        let reports = Reports { ready: vec![0; n], done: vec![None; n], ..Reports::default() };
+        let reports = Reports {
+            ready: vec![0; n],
+            done: vec![None; n],
+            losses: vec![None; n],
+            alive: vec![Vec::new(); n],
+            ..Reports::default()
+        };
         Ok(Self {
             file,
             sites,
@@ -118,13 +189,50 @@ impl Remote {
             stop: Arc::new(AtomicBool::new(false)),
             watcher: None,
             nodes: vec![Vec::new(); n],
+            site_of: Vec::new(),
+            run_id: String::new(),
         })
+    }
+
+    /// The fleet's handle on the hosts' nodes (after [`Remote::spawn`]).
+    pub fn orders(&self) -> Orders {
+        Orders {
+            session: self.session.clone(),
+            run_id: self.run_id.clone(),
+            names: self.file.hosts.iter().map(|h| h.name.clone()).collect(),
+            site_of: self.site_of.clone(),
+            reports: self.reports.clone(),
+        }
+    }
+
+    /// Every node the hosts run.
+    pub fn kinds(&self) -> Vec<NodeKind> {
+        self.site_of.iter().map(|s| s.0).collect()
+    }
+
+    /// Tells every host that ran nodes that the run is over (after the broker's STOP): a part
+    /// whose nodes all died ends then.
+    pub fn end(&self) {
+        let o = self.orders();
+        for k in self.sites.node_sites().into_iter().filter(|&s| s > 0) {
+            let _ = o.send(k - 1, &Command::End);
+        }
     }
 
     /// Starts the run on every host that has nodes and the broker's own gateway; returns once
     /// every host answered (the nodes are then starting; readiness comes as reports).
     pub fn spawn(&mut self, spec: &RunSpec) -> Result<(), CliError> {
         let run_id = spec.namespace.run_id.clone();
+        self.run_id = run_id.clone();
+        let f = mlcd_common::formation::Formation::new(&spec.scenario).map_err(|e| CliError::bad(anyhow!("{e}")))?;
+        self.site_of = vec![(NodeKind::Planner, self.sites.planner), (NodeKind::Physics, self.sites.physics)];
+        self.site_of.extend(f.ids.iter().zip(&self.sites.agent).map(|(&id, &s)| (NodeKind::Agent(id), s)));
+        {
+            let mut r = self.reports.lock().unwrap_or_else(|e| e.into_inner());
+            for &(kind, s) in &self.site_of {
+                r.alive[s - 1].push(kind);
+            }
+        }
         self.token = Some(
             self.session
                 .liveliness()
@@ -205,6 +313,7 @@ impl Remote {
             .map_err(|e| CliError::failed(anyhow!("watch the hosts' liveliness: {e}")))?;
         let names: Vec<String> = self.file.hosts.iter().map(|h| h.name.clone()).collect();
         let reports = self.reports.clone();
+        let t_spawn = Instant::now();
         let stop = self.stop.clone();
         let spec = spec.clone();
         let h = std::thread::Builder::new()
@@ -223,8 +332,18 @@ impl Remote {
                     while let Ok(Some(s)) = alive.try_recv() {
                         if s.kind() == zenoh::sample::SampleKind::Delete {
                             let host = s.key_expr().as_str().trim_start_matches("mlcd/host/").to_string();
-                            if names.contains(&host) {
+                            if let Some(k) = names.iter().position(|n| *n == host) {
                                 let mut r = reports.lock().unwrap_or_else(|e| e.into_inner());
+                                // Every node it ran died with it (PR_SET_PDEATHSIG, or cut off).
+                                let gone = std::mem::take(&mut r.alive[k]);
+                                if !gone.is_empty() {
+                                    eprintln!(
+                                        "mlcd: host {host} is gone (its liveliness token went away): {} lost with it",
+                                        gone.iter().map(|g| g.node_name()).collect::<Vec<_>>().join(", ")
+                                    );
+                                }
+                                r.died.extend(gone.iter().map(|&g| (g, "host lost (liveliness)")));
+                                r.losses[k] = Some((t_spawn.elapsed().as_secs_f64(), gone));
                                 r.lost.push(host);
                             }
                         }
@@ -254,6 +373,13 @@ impl Remote {
                             proxies.truncate(want);
                             if let Some(w) = &wake {
                                 let _ = w.notify_with_custom_event_id(EventId::new(events::READY));
+                            }
+                        }
+                        Report::Died { node, how: _, listed } => {
+                            if let Some(p) = r.alive[k].iter().position(|&a| a == node) {
+                                r.alive[k].remove(p);
+                                let by = if listed { "iceoryx2 on its host" } else { "waitpid on its host" };
+                                r.died.push((node, by));
                             }
                         }
                         Report::Exited { node, how } => r.exits.push((host, node, how)),
@@ -318,6 +444,12 @@ impl Remote {
                     .filter(|(l, _)| self.sites.agent[f.index[l]] == k + 1)
                     .map(|&(l, fo)| [l, fo])
                     .collect(),
+                lost: self.reports.lock().unwrap_or_else(|e| e.into_inner()).losses[k].as_ref().map(|(at, nodes)| {
+                    crate::output::summary::HostLoss {
+                        after_s: *at,
+                        nodes: nodes.iter().map(|n| n.node_name()).collect(),
+                    }
+                }),
             })
             .collect();
         HostsSummary {
@@ -328,13 +460,20 @@ impl Remote {
         }
     }
 
-    /// The first node death or lost host the hosts reported, if any.
+    /// What ends the run: the first node a host reported ended with an error (not a death by a
+    /// signal: that is a fault the supervisor handles), or the loss of physics' host.
     pub fn failure(&self) -> Option<String> {
         let r = self.reports.lock().unwrap_or_else(|e| e.into_inner());
         if let Some((h, n, how)) = r.exits.first() {
             return Some(format!("node {n} on host {h} {how}"));
         }
-        r.lost.first().map(|h| format!("host {h} is gone (its liveliness token went away)"))
+        // A lost host's nodes are faults like local deaths (the fleet takes them); physics
+        // there ends the world, named here with its host.
+        let physics = self.sites.physics;
+        r.lost
+            .iter()
+            .find(|h| self.file.hosts.get(physics - 1).is_some_and(|p| p.name == **h))
+            .map(|h| format!("host {h} is gone (its liveliness token went away) with physics: the world ended"))
     }
 }
 

@@ -57,6 +57,45 @@ pub enum LaunchError {
         /// Why.
         source: std::io::Error,
     },
+    /// A node on another host could not be restarted (issue 15).
+    #[error("unable to restart node {node}: {why}")]
+    Remote {
+        /// The node.
+        node: String,
+        /// Why (its host is gone, …).
+        why: String,
+    },
+}
+
+/// What the fleet asks of a node that runs on another host (issue 15).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RemoteOrder {
+    /// SIGKILL.
+    Kill,
+    /// SIGSTOP.
+    Stop,
+    /// SIGCONT.
+    Cont,
+    /// Start it again with REJOIN (its predecessor is dead and cleaned on its host).
+    Respawn,
+}
+
+/// The nodes of a run that run on `mlcd host` daemons (issue 15, `hosts::remote`): the fleet
+/// hands them the fault injector's orders and learns their deaths from their hosts.
+pub trait RemoteNodes: Send {
+    /// Sends `order` for `kind` to its host; an error when the host cannot take it (gone).
+    fn order(&mut self, kind: NodeKind, order: RemoteOrder) -> Result<(), String>;
+    /// The deaths by a signal the hosts reported since the last call (a node killed, crashed,
+    /// or lost with its host), each with what confirmed it.
+    fn deaths(&mut self) -> Vec<(NodeKind, &'static str)>;
+}
+
+/// A node of the fleet that runs on another host, as the broker knows it.
+struct FarNode {
+    kind: NodeKind,
+    alive: bool,
+    killed: bool,
+    stopped: bool,
 }
 
 enum Handle {
@@ -279,6 +318,11 @@ pub struct Fleet {
     pool: Option<SpawnPool>,
     deaths: Vec<(NodeKind, bool)>,
     deferred: Vec<NodeKind>,
+    /// Issue 15: the nodes on other hosts and how to reach them.
+    remote: Option<Box<dyn RemoteNodes>>,
+    far: Vec<FarNode>,
+    /// What confirmed each remote death, until the supervisor asks ([`Fleet::remote_death`]).
+    far_confirmed: Vec<(NodeKind, &'static str)>,
 }
 
 /// The node list of a run: planner, physics, then every agent in dense order.
@@ -329,6 +373,9 @@ impl Fleet {
             profiles: Vec::new(),
             deaths: Vec::new(),
             deferred: Vec::new(),
+            remote: None,
+            far: Vec::new(),
+            far_confirmed: Vec::new(),
             mode,
             spec: spec.clone(),
             procs,
@@ -376,7 +423,16 @@ impl Fleet {
     /// ([`Fleet::cancel_deferred`]). Returns false only when no node of `kind` was ever started.
     pub fn kill(&mut self, kind: NodeKind) -> bool {
         let Some(n) = self.nodes.iter_mut().find(|n| n.kind == kind && n.exit.is_none() && !n.killed) else {
-            if self.nodes.iter().any(|n| n.kind == kind) {
+            if let Some(r) = self.far.iter_mut().rev().find(|r| r.kind == kind && r.alive && !r.killed) {
+                if let Some(remote) = &mut self.remote {
+                    if let Err(e) = remote.order(kind, RemoteOrder::Kill) {
+                        eprintln!("mlcd: kill {}: {e}", kind.node_name());
+                    }
+                }
+                r.killed = true;
+                return true;
+            }
+            if self.nodes.iter().any(|n| n.kind == kind) || self.far.iter().any(|r| r.kind == kind) {
                 self.deferred.push(kind);
                 return true;
             }
@@ -404,7 +460,15 @@ impl Fleet {
     /// node is not running.
     pub fn stop(&mut self, kind: NodeKind, until: std::time::Instant) -> bool {
         let Some(n) = self.nodes.iter_mut().find(|n| n.kind == kind && n.exit.is_none() && !n.killed) else {
-            return false;
+            let Some(r) = self.far.iter_mut().rev().find(|r| r.kind == kind && r.alive && !r.killed) else {
+                return false;
+            };
+            let Some(remote) = &mut self.remote else { return false };
+            if remote.order(kind, RemoteOrder::Stop).is_err() {
+                return false;
+            }
+            r.stopped = true;
+            return true;
         };
         match &n.handle {
             Handle::Process(c) => send(c, Signal::SIGSTOP),
@@ -415,6 +479,12 @@ impl Fleet {
 
     /// The end of a hang: SIGCONT (process mode), or the thread's pause is lifted.
     pub fn cont(&mut self, kind: NodeKind) {
+        for r in self.far.iter_mut().filter(|r| r.kind == kind && r.stopped) {
+            r.stopped = false;
+            if let (true, Some(remote)) = (r.alive, &mut self.remote) {
+                let _ = remote.order(kind, RemoteOrder::Cont);
+            }
+        }
         for n in self.nodes.iter_mut().filter(|n| n.kind == kind && n.exit.is_none()) {
             match &n.handle {
                 Handle::Process(c) => send(c, Signal::SIGCONT),
@@ -426,6 +496,7 @@ impl Fleet {
     /// Nodes that are stopped now: process state `T` in `/proc/<pid>/stat` (an injected stop
     /// or anyone's SIGSTOP), or a paused thread.
     pub fn stopped(&self) -> Vec<NodeKind> {
+        let far = self.far.iter().filter(|r| r.alive && !r.killed && r.stopped).map(|r| r.kind);
         self.nodes
             .iter()
             .filter(|n| n.exit.is_none() && !n.killed)
@@ -437,6 +508,7 @@ impl Fleet {
                 Handle::Thread(_, switch) => switch.paused(),
             })
             .map(|n| n.kind)
+            .chain(far)
             .collect()
     }
 
@@ -457,6 +529,9 @@ impl Fleet {
     /// A kill deferred for `kind` ([`Fleet::kill`]) hits the replacement at once; returns
     /// whether one did.
     pub fn respawn(&mut self, kind: NodeKind) -> Result<bool, LaunchError> {
+        if self.is_remote(kind) {
+            return self.respawn_far(kind);
+        }
         let mut started = self.spawn(kind, true)?;
         let hit = match self.deferred.iter().position(|&k| k == kind) {
             Some(i) => {
@@ -468,6 +543,56 @@ impl Fleet {
         };
         self.nodes.push(started);
         Ok(hit)
+    }
+
+    /// Issue 15: the nodes of `kinds` run on other hosts, reached through `remote`.
+    pub fn attach_remote(&mut self, remote: Box<dyn RemoteNodes>, kinds: &[NodeKind]) {
+        self.far = kinds.iter().map(|&kind| FarNode { kind, alive: true, killed: false, stopped: false }).collect();
+        self.remote = Some(remote);
+    }
+
+    /// Whether `kind` runs on another host.
+    pub fn is_remote(&self, kind: NodeKind) -> bool {
+        self.far.iter().any(|r| r.kind == kind)
+    }
+
+    /// What confirmed the last remote death of `kind` (its host's iceoryx2 listing, its
+    /// reaping, or the host's loss); `None` when it is not a remote death.
+    pub fn remote_death(&self, kind: NodeKind) -> Option<&'static str> {
+        self.far_confirmed.iter().rev().find(|c| c.0 == kind).map(|c| c.1)
+    }
+
+    fn respawn_far(&mut self, kind: NodeKind) -> Result<bool, LaunchError> {
+        let node = kind.node_name();
+        let Some(remote) = &mut self.remote else {
+            return Err(LaunchError::Remote { node, why: "no host".into() });
+        };
+        remote.order(kind, RemoteOrder::Respawn).map_err(|why| LaunchError::Remote { node, why })?;
+        let mut r = FarNode { kind, alive: true, killed: false, stopped: false };
+        let hit = match self.deferred.iter().position(|&k| k == kind) {
+            Some(i) => {
+                self.deferred.remove(i);
+                let _ = remote.order(kind, RemoteOrder::Kill);
+                r.killed = true;
+                true
+            }
+            None => false,
+        };
+        self.far.push(r);
+        Ok(hit)
+    }
+
+    /// Remote deaths reported by their hosts: recorded like reaped children.
+    fn poll_far(&mut self) {
+        let Some(remote) = &mut self.remote else { return };
+        for (kind, by) in remote.deaths() {
+            if let Some(r) = self.far.iter_mut().rev().find(|r| r.kind == kind && r.alive) {
+                r.alive = false;
+                r.stopped = false;
+                self.deaths.push((kind, r.killed));
+                self.far_confirmed.push((kind, by));
+            }
+        }
     }
 
     /// Nodes that ended by a signal (SIGKILL by the fault injector, or a crash) since the
@@ -490,6 +615,7 @@ impl Fleet {
     /// Collects the nodes that have ended; returns the first failure among them (a node that
     /// ended with an error, or was killed, before being asked to stop).
     pub fn poll(&mut self) -> Option<String> {
+        self.poll_far();
         let mut failure = None;
         for n in &mut self.nodes {
             if n.exit.is_some() {

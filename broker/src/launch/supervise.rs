@@ -164,7 +164,9 @@ pub struct FaultRec {
     /// Cost of that `Node::list` (ms).
     pub node_list_ms: f64,
     /// What confirmed the death: "iceoryx2" (`Node::list`, process mode) or "kill switch"
-    /// (the thread reported its crash, thread mode).
+    /// (the thread reported its crash, thread mode); a node on another host (issue 15):
+    /// "iceoryx2 on its host", "waitpid on its host" (killed before it had an iceoryx2 node)
+    /// or "host lost" (its daemon's liveliness token went away).
     pub confirmed_by: &'static str,
     /// Cost of `try_remove_stale_resources` (ms).
     pub cleanup_ms: f64,
@@ -379,7 +381,10 @@ impl Supervisor {
         let mut listing = self.list_dead(cx.spec, fleet)?;
         let mut still = Vec::new();
         for (idx, reaped) in std::mem::take(&mut self.unconfirmed) {
-            let Some(death) = Self::confirm(idx, self.faults[idx].target, reaped, fleet.mode(), listing.as_mut())
+            let target = self.faults[idx].target;
+            // Issue 15: a node on another host was confirmed dead (and cleaned) by its host.
+            let remote = fleet.remote_death(target).map(|by| Death { idx, view: None, confirmed_by: by, list_ms: 0.0 });
+            let Some(death) = remote.or_else(|| Self::confirm(idx, target, reaped, fleet.mode(), listing.as_mut()))
             else {
                 still.push((idx, reaped));
                 continue;

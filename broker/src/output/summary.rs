@@ -457,6 +457,20 @@ pub struct HostSummary {
     /// The leader → follower edges from a leader here to a follower on another host:
     /// `[leader id, follower id]`.
     pub edges_out: Vec<[u32; 2]>,
+    /// The host was lost during the run (issue 15: its daemon's liveliness token went away —
+    /// the daemon killed, or its link down longer than the zenoh lease); absent otherwise.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lost: Option<HostLoss>,
+}
+
+/// A host lost during a run.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct HostLoss {
+    /// Wall-clock seconds from the spawn of the run on the hosts to the loss.
+    pub after_s: f64,
+    /// The nodes that were running there then (they died with it).
+    pub nodes: Vec<String>,
 }
 
 /// `runtime` of a swarm run: how it went.
