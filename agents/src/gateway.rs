@@ -43,9 +43,10 @@ use iceoryx2::port::notifier::Notifier;
 use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
+use mlcd_common::faults::FaultPolicy;
 use mlcd_common::formation::Formation;
 use mlcd_common::naming::topics;
-use mlcd_common::wire::{AckMsg, AppliedMsg, ControlMsg, JetMsg, PlanMsg, TelemetryHeader, VehicleWire};
+use mlcd_common::wire::{control, AckMsg, AppliedMsg, ControlMsg, JetMsg, PlanMsg, TelemetryHeader, VehicleWire};
 use std::collections::BTreeSet;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{mpsc, Arc};
@@ -120,6 +121,34 @@ impl Sites {
             }
             Topic::Control => {
                 s.extend(self.node_sites());
+            }
+        }
+        s
+    }
+
+    /// [`Sites::consumers`] plus, under the `bypass` policy, for an agent's jet the sites of
+    /// all its descendants (issue 15, fault policies across hosts): a follower of a dead
+    /// agent reads that agent's nearest live ancestors instead ([`Topology::bypass`]), so
+    /// every descendant may come to read it (and the plan, when the dead one is a primary
+    /// leader: every agent's site receives the plan); its site receives it from the start,
+    /// since the routes are fixed when the gateways start.
+    pub fn consumers_under(&self, f: &Formation, topo: &Topology, t: Topic, policy: FaultPolicy) -> BTreeSet<usize> {
+        let mut s = self.consumers(f, topo, t);
+        if policy != FaultPolicy::Bypass {
+            return s;
+        }
+        if t == Topic::Plan {
+            // The followers of a dead primary leader read the plan.
+            s.extend(self.agent.iter().copied());
+        }
+        if let Topic::Desired(i) = t {
+            let mut seen = vec![false; f.len()];
+            let mut stack: Vec<usize> = topo.followers[i].clone();
+            while let Some(j) = stack.pop() {
+                if !std::mem::replace(&mut seen[j], true) {
+                    s.insert(self.agent[j]);
+                    stack.extend(&topo.followers[j]);
+                }
             }
         }
         s
@@ -328,7 +357,9 @@ fn inbound(
         let node = ipc::create_named_node(&g.spec, "gateway-in", SignalHandlingMode::Disabled)?;
         let s = &g.sites;
         let me = g.me;
-        let remote_here = |t: Topic| s.publisher(t).is_some_and(|p| p != me) && s.consumers(f, topo, t).contains(&me);
+        let remote_here = |t: Topic| {
+            s.publisher(t).is_some_and(|p| p != me) && s.consumers_under(f, topo, t, g.spec.policy).contains(&me)
+        };
         let mut desired = Vec::with_capacity(f.len());
         for i in 0..f.len() {
             desired.push(if remote_here(Topic::Desired(i)) {
@@ -402,6 +433,10 @@ fn inbound(
     };
     let _ = ready.send(Ok(()));
     drop(ready);
+    // The wake-ups follow the deaths (issue 15): the control notices that cross here update
+    // the dead set and the topology, exactly as the local nodes do, before the nodes see them.
+    let mut dead = vec![false; f.len()];
+    let mut live: Option<Topology> = None;
     let prefix = format!("{}/", site_prefix(&g.run_id, &g.sites.names[g.me]));
     let data = EventId::new(events::DATA);
     let ring = |n: &Option<Notifier<Svc>>| {
@@ -422,6 +457,7 @@ fn inbound(
             continue;
         };
         let bytes = sample.payload().to_bytes();
+        let topo = live.as_ref().unwrap_or(topo);
         let bad = || NodeError::Setup { node: "gateway-in".into(), what: format!("malformed sample on {key}") };
         match topic {
             Topic::Desired(i) => {
@@ -497,6 +533,14 @@ fn inbound(
             }
             Topic::Control => {
                 let m: ControlMsg = from_bytes(&bytes).ok_or_else(bad)?;
+                if m.kind == control::AGENT_DEAD || m.kind == control::AGENT_ALIVE {
+                    if let Some(&d) = f.index.get(&m.target) {
+                        if dead[d] != (m.kind == control::AGENT_DEAD) {
+                            dead[d] = m.kind == control::AGENT_DEAD;
+                            live = Some(Topology::for_policy(f, &dead, g.spec.policy));
+                        }
+                    }
+                }
                 if let Some((publ, n)) = &p.control {
                     publ.send_copy(m).map_err(ipc_err("gateway-in", "publish control"))?;
                     let _ = n.notify_with_custom_event_id(EventId::new(events::CONTROL));
@@ -590,7 +634,8 @@ fn outbound(
             if !here {
                 continue;
             }
-            let dests: Vec<usize> = s.consumers(f, topo, t).into_iter().filter(|&d| d != me).collect();
+            let dests: Vec<usize> =
+                s.consumers_under(f, topo, t, g.spec.policy).into_iter().filter(|&d| d != me).collect();
             if dests.is_empty() {
                 continue;
             }

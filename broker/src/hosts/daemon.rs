@@ -327,7 +327,7 @@ fn host_run(
         if let Ok(sub) = &commands {
             while let Ok(Some(s)) = sub.try_recv() {
                 match serde_json::from_slice::<Command>(&s.payload().to_bytes()) {
-                    Ok(c) => obey(&mut part.fleet, c, &mut ended, name),
+                    Ok(c) => obey(&mut part.fleet, &spec, c, &mut ended, name),
                     Err(e) => eprintln!("mlcd host {name}: run {run_id}: malformed command: {e}"),
                 }
             }
@@ -416,6 +416,7 @@ fn host_run(
     let _ = std::fs::remove_file(ns.config_file());
     let _ = std::fs::remove_file(RunSpec::file(&ns));
     let _ = std::fs::remove_file(mlcd_agents::barrier::TickBarrier::path(&ns));
+    let _ = std::fs::remove_file(mlcd_agents::planner::Resume::file(&ns));
     drop(lock);
     if !lost_broker {
         put_report(session, &report, &Report::Done { profiles, left });
@@ -424,7 +425,7 @@ fn host_run(
 }
 
 /// Carries out one of the broker's commands on this host's nodes.
-fn obey(fleet: &mut Fleet, c: Command, ended: &mut bool, name: &str) {
+fn obey(fleet: &mut Fleet, spec: &RunSpec, c: Command, ended: &mut bool, name: &str) {
     match c {
         Command::Kill(k) => {
             fleet.kill(k);
@@ -434,7 +435,13 @@ fn obey(fleet: &mut Fleet, c: Command, ended: &mut bool, name: &str) {
             fleet.stop(k, Instant::now() + Duration::from_secs(3600));
         }
         Command::Cont(k) => fleet.cont(k),
-        Command::Respawn(k) => {
+        Command::Respawn(k, resume) => {
+            if let Some(text) = resume {
+                let path = mlcd_agents::planner::Resume::file(&spec.namespace);
+                if let Err(e) = std::fs::write(&path, text) {
+                    eprintln!("mlcd host {name}: unable to write {}: {e}", path.display());
+                }
+            }
             if let Err(e) = fleet.respawn(k) {
                 // The broker's restart guard names the node that never became ready.
                 eprintln!("mlcd host {name}: unable to restart {}: {e}", k.node_name());

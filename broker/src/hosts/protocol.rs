@@ -67,8 +67,9 @@ pub enum Command {
     /// SIGCONT the node (the end of a `--stop`).
     Cont(NodeKind),
     /// Start the node again with REJOIN set (restart policy, the planner), after its dead
-    /// predecessor was cleaned on the host.
-    Respawn(NodeKind),
+    /// predecessor was cleaned on the host; for the planner, the text of its resume file
+    /// (`mlcd_agents::planner::Resume`, which the broker wrote from the plans it recorded).
+    Respawn(NodeKind, Option<String>),
     /// The broker sent STOP: the host's part ends once its nodes have (a part whose nodes
     /// all died waits for this instead of ending at once, so a restart can still come).
     End,

@@ -56,6 +56,7 @@ pub struct Orders {
     names: Vec<String>,
     site_of: Vec<(NodeKind, usize)>,
     reports: Arc<Mutex<Reports>>,
+    namespace: mlcd_common::naming::RunNamespace,
 }
 
 impl Orders {
@@ -91,7 +92,17 @@ impl RemoteNodes for Orders {
                 RemoteOrder::Kill => Command::Kill(kind),
                 RemoteOrder::Stop => Command::Stop(kind),
                 RemoteOrder::Cont => Command::Cont(kind),
-                RemoteOrder::Respawn => Command::Respawn(kind),
+                RemoteOrder::Respawn => Command::Respawn(
+                    kind,
+                    match kind {
+                        // The resume file the supervisor has just written here.
+                        NodeKind::Planner => Some(
+                            std::fs::read_to_string(mlcd_agents::planner::Resume::file(&self.namespace))
+                                .map_err(|e| format!("the planner's resume file: {e}"))?,
+                        ),
+                        _ => None,
+                    },
+                ),
             },
         )
     }
@@ -119,6 +130,7 @@ pub struct Remote {
     /// Every node's kind and site.
     site_of: Vec<(NodeKind, usize)>,
     run_id: String,
+    namespace: Option<mlcd_common::naming::RunNamespace>,
 }
 
 impl Remote {
@@ -191,6 +203,7 @@ impl Remote {
             nodes: vec![Vec::new(); n],
             site_of: Vec::new(),
             run_id: String::new(),
+            namespace: None,
         })
     }
 
@@ -202,6 +215,10 @@ impl Remote {
             names: self.file.hosts.iter().map(|h| h.name.clone()).collect(),
             site_of: self.site_of.clone(),
             reports: self.reports.clone(),
+            namespace: self
+                .namespace
+                .clone()
+                .unwrap_or_else(|| mlcd_common::naming::RunNamespace::from_id(std::path::Path::new("."), &self.run_id)),
         }
     }
 
@@ -224,6 +241,7 @@ impl Remote {
     pub fn spawn(&mut self, spec: &RunSpec) -> Result<(), CliError> {
         let run_id = spec.namespace.run_id.clone();
         self.run_id = run_id.clone();
+        self.namespace = Some(spec.namespace.clone());
         let f = mlcd_common::formation::Formation::new(&spec.scenario).map_err(|e| CliError::bad(anyhow!("{e}")))?;
         self.site_of = vec![(NodeKind::Planner, self.sites.planner), (NodeKind::Physics, self.sites.physics)];
         self.site_of.extend(f.ids.iter().zip(&self.sites.agent).map(|(&id, &s)| (NodeKind::Agent(id), s)));

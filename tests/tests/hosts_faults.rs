@@ -1,0 +1,296 @@
+//! Fault policies across hosts (issue 15): a remote node's death, a `--kill`/`--stop` aimed at
+//! a remote node, a whole host lost. Plain variant: every `mlcd host` daemon runs on
+//! 127.0.0.1 with a free port and its own iceoryx2 base directory (needs nothing special);
+//! only zenoh carries samples and commands between the broker and the hosts.
+//!
+//! The key property: in lockstep a fault on a remote node gives **the same CSV bytes** as the
+//! same fault on one host. After every run no host keeps files in /dev/shm and no node
+//! process of the run survives.
+
+use mlcd_tests::swarm::{assert_no_orphans, entries, shm_files, wait_until};
+use mlcd_tests::{code, json, mlcd, run, stderr, tempdir};
+use std::io::{BufRead, BufReader};
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
+use std::time::{Duration, Instant};
+
+/// A free TCP port on loopback (bound, then released for the daemon).
+fn free_port() -> u16 {
+    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a free port");
+    l.local_addr().expect("local address").port()
+}
+
+/// One `mlcd host` daemon on 127.0.0.1 with its own namespace base directory.
+struct Host {
+    name: String,
+    endpoint: String,
+    child: Child,
+    ipc: tempfile::TempDir,
+}
+
+impl Host {
+    fn start(name: &str) -> Self {
+        Self::start_in(name, tempdir())
+    }
+
+    fn start_in(name: &str, ipc: tempfile::TempDir) -> Self {
+        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
+        let mut child = Command::new(mlcd())
+            .args(["host", "--name", name, "--listen", &endpoint])
+            .env("MLCD_IPC_DIR", ipc.path())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::null())
+            .spawn()
+            .expect("start mlcd host");
+        let out = child.stdout.take().expect("stdout");
+        let mut line = String::new();
+        BufReader::new(out).read_line(&mut line).expect("the daemon's first line");
+        assert!(line.contains("listening on"), "mlcd host said {line:?}");
+        Host { name: name.into(), endpoint, child, ipc }
+    }
+
+    /// SIGKILL: its nodes die with it (PR_SET_PDEATHSIG).
+    fn kill(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+impl Drop for Host {
+    fn drop(&mut self) {
+        // SAFETY: kill(2) on the daemon this test started.
+        unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
+        let t0 = Instant::now();
+        while self.child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(10) {
+            std::thread::sleep(Duration::from_millis(20));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn hosts_file(dir: &Path, placement: &str, hosts: &[&Host]) -> PathBuf {
+    let mut t = format!("placement = \"{placement}\"\n");
+    for h in hosts {
+        t += &format!("[[hosts]]\nname = \"{}\"\nendpoint = \"{}\"\n", h.name, h.endpoint);
+    }
+    let p = dir.join("hosts.toml");
+    std::fs::write(&p, t).expect("write the hosts file");
+    p
+}
+
+/// Runs `mlcd ARGS…` with namespaces under `ipc` under a deadlock guard.
+fn guarded(ipc: &Path, args: &[&str], guard: Duration) -> std::process::Output {
+    let mut child = Command::new(mlcd())
+        .args(args)
+        .env("MLCD_IPC_DIR", ipc)
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start mlcd");
+    let t0 = Instant::now();
+    while child.try_wait().expect("waitable").is_none() {
+        if t0.elapsed() > guard {
+            let _ = child.kill();
+            panic!("deadlock guard: mlcd {args:?} did not end within {guard:?}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    child.wait_with_output().expect("output")
+}
+
+const CSVS: [&str; 4] = ["agents.csv", "alpha.csv", "plan.csv", "tracking.csv"];
+
+/// The same lockstep fault `fault` on one host and across hosts a (leaders, planner, physics)
+/// and b (the 54 followers) by layer: the CSVs are byte-identical; returns the hosts run's
+/// summary. Checks the cleanup of both hosts.
+fn same_bytes_as_one_host(fault: &[&str]) -> serde_json::Value {
+    let a = Host::start("a");
+    let b = Host::start("b");
+    let (one, out, ipc, dir) = (tempdir(), tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let mut args = vec!["run", "--duration", "8", "--no-figures", "--out", one.path().to_str().unwrap()];
+    args.extend_from_slice(fault);
+    let o = run(&args);
+    assert_eq!(code(&o), 0, "one host: {}", stderr(&o));
+    let mut args = vec![
+        "run",
+        "--hosts",
+        hf.to_str().unwrap(),
+        "--duration",
+        "8",
+        "--no-figures",
+        "--out",
+        out.path().to_str().unwrap(),
+    ];
+    args.extend_from_slice(fault);
+    let o = guarded(ipc.path(), &args, Duration::from_secs(120));
+    assert_eq!(code(&o), 0, "across hosts: {}", stderr(&o));
+    for c in CSVS {
+        let (x, y) = (std::fs::read(one.path().join(c)).unwrap(), std::fs::read(out.path().join(c)).unwrap());
+        assert!(x == y, "{fault:?}: {c} differs between one host and two");
+    }
+    let s = json(out.path(), "summary.json");
+    let run_id = s["runtime"]["run_id"].as_str().expect("run_id").to_string();
+    // Both hosts removed their parts (they keep only the nodes' logs after a fault).
+    for h in [&a, &b] {
+        wait_until(Duration::from_secs(20), "the host's cleanup", || {
+            entries(h.ipc.path()).iter().all(|e| e.ends_with(".out"))
+        });
+    }
+    for k in 1..=2 {
+        assert_eq!(shm_files(&format!("{run_id}s{k}")), Vec::<PathBuf>::new());
+    }
+    assert_eq!(shm_files(&run_id), Vec::<PathBuf>::new());
+    assert_no_orphans(&run_id);
+    s
+}
+
+fn host_of(s: &serde_json::Value, node: &str) -> String {
+    let hosts = s["runtime"]["hosts"]["hosts"].as_array().expect("runtime.hosts.hosts");
+    let h = hosts.iter().find(|h| h["nodes"].as_array().unwrap().iter().any(|n| n == node));
+    h.and_then(|h| h["name"].as_str()).unwrap_or_default().to_string()
+}
+
+#[test]
+fn a_remote_agent_kill_gives_the_same_csv_bytes_as_the_same_kill_on_one_host() {
+    let s = same_bytes_as_one_host(&["--kill", "20@5"]);
+    assert_eq!(host_of(&s, "agent-20"), "b");
+    let f = &s["faults"][0];
+    assert_eq!(
+        (f["target"].as_u64(), f["kind"].as_str(), f["injected_tick"].as_u64()),
+        (Some(20), Some("kill"), Some(50))
+    );
+    assert_eq!(f["broker"]["confirmed_by"], "iceoryx2 on its host");
+    assert_eq!(f["policy"], "bypass");
+}
+
+#[test]
+fn a_bypass_across_hosts_reroutes_the_followers_of_a_dead_leader_bit_for_bit() {
+    // Agent 5 runs on host a; twelve of its followers on host b read its leaders (or the plan)
+    // from then on: routes that did not cross before the death.
+    let s = same_bytes_as_one_host(&["--kill", "5@1"]);
+    assert_eq!(host_of(&s, "agent-5"), "a");
+    assert_eq!(s["faults"].as_array().map(Vec::len), Some(1));
+}
+
+#[test]
+fn remote_restart_stop_and_planner_kill_give_the_same_csv_bytes_as_on_one_host() {
+    let s = same_bytes_as_one_host(&["--kill", "20@5", "--policy", "restart"]);
+    assert!(s["faults"][0]["restart_ready_s"].as_f64().is_some(), "{}", s["faults"][0]);
+    let s = same_bytes_as_one_host(&["--stop", "20@5+1"]);
+    assert_eq!(s["faults"][0]["kind"], "stop");
+    let s = same_bytes_as_one_host(&["--kill", "planner@5"]);
+    assert_eq!(host_of(&s, "planner"), "a");
+    assert!(s["faults"][0]["rejoin_s"].as_f64().is_some(), "{}", s["faults"][0]);
+}
+
+/// Starts a lockstep `mlcd run --hosts HF` of `duration` s and returns once its clock runs.
+fn start_run(hf: &Path, out: &Path, ipc: &Path, duration: &str) -> Child {
+    let broker = Command::new(mlcd())
+        .args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--duration", duration, "--out"])
+        .arg(out)
+        .env("MLCD_IPC_DIR", ipc)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start mlcd run");
+    wait_until(Duration::from_secs(60), "the run to start", || out.join("services.json").exists());
+    broker
+}
+
+fn wait_guarded(mut broker: Child, what: &str) -> std::process::Output {
+    let t0 = Instant::now();
+    while broker.try_wait().expect("waitable").is_none() {
+        if t0.elapsed() > Duration::from_secs(60) {
+            let _ = broker.kill();
+            panic!("the run hangs on {what}");
+        }
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    broker.wait_with_output().expect("output")
+}
+
+#[test]
+fn a_killed_host_daemon_loses_its_agents_as_faults_and_the_run_survives_with_physics_elsewhere() {
+    let a = Host::start("a");
+    let mut b = Host::start("b");
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let broker = start_run(&hf, out.path(), ipc.path(), "20");
+    let run_id = mlcd_tests::swarm::run_id(out.path());
+    std::thread::sleep(Duration::from_millis(300));
+    b.kill(); // its 54 followers die with it
+    let o = wait_guarded(broker, "a lost host");
+    let e = stderr(&o);
+    assert_eq!(code(&o), 0, "{e}");
+    assert!(e.contains("host b is gone"), "{e}");
+    let s = json(out.path(), "summary.json");
+    assert_eq!(s["runtime"]["complete"], true, "{e}");
+    let hb = &s["runtime"]["hosts"]["hosts"][1];
+    assert_eq!(hb["name"], "b");
+    assert_eq!(hb["lost"]["nodes"].as_array().map(Vec::len), Some(54), "{hb}");
+    assert!(s["runtime"]["hosts"]["hosts"][0].get("lost").is_none());
+    let faults = s["faults"].as_array().expect("faults");
+    assert_eq!(faults.len(), 54);
+    assert!(faults.iter().all(|f| f["kind"] == "crash" && f["broker"]["confirmed_by"] == "host lost (liveliness)"));
+    // Host a cleaned its part; a new daemon on b's machine cleans what b left.
+    wait_until(Duration::from_secs(20), "host a's cleanup", || {
+        entries(a.ipc.path()).iter().all(|e| e.ends_with(".out"))
+    });
+    assert_eq!(shm_files(&format!("{run_id}s1")), Vec::<PathBuf>::new());
+    let ipc_b = std::mem::replace(&mut b.ipc, tempdir());
+    let _b2 = Host::start_in("b", ipc_b);
+    assert_eq!(shm_files(&format!("{run_id}s2")), Vec::<PathBuf>::new(), "b's shared memory survived a new daemon");
+    assert_eq!(shm_files(&run_id), Vec::<PathBuf>::new());
+    assert_no_orphans(&run_id);
+}
+
+#[test]
+fn a_killed_host_daemon_that_ran_physics_ends_the_run_naming_the_host() {
+    let mut a = Host::start("a");
+    let b = Host::start("b");
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let broker = start_run(&hf, out.path(), ipc.path(), "60");
+    let run_id = mlcd_tests::swarm::run_id(out.path());
+    std::thread::sleep(Duration::from_millis(300));
+    a.kill();
+    let o = wait_guarded(broker, "physics' host lost");
+    let e = stderr(&o);
+    assert_eq!(code(&o), 1, "{e}");
+    assert!(e.contains("host a is gone") && e.contains("physics"), "{e}");
+    assert_eq!(json(out.path(), "summary.json")["runtime"]["complete"], false);
+    wait_until(Duration::from_secs(20), "host b's cleanup", || {
+        entries(b.ipc.path()).iter().all(|e| e.ends_with(".out"))
+    });
+    assert_eq!(shm_files(&format!("{run_id}s2")), Vec::<PathBuf>::new());
+    assert_no_orphans(&run_id);
+}
+
+#[test]
+fn a_remote_agent_crash_is_a_fault_confirmed_by_its_host_and_the_run_survives() {
+    let a = Host::start("a");
+    let b = Host::start("b");
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let broker = start_run(&hf, out.path(), ipc.path(), "15");
+    let run_id = mlcd_tests::swarm::run_id(out.path());
+    let victim = mlcd_tests::swarm::children_of(b.child.id())
+        .into_iter()
+        .find(|&p| mlcd_tests::swarm::cmdline(p).iter().any(|a| a == "agent"))
+        .expect("an agent process under host b's daemon");
+    let id: u64 = mlcd_tests::swarm::cmdline(victim).last().and_then(|a| a.parse().ok()).expect("the agent's id");
+    mlcd_tests::swarm::signal(victim, libc::SIGKILL);
+    let o = wait_guarded(broker, "a remote crash");
+    let e = stderr(&o);
+    assert_eq!(code(&o), 0, "{e}");
+    let s = json(out.path(), "summary.json");
+    let f = &s["faults"][0];
+    assert_eq!((f["target"].as_u64(), f["kind"].as_str()), (Some(id), Some("crash")), "{f}");
+    assert_eq!(f["broker"]["confirmed_by"], "iceoryx2 on its host");
+    for k in 1..=2 {
+        assert_eq!(shm_files(&format!("{run_id}s{k}")), Vec::<PathBuf>::new());
+    }
+    assert_no_orphans(&run_id);
+}
