@@ -29,10 +29,6 @@ impl Host {
         Self::start_with(name, env, tempdir())
     }
 
-    fn start_in(name: &str, ipc: tempfile::TempDir) -> Self {
-        Self::start_with(name, &[], ipc)
-    }
-
     fn start_with(name: &str, env: &[(&str, &str)], ipc: tempfile::TempDir) -> Self {
         let endpoint = format!("tcp/127.0.0.1:{}", free_port());
         let mut c = Command::new(mlcd());
@@ -102,20 +98,6 @@ fn run_hosts(ipc: &Path, out: &Path, hosts: &Path, args: &[&str]) -> std::proces
         std::thread::sleep(Duration::from_millis(20));
     }
     child.wait_with_output().expect("output")
-}
-
-/// Starts a 60 s lockstep `mlcd run --hosts HF` (stderr piped) and returns once its clock runs:
-/// `services.json` is written when every node is ready.
-fn start_long_run(hf: &Path, out: &Path, ipc: &Path) -> Child {
-    let mut c = Command::new(mlcd());
-    c.args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--duration", "60", "--out"])
-        .arg(out)
-        .env("MLCD_IPC_DIR", ipc)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped());
-    let broker = c.spawn().expect("start mlcd run");
-    wait_until(Duration::from_secs(120), "the run to start", || out.join("services.json").exists());
-    broker
 }
 
 /// Lockstep across the hosts equals `mlcd sim` byte for byte; every host cleaned up.
