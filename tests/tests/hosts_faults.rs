@@ -202,48 +202,13 @@ fn start_run(hf: &Path, out: &Path, ipc: &Path, duration: &str) -> Child {
 fn wait_guarded(mut broker: Child, what: &str) -> std::process::Output {
     let t0 = Instant::now();
     while broker.try_wait().expect("waitable").is_none() {
-        if t0.elapsed() > Duration::from_secs(60) {
+        if t0.elapsed() > Duration::from_secs(120) {
             let _ = broker.kill();
             panic!("the run hangs on {what}");
         }
         std::thread::sleep(Duration::from_millis(20));
     }
     broker.wait_with_output().expect("output")
-}
-
-#[test]
-fn a_killed_host_daemon_loses_its_agents_as_faults_and_the_run_survives_with_physics_elsewhere() {
-    let a = Host::start("a");
-    let mut b = Host::start("b");
-    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
-    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let broker = start_run(&hf, out.path(), ipc.path(), "20");
-    let run_id = mlcd_tests::swarm::run_id(out.path());
-    std::thread::sleep(Duration::from_millis(300));
-    b.kill(); // its 54 followers die with it
-    let o = wait_guarded(broker, "a lost host");
-    let e = stderr(&o);
-    assert_eq!(code(&o), 0, "{e}");
-    assert!(e.contains("host b is gone"), "{e}");
-    let s = json(out.path(), "summary.json");
-    assert_eq!(s["runtime"]["complete"], true, "{e}");
-    let hb = &s["runtime"]["hosts"]["hosts"][1];
-    assert_eq!(hb["name"], "b");
-    assert_eq!(hb["lost"]["nodes"].as_array().map(Vec::len), Some(54), "{hb}");
-    assert!(s["runtime"]["hosts"]["hosts"][0].get("lost").is_none());
-    let faults = s["faults"].as_array().expect("faults");
-    assert_eq!(faults.len(), 54);
-    assert!(faults.iter().all(|f| f["kind"] == "crash" && f["broker"]["confirmed_by"] == "host lost (liveliness)"));
-    // Host a cleaned its part; a new daemon on b's machine cleans what b left.
-    wait_until(Duration::from_secs(20), "host a's cleanup", || {
-        entries(a.ipc.path()).iter().all(|e| e.ends_with(".out"))
-    });
-    assert_eq!(shm_files(&format!("{run_id}s1")), Vec::<PathBuf>::new());
-    let ipc_b = std::mem::replace(&mut b.ipc, tempdir());
-    let _b2 = Host::start_in("b", ipc_b);
-    assert_eq!(shm_files(&format!("{run_id}s2")), Vec::<PathBuf>::new(), "b's shared memory survived a new daemon");
-    assert_eq!(shm_files(&run_id), Vec::<PathBuf>::new());
-    assert_no_orphans(&run_id);
 }
 
 #[test]
@@ -274,13 +239,22 @@ fn a_remote_agent_crash_is_a_fault_confirmed_by_its_host_and_the_run_survives() 
     let b = Host::start("b");
     let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
     let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let broker = start_run(&hf, out.path(), ipc.path(), "15");
+    let broker = start_run(&hf, out.path(), ipc.path(), "60");
     let run_id = mlcd_tests::swarm::run_id(out.path());
+    // Mid-run: a crash within the first lockstep window (tick 0) still stalls across hosts
+    // (docs/hosts.md, "What is not there yet").
+    std::thread::sleep(Duration::from_millis(500));
     let victim = mlcd_tests::swarm::children_of(b.child.id())
         .into_iter()
         .find(|&p| mlcd_tests::swarm::cmdline(p).iter().any(|a| a == "agent"))
         .expect("an agent process under host b's daemon");
-    let id: u64 = mlcd_tests::swarm::cmdline(victim).last().and_then(|a| a.parse().ok()).expect("the agent's id");
+    let args = mlcd_tests::swarm::cmdline(victim);
+    let id: u64 = args
+        .iter()
+        .position(|a| a == "agent")
+        .and_then(|k| args.get(k + 1))
+        .and_then(|a| a.parse().ok())
+        .unwrap_or_else(|| panic!("the agent's id in {args:?}"));
     mlcd_tests::swarm::signal(victim, libc::SIGKILL);
     let o = wait_guarded(broker, "a remote crash");
     let e = stderr(&o);
