@@ -29,10 +29,6 @@ impl Host {
         Self::start_with(name, env, tempdir())
     }
 
-    fn start_in(name: &str, ipc: tempfile::TempDir) -> Self {
-        Self::start_with(name, &[], ipc)
-    }
-
     fn start_with(name: &str, env: &[(&str, &str)], ipc: tempfile::TempDir) -> Self {
         let endpoint = format!("tcp/127.0.0.1:{}", free_port());
         let mut c = Command::new(mlcd());
@@ -102,20 +98,6 @@ fn run_hosts(ipc: &Path, out: &Path, hosts: &Path, args: &[&str]) -> std::proces
         std::thread::sleep(Duration::from_millis(20));
     }
     child.wait_with_output().expect("output")
-}
-
-/// Starts a 60 s lockstep `mlcd run --hosts HF` (stderr piped) and returns once its clock runs:
-/// `services.json` is written when every node is ready.
-fn start_long_run(hf: &Path, out: &Path, ipc: &Path) -> Child {
-    let mut c = Command::new(mlcd());
-    c.args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--duration", "60", "--out"])
-        .arg(out)
-        .env("MLCD_IPC_DIR", ipc)
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped());
-    let broker = c.spawn().expect("start mlcd run");
-    wait_until(Duration::from_secs(120), "the run to start", || out.join("services.json").exists());
-    broker
 }
 
 /// Lockstep across the hosts equals `mlcd sim` byte for byte; every host cleaned up.
@@ -229,74 +211,8 @@ fn an_unreachable_host_and_a_bad_hosts_file_are_bad_input() {
     assert!(stderr(&o).contains("hosts.toml"), "{}", stderr(&o));
 }
 
-#[test]
-fn a_killed_host_daemon_ends_the_run_with_a_failure_naming_it_and_its_leftovers_are_cleaned() {
-    let a = Host::start("a", &[]);
-    let mut b = Host::start("b", &[]);
-    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
-    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let mut broker = start_long_run(&hf, out.path(), ipc.path());
-    let run_id = mlcd_tests::swarm::run_id(out.path());
-    std::thread::sleep(Duration::from_millis(500));
-    let _ = b.child.kill(); // SIGKILL: its nodes die with it (PR_SET_PDEATHSIG)
-    let _ = b.child.wait();
-    let t0 = Instant::now();
-    while broker.try_wait().expect("waitable").is_none() {
-        assert!(t0.elapsed() < Duration::from_secs(60), "the run hangs on a lost host");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let o = broker.wait_with_output().expect("output");
-    let e = stderr(&o);
-    assert_eq!(code(&o), 1, "{e}");
-    assert!(e.contains("host b"), "{e}");
-    let s = json(out.path(), "summary.json");
-    assert_eq!(s["runtime"]["complete"], false);
-    // Host a stopped and cleaned its part; a new daemon on b's machine cleans what b left.
-    wait_until(Duration::from_secs(20), "host a's cleanup", || entries(a.ipc.path()).is_empty());
-    assert_eq!(shm_files(&format!("{run_id}s1")), Vec::<PathBuf>::new());
-    let ipc_b = std::mem::replace(&mut b.ipc, tempdir());
-    let b2 = Host::start_in("b", ipc_b);
-    assert_eq!(shm_files(&format!("{run_id}s2")), Vec::<PathBuf>::new(), "b's shared memory survived a new daemon");
-    assert_eq!(entries(b2.ipc.path()).iter().filter(|e| e.ends_with(".lock")).count(), 0);
-    assert_eq!(shm_files(&run_id), Vec::<PathBuf>::new());
-    assert_no_orphans(&run_id);
-}
-
-#[test]
-fn a_remote_agent_killed_is_reported_by_its_host_and_ends_the_run_with_a_failure() {
-    let a = Host::start("a", &[]);
-    let b = Host::start("b", &[]);
-    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
-    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let mut broker = start_long_run(&hf, out.path(), ipc.path());
-    let run_id = mlcd_tests::swarm::run_id(out.path());
-    // A follower on host b (layer placement: the last layer is there), a child of b's daemon.
-    let victim = mlcd_tests::swarm::children_of(b.pid())
-        .into_iter()
-        .find(|&p| mlcd_tests::swarm::cmdline(p).iter().any(|a| a == "agent"))
-        .expect("an agent process under host b's daemon");
-    mlcd_tests::swarm::signal(victim, libc::SIGKILL);
-    let t0 = Instant::now();
-    while broker.try_wait().expect("waitable").is_none() {
-        assert!(t0.elapsed() < Duration::from_secs(60), "the run hangs on a remote death");
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    let o = broker.wait_with_output().expect("output");
-    let e = stderr(&o);
-    assert_eq!(code(&o), 1, "{e}");
-    assert!(e.contains("on host b") && e.contains("killed"), "{e}");
-    // Both hosts stopped and cleaned their parts; the daemons live on.
-    for h in [&a, &b] {
-        wait_until(Duration::from_secs(20), "the host's cleanup", || {
-            entries(h.ipc.path()).iter().all(|e| e.ends_with(".out"))
-        });
-        assert!(alive(h.pid()));
-    }
-    for k in 1..=2 {
-        assert_eq!(shm_files(&format!("{run_id}s{k}")), Vec::<PathBuf>::new());
-    }
-    assert_no_orphans(&run_id);
-}
+// A killed host daemon and a remote agent's death are faults under the run's policy now
+// (issue 15, liveness across hosts): tests/tests/hosts_faults.rs.
 
 /// The JSON Schema `mlcd schema NAME` prints, as a validator.
 fn validator(name: &str) -> jsonschema::Validator {
