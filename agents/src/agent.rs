@@ -10,7 +10,7 @@
 //! agents (and physics) whose inputs its publication completes (see [`Topology`]).
 
 use crate::barrier::{Ring, TickBarrier};
-use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Svc, Woke};
+use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Transport, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec, Topology};
 use crate::step::agent_tick::{AgentParams, Emitted, Request};
 use iceoryx2::port::notifier::Notifier;
@@ -24,24 +24,24 @@ use std::time::Duration;
 /// The wake-up wiring of an agent under the current set of dead agents: whom it notifies
 /// (and, for a wakee with several wakers, through its barrier ring: only the last waker of a
 /// tick rings), whether it rings physics, how many leaves there are.
-struct Wiring {
+struct Wiring<S: Transport> {
     /// (dense wakee, its notifier, how many wakers it has).
-    notify: Vec<(usize, Notifier<Svc>, u64)>,
-    physics: Option<Notifier<Svc>>,
+    notify: Vec<(usize, Notifier<S>, u64)>,
+    physics: Option<Notifier<S>>,
     /// The run's barrier rings, opened when some wakee (or physics) needs them.
     barrier: Option<TickBarrier>,
     leaves: u64,
 }
 
-impl Wiring {
+impl<S: Transport> Wiring<S> {
     fn build(
-        node: &Node<Svc>,
+        node: &Node<S>,
         spec: &RunSpec,
         f: &Formation,
         i: usize,
         dead: &[bool],
-        old: Option<Wiring>,
-    ) -> Result<Wiring, NodeError> {
+        old: Option<Wiring<S>>,
+    ) -> Result<Wiring<S>, NodeError> {
         let me = node.name().as_str().to_string();
         let topo = Topology::for_policy(f, dead, spec.policy);
         let (mut keep, mut old_physics, mut barrier) = match old {
@@ -81,16 +81,16 @@ impl Wiring {
 }
 
 /// An input port of the agent ([`ipc::subscriber`]).
-pub(crate) type Sub<T> = iceoryx2::port::subscriber::Subscriber<Svc, T, ()>;
+pub(crate) type Sub<S, T> = iceoryx2::port::subscriber::Subscriber<S, T, ()>;
 
 /// The agent's input ports, as the step asked for them.
-struct Ports {
-    leads: Vec<(usize, Sub<JetMsg>)>,
-    plan: Option<Sub<PlanMsg>>,
-    acks: Option<Sub<AckMsg>>,
+struct Ports<S: Transport> {
+    leads: Vec<(usize, Sub<S, JetMsg>)>,
+    plan: Option<Sub<S, PlanMsg>>,
+    acks: Option<Sub<S, AckMsg>>,
 }
 
-impl Ports {
+impl<S: Transport> Ports<S> {
     /// Receives everything available into the step.
     fn drain(&self, step: &mut AgentStep, me: &str) -> Result<(), NodeError> {
         for (d, sub) in &self.leads {
@@ -124,7 +124,7 @@ impl Ports {
 /// input readiness, the samples used, hold and extrapolation, the fault policies — is the
 /// step's ([`crate::step::agent_tick`]). A realtime run records each decision in the
 /// node's choice log ([`crate::choices`]); a replay makes the recorded ones.
-pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeError> {
+pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeError> {
     let kind = NodeKind::Agent(id);
     let me = kind.node_name();
     let f = Formation::new(&spec.scenario).map_err(|e| NodeError::Setup { node: me.clone(), what: e.to_string() })?;
@@ -132,7 +132,7 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
         return Err(NodeError::Setup { node: me, what: format!("agent {id} is not in the scenario") });
     };
     let rejoin = stop.rejoin();
-    let node = ipc::create_node(spec, kind, stop)?;
+    let node = ipc::create_node::<S>(spec, kind, stop)?;
     let buffer = spec.limits.buffer;
     let lockstep = spec.clock == Clock::Lockstep;
 
@@ -161,9 +161,11 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
     let (mut ctl, ctl_listener) = Control::open(&node, node_code(Some(id), false))?;
     let ws = ipc::wait_set(&me, ipc::signal_mode(stop))?;
     let deadline = Duration::from_nanos(spec.deadline_ns());
-    let _g_in = if lockstep { ws.attach_notification(&wake) } else { ws.attach_deadline(&wake, deadline) }
-        .map_err(ipc::ipc_err(&me, "attach my wake-up listener"))?;
-    let _g_ctl = ws.attach_notification(&ctl_listener).map_err(ipc::ipc_err(&me, "attach the control listener"))?;
+    let _g_in =
+        if lockstep { ws.attach_notification(S::mux(&wake)) } else { ws.attach_deadline(S::mux(&wake), deadline) }
+            .map_err(ipc::ipc_err(&me, "attach my wake-up listener"))?;
+    let _g_ctl =
+        ws.attach_notification(S::mux(&ctl_listener)).map_err(ipc::ipc_err(&me, "attach the control listener"))?;
     let _g_safety =
         ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?;
     ipc::announce_ready(&node)?;
@@ -234,16 +236,16 @@ pub fn run(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeErro
 
 /// Opens and closes the ports the step asked for, and rewires the wake-ups.
 #[allow(clippy::too_many_arguments)]
-fn apply(
-    node: &Node<Svc>,
+fn apply<S: Transport>(
+    node: &Node<S>,
     spec: &RunSpec,
     f: &Formation,
     i: usize,
     step: &AgentStep,
-    ports: &mut Ports,
+    ports: &mut Ports<S>,
     req: &[Request],
-    mut wiring: Wiring,
-) -> Result<Wiring, NodeError> {
+    mut wiring: Wiring<S>,
+) -> Result<Wiring<S>, NodeError> {
     let buffer = spec.limits.buffer;
     let me = node.name().as_str().to_string();
     // A replay subscribed to every source it will read at the start, and closes none.
@@ -275,15 +277,15 @@ pub use crate::step::agent::hold_plan;
 pub use crate::step::agent_tick::{AgentStep, DEGRADED_WAIT, REWEIGHT_GLIDE_BANDWIDTHS};
 pub use mlcd_common::faults::glide_weight;
 
-struct Out<'a> {
-    publisher: &'a iceoryx2::port::publisher::Publisher<Svc, JetMsg, ()>,
-    wiring: &'a Wiring,
+struct Out<'a, S: Transport> {
+    publisher: &'a iceoryx2::port::publisher::Publisher<S, JetMsg, ()>,
+    wiring: &'a Wiring<S>,
     poll: bool,
     me: &'a str,
     id: u32,
 }
 
-impl Out<'_> {
+impl<S: Transport> Out<'_, S> {
     /// Publishes a jet and rings whom it completes. Returns how many notifications failed
     /// (a follower that just died): counted, never fatal.
     fn publish(&self, from: u64, m: &JetMsg) -> Result<u64, NodeError> {

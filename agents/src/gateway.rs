@@ -688,7 +688,7 @@ fn outbound(
             return Err(NodeError::Setup { node: "gateway-out".into(), what: msg });
         }
     };
-    let ws = ipc::wait_set("gateway-out", SignalHandlingMode::Disabled)?;
+    let ws = ipc::wait_set::<Svc>("gateway-out", SignalHandlingMode::Disabled)?;
     let mut guards = Vec::new();
     for l in &listeners {
         guards.push(ws.attach_notification(l).map_err(ipc_err("gateway-out", "attach a listener"))?);

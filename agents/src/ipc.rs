@@ -15,8 +15,41 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-/// The iceoryx2 service variant of every node (processes and threads alike).
+/// The iceoryx2 service variant of process mode (one OS process per node) and of hosts:
+/// inter-process shared memory, named in the run's namespace. The node code is generic over
+/// the variant (`S: iceoryx2::service::Service`); this is its default.
 pub type Svc = ipc::Service;
+
+/// The iceoryx2 service variant of thread mode: every node is a thread of the broker's one
+/// process, so its services are process-local (`iceoryx2::service::local::Service`: heap
+/// storage, no files, nothing in /dev/shm) — still iceoryx2's zero-copy publish/subscribe
+/// and events, through the same node code.
+pub type LocalSvc = local::Service;
+
+/// A listener as the WaitSet takes it (a descriptor it can multiplex).
+pub trait Mux: SynchronousMultiplexing + Debug {}
+impl<T: SynchronousMultiplexing + Debug> Mux for T {}
+
+/// The iceoryx2 service variants the nodes run on ([`Svc`], [`LocalSvc`]): an iceoryx2
+/// [`Service`] whose listeners a [`WaitSet`] can attach. (iceoryx2 states that bound on the
+/// event implementation, which a generic caller could only repeat everywhere; this trait
+/// names it once.)
+pub trait Transport: Service {
+    /// The listener as the WaitSet attaches it.
+    fn mux(l: &Listener<Self>) -> &dyn Mux;
+}
+
+impl Transport for Svc {
+    fn mux(l: &Listener<Self>) -> &dyn Mux {
+        l
+    }
+}
+
+impl Transport for LocalSvc {
+    fn mux(l: &Listener<Self>) -> &dyn Mux {
+        l
+    }
+}
 
 /// Event ids used on the wake-up services.
 pub mod events {
@@ -290,12 +323,16 @@ pub fn signal_mode(stop: &StopFlag) -> SignalHandlingMode {
 /// config as the process-global one (a no-op after the first node of a process), so that no
 /// iceoryx2 fallback can ever touch the global namespace. Its signal handling follows
 /// [`signal_mode`].
-pub fn create_node(spec: &RunSpec, kind: NodeKind, stop: &StopFlag) -> Result<Node<Svc>, NodeError> {
+pub fn create_node<S: Transport>(spec: &RunSpec, kind: NodeKind, stop: &StopFlag) -> Result<Node<S>, NodeError> {
     create_named_node(spec, &kind.node_name(), signal_mode(stop))
 }
 
 /// [`create_node`] for a node of the run that is no [`NodeKind`] (a host's gateway nodes).
-pub fn create_named_node(spec: &RunSpec, name: &str, signals: SignalHandlingMode) -> Result<Node<Svc>, NodeError> {
+pub fn create_named_node<S: Transport>(
+    spec: &RunSpec,
+    name: &str,
+    signals: SignalHandlingMode,
+) -> Result<Node<S>, NodeError> {
     let setup = |what: String| NodeError::Setup { node: name.to_string(), what };
     spec.namespace.install_global().map_err(|e| setup(e.to_string()))?;
     let cfg = spec.namespace.config(&spec.limits).map_err(|e| setup(e.to_string()))?;
@@ -304,7 +341,7 @@ pub fn create_named_node(spec: &RunSpec, name: &str, signals: SignalHandlingMode
         .name(&node_name)
         .config(&cfg)
         .signal_handling_mode(signals)
-        .create::<Svc>()
+        .create::<S>()
         .map_err(ipc_err(name, "create the iceoryx2 node"))
 }
 
@@ -325,10 +362,10 @@ impl Ticked for PlanMsg {
 }
 
 /// Publishes on `service` (opened, never created: the broker creates every service).
-pub fn publisher<T: Debug + ZeroCopySend + 'static>(
-    node: &Node<Svc>,
+pub fn publisher<S: Transport, T: Debug + ZeroCopySend + 'static>(
+    node: &Node<S>,
     service: &ServiceName,
-) -> Result<Publisher<Svc, T, ()>, NodeError> {
+) -> Result<Publisher<S, T, ()>, NodeError> {
     let me = node.name().as_str().to_string();
     let port = node
         .service_builder(service)
@@ -340,11 +377,11 @@ pub fn publisher<T: Debug + ZeroCopySend + 'static>(
 
 /// Subscribes to `service` (opened, never created: the broker creates every service) with a
 /// receive buffer of `buffer` samples; the port is named after the node.
-pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
-    node: &Node<Svc>,
+pub fn subscriber<S: Transport, T: Debug + ZeroCopySend + 'static>(
+    node: &Node<S>,
     service: &ServiceName,
     buffer: usize,
-) -> Result<Subscriber<Svc, T, ()>, NodeError> {
+) -> Result<Subscriber<S, T, ()>, NodeError> {
     let me = node.name().as_str().to_string();
     let port = node
         .service_builder(service)
@@ -362,14 +399,14 @@ pub fn subscriber<T: Debug + ZeroCopySend + 'static>(
 /// One subscribed input: the iceoryx2 subscriber and the [`Feed`] its messages go to (the
 /// received queue, the newest message, the lost-sample rule). The feed's fields and methods
 /// are reached through `Deref`.
-pub struct Inbox<T: Ticked> {
-    sub: Subscriber<Svc, T, ()>,
+pub struct Inbox<T: Ticked, S: Transport = Svc> {
+    sub: Subscriber<S, T, ()>,
     feed: Feed<T>,
 }
 
-impl<T: Ticked> Inbox<T> {
+impl<T: Ticked, S: Transport> Inbox<T, S> {
     /// Subscribes to `service` (opened, never created: the broker creates every service).
-    pub fn open(node: &Node<Svc>, service: &ServiceName, from: String, buffer: usize) -> Result<Self, NodeError> {
+    pub fn open(node: &Node<S>, service: &ServiceName, from: String, buffer: usize) -> Result<Self, NodeError> {
         Ok(Self { sub: subscriber(node, service, buffer)?, feed: Feed::new(from, false) })
     }
 
@@ -392,14 +429,14 @@ impl<T: Ticked> Inbox<T> {
     }
 }
 
-impl<T: Ticked> std::ops::Deref for Inbox<T> {
+impl<T: Ticked, S: Transport> std::ops::Deref for Inbox<T, S> {
     type Target = Feed<T>;
     fn deref(&self) -> &Feed<T> {
         &self.feed
     }
 }
 
-impl<T: Ticked> std::ops::DerefMut for Inbox<T> {
+impl<T: Ticked, S: Transport> std::ops::DerefMut for Inbox<T, S> {
     fn deref_mut(&mut self) -> &mut Feed<T> {
         &mut self.feed
     }
@@ -422,9 +459,9 @@ pub struct Notice {
 
 /// The broker → node control channel, and the node → broker answer to fault notices
 /// (the exact fault harness, issue 10.1: see [`AppliedMsg`]).
-pub struct Control {
-    sub: Subscriber<Svc, ControlMsg, ()>,
-    applied: Publisher<Svc, AppliedMsg, ()>,
+pub struct Control<S: Transport = Svc> {
+    sub: Subscriber<S, ControlMsg, ()>,
+    applied: Publisher<S, AppliedMsg, ()>,
     code: u32,
     /// The highest notice `seq` received.
     pub seq: u64,
@@ -436,12 +473,12 @@ pub struct Control {
     pub notices: Vec<Notice>,
 }
 
-impl Control {
+impl<S: Transport> Control<S> {
     /// Opens the control channel and the applied publisher of node `code`
     /// ([`mlcd_common::wire::node_code`]). Open it *last*: the broker counts control
     /// subscribers to know that a node has opened every port. Returns the channel and the
     /// listener the WaitSet attaches (woken for start, stop and faults).
-    pub fn open(node: &Node<Svc>, code: u32) -> Result<(Self, Listener<Svc>), NodeError> {
+    pub fn open(node: &Node<S>, code: u32) -> Result<(Self, Listener<S>), NodeError> {
         let me = node.name().as_str().to_string();
         let ap = node
             .service_builder(&topics::applied())
@@ -463,7 +500,7 @@ impl Control {
     }
 
     /// Drains the listener and the messages.
-    pub fn poll(&mut self, listener: &Listener<Svc>, node: &str) -> Result<(), NodeError> {
+    pub fn poll(&mut self, listener: &Listener<S>, node: &str) -> Result<(), NodeError> {
         listener.try_wait(|_| {}).map_err(ipc_err(node, "drain the control listener"))?;
         while let Some(s) = self.sub.receive().map_err(ipc_err(node, "receive control"))? {
             let m = *s.payload();
@@ -497,10 +534,10 @@ impl Control {
 }
 
 /// Opens the event service `service` (the broker created it); returns it with this node's name.
-fn open_event(
-    node: &Node<Svc>,
+fn open_event<S: Transport>(
+    node: &Node<S>,
     service: &ServiceName,
-) -> Result<(iceoryx2::service::port_factory::event::PortFactory<Svc>, String), NodeError> {
+) -> Result<(iceoryx2::service::port_factory::event::PortFactory<S>, String), NodeError> {
     let me = node.name().as_str().to_string();
     let ev = node
         .service_builder(service)
@@ -511,47 +548,47 @@ fn open_event(
 }
 
 /// Opens a notifier on `service` (an event service the broker created).
-pub fn notifier(node: &Node<Svc>, service: &ServiceName) -> Result<Notifier<Svc>, NodeError> {
+pub fn notifier<S: Transport>(node: &Node<S>, service: &ServiceName) -> Result<Notifier<S>, NodeError> {
     let (ev, me) = open_event(node, service)?;
     ev.notifier_builder().create().map_err(ipc_err(&me, format_args!("notify {}", service.as_str())))
 }
 
 /// Opens the listener of `service` (an event service the broker created).
-pub fn listener(node: &Node<Svc>, service: &ServiceName) -> Result<Listener<Svc>, NodeError> {
+pub fn listener<S: Transport>(node: &Node<S>, service: &ServiceName) -> Result<Listener<S>, NodeError> {
     let (ev, me) = open_event(node, service)?;
     ev.listener_builder().create().map_err(ipc_err(&me, format_args!("listen to {}", service.as_str())))
 }
 
 /// The attachments of a node's WaitSet made by [`attach_wakers`] (detached on drop).
-pub struct Wakers<'w, 'a> {
-    _wake: WaitSetGuard<'w, 'a, Svc>,
-    _ctl: WaitSetGuard<'w, 'a, Svc>,
-    _interval: WaitSetGuard<'w, 'static, Svc>,
+pub struct Wakers<'w, 'a, S: Transport = Svc> {
+    _wake: WaitSetGuard<'w, 'a, S>,
+    _ctl: WaitSetGuard<'w, 'a, S>,
+    _interval: WaitSetGuard<'w, 'static, S>,
 }
 
 /// The WaitSet of a node that wakes on its own listener `wake` (new data), the control
 /// listener `ctl` and the [`SAFETY_INTERVAL`]: attaches all three; they last as long as the
 /// returned guards.
-pub fn attach_wakers<'w, 'a>(
+pub fn attach_wakers<'w, 'a, S: Transport>(
     node: &str,
-    ws: &'w WaitSet<Svc>,
-    wake: &'a Listener<Svc>,
-    ctl: &'a Listener<Svc>,
-) -> Result<Wakers<'w, 'a>, NodeError> {
+    ws: &'w WaitSet<S>,
+    wake: &'a Listener<S>,
+    ctl: &'a Listener<S>,
+) -> Result<Wakers<'w, 'a, S>, NodeError> {
     Ok(Wakers {
-        _wake: ws.attach_notification(wake).map_err(ipc_err(node, "attach my listener"))?,
-        _ctl: ws.attach_notification(ctl).map_err(ipc_err(node, "attach the control listener"))?,
+        _wake: ws.attach_notification(S::mux(wake)).map_err(ipc_err(node, "attach my listener"))?,
+        _ctl: ws.attach_notification(S::mux(ctl)).map_err(ipc_err(node, "attach the control listener"))?,
         _interval: ws.attach_interval(SAFETY_INTERVAL).map_err(ipc_err(node, "attach the safety interval"))?,
     })
 }
 
 /// A new WaitSet of node `node`, handling signals as `signals` says ([`signal_mode`]).
-pub fn wait_set(node: &str, signals: SignalHandlingMode) -> Result<WaitSet<Svc>, NodeError> {
-    WaitSetBuilder::new().signal_handling_mode(signals).create::<Svc>().map_err(ipc_err(node, "create the WaitSet"))
+pub fn wait_set<S: Transport>(node: &str, signals: SignalHandlingMode) -> Result<WaitSet<S>, NodeError> {
+    WaitSetBuilder::new().signal_handling_mode(signals).create::<S>().map_err(ipc_err(node, "create the WaitSet"))
 }
 
 /// Tells the broker this node has opened every port.
-pub fn announce_ready(node: &Node<Svc>) -> Result<(), NodeError> {
+pub fn announce_ready<S: Transport>(node: &Node<S>) -> Result<(), NodeError> {
     let me = node.name().as_str().to_string();
     let n = notifier(node, &topics::broker_wake())?;
     n.notify_with_custom_event_id(EventId::new(events::READY)).map_err(ipc_err(&me, "announce readiness"))?;
@@ -571,14 +608,14 @@ pub enum Woke {
 /// maps iceoryx2's termination request and the stop flag to [`Woke::Terminate`]. Also says
 /// whether a `watched` attachment (the control listener, the safety interval) fired, so the
 /// hot path polls control only when needed (`|_| false` when nothing is watched).
-pub fn wait_watching(
-    node: &Node<Svc>,
-    ws: &WaitSet<Svc>,
+pub fn wait_watching<S: Transport>(
+    node: &Node<S>,
+    ws: &WaitSet<S>,
     poll: bool,
     timeout: Option<Duration>,
     stop: &StopFlag,
     prof: &mut Profile,
-    watched: impl Fn(&WaitSetAttachmentId<Svc>) -> bool,
+    watched: impl Fn(&WaitSetAttachmentId<S>) -> bool,
 ) -> Result<(Woke, bool), NodeError> {
     crash_point(node, stop)?;
     if stop.is_set() {
@@ -621,7 +658,7 @@ pub fn wait_watching(
 }
 
 /// Thread mode: dies here if the fault injector asked for it ([`KillSwitch`]).
-fn crash_point(node: &Node<Svc>, stop: &StopFlag) -> Result<(), NodeError> {
+fn crash_point<S: Transport>(node: &Node<S>, stop: &StopFlag) -> Result<(), NodeError> {
     match &stop.kill {
         Some(k) if k.crash_point() => Err(NodeError::Killed { node: node.name().as_str().to_string() }),
         _ => Ok(()),

@@ -8,7 +8,7 @@
 //! The rules are [`PhysicsStep`]'s; this module is its iceoryx2 shell.
 
 use crate::agent::Sub;
-use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Woke};
+use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Transport, Woke};
 use crate::spec::{NodeKind, RunSpec};
 use crate::step::choice::Event;
 pub use crate::step::physics::{PhysicsParams, PhysicsStep, Wreck, REJOIN_SPEED};
@@ -26,15 +26,15 @@ use std::time::Duration;
 /// the failsafe of dead vehicles, parking, the telemetry — is the step's
 /// ([`crate::step::physics`]). A realtime run records each decision in the node's choice log
 /// ([`crate::choices`]); a replay makes the recorded ones.
-pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
+pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let kind = NodeKind::Physics;
     let me = kind.node_name();
     let setup = |what: String| NodeError::Setup { node: me.clone(), what };
     let f = Formation::new(&spec.scenario).map_err(|e| setup(e.to_string()))?;
     let n = f.len();
-    let node = ipc::create_node(spec, kind, stop)?;
+    let node = ipc::create_node::<S>(spec, kind, stop)?;
 
-    let mut inputs: Vec<Sub<JetMsg>> = Vec::with_capacity(n);
+    let mut inputs: Vec<Sub<S, JetMsg>> = Vec::with_capacity(n);
     for &id in &f.ids {
         inputs.push(ipc::subscriber(&node, &topics::desired(id), spec.limits.buffer)?);
     }
@@ -55,9 +55,14 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let (mut ctl, ctl_listener) = Control::open(&node, mlcd_common::wire::node_code(None, true))?;
     let ws = ipc::wait_set(&me, ipc::signal_mode(stop))?;
     let deadline = Duration::from_nanos(spec.deadline_ns());
-    let _g1 = if step.lockstep() { ws.attach_notification(&wake) } else { ws.attach_deadline(&wake, deadline) }
-        .map_err(ipc::ipc_err(&me, "attach my listener"))?;
-    let _g2 = ws.attach_notification(&ctl_listener).map_err(ipc::ipc_err(&me, "attach the control listener"))?;
+    let _g1 = if step.lockstep() {
+        ws.attach_notification(S::mux(&wake))
+    } else {
+        ws.attach_deadline(S::mux(&wake), deadline)
+    }
+    .map_err(ipc::ipc_err(&me, "attach my listener"))?;
+    let _g2 =
+        ws.attach_notification(S::mux(&ctl_listener)).map_err(ipc::ipc_err(&me, "attach the control listener"))?;
     let _g3 = ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?;
     ipc::announce_ready(&node)?;
     // Realtime: record every decision; replay: make the recorded ones (issue 14.4).

@@ -5,7 +5,7 @@
 //! realtime: tick k is published at `start + k / rate` on the wall clock. The rules are the
 //! pure [`PlannerStep`](crate::step::planner::PlannerStep); this is its iceoryx2 shell.
 
-use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Svc, Woke};
+use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Transport, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec, Topology};
 use crate::step::choice;
 use crate::step::planner::PlannerStep;
@@ -53,7 +53,7 @@ impl Resume {
 use std::time::Duration;
 
 /// Runs the planner until the broker stops the run (or a termination request arrives).
-pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
+pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let kind = NodeKind::Planner;
     let me = kind.node_name();
     let setup = |what: String| NodeError::Setup { node: me.clone(), what };
@@ -63,7 +63,7 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     }
     let planner = Planner::new(&spec.scenario, &f).map_err(|e| setup(e.to_string()))?;
     let mut step = PlannerStep::new(planner, spec.clock == Clock::Lockstep, spec.window, spec.ticks, spec.period_ns());
-    let node = ipc::create_node(spec, kind, stop)?;
+    let node = ipc::create_node::<S>(spec, kind, stop)?;
 
     let plan = node
         .service_builder(&topics::plan())
@@ -75,8 +75,8 @@ pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let probe_notify = if spec.probe && !spec.poll { Some(ipc::notifier(&node, &topics::probe(0))?) } else { None };
     // Whom to wake: the live primary leaders and, after faults, the orphans (Topology::live).
     let mut dead = vec![false; f.len()];
-    let mut notify: Vec<(usize, Notifier<Svc>)> = Vec::new();
-    let rewire = |dead: &[bool], old: Vec<(usize, Notifier<Svc>)>| -> Result<Vec<(usize, Notifier<Svc>)>, NodeError> {
+    let mut notify: Vec<(usize, Notifier<S>)> = Vec::new();
+    let rewire = |dead: &[bool], old: Vec<(usize, Notifier<S>)>| -> Result<Vec<(usize, Notifier<S>)>, NodeError> {
         if spec.poll {
             return Ok(Vec::new());
         }

@@ -4,18 +4,18 @@
 //! the raw iceoryx2 hop at the same rate, under the same load, in the same run — the floor
 //! the swarm's per-hop latency is compared with.
 
-use crate::ipc::{self, Control, NodeError, Profile, StopFlag, Woke};
+use crate::ipc::{self, Control, NodeError, Profile, StopFlag, Transport, Woke};
 use crate::spec::{NodeKind, RunSpec};
 use mlcd_common::naming::topics;
 use mlcd_common::wire::{monotonic_ns, PlanMsg};
 
 /// Runs the probe until the broker stops the run; its profile's `extra.raw_hop_ns` holds one
 /// one-way latency per planner tick.
-pub fn run(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
+pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let kind = NodeKind::Probe;
     let me = kind.node_name();
-    let node = ipc::create_node(spec, kind, stop)?;
-    let sub = ipc::subscriber::<PlanMsg>(&node, &topics::plan(), spec.limits.buffer)?;
+    let node = ipc::create_node::<S>(spec, kind, stop)?;
+    let sub = ipc::subscriber::<S, PlanMsg>(&node, &topics::plan(), spec.limits.buffer)?;
     let wake = ipc::listener(&node, &topics::probe(0))?;
     let (mut ctl, ctl_listener) = Control::open(&node, u32::MAX)?;
     let ws = ipc::wait_set(&me, ipc::signal_mode(stop))?;

@@ -55,9 +55,12 @@ pub fn run(args: &NodeArgs) -> CmdResult {
         NodeKindArg::InRunProbe => NodeKind::Probe,
         NodeKindArg::Probe { role } => return super::bench::probe_node(&spec, role),
     };
-    let prof =
-        run_node(&spec, kind, &StopFlag::new().rejoining(std::env::var_os(mlcd_agents::spec::REJOIN_ENV).is_some()))
-            .map_err(CliError::failed)?;
+    let prof = run_node::<mlcd_agents::ipc::Svc>(
+        &spec,
+        kind,
+        &StopFlag::new().rejoining(std::env::var_os(mlcd_agents::spec::REJOIN_ENV).is_some()),
+    )
+    .map_err(CliError::failed)?;
     let path =
         args.profile.clone().unwrap_or_else(|| spec.out.join("profile").join(format!("{}.json", kind.node_name())));
     if let Ok(text) = serde_json::to_string(&prof) {

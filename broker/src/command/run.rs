@@ -25,7 +25,7 @@ use crate::record::{RunFacts, RunRecorder};
 use anyhow::anyhow;
 use hdrhistogram::Histogram;
 use iceoryx2::prelude::*;
-use mlcd_agents::ipc::{self, Profile, Svc, Woke};
+use mlcd_agents::ipc::{self, LocalSvc, Profile, Svc, Transport, Woke};
 use mlcd_agents::{Clock, RunSpec, StopFlag, Topology};
 use mlcd_common::faults::{FaultPolicy, Kill, KillSpec, StopSpec};
 use mlcd_common::formation::Formation;
@@ -414,15 +414,15 @@ impl Ending {
 }
 
 /// The broker's WaitSet: one wake-up at a time, the wake notification consumed.
-struct Waiter<'a> {
-    node: &'a Node<Svc>,
-    ws: &'a WaitSet<Svc>,
-    svc: &'a Services,
+struct Waiter<'a, S: Transport> {
+    node: &'a Node<S>,
+    ws: &'a WaitSet<S>,
+    svc: &'a Services<S>,
     never: StopFlag,
     prof: Profile,
 }
 
-impl Waiter<'_> {
+impl<S: Transport> Waiter<'_, S> {
     /// Waits for the next event; `true` when the broker was asked to terminate.
     fn wait(&mut self) -> Result<bool, CliError> {
         let woke = ipc::wait_watching(self.node, self.ws, false, None, &self.never, &mut self.prof, |_| false)
@@ -472,7 +472,7 @@ impl PlanQueue {
     }
 
     /// Takes every plan message that arrived.
-    fn drain(&mut self, svc: &Services) -> Result<(), CliError> {
+    fn drain<S: Transport>(&mut self, svc: &Services<S>) -> Result<(), CliError> {
         while let Some(p) = svc.plan_sub.receive().map_err(|e| CliError::failed(anyhow!("receive plan: {e:?}")))? {
             self.plans.push_back(*p.payload());
             self.last = Some(*p.payload());
@@ -485,7 +485,12 @@ impl PlanQueue {
 
     /// The plan of tick `k` (removed from the queue with every older one), or the held plan
     /// replayed to `k` when the planner is down in realtime; `None` when there is neither.
-    fn plan_for(&mut self, k: u64, svc: &Services, hold: Option<&Scenario>) -> Result<Option<PlanMsg>, CliError> {
+    fn plan_for<S: Transport>(
+        &mut self,
+        k: u64,
+        svc: &Services<S>,
+        hold: Option<&Scenario>,
+    ) -> Result<Option<PlanMsg>, CliError> {
         // The plan of this tick was published before its telemetry (causality), but it may
         // have arrived after the last drain: drain again before giving up.
         if !self.plans.iter().any(|p| p.tick == k) {
@@ -531,11 +536,11 @@ struct Acks {
 
 impl Acks {
     /// Acknowledges what may be; `Ok(Some(why))` when the notice protocol failed.
-    fn send(
+    fn send<S: Transport>(
         &mut self,
         f: &Formation,
         sup: &Supervisor,
-        svc: &Services,
+        svc: &Services<S>,
         window: u64,
     ) -> Result<Option<String>, CliError> {
         let Some(k) = self.unacked.filter(|_| !sup.restarting()) else { return Ok(None) };
@@ -607,7 +612,12 @@ fn copy_plan(plan: &PlanMsg, tick: &mut PlanTick) {
 
 /// Waits until every node has opened every port (or the run is interrupted or a node died,
 /// or the readiness guard passed).
-fn await_ready(waiter: &mut Waiter, fleet: &mut Fleet, expected: usize, t_launch: Instant) -> Result<Ending, CliError> {
+fn await_ready<S: Transport>(
+    waiter: &mut Waiter<S>,
+    fleet: &mut Fleet,
+    expected: usize,
+    t_launch: Instant,
+) -> Result<Ending, CliError> {
     let ready_guard = Duration::from_secs_f64(60.0 + 0.5 * expected as f64);
     let mut end = Ending::default();
     while waiter.svc.ready_nodes() < expected {
@@ -632,7 +642,7 @@ fn await_ready(waiter: &mut Waiter, fleet: &mut Fleet, expected: usize, t_launch
 }
 
 /// Writes `services.json`: the run's pids and service graph (a warning if it cannot).
-fn write_services(run: &Flight, svc: &Services, kinds: &[mlcd_agents::NodeKind], pids: &[u32]) {
+fn write_services<S: Transport>(run: &Flight, svc: &Services<S>, kinds: &[mlcd_agents::NodeKind], pids: &[u32]) {
     let services = ServicesFile {
         run_id: run.spec.namespace.run_id.clone(),
         mode: run.opts.mode.name().to_string(),
@@ -647,10 +657,10 @@ fn write_services(run: &Flight, svc: &Services, kinds: &[mlcd_agents::NodeKind],
 
 /// Reaps dead children and lets the supervisor handle faults; `Some(why)` when the run must
 /// end (a node failed, or physics is gone: the world ended).
-fn check_crew(
+fn check_crew<S: Transport>(
     run: &Flight,
     crew: &mut Crew,
-    svc: &Services,
+    svc: &Services<S>,
     plans: &PlanQueue,
     start_ns: u64,
     recorded: u64,
@@ -740,7 +750,13 @@ impl Flow {
 
     /// Checks that telemetry of tick `k` is the one expected and finds its plan (copied into
     /// [`Flow::tick`]).
-    fn match_plan(&mut self, run: &Flight, k: u64, svc: &Services, planner_down: bool) -> Result<Matched, CliError> {
+    fn match_plan<S: Transport>(
+        &mut self,
+        run: &Flight,
+        k: u64,
+        svc: &Services<S>,
+        planner_down: bool,
+    ) -> Result<Matched, CliError> {
         if k != self.recorded {
             if self.lockstep || k < self.recorded {
                 return Ok(Matched::Lost(format!("telemetry lost: expected tick {}, received {k}", self.recorded)));
@@ -767,20 +783,31 @@ impl Flow {
     }
 }
 
+/// Flies the run on the iceoryx2 service variant of its mode: process mode's nodes are
+/// processes and need inter-process services ([`Svc`]); thread mode's nodes and the broker
+/// share one process, so its services are process-local ([`LocalSvc`]: no files, no shared
+/// memory segments, nothing in /dev/shm).
 fn fly(run: &Flight, reporter: Option<PidReporter>) -> Result<Outcome, CliError> {
+    match run.opts.mode {
+        Mode::Process => fly_on::<Svc>(run, reporter),
+        Mode::Thread => fly_on::<LocalSvc>(run, reporter),
+    }
+}
+
+fn fly_on<S: Transport>(run: &Flight, reporter: Option<PidReporter>) -> Result<Outcome, CliError> {
     let (sc, f, spec, opts) = (run.sc, run.f, run.spec, run.opts);
     let out = &opts.out;
     let node_name = NodeName::new(node_names::BROKER).map_err(|e| CliError::failed(anyhow!("{e:?}")))?;
     let node = NodeBuilder::new()
         .name(&node_name)
         .config(&spec.namespace.config(&spec.limits).map_err(CliError::failed)?)
-        .create::<Svc>()
+        .create::<S>()
         .map_err(|e| CliError::failed(anyhow!("unable to create the broker's iceoryx2 node: {e:?}")))?;
     let svc = Services::create(&node, spec, f, run.topo).map_err(CliError::failed)?;
     let _barrier = mlcd_agents::barrier::TickBarrier::create(&spec.namespace, f.len())
         .map_err(|e| CliError::failed(anyhow!("unable to create the tick barrier: {e}")))?;
-    let ws = WaitSetBuilder::new().create::<Svc>().map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
-    let _g = ws.attach_notification(&svc.wake).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
+    let ws = WaitSetBuilder::new().create::<S>().map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
+    let _g = ws.attach_notification(S::mux(&svc.wake)).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
     let _gi =
         ws.attach_interval(Duration::from_millis(100)).map_err(|e| CliError::failed(anyhow!("WaitSet: {e:?}")))?;
     // Fault injection on: reap children every few ms (detection latency), see `supervise`.
@@ -872,9 +899,9 @@ fn fly(run: &Flight, reporter: Option<PidReporter>) -> Result<Outcome, CliError>
 /// The clock's run: start the nodes' clock, then record every tick that arrives (matching
 /// plan and telemetry, acknowledging in lockstep, injecting faults, watching for stalls)
 /// until every planned tick is recorded or the run ends early.
-fn fly_ticks(
+fn fly_ticks<S: Transport>(
     run: &Flight,
-    waiter: &mut Waiter,
+    waiter: &mut Waiter<S>,
     crew: &mut Crew,
     flow: &mut Flow,
     recorder: &mut RunRecorder,

@@ -243,7 +243,7 @@ impl Remote {
                             r.ready[k] = n;
                             let want = r.ready.iter().sum::<usize>().saturating_sub(1);
                             while proxies.len() < want {
-                                match ipc::subscriber::<ControlMsg>(&node, &topics::control(), 1) {
+                                match ipc::subscriber::<Svc, ControlMsg>(&node, &topics::control(), 1) {
                                     Ok(p) => proxies.push(p),
                                     Err(e) => {
                                         eprintln!("mlcd: hosts: {e}");

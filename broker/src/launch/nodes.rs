@@ -355,7 +355,7 @@ impl Fleet {
         let stop = self.stop.for_thread(switch.clone(), rejoin);
         let h = std::thread::Builder::new()
             .name(name.clone())
-            .spawn(move || run_node(&spec, kind, &stop))
+            .spawn(move || run_node::<mlcd_agents::ipc::LocalSvc>(&spec, kind, &stop))
             .map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
         Ok(Started { kind, handle: Handle::Thread(Some(h), switch), log: None, exit: None, killed: false })
     }

@@ -71,7 +71,7 @@ pub enum NoticeError {
 
 impl Applied {
     /// Receives every answer available.
-    pub fn drain(&mut self, svc: &Services) -> Result<(), NoticeError> {
+    pub fn drain<S: mlcd_agents::ipc::Transport>(&mut self, svc: &Services<S>) -> Result<(), NoticeError> {
         while let Some(s) = svc.applied_sub.receive().map_err(|e| NoticeError::Receive(format!("{e:?}")))? {
             let m: AppliedMsg = *s.payload();
             let e = self.seen.entry(m.node).or_default();
@@ -128,11 +128,11 @@ impl Applied {
 /// a death is being confirmed or a notice is not yet applied everywhere, or the next kill
 /// is so close that even the oldest unacknowledged tick would let the planner reach it.
 /// Without the exact harness (realtime), no bound.
-pub fn ack_bound(
+pub fn ack_bound<S: mlcd_agents::ipc::Transport>(
     f: &Formation,
     sup: &Supervisor,
     applied: &mut Applied,
-    svc: &Services,
+    svc: &Services<S>,
     window: u64,
 ) -> Result<Option<u64>, NoticeError> {
     if sup.exact.is_none() {

@@ -7,7 +7,7 @@ use iceoryx2::port::publisher::Publisher;
 use iceoryx2::port::subscriber::Subscriber;
 use iceoryx2::prelude::*;
 use iceoryx2::service::port_factory::{event, publish_subscribe};
-use mlcd_agents::ipc::{events, Svc};
+use mlcd_agents::ipc::{events, Svc, Transport};
 use mlcd_agents::{NodeKind, RunSpec, Topology};
 use mlcd_common::formation::Formation;
 use mlcd_common::naming::{topics, ServiceLimits};
@@ -50,45 +50,47 @@ fn err<E: std::fmt::Debug>(what: impl std::fmt::Display) -> impl FnOnce(E) -> Se
     move |e| ServiceError { what, reason: format!("{e:?}") }
 }
 
-/// Every service of the run, held open by the broker, and the broker's own ports.
-pub struct Services {
+/// Every service of the run, held open by the broker, and the broker's own ports, on the
+/// iceoryx2 service variant `S` of the run's nodes ([`Svc`] for processes and hosts,
+/// [`mlcd_agents::ipc::LocalSvc`] in thread mode).
+pub struct Services<S: Transport = Svc> {
     /// Agent desired-jet services (dense order).
-    pub desired: Vec<publish_subscribe::PortFactory<Svc, JetMsg, ()>>,
+    pub desired: Vec<publish_subscribe::PortFactory<S, JetMsg, ()>>,
     /// Agent wake-up events (dense order).
-    pub agent_wake: Vec<event::PortFactory<Svc>>,
+    pub agent_wake: Vec<event::PortFactory<S>>,
     /// The plan.
-    pub plan: publish_subscribe::PortFactory<Svc, PlanMsg, ()>,
+    pub plan: publish_subscribe::PortFactory<S, PlanMsg, ()>,
     /// Physics telemetry.
-    pub telemetry: publish_subscribe::PortFactory<Svc, [VehicleWire], TelemetryHeader>,
+    pub telemetry: publish_subscribe::PortFactory<S, [VehicleWire], TelemetryHeader>,
     /// Acks.
-    pub ack: publish_subscribe::PortFactory<Svc, AckMsg, ()>,
+    pub ack: publish_subscribe::PortFactory<S, AckMsg, ()>,
     /// Control messages.
-    pub control: publish_subscribe::PortFactory<Svc, ControlMsg, ()>,
+    pub control: publish_subscribe::PortFactory<S, ControlMsg, ()>,
     /// Fault notices applied (node → broker).
-    pub applied: publish_subscribe::PortFactory<Svc, AppliedMsg, ()>,
+    pub applied: publish_subscribe::PortFactory<S, AppliedMsg, ()>,
     /// Broker: applied-notice subscriber.
-    pub applied_sub: Subscriber<Svc, AppliedMsg, ()>,
+    pub applied_sub: Subscriber<S, AppliedMsg, ()>,
     /// Other events: planner, physics, broker wake-ups and control.
-    pub events: Vec<event::PortFactory<Svc>>,
+    pub events: Vec<event::PortFactory<S>>,
     /// Broker: plan subscriber.
-    pub plan_sub: Subscriber<Svc, PlanMsg, ()>,
+    pub plan_sub: Subscriber<S, PlanMsg, ()>,
     /// Broker: telemetry subscriber.
-    pub telemetry_sub: Subscriber<Svc, [VehicleWire], TelemetryHeader>,
+    pub telemetry_sub: Subscriber<S, [VehicleWire], TelemetryHeader>,
     /// Broker: ack publisher.
-    pub ack_pub: Publisher<Svc, AckMsg, ()>,
+    pub ack_pub: Publisher<S, AckMsg, ()>,
     /// Broker: notifies the planner of acks.
-    pub planner_notify: Notifier<Svc>,
+    pub planner_notify: Notifier<S>,
     /// Broker: control publisher.
-    pub control_pub: Publisher<Svc, ControlMsg, ()>,
+    pub control_pub: Publisher<S, ControlMsg, ()>,
     /// Broker: wakes every node for a control message.
-    pub control_notify: Notifier<Svc>,
+    pub control_notify: Notifier<S>,
     /// Broker: its wake-up listener (telemetry and readiness).
-    pub wake: Listener<Svc>,
+    pub wake: Listener<S>,
 }
 
-impl Services {
+impl<S: Transport> Services<S> {
     /// Creates every service of the run with the limits of `spec`.
-    pub fn create(node: &Node<Svc>, spec: &RunSpec, f: &Formation, topo: &Topology) -> Result<Self, ServiceError> {
+    pub fn create(node: &Node<S>, spec: &RunSpec, f: &Formation, topo: &Topology) -> Result<Self, ServiceError> {
         let l = &spec.limits;
         let n = f.len();
         let buf = spec.scenario.runtime.subscriber_buffer.max(spec.window as usize + 1);

@@ -22,7 +22,7 @@ use crate::output::summary::{
 };
 use iceoryx2::node::{DeadNodeView, NodeView};
 use iceoryx2::prelude::*;
-use mlcd_agents::ipc::{Profile, Svc};
+use mlcd_agents::ipc::{Profile, Svc, Transport};
 use mlcd_agents::planner::Resume;
 use mlcd_agents::{NodeKind, RunSpec, Topology};
 use mlcd_common::faults::StopSpec;
@@ -75,13 +75,13 @@ pub enum FaultHandlingError {
 }
 
 /// What the supervisor works with during a run: its formation, its spec, its services.
-pub struct RunContext<'a> {
+pub struct RunContext<'a, S: Transport = Svc> {
     /// The formation.
     pub f: &'a Formation,
     /// The run's spec (namespace, limits).
     pub spec: &'a RunSpec,
     /// The broker's ports.
-    pub svc: &'a Services,
+    pub svc: &'a Services<S>,
 }
 
 /// The last tick the broker recorded and its simulated time `t = tick / rate`.
@@ -342,7 +342,12 @@ impl Supervisor {
 
     /// Injects the kills due at sim time `t` (just recorded tick `tick`). Thread mode: the
     /// target's kill switch, and a wake-up so that it dies now ([`Services::wake`]).
-    pub fn inject(&mut self, cx: &RunContext, fleet: &mut Fleet, at: Recorded) -> Result<(), FaultHandlingError> {
+    pub fn inject<S: Transport>(
+        &mut self,
+        cx: &RunContext<S>,
+        fleet: &mut Fleet,
+        at: Recorded,
+    ) -> Result<(), FaultHandlingError> {
         let (f, svc, tick, t) = (cx.f, cx.svc, at.tick, at.t);
         while let Some((tick, t)) = self.kills.get(self.next_kill).and_then(|k| self.due(k.at, tick, t)) {
             let k = self.kills[self.next_kill];
@@ -366,9 +371,9 @@ impl Supervisor {
 
     /// Reaps deaths, confirms them with `Node::list`, notifies, cleans, restarts; completes
     /// restarts whose replacement is ready. `at`: the last recorded tick.
-    pub fn check(
+    pub fn check<S: Transport>(
         &mut self,
-        cx: &RunContext,
+        cx: &RunContext<S>,
         fleet: &mut Fleet,
         at: Recorded,
         planner: PlannerState,
@@ -481,9 +486,9 @@ impl Supervisor {
     /// A confirmed death: record it, tell the survivors (`AGENT_DEAD` / `PLANNER_DEAD`), clean
     /// up after it, and restart what the policy restarts (always the planner, from its resume
     /// file).
-    fn handle_death(
+    fn handle_death<S: Transport>(
         &mut self,
-        cx: &RunContext,
+        cx: &RunContext<S>,
         fleet: &mut Fleet,
         at: Recorded,
         planner: &PlannerState,
@@ -582,7 +587,7 @@ impl Supervisor {
 
     /// Once every replacement has opened its ports: start it, tell everyone it is back
     /// (`AGENT_ALIVE`), and tell it who is still dead (`AGENT_DEAD`).
-    fn complete_restarts(&mut self, cx: &RunContext, at: Recorded) -> Result<(), FaultHandlingError> {
+    fn complete_restarts<S: Transport>(&mut self, cx: &RunContext<S>, at: Recorded) -> Result<(), FaultHandlingError> {
         if self.awaiting.is_empty() || cx.svc.ready_nodes() < self.expected {
             return Ok(());
         }
@@ -665,7 +670,12 @@ impl Supervisor {
 
     /// Injects the stops (hangs) due at sim time `t` (just recorded tick `tick`): SIGSTOP, or
     /// in thread mode a pause of the node's thread, rung so that it starts now.
-    pub fn inject_stops(&mut self, cx: &RunContext, fleet: &mut Fleet, at: Recorded) -> Result<(), FaultHandlingError> {
+    pub fn inject_stops<S: Transport>(
+        &mut self,
+        cx: &RunContext<S>,
+        fleet: &mut Fleet,
+        at: Recorded,
+    ) -> Result<(), FaultHandlingError> {
         let (f, svc, tick, t) = (cx.f, cx.svc, at.tick, at.t);
         // The node stops before producing the stop's tick, exactly as a kill (`due`).
         while let Some((tick, t)) = self.stops.get(self.next_stop).and_then(|st| self.due(st.at, tick, t)) {
@@ -713,9 +723,9 @@ impl Supervisor {
     /// - no tick for [`STALL_TIMEOUT`] otherwise: the run fails with what it waits for.
     ///
     /// Returns the failure, if any.
-    pub fn watchdog(
+    pub fn watchdog<S: Transport>(
         &mut self,
-        cx: &RunContext,
+        cx: &RunContext<S>,
         fleet: &mut Fleet,
         lockstep: bool,
         since: Duration,
@@ -791,10 +801,10 @@ impl Supervisor {
     /// so their followers apply the fault policy and physics stops waiting for them — and a
     /// hung agent whose jets are current again (its tick within one of the record's) rejoins
     /// like a restarted one (`AGENT_ALIVE`; followers recognise its stale samples by tick).
-    pub fn watch_jets(
+    pub fn watch_jets<S: Transport>(
         &mut self,
         f: &Formation,
-        svc: &Services,
+        svc: &Services<S>,
         rec: &TickRecord,
         pubs: &[(u64, u64)],
         lag: u64,
