@@ -164,8 +164,12 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     let _g_in =
         if lockstep { ws.attach_notification(S::mux(&wake)) } else { ws.attach_deadline(S::mux(&wake), deadline) }
             .map_err(ipc::ipc_err(&me, "attach my wake-up listener"))?;
-    let _g_ctl =
-        ws.attach_notification(S::mux(&ctl_listener)).map_err(ipc::ipc_err(&me, "attach the control listener"))?;
+    // No control listener (thread mode): every wake-up may bring control, polled at once.
+    let _g_ctl = ctl_listener
+        .as_ref()
+        .map(|l| ws.attach_notification(S::mux(l)))
+        .transpose()
+        .map_err(ipc::ipc_err(&me, "attach the control listener"))?;
     let _g_safety =
         ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?;
     ipc::announce_ready(&node)?;
@@ -178,7 +182,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     let end = loop {
         let timeout = step.timeout();
         let (woke, control) = ipc::wait_watching(&node, &ws, spec.poll, timeout, stop, &mut prof, |id| {
-            id.has_event_from(&_g_ctl) || id.has_event_from(&_g_safety)
+            _g_ctl.as_ref().is_none_or(|g| id.has_event_from(g)) || id.has_event_from(&_g_safety)
         })?;
         if woke == Woke::Terminate {
             break "terminated";
@@ -187,7 +191,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
         // Control only when its listener or the safety interval fired (or every spin when
         // polling): it costs a syscall, and the hot path wakes once per tick.
         if control || spec.poll || timeout.is_some() {
-            ctl.poll(&ctl_listener, &me)?;
+            ctl.poll(ctl_listener.as_ref(), &me)?;
         }
         if ctl.stop {
             break if step.next() >= spec.ticks { "done" } else { "stopped" };

@@ -35,17 +35,25 @@ impl<T: SynchronousMultiplexing + Debug> Mux for T {}
 /// event implementation, which a generic caller could only repeat everywhere; this trait
 /// names it once.)
 pub trait Transport: Service {
+    /// Whether every node of the run shares one process (thread mode). Then control reaches
+    /// a node through its own wake-up event (id [`events::CONTROL`], rung by the broker)
+    /// instead of a control listener of its own: a listener of the process-local variant is
+    /// a socketpair (2 descriptors) and each notifier connected to it a duplicate (1 more),
+    /// which at thousands of threads in one process is what the open-file limit counts.
+    const SHARED_PROCESS: bool;
     /// The listener as the WaitSet attaches it.
     fn mux(l: &Listener<Self>) -> &dyn Mux;
 }
 
 impl Transport for Svc {
+    const SHARED_PROCESS: bool = false;
     fn mux(l: &Listener<Self>) -> &dyn Mux {
         l
     }
 }
 
 impl Transport for LocalSvc {
+    const SHARED_PROCESS: bool = true;
     fn mux(l: &Listener<Self>) -> &dyn Mux {
         l
     }
@@ -477,8 +485,11 @@ impl<S: Transport> Control<S> {
     /// Opens the control channel and the applied publisher of node `code`
     /// ([`mlcd_common::wire::node_code`]). Open it *last*: the broker counts control
     /// subscribers to know that a node has opened every port. Returns the channel and the
-    /// listener the WaitSet attaches (woken for start, stop and faults).
-    pub fn open(node: &Node<S>, code: u32) -> Result<(Self, Listener<S>), NodeError> {
+    /// listener the WaitSet attaches (woken for start, stop and faults) — none when the
+    /// nodes share one process ([`Transport::SHARED_PROCESS`]): the broker then rings the
+    /// node's own wake-up event, and the node polls control at every wake-up (a
+    /// process-local receive, no system call).
+    pub fn open(node: &Node<S>, code: u32) -> Result<(Self, Option<Listener<S>>), NodeError> {
         let me = node.name().as_str().to_string();
         let ap = node
             .service_builder(&topics::applied())
@@ -487,8 +498,12 @@ impl<S: Transport> Control<S> {
             .map_err(ipc_err(&me, "open the applied service"))?;
         let applied = ap.publisher_builder().create().map_err(ipc_err(&me, "publish applied notices"))?;
         let svc = topics::control();
-        let ev = node.service_builder(&svc).event().open().map_err(ipc_err(&me, "open the control event"))?;
-        let listener = ev.listener_builder().create().map_err(ipc_err(&me, "listen to control"))?;
+        let listener = if S::SHARED_PROCESS {
+            None
+        } else {
+            let ev = node.service_builder(&svc).event().open().map_err(ipc_err(&me, "open the control event"))?;
+            Some(ev.listener_builder().create().map_err(ipc_err(&me, "listen to control"))?)
+        };
         let ps = node
             .service_builder(&svc)
             .publish_subscribe::<ControlMsg>()
@@ -499,9 +514,11 @@ impl<S: Transport> Control<S> {
         Ok((Self { sub, applied, code, seq: 0, stop: false, started: false, notices: Vec::new() }, listener))
     }
 
-    /// Drains the listener and the messages.
-    pub fn poll(&mut self, listener: &Listener<S>, node: &str) -> Result<(), NodeError> {
-        listener.try_wait(|_| {}).map_err(ipc_err(node, "drain the control listener"))?;
+    /// Drains the listener (if the node has one) and the messages.
+    pub fn poll(&mut self, listener: Option<&Listener<S>>, node: &str) -> Result<(), NodeError> {
+        if let Some(l) = listener {
+            l.try_wait(|_| {}).map_err(ipc_err(node, "drain the control listener"))?;
+        }
         while let Some(s) = self.sub.receive().map_err(ipc_err(node, "receive control"))? {
             let m = *s.payload();
             match m.kind {
@@ -562,22 +579,25 @@ pub fn listener<S: Transport>(node: &Node<S>, service: &ServiceName) -> Result<L
 /// The attachments of a node's WaitSet made by [`attach_wakers`] (detached on drop).
 pub struct Wakers<'w, 'a, S: Transport = Svc> {
     _wake: WaitSetGuard<'w, 'a, S>,
-    _ctl: WaitSetGuard<'w, 'a, S>,
+    _ctl: Option<WaitSetGuard<'w, 'a, S>>,
     _interval: WaitSetGuard<'w, 'static, S>,
 }
 
 /// The WaitSet of a node that wakes on its own listener `wake` (new data), the control
-/// listener `ctl` and the [`SAFETY_INTERVAL`]: attaches all three; they last as long as the
-/// returned guards.
+/// listener `ctl` (if it has one: [`Control::open`]) and the [`SAFETY_INTERVAL`]: attaches
+/// them; they last as long as the returned guards.
 pub fn attach_wakers<'w, 'a, S: Transport>(
     node: &str,
     ws: &'w WaitSet<S>,
     wake: &'a Listener<S>,
-    ctl: &'a Listener<S>,
+    ctl: Option<&'a Listener<S>>,
 ) -> Result<Wakers<'w, 'a, S>, NodeError> {
     Ok(Wakers {
         _wake: ws.attach_notification(S::mux(wake)).map_err(ipc_err(node, "attach my listener"))?,
-        _ctl: ws.attach_notification(S::mux(ctl)).map_err(ipc_err(node, "attach the control listener"))?,
+        _ctl: ctl
+            .map(|l| ws.attach_notification(S::mux(l)))
+            .transpose()
+            .map_err(ipc_err(node, "attach the control listener"))?,
         _interval: ws.attach_interval(SAFETY_INTERVAL).map_err(ipc_err(node, "attach the safety interval"))?,
     })
 }

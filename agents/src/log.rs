@@ -13,11 +13,14 @@
 //! [`DEFAULT_FILTER`]; `mlcd -v …` sets `RUST_LOG=mlcd=debug` for the run when it is unset.
 //! Process mode writes to stderr, which the broker already sends to `logs/<node>.log`;
 //! thread mode appends to that file itself (the subscriber is the thread's default, so the
-//! nodes of one process never mix their lines).
+//! nodes of one process never mix their lines), opening it for each line and closing it
+//! after: a node logs a few lines per run (start, faults, end), and a descriptor held per
+//! thread would cost one open file per agent in the one process (issue 13).
 
 use std::fs::OpenOptions;
-use std::path::Path;
-use std::sync::Mutex;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use tracing_subscriber::fmt::MakeWriter;
 use tracing_subscriber::EnvFilter;
 
 /// The filter variable.
@@ -31,14 +34,51 @@ pub fn filter() -> EnvFilter {
     EnvFilter::try_from_env(FILTER_ENV).unwrap_or_else(|_| EnvFilter::new(DEFAULT_FILTER))
 }
 
+/// A log file opened for each line (one `write` of the whole formatted event) and closed
+/// after it; stderr when it cannot be opened, rather than not logging at all.
+struct PerLine(PathBuf);
+
+/// One line's writer of [`PerLine`].
+enum LineWriter {
+    File(std::fs::File),
+    Stderr(std::io::Stderr),
+}
+
+impl Write for LineWriter {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        match self {
+            LineWriter::File(f) => f.write(buf),
+            LineWriter::Stderr(e) => e.write(buf),
+        }
+    }
+    fn flush(&mut self) -> std::io::Result<()> {
+        match self {
+            LineWriter::File(f) => f.flush(),
+            LineWriter::Stderr(e) => e.flush(),
+        }
+    }
+}
+
+impl<'a> MakeWriter<'a> for PerLine {
+    type Writer = LineWriter;
+    fn make_writer(&'a self) -> LineWriter {
+        match OpenOptions::new().create(true).append(true).open(&self.0) {
+            Ok(f) => LineWriter::File(f),
+            Err(_) => LineWriter::Stderr(std::io::stderr()),
+        }
+    }
+}
+
 /// Runs `f` with node `node`'s subscriber as the calling thread's default, inside the `node`
-/// span. `to_file`: append to `<out>/logs/<node>.log` (thread mode); otherwise stderr. When
-/// the file cannot be opened the node logs to stderr rather than not at all.
+/// span. `to_file`: append to `<out>/logs/<node>.log` (thread mode), opened for each line;
+/// otherwise stderr. When the file cannot be opened the node logs to stderr rather than not
+/// at all.
 pub fn scoped<T>(out: &Path, node: &str, to_file: bool, f: impl FnOnce() -> T) -> T {
     let file = to_file
         .then(|| {
             let path = out.join("logs").join(format!("{node}.log"));
-            OpenOptions::new().create(true).append(true).open(path).ok()
+            // Created now, so that a node that never logs still has its (empty) file.
+            OpenOptions::new().create(true).append(true).open(&path).ok().map(|_| PerLine(path))
         })
         .flatten();
     let builder = tracing_subscriber::fmt().with_env_filter(filter()).with_ansi(false);
@@ -48,7 +88,7 @@ pub fn scoped<T>(out: &Path, node: &str, to_file: bool, f: impl FnOnce() -> T) -
         f()
     };
     match file {
-        Some(file) => tracing::subscriber::with_default(builder.with_writer(Mutex::new(file)).finish(), run),
+        Some(file) => tracing::subscriber::with_default(builder.with_writer(file).finish(), run),
         None => tracing::subscriber::with_default(builder.with_writer(std::io::stderr).finish(), run),
     }
 }

@@ -61,8 +61,12 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
         ws.attach_deadline(S::mux(&wake), deadline)
     }
     .map_err(ipc::ipc_err(&me, "attach my listener"))?;
-    let _g2 =
-        ws.attach_notification(S::mux(&ctl_listener)).map_err(ipc::ipc_err(&me, "attach the control listener"))?;
+    // No control listener (thread mode): every wake-up may bring control, polled at once.
+    let _g2 = ctl_listener
+        .as_ref()
+        .map(|l| ws.attach_notification(S::mux(l)))
+        .transpose()
+        .map_err(ipc::ipc_err(&me, "attach the control listener"))?;
     let _g3 = ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?;
     ipc::announce_ready(&node)?;
     // Realtime: record every decision; replay: make the recorded ones (issue 14.4).
@@ -86,7 +90,7 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
         let degraded = step.degraded();
         let timeout = if degraded || step.replaying() { Some(crate::agent::DEGRADED_WAIT) } else { None };
         let (woke, control) = ipc::wait_watching(&node, &ws, spec.poll, timeout, stop, &mut prof, |id| {
-            id.has_event_from(&_g2) || id.has_event_from(&_g3)
+            _g2.as_ref().is_none_or(|g| id.has_event_from(g)) || id.has_event_from(&_g3)
         })?;
         if woke == Woke::Terminate {
             break "terminated";
@@ -96,7 +100,7 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
         // Control only when its listener or the safety interval fired (or every spin when
         // polling): it costs a syscall, and the hot path wakes once per tick.
         if control || spec.poll || degraded {
-            ctl.poll(&ctl_listener, &me)?;
+            ctl.poll(ctl_listener.as_ref(), &me)?;
         }
         if ctl.stop {
             break if step.next() >= spec.ticks { "done" } else { "stopped" };

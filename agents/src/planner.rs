@@ -100,7 +100,7 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
     let wake = ipc::listener(&node, &topics::planner_wake())?;
     let (mut ctl, ctl_listener) = Control::open(&node, mlcd_common::wire::node_code(None, false))?;
     let ws = ipc::wait_set(&me, ipc::signal_mode(stop))?;
-    let _guards = ipc::attach_wakers(&me, &ws, &wake, &ctl_listener)?;
+    let _guards = ipc::attach_wakers(&me, &ws, &wake, ctl_listener.as_ref())?;
     ipc::announce_ready(&node)?;
 
     let mut prof = Profile { node: me.clone(), ..Profile::default() };
@@ -128,7 +128,7 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
         }
         wake.try_wait(|_| {}).map_err(ipc::ipc_err(&me, "drain my listener"))?;
         let was_started = ctl.started;
-        ctl.poll(&ctl_listener, &me)?;
+        ctl.poll(ctl_listener.as_ref(), &me)?;
         if ctl.stop {
             break if step.done() { "done" } else { "stopped" };
         }

@@ -19,7 +19,7 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
     let wake = ipc::listener(&node, &topics::probe(0))?;
     let (mut ctl, ctl_listener) = Control::open(&node, u32::MAX)?;
     let ws = ipc::wait_set(&me, ipc::signal_mode(stop))?;
-    let _guards = ipc::attach_wakers(&me, &ws, &wake, &ctl_listener)?;
+    let _guards = ipc::attach_wakers(&me, &ws, &wake, ctl_listener.as_ref())?;
     ipc::announce_ready(&node)?;
     let mut prof = Profile { node: me.clone(), ..Profile::default() };
     let cpu0 = ipc::thread_cpu_ns();
@@ -34,7 +34,7 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
             hops.push(now.saturating_sub(s.payload().origin_ns));
             prof.ticks += 1;
         }
-        ctl.poll(&ctl_listener, &me)?;
+        ctl.poll(ctl_listener.as_ref(), &me)?;
         if ctl.stop {
             break "done";
         }

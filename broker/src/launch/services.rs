@@ -256,6 +256,29 @@ impl<S: Transport> Services<S> {
         self.control_notify
             .notify_with_custom_event_id(EventId::new(events::CONTROL))
             .map_err(err("notify control"))?;
+        if S::SHARED_PROCESS {
+            self.ring_every_node()?;
+        }
+        Ok(())
+    }
+
+    /// Thread mode's control wake-up ([`mlcd_agents::ipc::Transport::SHARED_PROCESS`]): the
+    /// nodes have no control listener, so every node's own wake-up event is rung with
+    /// [`events::CONTROL`], each through a notifier opened for the ring and closed at once —
+    /// a notifier held per node would keep one descriptor per node open in the broker's
+    /// process. (≈ N notifier creations per control message: start, stop, fault notices.)
+    fn ring_every_node(&self) -> Result<(), ServiceError> {
+        let id = EventId::new(events::CONTROL);
+        self.planner_notify.notify_with_custom_event_id(id).map_err(err("ring the planner"))?;
+        let planner = topics::planner_wake();
+        for factory in self.agent_wake.iter().chain(self.events.iter().filter(|e| e.name() != &planner)) {
+            if factory.name() == &topics::control() || factory.name() == &topics::broker_wake() {
+                continue;
+            }
+            let n = factory.notifier_builder().create().map_err(err(format_args!("ring {}", factory.name())))?;
+            // A node that died has no listener left: nobody to ring, not an error.
+            let _ = n.notify_with_custom_event_id(id);
+        }
         Ok(())
     }
 
