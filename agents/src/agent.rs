@@ -159,19 +159,24 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     let wake = ipc::listener(&node, &topics::agent_wake(id))?;
     let mut wiring = Wiring::build(&node, spec, &f, i, step.dead(), None)?;
     let (mut ctl, ctl_listener) = Control::open(&node, node_code(Some(id), false))?;
-    let ws = ipc::wait_set(&me, ipc::signal_mode(stop))?;
+    // Thread mode (no control listener: control rings `wake`) waits on `wake` alone, without
+    // a WaitSet ([`ipc::wait_listener`]); realtime's input deadline is then its timeout.
+    let ws = if ctl_listener.is_some() { Some(ipc::wait_set(&me, ipc::signal_mode(stop))?) } else { None };
     let deadline = Duration::from_nanos(spec.deadline_ns());
-    let _g_in =
-        if lockstep { ws.attach_notification(S::mux(&wake)) } else { ws.attach_deadline(S::mux(&wake), deadline) }
-            .map_err(ipc::ipc_err(&me, "attach my wake-up listener"))?;
-    // No control listener (thread mode): every wake-up may bring control, polled at once.
-    let _g_ctl = ctl_listener
-        .as_ref()
-        .map(|l| ws.attach_notification(S::mux(l)))
-        .transpose()
-        .map_err(ipc::ipc_err(&me, "attach the control listener"))?;
-    let _g_safety =
-        ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?;
+    let guards = match &ws {
+        Some(ws) => Some((
+            if lockstep { ws.attach_notification(S::mux(&wake)) } else { ws.attach_deadline(S::mux(&wake), deadline) }
+                .map_err(ipc::ipc_err(&me, "attach my wake-up listener"))?,
+            ctl_listener
+                .as_ref()
+                .map(|l| ws.attach_notification(S::mux(l)))
+                .transpose()
+                .map_err(ipc::ipc_err(&me, "attach the control listener"))?,
+            ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?,
+        )),
+        None => None,
+    };
+    let listener_timeout = |t: Option<Duration>| if lockstep { t } else { Some(t.map_or(deadline, |t| t.min(deadline))) };
     ipc::announce_ready(&node)?;
 
     let mut prof = Profile { node: me.clone(), ..Profile::default() };
@@ -181,9 +186,14 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     let mut requests: Vec<Request> = Vec::new();
     let end = loop {
         let timeout = step.timeout();
-        let (woke, control) = ipc::wait_watching(&node, &ws, spec.poll, timeout, stop, &mut prof, |id| {
-            _g_ctl.as_ref().is_none_or(|g| id.has_event_from(g)) || id.has_event_from(&_g_safety)
-        })?;
+        let (woke, control) = match (&ws, &guards) {
+            (Some(ws), Some((_, g_ctl, g_safety))) => {
+                ipc::wait_watching(&node, ws, spec.poll, timeout, stop, &mut prof, |id| {
+                    g_ctl.as_ref().is_none_or(|g| id.has_event_from(g)) || id.has_event_from(g_safety)
+                })?
+            }
+            _ => ipc::wait_listener(&node, &wake, spec.poll, listener_timeout(timeout), stop, &mut prof)?,
+        };
         if woke == Woke::Terminate {
             break "terminated";
         }

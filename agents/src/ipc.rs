@@ -677,6 +677,45 @@ pub fn wait_watching<S: Transport>(
     Ok((woke, fired))
 }
 
+/// [`wait_watching`] without a WaitSet, on the node's one listener `wake` (thread mode's
+/// agents, [`Transport::SHARED_PROCESS`]: control arrives on the same listener, and a WaitSet
+/// would cost an epoll descriptor per agent thread in the one process). Blocks until a
+/// notification or `timeout`, at most [`SAFETY_INTERVAL`]; with `poll`, only checks. The
+/// notifications are consumed. Always reports "watched fired": the caller polls control at
+/// every wake-up (a process-local receive). An interrupted wait is a wake-up like any other:
+/// signals belong to the broker in thread mode ([`signal_mode`]).
+pub fn wait_listener<S: Transport>(
+    node: &Node<S>,
+    wake: &Listener<S>,
+    poll: bool,
+    timeout: Option<Duration>,
+    stop: &StopFlag,
+    prof: &mut Profile,
+) -> Result<(Woke, bool), NodeError> {
+    crash_point(node, stop)?;
+    if stop.is_set() {
+        return Ok((Woke::Terminate, true));
+    }
+    let t0 = mlcd_common::wire::monotonic_ns();
+    let r = if poll {
+        std::thread::yield_now();
+        wake.try_wait(|_| {})
+    } else {
+        wake.timed_wait(|_| {}, timeout.unwrap_or(SAFETY_INTERVAL).min(SAFETY_INTERVAL))
+    };
+    match r {
+        Ok(_) | Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {}
+        Err(e) => return Err(ipc_err(node.name().as_str(), "wait on my listener")(e)),
+    }
+    prof.wait_ns += mlcd_common::wire::monotonic_ns() - t0;
+    prof.wakeups += 1;
+    crash_point(node, stop)?;
+    if stop.is_set() {
+        return Ok((Woke::Terminate, true));
+    }
+    Ok((Woke::Look, true))
+}
+
 /// Thread mode: dies here if the fault injector asked for it ([`KillSwitch`]).
 fn crash_point<S: Transport>(node: &Node<S>, stop: &StopFlag) -> Result<(), NodeError> {
     match &stop.kill {
