@@ -176,7 +176,8 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
         )),
         None => None,
     };
-    let listener_timeout = |t: Option<Duration>| if lockstep { t } else { Some(t.map_or(deadline, |t| t.min(deadline))) };
+    let listener_timeout =
+        |t: Option<Duration>| if lockstep { t } else { Some(t.map_or(deadline, |t| t.min(deadline))) };
     ipc::announce_ready(&node)?;
 
     let mut prof = Profile { node: me.clone(), ..Profile::default() };

@@ -32,7 +32,7 @@
 //!
 //! ```text
 //! process mode:  fds(largest process) ≈ 100 + 7.5 N      (the broker: 7.2 N measured)
-//! thread mode:   fds(the process)     ≈ 400 + 70 N       (320 + 66.4 N fitted)
+//! thread mode:   fds(the process)     ≈ 150 + 3.9 N      (local services, issue 13; see below)
 //! tasks (RLIMIT_NPROC counts threads): N + 16 + 8 spawner threads, plus what the user already runs
 //! /dev/shm:      bytes ≈ N (80 KiB + 112 B · N)          (allocated pages, not apparent size;
 //!                                                         16 KiB of it the namespace root)
@@ -49,6 +49,16 @@
 //! rises slowly with the depth (≈ 65 at 100 agents, 4 layers; ≈ 68 at 250–280, 5 layers), so
 //! 400 + 70 N stays an upper bound (4–14 % above what was measured); 280 agents is the largest
 //! thread-mode team under this machine's 20 000 open files (measured: 19 145 at the peak).
+//!
+//! **Thread mode on process-local services** (issue 13, session 6): thread mode now runs on
+//! iceoryx2's `local::Service` (`mlcd_agents::ipc::LocalSvc`): no service, port-tag or segment
+//! files at all. What is left per agent is its wake-up listener (a socketpair: 2), one
+//! duplicate of that socketpair's sending end in each notifier connected to it (its wakers,
+//! planner or physics: ≈ 1.4–1.7 an agent), no control listener (control rings the wake-up
+//! event), no WaitSet (the agent waits on its listener), no log descriptor (opened per line).
+//! Measured at the run's peak, lockstep, `ls /proc/PID/fd`: gen250 924 (3.7 an agent), gen1000
+//! see the README's thread-mode section. 150 + 3.9 N is above both and lets 5 000 agents
+//! (19 650) through this machine's 20 000.
 //!
 //! The coefficients carry a margin of ≈ 5–10 % over the fit; the limits compared are the soft
 //! `RLIMIT_NOFILE` and `RLIMIT_NPROC` (not for root, whom the kernel exempts from it) and the
@@ -86,7 +96,7 @@ pub struct Limits {
 pub fn need(agents: usize, thread_mode: bool) -> Need {
     let n = agents as u64;
     let (fds, fds_process) = if thread_mode {
-        (400 + 70 * n, "the run's one process (thread mode)")
+        (150 + 39 * n / 10, "the run's one process (thread mode)")
     } else {
         (100 + 15 * n / 2, "physics or the broker")
     };
@@ -94,7 +104,9 @@ pub fn need(agents: usize, thread_mode: bool) -> Need {
         fds,
         fds_process,
         tasks: n + 16 + crate::launch::nodes::SPAWNERS as u64,
-        shm_bytes: n * (80 * 1024 + 112 * n),
+        // Thread mode: iceoryx2's local services live on the heap; only the tick barrier
+        // (8 KiB a ring) and the namespace root are in /dev/shm.
+        shm_bytes: if thread_mode { (n + 1) * 8 * 1024 + 16 * 1024 } else { n * (80 * 1024 + 112 * n) },
     }
 }
 
@@ -209,8 +221,9 @@ mod tests {
     fn the_estimates_cover_what_was_measured() {
         // Largest process: 1812 fds at 250 agents (process), 16 912 (thread), 4768 at 67.
         assert!(need(250, false).fds >= 1812 && need(250, false).fds < 2200);
-        assert!(need(250, true).fds >= 16_912 && need(250, true).fds < 19_000);
-        assert!(need(67, true).fds >= 4768);
+        // Thread mode on local services: 924 at 250 agents; 5 000 agents fit 20 000.
+        assert!(need(250, true).fds >= 924 && need(250, true).fds < 1200);
+        assert!(need(5000, true).fds < 20_000);
         // Segments and the namespace root (on tmpfs since issue 13): 21 624 + 4 060 KiB.
         assert!(need(250, false).shm_bytes >= (21_624 + 4_060) * 1024);
         // Process mode's largest process is the broker: 1810 at 250; physics 5038 at 1000.
@@ -222,8 +235,9 @@ mod tests {
         let l = roomy();
         assert_eq!(refuse(67, true, &l), None, "the paper run fits in thread mode");
         assert_eq!(refuse(1000, false, &l), None, "1000 processes fit");
-        let m = refuse(1000, true, &l).expect("1000 agents in one process do not fit 20 000 fds");
-        assert!(m.contains("RLIMIT_NOFILE") && m.contains("ulimit -n 131072") && m.contains("--mode process"), "{m}");
+        assert_eq!(refuse(5000, true, &l), None, "5 000 agents fit one process under 20 000 fds");
+        let m = refuse(6000, true, &l).expect("6 000 agents in one process do not fit 20 000 fds");
+        assert!(m.contains("RLIMIT_NOFILE") && m.contains("ulimit -n 32768") && m.contains("--mode process"), "{m}");
         let low = Limits { nofile: (Some(256), Some(256)), ..l };
         let m = refuse(250, false, &low).expect("256 fds");
         assert!(m.contains("hard limit is 256") && m.contains("ulimit -n 2048"), "{m}");

@@ -135,15 +135,15 @@ fn a_run_beyond_the_open_file_limit_exits_2_before_launching() {
     assert!(!e.contains("panicked") && !e.contains("PerProcessFileHandleLimitReached"), "{e}");
     assert!(!out.exists(), "nothing written for a refused run");
     assert_eq!(entries(ipc.path()), Vec::<String>::new(), "nothing launched");
-    // Thread mode: one process holds every node's descriptors (≈ 18 000 for 250 agents).
+    // Thread mode: one process holds every node's descriptors (≈ 1 000 for 250 agents).
     let o = under_ulimit(
         ipc.path(),
-        4096,
+        512,
         &["run", &sc, "--mode", "thread", "--duration", "1", "--out", out.to_str().unwrap()],
     );
     let e = stderr(&o);
     assert_eq!(code(&o), 2, "{e}");
-    assert!(e.contains("thread mode") && e.contains("ulimit -n 32768") && e.contains("--mode process"), "{e}");
+    assert!(e.contains("thread mode") && e.contains("ulimit -n 2048") && e.contains("--mode process"), "{e}");
     assert!(!out.exists());
     // A small team fits the same lowered limit and flies.
     let hex13 = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/hex13.toml");

@@ -1,0 +1,55 @@
+//! Thread mode on iceoryx2's process-local services (issue 13): the shipped 1 000-agent team
+//! (`scenarios/gen1000.toml`) flown in thread mode, lockstep, for a few seconds — one process,
+//! 1 002 node threads — equals `mlcd sim` byte for byte, and the process's descriptor count,
+//! sampled from `/proc/PID/fd` while it runs, stays below 4 per agent plus a constant
+//! (was ≈ 68 per agent on inter-process services). Nothing of the run is left in /dev/shm.
+
+use mlcd_tests::swarm::{self, entries, shm_files};
+use mlcd_tests::{code, tempdir};
+use std::path::{Path, PathBuf};
+use std::time::{Duration, Instant};
+
+const GUARD: Duration = Duration::from_secs(300);
+
+/// Descriptors besides the agents': the broker's outputs, its WaitSet, planner and physics.
+const CONSTANT: usize = 60;
+
+fn outputs<'a>(mut cmd: Vec<&'a str>, out: &'a str) -> Vec<&'a str> {
+    cmd.extend_from_slice(&["--duration", "3", "--log-hz", "10", "--out", out, "--no-figures", "--no-mcap"]);
+    cmd
+}
+
+#[test]
+fn a_1000_agent_thread_run_equals_sim_with_under_4_descriptors_an_agent() {
+    let sc = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/gen1000.toml");
+    let sc = sc.to_str().unwrap();
+    let (ipc, dir) = (tempdir(), tempdir());
+    let (run_out, sim_out) = (dir.path().join("run"), dir.path().join("sim"));
+    let o = mlcd_tests::run(&outputs(vec!["sim", sc], sim_out.to_str().unwrap()));
+    assert_eq!(code(&o), 0, "{}", mlcd_tests::stderr(&o));
+
+    let mut child = swarm::spawn(ipc.path(), &outputs(vec!["run", sc, "--mode", "thread"], run_out.to_str().unwrap()));
+    let fd_dir = PathBuf::from(format!("/proc/{}/fd", child.id()));
+    let (mut peak, t0) = (0usize, Instant::now());
+    let status = loop {
+        if let Some(st) = child.try_wait().expect("wait for mlcd run") {
+            break st;
+        }
+        assert!(t0.elapsed() < GUARD, "deadlock guard: the run did not end");
+        peak = peak.max(std::fs::read_dir(&fd_dir).map(|d| d.count()).unwrap_or(0));
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let out = child.wait_with_output().expect("output");
+    assert!(status.success(), "mlcd run --mode thread failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let agents = 1000;
+    assert!(peak > agents, "sampled while the nodes ran ({peak} descriptors)");
+    assert!(peak < 4 * agents + CONSTANT, "{peak} descriptors for {agents} agents: 4 an agent + {CONSTANT} at most");
+
+    for f in ["agents.csv", "plan.csv", "alpha.csv", "tracking.csv"] {
+        let (a, b) = (std::fs::read(run_out.join(f)).expect(f), std::fs::read(sim_out.join(f)).expect(f));
+        assert!(a == b, "{f} of the thread-mode run differs from mlcd sim");
+    }
+    let id = swarm::run_id(&run_out);
+    assert_eq!(entries(ipc.path()), Vec::<String>::new(), "namespace files left");
+    assert_eq!(shm_files(&id), Vec::<PathBuf>::new(), "shared memory of run {id} left in /dev/shm");
+}
