@@ -12,6 +12,7 @@ const LAYERS: &[(&str, u32)] = &[
     ("jet", 0),
     ("spatial", 0),
     ("stats", 0),
+    ("pool", 0),
     ("telemetry", 0),
     ("naming", 0),
     // 1: models that carry their own configuration.
