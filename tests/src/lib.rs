@@ -1,5 +1,6 @@
 //! Shared helpers for the end-to-end tests: find (or build) the real `mlcd` binary and run it.
 
+pub mod daemons;
 pub mod netns;
 pub mod relay;
 

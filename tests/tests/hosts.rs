@@ -3,78 +3,12 @@
 //! carries samples between the broker and the hosts. (The separate-hosts variant, network
 //! namespaces with private /dev/shm, is tests/tests/netns.rs.) Needs nothing special.
 
+use mlcd_tests::daemons::{free_port, hosts_file, Host};
 use mlcd_tests::swarm::{alive, assert_no_orphans, entries, shm_files, wait_until};
 use mlcd_tests::{code, json, mlcd, run, stderr, tempdir};
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
+use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-/// A free TCP port on loopback (bound, then released for the daemon).
-fn free_port() -> u16 {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a free port");
-    l.local_addr().expect("local address").port()
-}
-
-/// One `mlcd host` daemon on 127.0.0.1 with its own namespace base directory.
-struct Host {
-    name: String,
-    endpoint: String,
-    child: Child,
-    ipc: tempfile::TempDir,
-}
-
-impl Host {
-    fn start(name: &str, env: &[(&str, &str)]) -> Self {
-        Self::start_with(name, env, tempdir())
-    }
-
-    fn start_with(name: &str, env: &[(&str, &str)], ipc: tempfile::TempDir) -> Self {
-        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-        let mut c = Command::new(mlcd());
-        c.args(["host", "--name", name, "--listen", &endpoint])
-            .env("MLCD_IPC_DIR", ipc.path())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null());
-        for (k, v) in env {
-            c.env(k, v);
-        }
-        let mut child = c.spawn().expect("start mlcd host");
-        // It prints one line once it listens.
-        let out = child.stdout.take().expect("stdout");
-        let mut line = String::new();
-        BufReader::new(out).read_line(&mut line).expect("the daemon's first line");
-        assert!(line.contains("listening on"), "mlcd host said {line:?}");
-        Host { name: name.into(), endpoint, child, ipc }
-    }
-
-    fn pid(&self) -> u32 {
-        self.child.id()
-    }
-}
-
-impl Drop for Host {
-    fn drop(&mut self) {
-        // SAFETY: kill(2) on the daemon this test started.
-        unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
-        let t0 = Instant::now();
-        while self.child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(10) {
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn hosts_file(dir: &Path, placement: &str, hosts: &[&Host]) -> PathBuf {
-    let mut t = format!("placement = \"{placement}\"\n");
-    for h in hosts {
-        t += &format!("[[hosts]]\nname = \"{}\"\nendpoint = \"{}\"\n", h.name, h.endpoint);
-    }
-    let p = dir.join("hosts.toml");
-    std::fs::write(&p, t).expect("write the hosts file");
-    p
-}
 
 fn file(dir: &Path, name: &str) -> Vec<u8> {
     std::fs::read(dir.join(name)).unwrap_or_else(|e| panic!("{}: {e}", dir.join(name).display()))

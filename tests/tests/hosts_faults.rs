@@ -7,97 +7,12 @@
 //! same fault on one host. After every run no host keeps files in /dev/shm and no node
 //! process of the run survives.
 
+use mlcd_tests::daemons::{hosts_file, Host};
 use mlcd_tests::swarm::{assert_no_orphans, entries, shm_files, wait_until};
 use mlcd_tests::{code, json, mlcd, run, stderr, tempdir};
-use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-/// A free TCP port on loopback (bound, then released for the daemon).
-fn free_port() -> u16 {
-    let l = std::net::TcpListener::bind("127.0.0.1:0").expect("bind a free port");
-    l.local_addr().expect("local address").port()
-}
-
-/// One `mlcd host` daemon on 127.0.0.1 with its own namespace base directory.
-struct Host {
-    name: String,
-    endpoint: String,
-    child: Child,
-    ipc: tempfile::TempDir,
-}
-
-impl Host {
-    fn start(name: &str) -> Self {
-        Self::start_in(name, tempdir())
-    }
-
-    fn start_in(name: &str, ipc: tempfile::TempDir) -> Self {
-        let endpoint = format!("tcp/127.0.0.1:{}", free_port());
-        let mut child = Command::new(mlcd())
-            .args(["host", "--name", name, "--listen", &endpoint])
-            .env("MLCD_IPC_DIR", ipc.path())
-            .stdout(Stdio::piped())
-            .stderr(Stdio::null())
-            .spawn()
-            .expect("start mlcd host");
-        let out = child.stdout.take().expect("stdout");
-        let mut line = String::new();
-        BufReader::new(out).read_line(&mut line).expect("the daemon's first line");
-        assert!(line.contains("listening on"), "mlcd host said {line:?}");
-        Host { name: name.into(), endpoint, child, ipc }
-    }
-
-    /// SIGKILL: its nodes die with it (PR_SET_PDEATHSIG).
-    fn kill(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-impl Drop for Host {
-    fn drop(&mut self) {
-        // SAFETY: kill(2) on the daemon this test started.
-        unsafe { libc::kill(self.child.id() as libc::pid_t, libc::SIGTERM) };
-        let t0 = Instant::now();
-        while self.child.try_wait().ok().flatten().is_none() && t0.elapsed() < Duration::from_secs(10) {
-            std::thread::sleep(Duration::from_millis(20));
-        }
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn hosts_file(dir: &Path, placement: &str, hosts: &[&Host]) -> PathBuf {
-    let mut t = format!("placement = \"{placement}\"\n");
-    for h in hosts {
-        t += &format!("[[hosts]]\nname = \"{}\"\nendpoint = \"{}\"\n", h.name, h.endpoint);
-    }
-    let p = dir.join("hosts.toml");
-    std::fs::write(&p, t).expect("write the hosts file");
-    p
-}
-
-/// Runs `mlcd ARGS…` with namespaces under `ipc` under a deadlock guard.
-fn guarded(ipc: &Path, args: &[&str], guard: Duration) -> std::process::Output {
-    let mut child = Command::new(mlcd())
-        .args(args)
-        .env("MLCD_IPC_DIR", ipc)
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("start mlcd");
-    let t0 = Instant::now();
-    while child.try_wait().expect("waitable").is_none() {
-        if t0.elapsed() > guard {
-            let _ = child.kill();
-            panic!("deadlock guard: mlcd {args:?} did not end within {guard:?}");
-        }
-        std::thread::sleep(Duration::from_millis(20));
-    }
-    child.wait_with_output().expect("output")
-}
 
 const CSVS: [&str; 4] = ["agents.csv", "alpha.csv", "plan.csv", "tracking.csv"];
 
@@ -105,8 +20,8 @@ const CSVS: [&str; 4] = ["agents.csv", "alpha.csv", "plan.csv", "tracking.csv"];
 /// and b (the 54 followers) by layer: the CSVs are byte-identical; returns the hosts run's
 /// summary. Checks the cleanup of both hosts.
 fn same_bytes_as_one_host(fault: &[&str]) -> serde_json::Value {
-    let a = Host::start("a");
-    let b = Host::start("b");
+    let a = Host::start("a", &[]);
+    let b = Host::start("b", &[]);
     let (one, out, ipc, dir) = (tempdir(), tempdir(), tempdir(), tempdir());
     let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
     let mut args = vec!["run", "--duration", "8", "--no-figures", "--out", one.path().to_str().unwrap()];
@@ -124,7 +39,7 @@ fn same_bytes_as_one_host(fault: &[&str]) -> serde_json::Value {
         out.path().to_str().unwrap(),
     ];
     args.extend_from_slice(fault);
-    let o = guarded(ipc.path(), &args, Duration::from_secs(120));
+    let o = mlcd_tests::swarm::run_guarded(ipc.path(), &args, Duration::from_secs(120));
     assert_eq!(code(&o), 0, "across hosts: {}", stderr(&o));
     for c in CSVS {
         let (x, y) = (std::fs::read(one.path().join(c)).unwrap(), std::fs::read(out.path().join(c)).unwrap());
@@ -213,8 +128,8 @@ fn wait_guarded(mut broker: Child, what: &str) -> std::process::Output {
 
 #[test]
 fn a_killed_host_daemon_that_ran_physics_ends_the_run_naming_the_host() {
-    let mut a = Host::start("a");
-    let b = Host::start("b");
+    let mut a = Host::start("a", &[]);
+    let b = Host::start("b", &[]);
     let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
     let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
     let broker = start_run(&hf, out.path(), ipc.path(), "60");
@@ -235,8 +150,8 @@ fn a_killed_host_daemon_that_ran_physics_ends_the_run_naming_the_host() {
 
 #[test]
 fn a_remote_agent_crash_is_a_fault_confirmed_by_its_host_and_the_run_survives() {
-    let a = Host::start("a");
-    let b = Host::start("b");
+    let a = Host::start("a", &[]);
+    let b = Host::start("b", &[]);
     let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
     let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
     let broker = start_run(&hf, out.path(), ipc.path(), "60");
@@ -244,7 +159,7 @@ fn a_remote_agent_crash_is_a_fault_confirmed_by_its_host_and_the_run_survives() 
     // Mid-run: a crash within the first lockstep window (tick 0) still stalls across hosts
     // (docs/hosts.md, "What is not there yet").
     std::thread::sleep(Duration::from_millis(500));
-    let victim = mlcd_tests::swarm::children_of(b.child.id())
+    let victim = mlcd_tests::swarm::children_of(b.pid())
         .into_iter()
         .find(|&p| mlcd_tests::swarm::cmdline(p).iter().any(|a| a == "agent"))
         .expect("an agent process under host b's daemon");
