@@ -18,7 +18,10 @@ const GUARD: Duration = Duration::from_secs(120);
 
 /// The tests whose assertions are about delays (the relay's, the link's) take this lock, so
 /// that they do not run at once in this binary: the relay's threads and the pings share the
-/// same two cores, and a second delay test running meanwhile shows up as extra delay.
+/// same two cores, and a second delay test running meanwhile shows up as extra delay. The
+/// lockstep runs across hosts (69 processes each) take it too: one running beside the
+/// latency test once made its undelayed cross-host hop 3.9 ms at p50 and hid the 2 ms delay
+/// in that noise.
 static DELAY_TESTS: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
 fn delay_test() -> std::sync::MutexGuard<'static, ()> {
@@ -400,11 +403,13 @@ fn lockstep_in_separate_hosts(scenario: Option<&str>, placement: &str, names: &[
 
 #[test]
 fn lockstep_across_two_separate_hosts_by_layer_equals_the_reference_simulation() {
+    let _serial = delay_test();
     lockstep_in_separate_hosts(None, "layer", &["a", "b"], "2");
 }
 
 #[test]
 fn lockstep_across_three_separate_hosts_auto_equals_the_reference_simulation() {
+    let _serial = delay_test();
     let hex13 = concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/hex13.toml");
     lockstep_in_separate_hosts(Some(hex13), "auto", &["a", "b", "c"], "3");
 }
