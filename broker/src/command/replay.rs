@@ -35,6 +35,13 @@ pub struct ReplayPlan {
     pub from: PathBuf,
     /// The lockstep window of the replay.
     pub window: u64,
+    /// The subscriber buffer the replay needs (samples). A primary leader holding α publishes
+    /// its held ticks without waiting for a plan, up to `hold` ticks past the plan it holds
+    /// from, and that plan itself may be `window` ahead of the last tick the broker recorded
+    /// (acked): a leader's newest jet can be `window + hold` ticks ahead of what its slowest
+    /// consumer has taken, so every queue must hold that many (a loaded machine lost samples
+    /// with only `window + 1`).
+    pub buffer: usize,
     /// The ticks the realtime broker recorded.
     pub recorded: BTreeSet<u64>,
     /// The planner's restarts `(last, at)`: the dead planner's last plan was of tick `last`,
@@ -125,7 +132,8 @@ pub fn run(args: &ReplayArgs) -> CmdResult {
         Some(ModeArg::Thread) => Mode::Thread,
         None => mode,
     };
-    let sc = spec.scenario.clone();
+    let mut sc = spec.scenario.clone();
+    sc.runtime.subscriber_buffer = sc.runtime.subscriber_buffer.max(plan.buffer);
     let f = Formation::new(&sc)
         .map_err(|e| CliError::bad(anyhow!("{}: the recorded scenario: {e}", args.dir.display())))?;
     let opts = RunOptions {
@@ -237,7 +245,8 @@ fn load(dir: &Path) -> Result<(RunSpec, Mode, f64, ReplayPlan), CliError> {
         }
     }
     let window = super::run::LOCKSTEP_WINDOW.max(lead + 2) + hold;
-    Ok((spec, mode, log_hz, ReplayPlan { from: dir.to_path_buf(), window, recorded, gaps }))
+    let buffer = (window + hold + 2) as usize;
+    Ok((spec, mode, log_hz, ReplayPlan { from: dir.to_path_buf(), window, buffer, recorded, gaps }))
 }
 
 /// The single incarnation of `node`'s choices.
