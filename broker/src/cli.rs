@@ -91,6 +91,10 @@ pub struct SentinelArgs {
     /// process or thread (recorded in the summary it writes).
     #[arg(long, value_name = "MODE")]
     pub mode: String,
+    /// The sentinel of an `mlcd host` daemon's part of a run (issue 15): it cleans the
+    /// part's namespace after a dead daemon and writes no summary.
+    #[arg(long, value_name = "NAME")]
+    pub host: Option<String>,
 }
 
 /// `--mode`.

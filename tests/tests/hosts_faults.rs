@@ -145,6 +145,10 @@ fn a_killed_host_daemon_that_ran_physics_ends_the_run_naming_the_host() {
         entries(b.ipc.path()).iter().all(|e| e.ends_with(".out"))
     });
     assert_eq!(shm_files(&format!("{run_id}s2")), Vec::<PathBuf>::new());
+    // The killed daemon's part too: its sentinel (`mlcd sentinel --host a`) kills the nodes
+    // and removes the namespace (issue 15: ≈ 359 `mlcd_<run>s1_*` files were left).
+    wait_until(Duration::from_secs(20), "host a's sentinel cleanup", || shm_files(&format!("{run_id}s1")).is_empty());
+    assert!(!a.ipc.path().join(format!("{run_id}s1.lock")).exists(), "host a's namespace lock is left");
     assert_no_orphans(&run_id);
 }
 

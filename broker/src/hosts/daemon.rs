@@ -16,6 +16,7 @@ use crate::cli::HostArgs;
 use crate::error::CliError;
 use crate::error::CmdResult;
 use crate::launch::nodes::{Fleet, Mode};
+use crate::launch::sentinel::Sentinel;
 use crate::launch::services::Services;
 use anyhow::anyhow;
 use iceoryx2::node::NodeView;
@@ -192,12 +193,17 @@ struct Part {
     _node: Node<Svc>,
     _barrier: mlcd_agents::barrier::TickBarrier,
     _peers: Option<zenoh::Session>,
+    /// Cleans the part up if this daemon dies (issue 15: a SIGKILLed daemon left its
+    /// namespace's files in /dev/shm); told `done` once the part is cleaned.
+    sentinel: Option<Sentinel>,
 }
 
 fn start_part(
     session: &zenoh::Session,
     req: &SpawnRequest,
     ns: &RunNamespace,
+    lock: &HostLock,
+    name: &str,
     reply: std::sync::mpsc::Sender<SpawnReply>,
 ) -> Result<(Part, RunSpec), String> {
     let f = Formation::new(&req.spec.scenario).map_err(|e| e.to_string())?;
@@ -271,9 +277,19 @@ fn start_part(
         })),
     })
     .map_err(|e| e.to_string())?;
-    let fleet = Fleet::start(Mode::Process, &spec, &spec_file, &spec.out.join("logs"), &kinds, None)
-        .map_err(|e| e.to_string())?;
-    Ok((Part { fleet, gateway, svc, _node: node, _barrier: barrier, _peers: peers }, spec))
+    // The sentinel before the first node: it is told every node's pid.
+    let sentinel = Sentinel::start_host(ns, &lock._file, &spec.out, name).map_err(|e| e.to_string())?;
+    let reporter = sentinel.as_ref().and_then(Sentinel::reporter);
+    let fleet = match Fleet::start(Mode::Process, &spec, &spec_file, &spec.out.join("logs"), &kinds, reporter) {
+        Ok(f) => f,
+        Err(e) => {
+            if let Some(s) = sentinel {
+                s.finish();
+            }
+            return Err(e.to_string());
+        }
+    };
+    Ok((Part { fleet, gateway, svc, _node: node, _barrier: barrier, _peers: peers, sentinel }, spec))
 }
 
 fn put_report(session: &zenoh::Session, key: &str, r: &Report) {
@@ -302,7 +318,7 @@ fn host_run(
     };
     // The broker's liveliness: its token going away ends this part at once.
     let broker_alive = session.liveliness().declare_subscriber(protocol::broker_token(&run_id)).history(true).wait();
-    let (mut part, spec) = match start_part(session, &req, &ns, reply.clone()) {
+    let (mut part, spec) = match start_part(session, &req, &ns, &lock, name, reply.clone()) {
         Ok(x) => x,
         Err(e) => {
             eprintln!("mlcd host {name}: run {run_id}: {e}");
@@ -414,7 +430,7 @@ fn host_run(
     } else {
         eprintln!("mlcd host {name}: run {run_id}: the nodes' logs are kept in {}", spec.out.display());
     }
-    let Part { fleet, mut gateway, svc, _node, _barrier, _peers } = part;
+    let Part { fleet, mut gateway, svc, _node, _barrier, _peers, sentinel } = part;
     if let Err(e) = gateway.stop() {
         eprintln!("mlcd host {name}: gateway: {e}");
     }
@@ -424,6 +440,9 @@ fn host_run(
     let _ = std::fs::remove_file(RunSpec::file(&ns));
     let _ = std::fs::remove_file(mlcd_agents::barrier::TickBarrier::path(&ns));
     let _ = std::fs::remove_file(mlcd_agents::planner::Resume::file(&ns));
+    if let Some(s) = sentinel {
+        s.finish();
+    }
     drop(lock);
     if !lost_broker {
         put_report(session, &report, &Report::Done { profiles, left });

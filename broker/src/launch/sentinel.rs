@@ -18,6 +18,12 @@
 //!      `summary.json` that says the run is incomplete and why;
 //!   4. exits, which releases both locks.
 //!
+//! An `mlcd host` daemon starts one for each part of a run it hosts ([`Sentinel::start_host`],
+//! `mlcd sentinel --host NAME`, issue 15): it shares the daemon's flock on the part's
+//! namespace and does steps 1, 2 and 4 when the daemon dies, so a SIGKILLed daemon leaves
+//! nothing of the run in its machine's /dev/shm (the nodes' logs stay in the part's
+//! directory; the broker writes the run's summary, naming the lost host).
+//!
 //! The sentinel runs in its own process group (a Ctrl-C meant for the broker does not reach
 //! it) and blocks SIGINT/SIGHUP; it has no iceoryx2 node of its own.
 
@@ -136,6 +142,24 @@ impl Sentinel {
     /// Its stderr goes to `<out>/logs/sentinel.log`. `None` (with a warning) when the running
     /// binary is not `mlcd` (a test harness linking the library): nothing to re-execute.
     pub fn start(nsp: &Namespace, lock: &OutLock, out: &Path, mode: &str) -> Result<Option<Self>, SentinelError> {
+        let keep = [nsp.lock_dup().map_err(SentinelError::Locks)?, lock.dup().map_err(SentinelError::Locks)?];
+        let args = ["--run-id", nsp.ns.run_id.as_str(), "--mode", mode];
+        Self::spawn(&args, out, keep.into())
+    }
+
+    /// Starts `mlcd sentinel --host NAME` for a host daemon's part of a run (issue 15,
+    /// `mlcd host`): `ns` is the part's namespace (`<run>s<site>`), `lock` the daemon's flock
+    /// on it, `out` the part's directory (its `logs/` are kept). If the daemon dies — SIGKILL,
+    /// the OOM killer — the sentinel kills the part's nodes and removes the namespace and
+    /// every file of it from the host's /dev/shm, as it does after a dead broker, but writes
+    /// no summary (the broker writes it, naming the lost host).
+    pub fn start_host(ns: &RunNamespace, lock: &File, out: &Path, host: &str) -> Result<Option<Self>, SentinelError> {
+        let keep = [lock.as_fd().try_clone_to_owned().map_err(SentinelError::Locks)?];
+        let args = ["--run-id", ns.run_id.as_str(), "--mode", "process", "--host", host];
+        Self::spawn(&args, out, keep.into())
+    }
+
+    fn spawn(args: &[&str], out: &Path, keep: Vec<OwnedFd>) -> Result<Option<Self>, SentinelError> {
         let exe = std::env::current_exe().map_err(SentinelError::Exe)?;
         if !exe.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("mlcd")) {
             eprintln!("mlcd: warning: {} is not mlcd: no sentinel for this run", exe.display());
@@ -144,17 +168,13 @@ impl Sentinel {
         let (ours, theirs) = socket_pair().map_err(SentinelError::Socket)?;
         let log = out.join("logs").join("sentinel.log");
         let err = File::create(&log).map_err(|source| SentinelError::Log { log: log.clone(), source })?;
-        // Duplicates of the two lock descriptors, made inheritable in the child only (so no
-        // node started meanwhile inherits them); the parent's copies close with `cmd`.
-        let keep = [nsp.lock_dup().map_err(SentinelError::Locks)?, lock.dup().map_err(SentinelError::Locks)?];
+        // `keep`: duplicates of the lock descriptors, made inheritable in the child only (so
+        // no node started meanwhile inherits them); the parent's copies close with `cmd`.
         let mut cmd = Command::new(&exe);
         cmd.arg("sentinel")
-            .arg("--run-id")
-            .arg(&nsp.ns.run_id)
+            .args(args)
             .arg("--out")
             .arg(out)
-            .arg("--mode")
-            .arg(mode)
             .stdin(Stdio::from(theirs))
             .stdout(Stdio::null())
             .stderr(err);
@@ -166,7 +186,7 @@ impl Sentinel {
                 // Its own process group: a Ctrl-C meant for the broker does not reach it.
                 let _ = setpgid(Pid::from_raw(0), Pid::from_raw(0));
                 for fd in &keep {
-                    // The sentinel shares the broker's locks: keep these two across exec.
+                    // The sentinel shares the run's locks: keep these across exec.
                     fcntl(fd, FcntlArg::F_SETFD(FdFlag::empty()))?;
                 }
                 Ok(())
@@ -257,9 +277,10 @@ fn remove_partial(dir: &Path) -> Vec<PathBuf> {
     removed
 }
 
-/// `mlcd sentinel` (hidden): waits for the broker to finish or die; see the module doc.
-/// Returns the exit code: 0 when the broker finished, 1 when it cleaned up after it.
-pub fn run(run_id: &str, out: &Path, mode: &str) -> i32 {
+/// `mlcd sentinel` (hidden): waits for the broker (or, with `host`, the `mlcd host` daemon
+/// of that name) to finish or die; see the module doc. Returns the exit code: 0 when it
+/// finished, 1 when the sentinel cleaned up after it.
+pub fn run(run_id: &str, out: &Path, mode: &str, host: Option<&str>) -> i32 {
     // SIGINT and SIGHUP blocked (never delivered) rather than ignored: the same effect for
     // this single-threaded process, and a safe call (a disposition change is `unsafe` in nix).
     let mut ignored = SigSet::empty();
@@ -285,7 +306,11 @@ pub fn run(run_id: &str, out: &Path, mode: &str) -> i32 {
         return 0;
     }
     let t0 = Instant::now();
-    eprintln!("mlcd sentinel: the broker (pid {ppid}) of run {run_id} ended without finishing; cleaning up");
+    let who = match host {
+        Some(h) => format!("the host daemon {h}"),
+        None => "the broker".to_string(),
+    };
+    eprintln!("mlcd sentinel: {who} (pid {ppid}) of run {run_id} ended without finishing; cleaning up");
     // 1. The node processes: SIGTERM from PDEATHSIG is on its way; make it prompt.
     let nodes: Vec<u32> = pids.into_iter().filter(|&p| running(p) && is_node_of(p, run_id)).collect();
     for &p in &nodes {
@@ -306,6 +331,17 @@ pub fn run(run_id: &str, out: &Path, mode: &str) -> i32 {
     }
     if alive > 0 {
         eprintln!("mlcd sentinel: {alive} iceoryx2 nodes of run {run_id} are still alive; namespace kept");
+    }
+    // A host's part: the broker writes the run's output and names the lost host; the part's
+    // logs stay where they are.
+    if host.is_some() {
+        eprintln!(
+            "mlcd sentinel: cleaned {who}'s part {run_id} in {:.0} ms ({} node processes killed); its logs are in {}",
+            t0.elapsed().as_secs_f64() * 1e3,
+            nodes.len(),
+            out.join("logs").display()
+        );
+        return 1;
     }
     // 3. The output directory: no partial file passes for a complete one.
     if written {
