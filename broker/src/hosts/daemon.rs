@@ -81,6 +81,8 @@ pub fn run(args: &HostArgs) -> CmdResult {
     // issue 15 (hostperf): raw pings for `mlcd bench latency --hosts`, answered on this session.
     let _pong = crate::command::bench_zenoh::serve_pong(&session, &crate::command::bench_zenoh::host_key(&name))
         .map_err(|e| CliError::failed(anyhow!("declare the raw ping echo: {e}")))?;
+    // The heartbeat the broker times this host's link by (runtime.hosts.hosts[k].link).
+    let _beat = super::link::Beat::start(&session, &name).map_err(CliError::failed)?;
     install_handlers();
     // What a killed daemon (or its nodes) left here: dead runs' namespaces and /dev/shm.
     let cleaned = crate::launch::namespace::clean_stale(&RunNamespace::base_dir());

@@ -1,5 +1,6 @@
 //! The swarm across hosts over zenoh (issue 15; docs/hosts.md): the hosts file and the
-//! placement ([`file`]), what broker and daemons say ([`protocol`]), the `mlcd host` daemon
+//! placement ([`file`]), what broker and daemons say ([`protocol`]), zenoh's lease and the daemons' heartbeat
+//! ([`link`]), the `mlcd host` daemon
 //! ([`daemon`]) and the broker's side of a run ([`remote`]). The samples themselves cross
 //! in `mlcd_agents::gateway`. [`hook`] is all `mlcd run` calls, with or without the cargo
 //! feature `hosts`.
@@ -8,6 +9,8 @@
 pub mod daemon;
 #[cfg(feature = "hosts")]
 pub mod file;
+#[cfg(feature = "hosts")]
+pub mod link;
 #[cfg(feature = "hosts")]
 pub mod protocol;
 #[cfg(feature = "hosts")]

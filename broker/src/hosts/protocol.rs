@@ -175,5 +175,7 @@ pub fn config(listen: &[String], connect: &[String]) -> anyhow::Result<zenoh::Co
     // Keep retrying a connect endpoint that is not up yet (the broker checks reachability
     // itself, with its own timeout).
     set(&mut c, "connect/exit_on_failure", "false".into())?;
+    // The lease and keep-alive: a 2 s link cut survives, a long one is a lost host.
+    super::link::configure(&mut c)?;
     Ok(c)
 }

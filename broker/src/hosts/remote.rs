@@ -131,6 +131,8 @@ pub struct Remote {
     site_of: Vec<(NodeKind, usize)>,
     run_id: String,
     namespace: Option<mlcd_common::naming::RunNamespace>,
+    /// The hosts' heartbeats: link silences (issue 15, [`super::link`]).
+    link: Option<super::link::LinkWatch>,
 }
 
 impl Remote {
@@ -204,6 +206,7 @@ impl Remote {
             site_of: Vec::new(),
             run_id: String::new(),
             namespace: None,
+            link: None,
         })
     }
 
@@ -259,6 +262,8 @@ impl Remote {
                 .map_err(|e| CliError::failed(anyhow!("declare the broker's liveliness token: {e}")))?,
         );
         self.start_watcher(spec)?;
+        let names: Vec<String> = self.file.hosts.iter().map(|h| h.name.clone()).collect();
+        self.link = Some(super::link::LinkWatch::start(&self.session, &names).map_err(CliError::failed)?);
         let mut endpoints = vec![String::new()];
         endpoints.extend(self.file.hosts.iter().map(|h| h.endpoint.clone()));
         let used = self.sites.node_sites();
@@ -468,6 +473,7 @@ impl Remote {
                         nodes: nodes.iter().map(|n| n.node_name()).collect(),
                     }
                 }),
+                link: self.link.as_ref().and_then(|l| l.summary(k)),
             })
             .collect();
         HostsSummary {

@@ -472,6 +472,36 @@ pub struct HostSummary {
     /// the daemon killed, or its link down longer than the zenoh lease); absent otherwise.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lost: Option<HostLoss>,
+    /// Its link as the broker heard it: the daemon's heartbeats (every 100 ms) and the
+    /// silences between them longer than 0.5 s (issue 15: a cut link, a stalled host;
+    /// `broker/src/hosts/link.rs`); absent when the run never reached the hosts.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub link: Option<LinkSummary>,
+}
+
+/// A host's link during a run, from its daemon's heartbeats.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LinkSummary {
+    /// Heartbeats received.
+    pub beats: u64,
+    /// The longest silence between two heartbeats, or since the last one at the end (s).
+    pub longest_silence_s: f64,
+    /// Every silence longer than 0.5 s, in order.
+    pub stalls: Vec<LinkStall>,
+}
+
+/// A silence of a host's link.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct LinkStall {
+    /// When it began: wall-clock seconds from the spawn of the run on the hosts to the last
+    /// heartbeat before it.
+    pub after_s: f64,
+    /// How long no heartbeat came (s).
+    pub silent_s: f64,
+    /// Heartbeats came again (false: silent until the end of the run, e.g. a lost host).
+    pub resumed: bool,
 }
 
 /// A host lost during a run.
