@@ -241,3 +241,57 @@ fn a_remote_hosts_daemon_sigkilled_mid_run_is_a_lost_host_the_run_survives_and_i
     eprintln!("{}", read(&log));
     finish(two, &id);
 }
+
+#[test]
+fn a_link_cut_longer_than_the_lease_is_a_lost_host_named_by_the_run() {
+    let _serial = serial();
+    let two = two_hosts();
+    let (out, ipc) = (tempdir(), tempdir());
+    let (mut broker, err) = start_run(&two.file, ipc.path(), out.path(), &["--duration", "300"]);
+    wait_until(Duration::from_secs(60), "the run to start", || out.path().join("services.json").exists());
+    std::thread::sleep(Duration::from_millis(500));
+    // a runs physics: its loss ends the run (docs/hosts.md), so the test need not wait for the
+    // policy to fly 54 followers on.
+    let a = &two.hosts[0];
+    a.link_down();
+    let t_cut = Instant::now();
+    // The broker says so on stderr when it takes a for lost.
+    let mut lost = None;
+    while t_cut.elapsed() < Duration::from_secs(12) && lost.is_none() {
+        lost = read(&err).contains("host a is gone").then(|| t_cut.elapsed());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    let lost = lost.unwrap_or_else(|| {
+        a.link_up();
+        panic!("a was not lost within 12 s of the cut: {}", read(&err))
+    });
+    // A host that does not come back does not hang the run: the link stays down until the
+    // run ends (under a guard).
+    let mut ended = None;
+    while t_cut.elapsed() < Duration::from_secs(45) && ended.is_none() {
+        ended = broker.try_wait().expect("waitable").map(|_| t_cut.elapsed());
+        std::thread::sleep(Duration::from_millis(20));
+    }
+    a.link_up();
+    let (rc, e) = wait_run(broker, &err);
+    let ended = ended.unwrap_or_else(|| panic!("the run did not end within 45 s of the cut, a's link down: {e}"));
+    eprintln!(
+        "a's link cut: the broker took a for lost {:.2} s later, the run ended {:.2} s after the cut",
+        lost.as_secs_f64(),
+        ended.as_secs_f64()
+    );
+    assert_eq!(rc, 1, "{e}");
+    assert!(e.contains("host a is gone") && e.contains("physics"), "{e}");
+    // Not before the lease (6 s, less the last beat's 0.1 s) ran out: a 2 s cut survives.
+    assert!(lost >= Duration::from_millis(5500), "a was lost {lost:?} after the cut, before the 6 s lease");
+    let s = json(out.path(), "summary.json");
+    assert_eq!(s["runtime"]["complete"], false);
+    let h = &s["runtime"]["hosts"]["hosts"][0];
+    assert!(h["lost"]["after_s"].as_f64().is_some(), "a's loss is not recorded: {h}");
+    let last = h["link"]["stalls"].as_array().and_then(|v| v.last().cloned()).unwrap_or_else(|| panic!("{h}"));
+    assert_eq!(last["resumed"], false, "{h}");
+    assert!(last["silent_s"].as_f64().is_some_and(|d| d >= 5.5), "{h}");
+    // a's daemon lost the broker's token too: it stopped and cleaned its part, and lives on.
+    let id = run_id(&s);
+    finish(two, &id);
+}
