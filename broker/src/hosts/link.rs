@@ -24,6 +24,10 @@ use zenoh::Wait;
 pub const LEASE_MS: u64 = 6_000;
 /// Keep-alives per lease (`transport/link/tx/keep_alive`): one every 1.5 s on an idle link.
 pub const KEEP_ALIVES_PER_LEASE: usize = 4;
+/// How long opening a link may take (`transport/unicast/open_timeout`, zenoh's default
+/// 10 000 ms): also how long closing a session waits for a connect to a host whose link is
+/// down.
+pub const OPEN_TIMEOUT_MS: u64 = 3_000;
 /// How often a daemon beats.
 pub const BEAT: Duration = Duration::from_millis(100);
 /// A silence longer than this between two beats of a host is a stall in `summary.json`
@@ -32,6 +36,9 @@ pub const STALL: Duration = Duration::from_millis(500);
 
 /// Sets the lease and the keep-alive on a zenoh config (every session of the protocol).
 pub fn configure(c: &mut zenoh::Config) -> anyhow::Result<()> {
+    for (k, v) in [("transport/unicast/open_timeout", OPEN_TIMEOUT_MS.to_string())] {
+        c.insert_json5(k, &v).map_err(|e| anyhow!("zenoh config {k} = {v}: {e}"))?;
+    }
     for (k, v) in [
         ("transport/link/tx/lease", LEASE_MS.to_string()),
         ("transport/link/tx/keep_alive", KEEP_ALIVES_PER_LEASE.to_string()),
