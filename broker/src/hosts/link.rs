@@ -34,15 +34,15 @@ pub const BEAT: Duration = Duration::from_millis(100);
 /// (five beats missed: more than a loaded machine's scheduling hiccup).
 pub const STALL: Duration = Duration::from_millis(500);
 
-/// Sets the lease and the keep-alive on a zenoh config (every session of the protocol).
+/// Sets the lease, the keep-alive and the open timeout on a zenoh config (every session of
+/// the protocol).
 pub fn configure(c: &mut zenoh::Config) -> anyhow::Result<()> {
-    for (k, v) in [("transport/unicast/open_timeout", OPEN_TIMEOUT_MS.to_string())] {
-        c.insert_json5(k, &v).map_err(|e| anyhow!("zenoh config {k} = {v}: {e}"))?;
-    }
-    for (k, v) in [
+    let settings = [
         ("transport/link/tx/lease", LEASE_MS.to_string()),
         ("transport/link/tx/keep_alive", KEEP_ALIVES_PER_LEASE.to_string()),
-    ] {
+        ("transport/unicast/open_timeout", OPEN_TIMEOUT_MS.to_string()),
+    ];
+    for (k, v) in settings {
         c.insert_json5(k, &v).map_err(|e| anyhow!("zenoh config {k} = {v}: {e}"))?;
     }
     Ok(())
