@@ -130,6 +130,20 @@ fn finish(two: Two, run_id: &str) {
     }
 }
 
+/// `summary.json` validates against `mlcd schema summary` (its `runtime.hosts.hosts[k].link`
+/// included), and a broken `link` does not.
+fn assert_valid_summary(s: &Value) {
+    let o = run(&["schema", "summary"]);
+    assert_eq!(code(&o), 0, "mlcd schema summary: {}", stderr(&o));
+    let schema: Value = serde_json::from_str(&mlcd_tests::stdout(&o)).expect("the schema is JSON");
+    let validator = jsonschema::validator_for(&schema).expect("a valid JSON Schema");
+    let errors: Vec<String> = validator.iter_errors(s).map(|e| format!("{}: {e}", e.instance_path())).collect();
+    assert!(errors.is_empty(), "summary.json does not validate: {errors:?}");
+    let mut broken = s.clone();
+    broken["runtime"]["hosts"]["hosts"][1]["link"]["longest_silence_s"] = "long".into();
+    assert!(!validator.is_valid(&broken), "a summary.json with a broken link validates");
+}
+
 fn run_id(s: &Value) -> String {
     s["runtime"]["run_id"].as_str().expect("runtime.run_id").to_string()
 }
@@ -159,6 +173,7 @@ fn a_2s_link_cut_stalls_lockstep_which_resumes_with_the_csvs_of_sim_and_records_
     assert_same_csvs(sim.path(), out.path(), "a run across hosts whose link was cut for 2 s");
     let s = json(out.path(), "summary.json");
     assert_eq!(s["runtime"]["complete"], true);
+    assert_valid_summary(&s);
     let hs = &s["runtime"]["hosts"]["hosts"];
     assert!(hs[1].get("lost").is_none(), "b was taken for lost: {}", hs[1]);
     let link = &hs[1]["link"];
