@@ -9,9 +9,11 @@
 //! chosen so that a short cut survives: after `ip link set … down` for `c` seconds, TCP
 //! retransmits the first lost segment with exponential back-off from its RTO (≥ 200 ms on
 //! Linux): at `RTO·(2^k − 1)`, i.e. 0.2, 0.6, 1.4, 3.0, 6.2 s after the cut, so the link
-//! speaks again at the first of those after `c`. For a 2 s cut that is 3.0 s (4.5 s if the
-//! RTO was 300 ms under load) — below [`LEASE_MS`] = 6 s, so the run stalls and resumes
-//! with nothing lost; a cut much longer than the lease is a lost host.
+//! speaks again at the latest at the first of those after `c`. For a 2 s cut that bounds the
+//! silence by 3.0 s (4.5 s if the RTO was 300 ms under load) — below [`LEASE_MS`] = 6 s, so
+//! the run stalls and resumes with nothing lost. Measured in the netns harness (a veth down
+//! for 2.0 s, load 15–98): 2.13–2.14 s of silence, the link speaking again ≈ 0.1 s after it
+//! came up. A cut longer than the lease is a lost host (measured: 6.0 s after the cut).
 
 use anyhow::anyhow;
 use std::sync::atomic::{AtomicBool, Ordering};
