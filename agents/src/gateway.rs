@@ -36,7 +36,7 @@
 //! be slower than the waker's, and a wake-up too many costs only a look.
 
 use crate::barrier::{Ring, TickBarrier};
-use crate::ipc::{self, events, ipc_err, NodeError, Svc};
+use crate::ipc::{self, events, ipc_err, NodeError, Svc, SyncSvc};
 use crate::spec::{RunSpec, Topology};
 use iceoryx2::port::listener::Listener;
 use iceoryx2::port::notifier::Notifier;
@@ -49,7 +49,7 @@ use mlcd_common::naming::topics;
 use mlcd_common::wire::{control, AckMsg, AppliedMsg, ControlMsg, JetMsg, PlanMsg, TelemetryHeader, VehicleWire};
 use std::collections::BTreeSet;
 use std::sync::atomic::{AtomicBool, Ordering};
-use std::sync::{mpsc, Arc};
+use std::sync::{mpsc, Arc, Mutex};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use zenoh::qos::CongestionControl;
@@ -227,6 +227,76 @@ pub fn from_bytes<T: Pod>(b: &[u8]) -> Option<T> {
     Some(unsafe { std::ptr::read_unaligned(b.as_ptr().cast::<T>()) })
 }
 
+/// The environment variable that turns on the gateway's crossing trace ([`Trace`]).
+pub const TRACE_ENV: &str = "MLCD_GATEWAY_TRACE";
+
+/// The stages of a crossing the gateway can stamp, each as `CLOCK_MONOTONIC` now minus the
+/// leader's `publish_ns` (one machine's clock when the sites share one, as in the tests).
+#[derive(Debug, Clone, Copy)]
+enum Stage {
+    /// gateway-out took the jet out of its iceoryx2 subscriber.
+    OutDrained,
+    /// gateway-out's zenoh `put` returned (the sample is in zenoh's transmit queue).
+    OutPut,
+    /// gateway-in has the sample from zenoh.
+    InReceived,
+    /// gateway-in published it into the local service and rang the local wake-ups.
+    InRung,
+}
+
+const STAGES: [(Stage, &str); 4] = [
+    (Stage::OutDrained, "out: drained from iceoryx2"),
+    (Stage::OutPut, "out: zenoh put returned"),
+    (Stage::InReceived, "in: received from zenoh"),
+    (Stage::InRung, "in: published and rung"),
+];
+
+/// Where a crossing's time goes (issue 15, hostfast): with `MLCD_GATEWAY_TRACE=1` in a
+/// gateway's environment (the `mlcd host` daemon's, or the broker's), each side stamps every
+/// desired jet it carries at its [`Stage`]s, as microseconds since the leader published it,
+/// and prints the p50/p99 of each stage to stderr when the gateway stops. The follower's own
+/// wake-up and work after `InRung` is the rest of the cross-host hop. Off by default (one
+/// `clock_gettime` per stage and sample when on).
+struct Trace {
+    stages: Option<Vec<Vec<u32>>>,
+}
+
+impl Trace {
+    /// At most this many stamps per stage are kept.
+    const CAP: usize = 1 << 20;
+
+    fn from_env() -> Self {
+        let on = std::env::var_os(TRACE_ENV).is_some_and(|v| !v.is_empty() && v != "0");
+        Trace { stages: on.then(|| vec![Vec::new(); STAGES.len()]) }
+    }
+
+    fn stamp(&mut self, stage: Stage, publish_ns: u64) {
+        if let Some(s) = &mut self.stages {
+            let v = &mut s[stage as usize];
+            if v.len() < Self::CAP {
+                let us = mlcd_common::wire::monotonic_ns().saturating_sub(publish_ns) / 1000;
+                v.push(u32::try_from(us).unwrap_or(u32::MAX));
+            }
+        }
+    }
+
+    fn print(&mut self, site: &str, side: &str) {
+        let Some(s) = &mut self.stages else { return };
+        let mut line =
+            format!("mlcd gateway {site} {side}: crossing trace, µs since the leader's publish (p50/p99, n):");
+        for (k, (_, name)) in STAGES.iter().enumerate() {
+            let v = &mut s[k];
+            if v.is_empty() {
+                continue;
+            }
+            v.sort_unstable();
+            let q = |p: f64| v[((v.len() - 1) as f64 * p).round() as usize];
+            line.push_str(&format!(" [{name}: {}/{} n={}]", q(0.5), q(0.99), v.len()));
+        }
+        eprintln!("{line}");
+    }
+}
+
 /// What a gateway needs.
 pub struct GatewaySpec {
     /// The run spec of this site (its own namespace).
@@ -248,10 +318,13 @@ pub struct GatewaySpec {
     pub on_subscribed: Option<Box<dyn FnOnce() + Send + Sync>>,
 }
 
-/// A running gateway: two threads, stopped and joined on [`Gateway::stop`] or drop.
+/// A running gateway: gateway-in (a zenoh subscriber whose callback carries every sample)
+/// and the gateway-out thread, stopped on [`Gateway::stop`] or drop.
 pub struct Gateway {
     stop: Arc<AtomicBool>,
     threads: Vec<JoinHandle<Result<(), NodeError>>>,
+    inbound: Option<InSide>,
+    site: String,
 }
 
 fn zerr<E: std::fmt::Display>(what: impl std::fmt::Display) -> impl FnOnce(E) -> NodeError {
@@ -262,6 +335,11 @@ fn zerr<E: std::fmt::Display>(what: impl std::fmt::Display) -> impl FnOnce(E) ->
 impl Gateway {
     /// Starts both directions and returns once every port is open and every zenoh
     /// publisher has its remote subscriber (so nothing sent from now on can be lost).
+    ///
+    /// gateway-in has no thread of its own: zenoh's receive task runs its subscriber
+    /// callback, which publishes each sample into the local service and rings the local
+    /// wake-ups right there (issue 15, hostfast: a channel hand-off to a thread cost a
+    /// wake-up per crossing). Samples that arrive before its ports are open wait in order.
     pub fn start(mut g: GatewaySpec) -> Result<Self, NodeError> {
         let f = Formation::new(&g.spec.scenario).map_err(zerr("the scenario's formation"))?;
         let topo = Topology::new(&f);
@@ -270,48 +348,78 @@ impl Gateway {
         let f = Arc::new(f);
         let topo = Arc::new(topo);
         let stop = Arc::new(AtomicBool::new(false));
-        let key = format!("{}/**", site_prefix(&g.run_id, &g.sites.names[g.me]));
-        let sub = g.inbound.declare_subscriber(key.clone()).wait().map_err(zerr(format_args!("subscribe to {key}")))?;
+        let site = g.sites.names[g.me].clone();
+        let key = format!("{}/**", site_prefix(&g.run_id, &site));
+        let cx = InCtx {
+            g: g.clone(),
+            f: f.clone(),
+            topo: topo.clone(),
+            prefix: format!("{}/", site_prefix(&g.run_id, &site)),
+        };
+        let state = Arc::new(Mutex::new(InState {
+            ports: None,
+            early: Vec::new(),
+            dead: vec![false; f.len()],
+            live: None,
+            failed: None,
+            trace: Trace::from_env(),
+        }));
+        let cx = Arc::new(cx);
+        let sub = {
+            let (state, cx) = (state.clone(), cx.clone());
+            g.inbound
+                .declare_subscriber(key.clone())
+                .callback(move |sample| lock(&state).on_sample(&cx, sample))
+                .wait()
+                .map_err(zerr(format_args!("subscribe to {key}")))?
+        };
         if let Some(cb) = on_subscribed {
             cb();
         }
         let (ready_tx, ready_rx) = mpsc::channel::<Result<(), NodeError>>();
-        let mut threads = Vec::new();
+        let mut gw = Gateway { stop: stop.clone(), threads: Vec::new(), inbound: Some(InSide { sub, state }), site };
         {
-            let (g, f, topo, stop, tx) = (g.clone(), f.clone(), topo.clone(), stop.clone(), ready_tx.clone());
-            threads.push(
-                std::thread::Builder::new()
-                    .name("gateway-in".into())
-                    .spawn(move || inbound(&g, &f, &topo, sub, &stop, tx))
-                    .map_err(zerr("start the inbound gateway thread"))?,
-            );
-        }
-        {
-            let (g, f, topo, stop, tx) = (g.clone(), f.clone(), topo.clone(), stop.clone(), ready_tx);
-            threads.push(
+            let (g, f, topo, stop) = (g.clone(), f.clone(), topo.clone(), stop.clone());
+            gw.threads.push(
                 std::thread::Builder::new()
                     .name("gateway-out".into())
-                    .spawn(move || outbound(&g, &f, &topo, &stop, tx))
+                    .spawn(move || outbound(&g, &f, &topo, &stop, ready_tx))
                     .map_err(zerr("start the outbound gateway thread"))?,
             );
         }
-        let mut gw = Gateway { stop, threads };
-        for _ in 0..2 {
-            let r = ready_rx
-                .recv_timeout(g.match_timeout + Duration::from_secs(10))
-                .unwrap_or_else(|_| Err(NodeError::Setup { node: "gateway".into(), what: "did not start".into() }));
-            if let Err(e) = r {
-                let _ = gw.stop();
-                return Err(e);
-            }
+        let opened = match &gw.inbound {
+            Some(i) => lock(&i.state).open(&cx),
+            None => Ok(()),
+        };
+        if let Err(e) = opened {
+            let _ = gw.stop();
+            return Err(e);
+        }
+        let r = ready_rx
+            .recv_timeout(g.match_timeout + Duration::from_secs(10))
+            .unwrap_or_else(|_| Err(NodeError::Setup { node: "gateway".into(), what: "did not start".into() }));
+        if let Err(e) = r {
+            let _ = gw.stop();
+            return Err(e);
         }
         Ok(gw)
     }
 
-    /// Stops both threads; the first error either of them met.
+    /// Stops both sides; the first error either of them met.
     pub fn stop(&mut self) -> Result<(), NodeError> {
         self.stop.store(true, Ordering::SeqCst);
         let mut first = Ok(());
+        if let Some(InSide { sub, state }) = self.inbound.take() {
+            // No callback runs after the undeclaration; the ports close here, not on a
+            // zenoh thread.
+            let _ = sub.undeclare().wait();
+            let mut st = lock(&state);
+            st.trace.print(&self.site, "in");
+            st.ports = None;
+            if let Some(e) = st.failed.take() {
+                first = Err(e);
+            }
+        }
         for t in self.threads.drain(..) {
             let r =
                 t.join().unwrap_or_else(|_| Err(NodeError::Setup { node: "gateway".into(), what: "panicked".into() }));
@@ -330,138 +438,110 @@ impl Drop for Gateway {
 }
 
 /// The inbound ports of a site: a publisher per service fed from other sites, and the
-/// notifiers of the local listeners.
+/// notifiers of the local listeners. They are of the thread-safe variant [`SyncSvc`] (the
+/// same inter-process services as every node's), since zenoh's receive task uses them.
 struct Inbound {
-    desired: Vec<Option<Publisher<Svc, JetMsg, ()>>>,
-    plan: Option<Publisher<Svc, PlanMsg, ()>>,
-    telemetry: Option<Publisher<Svc, [VehicleWire], TelemetryHeader>>,
-    ack: Option<Publisher<Svc, AckMsg, ()>>,
-    control: Option<(Publisher<Svc, ControlMsg, ()>, Notifier<Svc>)>,
-    applied: Option<Publisher<Svc, AppliedMsg, ()>>,
-    agent_wake: Vec<Option<Notifier<Svc>>>,
-    physics_wake: Option<Notifier<Svc>>,
-    broker_wake: Option<Notifier<Svc>>,
-    planner_wake: Option<Notifier<Svc>>,
+    desired: Vec<Option<Publisher<SyncSvc, JetMsg, ()>>>,
+    plan: Option<Publisher<SyncSvc, PlanMsg, ()>>,
+    telemetry: Option<Publisher<SyncSvc, [VehicleWire], TelemetryHeader>>,
+    ack: Option<Publisher<SyncSvc, AckMsg, ()>>,
+    control: Option<(Publisher<SyncSvc, ControlMsg, ()>, Notifier<SyncSvc>)>,
+    applied: Option<Publisher<SyncSvc, AppliedMsg, ()>>,
+    agent_wake: Vec<Option<Notifier<SyncSvc>>>,
+    physics_wake: Option<Notifier<SyncSvc>>,
+    broker_wake: Option<Notifier<SyncSvc>>,
+    planner_wake: Option<Notifier<SyncSvc>>,
     barrier: Option<TickBarrier>,
 }
 
-fn inbound(
-    g: &GatewaySpec,
-    f: &Formation,
-    topo: &Topology,
-    sub: zenoh::pubsub::Subscriber<zenoh::handlers::FifoChannelHandler<zenoh::sample::Sample>>,
-    stop: &AtomicBool,
-    ready: mpsc::Sender<Result<(), NodeError>>,
-) -> Result<(), NodeError> {
-    let setup = || -> Result<(Node<Svc>, Inbound), NodeError> {
-        let node = ipc::create_named_node(&g.spec, "gateway-in", SignalHandlingMode::Disabled)?;
-        let s = &g.sites;
-        let me = g.me;
-        let remote_here = |t: Topic| {
-            s.publisher(t).is_some_and(|p| p != me) && s.consumers_under(f, topo, t, g.spec.policy).contains(&me)
-        };
-        let mut desired = Vec::with_capacity(f.len());
-        for i in 0..f.len() {
-            desired.push(if remote_here(Topic::Desired(i)) {
-                Some(ipc::publisher(&node, &topics::desired(f.ids[i]))?)
-            } else {
-                None
-            });
+/// What gateway-in's zenoh subscriber callback owns (behind one mutex: two links may
+/// deliver at once, on two of zenoh's receive threads).
+struct InState {
+    /// The node and its ports, once opened; samples that arrive before wait in `early`.
+    ports: Option<(Node<SyncSvc>, Inbound)>,
+    early: Vec<zenoh::sample::Sample>,
+    /// The dead agents the control notices that crossed here announced, and the topology
+    /// they leave (`None`: nobody is dead).
+    dead: Vec<bool>,
+    live: Option<Topology>,
+    /// The first error; gateway-in carries nothing after it, [`Gateway::stop`] returns it.
+    failed: Option<NodeError>,
+    trace: Trace,
+}
+
+/// The immutable context of gateway-in.
+struct InCtx {
+    g: Arc<GatewaySpec>,
+    f: Arc<Formation>,
+    topo: Arc<Topology>,
+    /// `mlcd/<run>/to/<me>/`.
+    prefix: String,
+}
+
+/// gateway-in: its subscriber and the state its callback owns.
+struct InSide {
+    sub: zenoh::pubsub::Subscriber<()>,
+    state: Arc<Mutex<InState>>,
+}
+
+fn lock(m: &Mutex<InState>) -> std::sync::MutexGuard<'_, InState> {
+    // A panic inside the callback cannot leave the state half-updated in a way that matters
+    // more than the panic itself (reported by the run); keep carrying.
+    m.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
+impl InState {
+    /// zenoh's receive task calls this for every sample sent to this site.
+    fn on_sample(&mut self, cx: &InCtx, sample: zenoh::sample::Sample) {
+        if self.failed.is_some() {
+            return;
         }
-        let plan = if remote_here(Topic::Plan) { Some(ipc::publisher(&node, &topics::plan())?) } else { None };
-        let telemetry = if remote_here(Topic::Telemetry) {
-            let svc = node
-                .service_builder(&topics::telemetry())
-                .publish_subscribe::<[VehicleWire]>()
-                .user_header::<TelemetryHeader>()
-                .open()
-                .map_err(ipc_err("gateway-in", "open the telemetry service"))?;
-            Some(
-                svc.publisher_builder()
-                    .initial_max_slice_len(f.len())
-                    .create()
-                    .map_err(ipc_err("gateway-in", "publish telemetry"))?,
-            )
-        } else {
-            None
-        };
-        let ack = if remote_here(Topic::Ack) { Some(ipc::publisher(&node, &topics::ack())?) } else { None };
-        let control = if me != BROKER_SITE {
-            Some((ipc::publisher(&node, &topics::control())?, ipc::notifier(&node, &topics::control())?))
-        } else {
-            None
-        };
-        let applied = if me == BROKER_SITE { Some(ipc::publisher(&node, &topics::applied())?) } else { None };
-        let mut agent_wake = Vec::with_capacity(f.len());
-        for i in 0..f.len() {
-            agent_wake.push(if s.agent[i] == me {
-                Some(ipc::notifier(&node, &topics::agent_wake(f.ids[i]))?)
-            } else {
-                None
-            });
+        if self.ports.is_none() {
+            self.early.push(sample);
+            return;
         }
-        let physics_wake = if s.physics == me { Some(ipc::notifier(&node, &topics::physics_wake())?) } else { None };
-        let broker_wake = if me == BROKER_SITE { Some(ipc::notifier(&node, &topics::broker_wake())?) } else { None };
-        let planner_wake = if s.planner == me { Some(ipc::notifier(&node, &topics::planner_wake())?) } else { None };
-        let barrier = if me != BROKER_SITE {
-            Some(TickBarrier::open(&g.spec.namespace).map_err(zerr("open the tick barrier"))?)
-        } else {
-            None
-        };
-        let ports = Inbound {
-            desired,
-            plan,
-            telemetry,
-            ack,
-            control,
-            applied,
-            agent_wake,
-            physics_wake,
-            broker_wake,
-            planner_wake,
-            barrier,
-        };
-        Ok((node, ports))
-    };
-    let (_node, p) = match setup() {
-        Ok(x) => x,
-        Err(e) => {
-            let msg = e.to_string();
-            let _ = ready.send(Err(e));
-            return Err(NodeError::Setup { node: "gateway-in".into(), what: msg });
+        if let Err(e) = self.carry(cx, &sample) {
+            self.failed = Some(e);
         }
-    };
-    let _ = ready.send(Ok(()));
-    drop(ready);
-    // The wake-ups follow the deaths (issue 15): the control notices that cross here update
-    // the dead set and the topology, exactly as the local nodes do, before the nodes see them.
-    let mut dead = vec![false; f.len()];
-    let mut live: Option<Topology> = None;
-    let prefix = format!("{}/", site_prefix(&g.run_id, &g.sites.names[g.me]));
-    let data = EventId::new(events::DATA);
-    let ring = |n: &Option<Notifier<Svc>>| {
-        if let Some(n) = n {
-            // A node that just died cannot be woken: counted by its own supervisor, not here.
-            let _ = n.notify_with_custom_event_id(data);
+    }
+
+    /// Opens gateway-in's node and ports, then carries what arrived meanwhile.
+    fn open(&mut self, cx: &InCtx) -> Result<(), NodeError> {
+        let ports = open_inbound(&cx.g, &cx.f, &cx.topo)?;
+        self.ports = Some(ports);
+        for s in std::mem::take(&mut self.early) {
+            self.carry(cx, &s)?;
         }
-    };
-    while !stop.load(Ordering::SeqCst) {
-        let sample = match sub.recv_timeout(Duration::from_millis(100)) {
-            Ok(Some(s)) => s,
-            Ok(None) => continue,
-            Err(_) => break, // the session closed
-        };
+        Ok(())
+    }
+
+    /// Publishes one sample into its local service and rings what its remote publisher would
+    /// have rung here (module doc).
+    fn carry(&mut self, cx: &InCtx, sample: &zenoh::sample::Sample) -> Result<(), NodeError> {
+        let InState { ports, dead, live, trace, .. } = self;
+        let Some((_, p)) = ports.as_ref() else { return Ok(()) };
+        let (g, f) = (&*cx.g, &*cx.f);
         let key = sample.key_expr().as_str();
-        let Some(topic) = key.strip_prefix(&prefix).and_then(|k| Sites::parse_topic(f, k)) else {
+        let Some(topic) = key.strip_prefix(&cx.prefix).and_then(|k| Sites::parse_topic(f, k)) else {
             tracing::warn!("gateway: unknown key {key}");
-            continue;
+            return Ok(());
         };
         let bytes = sample.payload().to_bytes();
-        let topo = live.as_ref().unwrap_or(topo);
+        // The wake-ups follow the deaths (issue 15): the control notices that cross here
+        // update the dead set and the topology, exactly as the local nodes do.
+        let topo = live.as_ref().unwrap_or(&cx.topo);
         let bad = || NodeError::Setup { node: "gateway-in".into(), what: format!("malformed sample on {key}") };
+        let data = EventId::new(events::DATA);
+        let ring = |n: &Option<Notifier<SyncSvc>>| {
+            if let Some(n) = n {
+                // A node that just died cannot be woken: counted by its own supervisor, not here.
+                let _ = n.notify_with_custom_event_id(data);
+            }
+        };
         match topic {
             Topic::Desired(i) => {
                 let m: JetMsg = from_bytes(&bytes).ok_or_else(bad)?;
+                trace.stamp(Stage::InReceived, m.publish_ns);
                 if let Some(publ) = &p.desired[i] {
                     publ.send_copy(m).map_err(ipc_err("gateway-in", format_args!("publish agent {}", f.ids[i])))?;
                 }
@@ -495,6 +575,7 @@ fn inbound(
                         ring(&p.physics_wake);
                     }
                 }
+                trace.stamp(Stage::InRung, m.publish_ns);
             }
             Topic::Plan => {
                 let m: PlanMsg = from_bytes(&bytes).ok_or_else(bad)?;
@@ -537,7 +618,7 @@ fn inbound(
                     if let Some(&d) = f.index.get(&m.target) {
                         if dead[d] != (m.kind == control::AGENT_DEAD) {
                             dead[d] = m.kind == control::AGENT_DEAD;
-                            live = Some(Topology::for_policy(f, &dead, g.spec.policy));
+                            *live = Some(Topology::for_policy(f, dead, g.spec.policy));
                         }
                     }
                 }
@@ -553,8 +634,81 @@ fn inbound(
                 }
             }
         }
+        Ok(())
     }
-    Ok(())
+}
+
+/// gateway-in's node and ports: a publisher for every service some remote site feeds here,
+/// the notifiers of the local wake-ups, the barrier.
+fn open_inbound(g: &GatewaySpec, f: &Formation, topo: &Topology) -> Result<(Node<SyncSvc>, Inbound), NodeError> {
+    let node = ipc::create_named_node::<SyncSvc>(&g.spec, "gateway-in", SignalHandlingMode::Disabled)?;
+    let s = &g.sites;
+    let me = g.me;
+    let remote_here = |t: Topic| {
+        s.publisher(t).is_some_and(|p| p != me) && s.consumers_under(f, topo, t, g.spec.policy).contains(&me)
+    };
+    let mut desired = Vec::with_capacity(f.len());
+    for i in 0..f.len() {
+        desired.push(if remote_here(Topic::Desired(i)) {
+            Some(ipc::publisher(&node, &topics::desired(f.ids[i]))?)
+        } else {
+            None
+        });
+    }
+    let plan = if remote_here(Topic::Plan) { Some(ipc::publisher(&node, &topics::plan())?) } else { None };
+    let telemetry = if remote_here(Topic::Telemetry) {
+        let svc = node
+            .service_builder(&topics::telemetry())
+            .publish_subscribe::<[VehicleWire]>()
+            .user_header::<TelemetryHeader>()
+            .open()
+            .map_err(ipc_err("gateway-in", "open the telemetry service"))?;
+        Some(
+            svc.publisher_builder()
+                .initial_max_slice_len(f.len())
+                .create()
+                .map_err(ipc_err("gateway-in", "publish telemetry"))?,
+        )
+    } else {
+        None
+    };
+    let ack = if remote_here(Topic::Ack) { Some(ipc::publisher(&node, &topics::ack())?) } else { None };
+    let control = if me != BROKER_SITE {
+        Some((ipc::publisher(&node, &topics::control())?, ipc::notifier(&node, &topics::control())?))
+    } else {
+        None
+    };
+    let applied = if me == BROKER_SITE { Some(ipc::publisher(&node, &topics::applied())?) } else { None };
+    let mut agent_wake = Vec::with_capacity(f.len());
+    for i in 0..f.len() {
+        agent_wake.push(if s.agent[i] == me {
+            Some(ipc::notifier(&node, &topics::agent_wake(f.ids[i]))?)
+        } else {
+            None
+        });
+    }
+    let physics_wake = if s.physics == me { Some(ipc::notifier(&node, &topics::physics_wake())?) } else { None };
+    let broker_wake = if me == BROKER_SITE { Some(ipc::notifier(&node, &topics::broker_wake())?) } else { None };
+    let planner_wake = if s.planner == me { Some(ipc::notifier(&node, &topics::planner_wake())?) } else { None };
+    let barrier = if me != BROKER_SITE {
+        Some(TickBarrier::open(&g.spec.namespace).map_err(zerr("open the tick barrier"))?)
+    } else {
+        None
+    };
+    let ports = Inbound {
+        desired,
+        plan,
+        telemetry,
+        ack,
+        control,
+        applied,
+        agent_wake,
+        physics_wake,
+        broker_wake,
+        planner_wake,
+        barrier,
+    };
+    Ok((node, ports))
 }
 
 /// Pre-counts, on this site's ring of every remote node, the arrivals of its wakers that are
@@ -666,9 +820,13 @@ fn outbound(
             let mut v = Vec::new();
             for d in dests {
                 let key = format!("{}/{}", site_prefix(&g.run_id, &s.names[d]), Sites::topic_key(f, t));
+                // Express: zenoh sends each sample at once instead of letting its transmit
+                // task wait (its batching back-off) for more to fill the batch; one priority
+                // for every topic keeps the causal order of the link (module doc).
                 let p = g.outbound[d]
                     .declare_publisher(key.clone())
                     .congestion_control(CongestionControl::Block)
+                    .express(true)
                     .wait()
                     .map_err(zerr(format_args!("declare the zenoh publisher {key}")))?;
                 v.push(p);
@@ -738,14 +896,20 @@ fn outbound(
     for l in &listeners {
         guards.push(ws.attach_notification(l).map_err(ipc_err("gateway-out", "attach a listener"))?);
     }
+    // The listeners whose descriptor woke the wait: only those are drained.
+    let mut fired: Vec<usize> = Vec::with_capacity(listeners.len());
     let _interval =
         ws.attach_interval(Duration::from_millis(50)).map_err(ipc_err("gateway-out", "attach the interval"))?;
     let _ = ready.send(Ok(()));
     drop(ready);
-    let put = |t: Topic, bytes: &[u8]| -> Result<(), NodeError> {
+    // One copy out of iceoryx2 per sample, moved into zenoh for its last destination.
+    let put = |t: Topic, bytes: Vec<u8>| -> Result<(), NodeError> {
         if let Some((_, v)) = pubs.iter().find(|(x, _)| *x == t) {
-            for p in v {
-                p.put(bytes.to_vec()).wait().map_err(zerr(format_args!("put on {}", p.key_expr())))?;
+            if let Some((last, rest)) = v.split_last() {
+                for p in rest {
+                    p.put(bytes.clone()).wait().map_err(zerr(format_args!("put on {}", p.key_expr())))?;
+                }
+                last.put(bytes).wait().map_err(zerr(format_args!("put on {}", last.key_expr())))?;
             }
         }
         Ok(())
@@ -753,9 +917,17 @@ fn outbound(
     let n = f.len();
     let mut prefilled = PREFILL_AHEAD;
     let mut batch: Vec<(u64, usize, Topic, Vec<u8>)> = Vec::new();
+    let mut trace = Trace::from_env();
     while !stop.load(Ordering::SeqCst) {
+        fired.clear();
         let r = ws
-            .wait_and_process_once_with_timeout(|_| CallbackProgression::Continue, Duration::from_millis(100))
+            .wait_and_process_once_with_timeout(
+                |id| {
+                    fired.extend(guards.iter().enumerate().filter(|(_, g)| id.has_event_from(g)).map(|(k, _)| k));
+                    CallbackProgression::Continue
+                },
+                Duration::from_millis(100),
+            )
             .map_err(ipc_err("gateway-out", "wait"))?;
         if matches!(r, ipc::WaitSetRunResult::TerminationRequest | ipc::WaitSetRunResult::Interrupt) {
             // A signal woke the wait (EINTR): the broker or daemon handles it (the gateway's
@@ -763,8 +935,8 @@ fn outbound(
             // flag. Do not spin meanwhile.
             std::thread::sleep(Duration::from_millis(5));
         }
-        for l in &listeners {
-            let _ = l.try_wait(|_| {});
+        for &k in &fired {
+            let _ = listeners[k].try_wait(|_| {});
         }
         // Drain against causal order, send in causal order (module doc).
         batch.clear();
@@ -772,17 +944,17 @@ fn outbound(
             match src {
                 Source::Control(sub) => {
                     while let Some(x) = sub.receive().map_err(ipc_err("gateway-out", "receive control"))? {
-                        put(Topic::Control, bytes_of(x.payload()))?;
+                        put(Topic::Control, bytes_of(x.payload()).to_vec())?;
                     }
                 }
                 Source::Ack(sub) => {
                     while let Some(x) = sub.receive().map_err(ipc_err("gateway-out", "receive acks"))? {
-                        put(Topic::Ack, bytes_of(x.payload()))?;
+                        put(Topic::Ack, bytes_of(x.payload()).to_vec())?;
                     }
                 }
                 Source::Applied(sub) => {
                     while let Some(x) = sub.receive().map_err(ipc_err("gateway-out", "receive applied"))? {
-                        put(Topic::Applied, bytes_of(x.payload()))?;
+                        put(Topic::Applied, bytes_of(x.payload()).to_vec())?;
                     }
                 }
                 Source::Telemetry(sub) => {
@@ -798,6 +970,7 @@ fn outbound(
                 Source::Jet(i, sub) => {
                     while let Some(x) = sub.receive().map_err(ipc_err("gateway-out", "receive a jet"))? {
                         let m = *x.payload();
+                        trace.stamp(Stage::OutDrained, m.publish_ns);
                         batch.push((m.tick, 1 + i, Topic::Desired(*i), bytes_of(&m).to_vec()));
                     }
                 }
@@ -810,10 +983,17 @@ fn outbound(
             }
         }
         batch.sort_by_key(|(tick, stage, _, _)| (*tick, *stage));
-        for (tick, _, t, b) in &batch {
-            put(*t, b)?;
+        for (tick, _, t, b) in batch.drain(..) {
+            let publish_ns = match t {
+                Topic::Desired(_) => from_bytes::<JetMsg>(&b).map(|m| m.publish_ns),
+                _ => None,
+            };
+            put(t, b)?;
+            if let Some(ns) = publish_ns {
+                trace.stamp(Stage::OutPut, ns);
+            }
             if let Some(bar) = &barrier {
-                if *tick + PREFILL_AHEAD > prefilled {
+                if tick + PREFILL_AHEAD > prefilled {
                     prefill(bar, s, topo, me, prefilled, tick + PREFILL_AHEAD);
                     prefilled = tick + PREFILL_AHEAD;
                 }
@@ -821,6 +1001,7 @@ fn outbound(
         }
     }
     drop(guards);
+    trace.print(&g.sites.names[g.me], "out");
     Ok(())
 }
 

@@ -26,6 +26,12 @@ pub type Svc = ipc::Service;
 /// and events, through the same node code.
 pub type LocalSvc = local::Service;
 
+/// The variant of a host gateway's inbound ports (issue 15, hostfast): the very services of
+/// [`Svc`] (same storage, shared memory and events, so it talks to every node's ports), with
+/// thread-safe ports, so that zenoh's receive task can publish and ring from its subscriber
+/// callback.
+pub type SyncSvc = ipc_threadsafe::Service;
+
 /// A listener as the WaitSet takes it (a descriptor it can multiplex).
 pub trait Mux: SynchronousMultiplexing + Debug {}
 impl<T: SynchronousMultiplexing + Debug> Mux for T {}
@@ -46,6 +52,13 @@ pub trait Transport: Service {
 }
 
 impl Transport for Svc {
+    const SHARED_PROCESS: bool = false;
+    fn mux(l: &Listener<Self>) -> &dyn Mux {
+        l
+    }
+}
+
+impl Transport for SyncSvc {
     const SHARED_PROCESS: bool = false;
     fn mux(l: &Listener<Self>) -> &dyn Mux {
         l
