@@ -12,7 +12,8 @@
 //! ```
 //!
 //! (reliable, congestion control `Block`: lockstep never loses a sample). The destination's
-//! gateway publishes them into its local service and then does exactly what the remote
+//! gateway, from its zenoh subscriber's callback on zenoh's receive task (no thread of its
+//! own), publishes them into its local service and then does exactly what the remote
 //! publisher would have done for the local listeners ([`Topology`]): an agent's jet counts
 //! the arrival on the barrier ring of each local wakee with several wakers and rings the
 //! last, rings single-waker wakees directly, and counts a leaf's arrival on physics' ring; a
@@ -225,6 +226,19 @@ pub fn from_bytes<T: Pod>(b: &[u8]) -> Option<T> {
     // SAFETY: the length is checked; every bit pattern is a valid `T` ([`Pod`]); the read
     // is unaligned-safe.
     Some(unsafe { std::ptr::read_unaligned(b.as_ptr().cast::<T>()) })
+}
+
+/// The environment variable that makes gateway-out's zenoh publishers *express* (`1`): zenoh
+/// then sends every sample as a message of its own at once, instead of adding it to the
+/// link's current batch, which the transmit task sends when it runs (and, when the batch is
+/// busy, after its batching back-off). Off by default: measured on this 2-core machine at
+/// load 9–100, express did not shorten the realtime cross-host hop, and it made the 2-host
+/// lockstep paper run ≈ 1.4× slower (a write and a receive per sample instead of per
+/// batch; README "Across hosts: latency").
+pub const EXPRESS_ENV: &str = "MLCD_GATEWAY_EXPRESS";
+
+fn express() -> bool {
+    std::env::var_os(EXPRESS_ENV).is_some_and(|v| !v.is_empty() && v != "0")
 }
 
 /// The environment variable that turns on the gateway's crossing trace ([`Trace`]).
@@ -780,6 +794,7 @@ fn outbound(
         topics_out.extend([Topic::Plan, Topic::Telemetry, Topic::Ack, Topic::Control, Topic::Applied]);
         let mut sources = Vec::new();
         let mut pubs: Pubs = Vec::new();
+        let express = express();
         for t in topics_out {
             let here = match s.publisher(t) {
                 Some(p) => p == me,
@@ -820,13 +835,12 @@ fn outbound(
             let mut v = Vec::new();
             for d in dests {
                 let key = format!("{}/{}", site_prefix(&g.run_id, &s.names[d]), Sites::topic_key(f, t));
-                // Express: zenoh sends each sample at once instead of letting its transmit
-                // task wait (its batching back-off) for more to fill the batch; one priority
-                // for every topic keeps the causal order of the link (module doc).
+                // One priority for every topic keeps the causal order of the link (module
+                // doc). Express only on request ([`EXPRESS_ENV`]).
                 let p = g.outbound[d]
                     .declare_publisher(key.clone())
                     .congestion_control(CongestionControl::Block)
-                    .express(true)
+                    .express(express)
                     .wait()
                     .map_err(zerr(format_args!("declare the zenoh publisher {key}")))?;
                 v.push(p);
