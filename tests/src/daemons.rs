@@ -35,12 +35,17 @@ impl Host {
 
     /// [`Host::start`] with a given base directory.
     pub fn start_with(name: &str, env: &[(&str, &str)], ipc: tempfile::TempDir) -> Self {
+        Self::start_logged(name, env, ipc, Stdio::null())
+    }
+
+    /// [`Host::start_with`] with the daemon's stderr sent to `stderr`.
+    pub fn start_logged(name: &str, env: &[(&str, &str)], ipc: tempfile::TempDir, stderr: Stdio) -> Self {
         let endpoint = format!("tcp/127.0.0.1:{}", free_port());
         let mut c = Command::new(mlcd());
         c.args(["host", "--name", name, "--listen", &endpoint])
             .env("MLCD_IPC_DIR", ipc.path())
             .stdout(Stdio::piped())
-            .stderr(Stdio::null());
+            .stderr(stderr);
         for (k, v) in env {
             c.env(k, v);
         }

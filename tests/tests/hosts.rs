@@ -236,3 +236,53 @@ fn bench_latency_hosts_reports_the_cross_host_hop_the_local_hop_and_the_raw_zeno
     assert!(v["raw_iceoryx2_hop"]["count"].as_u64().is_some_and(|n| n > 0), "{v}");
     eprintln!("{table}");
 }
+
+/// The `n=` count and the p50 of stage `name` in a gateway trace line (issue 15, hostfast).
+fn stage(line: &str, name: &str) -> (u64, u64) {
+    let rest = line.split(&format!("[{name}: ")).nth(1).unwrap_or_else(|| panic!("no stage {name:?} in {line:?}"));
+    let item = rest.split(']').next().unwrap_or_default();
+    let (quantiles, n) = item.split_once(" n=").unwrap_or_else(|| panic!("no count in {item:?}"));
+    let p50 = quantiles.split('/').next().and_then(|x| x.parse().ok()).unwrap_or_else(|| panic!("p50 of {item:?}"));
+    (n.parse().unwrap_or_else(|_| panic!("count of {item:?}")), p50)
+}
+
+/// The one trace line of `site`'s gateway side `side` in a daemon's stderr.
+fn trace_line(log: &Path, site: &str, side: &str) -> String {
+    let text = std::fs::read_to_string(log).unwrap_or_else(|e| panic!("{}: {e}", log.display()));
+    let head = format!("mlcd gateway {site} {side}: crossing trace");
+    let lines: Vec<&str> = text.lines().filter(|l| l.starts_with(&head)).collect();
+    assert_eq!(lines.len(), 1, "{head}: {text}");
+    lines[0].to_string()
+}
+
+#[test]
+fn the_gateway_trace_counts_every_jet_carried_each_way_at_every_stage() {
+    // MLCD_GATEWAY_TRACE=1 (issue 15, hostfast): each side of each host's gateway prints its
+    // stages when the run ends. In lockstep nothing is lost, so every jet host a's gateway-out
+    // put is a jet host b's gateway-in received, and the other way round; each sample's later
+    // stage is stamped after its earlier one, so no stage's p50 is below the one before.
+    let dir = tempdir();
+    let log = |n: &str| dir.path().join(format!("{n}.stderr"));
+    let start = |n: &str| {
+        let f = std::fs::File::create(log(n)).expect("create the daemon's stderr file");
+        Host::start_logged(n, &[("MLCD_GATEWAY_TRACE", "1")], tempdir(), Stdio::from(f))
+    };
+    let (a, b) = (start("a"), start("b"));
+    let (out, ipc) = (tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let o = run_hosts(ipc.path(), out.path(), &hf, &["--duration", "5"]);
+    assert_eq!(code(&o), 0, "mlcd run --hosts failed: {}", stderr(&o));
+    // SIGTERM and wait: every gateway has stopped and printed.
+    drop((a, b));
+    for (from, to) in [("a", "b"), ("b", "a")] {
+        let out_line = trace_line(&log(from), from, "out");
+        let in_line = trace_line(&log(to), to, "in");
+        let (drained, d50) = stage(&out_line, "out: drained from iceoryx2");
+        let (put, p50) = stage(&out_line, "out: zenoh put returned");
+        let (received, r50) = stage(&in_line, "in: received from zenoh");
+        let (rung, g50) = stage(&in_line, "in: published and rung");
+        assert!(drained > 0, "{from} → {to} carried no jet: {out_line}");
+        assert_eq!((put, received, rung), (drained, drained, drained), "{from} → {to}: {out_line} / {in_line}");
+        assert!(d50 <= p50 && r50 <= g50, "{from} → {to}: a later stage before an earlier one: {out_line} / {in_line}");
+    }
+}
