@@ -402,7 +402,7 @@ impl Gateway {
             );
         }
         let opened = match &gw.inbound {
-            Some(i) => lock(&i.state).open(&cx),
+            Some(i) => open_inbound(&g, &f, &topo).and_then(|ports| lock(&i.state).install(&cx, ports)),
             None => Ok(()),
         };
         if let Err(e) = opened {
@@ -519,9 +519,9 @@ impl InState {
         }
     }
 
-    /// Opens gateway-in's node and ports, then carries what arrived meanwhile.
-    fn open(&mut self, cx: &InCtx) -> Result<(), NodeError> {
-        let ports = open_inbound(&cx.g, &cx.f, &cx.topo)?;
+    /// Installs gateway-in's node and ports (opened without the lock, so zenoh's receive
+    /// task never waits for that), then carries what arrived meanwhile.
+    fn install(&mut self, cx: &InCtx, ports: (Node<SyncSvc>, Inbound)) -> Result<(), NodeError> {
         self.ports = Some(ports);
         for s in std::mem::take(&mut self.early) {
             self.carry(cx, &s)?;
