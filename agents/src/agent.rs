@@ -127,7 +127,9 @@ impl<S: Transport> Ports<S> {
 pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Profile, NodeError> {
     let kind = NodeKind::Agent(id);
     let me = kind.node_name();
-    let f = Formation::new(&spec.scenario).map_err(|e| NodeError::Setup { node: me.clone(), what: e.to_string() })?;
+    // Shared with the other nodes of the process (thread mode: one formation, not N; issue 13).
+    let f = crate::shared::formation(&spec.scenario)
+        .map_err(|e| NodeError::Setup { node: me.clone(), what: e.to_string() })?;
     let Some(&i) = f.index.get(&id) else {
         return Err(NodeError::Setup { node: me, what: format!("agent {id} is not in the scenario") });
     };

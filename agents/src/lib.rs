@@ -21,6 +21,7 @@ pub mod physics;
 pub mod planner;
 pub mod probe;
 pub mod sched;
+pub mod shared;
 pub mod spec;
 pub mod step;
 

@@ -39,6 +39,7 @@ use mlcd_common::scenario::Scenario;
 use mlcd_common::trajectory::Trajectory;
 use mlcd_common::wire::{control, flags, JetMsg, PlanMsg};
 use std::collections::VecDeque;
+use std::sync::Arc;
 use std::time::Duration;
 
 /// Lockstep wait bound while some source is dead (an orphan paced by acks also polls them at
@@ -167,7 +168,8 @@ struct Lead {
 
 /// Every decision of an agent node (module docs).
 pub struct AgentStep {
-    f: Formation,
+    /// The team's formation, shared with the other nodes of the process ([`crate::shared`]).
+    f: Arc<Formation>,
     i: usize,
     me: String,
     p: AgentParams,
@@ -217,7 +219,8 @@ pub struct AgentStep {
 impl AgentStep {
     /// The step of dense agent `i` of `f` (named `me` in messages). Subscribe to
     /// [`AgentStep::sources`] before the first [`AgentStep::advance`].
-    pub fn new(sc: &Scenario, f: Formation, i: usize, me: String, p: AgentParams) -> Self {
+    pub fn new(sc: &Scenario, f: impl Into<Arc<Formation>>, i: usize, me: String, p: AgentParams) -> Self {
+        let f: Arc<Formation> = f.into();
         let period_s = 1.0 / sc.planner.rate_hz;
         let omega = sc.planner.smoothing_bandwidth;
         let primary = f.alpha_index[i].is_some();

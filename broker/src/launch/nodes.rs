@@ -312,7 +312,9 @@ pub struct Fleet {
     /// Profiles returned by thread-mode nodes.
     pub profiles: Vec<Profile>,
     mode: Mode,
-    spec: RunSpec,
+    /// The run's spec, one copy shared by every node thread (thread mode; issue 13: a copy
+    /// per thread held N scenarios of N agents each).
+    spec: Arc<RunSpec>,
     /// Process mode: how a node process is started, and the threads that start them.
     procs: Option<Arc<ProcessSpawner>>,
     pool: Option<SpawnPool>,
@@ -377,7 +379,7 @@ impl Fleet {
             far: Vec::new(),
             far_confirmed: Vec::new(),
             mode,
-            spec: spec.clone(),
+            spec: Arc::new(spec.clone()),
             procs,
             pool,
         };
