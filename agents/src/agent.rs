@@ -7,11 +7,11 @@
 //! `p_i = Σ_j β_ij p_j`, order by order. Both go through [`Formation::agent_jet`], the same
 //! floating-point operations as the single-process reference, so a lockstep run reproduces
 //! it bit for bit. The agent publishes its jet on its own service and notifies only the
-//! agents (and physics) whose inputs its publication completes (see [`Topology`]).
+//! agents (and physics) whose inputs its publication completes (see [`Topology`](crate::spec::Topology)).
 
 use crate::barrier::{Ring, TickBarrier};
 use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Transport, Woke};
-use crate::spec::{Clock, NodeKind, RunSpec, Topology};
+use crate::spec::{Clock, NodeKind, RunSpec};
 use crate::step::agent_tick::{AgentParams, Emitted, Request};
 use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
@@ -43,7 +43,7 @@ impl<S: Transport> Wiring<S> {
         old: Option<Wiring<S>>,
     ) -> Result<Wiring<S>, NodeError> {
         let me = node.name().as_str().to_string();
-        let topo = Topology::for_policy(f, dead, spec.policy);
+        let topo = crate::shared::topology(f, dead, spec.policy);
         let (mut keep, mut old_physics, mut barrier) = match old {
             Some(w) => (w.notify, w.physics, w.barrier),
             None => (Vec::new(), None, None),

@@ -12,12 +12,19 @@
 //! uses it. The same scenario gives the same formation (it is a pure function of the
 //! scenario), so sharing changes no output.
 
+use crate::spec::Topology;
+use mlcd_common::faults::FaultPolicy;
 use mlcd_common::formation::Formation;
 use mlcd_common::scenario::{Scenario, ScenarioError};
 use std::sync::{Arc, Mutex, Weak};
 
 /// The last scenario a formation was derived from, and that formation while a node uses it.
 static LAST: Mutex<Option<(Scenario, Weak<Formation>)>> = Mutex::new(None);
+
+/// The last topology derived from the shared formation: that formation (held, so that its
+/// address names it), the dead agents and the policy it was derived for, the topology.
+type TopologyKey = (Arc<Formation>, Vec<bool>, FaultPolicy);
+static TOPOLOGY: Mutex<Option<(TopologyKey, Arc<Topology>)>> = Mutex::new(None);
 
 /// The formation of `sc`: the one this process already derived from an equal scenario while
 /// it is still in use, else a new one (which later callers then share). Holding the lock
@@ -38,13 +45,38 @@ pub fn formation(sc: &Scenario) -> Result<Arc<Formation>, ScenarioError> {
     Ok(f)
 }
 
+/// [`Topology::for_policy`] of `f` with the agents flagged in `dead` gone, shared the same
+/// way: an agent node derives it at start-up (twice: its step and its wake-up wiring) and
+/// again on every fault notice, and in thread mode all N threads ask for the same one at the
+/// same moment. Derived once per (formation, dead set, policy) while it is the newest asked
+/// for; a topology is O(N) vectors plus two N²/64-word ancestry tables while it is derived
+/// (at 5 000 agents ≈ 6 MB), which N threads deriving it at once held N times. Only the
+/// process's shared formation ([`formation`]) is cached; any other is derived afresh.
+pub fn topology(f: &Formation, dead: &[bool], policy: FaultPolicy) -> Arc<Topology> {
+    let shared = LAST.lock().unwrap_or_else(|e| e.into_inner()).as_ref().and_then(|(_, w)| w.upgrade());
+    let Some(shared) = shared.filter(|s| std::ptr::eq(&**s, f)) else {
+        return Arc::new(Topology::for_policy(f, dead, policy));
+    };
+    let mut last = TOPOLOGY.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some(((sf, sd, sp), t)) = last.as_ref() {
+        if Arc::ptr_eq(sf, &shared) && sd.as_slice() == dead && *sp == policy {
+            return t.clone();
+        }
+    }
+    let t = Arc::new(Topology::for_policy(f, dead, policy));
+    *last = Some(((shared, dead.to_vec(), policy), t.clone()));
+    t
+}
+
 #[cfg(test)]
 mod tests {
-    use super::formation;
+    use super::{formation, topology};
+    use crate::spec::Topology;
+    use mlcd_common::faults::FaultPolicy;
     use std::sync::Arc;
 
     #[test]
-    fn nodes_of_one_process_share_one_formation_while_it_is_used() {
+    fn nodes_of_one_process_share_one_formation_and_its_topology_equal_to_fresh_ones() {
         let (sc, f0) = mlcd_common::load::load(None).unwrap();
         let a = formation(&sc).unwrap();
         let b = formation(&sc).unwrap();
@@ -56,5 +88,19 @@ mod tests {
         let c = formation(&other).unwrap();
         assert!(!Arc::ptr_eq(&a, &c), "another scenario gets its own formation");
         assert_eq!(c.ids, f0.ids);
+
+        // (One test: the cache is the process's, and tests run in parallel.)
+        let f = formation(&other).unwrap();
+        let alive = vec![false; f.len()];
+        let a = topology(&f, &alive, FaultPolicy::Bypass);
+        let b = topology(&f, &alive, FaultPolicy::Bypass);
+        assert!(std::sync::Arc::ptr_eq(&a, &b));
+        assert_eq!(*a, Topology::for_policy(&f0, &alive, FaultPolicy::Bypass));
+        let mut dead = alive.clone();
+        dead[f.len() - 1] = true;
+        let c = topology(&f, &dead, FaultPolicy::Bypass);
+        assert_eq!(*c, Topology::for_policy(&f0, &dead, FaultPolicy::Bypass));
+        let own = topology(&f0, &alive, FaultPolicy::Bypass);
+        assert_eq!(*own, *a, "a formation not shared gets a fresh topology, the same");
     }
 }

@@ -20,8 +20,10 @@ pub struct Composer {
 
 impl Composer {
     /// For dense agent `i` of `f`.
-    pub fn new(f: &Formation, i: usize) -> Self {
-        Self { i, scratch: vec![Jet3::default(); f.len()] }
+    pub fn new(_f: &Formation, i: usize) -> Self {
+        // Sized at the first composition from leaders (issue 13: agents that never compose
+        // that way, primary leaders and `bypass` agents, hold no jet per dense agent).
+        Self { i, scratch: Vec::new() }
     }
 
     /// A primary leader's jet from the plan (eq. 4).
@@ -32,6 +34,9 @@ impl Composer {
 
     /// A led agent's jet from its leaders' jets, given in row order (eq. 2).
     pub fn from_leaders(&mut self, f: &Formation, jets: impl Iterator<Item = Jet3>) -> Jet3 {
+        if self.scratch.len() < f.len() {
+            self.scratch.resize(f.len(), Jet3::default());
+        }
         for (&j, jet) in f.rows[self.i].leaders.iter().zip(jets) {
             self.scratch[j] = jet;
         }

@@ -30,7 +30,7 @@ use super::choice::{Choice, Event, Lag, PLAN_INPUT};
 use super::feed::Feed;
 use crate::fault::{Seen, SourceState};
 use crate::ipc::NodeError;
-use crate::spec::{Clock, RunSpec, Topology};
+use crate::spec::{Clock, RunSpec};
 use mlcd_common::faults::{safe_reweight, BypassPlan, FaultPolicy};
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::{Jet1, Jet3};
@@ -200,7 +200,7 @@ pub struct AgentStep {
     live: Vec<bool>,
     picked: Vec<JetMsg>,
     /// Replay: sources subscribed but not read now (dense), and the plan likewise.
-    spare: Vec<Option<Feed<JetMsg>>>,
+    spare: Vec<Option<Box<Feed<JetMsg>>>>,
     spare_plan: Option<Feed<PlanMsg>>,
     /// Replay: the recorded decisions still to make.
     script: Option<VecDeque<Event>>,
@@ -242,10 +242,11 @@ impl AgentStep {
             .collect::<Vec<_>>();
         let n = leads.len();
         let bp = BypassPlan::new(&f, i, &dead);
-        let orphan = !primary && Topology::for_policy(&f, &dead, p.policy).wakers[i].is_empty();
+        let orphan = !primary && crate::shared::topology(&f, &dead, p.policy).wakers[i].is_empty();
         Self {
             comp: Composer::new(&f, i),
-            bscratch: vec![Jet3::default(); f.len()],
+            // Sized at the first bypass composition ([`Self::bypass_scratch`]; issue 13).
+            bscratch: Vec::new(),
             bypass: p.policy == FaultPolicy::Bypass,
             blend_s: REWEIGHT_GLIDE_BANDWIDTHS / omega,
             hold_filter: Prefilter::new(omega, period_s),
@@ -318,7 +319,7 @@ impl AgentStep {
                 }
                 *plan |= bp.plan;
             } else {
-                *plan |= Topology::for_policy(f, dead, self.p.policy).wakers[i].is_empty();
+                *plan |= crate::shared::topology(f, dead, self.p.policy).wakers[i].is_empty();
             }
         };
         for record in std::iter::once(&events).chain(&incarnations) {
@@ -345,7 +346,7 @@ impl AgentStep {
             if *n && !self.leads.iter().any(|l| l.dense == j) && self.spare[j].is_none() {
                 let mut feed = Feed::new(format!("agent {}", f.ids[j]), true);
                 feed.lenient = true;
-                self.spare[j] = Some(feed);
+                self.spare[j] = Some(Box::new(feed));
             }
         }
         if plan && self.plan.is_none() && self.spare_plan.is_none() {
@@ -372,13 +373,13 @@ impl AgentStep {
         // The messages received so far, by source.
         let mut old = std::mem::take(&mut self.spare);
         for l in self.leads.drain(..) {
-            old[l.dense] = Some(l.feed);
+            old[l.dense] = Some(Box::new(l.feed));
         }
         for l in &mut fresh.leads {
             if let Some(mut feed) = old[l.dense].take() {
                 feed.lenient = true;
                 feed.keep = true;
-                l.feed = feed;
+                l.feed = *feed;
             }
         }
         for (j, feed) in old.into_iter().enumerate() {
@@ -545,13 +546,13 @@ impl AgentStep {
                     if nb.sources.contains(&l.dense) {
                         self.leads.push(l);
                     } else if replay {
-                        self.spare[l.dense] = Some(l.feed); // still subscribed: keeps receiving
+                        self.spare[l.dense] = Some(Box::new(l.feed)); // still subscribed: keeps receiving
                     }
                 }
                 for &j in &nb.sources {
                     if !self.leads.iter().any(|l| l.dense == j) {
                         let mut feed =
-                            self.spare[j].take().unwrap_or_else(|| Feed::new(format!("agent {}", f.ids[j]), keep));
+                            self.spare[j].take().map(|b| *b).unwrap_or_else(|| Feed::new(format!("agent {}", f.ids[j]), keep));
                         feed.lenient = true;
                         feed.skip_to(next);
                         self.leads.push(Lead { feed, dense: j, state: SourceState::default() });
@@ -582,7 +583,7 @@ impl AgentStep {
                 self.blend_from = Some(next);
             }
             self.rw = new_rw;
-            self.orphan = !self.primary && Topology::for_policy(f, &self.dead, self.p.policy).wakers[i].is_empty();
+            self.orphan = !self.primary && crate::shared::topology(f, &self.dead, self.p.policy).wakers[i].is_empty();
             if self.orphan && self.p.lockstep && !self.acks {
                 // lockstep: pace by the broker's acks, as the planner does (window rule).
                 // Acks already sent are gone; what this agent published is at most a window
@@ -961,7 +962,17 @@ impl AgentStep {
 
     /// Lockstep: every tick whose inputs (every source's jet and, if needed, the plan) are in,
     /// composed exactly.
+    /// Sizes the bypass composition's scratch (a jet per dense agent) on first use: only
+    /// agents that compose under `bypass` hold it (issue 13: N agent threads of one process
+    /// each held N jets, 120 B each, from the start).
+    fn bypass_scratch(&mut self) {
+        if self.bscratch.len() < self.f.len() {
+            self.bscratch.resize(self.f.len(), Jet3::default());
+        }
+    }
+
     fn bypass_lockstep(&mut self, out: &mut Emitted) -> Result<(), NodeError> {
+        self.bypass_scratch();
         while self.next < self.p.ticks {
             let k = self.next;
             for l in self.leads.iter_mut().filter(|l| l.feed.lenient) {
@@ -1011,6 +1022,7 @@ impl AgentStep {
     /// Realtime (and replay): tick `target` from each source's sample (newest, or recorded),
     /// late ones extrapolated to t_target. Returns false (replay) while a sample is missing.
     fn bypass_compose(&mut self, target: u64, c: Option<&Choice>, out: &mut Emitted) -> bool {
+        self.bypass_scratch();
         let t = target as f64 * self.period_s;
         // Replay: every recorded sample must be in before anything is composed.
         if let Some(c) = c {
