@@ -331,8 +331,36 @@ pub fn signal_mode(stop: &StopFlag) -> SignalHandlingMode {
 /// config as the process-global one (a no-op after the first node of a process), so that no
 /// iceoryx2 fallback can ever touch the global namespace. Its signal handling follows
 /// [`signal_mode`].
-pub fn create_node<S: Transport>(spec: &RunSpec, kind: NodeKind, stop: &StopFlag) -> Result<Node<S>, NodeError> {
-    create_named_node(spec, &kind.node_name(), signal_mode(stop))
+pub fn create_node<S: Transport>(spec: &RunSpec, kind: NodeKind, stop: &StopFlag) -> Result<RunNode<S>, NodeError> {
+    create_named_node(spec, &kind.node_name(), signal_mode(stop)).map(|n| RunNode(std::mem::ManuallyDrop::new(n)))
+}
+
+/// A node's iceoryx2 node ([`create_node`]); used as a [`Node`] (`Deref`).
+///
+/// In thread mode ([`Transport::SHARED_PROCESS`]) it is *not* removed when the node's thread
+/// ends: iceoryx2 0.10's process-local `remove_node` lists every static storage of the
+/// process (every service's and node's) under the variant's global lock to find the node's
+/// own, O(N) per node and O(N²) per run — at 5 000 agents ≈ 4 nodes a second, a 20-minute
+/// end of a 3-second run (`perf record`, README's thread-mode section). Its ports are dropped
+/// as usual (their connections close, the broker sees them go); what stays is the node's
+/// small record in the process's heap, freed when the process ends (the broker's, right
+/// after the run). In process mode the node is dropped as ever.
+pub struct RunNode<S: Transport>(std::mem::ManuallyDrop<Node<S>>);
+
+impl<S: Transport> std::ops::Deref for RunNode<S> {
+    type Target = Node<S>;
+    fn deref(&self) -> &Node<S> {
+        &self.0
+    }
+}
+
+impl<S: Transport> Drop for RunNode<S> {
+    fn drop(&mut self) {
+        if !S::SHARED_PROCESS {
+            // SAFETY: dropped once, here; the wrapper is never used after its drop.
+            unsafe { std::mem::ManuallyDrop::drop(&mut self.0) }
+        }
+    }
 }
 
 /// [`create_node`] for a node of the run that is no [`NodeKind`] (a host's gateway nodes).
@@ -369,17 +397,27 @@ impl Ticked for PlanMsg {
     }
 }
 
-/// Publishes on `service` (opened, never created: the broker creates every service).
-pub fn publisher<S: Transport, T: Debug + ZeroCopySend + 'static>(
+/// Opens the publish-subscribe service `service` (the broker created it; [`publisher`] and
+/// [`subscriber`] add their port); returns it with this node's name.
+fn open_pubsub<S: Transport, T: Debug + ZeroCopySend + 'static>(
     node: &Node<S>,
     service: &ServiceName,
-) -> Result<Publisher<S, T, ()>, NodeError> {
+) -> Result<(iceoryx2::service::port_factory::publish_subscribe::PortFactory<S, T, ()>, String), NodeError> {
     let me = node.name().as_str().to_string();
     let port = node
         .service_builder(service)
         .publish_subscribe::<T>()
         .open()
         .map_err(ipc_err(&me, format_args!("open service {}", service.as_str())))?;
+    Ok((port, me))
+}
+
+/// Publishes on `service` (opened, never created: the broker creates every service).
+pub fn publisher<S: Transport, T: Debug + ZeroCopySend + 'static>(
+    node: &Node<S>,
+    service: &ServiceName,
+) -> Result<Publisher<S, T, ()>, NodeError> {
+    let (port, me) = open_pubsub::<S, T>(node, service)?;
     port.publisher_builder().create().map_err(ipc_err(&me, format_args!("publish on {}", service.as_str())))
 }
 
@@ -390,12 +428,7 @@ pub fn subscriber<S: Transport, T: Debug + ZeroCopySend + 'static>(
     service: &ServiceName,
     buffer: usize,
 ) -> Result<Subscriber<S, T, ()>, NodeError> {
-    let me = node.name().as_str().to_string();
-    let port = node
-        .service_builder(service)
-        .publish_subscribe::<T>()
-        .open()
-        .map_err(ipc_err(&me, format_args!("open service {}", service.as_str())))?;
+    let (port, me) = open_pubsub::<S, T>(node, service)?;
     let pname = PortName::new(&me).map_err(ipc_err(&me, "name the port"))?;
     port.subscriber_builder()
         .buffer_size(buffer)

@@ -2,7 +2,8 @@
 //!
 //! Every node runs inside a `tracing` subscriber of its own, so a user debugging a run reads
 //! one file per node in `DIR/logs/<node>.log`, every line carrying the node's name (the
-//! `node` span) and, for events about a tick, the `tick` field:
+//! `node` span; in thread mode the file's name alone, see [`scoped`]) and, for events about
+//! a tick, the `tick` field:
 //!
 //! ```text
 //! 2026-12-16T07:12:03.123456Z  INFO node{node="agent-23"}: mlcd_agents::log: node started kind=Agent(23) rejoin=false
@@ -70,7 +71,7 @@ impl<'a> MakeWriter<'a> for PerLine {
 }
 
 /// Runs `f` with node `node`'s subscriber as the calling thread's default, inside the `node`
-/// span. `to_file`: append to `<out>/logs/<node>.log` (thread mode), opened for each line;
+/// span when it logs to stderr (process mode). `to_file`: append to `<out>/logs/<node>.log` (thread mode), opened for each line;
 /// otherwise stderr. When the file cannot be opened the node logs to stderr rather than not
 /// at all.
 pub fn scoped<T>(out: &Path, node: &str, to_file: bool, f: impl FnOnce() -> T) -> T {
@@ -82,14 +83,18 @@ pub fn scoped<T>(out: &Path, node: &str, to_file: bool, f: impl FnOnce() -> T) -
         })
         .flatten();
     let builder = tracing_subscriber::fmt().with_env_filter(filter()).with_ansi(false);
-    let run = || {
-        let span = tracing::info_span!("node", node);
-        let _entered = span.enter();
-        f()
-    };
-    match file {
-        Some(file) => tracing::subscriber::with_default(builder.with_writer(file).finish(), run),
-        None => tracing::subscriber::with_default(builder.with_writer(std::io::stderr).finish(), run),
+    // A thread node (`to_file`) logs to a file named after it, so its lines carry no `node`
+    // span: tracing-subscriber keeps spans in a sharded slab whose thread ids are limited to
+    // 4 096 per process, and the 4 097th node thread to open a span panicked (issue 13, 5 000
+    // agents in thread mode). Events without a span never touch that slab.
+    match (file, to_file) {
+        (Some(file), _) => tracing::subscriber::with_default(builder.with_writer(file).finish(), f),
+        (None, true) => tracing::subscriber::with_default(builder.with_writer(std::io::stderr).finish(), f),
+        (None, false) => tracing::subscriber::with_default(builder.with_writer(std::io::stderr).finish(), || {
+            let span = tracing::info_span!("node", node);
+            let _entered = span.enter();
+            f()
+        }),
     }
 }
 
@@ -104,7 +109,7 @@ mod tests {
         scoped(&dir, "agent-23", true, || tracing::info!(tick = 42u64, "leader dead"));
         scoped(&dir, "agent-24", true, || tracing::debug!(tick = 1u64, "below the default level"));
         let text = std::fs::read_to_string(dir.join("logs").join("agent-23.log")).expect("log written");
-        assert!(text.contains("node{node=\"agent-23\"}"), "{text}");
+        assert!(!text.contains("node{"), "no span in a thread node's file: {text}");
         assert!(text.contains("tick=42") && text.contains("leader dead"), "{text}");
         if std::env::var_os(FILTER_ENV).is_none() {
             let other = std::fs::read_to_string(dir.join("logs").join("agent-24.log")).unwrap_or_default();

@@ -60,6 +60,24 @@
 //! see the README's thread-mode section. 150 + 3.9 N is above both and lets 5 000 agents
 //! (19 650) through this machine's 20 000.
 //!
+//! **Thread mode's memory** (issue 13, session 7). iceoryx2's process-local segments and
+//! every node's own tables share the one process, so thread mode is checked against the
+//! memory a process can make resident (`MemAvailable`, or the cgroup's `memory.max`). Peak
+//! RSS measured (`/usr/bin/time -f %M`, lockstep, 2 s simulated, `mlcd generate` teams), after
+//! the formation and topology became one per process (`mlcd_agents::shared`), the per-agent
+//! scratch tables were sized on first use and `applied` buffered per connection:
+//!
+//! | agents | before (session 6) | now     |
+//! |--------|--------------------|---------|
+//! | 250    | 292 MB             | 200 MB  |
+//! | 1 000  | 2 474 MB           | 888 MB  |
+//! | 2 000  | 8 597 MB           | 2 078 MB|
+//!
+//! The exact fit through the three is 9.5 MiB + 723 KiB · N + 159 B · N² (the N² part: each
+//! agent's `bypass` scratch of one 120-byte jet per dense agent, its dead/live flags and
+//! spare-feed slots, its control connection's used-chunk list of (N + 4)(buffer + 2) bytes);
+//! [`thread_mode_memory`] uses 64 MiB + 800 KiB · N + 176 B · N² (≈ 10 % over).
+//!
 //! The coefficients carry a margin of ≈ 5–10 % over the fit; the limits compared are the soft
 //! `RLIMIT_NOFILE` and `RLIMIT_NPROC` (not for root, whom the kernel exempts from it) and the
 //! free space `statvfs("/dev/shm")`.
@@ -77,6 +95,9 @@ pub struct Need {
     pub tasks: u64,
     /// Bytes of /dev/shm the run allocates.
     pub shm_bytes: u64,
+    /// Thread mode: resident bytes of the run's one process at its peak (0: not checked; in
+    /// process mode each node is a process of its own, ≈ 10–20 MB whatever N).
+    pub mem_bytes: u64,
 }
 
 /// The machine's limits, as read now.
@@ -90,6 +111,9 @@ pub struct Limits {
     pub user_tasks: u64,
     /// Free bytes of /dev/shm for an unprivileged user (None: not mounted or unreadable).
     pub shm_free: Option<u64>,
+    /// Memory a new process can make resident: `MemAvailable` of /proc/meminfo, or less
+    /// when this process's cgroup (v2 `memory.max`) allows less (None: unreadable).
+    pub mem_available: Option<(u64, &'static str)>,
 }
 
 /// Estimates what a run of `agents` agents needs (see the module docs for the figures).
@@ -107,8 +131,25 @@ pub fn need(agents: usize, thread_mode: bool) -> Need {
         // Thread mode: iceoryx2's local services live on the heap; only the tick barrier
         // (8 KiB a ring) and the namespace root are in /dev/shm.
         shm_bytes: if thread_mode { (n + 1) * 8 * 1024 + 16 * 1024 } else { n * (80 * 1024 + 112 * n) },
+        mem_bytes: if thread_mode { thread_mode_memory(n) } else { 0 },
     }
 }
+
+/// Thread mode's peak resident memory for `n` agents (bytes), from the peak RSS measured
+/// (`/usr/bin/time -f %M`, lockstep; see the module docs): a constant, a per-agent part
+/// (each agent thread's stack, ports, feeds and iceoryx2 node) and an N² part (every
+/// agent's O(N) tables: its `bypass` scratch of one jet per dense agent, its dead/live
+/// flags, its control connection's chunk list).
+pub fn thread_mode_memory(n: u64) -> u64 {
+    THREAD_MEM_BASE + THREAD_MEM_PER_AGENT * n + THREAD_MEM_PER_AGENT_PAIR * n * n
+}
+
+/// [`thread_mode_memory`]'s constant (bytes).
+const THREAD_MEM_BASE: u64 = 64 << 20;
+/// [`thread_mode_memory`]'s per-agent bytes.
+const THREAD_MEM_PER_AGENT: u64 = 800 << 10;
+/// [`thread_mode_memory`]'s bytes per pair of agents.
+const THREAD_MEM_PER_AGENT_PAIR: u64 = 176;
 
 fn finite(v: u64) -> Option<u64> {
     (v != RLIM_INFINITY).then_some(v)
@@ -121,7 +162,25 @@ pub fn read() -> Limits {
     let root = std::fs::metadata("/proc/self").map(|m| std::os::unix::fs::MetadataExt::uid(&m) == 0).unwrap_or(false);
     let nproc = getrlimit(Resource::RLIMIT_NPROC).ok().and_then(|(s, _)| finite(s)).filter(|_| !root);
     let shm_free = nix::sys::statvfs::statvfs("/dev/shm").ok().map(|s| s.blocks_available() * s.fragment_size());
-    Limits { nofile, nproc, user_tasks: user_tasks(), shm_free }
+    Limits { nofile, nproc, user_tasks: user_tasks(), shm_free, mem_available: mem_available() }
+}
+
+/// `MemAvailable` (bytes), and the room this process's cgroup leaves (`memory.max` −
+/// `memory.current`, cgroup v2) when that is smaller; with the name of the limit that binds.
+fn mem_available() -> Option<(u64, &'static str)> {
+    let meminfo = std::fs::read_to_string("/proc/meminfo").ok()?;
+    let kib = meminfo.lines().find_map(|l| l.strip_prefix("MemAvailable:"))?.trim().strip_suffix("kB")?;
+    let avail = (kib.trim().parse::<u64>().ok()? * 1024, "MemAvailable in /proc/meminfo");
+    let cgroup = std::fs::read_to_string("/proc/self/cgroup").ok().and_then(|c| {
+        let path = c.lines().find_map(|l| l.strip_prefix("0::"))?.trim().to_string();
+        let dir = std::path::Path::new("/sys/fs/cgroup").join(path.trim_start_matches('/'));
+        let read = |f: &str| std::fs::read_to_string(dir.join(f)).ok()?.trim().parse::<u64>().ok();
+        Some(read("memory.max")?.saturating_sub(read("memory.current").unwrap_or(0)))
+    });
+    Some(match cgroup {
+        Some(room) if room < avail.0 => (room, "the cgroup's memory.max"),
+        _ => avail,
+    })
 }
 
 /// Processes and threads of this process's real user (what RLIMIT_NPROC counts).
@@ -186,6 +245,19 @@ pub fn refuse(agents: usize, thread_mode: bool, lim: &Limits) -> Option<String> 
             ));
         }
     }
+    if let Some((avail, which)) = lim.mem_available.filter(|_| need.mem_bytes > 0) {
+        if need.mem_bytes > avail {
+            let mib = |b: u64| b >> 20;
+            let fit = (1..=agents as u64).rev().find(|&k| thread_mode_memory(k) <= avail).unwrap_or(0);
+            return Some(format!(
+                "memory too small for {agents} agents in thread mode: the run's one process needs about {} MiB \
+                 resident at its peak, {} MiB are available ({which}); use --mode process (one process per \
+                 node), or at most about {fit} agents in thread mode, or free memory first",
+                mib(need.mem_bytes),
+                mib(avail),
+            ));
+        }
+    }
     if let Some(free) = lim.shm_free {
         if need.shm_bytes > free {
             let mib = |b: u64| b.div_ceil(1 << 20);
@@ -214,7 +286,13 @@ mod tests {
     use super::*;
 
     fn roomy() -> Limits {
-        Limits { nofile: (Some(20_000), Some(1 << 20)), nproc: Some(96_352), user_tasks: 500, shm_free: Some(25 << 30) }
+        Limits {
+            nofile: (Some(20_000), Some(1 << 20)),
+            nproc: Some(96_352),
+            user_tasks: 500,
+            shm_free: Some(25 << 30),
+            mem_available: Some((22 << 30, "MemAvailable in /proc/meminfo")),
+        }
     }
 
     #[test]
@@ -244,6 +322,10 @@ mod tests {
         let few = Limits { nproc: Some(600), ..l };
         let m = refuse(250, false, &few).expect("nproc");
         assert!(m.contains("RLIMIT_NPROC") && m.contains("ulimit -u 1024"), "{m}");
+        let m = refuse(5000, true, &Limits { mem_available: Some((2 << 30, "the cgroup's memory.max")), ..l })
+            .expect("5 000 agents in one process do not fit 2 GiB");
+        assert!(m.contains("memory too small") && m.contains("memory.max") && m.contains("--mode process"), "{m}");
+        assert_eq!(refuse(5000, false, &Limits { mem_available: Some((2 << 30, "x")), ..l }), None, "process mode");
         let small = Limits { shm_free: Some(1 << 20), ..l };
         let m = refuse(250, false, &small).expect("shm");
         assert!(m.contains("/dev/shm") && m.contains("mount -o remount,size="), "{m}");
