@@ -2,7 +2,10 @@
 //! (`scenarios/gen1000.toml`) flown in thread mode, lockstep, for a few seconds — one process,
 //! 1 002 node threads — equals `mlcd sim` byte for byte, and the process's descriptor count,
 //! sampled from `/proc/PID/fd` while it runs, stays below 4 per agent plus a constant
-//! (was ≈ 68 per agent on inter-process services). Nothing of the run is left in /dev/shm.
+//! (was ≈ 68 per agent on inter-process services), and its peak resident memory, sampled from
+//! `/proc/PID/status`, stays below 1.5 MB an agent (888 MB measured; 2 474 MB before the
+//! formation, topology and scratch tables became one per process, issue 13 session 7).
+//! Nothing of the run is left in /dev/shm.
 
 use mlcd_tests::swarm::{self, entries, shm_files};
 use mlcd_tests::{code, tempdir};
@@ -14,13 +17,27 @@ const GUARD: Duration = Duration::from_secs(300);
 /// Descriptors besides the agents': the broker's outputs, its WaitSet, planner and physics.
 const CONSTANT: usize = 60;
 
+/// Peak resident memory allowed per agent (kB): 888 kB measured at 1 000 agents, 2 474 kB
+/// with every agent thread deriving its own formation and topology (session 6).
+const RSS_KB_PER_AGENT: u64 = 1_500;
+
+/// `VmRSS` of process `pid` in kB (0 once it is gone).
+fn rss_kb(pid: u32) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{pid}/status")).unwrap_or_default();
+    status
+        .lines()
+        .find_map(|l| l.strip_prefix("VmRSS:"))
+        .and_then(|v| v.trim().trim_end_matches("kB").trim().parse().ok())
+        .unwrap_or(0)
+}
+
 fn outputs<'a>(mut cmd: Vec<&'a str>, out: &'a str) -> Vec<&'a str> {
     cmd.extend_from_slice(&["--duration", "3", "--log-hz", "10", "--out", out, "--no-figures", "--no-mcap"]);
     cmd
 }
 
 #[test]
-fn a_1000_agent_thread_run_equals_sim_with_under_4_descriptors_an_agent() {
+fn a_1000_agent_thread_run_equals_sim_with_under_4_descriptors_and_1_5_mb_an_agent() {
     let sc = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/gen1000.toml");
     let sc = sc.to_str().unwrap();
     let (ipc, dir) = (tempdir(), tempdir());
@@ -30,13 +47,14 @@ fn a_1000_agent_thread_run_equals_sim_with_under_4_descriptors_an_agent() {
 
     let mut child = swarm::spawn(ipc.path(), &outputs(vec!["run", sc, "--mode", "thread"], run_out.to_str().unwrap()));
     let fd_dir = PathBuf::from(format!("/proc/{}/fd", child.id()));
-    let (mut peak, t0) = (0usize, Instant::now());
+    let (mut peak, mut peak_rss, t0) = (0usize, 0u64, Instant::now());
     let status = loop {
         if let Some(st) = child.try_wait().expect("wait for mlcd run") {
             break st;
         }
         assert!(t0.elapsed() < GUARD, "deadlock guard: the run did not end");
         peak = peak.max(std::fs::read_dir(&fd_dir).map(|d| d.count()).unwrap_or(0));
+        peak_rss = peak_rss.max(rss_kb(child.id()));
         std::thread::sleep(Duration::from_millis(50));
     };
     let out = child.wait_with_output().expect("output");
@@ -44,6 +62,11 @@ fn a_1000_agent_thread_run_equals_sim_with_under_4_descriptors_an_agent() {
     let agents = 1000;
     assert!(peak > agents, "sampled while the nodes ran ({peak} descriptors)");
     assert!(peak < 4 * agents + CONSTANT, "{peak} descriptors for {agents} agents: 4 an agent + {CONSTANT} at most");
+    assert!(peak_rss > 100_000, "sampled while the nodes ran ({peak_rss} kB)");
+    assert!(
+        peak_rss < RSS_KB_PER_AGENT * agents as u64,
+        "{peak_rss} kB resident for {agents} agents: {RSS_KB_PER_AGENT} kB an agent at most"
+    );
 
     for f in ["agents.csv", "plan.csv", "alpha.csv", "tracking.csv"] {
         let (a, b) = (std::fs::read(run_out.join(f)).expect(f), std::fs::read(sim_out.join(f)).expect(f));

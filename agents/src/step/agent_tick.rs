@@ -551,8 +551,10 @@ impl AgentStep {
                 }
                 for &j in &nb.sources {
                     if !self.leads.iter().any(|l| l.dense == j) {
-                        let mut feed =
-                            self.spare[j].take().map(|b| *b).unwrap_or_else(|| Feed::new(format!("agent {}", f.ids[j]), keep));
+                        let mut feed = self.spare[j]
+                            .take()
+                            .map(|b| *b)
+                            .unwrap_or_else(|| Feed::new(format!("agent {}", f.ids[j]), keep));
                         feed.lenient = true;
                         feed.skip_to(next);
                         self.leads.push(Lead { feed, dense: j, state: SourceState::default() });
