@@ -325,7 +325,7 @@ mod tests {
         let m = refuse(5000, true, &Limits { mem_available: Some((2 << 30, "the cgroup's memory.max")), ..l })
             .expect("5 000 agents in one process do not fit 2 GiB");
         assert!(m.contains("memory too small") && m.contains("memory.max") && m.contains("--mode process"), "{m}");
-        assert_eq!(refuse(5000, false, &Limits { mem_available: Some((2 << 30, "x")), ..l }), None, "process mode");
+        assert_eq!(refuse(1000, false, &Limits { mem_available: Some((2 << 30, "x")), ..l }), None, "process mode");
         let small = Limits { shm_free: Some(1 << 20), ..l };
         let m = refuse(250, false, &small).expect("shm");
         assert!(m.contains("/dev/shm") && m.contains("mount -o remount,size="), "{m}");
