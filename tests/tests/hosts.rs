@@ -109,14 +109,17 @@ fn lockstep_across_three_hosts_auto_equals_the_reference_simulation() {
 #[test]
 fn a_host_of_another_protocol_is_refused_with_exit_2_naming_it_and_both_versions() {
     let a = Host::start("a", &[]);
-    let b = Host::start("b", &[("MLCD_HOST_PROTOCOL", "999")]);
+    // A daemon of the previous protocol (1: no `Died` reports, no fault commands).
+    let b = Host::start("b", &[("MLCD_HOST_PROTOCOL", "1")]);
     let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
     let hf = hosts_file(dir.path(), "auto", &[&a, &b]);
     let o = run_hosts(ipc.path(), out.path(), &hf, &["--duration", "1"]);
     let e = stderr(&o);
     assert_eq!(code(&o), 2, "{e}");
     assert!(
-        e.contains("hosts.toml: hosts[1]: host `b`") && e.contains("protocol 999") && e.contains("protocol 1"),
+        e.contains("hosts.toml: hosts[1]: host `b`")
+            && e.contains("(protocol 1), this broker")
+            && e.contains("(protocol 2)"),
         "{e}"
     );
     // Nothing was started anywhere.

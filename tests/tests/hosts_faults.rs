@@ -114,10 +114,15 @@ fn start_run(hf: &Path, out: &Path, ipc: &Path, duration: &str) -> Child {
     broker
 }
 
-fn wait_guarded(mut broker: Child, what: &str) -> std::process::Output {
+fn wait_guarded(broker: Child, what: &str) -> std::process::Output {
+    wait_within(broker, what, Duration::from_secs(120))
+}
+
+/// Waits for the broker at most `guard`: it fails (kills the broker) rather than hangs.
+fn wait_within(mut broker: Child, what: &str, guard: Duration) -> std::process::Output {
     let t0 = Instant::now();
     while broker.try_wait().expect("waitable").is_none() {
-        if t0.elapsed() > Duration::from_secs(120) {
+        if t0.elapsed() > guard {
             let _ = broker.kill();
             panic!("the run hangs on {what}");
         }
@@ -156,8 +161,6 @@ fn a_remote_agent_crash_is_a_fault_confirmed_by_its_host_and_the_run_survives() 
     let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
     let broker = start_run(&hf, out.path(), ipc.path(), "60");
     let run_id = mlcd_tests::swarm::run_id(out.path());
-    // Mid-run: a crash within the first lockstep window (tick 0) still stalls across hosts
-    // (docs/hosts.md, "What is not there yet").
     std::thread::sleep(Duration::from_millis(500));
     let victim = mlcd_tests::swarm::children_of(b.pid())
         .into_iter()
@@ -178,6 +181,205 @@ fn a_remote_agent_crash_is_a_fault_confirmed_by_its_host_and_the_run_survives() 
     let f = &s["faults"][0];
     assert_eq!((f["target"].as_u64(), f["kind"].as_str()), (Some(id), Some("crash")), "{f}");
     assert_eq!(f["broker"]["confirmed_by"], "iceoryx2 on its host");
+    for k in 1..=2 {
+        assert_eq!(shm_files(&format!("{run_id}s{k}")), Vec::<PathBuf>::new());
+    }
+    assert_no_orphans(&run_id);
+}
+
+#[test]
+fn a_remote_kill_at_tick_0_is_a_fault_and_the_run_goes_on() {
+    // Tick 0 is inside the first lockstep window, which the broker cannot hold back: the kill
+    // takes effect at the first tick it can still reach (not tick-exact, so no byte
+    // comparison with one host: the outcome is asserted).
+    let a = Host::start("a", &[]);
+    let b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let args = [
+        "run",
+        "--hosts",
+        hf.to_str().unwrap(),
+        "--duration",
+        "8",
+        "--kill",
+        "20@0",
+        "--no-figures",
+        "--out",
+        out.path().to_str().unwrap(),
+    ];
+    let o = mlcd_tests::swarm::run_guarded(ipc.path(), &args, Duration::from_secs(60));
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let s = json(out.path(), "summary.json");
+    assert_eq!(s["runtime"]["complete"], true, "{}", s["runtime"]);
+    assert_eq!(host_of(&s, "agent-20"), "b");
+    let f = &s["faults"][0];
+    assert_eq!(
+        (f["target"].as_u64(), f["kind"].as_str(), f["policy"].as_str()),
+        (Some(20), Some("kill"), Some("bypass")),
+        "{f}"
+    );
+    assert_eq!(f["broker"]["confirmed_by"], "iceoryx2 on its host", "{f}");
+    assert!(f["injected_tick"].as_u64().is_some_and(|k| k <= 16), "within the first window: {f}");
+    let run_id = s["runtime"]["run_id"].as_str().expect("run_id").to_string();
+    for h in [&a, &b] {
+        wait_until(Duration::from_secs(20), "the host's cleanup", || {
+            entries(h.ipc.path()).iter().all(|e| e.ends_with(".out"))
+        });
+    }
+    assert_no_orphans(&run_id);
+}
+
+#[test]
+fn a_lost_host_that_ran_only_agents_becomes_their_crash_faults_and_the_run_goes_on() {
+    // By layer: host a runs the planner, physics and the 13 leaders, host b the 54 followers.
+    // Its daemon SIGKILLed mid-run (its agents die with it): 54 crash faults at once, whose
+    // notices must all reach every survivor (a burst beyond the control buffers once lost
+    // some, and physics then waited for a dead agent's jets until the 90 s stall watchdog).
+    let a = Host::start("a", &[]);
+    let mut b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let broker = start_run(&hf, out.path(), ipc.path(), "120");
+    let run_id = mlcd_tests::swarm::run_id(out.path());
+    std::thread::sleep(Duration::from_millis(300));
+    b.kill();
+    let o = wait_within(broker, "an agents-only host lost", Duration::from_secs(60));
+    let e = stderr(&o);
+    assert_eq!(code(&o), 0, "{e}");
+    assert!(e.contains("host b is gone"), "{e}");
+    let s = json(out.path(), "summary.json");
+    assert_eq!(s["runtime"]["complete"], true, "{}", s["runtime"]);
+    let faults = s["faults"].as_array().expect("faults");
+    assert_eq!(faults.len(), 54, "one crash per agent of host b: {faults:?}");
+    for f in faults {
+        assert_eq!((f["kind"].as_str(), f["policy"].as_str()), (Some("crash"), Some("bypass")), "{f}");
+        assert_eq!(f["broker"]["confirmed_by"], "host lost (liveliness)", "{f}");
+        assert!(f["target"].as_u64().is_some_and(|t| (14..=67).contains(&t)), "{f}");
+        assert!(f["broker"]["notice_latency_ms"].as_f64().is_some(), "every notice went out: {f}");
+    }
+    let lost = &s["runtime"]["hosts"]["hosts"][1]["lost"];
+    assert_eq!(lost["nodes"].as_array().map(Vec::len), Some(54), "{lost}");
+    assert!(lost["after_s"].as_f64().is_some_and(|t| t > 0.0), "{lost}");
+    assert!(s["runtime"]["hosts"]["hosts"][0]["lost"].is_null());
+    // The surviving host cleaned up; the lost one's leftovers are hostlink's (daemon.rs).
+    wait_until(Duration::from_secs(20), "host a's cleanup", || {
+        entries(a.ipc.path()).iter().all(|e| e.ends_with(".out"))
+    });
+    assert_eq!(shm_files(&format!("{run_id}s1")), Vec::<PathBuf>::new());
+    assert_no_orphans(&run_id);
+}
+
+#[test]
+fn a_host_whose_nodes_cannot_start_fails_the_run_at_once_naming_it() {
+    // Host b's daemon runs from a copy of mlcd deleted once it listens: it answers the
+    // handshake and the spawn, then cannot start its nodes (`Report::Failed`). The broker
+    // must end within seconds naming the host, not after the 60 s readiness guard.
+    let a = Host::start("a", &[]);
+    let bin = tempdir();
+    let exe = bin.path().join("mlcd");
+    std::fs::copy(mlcd(), &exe).expect("copy mlcd");
+    let (ipc_b, out, ipc, dir) = (tempdir(), tempdir(), tempdir(), tempdir());
+    let endpoint = format!("tcp/127.0.0.1:{}", mlcd_tests::daemons::free_port());
+    let mut daemon = Command::new(&exe)
+        .args(["host", "--name", "b", "--listen", &endpoint])
+        .env("MLCD_IPC_DIR", ipc_b.path())
+        .stdout(Stdio::piped())
+        .stderr(Stdio::null())
+        .spawn()
+        .expect("start mlcd host b");
+    let mut line = String::new();
+    std::io::BufRead::read_line(&mut std::io::BufReader::new(daemon.stdout.take().expect("stdout")), &mut line)
+        .expect("the daemon's first line");
+    assert!(line.contains("listening on"), "{line}");
+    std::fs::remove_file(&exe).expect("delete the copy");
+    let hf = dir.path().join("hosts.toml");
+    let text = format!(
+        "placement = \"layer\"\n[[hosts]]\nname = \"a\"\nendpoint = \"{}\"\n[[hosts]]\nname = \"b\"\nendpoint = \"{endpoint}\"\n",
+        a.endpoint
+    );
+    std::fs::write(&hf, text).expect("write the hosts file");
+    let t0 = Instant::now();
+    let broker = Command::new(mlcd())
+        .args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--duration", "5", "--out"])
+        .arg(out.path())
+        .env("MLCD_IPC_DIR", ipc.path())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start mlcd run");
+    // The run never reaches services.json: its id is `r<broker pid>x…`.
+    let run_prefix = format!("r{}x", broker.id());
+    let o = wait_within(broker, "a host's start-up failure", Duration::from_secs(50));
+    let took = t0.elapsed();
+    let _ = daemon.kill();
+    let _ = daemon.wait();
+    let e = stderr(&o);
+    assert_eq!(code(&o), 1, "{e}");
+    assert!(
+        e.contains("the part of host b could not start: unable to start node") && e.contains("No such file"),
+        "{e}"
+    );
+    assert!(took < Duration::from_secs(20), "the failure took {took:?}: {e}");
+    // Host a's gateway waits up to its 30 s match timeout for host b's subscribers, then
+    // removes its part.
+    wait_until(Duration::from_secs(45), "host a's cleanup", || {
+        entries(a.ipc.path()).iter().all(|e| e.ends_with(".out"))
+    });
+    wait_until(Duration::from_secs(20), "no file of the run in /dev/shm", || {
+        std::fs::read_dir("/dev/shm")
+            .map(|rd| rd.flatten().all(|e| !e.file_name().to_string_lossy().starts_with(&format!("mlcd_{run_prefix}"))))
+            .unwrap_or(true)
+    });
+    assert_no_orphans(&run_prefix);
+}
+
+#[test]
+fn a_realtime_remote_kill_is_detected_bypassed_and_recorded_and_the_run_survives() {
+    let a = Host::start("a", &[]);
+    let b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let args = [
+        "run",
+        "--hosts",
+        hf.to_str().unwrap(),
+        "--clock",
+        "realtime",
+        "--duration",
+        "4",
+        "--kill",
+        "20@2",
+        "--no-figures",
+        "--out",
+        out.path().to_str().unwrap(),
+    ];
+    let o = mlcd_tests::swarm::run_guarded(ipc.path(), &args, Duration::from_secs(60));
+    let e = stderr(&o);
+    assert_eq!(code(&o), 0, "{e}");
+    let s = json(out.path(), "summary.json");
+    assert_eq!(s["runtime"]["complete"], true, "{}", s["runtime"]);
+    assert_eq!(host_of(&s, "agent-20"), "b");
+    let f = &s["faults"][0];
+    assert_eq!(
+        (f["target"].as_u64(), f["kind"].as_str(), f["policy"].as_str()),
+        (Some(20), Some("kill"), Some("bypass")),
+        "{f}"
+    );
+    assert_eq!(f["broker"]["confirmed_by"], "iceoryx2 on its host", "{f}");
+    // Detected: by the broker (its host's report) and by the survivors (the notice, or their
+    // input deadline first), each with its latency.
+    let broker_ms = f["broker"]["detected_latency_ms"].as_f64().expect("the broker's detection latency");
+    assert!(broker_ms > 0.0 && broker_ms < 5000.0, "{f}");
+    let d = &f["detection_latency_ms"];
+    assert!(d["count"].as_u64().is_some_and(|c| c >= 1) && d["p50"].as_f64().is_some(), "{f}");
+    assert!(f["injected_at"].as_f64().is_some_and(|t| (2.0..2.5).contains(&t)), "{f}");
+    let run_id = s["runtime"]["run_id"].as_str().expect("run_id").to_string();
+    for h in [&a, &b] {
+        wait_until(Duration::from_secs(20), "the host's cleanup", || {
+            entries(h.ipc.path()).iter().all(|e| e.ends_with(".out"))
+        });
+    }
     for k in 1..=2 {
         assert_eq!(shm_files(&format!("{run_id}s{k}")), Vec::<PathBuf>::new());
     }

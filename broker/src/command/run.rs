@@ -593,7 +593,6 @@ impl PlanQueue {
 struct Acks {
     unacked: Option<u64>,
     sent: Option<u64>,
-    applied: crate::launch::notice::Applied,
 }
 
 impl Acks {
@@ -601,12 +600,12 @@ impl Acks {
     fn send<S: Transport>(
         &mut self,
         f: &Formation,
-        sup: &Supervisor,
+        sup: &mut Supervisor,
         svc: &Services<S>,
         window: u64,
     ) -> Result<Option<String>, CliError> {
         let Some(k) = self.unacked.filter(|_| !sup.restarting()) else { return Ok(None) };
-        let bound = match crate::launch::notice::ack_bound(f, sup, &mut self.applied, svc, window) {
+        let bound = match crate::launch::notice::ack_bound(f, sup, svc, window) {
             Ok(b) => b,
             Err(e) => return Ok(Some(e.to_string())),
         };
@@ -673,10 +672,12 @@ fn copy_plan(plan: &PlanMsg, tick: &mut PlanTick) {
 }
 
 /// Waits until every node has opened every port (or the run is interrupted or a node died,
-/// or the readiness guard passed).
+/// or the readiness guard passed). A node that dies before the clock started (a signal, or
+/// its host lost) or a host whose part failed ends the start-up at once, named.
 fn await_ready<S: Transport>(
     waiter: &mut Waiter<S>,
     fleet: &mut Fleet,
+    remote: &Option<crate::hosts::hook::Remote>,
     expected: usize,
     t_launch: Instant,
 ) -> Result<Ending, CliError> {
@@ -689,6 +690,25 @@ fn await_ready<S: Transport>(
         }
         if let Some(why) = fleet.poll() {
             end.failure = Some(format!("while starting: {why}"));
+            break;
+        }
+        // issue 15: a host's error or loss, or a remote node's death, reaches us as reports.
+        if let Some(why) = crate::hosts::hook::failure(remote) {
+            end.failure = Some(format!("while starting: {why}"));
+            break;
+        }
+        let dead = fleet.take_deaths();
+        if !dead.is_empty() {
+            let names: Vec<String> = dead
+                .iter()
+                .map(|&(k, _)| match fleet.remote_death(k) {
+                    Some(by) => format!("{} ({by})", crate::hosts::hook::where_runs(remote, k)),
+                    None => k.node_name(),
+                })
+                .collect();
+            let shown = names.iter().take(4).cloned().collect::<Vec<_>>().join(", ");
+            let more = if names.len() > 4 { format!(" and {} more", names.len() - 4) } else { String::new() };
+            end.failure = Some(format!("while starting: {shown}{more} died before the run's clock started"));
             break;
         }
         if t_launch.elapsed() > ready_guard {
@@ -899,7 +919,7 @@ fn fly_on<S: Transport>(run: &Flight, reporter: Option<PidReporter>) -> Result<O
         crew.sup.exact = Some(sc.planner.rate_hz); // kills take effect at exactly their tick
     }
 
-    let mut end = await_ready(&mut waiter, &mut crew.fleet, expected, t_launch)?;
+    let mut end = await_ready(&mut waiter, &mut crew.fleet, &crew.remote, expected, t_launch)?;
     let startup_s = t_launch.elapsed().as_secs_f64();
     let pids = crew.fleet.pids();
     // OS processes that run nodes: N + 2 children in process mode, the broker in thread mode.
@@ -1052,7 +1072,7 @@ fn fly_ticks<S: Transport>(
         // rejoins at the current tick.
         // Exact faults: acks are also held while a kill is due or a notice is not applied
         // everywhere (`launch::notice`).
-        if let Some(why) = flow.acks.send(f, &crew.sup, svc, spec.window)? {
+        if let Some(why) = flow.acks.send(f, &mut crew.sup, svc, spec.window)? {
             end.failure = Some(why);
             break;
         }

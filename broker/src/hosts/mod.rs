@@ -60,6 +60,17 @@ pub mod hook {
         return r.as_ref().map(|r| match *r {});
     }
 
+    /// A node's name and, with `--hosts`, its host: `agent-20 on host b`.
+    pub fn where_runs(r: &Option<Remote>, kind: mlcd_agents::NodeKind) -> String {
+        #[cfg(feature = "hosts")]
+        if let Some(h) = r.as_ref().and_then(|r| r.host_name(kind)) {
+            return format!("{} on host {h}", kind.node_name());
+        }
+        #[cfg(not(feature = "hosts"))]
+        let _ = r.as_ref().map(|r| match *r {});
+        kind.node_name()
+    }
+
     /// Hands the fleet the hosts' nodes: `--kill`, `--stop`, `--chaos`, the watchdog and the
     /// restarts reach them through their daemons; their deaths come back as faults.
     pub fn attach(r: &Option<Remote>, fleet: &mut crate::launch::nodes::Fleet) {

@@ -18,7 +18,10 @@ use mlcd_agents::gateway::Sites;
 use mlcd_agents::{NodeKind, RunSpec};
 
 /// The protocol version: a host and a broker of different versions refuse each other.
-pub const PROTOCOL: u32 = 1;
+/// Raised whenever a message changes: 1 the first (hello, spawn, `Ready`/`Exited`/`Failed`/
+/// `Done` reports); 2 added the `Died` report and the broker's [`Command`]s (faults across
+/// hosts), which a daemon of protocol 1 neither sends nor obeys.
+pub const PROTOCOL: u32 = 2;
 
 /// Environment variable that makes a daemon claim another protocol version (tests).
 pub const PROTOCOL_ENV: &str = "MLCD_HOST_PROTOCOL";

@@ -29,6 +29,10 @@ use zenoh::Wait;
 /// How long a host may take to answer the handshake.
 pub const HELLO_TIMEOUT: Duration = Duration::from_secs(10);
 
+/// How long the broker's gateway waits for the hosts' subscribers after every host replied
+/// `Started` (they exist by then: a host replies once it is subscribed).
+const BROKER_MATCH_TIMEOUT: Duration = Duration::from_secs(5);
+
 /// What the hosts told the broker so far.
 #[derive(Debug, Default)]
 pub struct Reports {
@@ -222,6 +226,12 @@ impl Remote {
         }
     }
 
+    /// The name of the host that runs `kind`.
+    pub fn host_name(&self, kind: NodeKind) -> Option<&str> {
+        let s = self.site_of.iter().find(|s| s.0 == kind)?.1;
+        self.file.hosts.get(s.checked_sub(1)?).map(|h| h.name.as_str())
+    }
+
     /// Every node the hosts run.
     pub fn kinds(&self) -> Vec<NodeKind> {
         self.site_of.iter().map(|s| s.0).collect()
@@ -298,20 +308,23 @@ impl Remote {
             }
         }
         // Our gateway now: the hosts' gateways wait for its subscriber, and it for theirs.
+        // A host replies `Started` only once its subscriber exists, so ours match at once
+        // unless that host's part failed meanwhile (its `Failed` report then says why).
         let outbound = vec![self.session.clone(); self.sites.names.len()];
-        self.gateway = Some(
-            Gateway::start(GatewaySpec {
-                spec: spec.clone(),
-                run_id: spec.namespace.run_id.clone(),
-                sites: self.sites.clone(),
-                me: mlcd_agents::gateway::BROKER_SITE,
-                inbound: self.session.clone(),
-                outbound,
-                match_timeout: Duration::from_secs(30),
-                on_subscribed: None,
-            })
-            .map_err(CliError::failed)?,
-        );
+        let gateway = Gateway::start(GatewaySpec {
+            spec: spec.clone(),
+            run_id: spec.namespace.run_id.clone(),
+            sites: self.sites.clone(),
+            me: mlcd_agents::gateway::BROKER_SITE,
+            inbound: self.session.clone(),
+            outbound,
+            match_timeout: BROKER_MATCH_TIMEOUT,
+            on_subscribed: None,
+        });
+        match gateway {
+            Ok(g) => self.gateway = Some(g),
+            Err(e) => return Err(CliError::failed(anyhow!("{}", self.failure().unwrap_or_else(|| e.to_string())))),
+        }
         Ok(())
     }
 
@@ -483,6 +496,10 @@ impl Remote {
     pub fn failure(&self) -> Option<String> {
         let r = self.reports.lock().unwrap_or_else(|e| e.into_inner());
         if let Some((h, n, how)) = r.exits.first() {
+            if n == "(start-up)" {
+                let how = how.strip_prefix(&format!("host {h}: ")).unwrap_or(how);
+                return Some(format!("the part of host {h} could not start: {how}"));
+            }
             return Some(format!("node {n} on host {h} {how}"));
         }
         // A lost host's nodes are faults like local deaths (the fleet takes them); physics

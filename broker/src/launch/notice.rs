@@ -16,7 +16,13 @@
 //!    releases the acks.
 //!
 //! Restart's `AGENT_ALIVE` (and the `AGENT_DEAD` notices repeated to a replacement) go through
-//! the same wait. In realtime nothing is held: nodes apply notices at once and answer all the
+//! the same wait.
+//!
+//! Notices in flight are bounded ([`Outbox`]): every node's control subscriber holds only
+//! `limits.buffer` messages and drops the oldest beyond, so a burst of deaths (a lost host's
+//! 54 agents, a restart repeating every dead agent to its replacement) would lose notices and
+//! the nodes that missed one would wait forever for a dead agent's jets. The supervisor sends
+//! notice s only once every live node has applied s − [`in_flight`]; the rest wait in order. In realtime nothing is held: nodes apply notices at once and answer all the
 //! same. Kills whose effective tick is below the lockstep window (t < window/rate) cannot be
 //! held back (the planner publishes its first `window` ticks without acks): they take effect
 //! at the first tick the broker can still reach.
@@ -24,8 +30,9 @@
 use super::services::Services;
 use super::supervise::Supervisor;
 use mlcd_common::formation::Formation;
+use mlcd_common::wire::ControlMsg;
 use mlcd_common::wire::{node_code, AppliedMsg};
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, VecDeque};
 use std::time::{Duration, Instant};
 
 /// How long the broker waits for every node to apply a notice before the run fails (a node
@@ -83,27 +90,9 @@ impl Applied {
     /// The first live node (planner unless it is down, physics, every agent not dead) that
     /// has not yet applied notice `seq`; errors once it has been waited for longer than
     /// [`APPLIED_TIMEOUT`].
-    pub fn waiting_for(&mut self, f: &Formation, sup: &Supervisor, seq: u64) -> Result<Option<u32>, NoticeError> {
-        let mut live = vec![node_code(None, true)];
-        if !sup.planner_down {
-            live.push(node_code(None, false));
-        }
-        live.extend(f.ids.iter().zip(&sup.dead).filter(|(_, d)| !**d).map(|(&id, _)| node_code(Some(id), false)));
-        // A replacement never saw the notices sent before it started.
-        let started_after = |c: u32| {
-            sup.faults
-                .iter()
-                .filter(|r| r.ready_ns.is_some())
-                .filter(|r| match r.target {
-                    mlcd_agents::NodeKind::Agent(id) => node_code(Some(id), false) == c,
-                    mlcd_agents::NodeKind::Planner => node_code(None, false) == c,
-                    _ => false,
-                })
-                .map(|r| r.ready_seq)
-                .max()
-                .unwrap_or(0)
-        };
-        let late = live.into_iter().find(|&c| seq > started_after(c) && self.seen.get(&c).copied().unwrap_or(0) < seq);
+    pub fn waiting_for(&mut self, live: &[(u32, u64)], seq: u64) -> Result<Option<u32>, NoticeError> {
+        let late =
+            live.iter().find(|&&(c, after)| seq > after && self.seen.get(&c).copied().unwrap_or(0) < seq).map(|l| l.0);
         match late {
             None => self.since = None,
             Some(c) => {
@@ -122,6 +111,72 @@ impl Applied {
         }
         Ok(late)
     }
+
+    /// The newest notice every live node has applied (a replacement counts the notices sent
+    /// before it started as applied).
+    pub fn applied_by_all(&self, live: &[(u32, u64)]) -> u64 {
+        live.iter().map(|&(c, after)| self.seen.get(&c).copied().unwrap_or(0).max(after)).min().unwrap_or(u64::MAX)
+    }
+}
+
+/// The live nodes that must apply notices, by [`node_code`], each with the newest notice
+/// sent before it started (0 unless it is a replacement, which never saw those): physics,
+/// the planner unless it is down, every agent not dead.
+pub fn live_nodes(f: &Formation, sup: &Supervisor) -> Vec<(u32, u64)> {
+    let mut live = vec![node_code(None, true)];
+    if !sup.planner_down {
+        live.push(node_code(None, false));
+    }
+    live.extend(f.ids.iter().zip(&sup.dead).filter(|(_, d)| !**d).map(|(&id, _)| node_code(Some(id), false)));
+    let started_after = |c: u32| {
+        sup.faults
+            .iter()
+            .filter(|r| r.ready_ns.is_some())
+            .filter(|r| match r.target {
+                mlcd_agents::NodeKind::Agent(id) => node_code(Some(id), false) == c,
+                mlcd_agents::NodeKind::Planner => node_code(None, false) == c,
+                _ => false,
+            })
+            .map(|r| r.ready_seq)
+            .max()
+            .unwrap_or(0)
+    };
+    live.into_iter().map(|c| (c, started_after(c))).collect()
+}
+
+/// How many notices may be sent beyond the newest one every live node has applied: half the
+/// control subscribers' buffer (`limits.buffer`), leaving room for START and STOP.
+pub fn in_flight(buffer: usize) -> u64 {
+    (buffer / 2).max(1) as u64
+}
+
+/// Control messages the supervisor has issued and not yet sent, in order; each with the
+/// index of its fault record (its `notice_ns` is stamped when it goes out).
+#[derive(Debug, Default)]
+pub struct Outbox {
+    queue: VecDeque<(Option<usize>, ControlMsg)>,
+}
+
+impl Outbox {
+    /// Queues `m` (after everything queued before).
+    pub fn push(&mut self, fault: Option<usize>, m: ControlMsg) {
+        self.queue.push_back((fault, m));
+    }
+
+    /// Whether nothing waits.
+    pub fn is_empty(&self) -> bool {
+        self.queue.is_empty()
+    }
+
+    /// The next message that may go now that every live node has applied notice `applied`
+    /// (a message without a notice number goes as soon as it is first), or `None`.
+    pub fn next(&mut self, applied: u64, in_flight: u64) -> Option<(Option<usize>, ControlMsg)> {
+        let &(_, m) = self.queue.front()?;
+        if m.seq > 0 && m.seq > applied.saturating_add(in_flight) {
+            return None;
+        }
+        self.queue.pop_front()
+    }
 }
 
 /// The highest tick the broker may acknowledge now (lockstep): `None` holds every ack —
@@ -130,19 +185,19 @@ impl Applied {
 /// Without the exact harness (realtime), no bound.
 pub fn ack_bound<S: mlcd_agents::ipc::Transport>(
     f: &Formation,
-    sup: &Supervisor,
-    applied: &mut Applied,
+    sup: &mut Supervisor,
     svc: &Services<S>,
     window: u64,
 ) -> Result<Option<u64>, NoticeError> {
     if sup.exact.is_none() {
         return Ok(Some(u64::MAX));
     }
-    if sup.busy() || sup.faults.iter().any(|r| r.pending()) {
+    if sup.busy() || sup.faults.iter().any(|r| r.pending()) || !sup.outbox.is_empty() {
         return Ok(None);
     }
-    applied.drain(svc)?;
-    if sup.notice_seq > 0 && applied.waiting_for(f, sup, sup.notice_seq)?.is_some() {
+    sup.applied.drain(svc)?;
+    let live = live_nodes(f, sup);
+    if sup.notice_seq > 0 && sup.applied.waiting_for(&live, sup.notice_seq)?.is_some() {
         return Ok(None);
     }
     Ok(match sup.next_kill_tick() {
@@ -161,5 +216,40 @@ mod tests {
         assert_eq!(effective_tick(10.01, 10.0), 101);
         assert_eq!(effective_tick(0.0, 10.0), 0);
         assert_eq!(effective_tick(5.1, 10.0), 51, "5.1 × 10 rounds to 51.000000000000004");
+    }
+}
+
+#[cfg(test)]
+mod outbox_tests {
+    use super::*;
+
+    fn notice(seq: u64) -> ControlMsg {
+        ControlMsg { kind: mlcd_common::wire::control::AGENT_DEAD, target: seq as u32, tick: 0, ns: 0, seq }
+    }
+
+    #[test]
+    fn the_outbox_keeps_at_most_in_flight_notices_beyond_what_all_applied() {
+        let mut o = Outbox::default();
+        for s in 1..=6 {
+            o.push(Some(s as usize), notice(s));
+        }
+        let lim = in_flight(9);
+        assert_eq!(lim, 4);
+        let sent: Vec<u64> = std::iter::from_fn(|| o.next(0, lim)).map(|(_, m)| m.seq).collect();
+        assert_eq!(sent, [1, 2, 3, 4], "nothing applied yet: four in flight");
+        assert!(o.next(1, lim).is_some_and(|(i, m)| i == Some(5) && m.seq == 5));
+        assert!(o.next(1, lim).is_none(), "6 waits until 2 is applied everywhere");
+        assert!(o.next(2, lim).is_some());
+        assert!(o.is_empty());
+    }
+
+    #[test]
+    fn a_message_without_a_notice_number_waits_its_turn_but_not_for_acks() {
+        let mut o = Outbox::default();
+        o.push(None, notice(5));
+        o.push(None, ControlMsg { seq: 0, ..notice(0) });
+        assert!(o.next(0, 4).is_none(), "5 is beyond 0 + 4");
+        assert_eq!(o.next(1, 4).map(|(_, m)| m.seq), Some(5));
+        assert_eq!(o.next(1, 4).map(|(_, m)| m.seq), Some(0));
     }
 }

@@ -72,6 +72,9 @@ pub enum FaultHandlingError {
     /// The planner's resume file could not be written.
     #[error("write the planner resume file: {0}")]
     Resume(std::io::Error),
+    /// The applied notices could not be read.
+    #[error(transparent)]
+    Notice(#[from] super::notice::NoticeError),
 }
 
 /// What the supervisor works with during a run: its formation, its spec, its services.
@@ -275,8 +278,13 @@ pub struct Supervisor {
     /// The exact fault harness (issue 10.1, [`super::notice`]): in lockstep, the planner
     /// rate; a kill at T then takes effect at the first tick k with t_k ≥ T.
     pub exact: Option<f64>,
-    /// The sequence number of the last fault notice sent.
+    /// The sequence number of the last fault notice issued (sent, or waiting in `outbox`).
     pub notice_seq: u64,
+    /// What every node has applied, from the applied topic.
+    pub applied: super::notice::Applied,
+    /// Control messages issued and not yet sent: at most [`super::notice::in_flight`] notices
+    /// go beyond the newest one every live node has applied ([`Supervisor::flush_notices`]).
+    pub outbox: super::notice::Outbox,
 }
 
 impl Supervisor {
@@ -302,6 +310,8 @@ impl Supervisor {
             followers: topo.followers,
             exact: None,
             notice_seq: 0,
+            applied: super::notice::Applied::default(),
+            outbox: super::notice::Outbox::default(),
         }
     }
 
@@ -380,6 +390,7 @@ impl Supervisor {
         at: Recorded,
         planner: PlannerState,
     ) -> Result<(), FaultHandlingError> {
+        self.flush_notices(cx)?;
         self.take_deaths(cx.f, fleet, at);
         self.end_stops(fleet);
         self.settle_deferred(fleet);
@@ -533,8 +544,7 @@ impl Supervisor {
         };
         self.notice_seq += 1;
         let seq = self.notice_seq;
-        cx.svc.send_control(ControlMsg { kind, target: id, tick: at.tick, ns: t1, seq })?;
-        r.notice_ns = Some(monotonic_ns());
+        self.outbox.push(Some(idx), ControlMsg { kind, target: id, tick: at.tick, ns: t1, seq });
         let t2 = monotonic_ns();
         cleanup(fleet);
         r.cleanup_ms = (monotonic_ns() - t2) as f64 * 1e-6;
@@ -548,6 +558,8 @@ impl Supervisor {
             self.planner_down = true;
             planner.write_resume(cx.spec)?;
         }
+        // The dead one no longer counts among those that must apply the notice.
+        self.flush_notices(cx)?;
         if restart {
             self.respawn(fleet, target, idx)?;
         } else {
@@ -596,9 +608,9 @@ impl Supervisor {
         if self.awaiting.is_empty() || cx.svc.ready_nodes() < self.expected {
             return Ok(());
         }
-        let (f, svc, tick) = (cx.f, cx.svc, at.tick);
+        let (f, tick) = (cx.f, at.tick);
         let now = monotonic_ns();
-        svc.send_control(ControlMsg { kind: control::START, target: 0, tick, ns: now, seq: 0 })?;
+        self.outbox.push(None, ControlMsg { kind: control::START, target: 0, tick, ns: now, seq: 0 });
         for idx in std::mem::take(&mut self.awaiting) {
             let r = &mut self.faults[idx];
             r.ready_ns = Some(now);
@@ -609,13 +621,32 @@ impl Supervisor {
                 }
                 self.notice_seq += 1;
                 let seq = self.notice_seq;
-                svc.send_control(ControlMsg { kind: control::AGENT_ALIVE, target: id, tick, ns: now, seq })?;
+                self.outbox.push(None, ControlMsg { kind: control::AGENT_ALIVE, target: id, tick, ns: now, seq });
             }
         }
-        for (d, _) in self.dead.iter().enumerate().filter(|(_, x)| **x) {
+        for d in (0..self.dead.len()).filter(|&d| self.dead[d]) {
             self.notice_seq += 1;
             let seq = self.notice_seq;
-            svc.send_control(ControlMsg { kind: control::AGENT_DEAD, target: f.ids[d], tick, ns: now, seq })?;
+            self.outbox.push(None, ControlMsg { kind: control::AGENT_DEAD, target: f.ids[d], tick, ns: now, seq });
+        }
+        self.flush_notices(cx)
+    }
+
+    /// Sends the control messages of the outbox that may go now (module `notice`): a notice
+    /// s once every live node has applied s − [`super::notice::in_flight`], so no node's
+    /// control buffer (`limits.buffer` messages) overflows in a burst of deaths.
+    pub fn flush_notices<S: Transport>(&mut self, cx: &RunContext<S>) -> Result<(), FaultHandlingError> {
+        if self.outbox.is_empty() {
+            return Ok(());
+        }
+        self.applied.drain(cx.svc)?;
+        let applied = self.applied.applied_by_all(&super::notice::live_nodes(cx.f, self));
+        let limit = super::notice::in_flight(cx.spec.limits.buffer);
+        while let Some((fault, m)) = self.outbox.next(applied, limit) {
+            cx.svc.send_control(m)?;
+            if let Some(r) = fault.and_then(|i| self.faults.get_mut(i)) {
+                r.notice_ns = Some(monotonic_ns());
+            }
         }
         Ok(())
     }
