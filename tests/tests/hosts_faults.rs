@@ -385,3 +385,56 @@ fn a_realtime_remote_kill_is_detected_bypassed_and_recorded_and_the_run_survives
     }
     assert_no_orphans(&run_id);
 }
+
+#[test]
+fn a_host_lost_while_the_run_starts_fails_the_start_up_at_once_naming_it() {
+    // Host b's daemon SIGKILLed as soon as its first node process exists: long before the
+    // 69 nodes are ready, so the clock has not started. The broker must end within seconds
+    // naming host b's nodes and the loss, not after the 60 s readiness guard.
+    let a = Host::start("a", &[]);
+    let mut b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let broker = Command::new(mlcd())
+        .args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--duration", "5", "--out"])
+        .arg(out.path())
+        .env("MLCD_IPC_DIR", ipc.path())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start mlcd run");
+    let run_prefix = format!("r{}x", broker.id());
+    wait_until(Duration::from_secs(30), "a node process under host b", || {
+        !mlcd_tests::swarm::children_of(b.pid()).is_empty()
+    });
+    let t0 = Instant::now();
+    b.kill();
+    let o = wait_within(broker, "a host lost while starting", Duration::from_secs(50));
+    let took = t0.elapsed();
+    let e = stderr(&o);
+    assert_eq!(code(&o), 1, "{e}");
+    assert!(
+        e.contains("while starting: agent-") && e.contains("on host b (host lost (liveliness))")
+            || e.contains("host b is gone (its liveliness token went away) while the run was starting"),
+        "{e}"
+    );
+    assert!(took < Duration::from_secs(20), "the failure took {took:?}: {e}");
+    wait_until(Duration::from_secs(45), "host a's cleanup", || {
+        entries(a.ipc.path()).iter().all(|e| e.ends_with(".out"))
+    });
+    let prefix = format!("mlcd_{run_prefix}");
+    let left = || {
+        std::fs::read_dir("/dev/shm")
+            .map(|rd| {
+                rd.flatten()
+                    .map(|e| e.file_name().to_string_lossy().to_string())
+                    .filter(|n| n.starts_with(&prefix) && !n.contains("s2_"))
+                    .collect::<Vec<_>>()
+            })
+            .unwrap_or_default()
+    };
+    // Host b's own files are the killed daemon's leftovers (hostlink's clean-up); the broker's
+    // and host a's must go.
+    wait_until(Duration::from_secs(20), "no file of the broker or host a in /dev/shm", || left().is_empty());
+    assert_no_orphans(&run_prefix);
+}

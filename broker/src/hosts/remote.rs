@@ -29,6 +29,9 @@ use zenoh::Wait;
 /// How long a host may take to answer the handshake.
 pub const HELLO_TIMEOUT: Duration = Duration::from_secs(10);
 
+/// How long a host may take to answer the spawn request (it starts its part first).
+const SPAWN_TIMEOUT: Duration = Duration::from_secs(150);
+
 /// How long the broker's gateway waits for the hosts' subscribers after every host replied
 /// `Started` (they exist by then: a host replies once it is subscribed).
 const BROKER_MATCH_TIMEOUT: Duration = Duration::from_secs(5);
@@ -289,14 +292,30 @@ impl Remote {
                 .session
                 .get(protocol::spawn_key(&h.name))
                 .payload(body)
-                .timeout(Duration::from_secs(150))
+                .timeout(SPAWN_TIMEOUT)
                 .wait()
                 .map_err(|e| CliError::failed(anyhow!("spawn on host {}: {e}", h.name)))?;
             pending.push((k, replies));
         }
         for (k, replies) in pending {
             let name = &self.file.hosts[k].name;
-            let r = replies.recv_timeout(Duration::from_secs(150)).ok().flatten().and_then(|r| {
+            // Polled, so that a host lost before it answered ends the start-up at once.
+            let t0 = Instant::now();
+            let reply = loop {
+                match replies.recv_timeout(Duration::from_millis(100)) {
+                    Ok(Some(r)) => break Some(r),
+                    Err(_) => break None,
+                    Ok(None) if t0.elapsed() > SPAWN_TIMEOUT => break None,
+                    Ok(None) => {
+                        if self.reports.lock().unwrap_or_else(|e| e.into_inner()).lost.contains(name) {
+                            return Err(CliError::failed(anyhow!(
+                                "host {name} is gone (its liveliness token went away) while the run was starting, before it answered the spawn request"
+                            )));
+                        }
+                    }
+                }
+            };
+            let r = reply.and_then(|r| {
                 r.result().ok().and_then(|s| serde_json::from_slice::<SpawnReply>(&s.payload().to_bytes()).ok())
             });
             match r {
@@ -323,7 +342,15 @@ impl Remote {
         });
         match gateway {
             Ok(g) => self.gateway = Some(g),
-            Err(e) => return Err(CliError::failed(anyhow!("{}", self.failure().unwrap_or_else(|| e.to_string())))),
+            Err(e) => {
+                let lost = self.reports.lock().unwrap_or_else(|e| e.into_inner()).lost.first().cloned();
+                let why = self.failure().or_else(|| {
+                    lost.map(|h| {
+                        format!("host {h} is gone (its liveliness token went away) while the run was starting")
+                    })
+                });
+                return Err(CliError::failed(anyhow!("{}", why.unwrap_or_else(|| e.to_string()))));
+            }
         }
         Ok(())
     }
