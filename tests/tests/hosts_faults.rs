@@ -124,7 +124,8 @@ fn wait_within(mut broker: Child, what: &str, guard: Duration) -> std::process::
     while broker.try_wait().expect("waitable").is_none() {
         if t0.elapsed() > guard {
             let _ = broker.kill();
-            panic!("the run hangs on {what}");
+            let o = broker.wait_with_output().expect("output");
+            panic!("the run hangs on {what} after {guard:?}: {}", stderr(&o));
         }
         std::thread::sleep(Duration::from_millis(20));
     }
@@ -240,7 +241,7 @@ fn a_lost_host_that_ran_only_agents_becomes_their_crash_faults_and_the_run_goes_
     let mut b = Host::start("b", &[]);
     let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
     let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let broker = start_run(&hf, out.path(), ipc.path(), "120");
+    let broker = start_run(&hf, out.path(), ipc.path(), "60");
     let run_id = mlcd_tests::swarm::run_id(out.path());
     std::thread::sleep(Duration::from_millis(300));
     b.kill();
