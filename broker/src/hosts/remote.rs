@@ -29,6 +29,13 @@ use zenoh::Wait;
 /// How long a host may take to answer the handshake.
 pub const HELLO_TIMEOUT: Duration = Duration::from_secs(10);
 
+/// How long a host may take to answer the spawn request (it starts its part first).
+const SPAWN_TIMEOUT: Duration = Duration::from_secs(150);
+
+/// How long the broker's gateway waits for the hosts' subscribers after every host replied
+/// `Started` (they exist by then: a host replies once it is subscribed).
+const BROKER_MATCH_TIMEOUT: Duration = Duration::from_secs(5);
+
 /// What the hosts told the broker so far.
 #[derive(Debug, Default)]
 pub struct Reports {
@@ -225,6 +232,12 @@ impl Remote {
         }
     }
 
+    /// The name of the host that runs `kind`.
+    pub fn host_name(&self, kind: NodeKind) -> Option<&str> {
+        let s = self.site_of.iter().find(|s| s.0 == kind)?.1;
+        self.file.hosts.get(s.checked_sub(1)?).map(|h| h.name.as_str())
+    }
+
     /// Every node the hosts run.
     pub fn kinds(&self) -> Vec<NodeKind> {
         self.site_of.iter().map(|s| s.0).collect()
@@ -284,14 +297,30 @@ impl Remote {
                 .session
                 .get(protocol::spawn_key(&h.name))
                 .payload(body)
-                .timeout(Duration::from_secs(150))
+                .timeout(SPAWN_TIMEOUT)
                 .wait()
                 .map_err(|e| CliError::failed(anyhow!("spawn on host {}: {e}", h.name)))?;
             pending.push((k, replies));
         }
         for (k, replies) in pending {
             let name = &self.file.hosts[k].name;
-            let r = replies.recv_timeout(Duration::from_secs(150)).ok().flatten().and_then(|r| {
+            // Polled, so that a host lost before it answered ends the start-up at once.
+            let t0 = Instant::now();
+            let reply = loop {
+                match replies.recv_timeout(Duration::from_millis(100)) {
+                    Ok(Some(r)) => break Some(r),
+                    Err(_) => break None,
+                    Ok(None) if t0.elapsed() > SPAWN_TIMEOUT => break None,
+                    Ok(None) => {
+                        if self.reports.lock().unwrap_or_else(|e| e.into_inner()).lost.contains(name) {
+                            return Err(CliError::failed(anyhow!(
+                                "host {name} is gone (its liveliness token went away) while the run was starting, before it answered the spawn request"
+                            )));
+                        }
+                    }
+                }
+            };
+            let r = reply.and_then(|r| {
                 r.result().ok().and_then(|s| serde_json::from_slice::<SpawnReply>(&s.payload().to_bytes()).ok())
             });
             match r {
@@ -303,20 +332,31 @@ impl Remote {
             }
         }
         // Our gateway now: the hosts' gateways wait for its subscriber, and it for theirs.
+        // A host replies `Started` only once its subscriber exists, so ours match at once
+        // unless that host's part failed meanwhile (its `Failed` report then says why).
         let outbound = vec![self.session.clone(); self.sites.names.len()];
-        self.gateway = Some(
-            Gateway::start(GatewaySpec {
-                spec: spec.clone(),
-                run_id: spec.namespace.run_id.clone(),
-                sites: self.sites.clone(),
-                me: mlcd_agents::gateway::BROKER_SITE,
-                inbound: self.session.clone(),
-                outbound,
-                match_timeout: Duration::from_secs(30),
-                on_subscribed: None,
-            })
-            .map_err(CliError::failed)?,
-        );
+        let gateway = Gateway::start(GatewaySpec {
+            spec: spec.clone(),
+            run_id: spec.namespace.run_id.clone(),
+            sites: self.sites.clone(),
+            me: mlcd_agents::gateway::BROKER_SITE,
+            inbound: self.session.clone(),
+            outbound,
+            match_timeout: BROKER_MATCH_TIMEOUT,
+            on_subscribed: None,
+        });
+        match gateway {
+            Ok(g) => self.gateway = Some(g),
+            Err(e) => {
+                let lost = self.reports.lock().unwrap_or_else(|e| e.into_inner()).lost.first().cloned();
+                let why = self.failure().or_else(|| {
+                    lost.map(|h| {
+                        format!("host {h} is gone (its liveliness token went away) while the run was starting")
+                    })
+                });
+                return Err(CliError::failed(anyhow!("{}", why.unwrap_or_else(|| e.to_string()))));
+            }
+        }
         Ok(())
     }
 
@@ -489,6 +529,10 @@ impl Remote {
     pub fn failure(&self) -> Option<String> {
         let r = self.reports.lock().unwrap_or_else(|e| e.into_inner());
         if let Some((h, n, how)) = r.exits.first() {
+            if n == "(start-up)" {
+                let how = how.strip_prefix(&format!("host {h}: ")).unwrap_or(how);
+                return Some(format!("the part of host {h} could not start: {how}"));
+            }
             return Some(format!("node {n} on host {h} {how}"));
         }
         // A lost host's nodes are faults like local deaths (the fleet takes them); physics
