@@ -183,6 +183,8 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     let mut prof = Profile { node: me.clone(), ..Profile::default() };
     let cpu0 = ipc::thread_cpu_ns();
     let mut notify_errors = 0u64;
+    // Wake-ups on which control or the safety interval fired (not an input's ring).
+    let mut timer_wakeups = 0u64;
     let mut emitted = Emitted::default();
     let mut requests: Vec<Request> = Vec::new();
     let end = loop {
@@ -198,6 +200,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
         if woke == Woke::Terminate {
             break "terminated";
         }
+        timer_wakeups += u64::from(control && ws.is_some());
         wake.try_wait(|_| {}).map_err(ipc::ipc_err(&me, "drain my wake-up listener"))?;
         // Control only when its listener or the safety interval fired (or every spin when
         // polling): it costs a syscall, and the hot path wakes once per tick.
@@ -249,6 +252,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     prof.extra = serde_json::json!({
         "faults_seen": step.seen.json(),
         "notify_errors": notify_errors,
+        "timer_wakeups": timer_wakeups,
         "choices_overflow": overflow,
     });
     Ok(prof)

@@ -62,7 +62,8 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
         return Err(setup(format!("{} primary leaders, the wire carries at most {MAX_PRIMARY}", f.n_pl())));
     }
     let planner = Planner::new(&spec.scenario, &f).map_err(|e| setup(e.to_string()))?;
-    let mut step = PlannerStep::new(planner, spec.clock == Clock::Lockstep, spec.window, spec.ticks, spec.period_ns());
+    let mut step =
+        PlannerStep::new(planner, spec.clock == Clock::Lockstep, spec.window, spec.batch, spec.ticks, spec.period_ns());
     let node = ipc::create_node::<S>(spec, kind, stop)?;
 
     let plan = node
@@ -118,6 +119,7 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
         let (sc, f) = (spec.scenario.clone(), f.clone());
         step.replay(choice::resumes(&incarnations), Box::new(move || Planner::new(&sc, &f)));
     }
+    let mut batches = Batches::default();
     let end = loop {
         // How long may we sleep? realtime: until the next tick is due.
         let timeout = step.sleep_ns(monotonic_ns(), ctl.started).map(Duration::from_nanos);
@@ -162,6 +164,7 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
             step.on_ack(a.payload().tick);
         }
         let t0 = monotonic_ns();
+        let mut published = 0u64;
         while step.may_publish(monotonic_ns()) {
             let mut msg = step.tick().map_err(|e| NodeError::Setup { node: me.clone(), what: e.to_string() })?;
             msg.origin_ns = monotonic_ns();
@@ -169,18 +172,49 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
             if let Some(n) = &probe_notify {
                 let _ = n.notify_with_custom_event_id(EventId::new(events::DATA));
             }
-            for (_, n) in &notify {
-                // A primary leader that just died cannot be woken: not the planner's failure.
-                let _ = n.notify_with_custom_event_id(EventId::new(events::DATA));
-            }
-            prof.ticks += 1;
+            published += 1;
             if step.one_per_wake() {
                 break; // one tick per due time
             }
         }
+        // One ring per primary leader for the whole batch, after its last tick: a leader
+        // woken here finds every tick of it and composes them in one wake-up (issue 13).
+        if published > 0 {
+            for (_, n) in &notify {
+                // A primary leader that just died cannot be woken: not the planner's failure.
+                let _ = n.notify_with_custom_event_id(EventId::new(events::DATA));
+            }
+            batches.add(published, step.done());
+        }
+        prof.ticks += published;
         prof.compute_ns += monotonic_ns() - t0;
     };
     prof.cpu_ns = ipc::thread_cpu_ns() - cpu0;
     prof.end = end.into();
+    prof.extra = batches.json();
     Ok(prof)
+}
+
+/// The planner's batches (rings of the primary leaders), reported in its profile's `extra`:
+/// how many, and the smallest one that did not end the run — at least the run's batch when
+/// every ack arrives (`runtime.lockstep_batch`), whatever the scheduling.
+#[derive(Default)]
+struct Batches {
+    count: u64,
+    min_inner: Option<u64>,
+    max: u64,
+}
+
+impl Batches {
+    fn add(&mut self, ticks: u64, last: bool) {
+        self.count += 1;
+        self.max = self.max.max(ticks);
+        if !last {
+            self.min_inner = Some(self.min_inner.map_or(ticks, |m| m.min(ticks)));
+        }
+    }
+
+    fn json(&self) -> serde_json::Value {
+        serde_json::json!({ "batches": self.count, "min_batch": self.min_inner, "max_batch": self.max })
+    }
 }

@@ -73,6 +73,11 @@ pub struct RunSpec {
     pub ticks: u64,
     /// Lockstep: how many ticks the planner may run ahead of the last recorded tick.
     pub window: u64,
+    /// Lockstep: the planner's batch (issue 13, tick cost): once the window is full it
+    /// publishes only when at least this many ticks may go, then all of them, and rings the
+    /// primary leaders once ([`crate::step::planner`]). 0 or 1: every tick as soon as it may.
+    #[serde(default)]
+    pub batch: u64,
     /// The run's output directory (nodes write `profile/<node>.json` there).
     pub out: std::path::PathBuf,
     /// Whether the in-run transport probe runs (the planner then notifies it too).

@@ -1,7 +1,9 @@
 //! Large teams (issue 13): the generated 250-agent team in process mode (252 node processes),
 //! and the limits checked before a run starts.
 //!
-//! - lockstep, process mode: CSVs and summary byte-identical to `mlcd sim`;
+//! - lockstep, process mode: CSVs and summary byte-identical to `mlcd sim`; the planner rang
+//!   the primary leaders once per batch of ≥ 8 ticks and the agents woke for their inputs
+//!   under 0.5 times per tick (counts from `runtime.profile`, issue 13's tick cost);
 //! - a dead leader of the 250-agent team (real SIGKILL, policy bypass): 0 collisions, every
 //!   live agent's agents.csv rows identical to the fault-free run's (`mlcd sim`, which the
 //!   lockstep run equals), the death detected at its tick, nothing left behind;
@@ -60,6 +62,33 @@ fn assert_nothing_left(ipc: &Path, out: &Path) {
     swarm::assert_no_orphans(&id);
 }
 
+/// The planner's batches (issue 13, tick cost), from counts, not times: it rang the primary
+/// leaders once per batch of at least `runtime.lockstep_batch` ticks (16 at once, then 8 or
+/// more, the last one whatever is left), and the agents of every layer woke for their inputs
+/// (rings, not the control listener or the safety interval) well under once per tick.
+fn assert_batched(s: &Value) {
+    let rt = &s["runtime"];
+    assert_eq!(rt["lockstep_batch"], 8);
+    let ticks = s["ticks"].as_u64().unwrap();
+    let planner = &rt["profile"]["planner"];
+    let batches = planner["batches"].as_u64().unwrap();
+    assert!(planner["min_batch"].as_u64().unwrap() >= 8, "{planner}");
+    assert!(batches <= 1 + (ticks - 16).div_ceil(8), "{batches} batches for {ticks} ticks: {planner}");
+    let mut layers = 0;
+    for (name, p) in rt["profile"].as_object().unwrap() {
+        if !name.starts_with("agents_layer_") {
+            continue;
+        }
+        layers += 1;
+        let (n, t) = (p["nodes"].as_u64().unwrap(), p["ticks"].as_u64().unwrap());
+        assert_eq!(t, ticks, "{name}: {p}");
+        let input = p["wakeups"].as_u64().unwrap() - p["timer_wakeups"].as_u64().unwrap();
+        let per_tick = input as f64 / (n * t) as f64;
+        assert!(per_tick < 0.5, "{name}: {per_tick} input wake-ups per agent tick (batch 8): {p}");
+    }
+    assert!(layers >= 4, "{}", rt["profile"]);
+}
+
 #[test]
 fn the_250_agent_team_in_process_mode_equals_the_reference_simulation() {
     let (ipc, reference, out) = (tempdir(), tempdir(), tempdir());
@@ -74,6 +103,7 @@ fn the_250_agent_team_in_process_mode_equals_the_reference_simulation() {
     // No scripted fault: the planner may run 16 ticks ahead and the agents batch the ticks
     // they find ready (issue 13, tick cost); the bytes are still the simulation's.
     assert_eq!(s["runtime"]["lockstep_window"], 16);
+    assert_batched(&s);
     for name in ["alpha.csv", "plan.csv", "tracking.csv", "agents.csv"] {
         let want = file(reference.path(), name);
         assert!(!want.is_empty());
@@ -91,6 +121,7 @@ fn a_dead_leader_of_the_250_agent_team_is_bypassed_exactly() {
     let s = run250(ipc.path(), out.path(), "10", &["--kill", "10@2"]);
     assert_eq!(s["runtime"]["fault_policy"], "bypass");
     assert_eq!(s["runtime"]["lockstep_window"], 2, "a scripted kill keeps the exact harness's window");
+    assert_eq!(s["runtime"]["lockstep_batch"], 1, "and publishes every tick as soon as it may");
     assert_eq!(s["collisions"], 0, "min distance {}", s["min_distance"]);
     let faults = s["faults"].as_array().expect("faults");
     assert_eq!(faults.len(), 1, "{faults:#?}");

@@ -3,7 +3,12 @@
 //!
 //! Pacing (the rule the shell applies every time it wakes):
 //! - lockstep: tick k may go once the broker has recorded tick k − W (W = the lockstep
-//!   window; the first W ticks go at once): `k < W ∨ acked + W ≥ k`;
+//!   window; the first W ticks go at once): `k < W ∨ acked + W ≥ k`. With a batch B > 1
+//!   (hysteresis, issue 13): once the window is full the planner waits until at least B ticks
+//!   may go (`acked + W + 1 − next ≥ B`, or the rest of the run is shorter), then publishes
+//!   all that may go at once, so the shell rings the primary leaders once for B ticks or more
+//!   and every layer below finds them all ready in one wake-up. The ticks published and their
+//!   contents are the same for every B; only when they go differs;
 //! - realtime: tick k is due at `start + k · T` on the wall clock (T the planner period), one
 //!   tick per due time.
 //!
@@ -27,6 +32,10 @@ pub struct PlannerStep {
     planner: Planner,
     lockstep: bool,
     window: u64,
+    /// Lockstep hysteresis: a batch opens once this many ticks may go (≥ 1).
+    batch: u64,
+    /// A batch is open: every tick that may go goes, until none may.
+    open: bool,
     ticks: u64,
     period_ns: u64,
     /// The next tick to publish.
@@ -57,12 +66,15 @@ pub enum PlannerStepError {
 }
 
 impl PlannerStep {
-    /// A planner for `ticks` ticks of `period_ns`, lockstep with window `window` or realtime.
-    pub fn new(planner: Planner, lockstep: bool, window: u64, ticks: u64, period_ns: u64) -> Self {
+    /// A planner for `ticks` ticks of `period_ns`, lockstep with window `window` and batch
+    /// `batch` (module docs; 0 and 1 both mean every tick as soon as it may go) or realtime.
+    pub fn new(planner: Planner, lockstep: bool, window: u64, batch: u64, ticks: u64, period_ns: u64) -> Self {
         Self {
             planner,
             lockstep,
             window,
+            batch: batch.clamp(1, window.max(1)),
+            open: false,
             ticks,
             period_ns: period_ns.max(1),
             next: 0,
@@ -126,13 +138,24 @@ impl PlannerStep {
         self.next >= self.ticks
     }
 
-    /// Whether tick [`next`](Self::next) may be published at `now_ns` (module docs).
-    pub fn may_publish(&self, now_ns: u64) -> bool {
+    /// Lockstep: how many ticks may go now by the window alone, from [`next`](Self::next):
+    /// up to `max(W, acked + W + 1)` exclusive, never past the run.
+    pub fn ready(&self) -> u64 {
+        let limit = self.window.max(self.acked.map_or(0, |a| a + self.window + 1)).min(self.ticks);
+        limit.saturating_sub(self.next)
+    }
+
+    /// Whether tick [`next`](Self::next) may be published at `now_ns` (module docs). In
+    /// lockstep this is the batch's hysteresis: a closed batch opens when at least `batch`
+    /// ticks may go (or all the rest of the run), an open one stays open until none may.
+    pub fn may_publish(&mut self, now_ns: u64) -> bool {
         if self.done() {
             return false;
         }
         if self.lockstep {
-            self.next < self.window || self.acked.is_some_and(|a| a + self.window >= self.next)
+            let ready = self.ready();
+            self.open = ready > 0 && (self.open || ready >= self.batch || self.next + ready >= self.ticks);
+            self.open
         } else {
             now_ns >= self.due_ns(self.next)
         }
@@ -189,7 +212,7 @@ mod tests {
     fn step(lockstep: bool) -> PlannerStep {
         let (sc, f) = mlcd_common::load::load(None).expect("embedded scenario");
         let planner = Planner::new(&sc, &f).expect("planner");
-        PlannerStep::new(planner, lockstep, 2, 10, 100_000_000)
+        PlannerStep::new(planner, lockstep, 2, 1, 10, 100_000_000)
     }
 
     #[test]
@@ -211,6 +234,48 @@ mod tests {
         }
         assert!(s.done() && !s.may_publish(u64::MAX), "never past the last tick");
         assert_eq!(s.sleep_ns(0, true), None, "lockstep sleeps until woken");
+    }
+
+    /// Publishes every tick that may go now; returns them.
+    fn burst(s: &mut PlannerStep) -> Vec<u64> {
+        let mut sent = Vec::new();
+        while s.may_publish(0) {
+            sent.push(s.tick().expect("tick").tick);
+        }
+        sent
+    }
+
+    #[test]
+    fn a_lockstep_batch_waits_for_half_the_window_then_goes_at_once() {
+        let (sc, f) = mlcd_common::load::load(None).expect("embedded scenario");
+        let mut s = PlannerStep::new(Planner::new(&sc, &f).expect("planner"), true, 16, 8, 40, 100_000_000);
+        s.start(0, None).expect("start");
+        assert_eq!(burst(&mut s), (0..16).collect::<Vec<_>>(), "the window goes at once");
+        for a in 0..7 {
+            s.on_ack(a);
+            assert!(burst(&mut s).is_empty(), "{} ticks may go after the ack of {a}: fewer than 8", a + 1);
+        }
+        s.on_ack(7);
+        assert_eq!(burst(&mut s), (16..24).collect::<Vec<_>>(), "8 may go: all of them");
+        s.on_ack(20);
+        assert_eq!(burst(&mut s), (24..37).collect::<Vec<_>>(), "13 may go: all of them");
+        s.on_ack(21);
+        assert!(burst(&mut s).is_empty(), "1 may go, 3 are left in the run");
+        s.on_ack(23);
+        assert_eq!(burst(&mut s), [37, 38, 39], "the rest of the run is shorter than a batch");
+        assert!(s.done());
+        // The same ticks with the same contents as batch 1 (every tick as soon as it may go).
+        let mut one = PlannerStep::new(Planner::new(&sc, &f).expect("planner"), true, 16, 1, 40, 100_000_000);
+        let mut two = PlannerStep::new(Planner::new(&sc, &f).expect("planner"), true, 16, 8, 40, 100_000_000);
+        one.start(0, None).expect("start");
+        two.start(0, None).expect("start");
+        one.on_ack(39);
+        two.on_ack(39);
+        for _ in 0..40 {
+            assert!(one.may_publish(0) && two.may_publish(0));
+            let (x, y) = (one.tick().expect("tick"), two.tick().expect("tick"));
+            assert_eq!((x.tick, x.alpha, x.alpha_qp, x.s), (y.tick, y.alpha, y.alpha_qp, y.s));
+        }
     }
 
     #[test]

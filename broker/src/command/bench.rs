@@ -143,6 +143,7 @@ fn raw_hop(
         poll,
         ticks: samples,
         window: 1,
+        batch: 1,
         out: out.to_path_buf(),
         policy: Default::default(),
         probe: false,

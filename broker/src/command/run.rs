@@ -56,6 +56,28 @@ pub const HOSTS_LOCKSTEP_WINDOW: u64 = 8;
 /// The data flow is the same, so the bytes are: lockstep stays equal to `mlcd sim`.
 pub const LOCKSTEP_BATCH_WINDOW: u64 = 16;
 
+/// Lockstep without scripted faults (issue 13, tick cost): the planner's batch, half of
+/// [`LOCKSTEP_BATCH_WINDOW`]. Once the window is full the planner waits until the broker has
+/// recorded this many more ticks (the low-water mark), then publishes them all and rings each
+/// primary leader once; every layer then finds the whole batch ready in one wake-up, so an
+/// agent wakes about once per batch rather than once per tick, whatever the scheduler does
+/// (`agent.rs` rings each wakee once per wake-up, the barrier counts the batch's ticks). Two
+/// batches are in flight, so the upper layers work on one while physics and the broker
+/// finish the other. The same ticks with the same contents go, so the bytes are the same.
+pub const LOCKSTEP_BATCH: u64 = 8;
+
+/// The planner's batch of a run of window `window`: [`LOCKSTEP_BATCH`] with
+/// [`LOCKSTEP_BATCH_WINDOW`] (lockstep, one host, no scripted fault, not a replay), else 1
+/// (every tick as soon as it may go: the exact fault harness and the hosts' window as before).
+pub fn lockstep_batch(opts: &RunOptions, window: u64) -> u64 {
+    let plain = opts.replay.is_none() && opts.hosts.is_none() && opts.clock == Clock::Lockstep;
+    if plain && window == LOCKSTEP_BATCH_WINDOW {
+        LOCKSTEP_BATCH
+    } else {
+        1
+    }
+}
+
 /// The lockstep window of a run: across hosts [`HOSTS_LOCKSTEP_WINDOW`] (faults included: a
 /// kill at tick k ≥ the window is still exact); on one host [`LOCKSTEP_BATCH_WINDOW`] unless
 /// the run scripts faults (`--kill`, `--stop`, `--chaos`: the exact fault harness holds the
@@ -422,6 +444,7 @@ pub fn run_swarm(sc: &Scenario, f: &Formation, opts: &RunOptions) -> Result<Outc
         poll: opts.poll,
         ticks: sc.ticks(),
         window,
+        batch: lockstep_batch(opts, window),
         out: out.clone(),
         policy: opts.faults.policy,
         probe: opts.probe,
@@ -1136,6 +1159,7 @@ fn run_facts(run: &Flight, crew: &Crew, flow: &Flow, end: &Ending, times: &Times
             startup_s: times.startup_s,
             shutdown_s: times.shutdown_s,
             lockstep_window: spec.window,
+            lockstep_batch: spec.batch.max(1),
             physics_wakeups_per_tick: crate::latency::count_stats(&flow.lat.wakeups),
             stale_inputs: flow.stale_total,
             telemetry_dropped: flow.dropped_telemetry,
@@ -1165,7 +1189,7 @@ fn collect_profiles(out: &Path, fleet: &Fleet) -> Vec<Profile> {
 
 /// Where the time went, summed over node kinds.
 fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, NodeProfile> {
-    type Group = (usize, Profile, std::collections::BTreeSet<Option<u32>>);
+    type Group = (usize, Profile, std::collections::BTreeSet<Option<u32>>, u64);
     let mut groups: BTreeMap<String, Group> = Default::default();
     for p in profiles {
         let key = if let Some(id) = p.node.strip_prefix("agent-").and_then(|s| s.parse::<u32>().ok()) {
@@ -1184,10 +1208,14 @@ fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, Node
         e.1.stale += p.stale;
         e.1.skipped += p.skipped;
         e.2.insert(p.fifo_priority);
+        e.3 += p.extra.get("timer_wakeups").and_then(serde_json::Value::as_u64).unwrap_or(0);
+        if p.node == "planner" {
+            e.1.extra = p.extra.clone();
+        }
     }
     groups
         .into_iter()
-        .map(|(k, (n, p, prio))| {
+        .map(|(k, (n, p, prio, timer))| {
             let ticks = p.ticks.max(1) as f64;
             let per = |x: u64, unit: f64| x as f64 * unit / ticks / n as f64;
             let profile = NodeProfile {
@@ -1195,6 +1223,9 @@ fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, Node
                 ticks: p.ticks,
                 wakeups: p.wakeups,
                 wakeups_per_tick_per_node: per(p.wakeups, 1.0),
+                timer_wakeups: timer,
+                batches: p.extra.get("batches").and_then(serde_json::Value::as_u64),
+                min_batch: p.extra.get("min_batch").and_then(serde_json::Value::as_u64),
                 cpu_s: p.cpu_ns as f64 * 1e-9,
                 cpu_us_per_tick_per_node: per(p.cpu_ns, 1e-3),
                 compute_us_per_tick_per_node: per(p.compute_ns, 1e-3),

@@ -513,6 +513,10 @@ pub struct SwarmRuntime {
     pub shutdown_s: f64,
     /// Ticks the planner may run ahead in lockstep.
     pub lockstep_window: u64,
+    /// Lockstep: the planner's batch (it publishes once at least this many ticks may go;
+    /// 1: every tick as soon as it may).
+    #[serde(default = "one")]
+    pub lockstep_batch: u64,
     /// Physics wake-ups per tick.
     pub physics_wakeups_per_tick: CountStats,
     /// Realtime: agent inputs extrapolated because late.
@@ -542,6 +546,17 @@ pub struct NodeProfile {
     pub wakeups: u64,
     /// Wake-ups per tick and node.
     pub wakeups_per_tick_per_node: f64,
+    /// Agents: the wake-ups on which the control listener or the safety interval fired
+    /// (the others are input wake-ups: a leader's, the planner's or the barrier's ring).
+    #[serde(default)]
+    pub timer_wakeups: u64,
+    /// Planner: how many times it rang the primary leaders (once per batch of ticks).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub batches: Option<u64>,
+    /// Planner: the smallest batch that did not end the run (lockstep: at least
+    /// `runtime.lockstep_batch`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min_batch: Option<u64>,
     /// CPU time, summed (s).
     pub cpu_s: f64,
     /// CPU time per tick and node (µs).
@@ -626,4 +641,9 @@ pub struct NodePid {
     pub node: String,
     /// Its pid.
     pub pid: u32,
+}
+
+/// `runtime.lockstep_batch` of a summary written before it existed.
+fn one() -> u64 {
+    1
 }
