@@ -185,6 +185,9 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     let mut notify_errors = 0u64;
     // Wake-ups on which control or the safety interval fired (not an input's ring).
     let mut timer_wakeups = 0u64;
+    // Wake-ups that published nothing (waiting for the start, a realtime input deadline,
+    // inputs not yet complete, the timers).
+    let mut idle_wakeups = 0u64;
     let mut emitted = Emitted::default();
     let mut requests: Vec<Request> = Vec::new();
     let end = loop {
@@ -240,6 +243,8 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
         // found several ticks ready, a realtime one that skipped): the wakee drains it all.
         if let (Some(first), Some(last)) = (emitted.emits.first(), emitted.emits.last()) {
             notify_errors += out.ring(first.from.min(last.msg.tick), last.msg.tick);
+        } else {
+            idle_wakeups += 1;
         }
         prof.compute_ns += monotonic_ns() - t0;
     };
@@ -253,6 +258,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
         "faults_seen": step.seen.json(),
         "notify_errors": notify_errors,
         "timer_wakeups": timer_wakeups,
+        "idle_wakeups": idle_wakeups,
         "choices_overflow": overflow,
     });
     Ok(prof)

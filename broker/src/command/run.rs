@@ -1189,7 +1189,7 @@ fn collect_profiles(out: &Path, fleet: &Fleet) -> Vec<Profile> {
 
 /// Where the time went, summed over node kinds.
 fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, NodeProfile> {
-    type Group = (usize, Profile, std::collections::BTreeSet<Option<u32>>, u64);
+    type Group = (usize, Profile, std::collections::BTreeSet<Option<u32>>, [u64; 2]);
     let mut groups: BTreeMap<String, Group> = Default::default();
     for p in profiles {
         let key = if let Some(id) = p.node.strip_prefix("agent-").and_then(|s| s.parse::<u32>().ok()) {
@@ -1208,14 +1208,16 @@ fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, Node
         e.1.stale += p.stale;
         e.1.skipped += p.skipped;
         e.2.insert(p.fifo_priority);
-        e.3 += p.extra.get("timer_wakeups").and_then(serde_json::Value::as_u64).unwrap_or(0);
+        for (sum, key) in e.3.iter_mut().zip(["timer_wakeups", "idle_wakeups"]) {
+            *sum += p.extra.get(key).and_then(serde_json::Value::as_u64).unwrap_or(0);
+        }
         if p.node == "planner" {
             e.1.extra = p.extra.clone();
         }
     }
     groups
         .into_iter()
-        .map(|(k, (n, p, prio, timer))| {
+        .map(|(k, (n, p, prio, [timer, idle]))| {
             let ticks = p.ticks.max(1) as f64;
             let per = |x: u64, unit: f64| x as f64 * unit / ticks / n as f64;
             let profile = NodeProfile {
@@ -1224,6 +1226,7 @@ fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, Node
                 wakeups: p.wakeups,
                 wakeups_per_tick_per_node: per(p.wakeups, 1.0),
                 timer_wakeups: timer,
+                idle_wakeups: idle,
                 batches: p.extra.get("batches").and_then(serde_json::Value::as_u64),
                 min_batch: p.extra.get("min_batch").and_then(serde_json::Value::as_u64),
                 cpu_s: p.cpu_ns as f64 * 1e-9,

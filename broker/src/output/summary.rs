@@ -550,6 +550,10 @@ pub struct NodeProfile {
     /// (the others are input wake-ups: a leader's, the planner's or the barrier's ring).
     #[serde(default)]
     pub timer_wakeups: u64,
+    /// Agents: the wake-ups that published nothing (before the start, after the end, timers,
+    /// a realtime input deadline, inputs not yet complete).
+    #[serde(default)]
+    pub idle_wakeups: u64,
     /// Planner: how many times it rang the primary leaders (once per batch of ticks).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub batches: Option<u64>,
