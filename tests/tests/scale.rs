@@ -222,10 +222,17 @@ fn bench_scale_writes_its_table_json_and_figure_and_rejects_bad_sizes() {
         assert!(row["fds_per_node"].as_u64().unwrap() >= 3, "{row:#}");
         assert!(row["rss_mib_per_node"].as_f64().unwrap() > 1.0, "{row:#}");
         assert!(row["e2e_p99_ms"].as_f64().unwrap() > 0.0, "{row:#}");
+        // The lockstep run's tick cost from its profile (issue 13): batched, counted.
+        assert_eq!(row["lockstep_batch"], 8, "{row:#}");
+        let wakeups = row["lockstep_wakeups_per_agent_tick"].as_f64().unwrap();
+        let timers = row["lockstep_timer_wakeups_per_agent_tick"].as_f64().unwrap();
+        assert!(wakeups > 0.0 && (0.0..=wakeups).contains(&timers), "{row:#}");
+        assert!(row["lockstep_agent_cpu_us_per_tick"].as_f64().unwrap() > 0.0, "{row:#}");
     }
     let svg = std::fs::read_to_string(out.path().join("bench-scale.svg")).expect("bench-scale.svg");
     assert!(svg.contains("<svg") && svg.contains("descriptors per node"));
     assert!(mlcd_tests::stdout(&o).contains("fd/node"), "{}", mlcd_tests::stdout(&o));
+    assert!(mlcd_tests::stdout(&o).contains("wake-ups per agent tick"), "{}", mlcd_tests::stdout(&o));
 }
 
 /// The default namespace root (no `MLCD_IPC_DIR`) is on tmpfs (issue 13: iceoryx2 `fsync`s

@@ -22,7 +22,7 @@ use crate::error::{CliError, CmdResult};
 use crate::exit_codes;
 use crate::figures::scale::Series;
 use crate::output::bench::{BenchScaleReport, Row};
-use crate::output::summary::Summary;
+use crate::output::summary::{NodeProfile, Summary};
 use clap::Args;
 use mlcd_common::generate::{generate, GenerateSpec};
 use std::collections::BTreeMap;
@@ -232,6 +232,13 @@ fn measure(n: usize, args: &BenchScaleArgs) -> Result<Row, CliError> {
             row.lockstep.wall_s = Some(s.wall_s);
             row.startup_s = s.runtime.as_ref().and_then(|r| r.swarm()).map(|r| r.startup_s);
             row.csv_identical = Some(same_files(&sim_dir, &ls_dir));
+            if let Some(r) = s.runtime.as_ref().and_then(|r| r.swarm()) {
+                row.lockstep_batch = Some(r.lockstep_batch);
+                let agents = AgentTicks::of(&r.profile);
+                row.lockstep_wakeups_per_agent_tick = agents.per_tick(|p| p.wakeups as f64);
+                row.lockstep_timer_wakeups_per_agent_tick = agents.per_tick(|p| p.timer_wakeups as f64);
+                row.lockstep_agent_cpu_us_per_tick = agents.per_tick(|p| p.cpu_s * 1e6);
+            }
             row.before_launch_s = c.spawn_s.map(|s| s.0);
             row.all_spawned_s = c.spawn_s.map(|s| s.1);
         }
@@ -277,6 +284,21 @@ fn measure(n: usize, args: &BenchScaleArgs) -> Result<Row, CliError> {
     Ok(row)
 }
 
+/// The agent layers of a run's `runtime.profile`, for figures per agent tick over all of them.
+struct AgentTicks<'a>(Vec<&'a NodeProfile>);
+
+impl<'a> AgentTicks<'a> {
+    fn of(profile: &'a BTreeMap<String, NodeProfile>) -> Self {
+        Self(profile.iter().filter(|(k, _)| k.starts_with("agents_layer_")).map(|(_, p)| p).collect())
+    }
+
+    /// `Σ x(layer) / Σ nodes × ticks` (`None` without agent ticks).
+    fn per_tick(&self, x: impl Fn(&NodeProfile) -> f64) -> Option<f64> {
+        let ticks: f64 = self.0.iter().map(|p| (p.nodes as u64 * p.ticks) as f64).sum();
+        (ticks > 0.0).then(|| self.0.iter().map(|p| x(p)).sum::<f64>() / ticks)
+    }
+}
+
 fn opt(v: Option<f64>, digits: usize) -> String {
     v.map_or("—".into(), |x| format!("{x:.digits$}"))
 }
@@ -308,6 +330,15 @@ fn print_row(r: &Row, duration_s: f64) {
             (a - b).max(0.0),
             w / duration_s,
             (c - b - st - w).max(0.0)
+        );
+    }
+    if let (Some(w), Some(t), Some(c)) =
+        (r.lockstep_wakeups_per_agent_tick, r.lockstep_timer_wakeups_per_agent_tick, r.lockstep_agent_cpu_us_per_tick)
+    {
+        println!(
+            "         lockstep agents: {w:.3} wake-ups per agent tick ({t:.3} of them timers), {c:.1} µs CPU per \
+             agent tick, planner batch {}",
+            r.lockstep_batch.map_or("—".into(), |b| b.to_string())
         );
     }
     for (what, p) in [("sim", &r.sim), ("lockstep", &r.lockstep), ("realtime", &r.realtime)] {

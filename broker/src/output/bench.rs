@@ -241,6 +241,18 @@ pub struct Row {
     pub all_spawned_s: Option<f64>,
     /// The lockstep CSVs equal the sim's byte for byte.
     pub csv_identical: Option<bool>,
+    /// Lockstep: the agents' wake-ups per agent tick (`runtime.profile`, all layers).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lockstep_wakeups_per_agent_tick: Option<f64>,
+    /// Lockstep: of those, the timer wake-ups (control listener, safety interval).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lockstep_timer_wakeups_per_agent_tick: Option<f64>,
+    /// Lockstep: the agents' CPU per agent tick (µs, all layers).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lockstep_agent_cpu_us_per_tick: Option<f64>,
+    /// Lockstep: the planner's batch (`runtime.lockstep_batch`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub lockstep_batch: Option<u64>,
     /// Descriptors per agent node process (median over them, max over time).
     pub fds_per_node: Option<u64>,
     /// The most descriptors of any process of the run.
