@@ -11,7 +11,7 @@
 
 use crate::step::choice::{self, Lag};
 use memmap2::MmapMut;
-use std::fs::{File, OpenOptions};
+use std::fs::OpenOptions;
 use std::path::{Path, PathBuf};
 use std::sync::atomic::{fence, Ordering};
 
@@ -31,7 +31,10 @@ pub struct ChoiceLog {
     map: Option<MmapMut>,
     cap: usize,
     at: usize,
-    file: File,
+    /// The file's path: it is opened again only to cut it at the end. The mapping does not
+    /// need its descriptor, so none is held while the node runs (a thread-mode team of N
+    /// agents would otherwise hold N more open files, issue 13).
+    path: PathBuf,
     body: Vec<u8>,
     /// Records that did not fit (the log is then incomplete and replay refuses it).
     pub overflow: u64,
@@ -43,9 +46,10 @@ impl ChoiceLog {
     pub fn create(out: &Path, node: &str, ticks: u64, inputs: usize, notices: usize) -> std::io::Result<Self> {
         std::fs::create_dir_all(dir(out))?;
         let mut n = 0;
-        let file = loop {
-            match OpenOptions::new().read(true).write(true).create_new(true).open(file(out, node, n)) {
-                Ok(f) => break f,
+        let (file, path) = loop {
+            let path = file(out, node, n);
+            match OpenOptions::new().read(true).write(true).create_new(true).open(&path) {
+                Ok(f) => break (f, path),
                 Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && n < 10_000 => n += 1,
                 Err(e) => return Err(e),
             }
@@ -58,7 +62,8 @@ impl ChoiceLog {
         // nothing else maps or resizes it while this value lives (it is cut only in `drop`,
         // after the mapping is gone).
         let map = unsafe { MmapMut::map_mut(&file)? };
-        let mut log = Self { map: Some(map), cap, at: 0, file, body: Vec::new(), overflow: 0 };
+        drop(file);
+        let mut log = Self { map: Some(map), cap, at: 0, path, body: Vec::new(), overflow: 0 };
         log.put(&choice::file_head(), &[]);
         Ok(log)
     }
@@ -96,7 +101,9 @@ impl ChoiceLog {
 impl Drop for ChoiceLog {
     fn drop(&mut self) {
         drop(self.map.take());
-        let _ = self.file.set_len(self.at as u64);
+        if let Ok(f) = OpenOptions::new().write(true).open(&self.path) {
+            let _ = f.set_len(self.at as u64);
+        }
     }
 }
 

@@ -829,7 +829,9 @@ fn outbound(
                 }
                 Topic::Ack => Source::Ack(ipc::subscriber(&node, &topics::ack(), buf)?),
                 Topic::Control => Source::Control(ipc::subscriber(&node, &topics::control(), buf)?),
-                Topic::Applied => Source::Applied(ipc::subscriber(&node, &topics::applied(), 4 * (f.len() + 2))?),
+                Topic::Applied => {
+                    Source::Applied(ipc::subscriber(&node, &topics::applied(), ipc::applied_buffer::<Svc>(f.len()))?)
+                }
             };
             sources.push(src);
             let mut v = Vec::new();

@@ -84,6 +84,27 @@ pub mod events {
     pub const CONTROL: usize = 3;
 }
 
+/// Answers one node → broker connection of the `applied` service (fault notices applied)
+/// holds in thread mode, with safe overflow: there every connection is one node's, and the
+/// broker keeps only each node's newest `seq` (issue 13: 4 (N + 2) per connection was most of
+/// thread mode's memory at 1 000 agents).
+pub const APPLIED_BUFFER: usize = 4;
+
+/// The `applied` service's subscriber buffer for a run of `n` agents on transport `S`; every
+/// subscriber of the service (the broker, a host's gateway-out) asks for it and the service
+/// allows no more (`broker/src/launch/services.rs`). Thread mode: [`APPLIED_BUFFER`]. Process
+/// mode keeps 4 (N + 2): across hosts the broker's site gateway-in publishes every remote
+/// node's answers through *one* connection, and a host's gateway-out receives its nodes' answers
+/// between two zenoh deliveries, so one connection may carry the answers of all N + 2 nodes at
+/// once (with 4, a lost host's notices lost the planner's answer and the run failed).
+pub fn applied_buffer<S: Transport>(n: usize) -> usize {
+    if S::SHARED_PROCESS {
+        APPLIED_BUFFER
+    } else {
+        4 * (n + 2)
+    }
+}
+
 /// Safety-net wake-up of every wait loop: even a thread whose signal went to another
 /// thread sees a termination request within this time.
 pub const SAFETY_INTERVAL: Duration = Duration::from_millis(500);

@@ -322,7 +322,9 @@ fn a_host_whose_nodes_cannot_start_fails_the_run_at_once_naming_it() {
     let e = stderr(&o);
     assert_eq!(code(&o), 1, "{e}");
     assert!(
-        e.contains("the part of host b could not start: unable to start node") && e.contains("No such file"),
+        // The part's first process to start is its sentinel (then the nodes): either names the
+        // missing program.
+        e.contains("the part of host b could not start: unable to start") && e.contains("No such file"),
         "{e}"
     );
     assert!(took < Duration::from_secs(20), "the failure took {took:?}: {e}");

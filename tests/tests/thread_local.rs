@@ -5,7 +5,8 @@
 //! (was ≈ 68 per agent on inter-process services), and its peak resident memory, sampled from
 //! `/proc/PID/status`, stays below 1.5 MB an agent (888 MB measured; 2 474 MB before the
 //! formation, topology and scratch tables became one per process, issue 13 session 7).
-//! Nothing of the run is left in /dev/shm.
+//! Nothing of the run is left in /dev/shm. A realtime thread-mode run holds no descriptor per
+//! node for its choice log.
 
 use mlcd_tests::swarm::{self, entries, shm_files};
 use mlcd_tests::{code, tempdir};
@@ -31,6 +32,25 @@ fn rss_kb(pid: u32) -> u64 {
         .unwrap_or(0)
 }
 
+/// Waits for the run, sampling its descriptors and resident memory every 50 ms; asserts it
+/// succeeded and returns (peak descriptors, peak kB).
+fn sampled(mut child: std::process::Child) -> (usize, u64) {
+    let fd_dir = PathBuf::from(format!("/proc/{}/fd", child.id()));
+    let (mut peak, mut peak_rss, t0) = (0usize, 0u64, Instant::now());
+    let status = loop {
+        if let Some(st) = child.try_wait().expect("wait for mlcd run") {
+            break st;
+        }
+        assert!(t0.elapsed() < GUARD, "deadlock guard: the run did not end");
+        peak = peak.max(std::fs::read_dir(&fd_dir).map(|d| d.count()).unwrap_or(0));
+        peak_rss = peak_rss.max(rss_kb(child.id()));
+        std::thread::sleep(Duration::from_millis(50));
+    };
+    let out = child.wait_with_output().expect("output");
+    assert!(status.success(), "mlcd run --mode thread failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    (peak, peak_rss)
+}
+
 fn outputs<'a>(mut cmd: Vec<&'a str>, out: &'a str) -> Vec<&'a str> {
     cmd.extend_from_slice(&["--duration", "3", "--log-hz", "10", "--out", out, "--no-figures", "--no-mcap"]);
     cmd
@@ -45,20 +65,8 @@ fn a_1000_agent_thread_run_equals_sim_with_under_4_descriptors_and_1_5_mb_an_age
     let o = mlcd_tests::run(&outputs(vec!["sim", sc], sim_out.to_str().unwrap()));
     assert_eq!(code(&o), 0, "{}", mlcd_tests::stderr(&o));
 
-    let mut child = swarm::spawn(ipc.path(), &outputs(vec!["run", sc, "--mode", "thread"], run_out.to_str().unwrap()));
-    let fd_dir = PathBuf::from(format!("/proc/{}/fd", child.id()));
-    let (mut peak, mut peak_rss, t0) = (0usize, 0u64, Instant::now());
-    let status = loop {
-        if let Some(st) = child.try_wait().expect("wait for mlcd run") {
-            break st;
-        }
-        assert!(t0.elapsed() < GUARD, "deadlock guard: the run did not end");
-        peak = peak.max(std::fs::read_dir(&fd_dir).map(|d| d.count()).unwrap_or(0));
-        peak_rss = peak_rss.max(rss_kb(child.id()));
-        std::thread::sleep(Duration::from_millis(50));
-    };
-    let out = child.wait_with_output().expect("output");
-    assert!(status.success(), "mlcd run --mode thread failed:\n{}", String::from_utf8_lossy(&out.stderr));
+    let child = swarm::spawn(ipc.path(), &outputs(vec!["run", sc, "--mode", "thread"], run_out.to_str().unwrap()));
+    let (peak, peak_rss) = sampled(child);
     let agents = 1000;
     assert!(peak > agents, "sampled while the nodes ran ({peak} descriptors)");
     assert!(peak < 4 * agents + CONSTANT, "{peak} descriptors for {agents} agents: 4 an agent + {CONSTANT} at most");
@@ -73,6 +81,36 @@ fn a_1000_agent_thread_run_equals_sim_with_under_4_descriptors_and_1_5_mb_an_age
         assert!(a == b, "{f} of the thread-mode run differs from mlcd sim");
     }
     let id = swarm::run_id(&run_out);
+    assert_eq!(entries(ipc.path()), Vec::<String>::new(), "namespace files left");
+    assert_eq!(shm_files(&id), Vec::<PathBuf>::new(), "shared memory of run {id} left in /dev/shm");
+}
+
+/// Realtime thread mode: every node writes its choice log (issue 14.4) through a mapping and
+/// holds no descriptor for it while it runs, so a realtime team needs no more descriptors
+/// than a lockstep one (before: one more per node, ≈ 4.7 an agent, and a 5 000-agent realtime
+/// run reached this machine's 20 000). `replay.rs` replays such logs byte for byte.
+#[test]
+fn a_realtime_thread_run_holds_no_descriptor_per_choice_log() {
+    let sc = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/gen250.toml");
+    let sc = sc.to_str().unwrap();
+    let (ipc, dir) = (tempdir(), tempdir());
+    let out = dir.path().join("run");
+    let child = swarm::spawn(
+        ipc.path(),
+        &outputs(vec!["run", sc, "--mode", "thread", "--clock", "realtime"], out.to_str().unwrap()),
+    );
+    let (peak, _) = sampled(child);
+    let agents = 250;
+    let logs = std::fs::read_dir(out.join("replay"))
+        .map(|d| d.flatten().filter(|e| e.file_name().to_string_lossy().ends_with(".0.bin")).count())
+        .unwrap_or(0);
+    assert!(logs >= agents + 2, "a choice log per node: {logs}");
+    assert!(peak > agents, "sampled while the nodes ran ({peak} descriptors)");
+    assert!(
+        peak < 4 * agents + CONSTANT,
+        "{peak} descriptors for {agents} realtime agents: 4 an agent + {CONSTANT} at most"
+    );
+    let id = swarm::run_id(&out);
     assert_eq!(entries(ipc.path()), Vec::<String>::new(), "namespace files left");
     assert_eq!(shm_files(&id), Vec::<PathBuf>::new(), "shared memory of run {id} left in /dev/shm");
 }

@@ -21,15 +21,6 @@ pub const SPARE: usize = 2;
 /// Telemetry samples the broker buffers (it may fall behind physics briefly in realtime).
 pub const TELEMETRY_BUFFER: usize = 64;
 
-/// Applied answers buffered per node (issue 13, thread mode's memory). iceoryx2 gives every
-/// publisher → subscriber connection a queue of its own, so this is what *one* node may
-/// confirm between two drains of the broker, not the whole run's: with safe overflow the
-/// oldest answer goes first, and the broker keeps only each node's highest `seq`
-/// (`notice::Applied::drain`), which is always the newest a node sent. (It was 4 (N + 2) per
-/// connection: every one of the N + 2 publishers preallocated 3 · (4 (N + 2) + 2) samples,
-/// ≈ 85 % of thread mode's resident memory at 1 000 agents, see the README.)
-pub const APPLIED_BUFFER: usize = 4;
-
 /// The service limits of a run: the largest fan-out, the node count, the buffer.
 pub fn limits(sc: &Scenario, f: &Formation, topo: &Topology, window: u64) -> ServiceLimits {
     let n = f.len();
@@ -185,7 +176,10 @@ impl<S: Transport> Services<S> {
             .max_publishers(2 * (n + 2) + SPARE)
             .max_subscribers(1 + SPARE)
             .max_nodes(2 * (n + 2) + 1 + SPARE)
-            .subscriber_max_buffer_size(APPLIED_BUFFER)
+            // Thread mode: 4 answers per connection, safe overflow (issue 13: 4 (N + 2) per connection
+            // was ≈ 85 % of thread mode's memory at 1 000 agents); process mode 4 (N + 2), since a
+            // host's gateway carries many nodes' answers through one connection.
+            .subscriber_max_buffer_size(mlcd_agents::ipc::applied_buffer::<S>(n))
             .enable_safe_overflow(true)
             .history_size(0)
             .create()
@@ -227,7 +221,7 @@ impl<S: Transport> Services<S> {
         let applied_sub = applied
             .subscriber_builder()
             .name(&me)
-            .buffer_size(APPLIED_BUFFER)
+            .buffer_size(mlcd_agents::ipc::applied_buffer::<S>(n))
             .create()
             .map_err(err("subscribe to applied notices"))?;
         let planner_notify = planner_wake.notifier_builder().create().map_err(err("notify the planner"))?;
