@@ -54,6 +54,20 @@ pub fn stdout(o: &Output) -> String {
     String::from_utf8_lossy(&o.stdout).into_owned()
 }
 
+/// The four CSVs of every run, the outputs compared byte for byte with a reference.
+pub const CSVS: [&str; 4] = ["agents.csv", "alpha.csv", "plan.csv", "tracking.csv"];
+
+/// Every CSV ([`CSVS`]) of `out` equals `reference`'s, byte for byte, and none is empty;
+/// `what` names the run in the message.
+pub fn assert_same_csvs(reference: &Path, out: &Path, what: &str) {
+    for c in CSVS {
+        let x = std::fs::read(reference.join(c)).unwrap_or_else(|e| panic!("{}: {e}", reference.join(c).display()));
+        assert!(!x.is_empty(), "{c} of the reference is empty");
+        let y = std::fs::read(out.join(c)).unwrap_or_else(|e| panic!("{}: {e}", out.join(c).display()));
+        assert!(x == y, "{what}: {c} differs from the reference");
+    }
+}
+
 /// A fresh temporary directory, removed when dropped.
 pub fn tempdir() -> tempfile::TempDir {
     tempfile::Builder::new().prefix("mlcd-test-").tempdir().expect("a temporary directory")

@@ -5,14 +5,10 @@
 
 use mlcd_tests::daemons::{free_port, hosts_file, Host};
 use mlcd_tests::swarm::{alive, assert_no_orphans, entries, shm_files, wait_until};
-use mlcd_tests::{code, json, mlcd, run, stderr, tempdir};
+use mlcd_tests::{assert_same_csvs, code, json, mlcd, run, stderr, tempdir};
 use std::path::{Path, PathBuf};
 use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
-
-fn file(dir: &Path, name: &str) -> Vec<u8> {
-    std::fs::read(dir.join(name)).unwrap_or_else(|e| panic!("{}: {e}", dir.join(name).display()))
-}
 
 /// `mlcd run --hosts FILE ARGS…` under a deadlock guard, namespaces under `ipc`.
 fn run_hosts(ipc: &Path, out: &Path, hosts: &Path, args: &[&str]) -> std::process::Output {
@@ -50,14 +46,11 @@ fn lockstep_equals_sim(scenario: Option<&str>, placement: &str, names: &[&str], 
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let o = run_hosts(ipc.path(), out.path(), &hf, &args);
     assert_eq!(code(&o), 0, "mlcd run --hosts failed: {}", stderr(&o));
-    for name in ["alpha.csv", "plan.csv", "tracking.csv", "agents.csv"] {
-        let reference = file(sim.path(), name);
-        assert!(!reference.is_empty());
-        assert!(
-            file(out.path(), name) == reference,
-            "{name}: the run across {names:?} ({placement}) differs from mlcd sim"
-        );
-    }
+    assert_same_csvs(
+        sim.path(),
+        out.path(),
+        &format!("the run across {names:?} ({placement}), the reference mlcd sim"),
+    );
     let s = json(out.path(), "summary.json");
     assert_eq!(s["runtime"]["complete"], true);
     let h = &s["runtime"]["hosts"];

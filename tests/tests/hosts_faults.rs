@@ -9,12 +9,10 @@
 
 use mlcd_tests::daemons::{hosts_file, Host};
 use mlcd_tests::swarm::{assert_no_orphans, entries, shm_files, wait_until};
-use mlcd_tests::{code, json, mlcd, run, stderr, tempdir};
+use mlcd_tests::{assert_same_csvs, code, json, mlcd, run, stderr, tempdir};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::time::{Duration, Instant};
-
-const CSVS: [&str; 4] = ["agents.csv", "alpha.csv", "plan.csv", "tracking.csv"];
 
 /// The same lockstep fault `fault` on one host and across hosts a (leaders, planner, physics)
 /// and b (the 54 followers) by layer: the CSVs are byte-identical; returns the hosts run's
@@ -41,10 +39,7 @@ fn same_bytes_as_one_host(fault: &[&str]) -> serde_json::Value {
     args.extend_from_slice(fault);
     let o = mlcd_tests::swarm::run_guarded(ipc.path(), &args, Duration::from_secs(120));
     assert_eq!(code(&o), 0, "across hosts: {}", stderr(&o));
-    for c in CSVS {
-        let (x, y) = (std::fs::read(one.path().join(c)).unwrap(), std::fs::read(out.path().join(c)).unwrap());
-        assert!(x == y, "{fault:?}: {c} differs between one host and two");
-    }
+    assert_same_csvs(one.path(), out.path(), &format!("{fault:?} across two hosts (the reference: one host)"));
     let s = json(out.path(), "summary.json");
     let run_id = s["runtime"]["run_id"].as_str().expect("run_id").to_string();
     // Both hosts removed their parts (they keep only the nodes' logs after a fault).

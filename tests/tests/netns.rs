@@ -8,7 +8,7 @@
 
 use mlcd_tests::netns::{hosts_file, link_exists, netns_exists, TestHost};
 use mlcd_tests::relay::{Delay, Relay, SplitMix64};
-use mlcd_tests::{code, run, stderr, stdout, tempdir};
+use mlcd_tests::{assert_same_csvs, code, run, stderr, stdout, tempdir};
 use serde_json::Value;
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
@@ -371,15 +371,11 @@ fn lockstep_in_separate_hosts(scenario: Option<&str>, placement: &str, names: &[
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let o = run_across(&hf, ipc.path(), out.path(), &args);
     assert_eq!(code(&o), 0, "mlcd run --hosts across {names:?} failed: {}", stderr(&o));
-    for name in ["alpha.csv", "plan.csv", "tracking.csv", "agents.csv"] {
-        let reference = std::fs::read(sim.path().join(name)).expect("the reference CSV");
-        assert!(!reference.is_empty());
-        let got = std::fs::read(out.path().join(name)).expect("the run's CSV");
-        assert!(
-            got == reference,
-            "{name}: the run across separate hosts {names:?} ({placement}) differs from mlcd sim"
-        );
-    }
+    assert_same_csvs(
+        sim.path(),
+        out.path(),
+        &format!("the run across separate hosts {names:?} ({placement}), the reference mlcd sim"),
+    );
     let s = mlcd_tests::json(out.path(), "summary.json");
     assert_eq!(s["runtime"]["complete"], true);
     let h = &s["runtime"]["hosts"]["hosts"];

@@ -13,7 +13,7 @@
 
 use mlcd_tests::netns::{hosts_file, link_exists, netns_exists, HostProcess, TestHost};
 use mlcd_tests::swarm::wait_until;
-use mlcd_tests::{code, json, run, stderr, tempdir};
+use mlcd_tests::{assert_same_csvs, code, json, run, stderr, tempdir};
 use serde_json::Value;
 use std::path::Path;
 use std::process::{Child, Command, Stdio};
@@ -21,7 +21,6 @@ use std::time::{Duration, Instant};
 
 const PORT: u16 = 7447;
 const GUARD: Duration = Duration::from_secs(120);
-const CSVS: [&str; 4] = ["agents.csv", "alpha.csv", "plan.csv", "tracking.csv"];
 
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 
@@ -99,16 +98,6 @@ fn wait_run(mut child: Child, err: &Path) -> (i32, String) {
 
 fn read(p: &Path) -> String {
     std::fs::read_to_string(p).unwrap_or_default()
-}
-
-/// Every planned CSV of `out` equals `reference`'s, byte for byte.
-fn assert_same_csvs(reference: &Path, out: &Path, what: &str) {
-    for c in CSVS {
-        let x = std::fs::read(reference.join(c)).unwrap_or_else(|e| panic!("{}: {e}", reference.join(c).display()));
-        assert!(!x.is_empty(), "{c} of the reference is empty");
-        let y = std::fs::read(out.join(c)).unwrap_or_else(|e| panic!("{}: {e}", out.join(c).display()));
-        assert!(x == y, "{what}: {c} differs from the reference");
-    }
 }
 
 /// After a run: every host's `/dev/shm` empty and no process in it but its daemon (if it

@@ -9,7 +9,7 @@
 //! node for its choice log.
 
 use mlcd_tests::swarm::{self, entries, shm_files};
-use mlcd_tests::{code, tempdir};
+use mlcd_tests::{assert_same_csvs, code, tempdir};
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -76,10 +76,7 @@ fn a_1000_agent_thread_run_equals_sim_with_under_4_descriptors_and_1_5_mb_an_age
         "{peak_rss} kB resident for {agents} agents: {RSS_KB_PER_AGENT} kB an agent at most"
     );
 
-    for f in ["agents.csv", "plan.csv", "alpha.csv", "tracking.csv"] {
-        let (a, b) = (std::fs::read(run_out.join(f)).expect(f), std::fs::read(sim_out.join(f)).expect(f));
-        assert!(a == b, "{f} of the thread-mode run differs from mlcd sim");
-    }
+    assert_same_csvs(&sim_out, &run_out, "the thread-mode run, the reference mlcd sim");
     let id = swarm::run_id(&run_out);
     assert_eq!(entries(ipc.path()), Vec::<String>::new(), "namespace files left");
     assert_eq!(shm_files(&id), Vec::<PathBuf>::new(), "shared memory of run {id} left in /dev/shm");
