@@ -330,6 +330,10 @@ pub struct GatewaySpec {
     /// Called once this site's inbound subscriber is declared (before the wait for the
     /// other sites' subscribers): a host answers the broker's spawn request there.
     pub on_subscribed: Option<Box<dyn FnOnce() + Send + Sync>>,
+    /// Asked while waiting for the other sites' subscribers: `true` gives up at once (issue
+    /// 15, hostedge: a host whose broker went away, or that is told to stop, during the
+    /// start-up ends its part then instead of after `match_timeout`).
+    pub abort: Option<Box<dyn Fn() -> bool + Send + Sync>>,
 }
 
 /// A running gateway: gateway-in (a zenoh subscriber whose callback carries every sample)
@@ -882,6 +886,12 @@ fn outbound(
                     let matched = p.matching_status().wait().map(|m| m.matching()).unwrap_or(false);
                     if matched {
                         break;
+                    }
+                    if g.abort.as_ref().is_some_and(|a| a()) {
+                        return Err(NodeError::Setup {
+                            node: name.into(),
+                            what: "the start-up was aborted while waiting for the other sites' subscribers".into(),
+                        });
                     }
                     if Instant::now() > deadline {
                         return Err(NodeError::Setup {

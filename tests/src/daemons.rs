@@ -40,8 +40,21 @@ impl Host {
 
     /// [`Host::start_with`] with the daemon's stderr sent to `stderr`.
     pub fn start_logged(name: &str, env: &[(&str, &str)], ipc: tempfile::TempDir, stderr: Stdio) -> Self {
+        Self::launch(name, env, ipc, stderr, false)
+    }
+
+    /// [`Host::start`] in a process group of its own (led by the daemon), for
+    /// [`Host::kill_group`].
+    pub fn start_grouped(name: &str) -> Self {
+        Self::launch(name, &[], tempdir(), Stdio::null(), true)
+    }
+
+    fn launch(name: &str, env: &[(&str, &str)], ipc: tempfile::TempDir, stderr: Stdio, grouped: bool) -> Self {
         let endpoint = format!("tcp/127.0.0.1:{}", free_port());
         let mut c = Command::new(mlcd());
+        if grouped {
+            std::os::unix::process::CommandExt::process_group(&mut c, 0);
+        }
         c.args(["host", "--name", name, "--listen", &endpoint])
             .env("MLCD_IPC_DIR", ipc.path())
             .stdout(Stdio::piped())
@@ -66,6 +79,16 @@ impl Host {
     /// SIGKILL: its nodes die with it (PR_SET_PDEATHSIG).
     pub fn kill(&mut self) {
         let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+
+    /// SIGKILL to the daemon's whole process group (started by [`Host::start_grouped`]):
+    /// the daemon and every process of the group at once, as a shell's job control or a
+    /// test harness killing a process tree does. The parts' sentinels lead groups of their
+    /// own, so they live to clean up.
+    pub fn kill_group(&mut self) {
+        // SAFETY: kill(2) on the process group this test started (its pgid is the daemon's pid).
+        unsafe { libc::kill(-(self.child.id() as libc::pid_t), libc::SIGKILL) };
         let _ = self.child.wait();
     }
 }

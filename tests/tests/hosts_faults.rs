@@ -188,10 +188,28 @@ fn a_remote_agent_crash_is_a_fault_confirmed_by_its_host_and_the_run_survives() 
 }
 
 #[test]
-fn a_remote_kill_at_tick_0_is_a_fault_and_the_run_goes_on() {
-    // Tick 0 is inside the first lockstep window, which the broker cannot hold back: the kill
-    // takes effect at the first tick it can still reach (not tick-exact, so no byte
-    // comparison with one host: the outcome is asserted).
+fn a_remote_agent_killed_before_its_first_jet_gives_the_same_csv_bytes_as_on_one_host() {
+    // issue 15 (hostedge): a kill at t = 0 goes before the clock starts, so agent 20 (on
+    // host b) dies before it published anything; physics ghosts its vehicle from its
+    // reference jet (it had no sample to ghost from, and once waited for ever). Tick-exact:
+    // the same bytes as the same kill on one host.
+    let s = same_bytes_as_one_host(&["--kill", "20@0"]);
+    assert_eq!(s["runtime"]["complete"], true, "{}", s["runtime"]);
+    assert_eq!(host_of(&s, "agent-20"), "b");
+    let f = &s["faults"][0];
+    assert_eq!(
+        (f["target"].as_u64(), f["kind"].as_str(), f["policy"].as_str(), f["injected_tick"].as_u64()),
+        (Some(20), Some("kill"), Some("bypass"), Some(0)),
+        "{f}"
+    );
+    assert_eq!(f["broker"]["confirmed_by"], "iceoryx2 on its host", "{f}");
+}
+
+#[test]
+fn a_realtime_remote_agent_killed_before_its_first_jet_does_not_stall_the_run() {
+    // The same death under the realtime clock: tick 0 waits for every agent's jet, so without
+    // a ghost from the reference jet physics never stepped. Counts, not timings: the run
+    // reaches its duration and physics steps ≥ 90 % of the planned ticks.
     let a = Host::start("a", &[]);
     let b = Host::start("b", &[]);
     let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
@@ -200,8 +218,10 @@ fn a_remote_kill_at_tick_0_is_a_fault_and_the_run_goes_on() {
         "run",
         "--hosts",
         hf.to_str().unwrap(),
+        "--clock",
+        "realtime",
         "--duration",
-        "8",
+        "4",
         "--kill",
         "20@0",
         "--no-figures",
@@ -211,22 +231,24 @@ fn a_remote_kill_at_tick_0_is_a_fault_and_the_run_goes_on() {
     let o = mlcd_tests::swarm::run_guarded(ipc.path(), &args, Duration::from_secs(60));
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let s = json(out.path(), "summary.json");
-    assert_eq!(s["runtime"]["complete"], true, "{}", s["runtime"]);
-    assert_eq!(host_of(&s, "agent-20"), "b");
+    let rt = &s["runtime"];
+    assert_eq!(rt["complete"], true, "{rt}");
     let f = &s["faults"][0];
     assert_eq!(
-        (f["target"].as_u64(), f["kind"].as_str(), f["policy"].as_str()),
-        (Some(20), Some("kill"), Some("bypass")),
+        (f["target"].as_u64(), f["kind"].as_str(), f["injected_tick"].as_u64()),
+        (Some(20), Some("kill"), Some(0)),
         "{f}"
     );
-    assert_eq!(f["broker"]["confirmed_by"], "iceoryx2 on its host", "{f}");
-    assert!(f["injected_tick"].as_u64().is_some_and(|k| k <= 16), "within the first window: {f}");
-    let run_id = s["runtime"]["run_id"].as_str().expect("run_id").to_string();
+    let planned = rt["ticks_planned"].as_u64().expect("ticks_planned");
+    let physics = rt["profile"]["physics"]["ticks"].as_u64().expect("physics' ticks");
+    assert!(physics * 10 >= planned * 9, "physics stepped {physics} of {planned} ticks");
+    let run_id = rt["run_id"].as_str().expect("run_id").to_string();
     for h in [&a, &b] {
         wait_until(Duration::from_secs(20), "the host's cleanup", || {
             entries(h.ipc.path()).iter().all(|e| e.ends_with(".out"))
         });
     }
+    assert_eq!(run_files(&run_id), Vec::<String>::new());
     assert_no_orphans(&run_id);
 }
 
@@ -273,8 +295,10 @@ fn a_lost_host_that_ran_only_agents_becomes_their_crash_faults_and_the_run_goes_
 #[test]
 fn a_host_whose_nodes_cannot_start_fails_the_run_at_once_naming_it() {
     // Host b's daemon runs from a copy of mlcd deleted once it listens: it answers the
-    // handshake and the spawn, then cannot start its nodes (`Report::Failed`). The broker
-    // must end within seconds naming the host, not after the 60 s readiness guard.
+    // handshake, then cannot start its part (the part's sentinel is its first process). The
+    // broker must end within seconds naming the host, not after the 60 s readiness guard,
+    // and host a, whose gateway waits for host b's subscribers, must remove its part at once
+    // (issue 15, hostedge: it waited for its gateway's 30 s match timeout).
     let a = Host::start("a", &[]);
     let bin = tempdir();
     let exe = bin.path().join("mlcd");
@@ -312,28 +336,43 @@ fn a_host_whose_nodes_cannot_start_fails_the_run_at_once_naming_it() {
     let run_prefix = format!("r{}x", broker.id());
     let o = wait_within(broker, "a host's start-up failure", Duration::from_secs(50));
     let took = t0.elapsed();
-    let _ = daemon.kill();
-    let _ = daemon.wait();
     let e = stderr(&o);
     assert_eq!(code(&o), 1, "{e}");
     assert!(
-        // The part's first process to start is its sentinel (then the nodes): either names the
-        // missing program.
-        e.contains("the part of host b could not start: unable to start") && e.contains("No such file"),
+        // The part's first process to start is its sentinel (before the spawn reply: the
+        // host refuses the run), then its nodes (after it: the part's `Failed` report).
+        (e.contains("host b refused the run: host b: unable to start")
+            || e.contains("the part of host b could not start: unable to start"))
+            && e.contains("No such file"),
         "{e}"
     );
     assert!(took < Duration::from_secs(20), "the failure took {took:?}: {e}");
-    // Host a's gateway waits up to its 30 s match timeout for host b's subscribers, then
-    // removes its part.
-    wait_until(Duration::from_secs(45), "host a's cleanup", || {
+    // Within a few seconds of the broker's end: host a removed its part (its gateway stopped
+    // waiting for host b when the broker's liveliness token went), no host keeps a file of
+    // the run in /dev/shm, no process of the run is left.
+    let t1 = Instant::now();
+    wait_until(Duration::from_secs(5), "host a's cleanup", || {
         entries(a.ipc.path()).iter().all(|e| e.ends_with(".out"))
     });
-    wait_until(Duration::from_secs(20), "no file of the run in /dev/shm", || {
-        std::fs::read_dir("/dev/shm")
-            .map(|rd| rd.flatten().all(|e| !e.file_name().to_string_lossy().starts_with(&format!("mlcd_{run_prefix}"))))
-            .unwrap_or(true)
-    });
+    wait_until(Duration::from_secs(5), "no file of the run in /dev/shm", || run_files(&run_prefix).is_empty());
+    wait_until(Duration::from_secs(5), "no process of the run", || mlcd_tests::swarm::children_of(a.pid()).is_empty());
+    eprintln!("host a's part was removed {:.2} s after the broker's end", t1.elapsed().as_secs_f64());
     assert_no_orphans(&run_prefix);
+    let _ = daemon.kill();
+    let _ = daemon.wait();
+}
+
+/// The /dev/shm files of every part of a run whose id starts with `prefix` (the broker's and
+/// every host's `s<k>`).
+fn run_files(prefix: &str) -> Vec<String> {
+    std::fs::read_dir("/dev/shm")
+        .map(|rd| {
+            rd.flatten()
+                .map(|e| e.file_name().to_string_lossy().to_string())
+                .filter(|n| n.starts_with(&format!("mlcd_{prefix}")))
+                .collect()
+        })
+        .unwrap_or_default()
 }
 
 #[test]
@@ -421,22 +460,139 @@ fn a_host_lost_while_the_run_starts_fails_the_start_up_at_once_naming_it() {
         "{e}"
     );
     assert!(took < Duration::from_secs(20), "the failure took {took:?}: {e}");
-    wait_until(Duration::from_secs(45), "host a's cleanup", || {
+    // Within a few seconds: host a removed its part (its gateway stopped waiting for host
+    // b's subscribers when the broker's token went), and the killed host b's part is gone
+    // too: its sentinel starts before the part's first file (issue 15, hostedge), so it was
+    // there to clean up, however early the daemon died.
+    wait_until(Duration::from_secs(5), "host a's cleanup", || {
         entries(a.ipc.path()).iter().all(|e| e.ends_with(".out"))
     });
-    let prefix = format!("mlcd_{run_prefix}");
-    let left = || {
-        std::fs::read_dir("/dev/shm")
-            .map(|rd| {
-                rd.flatten()
-                    .map(|e| e.file_name().to_string_lossy().to_string())
-                    .filter(|n| n.starts_with(&prefix) && !n.contains("s2_"))
-                    .collect::<Vec<_>>()
-            })
-            .unwrap_or_default()
-    };
-    // Host b's own files are the killed daemon's leftovers (hostlink's clean-up); the broker's
-    // and host a's must go.
-    wait_until(Duration::from_secs(20), "no file of the broker or host a in /dev/shm", || left().is_empty());
+    wait_until(Duration::from_secs(5), "no file of the run in /dev/shm", || run_files(&run_prefix).is_empty());
+    assert_no_orphans(&run_prefix);
+}
+
+/// Starts `mlcd run --hosts HF ARGS…` and returns once its clock runs.
+fn start_run_with(hf: &Path, out: &Path, ipc: &Path, extra: &[&str]) -> Child {
+    let broker = Command::new(mlcd())
+        .args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--out"])
+        .arg(out)
+        .args(extra)
+        .env("MLCD_IPC_DIR", ipc)
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start mlcd run");
+    wait_until(Duration::from_secs(60), "the run to start", || out.join("services.json").exists());
+    broker
+}
+
+#[test]
+fn a_realtime_run_keeps_simulated_time_with_wall_time_after_losing_a_host() {
+    // issue 15 (hostedge): a realtime run once stalled ≈ 30 s after losing a host (8 s
+    // simulated in 35 s wall), before the notice outbox. By layer: host b runs the 54
+    // followers; its daemon SIGKILLed 1 s into a 10 s realtime run. The run must reach its
+    // duration and physics must step ≥ 90 % of its 10 s × rate ticks: counts, not timings.
+    let a = Host::start("a", &[]);
+    let mut b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let broker = start_run_with(&hf, out.path(), ipc.path(), &["--clock", "realtime", "--duration", "10"]);
+    let run_id = mlcd_tests::swarm::run_id(out.path());
+    std::thread::sleep(Duration::from_millis(1000));
+    b.kill();
+    let o = wait_within(broker, "a realtime run that lost a host", Duration::from_secs(45));
+    let e = stderr(&o);
+    assert_eq!(code(&o), 0, "{e}");
+    assert!(e.contains("host b is gone"), "{e}");
+    let s = json(out.path(), "summary.json");
+    let rt = &s["runtime"];
+    assert_eq!(rt["complete"], true, "{rt}");
+    let planned = rt["ticks_planned"].as_u64().expect("ticks_planned");
+    let physics = rt["profile"]["physics"]["ticks"].as_u64().expect("physics' ticks");
+    eprintln!("physics stepped {physics} of {planned} ticks after losing host b");
+    assert!(physics * 10 >= planned * 9, "physics stepped {physics} of {planned} ticks: {}", rt["profile"]["physics"]);
+    assert_eq!(s["faults"].as_array().map(Vec::len), Some(54), "{}", s["faults"]);
+    wait_until(Duration::from_secs(20), "host a's cleanup", || {
+        entries(a.ipc.path()).iter().all(|e| e.ends_with(".out"))
+    });
+    wait_until(Duration::from_secs(20), "host b's sentinel cleanup", || shm_files(&format!("{run_id}s2")).is_empty());
+    assert_eq!(shm_files(&format!("{run_id}s1")), Vec::<PathBuf>::new());
+    assert_eq!(shm_files(&run_id), Vec::<PathBuf>::new());
+    assert_no_orphans(&run_id);
+}
+
+#[test]
+fn a_host_daemon_killed_with_its_process_group_mid_run_leaves_nothing_in_its_dev_shm() {
+    // issue 15 (hostedge): after a failed test, a killed daemon's part was left in /dev/shm
+    // (259 `mlcd_<run>s1_*` files). Host b (the 54 followers) runs in a process group of its
+    // own, SIGKILLed as a whole mid-run: the daemon and its nodes die at once, its part's
+    // sentinel (its own group) removes everything; the run goes on with 54 crash faults.
+    let a = Host::start("a", &[]);
+    let mut b = Host::start_grouped("b");
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let broker = start_run(&hf, out.path(), ipc.path(), "30");
+    let run_id = mlcd_tests::swarm::run_id(out.path());
+    std::thread::sleep(Duration::from_millis(300));
+    let part = format!("{run_id}s2");
+    assert!(!shm_files(&part).is_empty(), "host b's part has files in /dev/shm while it runs");
+    b.kill_group();
+    wait_until(Duration::from_secs(5), "host b's sentinel cleanup", || shm_files(&part).is_empty());
+    assert!(!b.ipc.path().join(format!("{part}.lock")).exists(), "host b's namespace lock is left");
+    let o = wait_within(broker, "an agents-only host lost", Duration::from_secs(50));
+    let e = stderr(&o);
+    assert_eq!(code(&o), 0, "{e}");
+    assert_eq!(json(out.path(), "summary.json")["faults"].as_array().map(Vec::len), Some(54));
+    wait_until(Duration::from_secs(20), "host a's cleanup", || {
+        entries(a.ipc.path()).iter().all(|e| e.ends_with(".out"))
+    });
+    assert_eq!(run_files(&run_id), Vec::<String>::new());
+    assert_no_orphans(&run_id);
+}
+
+#[test]
+fn a_hosts_harness_dropped_while_its_part_starts_leaves_nothing_in_dev_shm() {
+    // issue 15 (hostedge): the harness's drop (SIGTERM, SIGKILL after 10 s) of a daemon whose
+    // part waits in its gateway for a host that never subscribes. Host b is SIGSTOPped as soon
+    // as its part exists (it never answers), so host a's gateway waits for b's subscribers;
+    // dropping host a then must end that wait at once (SIGTERM aborts the start-up) and leave
+    // nothing of the part in /dev/shm, the SIGKILL included (the sentinel runs from before
+    // the part's first file).
+    let a = Host::start("a", &[]);
+    let b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let mut broker = Command::new(mlcd())
+        .args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--duration", "5", "--out"])
+        .arg(out.path())
+        .env("MLCD_IPC_DIR", ipc.path())
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start mlcd run");
+    let run_prefix = format!("r{}x", broker.id());
+    wait_until(Duration::from_secs(30), "host b's part", || !mlcd_tests::swarm::children_of(b.pid()).is_empty());
+    mlcd_tests::swarm::signal(b.pid(), libc::SIGSTOP);
+    wait_until(Duration::from_secs(30), "host a's part in /dev/shm", || {
+        run_files(&run_prefix).iter().any(|f| f.contains("s1_"))
+    });
+    let a_pid = a.pid();
+    // Most often host a's part is still in its gateway's wait (only its sentinel runs); if
+    // host b subscribed before it stopped, a's nodes run: either way the drop must clean up.
+    let nodes = mlcd_tests::swarm::children_of(a_pid).len();
+    eprintln!("host a dropped with {nodes} child processes (1: the sentinel alone, in the start-up)");
+    let t0 = Instant::now();
+    drop(a);
+    let took = t0.elapsed();
+    assert!(!mlcd_tests::swarm::alive(a_pid), "host a's daemon survived its drop");
+    assert!(took < Duration::from_secs(9), "host a ended only with the drop's SIGKILL ({took:?})");
+    wait_until(Duration::from_secs(5), "no file of host a's part in /dev/shm", || {
+        run_files(&run_prefix).iter().all(|f| !f.contains("s1_"))
+    });
+    mlcd_tests::swarm::signal(b.pid(), libc::SIGCONT);
+    let _ = broker.kill();
+    let _ = broker.wait();
+    drop(b);
+    wait_until(Duration::from_secs(10), "no file of the run in /dev/shm", || run_files(&run_prefix).is_empty());
     assert_no_orphans(&run_prefix);
 }

@@ -20,6 +20,9 @@
 //! Notices: `AGENT_DEAD` makes the agent's stream a ghost source and starts its vehicle's
 //! failsafe ([`Wreck`]: land from the height of its newest jet, or hover); `AGENT_ALIVE`
 //! (restart) ends it and glides back. A landed wreck is parked on the ground, rotors stopped.
+//! An agent that died before it published anything (killed at tick 0 in realtime, a crash
+//! at start) is ghosted from its [`Reference`] jet of the notice's tick, so that physics never
+//! waits for a sample that cannot come (issue 15, hostedge).
 
 use super::choice::{Event, Lag};
 use super::feed::Feed;
@@ -30,6 +33,7 @@ use mlcd_common::engine::World;
 use mlcd_common::faults::{blend, glide_weight, Failsafe, FailsafeMode, FaultPolicy, HoldExtrapolator, LandProfile};
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet3;
+use mlcd_common::planner::Planner;
 use mlcd_common::scenario::Scenario;
 use mlcd_common::wire::{control, JetMsg, TelemetryHeader, VehicleWire};
 use std::collections::VecDeque;
@@ -113,6 +117,44 @@ impl Wreck {
     }
 }
 
+/// The fault-free desired jets of the formation, tick by tick (issue 15, hostedge): what
+/// physics ghosts an agent from when it died before its first jet, so that there is always
+/// a sample to ghost from. A replica of the scenario's plan — the planner's own deterministic
+/// ticks 0, 1, … k — composed exactly as the agents compose it, in dense order:
+///
+/// `p_l = α_l a_l0 + s` for a primary leader (paper eq. 4), `p_i = Σ_j β_ij p_j` over its
+/// leaders for the others (eq. 2), with position … snap (`Formation::desired_jets`).
+///
+/// Every node can compute it from the scenario alone, so the seed, and with it the run, is the
+/// same on one host and across hosts (lockstep: the same bytes for the same kill). Built on
+/// first use; the planner replica costs one QP solve per tick up to the notice's tick.
+pub struct Reference {
+    planner: Planner,
+    /// The next tick the replica plans.
+    next: u64,
+    /// Every agent's jet of tick `next − 1`.
+    jets: Vec<Jet3>,
+}
+
+impl Reference {
+    /// The replica of `sc`'s plan over formation `f`.
+    pub fn new(sc: &Scenario, f: &Formation) -> Result<Self, String> {
+        let planner = Planner::new(sc, f).map_err(|e| e.to_string())?;
+        Ok(Self { planner, next: 0, jets: vec![Jet3::default(); f.len()] })
+    }
+
+    /// Dense agent `i`'s fault-free desired jet at tick `k` (ticks asked in increasing order;
+    /// an earlier one gives the latest computed).
+    pub fn jet(&mut self, f: &Formation, i: usize, k: u64) -> Result<Jet3, String> {
+        while self.next <= k {
+            let p = self.planner.tick(self.next).map_err(|e| e.to_string())?;
+            f.desired_jets(&p.alpha, &p.s, &mut self.jets);
+            self.next += 1;
+        }
+        Ok(self.jets[i])
+    }
+}
+
 /// How a physics step runs: its clock and the run's numbers.
 #[derive(Debug, Clone)]
 pub struct PhysicsParams {
@@ -191,6 +233,8 @@ pub struct PhysicsStep {
     next: u64,
     first_seen_ns: Option<u64>,
     script: Option<VecDeque<Event>>,
+    /// The seeds of agents dead before their first jet (built on first use).
+    reference: Option<Reference>,
     /// Fault notices acted upon (the node's profile).
     pub seen: Seen,
     /// Ticks stepped.
@@ -225,6 +269,7 @@ impl PhysicsStep {
             next: 0,
             first_seen_ns: None,
             script: None,
+            reference: None,
             seen: Seen::default(),
             ticks: 0,
             stale: 0,
@@ -307,6 +352,10 @@ impl PhysicsStep {
         let Some(&d) = self.f.index.get(&target) else { return };
         match kind {
             control::AGENT_DEAD if !self.states[d].dead => {
+                let z = match z {
+                    None if self.feeds[d].newest.is_none() => self.seed(d).map(|m| m.jet3().pos()[2]),
+                    z => z,
+                };
                 self.states[d].dead = true;
                 self.feeds[d].lenient = true;
                 self.seen.push(Some(target), self.next, "control");
@@ -322,6 +371,46 @@ impl PhysicsStep {
             }
             _ => {}
         }
+    }
+
+    /// Dense agent `d` died before it published a jet: its stream's newest sample becomes
+    /// its [`Reference`] jet of tick `next` (a replay also queues it, where the record takes
+    /// the samples from), which its ghost then brings to rest. `None` (and a message) if the
+    /// reference cannot be planned: physics then waits for the agent as before.
+    fn seed(&mut self, d: usize) -> Option<JetMsg> {
+        let next = self.next;
+        if self.reference.is_none() {
+            match Reference::new(&self.sc, &self.f) {
+                Ok(r) => self.reference = Some(r),
+                Err(e) => {
+                    eprintln!("{}: no reference jet for agent {}: {e}", self.me, self.f.ids[d]);
+                    return None;
+                }
+            }
+        }
+        let jet = match self.reference.as_mut().map(|r| r.jet(&self.f, d, next)) {
+            Some(Ok(j)) => j,
+            Some(Err(e)) => {
+                eprintln!("{}: no reference jet for agent {}: {e}", self.me, self.f.ids[d]);
+                return None;
+            }
+            None => return None,
+        };
+        let m = JetMsg {
+            tick: next,
+            t: next as f64 / self.sc.planner.rate_hz,
+            origin_ns: 0,
+            publish_ns: 0,
+            sender: self.f.ids[d],
+            flags: 0,
+            jet: jet.d,
+        };
+        let feed = &mut self.feeds[d];
+        feed.newest = Some(m);
+        if self.script.is_some() {
+            feed.queue.push_back(m);
+        }
+        Some(m)
     }
 
     /// Steps the next tick if its inputs are ready (module docs): its telemetry and decision,
@@ -671,6 +760,42 @@ mod tests {
         // A second notice of the same death changes nothing.
         s.on_notices([(control::AGENT_DEAD, f.ids[d])]);
         assert_eq!(s.seen.0.len(), 1);
+    }
+
+    #[test]
+    fn an_agent_dead_before_its_first_jet_is_ghosted_from_its_reference_jet() {
+        // issue 15 (hostedge): no sample to ghost from, so physics once waited for ever.
+        for lockstep in [true, false] {
+            let (mut s, f) = physics(lockstep, None);
+            let (n, d) = (f.len(), 30);
+            push_all(&mut s, n, 0, &[d]);
+            assert!(step_at(&mut s, 0).is_none(), "tick 0 waits for agent {d}");
+            assert!(step_at(&mut s, 10 * DEADLINE).is_none(), "deadline or not");
+            let applied = s.on_notices([(control::AGENT_DEAD, f.ids[d])]);
+            assert_eq!(
+                applied,
+                vec![Event::Notice { at: 0, kind: control::AGENT_DEAD, target: f.ids[d], sample: None }]
+            );
+            let (h, _, v) = step_at(&mut s, 10 * DEADLINE).expect("the dead agent is not waited for");
+            assert_eq!(h.tick, 0);
+            // The seed: agent d's fault-free desired jet of tick 0, from the replica plan.
+            let (sc, _) = mlcd_common::load::load(None).expect("embedded scenario");
+            let mut p = Planner::new(&sc, &f).expect("planner");
+            let t0 = p.tick(0).expect("tick 0").clone();
+            let mut want = vec![Jet3::default(); n];
+            f.desired_jets(&t0.alpha, &t0.s, &mut want);
+            assert_eq!(v[d].des, want[d].pos(), "lockstep {lockstep}: the reference position of tick 0");
+            assert_eq!(v[d + 1].des, jet(0, d + 1).jet[0], "the live vehicles fly their jets");
+            let mut last = v[d].des;
+            for k in 1..20 {
+                push_all(&mut s, n, k, &[d]);
+                let (h, _, v) = step_at(&mut s, 10 * DEADLINE + k).expect("ghosted");
+                assert_eq!(h.tick, k);
+                let step = mlcd_common::formation::dist(v[d].des, last);
+                assert!(step < 0.5, "tick {k}: the ghost moves smoothly ({step} m)");
+                last = v[d].des;
+            }
+        }
     }
 
     #[test]

@@ -1019,6 +1019,26 @@ fn fly_ticks<S: Transport>(
     let svc = waiter.svc;
     let mut end = Ending::default();
     let planned = spec.ticks;
+    // issue 15 (hostedge): lockstep agent kills of tick 0 go before the clock starts.
+    let cx = supervise::RunContext { f, spec, svc };
+    if crew
+        .sup
+        .inject_before_start(&cx, &mut crew.fleet)
+        .map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?
+    {
+        let t0 = Instant::now();
+        while !crew.sup.settled() {
+            if let Some(why) = check_crew(run, crew, svc, &flow.plans, monotonic_ns(), 0)? {
+                end.failure = Some(why);
+                return Ok(end);
+            }
+            if t0.elapsed() > Duration::from_secs(20) {
+                end.failure = Some("a kill at tick 0 was not confirmed within 20 s".into());
+                return Ok(end);
+            }
+            std::thread::sleep(Duration::from_millis(5));
+        }
+    }
     let start_ns = monotonic_ns();
     svc.send_control(ControlMsg { kind: control::START, target: 0, tick: 0, ns: start_ns, seq: 0 })
         .map_err(CliError::failed)?;

@@ -125,7 +125,7 @@ pub fn run(args: &HostArgs) -> CmdResult {
                     let (s2, n2, st2) = (session.clone(), name.clone(), stop.clone());
                     match std::thread::Builder::new()
                         .name(format!("run-{}", req.spec.namespace.run_id))
-                        .spawn(move || host_run(&s2, &n2, req, &st2, tx))
+                        .spawn(move || host_run(&s2, &n2, req, st2, tx))
                     {
                         Ok(h) => {
                             runs.push((stop, h));
@@ -195,28 +195,37 @@ struct Part {
     _node: Node<Svc>,
     _barrier: mlcd_agents::barrier::TickBarrier,
     _peers: Option<zenoh::Session>,
-    /// Cleans the part up if this daemon dies (issue 15: a SIGKILLed daemon left its
-    /// namespace's files in /dev/shm); told `done` once the part is cleaned.
-    sentinel: Option<Sentinel>,
 }
 
+/// The part's directory on this host (`<ipc base>/<part id>.out`, with `logs/` and
+/// `profile/`), made empty.
+fn part_dir(ns: &RunNamespace) -> Result<PathBuf, String> {
+    let out = ns.base.join(format!("{}.out", ns.run_id));
+    let _ = std::fs::remove_dir_all(&out);
+    for d in [out.clone(), out.join("logs"), out.join("profile")] {
+        std::fs::create_dir_all(&d).map_err(|e| format!("unable to create {}: {e}", d.display()))?;
+    }
+    Ok(out)
+}
+
+/// Whether the part must give up (the broker went away, or the daemon stops).
+type Abort = Arc<dyn Fn() -> bool + Send + Sync>;
+
+#[allow(clippy::too_many_arguments)]
 fn start_part(
     session: &zenoh::Session,
     req: &SpawnRequest,
     ns: &RunNamespace,
-    lock: &HostLock,
-    name: &str,
+    out: &Path,
+    sentinel: Option<&Sentinel>,
+    abort: Abort,
     reply: std::sync::mpsc::Sender<SpawnReply>,
 ) -> Result<(Part, RunSpec), String> {
     let f = Formation::new(&req.spec.scenario).map_err(|e| e.to_string())?;
     let topo = Topology::new(&f);
     let mut spec = req.spec.clone();
     spec.namespace = ns.clone();
-    spec.out = ns.base.join(format!("{}.out", ns.run_id));
-    let _ = std::fs::remove_dir_all(&spec.out);
-    for d in [spec.out.clone(), spec.out.join("logs"), spec.out.join("profile")] {
-        std::fs::create_dir_all(&d).map_err(|e| format!("unable to create {}: {e}", d.display()))?;
-    }
+    spec.out = out.to_path_buf();
     let cfg = ns.config(&spec.limits).map_err(|e| e.to_string())?;
     ns.write_config(&cfg).map_err(|e| e.to_string())?;
     let spec_file = RunSpec::file(ns);
@@ -277,21 +286,16 @@ fn start_part(
         on_subscribed: Some(Box::new(move || {
             let _ = reply.send(started);
         })),
+        // A failed start-up elsewhere ends the broker, whose token then goes: stop waiting
+        // for the failed host's subscribers at once (issue 15, hostedge).
+        abort: Some(Box::new(move || abort())),
     })
     .map_err(|e| e.to_string())?;
-    // The sentinel before the first node: it is told every node's pid.
-    let sentinel = Sentinel::start_host(ns, &lock._file, &spec.out, name).map_err(|e| e.to_string())?;
-    let reporter = sentinel.as_ref().and_then(Sentinel::reporter);
-    let fleet = match Fleet::start(Mode::Process, &spec, &spec_file, &spec.out.join("logs"), &kinds, reporter) {
-        Ok(f) => f,
-        Err(e) => {
-            if let Some(s) = sentinel {
-                s.finish();
-            }
-            return Err(e.to_string());
-        }
-    };
-    Ok((Part { fleet, gateway, svc, _node: node, _barrier: barrier, _peers: peers, sentinel }, spec))
+    // The sentinel (started before any file of the part) is told every node's pid.
+    let reporter = sentinel.and_then(Sentinel::reporter);
+    let fleet = Fleet::start(Mode::Process, &spec, &spec_file, &spec.out.join("logs"), &kinds, reporter)
+        .map_err(|e| e.to_string())?;
+    Ok((Part { fleet, gateway, svc, _node: node, _barrier: barrier, _peers: peers }, spec))
 }
 
 fn put_report(session: &zenoh::Session, key: &str, r: &Report) {
@@ -305,7 +309,7 @@ fn host_run(
     session: &zenoh::Session,
     name: &str,
     req: SpawnRequest,
-    stop: &AtomicBool,
+    stop: Arc<AtomicBool>,
     reply: std::sync::mpsc::Sender<SpawnReply>,
 ) {
     let run_id = req.spec.namespace.run_id.clone();
@@ -318,18 +322,62 @@ fn host_run(
             return;
         }
     };
-    // The broker's liveliness: its token going away ends this part at once.
-    let broker_alive = session.liveliness().declare_subscriber(protocol::broker_token(&run_id)).history(true).wait();
-    let (mut part, spec) = match start_part(session, &req, &ns, &lock, name, reply.clone()) {
+    // The broker's liveliness: its token going away ends this part at once, its start-up
+    // included (the callback runs on zenoh's task, so a part blocked in its gateway's wait
+    // for subscribers hears it too).
+    let seen = Arc::new(AtomicBool::new(false));
+    let gone = Arc::new(AtomicBool::new(false));
+    let broker_alive = {
+        let (seen, gone) = (seen.clone(), gone.clone());
+        session
+            .liveliness()
+            .declare_subscriber(protocol::broker_token(&run_id))
+            .history(true)
+            .callback(move |s| match s.kind() {
+                zenoh::sample::SampleKind::Put => seen.store(true, Ordering::SeqCst),
+                zenoh::sample::SampleKind::Delete => gone.store(true, Ordering::SeqCst),
+            })
+            .wait()
+    };
+    if let Err(e) = &broker_alive {
+        eprintln!("mlcd host {name}: run {run_id}: unable to watch the broker's liveliness: {e}");
+    }
+    let abort: Abort = {
+        let (gone, stop) = (gone.clone(), stop.clone());
+        Arc::new(move || gone.load(Ordering::SeqCst) || stop.load(Ordering::SeqCst))
+    };
+    let fail = |e: String, sentinel: Option<Sentinel>| {
+        eprintln!("mlcd host {name}: run {run_id}: {e}");
+        // Refused if the broker still waits for the answer, else reported.
+        let _ = reply.send(SpawnReply::Refused(format!("host {name}: {e}")));
+        put_report(session, &report, &Report::Failed(format!("host {name}: {e}")));
+        crate::launch::namespace::remove_dead(&ns);
+        let _ = std::fs::remove_file(ns.config_file());
+        let _ = std::fs::remove_file(RunSpec::file(&ns));
+        let _ = std::fs::remove_file(mlcd_agents::barrier::TickBarrier::path(&ns));
+        if let Some(s) = sentinel {
+            s.finish();
+        }
+    };
+    // The sentinel before the part's first file in /dev/shm (issue 15, hostedge: started
+    // after the gateway's wait for subscribers, a daemon killed during that wait left the
+    // part's ≈ 259 files behind).
+    let started = part_dir(&ns).and_then(|out| {
+        let s = Sentinel::start_host(&ns, &lock._file, &out, name).map_err(|e| e.to_string())?;
+        Ok((out, s))
+    });
+    let (out, sentinel) = match started {
         Ok(x) => x,
         Err(e) => {
-            eprintln!("mlcd host {name}: run {run_id}: {e}");
-            // Refused if the broker still waits for the answer, else reported.
-            let _ = reply.send(SpawnReply::Refused(format!("host {name}: {e}")));
-            put_report(session, &report, &Report::Failed(format!("host {name}: {e}")));
-            crate::launch::namespace::remove_dead(&ns);
-            let _ = std::fs::remove_file(ns.config_file());
-            let _ = std::fs::remove_file(RunSpec::file(&ns));
+            fail(e, None);
+            drop(lock);
+            return;
+        }
+    };
+    let (mut part, spec) = match start_part(session, &req, &ns, &out, sentinel.as_ref(), abort, reply.clone()) {
+        Ok(x) => x,
+        Err(e) => {
+            fail(e, sentinel);
             drop(lock);
             return;
         }
@@ -340,7 +388,6 @@ fn host_run(
         eprintln!("mlcd host {name}: run {run_id}: unable to subscribe to the broker's commands: {e}");
     }
     let mut ready = 0;
-    let mut seen_broker = false;
     let t0 = Instant::now();
     let mut lost_broker = false;
     // A node died by a signal (a fault): the part then lives until the broker's `End`, so that
@@ -396,16 +443,9 @@ fn host_run(
             ready = now_ready;
             put_report(session, &report, &Report::Ready(ready));
         }
-        if let Ok(sub) = &broker_alive {
-            while let Ok(Some(s)) = sub.try_recv() {
-                match s.kind() {
-                    zenoh::sample::SampleKind::Put => seen_broker = true,
-                    zenoh::sample::SampleKind::Delete => lost_broker = true,
-                }
-            }
-        }
+        lost_broker |= gone.load(Ordering::SeqCst);
         // A broker that never showed its token within a while is gone too.
-        if !seen_broker && t0.elapsed() > Duration::from_secs(30) {
+        if !seen.load(Ordering::SeqCst) && t0.elapsed() > Duration::from_secs(30) {
             lost_broker = true;
         }
         if lost_broker || stop.load(Ordering::SeqCst) {
@@ -432,7 +472,7 @@ fn host_run(
     } else {
         eprintln!("mlcd host {name}: run {run_id}: the nodes' logs are kept in {}", spec.out.display());
     }
-    let Part { fleet, mut gateway, svc, _node, _barrier, _peers, sentinel } = part;
+    let Part { fleet, mut gateway, svc, _node, _barrier, _peers } = part;
     if let Err(e) = gateway.stop() {
         eprintln!("mlcd host {name}: gateway: {e}");
     }

@@ -328,7 +328,20 @@ impl Remote {
                 Some(SpawnReply::Refused(why)) => {
                     return Err(CliError::failed(anyhow!("host {name} refused the run: {why}")))
                 }
-                None => return Err(CliError::failed(anyhow!("host {name} did not answer the spawn request"))),
+                None => {
+                    // A host killed before its reply closes the query before its token goes:
+                    // wait a moment for the liveliness verdict, to name the loss.
+                    let t1 = Instant::now();
+                    while t1.elapsed() < Duration::from_secs(2) {
+                        if self.reports.lock().unwrap_or_else(|e| e.into_inner()).lost.contains(name) {
+                            return Err(CliError::failed(anyhow!(
+                                "host {name} is gone (its liveliness token went away) while the run was starting, before it answered the spawn request"
+                            )));
+                        }
+                        std::thread::sleep(Duration::from_millis(20));
+                    }
+                    return Err(CliError::failed(anyhow!("host {name} did not answer the spawn request")));
+                }
             }
         }
         // Our gateway now: the hosts' gateways wait for its subscriber, and it for theirs.
@@ -344,6 +357,7 @@ impl Remote {
             outbound,
             match_timeout: BROKER_MATCH_TIMEOUT,
             on_subscribed: None,
+            abort: None,
         });
         match gateway {
             Ok(g) => self.gateway = Some(g),

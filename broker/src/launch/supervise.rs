@@ -352,6 +352,59 @@ impl Supervisor {
         }
     }
 
+    /// Agent kills at t = 0 (`--kill N@0`), carried out before the clock starts (issue 15,
+    /// hostedge): the victim dies before it published anything, and its notice
+    /// (`AGENT_DEAD` for tick 0) reaches every node before `START`. Physics ghosts its
+    /// vehicle from its reference jet (`mlcd_agents::step::physics::Reference`). In lockstep
+    /// the kill is then tick-exact — the same bytes on one host and across hosts; before, it
+    /// landed somewhere in the first lockstep window, which the broker cannot hold back.
+    /// Returns whether it killed anything: the caller then runs [`Supervisor::check`] until
+    /// [`Supervisor::settled`] before it starts the clock.
+    pub fn inject_before_start<S: Transport>(
+        &mut self,
+        cx: &RunContext<S>,
+        fleet: &mut Fleet,
+    ) -> Result<bool, FaultHandlingError> {
+        let mut any = false;
+        // The planner and physics at 0 keep the first reachable tick (a planner restart needs
+        // its plans; physics ends the world either way).
+        while let Some(k) = self.kills.get(self.next_kill).copied().filter(|k| k.agent.is_some() && k.at <= 0.0) {
+            self.next_kill += 1;
+            any |= self.kill_now(cx, fleet, k, 0, 0.0)?;
+        }
+        Ok(any)
+    }
+
+    /// Every injected death confirmed and its notice sent ([`Supervisor::inject_before_start`]).
+    pub fn settled(&self) -> bool {
+        !self.faults.iter().any(FaultRec::pending) && self.outbox.is_empty()
+    }
+
+    /// Kills `k`'s target now, recorded at tick `tick` (time `t`); false when it was dead already.
+    fn kill_now<S: Transport>(
+        &mut self,
+        cx: &RunContext<S>,
+        fleet: &mut Fleet,
+        k: Kill,
+        tick: u64,
+        t: f64,
+    ) -> Result<bool, FaultHandlingError> {
+        let target = match (k.agent, k.physics) {
+            (Some(id), _) => NodeKind::Agent(id),
+            (None, true) => NodeKind::Physics,
+            (None, false) => NodeKind::Planner,
+        };
+        let kill_ns = monotonic_ns();
+        if !fleet.kill(target) {
+            return Ok(false); // already dead (chaos drew a dead agent): nothing to kill
+        }
+        if fleet.mode() == Mode::Thread {
+            cx.svc.wake(cx.f, target)?;
+        }
+        self.faults.push(FaultRec::new(target, "kill", tick, t, kill_ns, self.downstream(cx.f, target)));
+        Ok(true)
+    }
+
     /// Injects the kills due at sim time `t` (just recorded tick `tick`). Thread mode: the
     /// target's kill switch, and a wake-up so that it dies now ([`Services::wake`]).
     pub fn inject<S: Transport>(
@@ -360,23 +413,11 @@ impl Supervisor {
         fleet: &mut Fleet,
         at: Recorded,
     ) -> Result<(), FaultHandlingError> {
-        let (f, svc, tick, t) = (cx.f, cx.svc, at.tick, at.t);
+        let (tick, t) = (at.tick, at.t);
         while let Some((tick, t)) = self.kills.get(self.next_kill).and_then(|k| self.due(k.at, tick, t)) {
             let k = self.kills[self.next_kill];
             self.next_kill += 1;
-            let target = match (k.agent, k.physics) {
-                (Some(id), _) => NodeKind::Agent(id),
-                (None, true) => NodeKind::Physics,
-                (None, false) => NodeKind::Planner,
-            };
-            let kill_ns = monotonic_ns();
-            if !fleet.kill(target) {
-                continue; // already dead (chaos drew a dead agent): nothing to kill
-            }
-            if fleet.mode() == Mode::Thread {
-                svc.wake(f, target)?;
-            }
-            self.faults.push(FaultRec::new(target, "kill", tick, t, kill_ns, self.downstream(f, target)));
+            self.kill_now(cx, fleet, k, tick, t)?;
         }
         Ok(())
     }
