@@ -537,8 +537,9 @@ fn a_host_daemon_killed_with_its_process_group_mid_run_leaves_nothing_in_its_dev
     let part = format!("{run_id}s2");
     assert!(!shm_files(&part).is_empty(), "host b's part has files in /dev/shm while it runs");
     b.kill_group();
-    wait_until(Duration::from_secs(5), "host b's sentinel cleanup", || shm_files(&part).is_empty());
-    assert!(!b.ipc.path().join(format!("{part}.lock")).exists(), "host b's namespace lock is left");
+    wait_until(Duration::from_secs(5), "host b's sentinel cleanup", || {
+        shm_files(&part).is_empty() && !b.ipc.path().join(format!("{part}.lock")).exists()
+    });
     let o = wait_within(broker, "an agents-only host lost", Duration::from_secs(50));
     let e = stderr(&o);
     assert_eq!(code(&o), 0, "{e}");
@@ -554,7 +555,8 @@ fn a_host_daemon_killed_with_its_process_group_mid_run_leaves_nothing_in_its_dev
 fn a_hosts_harness_dropped_while_its_part_starts_leaves_nothing_in_dev_shm() {
     // issue 15 (hostedge): the harness's drop (SIGTERM, SIGKILL after 10 s) of a daemon whose
     // part waits in its gateway for a host that never subscribes. Host b is SIGSTOPped as soon
-    // as its part exists (it never answers), so host a's gateway waits for b's subscribers;
+    // as its part takes its namespace lock, the first thing it does (so it never subscribes
+    // nor answers), and host a's gateway waits for b's subscribers;
     // dropping host a then must end that wait at once (SIGTERM aborts the start-up) and leave
     // nothing of the part in /dev/shm, the SIGKILL included (the sentinel runs from before
     // the part's first file).
@@ -571,21 +573,27 @@ fn a_hosts_harness_dropped_while_its_part_starts_leaves_nothing_in_dev_shm() {
         .spawn()
         .expect("start mlcd run");
     let run_prefix = format!("r{}x", broker.id());
-    wait_until(Duration::from_secs(30), "host b's part", || !mlcd_tests::swarm::children_of(b.pid()).is_empty());
+    // Polled tightly: the lock comes tens of milliseconds before the part's subscriber.
+    let t0 = Instant::now();
+    while !entries(b.ipc.path()).iter().any(|e| e.ends_with(".lock")) {
+        assert!(t0.elapsed() < Duration::from_secs(30), "host b's part never started");
+        std::thread::sleep(Duration::from_millis(1));
+    }
     mlcd_tests::swarm::signal(b.pid(), libc::SIGSTOP);
     wait_until(Duration::from_secs(30), "host a's part in /dev/shm", || {
         run_files(&run_prefix).iter().any(|f| f.contains("s1_"))
     });
     let a_pid = a.pid();
-    // Most often host a's part is still in its gateway's wait (only its sentinel runs); if
-    // host b subscribed before it stopped, a's nodes run: either way the drop must clean up.
     let nodes = mlcd_tests::swarm::children_of(a_pid).len();
-    eprintln!("host a dropped with {nodes} child processes (1: the sentinel alone, in the start-up)");
+    assert!(nodes <= 1, "host a's part is in its start-up (its sentinel alone): {nodes} child processes");
     let t0 = Instant::now();
     drop(a);
     let took = t0.elapsed();
     assert!(!mlcd_tests::swarm::alive(a_pid), "host a's daemon survived its drop");
+    // Before the drop's SIGKILL (10 s). Not at once: host a's session to host b (stopped)
+    // waits for zenoh's 3 s open timeout, to open and again to close.
     assert!(took < Duration::from_secs(9), "host a ended only with the drop's SIGKILL ({took:?})");
+    eprintln!("host a's drop took {:.2} s", took.as_secs_f64());
     wait_until(Duration::from_secs(5), "no file of host a's part in /dev/shm", || {
         run_files(&run_prefix).iter().all(|f| !f.contains("s1_"))
     });
