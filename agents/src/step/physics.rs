@@ -515,11 +515,13 @@ impl PhysicsStep {
             return Ok(None);
         }
         self.lags.clear();
+        let flown = self.world.is_some();
         let (mut stale, mut origin_ns, mut t) = (0, 0, next as f64 * self.period_s);
         for (i, b) in self.feeds.iter_mut().enumerate() {
             if b.front_tick() == Some(next) {
                 let Some(m) = b.queue.pop_front() else { unreachable!("front_tick is the queue's front") };
-                self.desired[i] = real(&mut self.wreck, &mut self.states[i], i, next, &self.desired[i], &m);
+                self.desired[i] =
+                    real(&mut self.wreck, &mut self.states[i], i, next, flown.then_some(&self.desired[i]), &m);
                 self.used[i] = (m.tick, m.publish_ns);
                 origin_ns = m.origin_ns;
                 t = m.t;
@@ -553,6 +555,7 @@ impl PhysicsStep {
         }
         let t = next as f64 / self.sc.planner.rate_hz;
         self.lags.clear();
+        let flown = self.world.is_some();
         let mut stale = 0;
         for (i, m) in self.picked.iter().enumerate() {
             let Some(m) = m else { unreachable!("all present") };
@@ -560,7 +563,8 @@ impl PhysicsStep {
                 self.lags.push(Lag { input: i as u16, lag: (next as i64 - m.tick as i64) as i32 });
             }
             if m.tick == next {
-                self.desired[i] = real(&mut self.wreck, &mut self.states[i], i, next, &self.desired[i], m);
+                self.desired[i] =
+                    real(&mut self.wreck, &mut self.states[i], i, next, flown.then_some(&self.desired[i]), m);
             } else if self.states[i].ghosting() {
                 let g = self.states[i].ghost(Some(m), next, self.omega, self.period_s).unwrap_or(self.desired[i]);
                 self.desired[i] = self.wreck.fly(i, next, g);
@@ -632,9 +636,11 @@ impl PhysicsStep {
 }
 
 /// Vehicle `i` flies its agent's jet `m` of tick `k`: a restarted agent's first one starts
-/// the rejoin glide from `held` (what the vehicle flew last).
-fn real(wreck: &mut Wreck, st: &mut SourceState, i: usize, k: u64, held: &Jet3, m: &JetMsg) -> Jet3 {
-    if st.rejoining {
+/// the rejoin glide from `held` (what the vehicle flew last; `None` before the first tick
+/// was flown — an agent restarted before the clock started, issue 15 hostedge — when the
+/// vehicle simply starts on its agent's jet).
+fn real(wreck: &mut Wreck, st: &mut SourceState, i: usize, k: u64, held: Option<&Jet3>, m: &JetMsg) -> Jet3 {
+    if let (true, Some(held)) = (st.rejoining, held) {
         wreck.rejoin(i, k, held);
     }
     st.got_real();

@@ -367,17 +367,22 @@ impl Supervisor {
     ) -> Result<bool, FaultHandlingError> {
         let mut any = false;
         // The planner and physics at 0 keep the first reachable tick (a planner restart needs
-        // its plans; physics ends the world either way).
-        while let Some(k) = self.kills.get(self.next_kill).copied().filter(|k| k.agent.is_some() && k.at <= 0.0) {
+        // its plans; physics ends the world either way), and so does the restart policy (a
+        // replacement rejoining before the first tick is not tick-exact yet).
+        let restart = self.policy == FaultPolicy::Restart;
+        let before = move |k: &Kill| k.agent.is_some() && k.at <= 0.0 && !restart;
+        while let Some(k) = self.kills.get(self.next_kill).copied().filter(before) {
             self.next_kill += 1;
             any |= self.kill_now(cx, fleet, k, 0, 0.0)?;
         }
         Ok(any)
     }
 
-    /// Every injected death confirmed and its notice sent ([`Supervisor::inject_before_start`]).
+    /// Every injected death confirmed, its replacement (restart policy) ready and every
+    /// notice sent ([`Supervisor::inject_before_start`]): the clock may start, the deaths
+    /// and rejoins all at tick 0.
     pub fn settled(&self) -> bool {
-        !self.faults.iter().any(FaultRec::pending) && self.outbox.is_empty()
+        !self.busy() && !self.faults.iter().any(FaultRec::pending) && self.outbox.is_empty()
     }
 
     /// Kills `k`'s target now, recorded at tick `tick` (time `t`); false when it was dead already.
