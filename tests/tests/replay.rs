@@ -208,3 +208,23 @@ fn what_is_not_a_recorded_realtime_run_is_refused_with_exit_2() {
     assert_eq!(code(&o), 2, "{}", stderr(&o));
     assert!(stderr(&o).contains("ran 2 times but 0 of its replacements"), "{}", stderr(&o));
 }
+
+#[test]
+fn a_realtime_run_with_agents_dead_before_their_first_jet_replays_byte_for_byte() {
+    // issue 15 (hostedge): `--kill N@0` goes before the clock starts, so primary leader 1 and
+    // follower 8 die before they published anything; physics ghosts their vehicles from their
+    // reference jets (no sample to ghost from), and the replay queues the same seeds where
+    // the record takes its samples from.
+    let ipc = tempdir();
+    let (rt, rp) = (tempdir(), tempdir());
+    realtime(ipc.path(), rt.path(), "process", &["--kill", "1@0", "--kill", "8@0"]);
+    let s = json(rt.path(), "summary.json");
+    let ticks: Vec<_> = s["faults"].as_array().expect("faults").iter().map(|f| f["injected_tick"].clone()).collect();
+    assert_eq!(ticks, vec![serde_json::json!(0), serde_json::json!(0)], "{}", s["faults"]);
+    let o = replay(ipc.path(), rt.path(), rp.path(), &[]);
+    assert_eq!(code(&o), 0, "mlcd replay:\n{}", why(&o, rp.path()));
+    for name in COMPARED {
+        assert!(file(rt.path(), name) == file(rp.path(), name), "{name} differs from the realtime run's");
+    }
+    assert_eq!(swarm::entries(ipc.path()), Vec::<String>::new(), "namespace files left");
+}
