@@ -299,3 +299,42 @@ fn a_link_cut_longer_than_the_lease_is_a_lost_host_named_by_the_run() {
     let id = run_id(&s);
     finish(two, &id);
 }
+
+#[test]
+fn a_separate_hosts_start_up_failure_leaves_no_file_in_any_hosts_dev_shm_within_seconds() {
+    // issue 15 (hostedge): host b's daemon runs from a copy of mlcd deleted once it listens,
+    // so its part cannot start (its sentinel cannot be executed) and the broker fails the
+    // start-up. Host a's part, whose gateway waits for host b's subscribers, must be removed
+    // at once (the broker's liveliness token goes), not after the gateway's 30 s match
+    // timeout: within 5 s each host's own /dev/shm is empty and only its daemon runs there.
+    let _serial = serial();
+    let hosts = vec![TestHost::new("a"), TestHost::new("b")];
+    let bin = tempdir();
+    let exe = bin.path().join("mlcd");
+    std::fs::copy(mlcd_tests::mlcd(), &exe).expect("copy mlcd");
+    let mut c = hosts[1].command(&exe);
+    c.args(["host", "--name", "b", "--listen", &hosts[1].endpoint(PORT)]);
+    c.env("MLCD_IPC_DIR", "/tmp/mlcd-ipc").stdout(Stdio::piped()).stderr(Stdio::inherit());
+    let mut db = hosts[1].spawn_command(c);
+    if let Err(seen) = db.wait_for_line("listening on", GUARD) {
+        panic!("mlcd host in b did not listen: {seen:?}");
+    }
+    std::fs::remove_file(&exe).expect("delete the copy");
+    let daemons = vec![daemon(&hosts[0]), db];
+    let dir = tempdir();
+    let file = dir.path().join("hosts.toml");
+    let eps: Vec<String> = hosts.iter().map(|h| h.endpoint(PORT)).collect();
+    std::fs::write(&file, hosts_file("layer", &[("a", &eps[0]), ("b", &eps[1])])).expect("write the hosts file");
+    let (out, ipc) = (tempdir(), tempdir());
+    let (broker, err) = start_run(&file, ipc.path(), out.path(), &["--duration", "5"]);
+    let (rc, e) = wait_run(broker, &err);
+    assert_eq!(rc, 1, "{e}");
+    assert!(e.contains("host b") && e.contains("No such file"), "{e}");
+    let t0 = Instant::now();
+    for (h, d) in hosts.iter().zip(&daemons) {
+        let what = format!("{}'s cleanup after the start-up failure (its /dev/shm empty, only its daemon)", h.name());
+        wait_until(Duration::from_secs(5), &what, || h.shm_files().is_empty() && h.pids() == vec![d.id()]);
+    }
+    eprintln!("both hosts clean {:.2} s after the broker's end", t0.elapsed().as_secs_f64());
+    finish(Two { hosts, daemons, _dir: dir, file }, "(start-up failure)");
+}
