@@ -964,12 +964,22 @@ impl AgentStep {
 
     /// Lockstep: every tick whose inputs (every source's jet and, if needed, the plan) are in,
     /// composed exactly.
-    /// Sizes the bypass composition's scratch (a jet per dense agent) on first use: only
-    /// agents that compose under `bypass` hold it (issue 13: N agent threads of one process
-    /// each held N jets, 120 B each, from the start).
+    /// Sizes the bypass composition's scratch to what it reads ([`BypassPlan::slots`]: a jet
+    /// per source and per recomputed dead ancestor, ≈ the fan-out), on first use and after a
+    /// rewiring. (Issue 13: a jet per *dense agent* in every agent composing under `bypass`,
+    /// the default policy, was 120 B · N², ≈ 3 GB at 5 000 agents in thread mode's process.)
     fn bypass_scratch(&mut self) {
-        if self.bscratch.len() < self.f.len() {
-            self.bscratch.resize(self.f.len(), Jet3::default());
+        let n = self.bp.slots();
+        if self.bscratch.len() != n {
+            self.bscratch.resize(n, Jet3::default());
+        }
+    }
+
+    /// Stores `jet` as source `dense`'s input of the bypass composition (a lead the current
+    /// plan does not read, one being closed, is not stored).
+    fn bypass_put(bp: &BypassPlan, scratch: &mut [Jet3], dense: usize, jet: Jet3) {
+        if let Some(x) = bp.slot(dense).and_then(|k| scratch.get_mut(k)) {
+            *x = jet;
         }
     }
 
@@ -1003,7 +1013,7 @@ impl AgentStep {
             for l in self.leads.iter_mut() {
                 let Some(m) = l.feed.queue.pop_front() else { unreachable!("front checked") };
                 h.get_or_insert(Header { tick: k, t: m.t, origin_ns: m.origin_ns });
-                self.bscratch[l.dense] = m.jet3();
+                Self::bypass_put(&self.bp, &mut self.bscratch, l.dense, m.jet3());
             }
             let pm = self.plan.as_mut().and_then(|p| p.queue.pop_front());
             if let Some(m) = &pm {
@@ -1046,10 +1056,10 @@ impl AgentStep {
             out.lag(l.dense, target, m.tick);
             if m.tick == target {
                 h.get_or_insert(Header { tick: target, t: m.t, origin_ns: m.origin_ns });
-                self.bscratch[l.dense] = m.jet3();
+                Self::bypass_put(&self.bp, &mut self.bscratch, l.dense, m.jet3());
             } else {
                 stale = true;
-                self.bscratch[l.dense] = m.jet3().taylor(t - m.t);
+                Self::bypass_put(&self.bp, &mut self.bscratch, l.dense, m.jet3().taylor(t - m.t));
             }
         }
         let pm = match (c, self.plan.as_ref()) {
@@ -1272,6 +1282,35 @@ mod tests {
         let mut got = s.sources().0;
         got.sort_unstable();
         assert_eq!(got, nb.sources, "reads the bypass plan's sources");
+    }
+
+    #[test]
+    fn a_bypassing_follower_composes_exactly_from_a_scratch_of_its_sources_not_of_n() {
+        let (_, f) = mlcd_common::load::load(None).expect("embedded scenario");
+        // A follower of an interior leader whose own leaders are all interior or primary
+        // agents that stay alive.
+        let (i, j) = (0..f.len())
+            .flat_map(|i| f.rows[i].leaders.iter().map(move |&j| (i, j)))
+            .find(|&(_, j)| !f.rows[j].leaders.is_empty())
+            .expect("an interior leader");
+        let (mut s, _) = step(f.ids[i], true, FaultPolicy::Bypass);
+        s.on_notices([(control::AGENT_DEAD, f.ids[j])]);
+        let (sources, plan) = s.sources();
+        assert!(!plan, "a dead interior leader needs no plan");
+        for &m in &sources {
+            s.push_jet(m, jet(0, m)).expect("push");
+        }
+        let (out, _) = advance(&mut s, 0);
+        assert_eq!(out.emits.len(), 1, "tick 0 composed from the new sources");
+        assert_eq!(s.bscratch.len(), s.bp.slots(), "the scratch holds what the composition reads");
+        assert_eq!(s.bscratch.len(), sources.len() + 1, "its sources and the one dead leader");
+        assert!(s.bscratch.len() < f.len() / 4, "not a jet per agent ({} of {})", s.bscratch.len(), f.len());
+        // The reference: the dead leader's row over its leaders' jets, then the follower's row.
+        let mut given: Vec<Jet3> = (0..f.len()).map(|m| jet(0, m).jet3()).collect();
+        let p_j = f.agent_jet(j, &[], &Jet3::default(), |m| &given[m]);
+        given[j] = p_j;
+        let want = f.agent_jet(i, &[], &Jet3::default(), |m| &given[m]);
+        assert_eq!(out.emits[0].msg.jet, want.d, "bit for bit the composition through the dead leader");
     }
 
     #[test]

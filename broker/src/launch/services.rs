@@ -45,6 +45,19 @@ pub struct ServiceError {
     reason: String,
 }
 
+/// Thread mode: an event service of ids 0 ..= [`events::MAX`] only, so a listener's drain at
+/// each wake-up swaps 4 counters instead of iceoryx2's default 256 (`events::MAX`'s note).
+/// Process mode keeps iceoryx2's default (its services and bytes unchanged).
+fn event_ids<S: Transport>(
+    b: iceoryx2::service::builder::event::Builder<S>,
+) -> iceoryx2::service::builder::event::Builder<S> {
+    if S::SHARED_PROCESS {
+        b.event_id_max_value(events::MAX)
+    } else {
+        b
+    }
+}
+
 fn err<E: std::fmt::Debug>(what: impl std::fmt::Display) -> impl FnOnce(E) -> ServiceError {
     let what = what.to_string();
     move |e| ServiceError { what, reason: format!("{e:?}") }
@@ -117,8 +130,7 @@ impl<S: Transport> Services<S> {
             // Its wakers, or (bypass) any of its ancestors, and the planner.
             let notifiers = topo.wakers[i].len().max(topo.max_wakers[i] + 1) + SPARE;
             agent_wake.push(
-                node.service_builder(&topics::agent_wake(id))
-                    .event()
+                event_ids(node.service_builder(&topics::agent_wake(id)).event())
                     .max_listeners(1 + SPARE)
                     .max_notifiers(notifiers)
                     .max_nodes(notifiers + 2 + SPARE)
@@ -186,8 +198,7 @@ impl<S: Transport> Services<S> {
             .map_err(err("create the applied service"))?;
         let mut events_v = Vec::new();
         let mk = |name: ServiceName, listeners: usize, notifiers: usize| {
-            node.service_builder(&name)
-                .event()
+            event_ids(node.service_builder(&name).event())
                 .max_listeners(listeners)
                 .max_notifiers(notifiers)
                 .max_nodes(listeners + notifiers + 1)

@@ -72,22 +72,56 @@ impl BypassPlan {
         !self.recompute.is_empty()
     }
 
-    /// Agent `i`'s desired jet. `jets` is indexed by dense agent and must hold the jet of
-    /// every entry of [`sources`](Self::sources); the entries of
-    /// [`recompute`](Self::recompute) are overwritten (scratch). `alpha` and `s` are the
-    /// plan's α jets and s jet, read only when [`plan`](Self::plan) is set.
+    /// The scratch slots [`compose`](Self::compose) reads and writes: one per source, then
+    /// one per recomputed dead ancestor — what the composition reads, not N (issue 13: a
+    /// jet per dense agent in every agent under `bypass`, the default policy, was 120 B · N²,
+    /// ≈ 3 GB at 5 000 agents in thread mode's one process).
+    pub fn slots(&self) -> usize {
+        self.sources.len() + self.recompute.len()
+    }
+
+    /// The scratch slot of dense agent `j`: its place among the [`sources`](Self::sources),
+    /// else the sources' count plus its place among [`recompute`](Self::recompute) (both
+    /// ascending: a binary search); `None` if the composition does not read `j`.
+    pub fn slot(&self, j: usize) -> Option<usize> {
+        match self.sources.binary_search(&j) {
+            Ok(k) => Some(k),
+            Err(_) => self.recompute.binary_search(&j).ok().map(|k| self.sources.len() + k),
+        }
+    }
+
+    /// Agent `i`'s desired jet. `jets` is indexed by [`slot`](Self::slot) (at least
+    /// [`slots`](Self::slots) long) and must hold the jet of every entry of
+    /// [`sources`](Self::sources); the slots of [`recompute`](Self::recompute) are
+    /// overwritten (scratch). `alpha` and `s` are the plan's α jets and s jet, read only
+    /// when [`plan`](Self::plan) is set.
     ///
     /// Dead ancestor L, in ascending dense order: `p_L = α_L a_L0 + s` (eq. 4) if primary,
     /// else `p_L = Σ_m β_Lm p_m` (eq. 2); then `p_i` by its own row — every term through
-    /// [`Formation::agent_jet`], so the bits equal the fault-free composition.
+    /// [`Formation::agent_jet`], so the bits equal the fault-free composition. (By
+    /// construction every agent a row reads is a source or an earlier recomputed ancestor;
+    /// anything else would read as the zero jet rather than panic.)
     pub fn compose(&self, f: &Formation, alpha: &[Jet1], s: &Jet3, jets: &mut [Jet3]) -> Jet3 {
-        for &j in &self.recompute {
-            let v = f.agent_jet(j, alpha, s, |m| &jets[m]);
-            jets[j] = v;
+        for (k, &j) in self.recompute.iter().enumerate() {
+            let v = f.agent_jet(j, alpha, s, |m| self.read(jets, m));
+            if let Some(x) = jets.get_mut(self.sources.len() + k) {
+                *x = v;
+            }
         }
-        f.agent_jet(self.i, alpha, s, |m| &jets[m])
+        f.agent_jet(self.i, alpha, s, |m| self.read(jets, m))
+    }
+
+    /// The jet of agent `m` in the scratch `jets` (by [`slot`](Self::slot)).
+    fn read<'a>(&self, jets: &'a [Jet3], m: usize) -> &'a Jet3 {
+        let k = self.slot(m);
+        debug_assert!(k.is_some(), "agent {} reads agent {m}, neither a source nor recomputed", self.i);
+        k.and_then(|k| jets.get(k)).unwrap_or(&ZERO)
     }
 }
+
+/// What a row reads for an agent that is neither a source nor recomputed (never, by
+/// construction).
+static ZERO: Jet3 = Jet3 { d: [[0.0; 3]; crate::jet::JET_ORDERS] };
 
 #[cfg(test)]
 mod tests {
@@ -111,9 +145,9 @@ mod tests {
             let b = BypassPlan::new(f, i, dead);
             assert!(b.sources.iter().all(|&j| !dead[j]), "agent {} reads a dead agent", f.ids[i]);
             // Only live sources (and the plan) are given; everything else is garbage.
-            let mut jets = vec![Jet3 { d: [[f64::NAN; 3]; 5] }; f.len()];
+            let mut jets = vec![Jet3 { d: [[f64::NAN; 3]; 5] }; b.slots()];
             for &j in &b.sources {
-                jets[j] = truth[j];
+                jets[b.slot(j).unwrap()] = truth[j];
             }
             let (alpha, s) =
                 if b.plan { (alpha.to_vec(), *s) } else { (vec![[f64::NAN; 5]; alpha.len()], Jet3::default()) };
