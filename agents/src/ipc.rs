@@ -85,8 +85,9 @@ pub mod events {
     /// The largest id above: thread mode's event services are created with it as their
     /// `event_id_max_value` (issue 13, session 8). A listener's every wake-up drains its
     /// service's counting bit set, one atomic swap per possible id: with iceoryx2's default
-    /// (255) that is 256 swaps, ≈ 5 % of the CPU of a 5 000-agent realtime thread-mode run
-    /// (`perf`: `ipc::wait_listener`'s own time, where the drain is inlined); with 3, four.
+    /// (255) that is 256 swaps, ≈ 2.3 % of the CPU of a 5 000-agent realtime thread-mode run
+    /// (`perf annotate`: half of [`wait_listener`]'s own time, where the drain is inlined);
+    /// with 3, four.
     pub const MAX: usize = CONTROL;
 }
 

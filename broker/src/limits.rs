@@ -32,7 +32,7 @@
 //!
 //! ```text
 //! process mode:  fds(largest process) ≈ 100 + 7.5 N      (the broker: 7.2 N measured)
-//! thread mode:   fds(the process)     ≈ 150 + 3.9 N      (local services, issue 13; see below)
+//! thread mode:   fds(the process)     ≈ 150 + 3.96 N     (local services, issue 13; see below)
 //! tasks (RLIMIT_NPROC counts threads): N + 16 + 8 spawner threads, plus what the user already runs
 //! /dev/shm:      bytes ≈ N (80 KiB + 112 B · N)          (allocated pages, not apparent size;
 //!                                                         16 KiB of it the namespace root)
@@ -60,6 +60,13 @@
 //! see the README's thread-mode section. 150 + 3.9 N is above both and lets 5 000 agents
 //! (19 650) through this machine's 20 000.
 //!
+//! Session 8, 5 000 agents (`mlcd generate --agents 5000`, thread mode, the peak of
+//! `ls /proc/PID/fd` every 0.5 s): lockstep 19 809, realtime **19 942** (1 000 agents
+//! realtime: 4 029), so 150 + 3.9 N was 292 short at 5 000: a limit in between would have
+//! let a run start that then failed. Now 150 + 3.96 N (19 950 at 5 000, 4 110 at 1 000),
+//! which covers every measurement; 5 000 agents is the largest thread-mode team under this
+//! machine's 20 000 (the measured peak is 58 below it).
+//!
 //! **Thread mode's memory** (issue 13, session 7). iceoryx2's process-local segments and
 //! every node's own tables share the one process, so thread mode is checked against the
 //! memory a process can make resident (`MemAvailable`, or the cgroup's `memory.max`). Peak
@@ -76,7 +83,25 @@
 //! The exact fit through the three is 9.5 MiB + 723 KiB · N + 159 B · N² (the N² part: each
 //! agent's `bypass` scratch of one 120-byte jet per dense agent, its dead/live flags and
 //! spare-feed slots, its control connection's used-chunk list of (N + 4)(buffer + 2) bytes);
-//! [`thread_mode_memory`] uses 64 MiB + 800 KiB · N + 176 B · N² (≈ 10 % over).
+//! [`thread_mode_memory`] used 64 MiB + 800 KiB · N + 176 B · N² (≈ 10 % over).
+//!
+//! Session 8: the `bypass` scratch holds a jet per source and recomputed dead ancestor, not
+//! per dense agent (`BypassPlan::slots`; with `bypass` the default policy, every composing
+//! agent held N jets). Peak RSS measured the same way (`/usr/bin/time -f %M`, lockstep,
+//! 2 s simulated; 5 000: 10 s):
+//!
+//! | agents | session 7 | now      |
+//! |--------|-----------|----------|
+//! | 250    | 200 MB    | 187 MB   |
+//! | 1 000  | 888 MB    | 742 MB   |
+//! | 2 000  | 2 078 MB  | 1 517 MB |
+//! | 5 000  | 7 076 MB  | 4 177 MB |
+//!
+//! (MB = 1 000 kB of `%M`.) The fit through 1 000/2 000/5 000 is 22 MiB + 692 KiB · N +
+//! 28.5 B · N² (through 250/2 000/5 000: 10.5 MiB + 700 KiB · N + 27.3 B · N²): the N² part
+//! fell from 159 to ≈ 28 B, what is left of it being each agent's dead flags and spare-feed
+//! slots (9 B · N) and its control connection's chunk list. [`thread_mode_memory`] now uses
+//! 64 MiB + 780 KiB · N + 32 B · N² (14–40 % over what was measured; 4 636 MiB at 5 000).
 //!
 //! The coefficients carry a margin of ≈ 5–10 % over the fit; the limits compared are the soft
 //! `RLIMIT_NOFILE` and `RLIMIT_NPROC` (not for root, whom the kernel exempts from it) and the
@@ -120,7 +145,7 @@ pub struct Limits {
 pub fn need(agents: usize, thread_mode: bool) -> Need {
     let n = agents as u64;
     let (fds, fds_process) = if thread_mode {
-        (150 + 39 * n / 10, "the run's one process (thread mode)")
+        (150 + 396 * n / 100, "the run's one process (thread mode)")
     } else {
         (100 + 15 * n / 2, "physics or the broker")
     };
@@ -138,8 +163,8 @@ pub fn need(agents: usize, thread_mode: bool) -> Need {
 /// Thread mode's peak resident memory for `n` agents (bytes), from the peak RSS measured
 /// (`/usr/bin/time -f %M`, lockstep; see the module docs): a constant, a per-agent part
 /// (each agent thread's stack, ports, feeds and iceoryx2 node) and an N² part (every
-/// agent's O(N) tables: its `bypass` scratch of one jet per dense agent, its dead/live
-/// flags, its control connection's chunk list).
+/// agent's O(N) tables: its dead flags and spare-feed slots, its control connection's chunk
+/// list; no longer its `bypass` scratch, sized by its sources since session 8).
 pub fn thread_mode_memory(n: u64) -> u64 {
     THREAD_MEM_BASE + THREAD_MEM_PER_AGENT * n + THREAD_MEM_PER_AGENT_PAIR * n * n
 }
@@ -147,9 +172,9 @@ pub fn thread_mode_memory(n: u64) -> u64 {
 /// [`thread_mode_memory`]'s constant (bytes).
 const THREAD_MEM_BASE: u64 = 64 << 20;
 /// [`thread_mode_memory`]'s per-agent bytes.
-const THREAD_MEM_PER_AGENT: u64 = 800 << 10;
+const THREAD_MEM_PER_AGENT: u64 = 780 << 10;
 /// [`thread_mode_memory`]'s bytes per pair of agents.
-const THREAD_MEM_PER_AGENT_PAIR: u64 = 176;
+const THREAD_MEM_PER_AGENT_PAIR: u64 = 32;
 
 fn finite(v: u64) -> Option<u64> {
     (v != RLIM_INFINITY).then_some(v)
@@ -302,6 +327,13 @@ mod tests {
         // Thread mode on local services: 924 at 250 agents; 5 000 agents fit 20 000.
         assert!(need(250, true).fds >= 924 && need(250, true).fds < 1200);
         assert!(need(5000, true).fds < 20_000);
+        // Session 8, 5 000 agents: 19 809 lockstep, 19 942 realtime; 1 000 realtime 4 029.
+        assert!(need(5000, true).fds >= 19_942 && need(1000, true).fds >= 4_029);
+        // Thread mode's peak RSS (kB, `/usr/bin/time -f %M`, session 8): covered, within 1.5×.
+        for (n, kb) in [(250, 187_436u64), (1000, 742_060), (2000, 1_517_256), (5000, 4_176_956)] {
+            let m = need(n, true).mem_bytes;
+            assert!(m >= kb * 1024 && m < kb * 1024 * 3 / 2, "{n} agents: {m} B estimated, {kb} kB measured");
+        }
         // Segments and the namespace root (on tmpfs since issue 13): 21 624 + 4 060 KiB.
         assert!(need(250, false).shm_bytes >= (21_624 + 4_060) * 1024);
         // Process mode's largest process is the broker: 1810 at 250; physics 5038 at 1000.
