@@ -228,6 +228,116 @@ pub fn from_bytes<T: Pod>(b: &[u8]) -> Option<T> {
     Some(unsafe { std::ptr::read_unaligned(b.as_ptr().cast::<T>()) })
 }
 
+/// The key suffix (`mlcd/<run id>/to/<site>/bundle`) of a [`Bundle`].
+pub const BUNDLE_KEY: &str = "bundle";
+
+/// One drain's samples for one destination site in one zenoh put (issue 15, hoplat): the
+/// desired jets, plans and telemetry gateway-out took out of iceoryx2 in one wake-up, in the
+/// causal order it sends them (module doc). One put instead of one per sample: in lockstep a
+/// wake-up drains up to a batch of ticks (8 × 33 jets for the paper run across two hosts),
+/// and each zenoh put and each receive callback has a fixed cost on both sides.
+///
+/// Per record: a tag byte ([`Record`]), the agent id (u32, little endian; 0 unless a jet),
+/// the sample's length (u32 LE) and its bytes.
+#[derive(Debug, Default)]
+pub struct Bundle {
+    buf: Vec<u8>,
+}
+
+/// What one record of a [`Bundle`] holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Record {
+    tag: u8,
+    id: u32,
+}
+
+impl Record {
+    const DESIRED: u8 = 0;
+    const PLAN: u8 = 1;
+    const TELEMETRY: u8 = 2;
+    /// Tag, id, length.
+    const HEAD: usize = 9;
+
+    /// The record of a bundled topic (`None`: a topic sent on its own key).
+    pub fn of(f: &Formation, t: Topic) -> Option<Self> {
+        match t {
+            Topic::Desired(i) => Some(Record { tag: Self::DESIRED, id: *f.ids.get(i)? }),
+            Topic::Plan => Some(Record { tag: Self::PLAN, id: 0 }),
+            Topic::Telemetry => Some(Record { tag: Self::TELEMETRY, id: 0 }),
+            Topic::Ack | Topic::Control | Topic::Applied => None,
+        }
+    }
+
+    /// The topic of a record (`None`: an unknown tag or agent).
+    pub fn topic(self, f: &Formation) -> Option<Topic> {
+        match self.tag {
+            Self::DESIRED => Some(Topic::Desired(*f.index.get(&self.id)?)),
+            Self::PLAN => Some(Topic::Plan),
+            Self::TELEMETRY => Some(Topic::Telemetry),
+            _ => None,
+        }
+    }
+}
+
+impl Bundle {
+    /// Above this many bytes a bundle is sent before the next record is added (below zenoh's
+    /// 64 KiB batch, so a bundle is never fragmented unless one sample is that large).
+    pub const FLUSH: usize = 48 * 1024;
+
+    /// Adds a record.
+    pub fn push(&mut self, r: Record, bytes: &[u8]) {
+        self.buf.push(r.tag);
+        self.buf.extend_from_slice(&r.id.to_le_bytes());
+        self.buf.extend_from_slice(&u32::try_from(bytes.len()).unwrap_or(u32::MAX).to_le_bytes());
+        self.buf.extend_from_slice(bytes);
+    }
+
+    /// Whether nothing is in it.
+    pub fn is_empty(&self) -> bool {
+        self.buf.is_empty()
+    }
+
+    /// Its bytes so far.
+    pub fn len(&self) -> usize {
+        self.buf.len()
+    }
+
+    /// Takes its bytes, leaving it empty.
+    pub fn take(&mut self) -> Vec<u8> {
+        std::mem::take(&mut self.buf)
+    }
+
+    /// The records of a bundle's bytes, in order; a malformed rest (a cut header or body)
+    /// yields `None` once and ends.
+    pub fn records(b: &[u8]) -> impl Iterator<Item = Option<(Record, &[u8])>> {
+        let mut rest = Some(b);
+        std::iter::from_fn(move || {
+            let b = rest?;
+            if b.is_empty() {
+                rest = None;
+                return None;
+            }
+            let parsed = (|| {
+                let head = b.get(..Record::HEAD)?;
+                let id = u32::from_le_bytes(head[1..5].try_into().ok()?);
+                let len = u32::from_le_bytes(head[5..9].try_into().ok()?) as usize;
+                let end = Record::HEAD.checked_add(len)?;
+                Some((Record { tag: head[0], id }, b.get(Record::HEAD..end)?, &b[end..]))
+            })();
+            match parsed {
+                Some((r, body, tail)) => {
+                    rest = Some(tail);
+                    Some(Some((r, body)))
+                }
+                None => {
+                    rest = None;
+                    Some(None)
+                }
+            }
+        })
+    }
+}
+
 /// The environment variable that makes gateway-out's zenoh publishers *express* (`1`): zenoh
 /// then sends every sample as a message of its own at once, instead of adding it to the
 /// link's current batch, which the transmit task sends when it runs (and, when the batch is
@@ -532,15 +642,33 @@ impl InState {
     /// Publishes one sample into its local service and rings what its remote publisher would
     /// have rung here (module doc).
     fn carry(&mut self, cx: &InCtx, sample: &zenoh::sample::Sample) -> Result<(), NodeError> {
-        let InState { ports, dead, live, trace, .. } = self;
-        let Some((_, p)) = ports.as_ref() else { return Ok(()) };
-        let (g, f) = (&*cx.g, &*cx.f);
         let key = sample.key_expr().as_str();
-        let Some(topic) = key.strip_prefix(&cx.prefix).and_then(|k| Sites::parse_topic(f, k)) else {
+        let Some(suffix) = key.strip_prefix(&cx.prefix) else {
             tracing::warn!("gateway: unknown key {key}");
             return Ok(());
         };
         let bytes = sample.payload().to_bytes();
+        if suffix == BUNDLE_KEY {
+            let malformed =
+                || NodeError::Setup { node: "gateway-in".into(), what: format!("malformed bundle on {key}") };
+            for r in Bundle::records(&bytes) {
+                let (topic, b) = r.and_then(|(t, b)| Some((t.topic(&cx.f)?, b))).ok_or_else(malformed)?;
+                self.carry_one(cx, topic, b, key)?;
+            }
+            return Ok(());
+        }
+        let Some(topic) = Sites::parse_topic(&cx.f, suffix) else {
+            tracing::warn!("gateway: unknown key {key}");
+            return Ok(());
+        };
+        self.carry_one(cx, topic, &bytes, key)
+    }
+
+    /// [`InState::carry`] of one sample of `topic` (`key`: where it came, for messages).
+    fn carry_one(&mut self, cx: &InCtx, topic: Topic, bytes: &[u8], key: &str) -> Result<(), NodeError> {
+        let InState { ports, dead, live, trace, .. } = self;
+        let Some((_, p)) = ports.as_ref() else { return Ok(()) };
+        let (g, f) = (&*cx.g, &*cx.f);
         // The wake-ups follow the deaths (issue 15): the control notices that cross here
         // update the dead set and the topology, exactly as the local nodes do.
         let topo = live.as_ref().unwrap_or(&cx.topo);
@@ -554,7 +682,7 @@ impl InState {
         };
         match topic {
             Topic::Desired(i) => {
-                let m: JetMsg = from_bytes(&bytes).ok_or_else(bad)?;
+                let m: JetMsg = from_bytes(bytes).ok_or_else(bad)?;
                 trace.stamp(Stage::InReceived, m.publish_ns);
                 if let Some(publ) = &p.desired[i] {
                     publ.send_copy(m).map_err(ipc_err("gateway-in", format_args!("publish agent {}", f.ids[i])))?;
@@ -592,7 +720,7 @@ impl InState {
                 trace.stamp(Stage::InRung, m.publish_ns);
             }
             Topic::Plan => {
-                let m: PlanMsg = from_bytes(&bytes).ok_or_else(bad)?;
+                let m: PlanMsg = from_bytes(bytes).ok_or_else(bad)?;
                 if let Some(publ) = &p.plan {
                     publ.send_copy(m).map_err(ipc_err("gateway-in", "publish the plan"))?;
                 }
@@ -620,14 +748,14 @@ impl InState {
                 ring(&p.broker_wake);
             }
             Topic::Ack => {
-                let m: AckMsg = from_bytes(&bytes).ok_or_else(bad)?;
+                let m: AckMsg = from_bytes(bytes).ok_or_else(bad)?;
                 if let Some(publ) = &p.ack {
                     publ.send_copy(m).map_err(ipc_err("gateway-in", "publish an ack"))?;
                 }
                 ring(&p.planner_wake);
             }
             Topic::Control => {
-                let m: ControlMsg = from_bytes(&bytes).ok_or_else(bad)?;
+                let m: ControlMsg = from_bytes(bytes).ok_or_else(bad)?;
                 if m.kind == control::AGENT_DEAD || m.kind == control::AGENT_ALIVE {
                     if let Some(&d) = f.index.get(&m.target) {
                         if dead[d] != (m.kind == control::AGENT_DEAD) {
@@ -642,7 +770,7 @@ impl InState {
                 }
             }
             Topic::Applied => {
-                let m: AppliedMsg = from_bytes(&bytes).ok_or_else(bad)?;
+                let m: AppliedMsg = from_bytes(bytes).ok_or_else(bad)?;
                 if let Some(publ) = &p.applied {
                     publ.send_copy(m).map_err(ipc_err("gateway-in", "publish an applied notice"))?;
                 }
@@ -768,11 +896,27 @@ enum Source {
     Applied(Subscriber<Svc, AppliedMsg, ()>),
 }
 
-/// Every topic sent from here, with a zenoh publisher per destination site.
-type Pubs = Vec<(Topic, Vec<zenoh::pubsub::Publisher<'static>>)>;
+/// Every topic sent from here, with its destination sites and, for a topic sent on its own
+/// key (not bundled), a zenoh publisher per destination.
+type Pubs = Vec<(Topic, Vec<usize>, Vec<zenoh::pubsub::Publisher<'static>>)>;
+
+/// Per site: the publisher of its [`Bundle`]s and the bundle being filled (`None`: no
+/// bundled topic goes there from here).
+type Bundles = Vec<Option<(zenoh::pubsub::Publisher<'static>, Bundle)>>;
+
+/// Every zenoh publisher of gateway-out by what it carries (a topic, or `bundle`), for the
+/// wait for the destinations' subscribers.
+fn pending_matches<'a>(
+    pubs: &'a Pubs,
+    bundles: &'a Bundles,
+) -> Vec<(String, Vec<&'a zenoh::pubsub::Publisher<'static>>)> {
+    let mut v: Vec<_> = pubs.iter().map(|(t, _, p)| (format!("{t:?}"), p.iter().collect())).collect();
+    v.push((BUNDLE_KEY.to_string(), bundles.iter().flatten().map(|(p, _)| p).collect()));
+    v
+}
 
 /// The outbound side's node, sources, wake-up listeners, publishers and barrier.
-type OutPorts = (Node<Svc>, Vec<Source>, Vec<Listener<Svc>>, Pubs, Option<TickBarrier>);
+type OutPorts = (Node<Svc>, Vec<Source>, Vec<Listener<Svc>>, Pubs, Bundles, Option<TickBarrier>);
 
 fn outbound(
     g: &GatewaySpec,
@@ -794,6 +938,7 @@ fn outbound(
         topics_out.extend([Topic::Plan, Topic::Telemetry, Topic::Ack, Topic::Control, Topic::Applied]);
         let mut sources = Vec::new();
         let mut pubs: Pubs = Vec::new();
+        let mut bundles: Bundles = (0..s.names.len()).map(|_| None).collect();
         let express = express();
         for t in topics_out {
             let here = match s.publisher(t) {
@@ -834,20 +979,28 @@ fn outbound(
                 }
             };
             sources.push(src);
-            let mut v = Vec::new();
-            for d in dests {
-                let key = format!("{}/{}", site_prefix(&g.run_id, &s.names[d]), Sites::topic_key(f, t));
-                // One priority for every topic keeps the causal order of the link (module
-                // doc). Express only on request ([`EXPRESS_ENV`]).
-                let p = g.outbound[d]
+            // One priority for every topic keeps the causal order of the link (module
+            // doc). Express only on request ([`EXPRESS_ENV`]).
+            let declare = |d: usize, suffix: &str| {
+                let key = format!("{}/{suffix}", site_prefix(&g.run_id, &s.names[d]));
+                g.outbound[d]
                     .declare_publisher(key.clone())
                     .congestion_control(CongestionControl::Block)
                     .express(express)
                     .wait()
-                    .map_err(zerr(format_args!("declare the zenoh publisher {key}")))?;
-                v.push(p);
+                    .map_err(zerr(format_args!("declare the zenoh publisher {key}")))
+            };
+            let mut v = Vec::new();
+            for &d in &dests {
+                if Record::of(f, t).is_some() {
+                    if bundles[d].is_none() {
+                        bundles[d] = Some((declare(d, BUNDLE_KEY)?, Bundle::default()));
+                    }
+                } else {
+                    v.push(declare(d, &Sites::topic_key(f, t))?);
+                }
             }
-            pubs.push((t, v));
+            pubs.push((t, dests, v));
         }
         // Wake-ups of nodes that are not here: this gateway is their listener on this site.
         let mut listeners = Vec::new();
@@ -876,6 +1029,8 @@ fn outbound(
         };
         // Every destination's subscriber must be known before anything is sent.
         let deadline = Instant::now() + g.match_timeout;
+        let singles = pubs;
+        let pubs = pending_matches(&singles, &bundles);
         for (t, v) in &pubs {
             for p in v {
                 loop {
@@ -897,9 +1052,10 @@ fn outbound(
                 }
             }
         }
-        Ok((node, sources, listeners, pubs, barrier))
+        drop(pubs);
+        Ok((node, sources, listeners, singles, bundles, barrier))
     };
-    let (_node, sources, listeners, pubs, barrier) = match setup() {
+    let (_node, sources, listeners, pubs, mut bundles, barrier) = match setup() {
         Ok(x) => x,
         Err(e) => {
             let msg = e.to_string();
@@ -920,7 +1076,7 @@ fn outbound(
     drop(ready);
     // One copy out of iceoryx2 per sample, moved into zenoh for its last destination.
     let put = |t: Topic, bytes: Vec<u8>| -> Result<(), NodeError> {
-        if let Some((_, v)) = pubs.iter().find(|(x, _)| *x == t) {
+        if let Some((_, _, v)) = pubs.iter().find(|(x, _, _)| *x == t) {
             if let Some((last, rest)) = v.split_last() {
                 for p in rest {
                     p.put(bytes.clone()).wait().map_err(zerr(format_args!("put on {}", p.key_expr())))?;
@@ -933,6 +1089,7 @@ fn outbound(
     let n = f.len();
     let mut prefilled = PREFILL_AHEAD;
     let mut batch: Vec<(u64, usize, Topic, Vec<u8>)> = Vec::new();
+    let mut jets: Vec<u64> = Vec::new();
     let mut trace = Trace::from_env();
     while !stop.load(Ordering::SeqCst) {
         fired.clear();
@@ -999,21 +1156,38 @@ fn outbound(
             }
         }
         batch.sort_by_key(|(tick, stage, _, _)| (*tick, *stage));
+        // Into one bundle per destination, in that order; a full bundle goes at once.
         for (tick, _, t, b) in batch.drain(..) {
-            let publish_ns = match t {
-                Topic::Desired(_) => from_bytes::<JetMsg>(&b).map(|m| m.publish_ns),
-                _ => None,
-            };
-            put(t, b)?;
-            if let Some(ns) = publish_ns {
-                trace.stamp(Stage::OutPut, ns);
-            }
             if let Some(bar) = &barrier {
                 if tick + PREFILL_AHEAD > prefilled {
                     prefill(bar, s, topo, me, prefilled, tick + PREFILL_AHEAD);
                     prefilled = tick + PREFILL_AHEAD;
                 }
             }
+            let (Some(r), Some((_, dests, _))) = (Record::of(f, t), pubs.iter().find(|(x, _, _)| *x == t)) else {
+                continue;
+            };
+            if let Topic::Desired(_) = t {
+                if let Some(m) = from_bytes::<JetMsg>(&b) {
+                    jets.push(m.publish_ns);
+                }
+            }
+            for &d in dests {
+                if let Some((p, bundle)) = &mut bundles[d] {
+                    if !bundle.is_empty() && bundle.len() + b.len() > Bundle::FLUSH {
+                        p.put(bundle.take()).wait().map_err(zerr(format_args!("put on {}", p.key_expr())))?;
+                    }
+                    bundle.push(r, &b);
+                }
+            }
+        }
+        for (p, bundle) in bundles.iter_mut().flatten() {
+            if !bundle.is_empty() {
+                p.put(bundle.take()).wait().map_err(zerr(format_args!("put on {}", p.key_expr())))?;
+            }
+        }
+        for ns in jets.drain(..) {
+            trace.stamp(Stage::OutPut, ns);
         }
     }
     drop(guards);

@@ -70,7 +70,7 @@ pub const LOCKSTEP_BATCH: u64 = 8;
 /// [`LOCKSTEP_BATCH_WINDOW`] (lockstep, one host, no scripted fault, not a replay), else 1
 /// (every tick as soon as it may go: the exact fault harness and the hosts' window as before).
 pub fn lockstep_batch(opts: &RunOptions, window: u64) -> u64 {
-    let plain = opts.replay.is_none() && opts.hosts.is_none() && opts.clock == Clock::Lockstep;
+    let plain = opts.replay.is_none() && opts.clock == Clock::Lockstep;
     if plain && window == LOCKSTEP_BATCH_WINDOW {
         LOCKSTEP_BATCH
     } else {
@@ -86,7 +86,9 @@ pub fn lockstep_batch(opts: &RunOptions, window: u64) -> u64 {
 /// their buffers).
 pub fn lockstep_window(opts: &RunOptions) -> u64 {
     let faults = !opts.faults.kills.is_empty() || !opts.faults.stops.is_empty();
-    if opts.hosts.is_some() {
+    if opts.clock == Clock::Lockstep && !faults && opts.replay.is_none() {
+        LOCKSTEP_BATCH_WINDOW
+    } else if opts.hosts.is_some() {
         HOSTS_LOCKSTEP_WINDOW
     } else if opts.clock == Clock::Lockstep && !faults {
         LOCKSTEP_BATCH_WINDOW

@@ -47,7 +47,34 @@ pub fn configure(c: &mut zenoh::Config) -> anyhow::Result<()> {
     for (k, v) in settings {
         c.insert_json5(k, &v).map_err(|e| anyhow!("zenoh config {k} = {v}: {e}"))?;
     }
+    if let Some(extra) = std::env::var_os(CONFIG_ENV) {
+        let extra = extra.to_string_lossy();
+        for (k, v) in parse_overrides(&extra)? {
+            c.insert_json5(k, v).map_err(|e| anyhow!("{CONFIG_ENV}: zenoh config {k} = {v}: {e}"))?;
+        }
+    }
     Ok(())
+}
+
+/// The environment variable with extra zenoh settings for every session of the hosts
+/// protocol, applied after mlcd's own: `KEY=JSON5` pairs separated by `;`, e.g.
+/// `transport/link/tx/queue/batching/time_limit=1` (zenoh's config keys; for tuning a real
+/// network and for measuring alternatives, README "Across hosts: latency").
+pub const CONFIG_ENV: &str = "MLCD_ZENOH_CONFIG";
+
+/// `KEY=JSON5;KEY=JSON5` → the pairs (empty items skipped); a clear error naming the item
+/// without `=`.
+pub fn parse_overrides(s: &str) -> anyhow::Result<Vec<(&str, &str)>> {
+    s.split(';')
+        .map(str::trim)
+        .filter(|i| !i.is_empty())
+        .map(|i| {
+            i.split_once('=')
+                .map(|(k, v)| (k.trim(), v.trim()))
+                .filter(|(k, _)| !k.is_empty())
+                .ok_or_else(|| anyhow!("{CONFIG_ENV}: {i:?} is not KEY=JSON5 (e.g. transport/link/tx/threads=1)"))
+        })
+        .collect()
 }
 
 /// The key a daemon beats on.
