@@ -1208,6 +1208,29 @@ mod tests {
     }
 
     #[test]
+    fn a_bundle_gives_back_its_records_in_order_and_names_a_cut_one() {
+        let (_, f) = mlcd_common::load::load(None).unwrap();
+        let mut b = Bundle::default();
+        assert!(b.is_empty());
+        let recs = [(Topic::Plan, vec![1u8, 2, 3]), (Topic::Desired(5), vec![9; 40]), (Topic::Telemetry, vec![])];
+        for (t, bytes) in &recs {
+            b.push(Record::of(&f, *t).unwrap(), bytes);
+        }
+        assert!(Record::of(&f, Topic::Control).is_none(), "control has a key of its own");
+        let bytes = b.take();
+        assert!(b.is_empty());
+        let back: Vec<(Topic, Vec<u8>)> =
+            Bundle::records(&bytes).map(|r| r.unwrap()).map(|(r, x)| (r.topic(&f).unwrap(), x.to_vec())).collect();
+        assert_eq!(back, recs);
+        // A cut body is malformed once, then the iteration ends.
+        let cut: Vec<_> = Bundle::records(&bytes[..bytes.len() - 30]).collect();
+        assert_eq!(cut.len(), 2);
+        assert!(cut[0].is_some() && cut[1].is_none());
+        // An unknown agent id has no topic.
+        assert_eq!(Record { tag: Record::DESIRED, id: 99_999 }.topic(&f), None);
+    }
+
+    #[test]
     fn topic_keys_name_agent_ids_and_parse_back() {
         let (_, f) = mlcd_common::load::load(None).unwrap();
         for t in [Topic::Desired(5), Topic::Plan, Topic::Telemetry, Topic::Ack, Topic::Control, Topic::Applied] {

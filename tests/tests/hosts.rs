@@ -229,6 +229,17 @@ fn bench_latency_hosts_reports_the_cross_host_hop_the_local_hop_and_the_raw_zeno
     let one_way = v["raw_zenoh_one_way_p50_us"].as_f64().expect("one-way p50");
     let ratio = v["cross_p50_over_raw_zenoh_one_way_p50"].as_f64().expect("ratio");
     assert!((ratio - p50(&v["cross_host_hop"]) / one_way).abs() < 1e-9);
+    // The pings while the swarm ran (issue 15, hoplat): every host answered during the clock
+    // (one ping per host every 5 ms for 4 s: hundreds each), and the target's ratio is
+    // against their one-way p50.
+    let during = v["raw_zenoh_during_run"].as_array().expect("raw_zenoh_during_run");
+    assert_eq!(during.iter().map(|l| l["host"].as_str().unwrap()).collect::<Vec<_>>(), ["a", "b"]);
+    for l in during {
+        assert!(l["round_trip_us"]["count"].as_u64().is_some_and(|n| n >= 50), "{l}");
+    }
+    let one_way = v["raw_zenoh_during_run_one_way_p50_us"].as_f64().expect("in-run one-way p50");
+    let ratio = v["cross_p50_over_raw_zenoh_during_run_one_way_p50"].as_f64().expect("in-run ratio");
+    assert!((ratio - p50(&v["cross_host_hop"]) / one_way).abs() < 1e-9);
     assert!(v["raw_iceoryx2_hop"]["count"].as_u64().is_some_and(|n| n > 0), "{v}");
     eprintln!("{table}");
 }

@@ -14,8 +14,14 @@
 //!    host: `mlcd bench zenoh`'s ping against the pong each daemon always serves
 //!    ([`super::bench_zenoh::host_key`]); its one-way hop is the round trip / 2 (one clock).
 //!
+//! 3. *While* the run goes on, over the same daemon sessions, the same ping to every host
+//!    in turn, one every [`DURING_EVERY`] ([`DuringRun`]): the raw zenoh hop of the same
+//!    run, on a machine as busy as the swarm makes it. Only the pings of the clock's
+//!    period (after start-up, before shutdown) are kept.
+//!
 //! Prints a table and writes `bench-latency-hosts.json` (`mlcd schema bench-latency-hosts`).
-//! The target: the cross-host hop p50 within 3× the raw zenoh one-way p50.
+//! The target: the cross-host hop p50 within 3× the raw zenoh one-way p50 of the same run
+//! (3.); the quiet floor (2.) is reported next to it.
 
 use crate::cli::BenchLatencyArgs;
 use crate::error::{CliError, CmdResult};
@@ -73,7 +79,11 @@ pub fn run(a: &BenchLatencyArgs, hosts: &Path) -> CmdResult {
         probe: true,
         rt: a.rt.sched(),
     };
-    let o = super::run::run_swarm(&sc, &f, &opts)?;
+    let during = DuringRun::start(&file)?;
+    let o = super::run::run_swarm(&sc, &f, &opts);
+    let during = during.finish();
+    let o = o?;
+    let raw_during = during?;
     let (Some(swarm), Some(rt)) = (o.summary.swarm.as_ref(), o.summary.runtime.as_ref().and_then(|r| r.swarm())) else {
         return Err(CliError::failed(anyhow!("the run across hosts wrote no latency")));
     };
@@ -92,16 +102,49 @@ pub fn run(a: &BenchLatencyArgs, hosts: &Path) -> CmdResult {
             h.hosts.iter().filter(|x| x.nodes.iter().any(|n| followers.contains(n))).map(|x| x.name.clone()).collect()
         })
         .unwrap_or_default();
-    let one_way = raw
+    let clock = (rt.startup_s, rt.startup_s + o.summary.wall_s);
+    let raw_during: Vec<ZenohLink> = file
+        .hosts
         .iter()
-        .filter(|l| receiving.contains(&l.host))
-        .filter_map(|l| l.round_trip_us.p50)
-        .map(|p| p / 2.0)
-        .min_by(f64::total_cmp);
-    let ratio = match (cross.p50, one_way) {
+        .zip(raw_during)
+        .map(|(h, pings)| {
+            let mut hist = crate::latency::ns_histogram();
+            let mut lost = 0;
+            for (at, ns) in pings {
+                if at < clock.0 || at > clock.1 {
+                    continue;
+                }
+                match ns {
+                    Some(ns) => {
+                        let _ = hist.record(ns);
+                    }
+                    None => lost += 1,
+                }
+            }
+            ZenohLink {
+                host: h.name.clone(),
+                endpoint: h.endpoint.clone(),
+                round_trip_us: crate::latency::us_stats(&hist),
+                lost,
+            }
+        })
+        .collect();
+    let one_way_of = |links: &[ZenohLink]| {
+        links
+            .iter()
+            .filter(|l| receiving.contains(&l.host))
+            .filter_map(|l| l.round_trip_us.p50)
+            .map(|p| p / 2.0)
+            .min_by(f64::total_cmp)
+    };
+    let one_way = one_way_of(&raw);
+    let one_way_during = one_way_of(&raw_during);
+    let over = |z: Option<f64>| match (cross.p50, z) {
         (Some(c), Some(z)) if z > 0.0 => Some(c / z),
         _ => None,
     };
+    let ratio = over(one_way);
+    let ratio_during = over(one_way_during);
     let report = BenchLatencyHostsReport {
         scenario: sc.scenario.name.clone(),
         agents: f.len(),
@@ -118,6 +161,9 @@ pub fn run(a: &BenchLatencyArgs, hosts: &Path) -> CmdResult {
         raw_zenoh: raw,
         raw_zenoh_one_way_p50_us: one_way,
         cross_p50_over_raw_zenoh_one_way_p50: ratio,
+        raw_zenoh_during_run: raw_during,
+        raw_zenoh_during_run_one_way_p50_us: one_way_during,
+        cross_p50_over_raw_zenoh_during_run_one_way_p50: ratio_during,
         stale_inputs: rt.stale_inputs,
         ticks: o.ticks,
         clock: CLOCK_NOTE.into(),
@@ -163,15 +209,103 @@ fn print_table(r: &BenchLatencyHostsReport) {
     if let Some(p) = &r.raw_iceoryx2_hop {
         row("raw iceoryx2 hop (probe, one way)", p);
     }
+    for l in &r.raw_zenoh_during_run {
+        row(&format!("raw zenoh round trip → {} (in run)", l.host), &l.round_trip_us);
+    }
     for l in &r.raw_zenoh {
-        row(&format!("raw zenoh round trip → {}", l.host), &l.round_trip_us);
+        row(&format!("raw zenoh round trip → {} (after)", l.host), &l.round_trip_us);
     }
     row("end to end", &r.end_to_end);
+    let x = |v: Option<f64>| v.map_or_else(|| "-".into(), |x| format!("{x:.2}"));
     println!(
-        "  cross-host hop p50 / raw zenoh one-way p50 ({} µs) = {} (target ≤ 3); crossing costs {} µs at p50",
+        "  cross-host hop p50 / raw zenoh one-way p50 in the run ({} µs) = {} (target ≤ 3); after the run ({} µs) = {}",
+        g(r.raw_zenoh_during_run_one_way_p50_us),
+        x(r.cross_p50_over_raw_zenoh_during_run_one_way_p50),
         g(r.raw_zenoh_one_way_p50_us),
-        r.cross_p50_over_raw_zenoh_one_way_p50.map_or_else(|| "-".into(), |x| format!("{x:.2}")),
-        g(r.crossing_cost_p50_us)
+        x(r.cross_p50_over_raw_zenoh_one_way_p50),
     );
+    println!("  crossing a host costs {} µs at p50 (cross-host hop p50 − local hop p50)", g(r.crossing_cost_p50_us));
     println!("  ({CLOCK_NOTE})");
+}
+
+/// How often the pinger during the run pings (one host per ping, round robin).
+const DURING_EVERY: Duration = Duration::from_millis(5);
+
+/// Per host, in file order: each ping's send time (s since [`DuringRun::start`]) and its
+/// round trip (ns; `None`: lost).
+type Pings = Vec<Vec<(f64, Option<u64>)>>;
+
+/// The raw zenoh pings sent while the swarm runs (module doc, 3.): a thread of its own with a
+/// session connected to every host of the file, pinging each daemon's pong in turn.
+struct DuringRun {
+    stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
+    thread: std::thread::JoinHandle<Result<Pings, CliError>>,
+}
+
+impl DuringRun {
+    /// Starts pinging (returns once every host answered once).
+    fn start(file: &HostsFile) -> Result<Self, CliError> {
+        use std::sync::atomic::{AtomicBool, Ordering};
+        let endpoints: Vec<String> = file.hosts.iter().map(|h| h.endpoint.clone()).collect();
+        let keys: Vec<(String, String)> =
+            file.hosts.iter().map(|h| (h.name.clone(), super::bench_zenoh::host_key(&h.name))).collect();
+        let cfg = crate::hosts::protocol::config(&[], &endpoints).map_err(CliError::bad)?;
+        let stop = std::sync::Arc::new(AtomicBool::new(false));
+        let flag = stop.clone();
+        let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
+        let t0 = std::time::Instant::now();
+        let thread = std::thread::Builder::new()
+            .name("raw-zenoh".into())
+            .spawn(move || -> Result<Pings, CliError> {
+                let fail = |e: String| CliError::failed(anyhow!(e));
+                let session = match zenoh::open(cfg).wait() {
+                    Ok(s) => s,
+                    Err(e) => {
+                        let e = format!("zenoh: open a session: {e}");
+                        let _ = ready_tx.send(Err(e.clone()));
+                        return Err(fail(e));
+                    }
+                };
+                let mut pingers = Vec::new();
+                for (name, key) in &keys {
+                    match super::bench_zenoh::HostPinger::new(&session, key, Duration::from_secs(10)) {
+                        Ok(p) => pingers.push(p),
+                        Err(e) => {
+                            let e = format!("raw zenoh round trip to host {name}: {e}");
+                            let _ = ready_tx.send(Err(e.clone()));
+                            return Err(fail(e));
+                        }
+                    }
+                }
+                let _ = ready_tx.send(Ok(()));
+                let mut pings: Pings = vec![Vec::new(); pingers.len()];
+                let mut next = std::time::Instant::now();
+                'run: loop {
+                    for (k, p) in pingers.iter_mut().enumerate() {
+                        if flag.load(Ordering::SeqCst) {
+                            break 'run;
+                        }
+                        std::thread::sleep(next.saturating_duration_since(std::time::Instant::now()));
+                        next += DURING_EVERY;
+                        let at = t0.elapsed().as_secs_f64();
+                        pings[k].push((at, p.once(Duration::from_secs(1))?));
+                    }
+                }
+                drop(pingers);
+                let _ = session.close().wait();
+                Ok(pings)
+            })
+            .map_err(|e| CliError::failed(anyhow!("start the raw zenoh pinger: {e}")))?;
+        match ready_rx.recv_timeout(Duration::from_secs(30)) {
+            Ok(Ok(())) => Ok(Self { stop, thread }),
+            Ok(Err(e)) => Err(CliError::failed(anyhow!(e))),
+            Err(_) => Err(CliError::failed(anyhow!("the raw zenoh pinger did not start within 30 s"))),
+        }
+    }
+
+    /// Stops pinging; every ping sent.
+    fn finish(self) -> Result<Pings, CliError> {
+        self.stop.store(true, std::sync::atomic::Ordering::SeqCst);
+        self.thread.join().unwrap_or_else(|_| Err(CliError::failed(anyhow!("the raw zenoh pinger panicked"))))
+    }
 }

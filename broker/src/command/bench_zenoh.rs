@@ -389,6 +389,40 @@ pub fn serve_pong(session: &zenoh::Session, key: &str) -> zenoh::Result<zenoh::p
         .wait()
 }
 
+/// One ping in flight at a time to the pong on `key` (the daemon's, [`serve_pong`]): for the
+/// pings `mlcd bench latency --hosts` sends while the swarm runs.
+pub struct HostPinger<'a>(Pinger<'a>);
+
+impl<'a> HostPinger<'a> {
+    /// Declares the ping publisher and the pong subscriber on `session`; waits up to `wait`
+    /// for a first answer.
+    pub fn new(session: &'a zenoh::Session, key: &str, wait: Duration) -> Result<Self, CliError> {
+        let tx = session
+            .declare_publisher(format!("{key}/ping"))
+            .express(true)
+            .wait()
+            .map_err(zfail("declare the ping publisher"))?;
+        let rx =
+            session.declare_subscriber(format!("{key}/pong")).wait().map_err(zfail("declare the pong subscriber"))?;
+        let mut p = Pinger { tx, rx, size: 64, next_seq: 0, late: 0 };
+        let t0 = Instant::now();
+        while !matches!(p.ping(Duration::from_millis(200))?, Outcome::Answered(_)) {
+            if t0.elapsed() > wait {
+                return Err(CliError::failed(anyhow!("no pong answered on {key} within {wait:?}")));
+            }
+        }
+        Ok(Self(p))
+    }
+
+    /// One round trip (ns), `None` if not answered within `timeout`.
+    pub fn once(&mut self, timeout: Duration) -> Result<Option<u64>, CliError> {
+        Ok(match self.0.ping(timeout)? {
+            Outcome::Answered(ns) => Some(ns),
+            Outcome::Lost => None,
+        })
+    }
+}
+
 /// The raw zenoh round trips to a pong on `key` through `session`: waits up to `wait` for a
 /// first answer, sends `warmup` unmeasured pings, then measures `count`, one in flight
 /// (64-byte samples, each lost after `timeout`). `(round trips, lost)`.

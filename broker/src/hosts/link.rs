@@ -203,3 +203,24 @@ impl LinkWatch {
 fn round_ms(d: Duration) -> f64 {
     (d.as_secs_f64() * 1e3).round() / 1e3
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zenoh_overrides_parse_and_a_malformed_item_is_named() {
+        let v =
+            parse_overrides(" transport/link/tx/threads=1 ; ;transport/link/tx/queue/batching/time_limit = 0").unwrap();
+        assert_eq!(v, [("transport/link/tx/threads", "1"), ("transport/link/tx/queue/batching/time_limit", "0")]);
+        let e = parse_overrides("transport/link/tx/threads=1;oops").unwrap_err().to_string();
+        assert!(e.contains(CONFIG_ENV) && e.contains("\"oops\""), "{e}");
+        assert!(parse_overrides("=1").is_err());
+        // And zenoh takes a parsed pair (a real key, a real value).
+        let mut c = zenoh::Config::default();
+        for (k, v) in parse_overrides("transport/link/tx/queue/batching/time_limit=0").unwrap() {
+            c.insert_json5(k, v).unwrap();
+        }
+        assert!(c.insert_json5("transport/link/tx/no_such_key", "0").is_err());
+    }
+}

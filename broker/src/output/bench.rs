@@ -356,13 +356,24 @@ pub struct BenchLatencyHostsReport {
     pub end_to_end: LatencyUs,
     /// The in-run probe's raw iceoryx2 hop on the planner's host (µs, one way).
     pub raw_iceoryx2_hop: Option<LatencyUs>,
-    /// The raw zenoh round trip from the broker to each host, measured right after the run.
+    /// The raw zenoh round trip from the broker to each host, measured right after the run
+    /// (a quiet swarm: the transport's floor).
     pub raw_zenoh: Vec<ZenohLink>,
     /// The raw zenoh one-way hop the target compares with: round-trip p50 / 2 to the hosts
     /// that receive crossing edges (the smallest of them; µs).
     pub raw_zenoh_one_way_p50_us: Option<f64>,
-    /// cross_host_hop p50 / raw_zenoh_one_way_p50_us (target ≤ 3).
+    /// cross_host_hop p50 / raw_zenoh_one_way_p50_us (the quiet floor, after the run).
     pub cross_p50_over_raw_zenoh_one_way_p50: Option<f64>,
+    /// The raw zenoh round trip from the broker to each host *while the swarm ran* (one
+    /// ping to each host every 5 ms, round robin, kept from the clock's start to its end),
+    /// through the same daemon sessions the gateways receive on.
+    pub raw_zenoh_during_run: Vec<ZenohLink>,
+    /// Round-trip p50 / 2 of `raw_zenoh_during_run` to the hosts that receive crossing edges
+    /// (the smallest of them; µs).
+    pub raw_zenoh_during_run_one_way_p50_us: Option<f64>,
+    /// cross_host_hop p50 / raw_zenoh_during_run_one_way_p50_us: the target (≤ 3),
+    /// the hop against the raw zenoh hop of the same run over the same links.
+    pub cross_p50_over_raw_zenoh_during_run_one_way_p50: Option<f64>,
     /// cross_host_hop p50 − local_hop p50 (µs): what crossing a host costs a hop.
     pub crossing_cost_p50_us: Option<f64>,
     /// Agent inputs extrapolated because late.
