@@ -8,10 +8,13 @@
 //!
 //! ```text
 //! mlcd/<run id>/to/<destination site>/<topic>
-//!     topic = desired/<agent id> | plan | telemetry | ack | control | applied
+//!     topic = bundle | ack | control | applied   (gateway-in also takes, on their own keys,
+//!             desired/<agent id> | plan | telemetry)
 //! ```
 //!
-//! (reliable, congestion control `Block`: lockstep never loses a sample). The destination's
+//! (reliable, congestion control `Block`: lockstep never loses a sample). Jets, plans and
+//! telemetry travel in a [`Bundle`]: everything one wake-up of the outbound side drained for
+//! that destination, in one put. The destination's
 //! gateway, from its zenoh subscriber's callback on zenoh's receive task (no thread of its
 //! own), publishes them into its local service and then does exactly what the remote
 //! publisher would have done for the local listeners ([`Topology`]): an agent's jet counts

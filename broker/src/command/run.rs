@@ -43,9 +43,12 @@ use std::time::{Duration, Instant};
 /// sized to hold it (`runtime.subscriber_buffer` is raised to `window + 1` if smaller).
 pub const LOCKSTEP_WINDOW: u64 = 2;
 
-/// Lockstep across hosts (issue 15): a tick's round trip crosses zenoh several times (leader
-/// → follower, physics → broker → planner), so the planner may run further ahead and the
-/// sites keep working while samples travel. The outputs do not depend on the window.
+/// Lockstep across hosts with scripted faults (issue 15): a tick's round trip crosses zenoh
+/// several times (leader → follower, physics → broker → planner), so the planner may run
+/// further ahead and the sites keep working while samples travel. Without scripted faults
+/// runs across hosts batch as on one host ([`LOCKSTEP_BATCH_WINDOW`], [`LOCKSTEP_BATCH`];
+/// issue 15 session 8: the 2-host paper run 14.3 s → 9.3 s). The outputs do not depend on
+/// the window.
 pub const HOSTS_LOCKSTEP_WINDOW: u64 = 8;
 
 /// Lockstep without scripted faults (issue 13, tick cost): the planner may run this far ahead.
@@ -67,8 +70,9 @@ pub const LOCKSTEP_BATCH_WINDOW: u64 = 16;
 pub const LOCKSTEP_BATCH: u64 = 8;
 
 /// The planner's batch of a run of window `window`: [`LOCKSTEP_BATCH`] with
-/// [`LOCKSTEP_BATCH_WINDOW`] (lockstep, one host, no scripted fault, not a replay), else 1
-/// (every tick as soon as it may go: the exact fault harness and the hosts' window as before).
+/// [`LOCKSTEP_BATCH_WINDOW`] (lockstep, no scripted fault, not a replay; on one host or
+/// across hosts), else 1 (every tick as soon as it may go: the exact fault harness and the
+/// hosts' fault window as before).
 pub fn lockstep_batch(opts: &RunOptions, window: u64) -> u64 {
     let plain = opts.replay.is_none() && opts.clock == Clock::Lockstep;
     if plain && window == LOCKSTEP_BATCH_WINDOW {
@@ -78,11 +82,12 @@ pub fn lockstep_batch(opts: &RunOptions, window: u64) -> u64 {
     }
 }
 
-/// The lockstep window of a run: across hosts [`HOSTS_LOCKSTEP_WINDOW`] (faults included: a
-/// kill at tick k ≥ the window is still exact); on one host [`LOCKSTEP_BATCH_WINDOW`] unless
-/// the run scripts faults (`--kill`, `--stop`, `--chaos`: the exact fault harness holds the
-/// planner's acks to put a kill at its tick, and kills before `window / rate` cannot be held),
-/// then [`LOCKSTEP_WINDOW`]. Realtime runs on one host keep [`LOCKSTEP_WINDOW`] (it only sizes
+/// The lockstep window of a run: [`LOCKSTEP_BATCH_WINDOW`] without scripted faults (on one
+/// host or across hosts, not a replay); across hosts with scripted faults
+/// [`HOSTS_LOCKSTEP_WINDOW`] (a kill at tick k ≥ the window is still exact); on one host with
+/// scripted faults (`--kill`, `--stop`, `--chaos`: the exact fault harness holds the planner's
+/// acks to put a kill at its tick, and kills before `window / rate` cannot be held)
+/// [`LOCKSTEP_WINDOW`]. Realtime runs on one host keep [`LOCKSTEP_WINDOW`] (it only sizes
 /// their buffers).
 pub fn lockstep_window(opts: &RunOptions) -> u64 {
     let faults = !opts.faults.kills.is_empty() || !opts.faults.stops.is_empty();
