@@ -47,7 +47,34 @@ pub fn configure(c: &mut zenoh::Config) -> anyhow::Result<()> {
     for (k, v) in settings {
         c.insert_json5(k, &v).map_err(|e| anyhow!("zenoh config {k} = {v}: {e}"))?;
     }
+    if let Some(extra) = std::env::var_os(CONFIG_ENV) {
+        let extra = extra.to_string_lossy();
+        for (k, v) in parse_overrides(&extra)? {
+            c.insert_json5(k, v).map_err(|e| anyhow!("{CONFIG_ENV}: zenoh config {k} = {v}: {e}"))?;
+        }
+    }
     Ok(())
+}
+
+/// The environment variable with extra zenoh settings for every session of the hosts
+/// protocol, applied after mlcd's own: `KEY=JSON5` pairs separated by `;`, e.g.
+/// `transport/link/tx/queue/batching/time_limit=1` (zenoh's config keys; for tuning a real
+/// network and for measuring alternatives, README "Across hosts: latency").
+pub const CONFIG_ENV: &str = "MLCD_ZENOH_CONFIG";
+
+/// `KEY=JSON5;KEY=JSON5` → the pairs (empty items skipped); a clear error naming the item
+/// without `=`.
+pub fn parse_overrides(s: &str) -> anyhow::Result<Vec<(&str, &str)>> {
+    s.split(';')
+        .map(str::trim)
+        .filter(|i| !i.is_empty())
+        .map(|i| {
+            i.split_once('=')
+                .map(|(k, v)| (k.trim(), v.trim()))
+                .filter(|(k, _)| !k.is_empty())
+                .ok_or_else(|| anyhow!("{CONFIG_ENV}: {i:?} is not KEY=JSON5 (e.g. transport/link/tx/threads=1)"))
+        })
+        .collect()
 }
 
 /// The key a daemon beats on.
@@ -175,4 +202,25 @@ impl LinkWatch {
 
 fn round_ms(d: Duration) -> f64 {
     (d.as_secs_f64() * 1e3).round() / 1e3
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn zenoh_overrides_parse_and_a_malformed_item_is_named() {
+        let v =
+            parse_overrides(" transport/link/tx/threads=1 ; ;transport/link/tx/queue/batching/time_limit = 0").unwrap();
+        assert_eq!(v, [("transport/link/tx/threads", "1"), ("transport/link/tx/queue/batching/time_limit", "0")]);
+        let e = parse_overrides("transport/link/tx/threads=1;oops").unwrap_err().to_string();
+        assert!(e.contains(CONFIG_ENV) && e.contains("\"oops\""), "{e}");
+        assert!(parse_overrides("=1").is_err());
+        // And zenoh takes a parsed pair (a real key, a real value).
+        let mut c = zenoh::Config::default();
+        for (k, v) in parse_overrides("transport/link/tx/queue/batching/time_limit=0").unwrap() {
+            c.insert_json5(k, v).unwrap();
+        }
+        assert!(c.insert_json5("transport/link/tx/no_such_key", "0").is_err());
+    }
 }
