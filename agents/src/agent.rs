@@ -163,7 +163,10 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     let (mut ctl, ctl_listener) = Control::open(&node, node_code(Some(id), false))?;
     // Thread mode (no control listener: control rings `wake`) waits on `wake` alone, without
     // a WaitSet ([`ipc::wait_listener`]); realtime's input deadline is then its timeout.
-    let ws = if ctl_listener.is_some() { Some(ipc::wait_set(&me, ipc::signal_mode(stop))?) } else { None };
+    // Realtime process mode waits on its two listeners' descriptors with one ppoll, no
+    // WaitSet and no safety interval either ([`ipc::wait_descriptors`]; issue 13, session 8).
+    let direct = !lockstep && !spec.poll && ctl_listener.is_some();
+    let ws = if ctl_listener.is_some() && !direct { Some(ipc::wait_set(&me, ipc::signal_mode(stop))?) } else { None };
     let deadline = Duration::from_nanos(spec.deadline_ns());
     let guards = match &ws {
         Some(ws) => Some((
@@ -180,6 +183,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     };
     let listener_timeout =
         |t: Option<Duration>| if lockstep { t } else { Some(t.map_or(deadline, |t| t.min(deadline))) };
+    let direct_timeout = |t: Option<Duration>| t.map_or(deadline, |t| t.min(deadline)).min(ipc::SAFETY_INTERVAL);
     ipc::announce_ready(&node)?;
 
     let mut prof = Profile { node: me.clone(), ..Profile::default() };
@@ -200,12 +204,17 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
                     g_ctl.as_ref().is_none_or(|g| id.has_event_from(g)) || id.has_event_from(g_safety)
                 })?
             }
-            _ => ipc::wait_listener(&node, &wake, spec.poll, listener_timeout(timeout), stop, &mut prof)?,
+            _ => match &ctl_listener {
+                Some(ctl_l) if direct => {
+                    ipc::wait_descriptors(&node, &wake, ctl_l, direct_timeout(timeout), &mut prof)?
+                }
+                _ => ipc::wait_listener(&node, &wake, spec.poll, listener_timeout(timeout), stop, &mut prof)?,
+            },
         };
         if woke == Woke::Terminate {
             break "terminated";
         }
-        timer_wakeups += u64::from(control && ws.is_some());
+        timer_wakeups += u64::from(control && (ws.is_some() || direct));
         wake.try_wait(|_| {}).map_err(ipc::ipc_err(&me, "drain my wake-up listener"))?;
         // Control only when its listener or the safety interval fired (or every spin when
         // polling): it costs a syscall, and the hot path wakes once per tick.

@@ -783,6 +783,63 @@ pub fn wait_listener<S: Transport>(
     Ok((Woke::Look, true))
 }
 
+/// How a realtime process-mode agent waits (issue 13, session 8): one `ppoll(2)` on the
+/// descriptors of its wake-up listener `wake` and its control listener `ctl`, for at most
+/// `timeout`, instead of a [`WaitSet`].
+///
+/// The profile of a 1 000-process realtime run (README, "Realtime at 1 000 processes") put
+/// ≈ 15 % of an agent's CPU per wake-up in the WaitSet around its `epoll_wait`: a `fcntl`
+/// per fired descriptor, the deadline queue's bookkeeping, a `Vec` allocated per wait, and
+/// the 500 ms [`SAFETY_INTERVAL`]'s own wake-ups, 0.2 per agent tick at 10 Hz, none of which
+/// published anything. A realtime agent needs neither: its input deadline is the timeout
+/// (the caller caps it at [`SAFETY_INTERVAL`]), so it wakes at least that often, as the
+/// WaitSet's deadline attachment made it. The termination flag that iceoryx2's signal handler
+/// sets (SIGTERM/SIGINT, [`signal_mode`]) is read before and after every wait, so a signal
+/// that arrives outside the `ppoll` is seen at the next wake-up (at most `timeout` later).
+///
+/// Returns whether to look (or terminate) and whether control must be polled: its
+/// descriptor fired or the wait timed out. The notifications are left for the caller to
+/// drain (`try_wait`), as after [`wait_watching`].
+pub fn wait_descriptors<S: Transport>(
+    node: &Node<S>,
+    wake: &Listener<S>,
+    ctl: &Listener<S>,
+    timeout: Duration,
+    prof: &mut Profile,
+) -> Result<(Woke, bool), NodeError> {
+    use iceoryx2_bb_posix::signal::SignalHandler;
+    if SignalHandler::termination_requested() {
+        return Ok((Woke::Terminate, true));
+    }
+    let t0 = mlcd_common::wire::monotonic_ns();
+    // SAFETY: `native_handle` only reads the number; both listeners own their descriptors
+    // for longer than this call.
+    let fd = |l: &Listener<S>| unsafe { S::mux(l).file_descriptor().native_handle() };
+    let mut fds = [
+        libc::pollfd { fd: fd(wake), events: libc::POLLIN, revents: 0 },
+        libc::pollfd { fd: fd(ctl), events: libc::POLLIN, revents: 0 },
+    ];
+    let ts = libc::timespec {
+        tv_sec: timeout.as_secs().min(i32::MAX as u64) as libc::time_t,
+        tv_nsec: timeout.subsec_nanos() as libc::c_long,
+    };
+    // SAFETY: `fds` is a valid array of two initialised `pollfd`s and `ts` a valid timespec,
+    // both outliving the call; a null signal mask leaves the thread's mask as it is.
+    let rc = unsafe { libc::ppoll(fds.as_mut_ptr(), fds.len() as libc::nfds_t, &ts, std::ptr::null()) };
+    prof.wait_ns += mlcd_common::wire::monotonic_ns() - t0;
+    prof.wakeups += 1;
+    if rc < 0 {
+        let e = std::io::Error::last_os_error();
+        if e.raw_os_error() != Some(libc::EINTR) {
+            return Err(ipc_err(node.name().as_str(), "wait on my listeners (ppoll)")(e));
+        }
+    }
+    if SignalHandler::termination_requested() {
+        return Ok((Woke::Terminate, true));
+    }
+    Ok((Woke::Look, rc <= 0 || fds[1].revents != 0))
+}
+
 /// Thread mode: dies here if the fault injector asked for it ([`KillSwitch`]).
 fn crash_point<S: Transport>(node: &Node<S>, stop: &StopFlag) -> Result<(), NodeError> {
     match &stop.kill {
