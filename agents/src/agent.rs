@@ -196,6 +196,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     let mut idle_wakeups = 0u64;
     let mut emitted = Emitted::default();
     let mut requests: Vec<Request> = Vec::new();
+    let mut connected = false;
     let end = loop {
         let timeout = step.timeout();
         let (woke, control) = match (&ws, &guards) {
@@ -220,6 +221,13 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
         // polling): it costs a syscall, and the hot path wakes once per tick.
         if control || spec.poll || timeout.is_some() {
             ctl.poll(ctl_listener.as_ref(), &me)?;
+        }
+        // Realtime: connect the ports when the clock starts, a period before tick 0
+        // (`REALTIME_LEAD_PERIODS`), not on tick 0's first publish and rings (the drain below
+        // connects the subscribers).
+        if !lockstep && ctl.started && !connected {
+            connected = true;
+            connect(&publisher, &wiring);
         }
         if ctl.stop {
             break if step.next() >= spec.ticks { "done" } else { "stopped" };
@@ -273,6 +281,22 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
         "choices_overflow": overflow,
     });
     Ok(prof)
+}
+
+/// Connects the publisher to its subscribers and the notifiers to their listeners now
+/// (iceoryx2 otherwise does it on the first send and notify after a peer appeared: opening
+/// and mapping every connection inside tick 0, at 1 000 processes more than a period;
+/// issue 13, session 8). A connection that fails here is tried again on the next send or
+/// notify, as without this call, so the error is not kept.
+fn connect<S: Transport>(publisher: &iceoryx2::port::publisher::Publisher<S, JetMsg, ()>, wiring: &Wiring<S>) {
+    use iceoryx2::port::update_connections::UpdateConnections;
+    let _ = publisher.update_connections();
+    for (_, n, _) in &wiring.notify {
+        let _ = n.update_connections();
+    }
+    if let Some(n) = &wiring.physics {
+        let _ = n.update_connections();
+    }
 }
 
 /// Opens and closes the ports the step asked for, and rewires the wake-ups.

@@ -27,6 +27,14 @@ use mlcd_common::jet::JET_ORDERS;
 use mlcd_common::planner::{PlanError, Planner};
 use mlcd_common::wire::{PlanMsg, MAX_PRIMARY};
 
+/// Realtime: periods between the clock's start (the broker's START, which wakes every node
+/// of the run at once) and tick 0 (issue 13, session 8). At 1 000 processes, tick 0 published
+/// at START shared the two cores with the 1 000 START wake-ups and every port's first
+/// connection set-up ([`crate::agent`] connects its ports on START), took longer than a
+/// period, and physics found up to all 1 000 inputs of tick 0 stale; one period later the
+/// first tick is a tick like any other.
+pub const REALTIME_LEAD_PERIODS: u64 = 1;
+
 /// The planner's state between wake-ups.
 pub struct PlannerStep {
     planner: Planner,
@@ -115,12 +123,15 @@ impl PlannerStep {
     }
 
     /// The clock starts at `now_ns`; a replacement planner (`resume`) continues the dead one.
+    /// Realtime: tick k is due at `start + (k + REALTIME_LEAD_PERIODS) · period`
+    /// ([`REALTIME_LEAD_PERIODS`]), for a replacement too (from the broker's clock start).
     pub fn start(&mut self, now_ns: u64, resume: Option<&Resume>) -> Result<(), PlannerStepError> {
-        self.start_ns = now_ns;
+        let lead = if self.lockstep { 0 } else { REALTIME_LEAD_PERIODS * self.period_ns };
+        self.start_ns = now_ns + lead;
         let Some(r) = resume else { return Ok(()) };
-        self.start_ns = r.start_ns;
+        self.start_ns = r.start_ns + lead;
         self.acked = r.acked;
-        let due = if self.lockstep { r.last + 1 } else { now_ns.saturating_sub(r.start_ns) / self.period_ns + 1 };
+        let due = if self.lockstep { r.last + 1 } else { now_ns.saturating_sub(self.start_ns) / self.period_ns + 1 };
         self.next = due.max(r.last + 1);
         if self.next < self.ticks {
             self.planner.resume(r.last, &r.alpha, &r.alpha_qp, self.next).map_err(PlannerStepError::Resume)?;
@@ -291,6 +302,19 @@ mod tests {
     }
 
     #[test]
+    fn realtime_tick_0_is_due_one_period_after_the_start_and_lockstep_at_once() {
+        let period = 100_000_000;
+        let mut rt = step(false);
+        rt.start(5, None).expect("start");
+        assert_eq!(rt.due_ns(0), 5 + REALTIME_LEAD_PERIODS * period);
+        assert_eq!(rt.sleep_ns(5, true), Some(REALTIME_LEAD_PERIODS * period));
+        assert_eq!(rt.due_ns(3), 5 + (3 + REALTIME_LEAD_PERIODS) * period);
+        let mut ls = step(true);
+        ls.start(5, None).expect("start");
+        assert_eq!((ls.due_ns(0), ls.sleep_ns(5, true)), (5, None));
+    }
+
+    #[test]
     fn a_replacement_resumes_after_the_last_published_tick_with_the_same_numbers() {
         let mut a = step(true);
         a.start(0, None).expect("start");
@@ -319,8 +343,9 @@ mod tests {
 
     #[test]
     fn a_replay_skips_the_dead_planners_gap_and_resumes_as_its_replacement_did() {
-        // Realtime: ticks 0..=4, the planner dies; its replacement starts 6.5 periods after
-        // the clock, so it resumes at tick 7 from the plan of tick 4.
+        // Realtime: ticks 0..=4, the planner dies; its replacement starts 7.5 periods after
+        // the clock (6.5 after tick 0 was due, `REALTIME_LEAD_PERIODS`), so it resumes at
+        // tick 7 from the plan of tick 4.
         let mut a = step(false);
         a.start(0, None).expect("start");
         let mut last = None;
@@ -336,7 +361,7 @@ mod tests {
             acked: None,
         };
         let mut b = step(false);
-        b.start(650_000_000, Some(&r)).expect("resume");
+        b.start(750_000_000, Some(&r)).expect("resume");
         assert_eq!(b.next, 7, "the tick due when the replacement started");
         let realtime: Vec<PlanMsg> = (0..3).map(|_| b.tick().expect("tick")).collect();
         // Replay (lockstep): never killed, the same plans, the recorded restart.
