@@ -293,11 +293,14 @@ mod tests {
     fn realtime_ticks_are_due_on_the_wall_clock() {
         let mut s = step(false);
         s.start(1_000, None).expect("start");
-        assert!(s.may_publish(1_000));
+        // Tick 0 is due `REALTIME_LEAD_PERIODS` after the start.
+        let t0 = 1_000 + REALTIME_LEAD_PERIODS * 100_000_000;
+        assert!(!s.may_publish(1_000) && !s.may_publish(t0 - 1));
+        assert!(s.may_publish(t0));
         assert_eq!(s.tick().expect("tick").tick, 0);
-        assert!(!s.may_publish(1_000 + 99_999_999));
-        assert_eq!(s.sleep_ns(1_000 + 40_000_000, true), Some(60_000_000));
-        assert!(s.may_publish(1_000 + 100_000_000));
+        assert!(!s.may_publish(t0 + 99_999_999));
+        assert_eq!(s.sleep_ns(t0 + 40_000_000, true), Some(60_000_000));
+        assert!(s.may_publish(t0 + 100_000_000));
         assert!(s.one_per_wake());
     }
 
