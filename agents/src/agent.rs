@@ -222,10 +222,12 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
         if control || spec.poll || timeout.is_some() {
             ctl.poll(ctl_listener.as_ref(), &me)?;
         }
-        // Realtime: connect the ports when the clock starts, a period before tick 0
-        // (`REALTIME_LEAD_PERIODS`), not on tick 0's first publish and rings (the drain below
-        // connects the subscribers).
-        if !lockstep && ctl.started && !connected {
+        // Realtime process mode: connect the ports when the clock starts, a period before
+        // tick 0 (`REALTIME_LEAD_PERIODS`), not on tick 0's first publish and rings (the drain
+        // below connects the subscribers). Not in thread mode: there a notifier's connection
+        // is a descriptor of the one process, and a waker that is never the last of its
+        // wakee's wakers (the barrier) never needs one.
+        if !lockstep && !S::SHARED_PROCESS && ctl.started && !connected {
             connected = true;
             connect(&publisher, &wiring);
         }
