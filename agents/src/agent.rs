@@ -163,7 +163,10 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     let (mut ctl, ctl_listener) = Control::open(&node, node_code(Some(id), false))?;
     // Thread mode (no control listener: control rings `wake`) waits on `wake` alone, without
     // a WaitSet ([`ipc::wait_listener`]); realtime's input deadline is then its timeout.
-    let ws = if ctl_listener.is_some() { Some(ipc::wait_set(&me, ipc::signal_mode(stop))?) } else { None };
+    // Realtime process mode waits on its two listeners' descriptors with one ppoll, no
+    // WaitSet and no safety interval either ([`ipc::wait_descriptors`]; issue 13, session 8).
+    let direct = !lockstep && !spec.poll && ctl_listener.is_some();
+    let ws = if ctl_listener.is_some() && !direct { Some(ipc::wait_set(&me, ipc::signal_mode(stop))?) } else { None };
     let deadline = Duration::from_nanos(spec.deadline_ns());
     let guards = match &ws {
         Some(ws) => Some((
@@ -180,6 +183,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     };
     let listener_timeout =
         |t: Option<Duration>| if lockstep { t } else { Some(t.map_or(deadline, |t| t.min(deadline))) };
+    let direct_timeout = |t: Option<Duration>| t.map_or(deadline, |t| t.min(deadline)).min(ipc::SAFETY_INTERVAL);
     ipc::announce_ready(&node)?;
 
     let mut prof = Profile { node: me.clone(), ..Profile::default() };
@@ -192,6 +196,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     let mut idle_wakeups = 0u64;
     let mut emitted = Emitted::default();
     let mut requests: Vec<Request> = Vec::new();
+    let mut connected = false;
     let end = loop {
         let timeout = step.timeout();
         let (woke, control) = match (&ws, &guards) {
@@ -200,17 +205,31 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
                     g_ctl.as_ref().is_none_or(|g| id.has_event_from(g)) || id.has_event_from(g_safety)
                 })?
             }
-            _ => ipc::wait_listener(&node, &wake, spec.poll, listener_timeout(timeout), stop, &mut prof)?,
+            _ => match &ctl_listener {
+                Some(ctl_l) if direct => {
+                    ipc::wait_descriptors(&node, &wake, ctl_l, direct_timeout(timeout), &mut prof)?
+                }
+                _ => ipc::wait_listener(&node, &wake, spec.poll, listener_timeout(timeout), stop, &mut prof)?,
+            },
         };
         if woke == Woke::Terminate {
             break "terminated";
         }
-        timer_wakeups += u64::from(control && ws.is_some());
+        timer_wakeups += u64::from(control && (ws.is_some() || direct));
         wake.try_wait(|_| {}).map_err(ipc::ipc_err(&me, "drain my wake-up listener"))?;
         // Control only when its listener or the safety interval fired (or every spin when
         // polling): it costs a syscall, and the hot path wakes once per tick.
         if control || spec.poll || timeout.is_some() {
             ctl.poll(ctl_listener.as_ref(), &me)?;
+        }
+        // Realtime process mode: connect the ports when the clock starts, a period before
+        // tick 0 (`REALTIME_LEAD_PERIODS`), not on tick 0's first publish and rings (the drain
+        // below connects the subscribers). Not in thread mode: there a notifier's connection
+        // is a descriptor of the one process, and a waker that is never the last of its
+        // wakee's wakers (the barrier) never needs one.
+        if !lockstep && !S::SHARED_PROCESS && ctl.started && !connected {
+            connected = true;
+            connect(&publisher, &wiring);
         }
         if ctl.stop {
             break if step.next() >= spec.ticks { "done" } else { "stopped" };
@@ -264,6 +283,22 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
         "choices_overflow": overflow,
     });
     Ok(prof)
+}
+
+/// Connects the publisher to its subscribers and the notifiers to their listeners now
+/// (iceoryx2 otherwise does it on the first send and notify after a peer appeared: opening
+/// and mapping every connection inside tick 0, at 1 000 processes more than a period;
+/// issue 13, session 8). A connection that fails here is tried again on the next send or
+/// notify, as without this call, so the error is not kept.
+fn connect<S: Transport>(publisher: &iceoryx2::port::publisher::Publisher<S, JetMsg, ()>, wiring: &Wiring<S>) {
+    use iceoryx2::port::update_connections::UpdateConnections;
+    let _ = publisher.update_connections();
+    for (_, n, _) in &wiring.notify {
+        let _ = n.update_connections();
+    }
+    if let Some(n) = &wiring.physics {
+        let _ = n.update_connections();
+    }
 }
 
 /// Opens and closes the ports the step asked for, and rewires the wake-ups.
