@@ -134,6 +134,21 @@ fn killing_a_follower_or_a_primary_leader_is_survived_under_every_policy() {
 }
 
 #[test]
+fn a_leader_killed_at_t0_is_survived_under_hold_and_reweight() {
+    // Only bypass kills at t = 0 before the clock (docs/faults.md "Dead before its first
+    // jet"): a hold follower ghosts its leader from the leader's last jet, so a leader killed
+    // before its first one left lockstep stuck at tick 0 (found merging session 8's branches).
+    let ipc = tempdir();
+    let (_b, base) = baseline(ipc.path(), "hex13.toml", "4");
+    for policy in ["hold", "reweight"] {
+        let out = tempdir();
+        let (o, s) = run(ipc.path(), out.path(), "hex13.toml", "4", &["--kill", "1@0", "--policy", policy]);
+        assert_survived(&o, &s, &base, ipc.path(), out.path(), 1, policy);
+        assert_eq!(s["faults"][0]["target"].as_u64(), Some(1), "{}", s["faults"]);
+    }
+}
+
+#[test]
 fn hold_keeps_a_dead_primary_leaders_followers_smooth() {
     // Hold continues the dead leader's jet through the prefilter: its followers' tracking
     // error stays at the fault-free level, while reweight moves them (a step in p_des).

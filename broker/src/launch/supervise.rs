@@ -367,10 +367,14 @@ impl Supervisor {
     ) -> Result<bool, FaultHandlingError> {
         let mut any = false;
         // The planner and physics at 0 keep the first reachable tick (a planner restart needs
-        // its plans; physics ends the world either way), and so does the restart policy (a
-        // replacement rejoining before the first tick is not tick-exact yet).
-        let restart = self.policy == FaultPolicy::Restart;
-        let before = move |k: &Kill| k.agent.is_some() && k.at <= 0.0 && !restart;
+        // its plans; physics ends the world either way), and so do all policies but bypass:
+        // under restart a replacement rejoining before the first tick is not tick-exact yet;
+        // under hold (and reweight when it refuses a row, which then holds) a follower ghosts
+        // its dead leader from the leader's last jet, and one dead before its first jet has
+        // none, so lockstep would wait for it (measured: `--policy hold --kill 1@0` stalled at
+        // tick 0). A bypassing follower reads the dead leader's sources instead.
+        let bypass = self.policy == FaultPolicy::Bypass;
+        let before = move |k: &Kill| k.agent.is_some() && k.at <= 0.0 && bypass;
         while let Some(k) = self.kills.get(self.next_kill).copied().filter(before) {
             self.next_kill += 1;
             any |= self.kill_now(cx, fleet, k, 0, 0.0)?;
