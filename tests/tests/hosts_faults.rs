@@ -43,17 +43,59 @@ fn same_bytes_as_one_host(fault: &[&str]) -> serde_json::Value {
     let s = json(out.path(), "summary.json");
     let run_id = s["runtime"]["run_id"].as_str().expect("run_id").to_string();
     // Both hosts removed their parts (they keep only the nodes' logs after a fault).
-    for h in [&a, &b] {
-        wait_until(Duration::from_secs(20), "the host's cleanup", || {
-            entries(h.ipc.path()).iter().all(|e| e.ends_with(".out"))
-        });
-    }
+    wait_for_cleanup(&[&a, &b]);
     for k in 1..=2 {
         assert_eq!(shm_files(&format!("{run_id}s{k}")), Vec::<PathBuf>::new());
     }
     assert_eq!(shm_files(&run_id), Vec::<PathBuf>::new());
     assert_no_orphans(&run_id);
     s
+}
+
+/// Waits until every host removed its part of the run (after a fault a host keeps only the
+/// nodes' logs, `*.out`).
+fn wait_for_cleanup(hosts: &[&Host]) {
+    for h in hosts {
+        wait_until(Duration::from_secs(20), "the host's cleanup", || {
+            entries(h.ipc.path()).iter().all(|e| e.ends_with(".out"))
+        });
+    }
+}
+
+/// Physics stepped ≥ 90 % of the run's planned ticks: the realtime run kept simulated time
+/// with wall time (counts, not timings).
+fn assert_physics_kept_up(rt: &serde_json::Value) {
+    let planned = rt["ticks_planned"].as_u64().expect("ticks_planned");
+    let physics = rt["profile"]["physics"]["ticks"].as_u64().expect("physics' ticks");
+    assert!(physics * 10 >= planned * 9, "physics stepped {physics} of {planned} ticks: {}", rt["profile"]["physics"]);
+}
+
+/// A 4 s realtime run over hosts a and b (by layer: agent 20 on host b) with `--kill KILL`;
+/// asserts it exits 0 complete and returns both hosts and its summary.
+fn realtime_remote_kill(kill: &str) -> (Host, Host, serde_json::Value) {
+    let a = Host::start("a", &[]);
+    let b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let args = [
+        "run",
+        "--hosts",
+        hf.to_str().unwrap(),
+        "--clock",
+        "realtime",
+        "--duration",
+        "4",
+        "--kill",
+        kill,
+        "--no-figures",
+        "--out",
+        out.path().to_str().unwrap(),
+    ];
+    let o = mlcd_tests::swarm::run_guarded(ipc.path(), &args, Duration::from_secs(60));
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let s = json(out.path(), "summary.json");
+    assert_eq!(s["runtime"]["complete"], true, "{}", s["runtime"]);
+    (a, b, s)
 }
 
 fn host_of(s: &serde_json::Value, node: &str) -> String {
@@ -210,44 +252,17 @@ fn a_realtime_remote_agent_killed_before_its_first_jet_does_not_stall_the_run() 
     // The same death under the realtime clock: tick 0 waits for every agent's jet, so without
     // a ghost from the reference jet physics never stepped. Counts, not timings: the run
     // reaches its duration and physics steps ≥ 90 % of the planned ticks.
-    let a = Host::start("a", &[]);
-    let b = Host::start("b", &[]);
-    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
-    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let args = [
-        "run",
-        "--hosts",
-        hf.to_str().unwrap(),
-        "--clock",
-        "realtime",
-        "--duration",
-        "4",
-        "--kill",
-        "20@0",
-        "--no-figures",
-        "--out",
-        out.path().to_str().unwrap(),
-    ];
-    let o = mlcd_tests::swarm::run_guarded(ipc.path(), &args, Duration::from_secs(60));
-    assert_eq!(code(&o), 0, "{}", stderr(&o));
-    let s = json(out.path(), "summary.json");
+    let (a, b, s) = realtime_remote_kill("20@0");
     let rt = &s["runtime"];
-    assert_eq!(rt["complete"], true, "{rt}");
     let f = &s["faults"][0];
     assert_eq!(
         (f["target"].as_u64(), f["kind"].as_str(), f["injected_tick"].as_u64()),
         (Some(20), Some("kill"), Some(0)),
         "{f}"
     );
-    let planned = rt["ticks_planned"].as_u64().expect("ticks_planned");
-    let physics = rt["profile"]["physics"]["ticks"].as_u64().expect("physics' ticks");
-    assert!(physics * 10 >= planned * 9, "physics stepped {physics} of {planned} ticks");
+    assert_physics_kept_up(rt);
     let run_id = rt["run_id"].as_str().expect("run_id").to_string();
-    for h in [&a, &b] {
-        wait_until(Duration::from_secs(20), "the host's cleanup", || {
-            entries(h.ipc.path()).iter().all(|e| e.ends_with(".out"))
-        });
-    }
+    wait_for_cleanup(&[&a, &b]);
     assert_eq!(run_files(&run_id), Vec::<String>::new());
     assert_no_orphans(&run_id);
 }
@@ -377,29 +392,7 @@ fn run_files(prefix: &str) -> Vec<String> {
 
 #[test]
 fn a_realtime_remote_kill_is_detected_bypassed_and_recorded_and_the_run_survives() {
-    let a = Host::start("a", &[]);
-    let b = Host::start("b", &[]);
-    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
-    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let args = [
-        "run",
-        "--hosts",
-        hf.to_str().unwrap(),
-        "--clock",
-        "realtime",
-        "--duration",
-        "4",
-        "--kill",
-        "20@2",
-        "--no-figures",
-        "--out",
-        out.path().to_str().unwrap(),
-    ];
-    let o = mlcd_tests::swarm::run_guarded(ipc.path(), &args, Duration::from_secs(60));
-    let e = stderr(&o);
-    assert_eq!(code(&o), 0, "{e}");
-    let s = json(out.path(), "summary.json");
-    assert_eq!(s["runtime"]["complete"], true, "{}", s["runtime"]);
+    let (a, b, s) = realtime_remote_kill("20@2");
     assert_eq!(host_of(&s, "agent-20"), "b");
     let f = &s["faults"][0];
     assert_eq!(
@@ -416,11 +409,7 @@ fn a_realtime_remote_kill_is_detected_bypassed_and_recorded_and_the_run_survives
     assert!(d["count"].as_u64().is_some_and(|c| c >= 1) && d["p50"].as_f64().is_some(), "{f}");
     assert!(f["injected_at"].as_f64().is_some_and(|t| (2.0..2.5).contains(&t)), "{f}");
     let run_id = s["runtime"]["run_id"].as_str().expect("run_id").to_string();
-    for h in [&a, &b] {
-        wait_until(Duration::from_secs(20), "the host's cleanup", || {
-            entries(h.ipc.path()).iter().all(|e| e.ends_with(".out"))
-        });
-    }
+    wait_for_cleanup(&[&a, &b]);
     for k in 1..=2 {
         assert_eq!(shm_files(&format!("{run_id}s{k}")), Vec::<PathBuf>::new());
     }
@@ -507,10 +496,7 @@ fn a_realtime_run_keeps_simulated_time_with_wall_time_after_losing_a_host() {
     let s = json(out.path(), "summary.json");
     let rt = &s["runtime"];
     assert_eq!(rt["complete"], true, "{rt}");
-    let planned = rt["ticks_planned"].as_u64().expect("ticks_planned");
-    let physics = rt["profile"]["physics"]["ticks"].as_u64().expect("physics' ticks");
-    eprintln!("physics stepped {physics} of {planned} ticks after losing host b");
-    assert!(physics * 10 >= planned * 9, "physics stepped {physics} of {planned} ticks: {}", rt["profile"]["physics"]);
+    assert_physics_kept_up(rt);
     assert_eq!(s["faults"].as_array().map(Vec::len), Some(54), "{}", s["faults"]);
     wait_until(Duration::from_secs(20), "host a's cleanup", || {
         entries(a.ipc.path()).iter().all(|e| e.ends_with(".out"))

@@ -1261,14 +1261,19 @@ mod tests {
         assert!(s.on_notices([(control::AGENT_DEAD, dead)]).is_empty());
     }
 
+    /// The first (follower, leader) edge whose leader itself has leaders (dense indices).
+    fn follower_of_an_interior_leader(f: &Formation) -> (usize, usize) {
+        (0..f.len())
+            .flat_map(|i| f.rows[i].leaders.iter().map(move |&j| (i, j)))
+            .find(|&(_, j)| !f.rows[j].leaders.is_empty())
+            .expect("an interior leader")
+    }
+
     #[test]
     fn bypass_asks_to_read_the_dead_leaders_sources_and_to_close_its_subscription() {
         let (_, f) = mlcd_common::load::load(None).expect("embedded scenario");
         // A follower of an interior leader (a leader that itself has leaders).
-        let (i, j) = (0..f.len())
-            .flat_map(|i| f.rows[i].leaders.iter().map(move |&j| (i, j)))
-            .find(|&(_, j)| !f.rows[j].leaders.is_empty())
-            .expect("an interior leader");
+        let (i, j) = follower_of_an_interior_leader(&f);
         let (mut s, _) = step(f.ids[i], true, FaultPolicy::Bypass);
         let req = s.on_notices([(control::AGENT_DEAD, f.ids[j])]);
         let mut dead = vec![false; f.len()];
@@ -1289,10 +1294,7 @@ mod tests {
         let (_, f) = mlcd_common::load::load(None).expect("embedded scenario");
         // A follower of an interior leader whose own leaders are all interior or primary
         // agents that stay alive.
-        let (i, j) = (0..f.len())
-            .flat_map(|i| f.rows[i].leaders.iter().map(move |&j| (i, j)))
-            .find(|&(_, j)| !f.rows[j].leaders.is_empty())
-            .expect("an interior leader");
+        let (i, j) = follower_of_an_interior_leader(&f);
         let (mut s, _) = step(f.ids[i], true, FaultPolicy::Bypass);
         s.on_notices([(control::AGENT_DEAD, f.ids[j])]);
         let (sources, plan) = s.sources();
