@@ -10,10 +10,9 @@
 //! agents (and physics) whose inputs its publication completes (see [`Topology`](crate::spec::Topology)).
 
 use crate::barrier::{Ring, TickBarrier};
-use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Transport, Woke};
+use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Transport, WakeNotifier, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec};
 use crate::step::agent_tick::{AgentParams, Emitted, Request};
-use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use mlcd_common::faults::FaultPolicy;
 use mlcd_common::formation::Formation;
@@ -25,9 +24,10 @@ use std::time::Duration;
 /// (and, for a wakee with several wakers, through its barrier ring: only the last waker of a
 /// tick rings), whether it rings physics, how many leaves there are.
 struct Wiring<S: Transport> {
-    /// (dense wakee, its notifier, how many wakers it has).
-    notify: Vec<(usize, Notifier<S>, u64)>,
-    physics: Option<Notifier<S>>,
+    /// (dense wakee, its notifier, how many wakers it has). Thread mode: the wakees'
+    /// doorbells ([`ipc::wake_notifier`]).
+    notify: Vec<(usize, WakeNotifier<S>, u64)>,
+    physics: Option<WakeNotifier<S>>,
     /// The run's barrier rings, opened when some wakee (or physics) needs them.
     barrier: Option<TickBarrier>,
     leaves: u64,
@@ -56,14 +56,14 @@ impl<S: Transport> Wiring<S> {
                     let (_, n, _) = keep.swap_remove(k);
                     notify.push((w, n, wakers));
                 } else {
-                    notify.push((w, ipc::notifier(node, &topics::agent_wake(f.ids[w]))?, wakers));
+                    notify.push((w, ipc::wake_notifier(node, spec, &topics::agent_wake(f.ids[w]))?, wakers));
                 }
             }
         }
         let physics = if topo.physics_wakers.contains(&i) {
             match old_physics.take() {
                 Some(p) => Some(p),
-                None => Some(ipc::notifier(node, &topics::physics_wake())?),
+                None => Some(ipc::wake_notifier(node, spec, &topics::physics_wake())?),
             }
         } else {
             None
@@ -158,7 +158,9 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     for j in leads {
         ports.leads.push((j, ipc::subscriber(&node, &topics::desired(f.ids[j]), buffer)?));
     }
-    let wake = ipc::listener(&node, &topics::agent_wake(id))?;
+    // Thread mode: this thread becomes its doorbell's listener (a restarted incarnation
+    // re-registers here).
+    let wake = ipc::wake_listener(&node, spec, &topics::agent_wake(id))?;
     let mut wiring = Wiring::build(&node, spec, &f, i, step.dead(), None)?;
     let (mut ctl, ctl_listener) = Control::open(&node, node_code(Some(id), false))?;
     // Thread mode (no control listener: control rings `wake`) waits on `wake` alone, without
@@ -170,8 +172,12 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     let deadline = Duration::from_nanos(spec.deadline_ns());
     let guards = match &ws {
         Some(ws) => Some((
-            if lockstep { ws.attach_notification(S::mux(&wake)) } else { ws.attach_deadline(S::mux(&wake), deadline) }
-                .map_err(ipc::ipc_err(&me, "attach my wake-up listener"))?,
+            if lockstep {
+                ws.attach_notification(S::mux(wake.iceoryx(&me)?))
+            } else {
+                ws.attach_deadline(S::mux(wake.iceoryx(&me)?), deadline)
+            }
+            .map_err(ipc::ipc_err(&me, "attach my wake-up listener"))?,
             ctl_listener
                 .as_ref()
                 .map(|l| ws.attach_notification(S::mux(l)))
@@ -207,7 +213,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
             }
             _ => match &ctl_listener {
                 Some(ctl_l) if direct => {
-                    ipc::wait_descriptors(&node, &wake, ctl_l, direct_timeout(timeout), &mut prof)?
+                    ipc::wait_descriptors(&node, wake.iceoryx(&me)?, ctl_l, direct_timeout(timeout), &mut prof)?
                 }
                 _ => ipc::wait_listener(&node, &wake, spec.poll, listener_timeout(timeout), stop, &mut prof)?,
             },
@@ -216,7 +222,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
             break "terminated";
         }
         timer_wakeups += u64::from(control && (ws.is_some() || direct));
-        wake.try_wait(|_| {}).map_err(ipc::ipc_err(&me, "drain my wake-up listener"))?;
+        wake.drain(&me)?;
         // Control only when its listener or the safety interval fired (or every spin when
         // polling): it costs a syscall, and the hot path wakes once per tick.
         if control || spec.poll || timeout.is_some() {
@@ -281,6 +287,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
         "timer_wakeups": timer_wakeups,
         "idle_wakeups": idle_wakeups,
         "choices_overflow": overflow,
+        "doorbell": wake.stats_json(),
     });
     Ok(prof)
 }
@@ -294,10 +301,10 @@ fn connect<S: Transport>(publisher: &iceoryx2::port::publisher::Publisher<S, Jet
     use iceoryx2::port::update_connections::UpdateConnections;
     let _ = publisher.update_connections();
     for (_, n, _) in &wiring.notify {
-        let _ = n.update_connections();
+        n.update_connections();
     }
     if let Some(n) = &wiring.physics {
-        let _ = n.update_connections();
+        n.update_connections();
     }
 }
 
@@ -372,15 +379,12 @@ impl<S: Transport> Out<'_, S> {
         };
         let mut failed = 0;
         for (d, n, wakers) in &w.notify {
-            if last(Ring::Agent(*d), *wakers) && n.notify_with_custom_event_id(EventId::new(events::DATA)).is_err() {
+            if last(Ring::Agent(*d), *wakers) && n.ring(events::DATA).is_err() {
                 failed += 1;
             }
         }
         if let Some(n) = &w.physics {
-            if last(Ring::Physics, w.leaves)
-                && !self.poll
-                && n.notify_with_custom_event_id(EventId::new(events::DATA)).is_err()
-            {
+            if last(Ring::Physics, w.leaves) && !self.poll && n.ring(events::DATA).is_err() {
                 failed += 1;
             }
         }

@@ -650,6 +650,118 @@ pub fn listener<S: Transport>(node: &Node<S>, service: &ServiceName) -> Result<L
     ev.listener_builder().create().map_err(ipc_err(&me, format_args!("listen to {}", service.as_str())))
 }
 
+/// The notifying end of a node-to-node wake-up (issue 13, session 9): iceoryx2's
+/// [`Notifier`] in process mode and across hosts (unchanged), the service's in-process
+/// [`Doorbell`](crate::bell::Doorbell) in thread mode ([`Transport::SHARED_PROCESS`]): a ring
+/// is an atomic `or` and, if the listener is parked, one futex wake — no socket
+/// ([`crate::bell`]).
+pub enum WakeNotifier<S: Transport> {
+    /// iceoryx2's event (process mode, hosts).
+    Ice(Notifier<S>),
+    /// Thread mode's doorbell.
+    Bell(Arc<crate::bell::Doorbell>),
+}
+
+impl<S: Transport> WakeNotifier<S> {
+    /// Rings event `id`. A doorbell never fails (a ring of a dead listener's bell is kept
+    /// for its next incarnation); iceoryx2's notifier fails e.g. when its listener is gone.
+    pub fn ring(&self, id: usize) -> Result<(), iceoryx2::port::notifier::NotifierNotifyError> {
+        match self {
+            Self::Ice(n) => n.notify_with_custom_event_id(EventId::new(id)).map(|_| ()),
+            Self::Bell(b) => {
+                b.ring(id);
+                Ok(())
+            }
+        }
+    }
+
+    /// Connects an iceoryx2 notifier to its listener now (see `agent::connect`); a doorbell
+    /// has no connection to make.
+    pub fn update_connections(&self) {
+        use iceoryx2::port::update_connections::UpdateConnections;
+        if let Self::Ice(n) = self {
+            let _ = n.update_connections();
+        }
+    }
+}
+
+/// The listening end of a node's wake-up service ([`WakeNotifier`]): iceoryx2's
+/// [`Listener`] in process mode and across hosts, the service's doorbell in thread mode.
+pub enum WakeListener<S: Transport> {
+    /// iceoryx2's event (process mode, hosts).
+    Ice(Listener<S>),
+    /// Thread mode's doorbell, listened to by the node's thread.
+    Bell(crate::bell::BellListener),
+}
+
+impl<S: Transport> WakeListener<S> {
+    /// The iceoryx2 listener (to attach to a WaitSet or poll its descriptor); an error
+    /// naming `node` for a doorbell, which thread mode never attaches.
+    pub fn iceoryx(&self, node: &str) -> Result<&Listener<S>, NodeError> {
+        match self {
+            Self::Ice(l) => Ok(l),
+            Self::Bell(_) => Err(NodeError::Setup {
+                node: node.to_string(),
+                what: "a thread-mode doorbell cannot be attached to a WaitSet".into(),
+            }),
+        }
+    }
+
+    /// Consumes every pending notification without waiting.
+    pub fn drain(&self, node: &str) -> Result<(), NodeError> {
+        match self {
+            Self::Ice(l) => l.try_wait(|_| {}).map(|_| ()).map_err(ipc_err(node, "drain my wake-up listener")),
+            Self::Bell(b) => {
+                b.try_wait();
+                Ok(())
+            }
+        }
+    }
+
+    /// What the doorbell saw ([`crate::bell::BellStats`]), as a profile's `extra.doorbell`;
+    /// `null` for an iceoryx2 listener.
+    pub fn stats_json(&self) -> serde_json::Value {
+        match self {
+            Self::Ice(_) => serde_json::Value::Null,
+            Self::Bell(b) => serde_json::to_value(b.stats()).unwrap_or_default(),
+        }
+    }
+}
+
+fn open_bell(spec: &RunSpec, node: &str, service: &ServiceName) -> Result<Arc<crate::bell::Doorbell>, NodeError> {
+    crate::bell::open(&spec.namespace.run_id, service.as_str())
+        .map_err(|e| NodeError::Setup { node: node.to_string(), what: e.to_string() })
+}
+
+/// Opens the notifying end of the wake-up service `service` ([`WakeNotifier`]): a doorbell in
+/// thread mode, an iceoryx2 notifier ([`notifier`]) otherwise.
+pub fn wake_notifier<S: Transport>(
+    node: &Node<S>,
+    spec: &RunSpec,
+    service: &ServiceName,
+) -> Result<WakeNotifier<S>, NodeError> {
+    if S::SHARED_PROCESS {
+        Ok(WakeNotifier::Bell(open_bell(spec, node.name().as_str(), service)?))
+    } else {
+        Ok(WakeNotifier::Ice(notifier(node, service)?))
+    }
+}
+
+/// Opens the listening end of the wake-up service `service` ([`WakeListener`]): in thread
+/// mode the calling thread becomes its doorbell's listener, otherwise an iceoryx2 listener
+/// ([`listener`]).
+pub fn wake_listener<S: Transport>(
+    node: &Node<S>,
+    spec: &RunSpec,
+    service: &ServiceName,
+) -> Result<WakeListener<S>, NodeError> {
+    if S::SHARED_PROCESS {
+        Ok(WakeListener::Bell(open_bell(spec, node.name().as_str(), service)?.listen()))
+    } else {
+        Ok(WakeListener::Ice(listener(node, service)?))
+    }
+}
+
 /// The attachments of a node's WaitSet made by [`attach_wakers`] (detached on drop).
 pub struct Wakers<'w, 'a, S: Transport = Svc> {
     _wake: WaitSetGuard<'w, 'a, S>,
@@ -758,9 +870,12 @@ pub fn wait_watching<S: Transport>(
 /// notifications are consumed. Always reports "watched fired": the caller polls control at
 /// every wake-up (a process-local receive). An interrupted wait is a wake-up like any other:
 /// signals belong to the broker in thread mode ([`signal_mode`]).
+///
+/// Thread mode's listener is the node's doorbell ([`WakeListener::Bell`], [`crate::bell`]):
+/// the wait is a `park_timeout` on the thread, and takes the rings.
 pub fn wait_listener<S: Transport>(
     node: &Node<S>,
-    wake: &Listener<S>,
+    wake: &WakeListener<S>,
     poll: bool,
     timeout: Option<Duration>,
     stop: &StopFlag,
@@ -771,16 +886,22 @@ pub fn wait_listener<S: Transport>(
         return Ok((Woke::Terminate, true));
     }
     let t0 = mlcd_common::wire::monotonic_ns();
-    let r = if poll {
-        std::thread::yield_now();
-        wake.try_wait(|_| {})
-    } else {
-        wake.timed_wait(|_| {}, timeout.unwrap_or(SAFETY_INTERVAL).min(SAFETY_INTERVAL))
+    let timeout = timeout.unwrap_or(SAFETY_INTERVAL).min(SAFETY_INTERVAL);
+    let r = match wake {
+        WakeListener::Ice(_) | WakeListener::Bell(_) if poll => {
+            std::thread::yield_now();
+            wake.drain(node.name().as_str()).map(|_| ())
+        }
+        WakeListener::Ice(l) => match l.timed_wait(|_| {}, timeout) {
+            Ok(_) | Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(()),
+            Err(e) => Err(ipc_err(node.name().as_str(), "wait on my listener")(e)),
+        },
+        WakeListener::Bell(b) => {
+            b.timed_wait(timeout);
+            Ok(())
+        }
     };
-    match r {
-        Ok(_) | Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => {}
-        Err(e) => return Err(ipc_err(node.name().as_str(), "wait on my listener")(e)),
-    }
+    r?;
     prof.wait_ns += mlcd_common::wire::monotonic_ns() - t0;
     prof.wakeups += 1;
     crash_point(node, stop)?;

@@ -11,6 +11,7 @@
 
 pub mod agent;
 pub mod barrier;
+pub mod bell;
 pub mod choices;
 pub mod fault;
 #[cfg(feature = "hosts")]

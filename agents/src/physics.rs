@@ -51,23 +51,36 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
     let publisher =
         tel.publisher_builder().initial_max_slice_len(n).create().map_err(ipc::ipc_err(&me, "publish telemetry"))?;
     let to_broker = ipc::notifier(&node, &topics::broker_wake())?;
-    let wake = ipc::listener(&node, &topics::physics_wake())?;
+    // Thread mode: this thread listens to its doorbell ([`ipc::wake_listener`]) and waits on
+    // it alone, without a WaitSet ([`ipc::wait_listener`]; the input deadline is then its
+    // timeout, as for thread mode's agents). Process mode: the WaitSet as ever.
+    let wake = ipc::wake_listener(&node, spec, &topics::physics_wake())?;
     let (mut ctl, ctl_listener) = Control::open(&node, mlcd_common::wire::node_code(None, true))?;
-    let ws = ipc::wait_set(&me, ipc::signal_mode(stop))?;
     let deadline = Duration::from_nanos(spec.deadline_ns());
-    let _g1 = if step.lockstep() {
-        ws.attach_notification(S::mux(&wake))
-    } else {
-        ws.attach_deadline(S::mux(&wake), deadline)
-    }
-    .map_err(ipc::ipc_err(&me, "attach my listener"))?;
-    // No control listener (thread mode): every wake-up may bring control, polled at once.
-    let _g2 = ctl_listener
-        .as_ref()
-        .map(|l| ws.attach_notification(S::mux(l)))
-        .transpose()
-        .map_err(ipc::ipc_err(&me, "attach the control listener"))?;
-    let _g3 = ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?;
+    let ws = match &wake {
+        ipc::WakeListener::Ice(_) => Some(ipc::wait_set::<S>(&me, ipc::signal_mode(stop))?),
+        ipc::WakeListener::Bell(_) => None,
+    };
+    let guards = match &ws {
+        Some(ws) => Some((
+            if step.lockstep() {
+                ws.attach_notification(S::mux(wake.iceoryx(&me)?))
+            } else {
+                ws.attach_deadline(S::mux(wake.iceoryx(&me)?), deadline)
+            }
+            .map_err(ipc::ipc_err(&me, "attach my listener"))?,
+            // No control listener (thread mode): every wake-up may bring control, polled at once.
+            ctl_listener
+                .as_ref()
+                .map(|l| ws.attach_notification(S::mux(l)))
+                .transpose()
+                .map_err(ipc::ipc_err(&me, "attach the control listener"))?,
+            ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?,
+        )),
+        None => None,
+    };
+    let lockstep = step.lockstep();
+    let bell_timeout = |t: Option<Duration>| if lockstep { t } else { Some(t.map_or(deadline, |t| t.min(deadline))) };
     ipc::announce_ready(&node)?;
     // Realtime: record every decision; replay: make the recorded ones (issue 14.4).
     let (mut log, script) = crate::choices::setup(spec, &me, n)?;
@@ -89,14 +102,19 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
     let end = loop {
         let degraded = step.degraded();
         let timeout = if degraded || step.replaying() { Some(crate::agent::DEGRADED_WAIT) } else { None };
-        let (woke, control) = ipc::wait_watching(&node, &ws, spec.poll, timeout, stop, &mut prof, |id| {
-            _g2.as_ref().is_none_or(|g| id.has_event_from(g)) || id.has_event_from(&_g3)
-        })?;
+        let (woke, control) = match (&ws, &guards) {
+            (Some(ws), Some((_, g_ctl, g_safety))) => {
+                ipc::wait_watching(&node, ws, spec.poll, timeout, stop, &mut prof, |id| {
+                    g_ctl.as_ref().is_none_or(|g| id.has_event_from(g)) || id.has_event_from(g_safety)
+                })?
+            }
+            _ => ipc::wait_listener(&node, &wake, spec.poll, bell_timeout(timeout), stop, &mut prof)?,
+        };
         if woke == Woke::Terminate {
             break "terminated";
         }
         wakeups_this_tick += 1;
-        wake.try_wait(|_| {}).map_err(ipc::ipc_err(&me, "drain my listener"))?;
+        wake.drain(&me)?;
         // Control only when its listener or the safety interval fired (or every spin when
         // polling): it costs a syscall, and the hot path wakes once per tick.
         if control || spec.poll || degraded {
@@ -154,6 +172,7 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
     }
     prof.extra["faults_seen"] = step.seen.json();
     prof.extra["choices_overflow"] = log.as_ref().map_or(0, |l| l.overflow).into();
+    prof.extra["doorbell"] = wake.stats_json();
     prof.cpu_ns = ipc::thread_cpu_ns() - cpu0;
     prof.end = end.into();
     Ok(prof)

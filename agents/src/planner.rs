@@ -5,11 +5,10 @@
 //! realtime: tick k is published at `start + k / rate` on the wall clock. The rules are the
 //! pure [`PlannerStep`](crate::step::planner::PlannerStep); this is its iceoryx2 shell.
 
-use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Transport, Woke};
+use crate::ipc::{self, events, Control, NodeError, Profile, StopFlag, Transport, WakeNotifier, Woke};
 use crate::spec::{Clock, NodeKind, RunSpec, Topology};
 use crate::step::choice;
 use crate::step::planner::PlannerStep;
-use iceoryx2::port::notifier::Notifier;
 use iceoryx2::prelude::*;
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet1;
@@ -52,6 +51,9 @@ impl Resume {
 }
 use std::time::Duration;
 
+/// The planner's wakees (dense index) and their wake-up notifiers.
+type Wakees<S> = Vec<(usize, WakeNotifier<S>)>;
+
 /// Runs the planner until the broker stops the run (or a termination request arrives).
 pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, NodeError> {
     let kind = NodeKind::Planner;
@@ -76,8 +78,9 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
     let probe_notify = if spec.probe && !spec.poll { Some(ipc::notifier(&node, &topics::probe(0))?) } else { None };
     // Whom to wake: the live primary leaders and, after faults, the orphans (Topology::live).
     let mut dead = vec![false; f.len()];
-    let mut notify: Vec<(usize, Notifier<S>)> = Vec::new();
-    let rewire = |dead: &[bool], old: Vec<(usize, Notifier<S>)>| -> Result<Vec<(usize, Notifier<S>)>, NodeError> {
+    // Thread mode: their doorbells ([`ipc::wake_notifier`]).
+    let mut notify: Vec<(usize, WakeNotifier<S>)> = Vec::new();
+    let rewire = |dead: &[bool], old: Wakees<S>| -> Result<Wakees<S>, NodeError> {
         if spec.poll {
             return Ok(Vec::new());
         }
@@ -86,7 +89,7 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
         for &w in &Topology::for_policy(&f, dead, spec.policy).planner_wakees {
             match old.iter().position(|(d, _)| *d == w) {
                 Some(k) => out.push(old.swap_remove(k)),
-                None => out.push((w, ipc::notifier(&node, &topics::agent_wake(f.ids[w]))?)),
+                None => out.push((w, ipc::wake_notifier(&node, spec, &topics::agent_wake(f.ids[w]))?)),
             }
         }
         Ok(out)
@@ -182,7 +185,7 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
         if published > 0 {
             for (_, n) in &notify {
                 // A primary leader that just died cannot be woken: not the planner's failure.
-                let _ = n.notify_with_custom_event_id(EventId::new(events::DATA));
+                let _ = n.ring(events::DATA);
             }
             batches.add(published, step.done());
         }

@@ -99,6 +99,10 @@ pub struct Services<S: Transport = Svc> {
     pub control_notify: Notifier<S>,
     /// Broker: its wake-up listener (telemetry and readiness).
     pub wake: Listener<S>,
+    /// Thread mode ([`Transport::SHARED_PROCESS`]): the doorbells of the agents' and
+    /// physics' wake-ups (`mlcd_agents::bell`), registered under the run's id while the
+    /// services live; `None` in process mode and across hosts.
+    pub bells: Option<mlcd_agents::bell::Installed>,
 }
 
 impl<S: Transport> Services<S> {
@@ -240,6 +244,16 @@ impl<S: Transport> Services<S> {
         let control_notify = control_ev.notifier_builder().create().map_err(err("notify control"))?;
         let wake = broker_wake.listener_builder().create().map_err(err("listen to my wake-ups"))?;
         events_v.extend([control_ev, planner_wake, physics_wake, broker_wake]);
+        // Thread mode: the agents' and physics' wake-ups are doorbells (issue 13, session 9).
+        // Their iceoryx2 event services above stay (nobody listens to them in thread mode).
+        let bells = if S::SHARED_PROCESS {
+            let names: Vec<ServiceName> = f.ids.iter().map(|&id| topics::agent_wake(id)).collect();
+            let physics = topics::physics_wake();
+            let all = names.iter().chain(std::iter::once(&physics)).map(|n| n.as_str());
+            Some(mlcd_agents::bell::install(&spec.namespace.run_id, all).map_err(err("install the doorbells"))?)
+        } else {
+            None
+        };
         Ok(Self {
             desired,
             agent_wake,
@@ -257,6 +271,7 @@ impl<S: Transport> Services<S> {
             control_pub,
             control_notify,
             wake,
+            bells,
         })
     }
 
@@ -278,18 +293,24 @@ impl<S: Transport> Services<S> {
     }
 
     /// Thread mode's control wake-up ([`mlcd_agents::ipc::Transport::SHARED_PROCESS`]): the
-    /// nodes have no control listener, so every node's own wake-up event is rung with
-    /// [`events::CONTROL`], each through a notifier opened for the ring and closed at once —
-    /// a notifier held per node would keep one descriptor per node open in the broker's
-    /// process. (≈ N notifier creations per control message: start, stop, fault notices.)
+    /// nodes have no control listener, so every node's own wake-up is rung with
+    /// [`events::CONTROL`]: the agents' and physics' doorbells (an atomic `or` and an unpark
+    /// each, issue 13 session 9: before, one iceoryx2 notifier created and closed per node,
+    /// ≈ N socket duplications per control message), the planner through the broker's
+    /// notifier, the probe (if any) through a notifier opened for the ring.
     fn ring_every_node(&self) -> Result<(), ServiceError> {
         let id = EventId::new(events::CONTROL);
         self.planner_notify.notify_with_custom_event_id(id).map_err(err("ring the planner"))?;
-        let planner = topics::planner_wake();
-        for factory in self.agent_wake.iter().chain(self.events.iter().filter(|e| e.name() != &planner)) {
-            if factory.name() == &topics::control() || factory.name() == &topics::broker_wake() {
-                continue;
+        if let Some(bells) = &self.bells {
+            let physics = topics::physics_wake();
+            for factory in self.agent_wake.iter().chain(self.events.iter().filter(|e| e.name() == &physics)) {
+                if let Some(b) = bells.get(factory.name().as_str()) {
+                    b.ring(events::CONTROL);
+                }
             }
+        }
+        let probe = topics::probe(0);
+        for factory in self.events.iter().filter(|e| e.name() == &probe) {
             let n = factory.notifier_builder().create().map_err(err(format_args!("ring {}", factory.name())))?;
             // A node that died has no listener left: nobody to ring, not an error.
             let _ = n.notify_with_custom_event_id(id);
@@ -297,9 +318,10 @@ impl<S: Transport> Services<S> {
         Ok(())
     }
 
-    /// Thread-mode fault injection: rings the wake-up service of `kind`, so its thread reaches
-    /// its crash point now rather than at its next input (the way the kernel delivers a
-    /// SIGKILL at once). A node that has nothing to do on a wake-up just waits again.
+    /// Thread-mode fault injection: rings the wake-up of `kind`, so its thread reaches its
+    /// crash point now rather than at its next input (the way the kernel delivers a SIGKILL
+    /// at once): an agent's or physics' doorbell, the planner's or probe's iceoryx2 event. A
+    /// node that has nothing to do on a wake-up just waits again.
     pub fn wake(&self, f: &Formation, kind: NodeKind) -> Result<(), ServiceError> {
         let factory = match kind {
             NodeKind::Agent(id) => f.index.get(&id).and_then(|&i| self.agent_wake.get(i)),
@@ -308,6 +330,10 @@ impl<S: Transport> Services<S> {
             NodeKind::Probe => self.events.iter().find(|e| e.name() == &topics::probe(0)),
         };
         let Some(factory) = factory else { return Ok(()) };
+        if let Some(b) = self.bells.as_ref().and_then(|bells| bells.get(factory.name().as_str())) {
+            b.ring(events::DATA);
+            return Ok(());
+        }
         let n = factory.notifier_builder().create().map_err(err(format_args!("wake {}", kind.node_name())))?;
         n.notify_with_custom_event_id(EventId::new(events::DATA))
             .map_err(err(format_args!("wake {}", kind.node_name())))?;
