@@ -7,6 +7,12 @@
 //! formation, topology and scratch tables became one per process, issue 13 session 7).
 //! Nothing of the run is left in /dev/shm. A realtime thread-mode run holds no descriptor per
 //! node for its choice log.
+//!
+//! Session 9 (issue 13, threadbell): the agents' and physics' wake-ups are in-process doorbells
+//! (`mlcd_agents::bell`), not iceoryx2's socketpair events, so the process's descriptors no
+//! longer grow with the team: below [`CONSTANT`] at 250 and 1 000 agents alike (≈ 3.7 an agent
+//! before). A realtime run's agents and physics are woken through them (the summary's
+//! `doorbell_rings`).
 
 use mlcd_tests::swarm::{self, entries, shm_files};
 use mlcd_tests::{assert_same_csvs, code, tempdir};
@@ -15,7 +21,8 @@ use std::time::{Duration, Instant};
 
 const GUARD: Duration = Duration::from_secs(300);
 
-/// Descriptors besides the agents': the broker's outputs, its WaitSet, planner and physics.
+/// Descriptors of a thread-mode run whatever its size (session 9: none per agent): the
+/// broker's outputs, its WaitSet and listener, the planner's; 23 measured at 250 agents.
 const CONSTANT: usize = 60;
 
 /// Peak resident memory allowed per agent (kB): 888 kB measured at 1 000 agents, 2 474 kB
@@ -57,7 +64,7 @@ fn outputs<'a>(mut cmd: Vec<&'a str>, out: &'a str) -> Vec<&'a str> {
 }
 
 #[test]
-fn a_1000_agent_thread_run_equals_sim_with_under_4_descriptors_and_1_5_mb_an_agent() {
+fn a_1000_agent_thread_run_equals_sim_with_no_descriptor_and_1_5_mb_an_agent() {
     let sc = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/gen1000.toml");
     let sc = sc.to_str().unwrap();
     let (ipc, dir) = (tempdir(), tempdir());
@@ -68,8 +75,8 @@ fn a_1000_agent_thread_run_equals_sim_with_under_4_descriptors_and_1_5_mb_an_age
     let child = swarm::spawn(ipc.path(), &outputs(vec!["run", sc, "--mode", "thread"], run_out.to_str().unwrap()));
     let (peak, peak_rss) = sampled(child);
     let agents = 1000;
-    assert!(peak > agents, "sampled while the nodes ran ({peak} descriptors)");
-    assert!(peak < 4 * agents + CONSTANT, "{peak} descriptors for {agents} agents: 4 an agent + {CONSTANT} at most");
+    assert!(peak > 0, "sampled while the nodes ran ({peak} descriptors)");
+    assert!(peak < CONSTANT, "{peak} descriptors for {agents} agents: {CONSTANT} at most, none an agent");
     assert!(peak_rss > 100_000, "sampled while the nodes ran ({peak_rss} kB)");
     assert!(
         peak_rss < RSS_KB_PER_AGENT * agents as u64,
@@ -102,12 +109,46 @@ fn a_realtime_thread_run_holds_no_descriptor_per_choice_log() {
         .map(|d| d.flatten().filter(|e| e.file_name().to_string_lossy().ends_with(".0.bin")).count())
         .unwrap_or(0);
     assert!(logs >= agents + 2, "a choice log per node: {logs}");
-    assert!(peak > agents, "sampled while the nodes ran ({peak} descriptors)");
-    assert!(
-        peak < 4 * agents + CONSTANT,
-        "{peak} descriptors for {agents} realtime agents: 4 an agent + {CONSTANT} at most"
-    );
+    assert!(peak > 0, "sampled while the nodes ran ({peak} descriptors)");
+    assert!(peak < CONSTANT, "{peak} descriptors for {agents} realtime agents: {CONSTANT} at most, none an agent");
     let id = swarm::run_id(&out);
     assert_eq!(entries(ipc.path()), Vec::<String>::new(), "namespace files left");
     assert_eq!(shm_files(&id), Vec::<PathBuf>::new(), "shared memory of run {id} left in /dev/shm");
+}
+
+/// Session 9: a realtime thread-mode run wakes its agents and physics through their doorbells
+/// (`mlcd_agents::bell`): every agent layer's wake-ups that published something found a ring
+/// (`doorbell_rings` ≥ wake-ups − idle ones, none stale), physics found one for every tick,
+/// the agents parked between ticks (they sleep, not spin), and end-to-end latency was
+/// sampled on (nearly) every tick of a run that keeps up.
+#[test]
+fn a_realtime_thread_run_wakes_its_agents_and_physics_through_their_doorbells() {
+    let sc = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/gen250.toml");
+    let sc = sc.to_str().unwrap();
+    let (ipc, dir) = (tempdir(), tempdir());
+    let out = dir.path().join("run");
+    let child = swarm::spawn(
+        ipc.path(),
+        &outputs(vec!["run", sc, "--mode", "thread", "--clock", "realtime"], out.to_str().unwrap()),
+    );
+    let _ = sampled(child);
+    let s = mlcd_tests::json(&out, "summary.json");
+    let profile = s["runtime"]["profile"].as_object().expect("runtime.profile");
+    let n = |v: &serde_json::Value, k: &str| v[k].as_u64().unwrap_or_else(|| panic!("{k} missing in {v}"));
+    let mut layers = 0;
+    for (k, p) in profile.iter().filter(|(k, _)| k.starts_with("agents_layer_")) {
+        layers += 1;
+        let (rings, parks) = (n(p, "doorbell_rings"), n(p, "doorbell_parks"));
+        let productive = n(p, "wakeups") - n(p, "idle_wakeups");
+        assert_eq!(n(p, "stale"), 0, "{k}: no input deadline passed: {p}");
+        assert!(productive > 0 && rings >= productive, "{k}: every publishing wake-up found a ring: {p}");
+        assert!(parks >= n(p, "nodes") * 10, "{k}: the agents parked between ticks: {p}");
+    }
+    assert!(layers >= 3, "agent layers in the profile: {layers}");
+    let ticks = s["ticks"].as_u64().expect("ticks");
+    let phys = &profile["physics"];
+    assert!(n(phys, "doorbell_rings") >= ticks - 1, "physics woken by its doorbell every tick: {phys}");
+    assert!(profile["planner"].get("doorbell_rings").is_none(), "the planner stays on its iceoryx2 event");
+    let e2e = n(&s["latency_us"]["end_to_end"], "count");
+    assert!(e2e + 2 >= ticks, "end-to-end sampled on {e2e} of {ticks} ticks");
 }

@@ -1236,7 +1236,7 @@ fn collect_profiles(out: &Path, fleet: &Fleet) -> Vec<Profile> {
 
 /// Where the time went, summed over node kinds.
 fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, NodeProfile> {
-    type Group = (usize, Profile, std::collections::BTreeSet<Option<u32>>, [u64; 2]);
+    type Group = (usize, Profile, std::collections::BTreeSet<Option<u32>>, [u64; 2], Option<[u64; 2]>);
     let mut groups: BTreeMap<String, Group> = Default::default();
     for p in profiles {
         let key = if let Some(id) = p.node.strip_prefix("agent-").and_then(|s| s.parse::<u32>().ok()) {
@@ -1258,13 +1258,20 @@ fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, Node
         for (sum, key) in e.3.iter_mut().zip(["timer_wakeups", "idle_wakeups"]) {
             *sum += p.extra.get(key).and_then(serde_json::Value::as_u64).unwrap_or(0);
         }
+        // Thread mode's doorbells (issue 13, session 9).
+        if let Some(d) = p.extra.get("doorbell").filter(|d| d.is_object()) {
+            let n = |k: &str| d.get(k).and_then(serde_json::Value::as_u64).unwrap_or(0);
+            let b = e.4.get_or_insert([0, 0]);
+            b[0] += n("rung");
+            b[1] += n("parks");
+        }
         if p.node == "planner" {
             e.1.extra = p.extra.clone();
         }
     }
     groups
         .into_iter()
-        .map(|(k, (n, p, prio, [timer, idle]))| {
+        .map(|(k, (n, p, prio, [timer, idle], bell))| {
             let ticks = p.ticks.max(1) as f64;
             let per = |x: u64, unit: f64| x as f64 * unit / ticks / n as f64;
             let profile = NodeProfile {
@@ -1274,6 +1281,8 @@ fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, Node
                 wakeups_per_tick_per_node: per(p.wakeups, 1.0),
                 timer_wakeups: timer,
                 idle_wakeups: idle,
+                doorbell_rings: bell.map(|b| b[0]),
+                doorbell_parks: bell.map(|b| b[1]),
                 batches: p.extra.get("batches").and_then(serde_json::Value::as_u64),
                 min_batch: p.extra.get("min_batch").and_then(serde_json::Value::as_u64),
                 cpu_s: p.cpu_ns as f64 * 1e-9,

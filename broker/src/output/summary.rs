@@ -584,6 +584,15 @@ pub struct NodeProfile {
     /// a realtime input deadline, inputs not yet complete).
     #[serde(default)]
     pub idle_wakeups: u64,
+    /// Thread mode's agents and physics (issue 13, session 9): the wake-ups that found their
+    /// doorbell rung (`mlcd_agents::bell`), summed; absent in process mode and across hosts,
+    /// whose wake-ups are iceoryx2 events.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub doorbell_rings: Option<u64>,
+    /// Thread mode: the times these nodes' threads parked on their doorbell, summed (a
+    /// wait that found a ring pending does not park).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub doorbell_parks: Option<u64>,
     /// Planner: how many times it rang the primary leaders (once per batch of ticks).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub batches: Option<u64>,
