@@ -36,13 +36,29 @@ impl SourceState {
         }
     }
 
-    /// The ghost's jet at tick `k`, built from `last` (the newest message received) the
-    /// first time. `None` when nothing was ever received from this source.
+    /// The ghost's jet at tick `k`, built from `last` (the newest message received, or a
+    /// seed: [`mlcd_common::faults::Reference`]) the first time. `None` when there is no
+    /// ghost yet and no sample to build it from: the caller must wait or seed it, never fly
+    /// a made-up (zero) jet.
     pub fn ghost(&mut self, last: Option<&JetMsg>, k: u64, omega: f64, period: f64) -> Option<Jet3> {
-        if self.ghost.is_none() {
-            let m = last?;
-            self.ghost = Some((HoldExtrapolator::new(&m.jet3(), omega, period), m.tick));
+        match last {
+            Some(m) => Some(self.ghost_from(m, k, omega, period)),
+            None => self.step_ghost(k),
         }
+    }
+
+    /// [`SourceState::ghost`] given a sample (the ghost is built from `last` only the first
+    /// time).
+    pub fn ghost_from(&mut self, last: &JetMsg, k: u64, omega: f64, period: f64) -> Jet3 {
+        let (h, at) = self.ghost.get_or_insert_with(|| (HoldExtrapolator::new(&last.jet3(), omega, period), last.tick));
+        while *at < k {
+            h.step();
+            *at += 1;
+        }
+        *h.jet()
+    }
+
+    fn step_ghost(&mut self, k: u64) -> Option<Jet3> {
         let (h, at) = self.ghost.as_mut()?;
         while *at < k {
             h.step();

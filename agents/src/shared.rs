@@ -45,6 +45,23 @@ pub fn formation(sc: &Scenario) -> Result<Arc<Formation>, ScenarioError> {
     Ok(f)
 }
 
+/// The scenario a `hold`/`reweight`/`restart` agent step keeps to build its
+/// [`Reference`](mlcd_common::faults::Reference) replica should a leader die before its first
+/// jet (session 9, faultedge): shared like [`formation`], so thread mode holds one copy, not N.
+static SCENARIO: Mutex<Option<Weak<Scenario>>> = Mutex::new(None);
+
+/// `sc` behind an [`Arc`]: the one this process already holds for an equal scenario while it is
+/// still in use, else a new copy (which later callers then share).
+pub fn scenario(sc: &Scenario) -> Arc<Scenario> {
+    let mut last = SCENARIO.lock().unwrap_or_else(|e| e.into_inner());
+    if let Some(s) = last.as_ref().and_then(Weak::upgrade).filter(|s| **s == *sc) {
+        return s;
+    }
+    let s = Arc::new(sc.clone());
+    *last = Some(Arc::downgrade(&s));
+    s
+}
+
 /// [`Topology::for_policy`] of `f` with the agents flagged in `dead` gone, shared the same
 /// way: an agent node derives it at start-up (twice: its step and its wake-up wiring) and
 /// again on every fault notice, and in thread mode all N threads ask for the same one at the

@@ -31,7 +31,7 @@ use super::feed::Feed;
 use crate::fault::{Seen, SourceState};
 use crate::ipc::NodeError;
 use crate::spec::{Clock, RunSpec};
-use mlcd_common::faults::{safe_reweight, BypassPlan, FaultPolicy};
+use mlcd_common::faults::{safe_reweight, BypassPlan, FaultPolicy, Reference};
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::{Jet1, Jet3};
 use mlcd_common::planner::Prefilter;
@@ -164,6 +164,18 @@ struct Lead {
     feed: Feed<JetMsg>,
     dense: usize,
     state: SourceState,
+    /// `hold`/`reweight`/`restart`: the leader died before this agent received any jet of
+    /// it, and its ghost starts from this sample instead — its [`Reference`] jet of the tick
+    /// the notice was applied at ([`AgentStep::seed_ghosts`]). Never taken for a real sample.
+    seed: Option<JetMsg>,
+}
+
+impl Lead {
+    /// The sample a ghost of this leader starts from: the newest received, else the seed.
+    /// `None` only while the leader is alive and has not published yet.
+    fn last(&self) -> Option<&JetMsg> {
+        self.feed.newest.as_ref().or(self.seed.as_ref())
+    }
 }
 
 /// Every decision of an agent node (module docs).
@@ -198,7 +210,13 @@ pub struct AgentStep {
     orphan: bool,
     jets: Vec<Jet3>,
     live: Vec<bool>,
-    picked: Vec<JetMsg>,
+    /// The samples a realtime/replay tick composes from, and whether each is a seed.
+    picked: Vec<(JetMsg, bool)>,
+    /// `hold`/`reweight`/`restart`: the scenario (shared per process, [`crate::shared::scenario`])
+    /// and, built on first use, the replica plan a leader dead before its first jet is seeded
+    /// from ([`Lead::seed`]).
+    sc: Option<Arc<Scenario>>,
+    reference: Option<Box<Reference>>,
     /// Replay: sources subscribed but not read now (dense), and the plan likewise.
     spare: Vec<Option<Box<Feed<JetMsg>>>>,
     spare_plan: Option<Feed<PlanMsg>>,
@@ -237,13 +255,15 @@ impl AgentStep {
             .map(|&j| {
                 let mut feed = Feed::new(format!("agent {}", f.ids[j]), keep);
                 feed.lenient = p.rejoin;
-                Lead { feed, dense: j, state: SourceState::default() }
+                Lead { feed, dense: j, state: SourceState::default(), seed: None }
             })
             .collect::<Vec<_>>();
         let n = leads.len();
         let bp = BypassPlan::new(&f, i, &dead);
         let orphan = !primary && crate::shared::topology(&f, &dead, p.policy).wakers[i].is_empty();
+        let ghost_sc = (p.policy != FaultPolicy::Bypass && !primary).then(|| crate::shared::scenario(sc));
         Self {
+            sc: ghost_sc,
             comp: Composer::new(&f, i),
             // Sized at the first bypass composition ([`Self::bypass_scratch`]; issue 13).
             bscratch: Vec::new(),
@@ -274,6 +294,7 @@ impl AgentStep {
             jets: Vec::with_capacity(n),
             live: Vec::with_capacity(n),
             picked: Vec::with_capacity(n),
+            reference: None,
             spare: (0..f.len()).map(|_| None).collect(),
             spare_plan: None,
             script: None,
@@ -493,6 +514,7 @@ impl AgentStep {
     fn apply_notices(&mut self, notices: impl IntoIterator<Item = (u32, u32)>) -> Vec<Request> {
         let (f, i, next) = (&self.f, self.i, self.next);
         let mut rewire = false;
+        let mut unseeded = false;
         for (kind, target) in notices {
             match kind {
                 control::PLANNER_DEAD if self.primary => {
@@ -518,6 +540,7 @@ impl AgentStep {
                         l.feed.lenient = true;
                         if now_dead && !l.state.dead {
                             l.state.dead = true;
+                            unseeded |= l.last().is_none();
                             self.seen.push(Some(target), next, "control");
                         } else if !now_dead && l.state.dead {
                             l.state.dead = false;
@@ -528,6 +551,10 @@ impl AgentStep {
                 _ => {}
             }
         }
+        if unseeded {
+            self.seed_ghosts();
+        }
+        let (f, i, next) = (&self.f, self.i, self.next);
         let mut req = Vec::new();
         if !rewire {
             return req;
@@ -557,7 +584,7 @@ impl AgentStep {
                             .unwrap_or_else(|| Feed::new(format!("agent {}", f.ids[j]), keep));
                         feed.lenient = true;
                         feed.skip_to(next);
-                        self.leads.push(Lead { feed, dense: j, state: SourceState::default() });
+                        self.leads.push(Lead { feed, dense: j, state: SourceState::default(), seed: None });
                         req.push(Request::OpenLeader(j));
                     }
                 }
@@ -604,6 +631,42 @@ impl AgentStep {
         }
         req.push(Request::Rewire);
         req
+    }
+
+    /// `hold`/`reweight`/`restart` (session 9): every dead leader this agent never received a
+    /// jet of (killed at t = 0 before the clock started, a crash at start) gets a seed for
+    /// its ghost — its fault-free [`Reference`] jet of tick `next`, the tick the notice is
+    /// applied at: `α_l(t) a_l0 + s(t)` for a primary leader (paper eq. 4), the convex
+    /// combination `Σ_j β_Lj p_j` of its leaders' reference jets for the others (eq. 2).
+    /// The ghost then brings it to rest as it would the leader's last jet. Physics seeds the
+    /// leader's vehicle from the same reference at the same tick, and every node computes it
+    /// from the scenario alone, so lockstep gives the same bytes every run. Without it such
+    /// a leader had no sample to ghost from: lockstep waited for it until the stall
+    /// watchdog. If the replica cannot be planned the leader stays unseeded (and a message
+    /// says why): lockstep then waits for it, as before, rather than fly a made-up jet.
+    fn seed_ghosts(&mut self) {
+        let Some(sc) = self.sc.as_deref() else { return };
+        let (next, rate) = (self.next, sc.planner.rate_hz);
+        for l in self.leads.iter_mut().filter(|l| l.state.dead && l.last().is_none()) {
+            if self.reference.is_none() {
+                match Reference::new(sc, &self.f) {
+                    Ok(r) => self.reference = Some(Box::new(r)),
+                    Err(e) => {
+                        eprintln!("{}: no reference jet for leader {}: {e}", self.me, self.f.ids[l.dense]);
+                        return;
+                    }
+                }
+            }
+            let Some(r) = self.reference.as_mut() else { return };
+            match r.jet(&self.f, l.dense, next) {
+                Ok(jet) => {
+                    let sender = self.f.ids[l.dense];
+                    let t = next as f64 / rate;
+                    l.seed = Some(JetMsg { tick: next, t, origin_ns: 0, publish_ns: 0, sender, flags: 0, jet: jet.d });
+                }
+                Err(e) => eprintln!("{}: no reference jet for leader {}: {e}", self.me, self.f.ids[l.dense]),
+            }
+        }
     }
 
     /// Every tick that may be published now (`now_ns`: `CLOCK_MONOTONIC`, realtime), into
@@ -805,7 +868,7 @@ impl AgentStep {
             let ready = self
                 .leads
                 .iter()
-                .all(|l| l.feed.front_tick() == Some(next) || (l.state.ghosting() && l.feed.newest.is_some()));
+                .all(|l| l.feed.front_tick() == Some(next) || (l.state.ghosting() && l.last().is_some()));
             // An orphan (no live leader) is paced like the planner: by the broker's acks.
             let w = self.p.window;
             let paced = !self.orphan || next < w || self.acked.is_some_and(|a| a + w >= next);
@@ -823,8 +886,11 @@ impl AgentStep {
                     self.jets.push(m.jet3());
                     self.live.push(true);
                 } else {
-                    let g = l.state.ghost(l.feed.newest.as_ref(), next, self.omega, self.period_s);
-                    self.jets.push(g.unwrap_or_default());
+                    let last = l.last().copied();
+                    let Some(g) = l.state.ghost(last.as_ref(), next, self.omega, self.period_s) else {
+                        unreachable!("ready: every ghost source has a sample or a seed")
+                    };
+                    self.jets.push(g);
                     self.live.push(false);
                 }
             }
@@ -879,7 +945,7 @@ impl AgentStep {
         } else {
             (
                 self.leads.iter().all(|l| l.state.ghosting() || l.feed.newest.is_some_and(|m| m.tick >= target)),
-                self.leads.iter().all(|l| l.feed.newest.is_some()),
+                self.leads.iter().all(|l| l.last().is_some()),
             )
         };
         (all_present && (complete || now_ns.saturating_sub(seen_ns) >= self.p.deadline_ns))
@@ -905,12 +971,14 @@ impl AgentStep {
     }
 
     /// The sample of lead `l` a tick uses: realtime its newest; replay the recorded one
-    /// (`None`: not arrived yet).
-    fn sample(l: &mut Lead, c: Option<&Choice>) -> Option<JetMsg> {
-        match c {
+    /// (`None`: not arrived yet). A dead leader never heard from gives its seed (`true`).
+    fn sample(l: &mut Lead, c: Option<&Choice>) -> Option<(JetMsg, bool)> {
+        let got = match c {
             None => l.feed.newest,
             Some(c) => l.feed.take_at(c.sample(l.dense as u16)),
-        }
+        };
+        let seed = l.seed.filter(|m| c.is_none_or(|c| c.sample(l.dense as u16) == m.tick));
+        got.map(|m| (m, false)).or(seed.map(|m| (m, true)))
     }
 
     /// Composes tick `target` of a led agent from its leaders' samples (realtime: the
@@ -932,15 +1000,15 @@ impl AgentStep {
         self.live.clear();
         let mut h: Option<Header> = None;
         let lag0 = out.lags.len();
-        for (l, m) in self.leads.iter_mut().zip(slots.iter()) {
+        for (l, (m, seeded)) in self.leads.iter_mut().zip(slots.iter()) {
             out.lag(l.dense, target, m.tick);
-            if m.tick >= target && (!l.state.ghosting() || m.tick == target) {
+            if !seeded && m.tick >= target && (!l.state.ghosting() || m.tick == target) {
                 l.state.got_real();
                 h.get_or_insert(Header { tick: target, t: m.t, origin_ns: m.origin_ns });
                 self.jets.push(m.jet3());
                 self.live.push(true);
             } else if l.state.ghosting() {
-                self.jets.push(l.state.ghost(Some(m), target, self.omega, self.period_s).unwrap_or_default());
+                self.jets.push(l.state.ghost_from(m, target, self.omega, self.period_s));
                 self.live.push(false);
             } else {
                 flag = flags::STALE_INPUT;

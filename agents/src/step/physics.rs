@@ -22,7 +22,8 @@
 //! (restart) ends it and glides back. A landed wreck is parked on the ground, rotors stopped.
 //! An agent that died before it published anything (killed at tick 0 in realtime, a crash
 //! at start) is ghosted from its [`Reference`] jet of the notice's tick, so that physics never
-//! waits for a sample that cannot come (issue 15, hostedge).
+//! waits for a sample that cannot come (issue 15, hostedge; `hold`/`reweight` followers seed
+//! their ghost of such a leader from the same reference, session 9).
 
 use super::choice::{Event, Lag};
 use super::feed::Feed;
@@ -30,10 +31,11 @@ use crate::fault::{Seen, SourceState};
 use crate::ipc::NodeError;
 use crate::spec::{Clock, RunSpec};
 use mlcd_common::engine::World;
-use mlcd_common::faults::{blend, glide_weight, Failsafe, FailsafeMode, FaultPolicy, HoldExtrapolator, LandProfile};
+use mlcd_common::faults::{
+    blend, glide_weight, Failsafe, FailsafeMode, FaultPolicy, HoldExtrapolator, LandProfile, Reference,
+};
 use mlcd_common::formation::Formation;
 use mlcd_common::jet::Jet3;
-use mlcd_common::planner::Planner;
 use mlcd_common::scenario::Scenario;
 use mlcd_common::wire::{control, JetMsg, TelemetryHeader, VehicleWire};
 use std::collections::VecDeque;
@@ -114,44 +116,6 @@ impl Wreck {
             return jet;
         }
         blend(&held, &jet, &g)
-    }
-}
-
-/// The fault-free desired jets of the formation, tick by tick (issue 15, hostedge): what
-/// physics ghosts an agent from when it died before its first jet, so that there is always
-/// a sample to ghost from. A replica of the scenario's plan — the planner's own deterministic
-/// ticks 0, 1, … k — composed exactly as the agents compose it, in dense order:
-///
-/// `p_l = α_l a_l0 + s` for a primary leader (paper eq. 4), `p_i = Σ_j β_ij p_j` over its
-/// leaders for the others (eq. 2), with position … snap (`Formation::desired_jets`).
-///
-/// Every node can compute it from the scenario alone, so the seed, and with it the run, is the
-/// same on one host and across hosts (lockstep: the same bytes for the same kill). Built on
-/// first use; the planner replica costs one QP solve per tick up to the notice's tick.
-pub struct Reference {
-    planner: Planner,
-    /// The next tick the replica plans.
-    next: u64,
-    /// Every agent's jet of tick `next − 1`.
-    jets: Vec<Jet3>,
-}
-
-impl Reference {
-    /// The replica of `sc`'s plan over formation `f`.
-    pub fn new(sc: &Scenario, f: &Formation) -> Result<Self, String> {
-        let planner = Planner::new(sc, f).map_err(|e| e.to_string())?;
-        Ok(Self { planner, next: 0, jets: vec![Jet3::default(); f.len()] })
-    }
-
-    /// Dense agent `i`'s fault-free desired jet at tick `k` (ticks asked in increasing order;
-    /// an earlier one gives the latest computed).
-    pub fn jet(&mut self, f: &Formation, i: usize, k: u64) -> Result<Jet3, String> {
-        while self.next <= k {
-            let p = self.planner.tick(self.next).map_err(|e| e.to_string())?;
-            f.desired_jets(&p.alpha, &p.s, &mut self.jets);
-            self.next += 1;
-        }
-        Ok(self.jets[i])
     }
 }
 
@@ -566,7 +530,7 @@ impl PhysicsStep {
                 self.desired[i] =
                     real(&mut self.wreck, &mut self.states[i], i, next, flown.then_some(&self.desired[i]), m);
             } else if self.states[i].ghosting() {
-                let g = self.states[i].ghost(Some(m), next, self.omega, self.period_s).unwrap_or(self.desired[i]);
+                let g = self.states[i].ghost_from(m, next, self.omega, self.period_s);
                 self.desired[i] = self.wreck.fly(i, next, g);
                 stale += 1;
             } else {
@@ -786,7 +750,7 @@ mod tests {
             assert_eq!(h.tick, 0);
             // The seed: agent d's fault-free desired jet of tick 0, from the replica plan.
             let (sc, _) = mlcd_common::load::load(None).expect("embedded scenario");
-            let mut p = Planner::new(&sc, &f).expect("planner");
+            let mut p = mlcd_common::planner::Planner::new(&sc, &f).expect("planner");
             let t0 = p.tick(0).expect("tick 0").clone();
             let mut want = vec![Jet3::default(); n];
             f.desired_jets(&t0.alpha, &t0.s, &mut want);

@@ -373,8 +373,8 @@ impl Supervisor {
         // its dead leader from the leader's last jet, and one dead before its first jet has
         // none, so lockstep would wait for it (measured: `--policy hold --kill 1@0` stalled at
         // tick 0). A bypassing follower reads the dead leader's sources instead.
-        let bypass = self.policy == FaultPolicy::Bypass;
-        let before = move |k: &Kill| k.agent.is_some() && k.at <= 0.0 && bypass;
+        let exact = self.policy != FaultPolicy::Restart;
+        let before = move |k: &Kill| k.agent.is_some() && k.at <= 0.0 && exact;
         while let Some(k) = self.kills.get(self.next_kill).copied().filter(before) {
             self.next_kill += 1;
             any |= self.kill_now(cx, fleet, k, 0, 0.0)?;

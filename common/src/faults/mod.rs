@@ -7,11 +7,13 @@
 pub mod bypass;
 pub mod failsafe;
 pub mod policy;
+pub mod reference;
 pub mod schedule;
 
 pub use bypass::BypassPlan;
 pub use failsafe::{blend, glide_weight, Failsafe, FailsafeError, FailsafeMode, FailsafeParseError, LandProfile};
 pub use policy::{reweight, reweighted_p_min, safe_reweight, FaultPolicy, FaultPolicyParseError, HoldExtrapolator};
+pub use reference::Reference;
 pub use schedule::{
     check_in_run, check_stops, schedule, tick_of, FaultCheckError, Kill, KillSpec, KillSpecError, KillTarget,
     SplitMix64, StopSpec, StopSpecError,
