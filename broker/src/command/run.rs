@@ -1026,7 +1026,7 @@ fn fly_ticks<S: Transport>(
     let svc = waiter.svc;
     let mut end = Ending::default();
     let planned = spec.ticks;
-    // issue 15 (hostedge): lockstep agent kills of tick 0 go before the clock starts.
+    // issue 15 (hostedge), session 9 (faultedge): kills of tick 0 go before the clock starts.
     let cx = supervise::RunContext { f, spec, svc };
     if crew
         .sup
@@ -1046,6 +1046,7 @@ fn fly_ticks<S: Transport>(
             std::thread::sleep(Duration::from_millis(5));
         }
     }
+    crew.sup.start_clock(); // faultedge: from here on deaths are announced
     let start_ns = monotonic_ns();
     svc.send_control(ControlMsg { kind: control::START, target: 0, tick: 0, ns: start_ns, seq: 0 })
         .map_err(CliError::failed)?;

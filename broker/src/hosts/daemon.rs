@@ -510,7 +510,7 @@ fn obey(fleet: &mut Fleet, spec: &RunSpec, c: Command, ended: &mut bool, name: &
                     eprintln!("mlcd host {name}: unable to write {}: {e}", path.display());
                 }
             }
-            if let Err(e) = fleet.respawn(k) {
+            if let Err(e) = fleet.respawn(k, true) {
                 // The broker's restart guard names the node that never became ready.
                 eprintln!("mlcd host {name}: unable to restart {}: {e}", k.node_name());
             }

@@ -527,14 +527,15 @@ impl Fleet {
     }
 
     /// Restart policy: starts `kind` again (the same `mlcd node …` command, with
-    /// [`mlcd_agents::spec::REJOIN_ENV`] set) after its dead predecessor was cleaned.
+    /// [`mlcd_agents::spec::REJOIN_ENV`] set when `rejoin`; not before the clock started)
+    /// after its dead predecessor was cleaned. A node on another host always rejoins.
     /// A kill deferred for `kind` ([`Fleet::kill`]) hits the replacement at once; returns
     /// whether one did.
-    pub fn respawn(&mut self, kind: NodeKind) -> Result<bool, LaunchError> {
+    pub fn respawn(&mut self, kind: NodeKind, rejoin: bool) -> Result<bool, LaunchError> {
         if self.is_remote(kind) {
             return self.respawn_far(kind);
         }
-        let mut started = self.spawn(kind, true)?;
+        let mut started = self.spawn(kind, rejoin)?;
         let hit = match self.deferred.iter().position(|&k| k == kind) {
             Some(i) => {
                 self.deferred.remove(i);

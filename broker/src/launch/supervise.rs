@@ -285,6 +285,9 @@ pub struct Supervisor {
     /// Control messages issued and not yet sent: at most [`super::notice::in_flight`] notices
     /// go beyond the newest one every live node has applied ([`Supervisor::flush_notices`]).
     pub outbox: super::notice::Outbox,
+    /// The clock has not started yet ([`Supervisor::inject_before_start`] until
+    /// [`Supervisor::start_clock`]): a restarted node is started afresh, without notices.
+    before_start: bool,
 }
 
 impl Supervisor {
@@ -312,6 +315,7 @@ impl Supervisor {
             notice_seq: 0,
             applied: super::notice::Applied::default(),
             outbox: super::notice::Outbox::default(),
+            before_start: false,
         }
     }
 
@@ -352,34 +356,54 @@ impl Supervisor {
         }
     }
 
-    /// Agent kills at t = 0 (`--kill N@0`), carried out before the clock starts (issue 15,
-    /// hostedge): the victim dies before it published anything, and its notice
-    /// (`AGENT_DEAD` for tick 0) reaches every node before `START`. Physics ghosts its
-    /// vehicle from its reference jet (`mlcd_agents::step::physics::Reference`). In lockstep
-    /// the kill is then tick-exact — the same bytes on one host and across hosts; before, it
-    /// landed somewhere in the first lockstep window, which the broker cannot hold back.
-    /// Returns whether it killed anything: the caller then runs [`Supervisor::check`] until
-    /// [`Supervisor::settled`] before it starts the clock.
+    /// Kills at t = 0 (`--kill N@0`, `--kill planner@0`), carried out before the clock starts
+    /// (issue 15, hostedge; every policy and the planner since session 9): the victim dies
+    /// before it published anything, and the clock starts once the death is handled, so in
+    /// lockstep the kill is tick-exact — the same bytes every run, on one host and across
+    /// hosts; before, it landed somewhere in the first lockstep window, which the broker
+    /// cannot hold back. What the death becomes depends on whether its node is restarted:
+    ///
+    /// - not restarted (an agent under `bypass`, `hold`, `reweight`): its notice
+    ///   (`AGENT_DEAD` for tick 0) reaches every node before `START`. Physics ghosts its
+    ///   vehicle from its reference jet (`mlcd_common::faults::Reference`), and so does a
+    ///   `hold`/`reweight` follower its ghost (it has no last jet to start from);
+    /// - restarted (the planner always, an agent under `restart`): the replacement is started
+    ///   afresh — as at the run's start, no rejoin, no resume file — and the clock starts once
+    ///   it is ready. No node is told (there is nothing to hold or resume: nothing was
+    ///   published), so every output is bit-identical to the fault-free run. Announcing the
+    ///   death and the rejoin instead made followers and physics race the replacement's
+    ///   first jets against their ghosts (1 run in 4 differed). A node on another host keeps
+    ///   the old rule (the first tick the broker can reach): its daemon restarts it as a
+    ///   rejoining node.
+    ///
+    /// Physics at 0 keeps the old rule too: its death ends the world either way. Returns
+    /// whether it killed anything: the caller then runs [`Supervisor::check`] until
+    /// [`Supervisor::settled`] and calls [`Supervisor::start_clock`] before it starts the clock.
     pub fn inject_before_start<S: Transport>(
         &mut self,
         cx: &RunContext<S>,
         fleet: &mut Fleet,
     ) -> Result<bool, FaultHandlingError> {
         let mut any = false;
-        // The planner and physics at 0 keep the first reachable tick (a planner restart needs
-        // its plans; physics ends the world either way), and so do all policies but bypass:
-        // under restart a replacement rejoining before the first tick is not tick-exact yet;
-        // under hold (and reweight when it refuses a row, which then holds) a follower ghosts
-        // its dead leader from the leader's last jet, and one dead before its first jet has
-        // none, so lockstep would wait for it (measured: `--policy hold --kill 1@0` stalled at
-        // tick 0). A bypassing follower reads the dead leader's sources instead.
-        let exact = self.policy != FaultPolicy::Restart;
-        let before = move |k: &Kill| k.agent.is_some() && k.at <= 0.0 && exact;
-        while let Some(k) = self.kills.get(self.next_kill).copied().filter(before) {
+        let restart = self.policy == FaultPolicy::Restart;
+        self.before_start = true;
+        while let Some(k) = self.kills.get(self.next_kill).copied().filter(|k| k.at <= 0.0 && !k.physics) {
+            let restarted = match k.agent {
+                Some(id) => restart.then_some(NodeKind::Agent(id)),
+                None => Some(NodeKind::Planner),
+            };
+            if restarted.is_some_and(|t| fleet.is_remote(t)) {
+                break;
+            }
             self.next_kill += 1;
             any |= self.kill_now(cx, fleet, k, 0, 0.0)?;
         }
         Ok(any)
+    }
+
+    /// The clock starts now: from here on a death is announced and a replacement rejoins.
+    pub fn start_clock(&mut self) {
+        self.before_start = false;
     }
 
     /// Every injected death confirmed, its replacement (restart policy) ready and every
@@ -588,6 +612,19 @@ impl Supervisor {
             cleanup(fleet); // a measurement node: nobody depends on it
             return Ok(Handled::Done);
         }
+        let restart = target == NodeKind::Planner || self.policy == FaultPolicy::Restart;
+        if restart && self.before_start {
+            // Killed before the clock started, restarted before it starts: nothing was
+            // published, nobody is told, the replacement starts afresh
+            // ([`Supervisor::inject_before_start`]).
+            r.outcome = Some("killed before the clock started: restarted afresh, nobody was told".into());
+            let t2 = monotonic_ns();
+            cleanup(fleet);
+            r.cleanup_ms = (monotonic_ns() - t2) as f64 * 1e-6;
+            self.expected -= 1;
+            self.respawn(fleet, target, idx)?;
+            return Ok(Handled::Done);
+        }
         let (kind, id) = match target {
             NodeKind::Agent(id) => (control::AGENT_DEAD, id),
             _ => (control::PLANNER_DEAD, 0),
@@ -599,7 +636,6 @@ impl Supervisor {
         cleanup(fleet);
         r.cleanup_ms = (monotonic_ns() - t2) as f64 * 1e-6;
         self.expected -= 1;
-        let restart = target == NodeKind::Planner || self.policy == FaultPolicy::Restart;
         if let NodeKind::Agent(id) = target {
             if let Some(&d) = cx.f.index.get(&id) {
                 self.dead[d] = true;
@@ -634,7 +670,8 @@ impl Supervisor {
     /// Starts the replacement of `target` (fault `idx`); a kill deferred on the dead target
     /// hits the replacement as it starts and is recorded so.
     fn respawn(&mut self, fleet: &mut Fleet, target: NodeKind, idx: usize) -> Result<(), FaultHandlingError> {
-        let hit = fleet.respawn(target)?;
+        // Before the clock: started afresh, as at the run's start (no rejoin).
+        let hit = fleet.respawn(target, !self.before_start)?;
         self.faults[idx].respawn_ns = Some(monotonic_ns());
         self.expected += 1;
         self.awaiting.push(idx);
@@ -660,6 +697,14 @@ impl Supervisor {
         }
         let (f, tick) = (cx.f, at.tick);
         let now = monotonic_ns();
+        if self.before_start {
+            // Started afresh before the clock: the run's own START starts them with the rest.
+            for idx in std::mem::take(&mut self.awaiting) {
+                self.faults[idx].ready_ns = Some(now);
+                self.faults[idx].ready_seq = self.notice_seq;
+            }
+            return self.flush_notices(cx);
+        }
         self.outbox.push(None, ControlMsg { kind: control::START, target: 0, tick, ns: now, seq: 0 });
         for idx in std::mem::take(&mut self.awaiting) {
             let r = &mut self.faults[idx];
