@@ -63,7 +63,7 @@ fn assert_survived(o: &Output, s: &Value, base: &Value, ipc: &Path, out: &Path, 
     let mut downstream = BTreeSet::new();
     for f in faults {
         assert_eq!(f["kind"], "kill");
-        assert!(f["injected_at"].as_f64().unwrap() > 0.0);
+        assert!(f["injected_at"].as_f64().unwrap() >= 0.0); // 0: a kill before the clock started
         if f["target"].is_number() {
             assert_eq!(f["policy"], policy);
         }
@@ -135,9 +135,10 @@ fn killing_a_follower_or_a_primary_leader_is_survived_under_every_policy() {
 
 #[test]
 fn a_leader_killed_at_t0_is_survived_under_hold_and_reweight() {
-    // Only bypass kills at t = 0 before the clock (docs/faults.md "Dead before its first
-    // jet"): a hold follower ghosts its leader from the leader's last jet, so a leader killed
-    // before its first one left lockstep stuck at tick 0 (found merging session 8's branches).
+    // Found merging session 8's branches: a hold follower ghosts its leader from the leader's
+    // last jet, so a leader killed before its first one left lockstep stuck at tick 0 (90 s
+    // watchdog). Since session 9 it ghosts it from the leader's reference jet of tick 0
+    // (docs/faults.md "Dead before its first jet"), and the kill goes before the clock.
     let ipc = tempdir();
     let (_b, base) = baseline(ipc.path(), "hex13.toml", "4");
     for policy in ["hold", "reweight"] {
@@ -145,6 +146,78 @@ fn a_leader_killed_at_t0_is_survived_under_hold_and_reweight() {
         let (o, s) = run(ipc.path(), out.path(), "hex13.toml", "4", &["--kill", "1@0", "--policy", policy]);
         assert_survived(&o, &s, &base, ipc.path(), out.path(), 1, policy);
         assert_eq!(s["faults"][0]["target"].as_u64(), Some(1), "{}", s["faults"]);
+    }
+}
+
+/// The lockstep CSVs of a run, by name.
+fn csvs(out: &Path) -> Vec<(&'static str, Vec<u8>)> {
+    ["agents.csv", "tracking.csv", "plan.csv", "alpha.csv"]
+        .into_iter()
+        .map(|n| (n, std::fs::read(out.join(n)).unwrap_or_else(|e| panic!("{n}: {e}"))))
+        .collect()
+}
+
+/// Runs hex13 for 4 s with `args` twice; asserts both exit 0 without a collision, clean up,
+/// and write byte-identical CSVs; returns the first summary and CSVs.
+fn twice_the_same_bytes(ipc: &Path, args: &[&str]) -> (Value, Vec<(&'static str, Vec<u8>)>) {
+    let mut runs = Vec::new();
+    for _ in 0..2 {
+        let out = tempdir();
+        let (o, s) = run(ipc, out.path(), "hex13.toml", "4", args);
+        assert_eq!(code(&o), 0, "{args:?}:\n{}", stderr(&o));
+        assert_eq!(s["runtime"]["complete"], true, "{args:?}: {}", s["runtime"]);
+        assert_eq!(s["collisions"], 0, "{args:?}: min distance {}", s["min_distance"]);
+        assert_clean(ipc, out.path());
+        runs.push((s, csvs(out.path())));
+    }
+    let (b, a) = (runs.pop().unwrap(), runs.pop().unwrap());
+    for ((name, x), (_, y)) in a.1.iter().zip(&b.1) {
+        assert!(x == y, "{args:?}: {name} differs between two runs of the same command");
+    }
+    let tick = |s: &Value| s["faults"][0]["injected_tick"].clone();
+    assert_eq!(tick(&a.0), 0, "{args:?}: killed before the clock, at tick 0: {}", a.0["faults"]);
+    assert_eq!(tick(&b.0), 0);
+    a
+}
+
+#[test]
+fn a_leader_killed_at_t0_is_tick_exact_under_bypass_hold_and_reweight() {
+    // Session 9: the kill goes before the clock starts under every policy, so the same
+    // command gives the same bytes. Primary leader 1 (followers 8 and 13): under hold and
+    // reweight its followers ghost it from its reference jet of tick 0 (it never published).
+    let ipc = tempdir();
+    for policy in ["bypass", "hold", "reweight"] {
+        let (s, _) = twice_the_same_bytes(ipc.path(), &["--kill", "1@0", "--policy", policy]);
+        let f = &s["faults"][0];
+        assert_eq!((f["target"].as_u64(), f["injected_at"].as_f64()), (Some(1), Some(0.0)), "{f:#}");
+        let nodes: BTreeSet<&str> =
+            f["detected_at"].as_array().unwrap().iter().filter_map(|d| d["node"].as_str()).collect();
+        for n in ["physics", "agent-8", "agent-13"] {
+            assert!(nodes.contains(n), "{policy}: {n} acted on the death at tick 0: {nodes:?}");
+        }
+        assert!(f["detected_at"].as_array().unwrap().iter().all(|d| d["tick"] == 0), "{f:#}");
+    }
+}
+
+#[test]
+fn a_restart_or_planner_kill_at_t0_is_tick_exact_and_changes_nothing() {
+    // Session 9: a node killed before the clock and restarted (an agent under `restart`, the
+    // planner under every policy) starts afresh before tick 0 and nobody is told: the run is
+    // bit-identical to the fault-free one (before, 1 run in 4 differed).
+    let ipc = tempdir();
+    let b = tempdir();
+    let (o, _) = run(ipc.path(), b.path(), "hex13.toml", "4", &[]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let base = csvs(b.path());
+    for args in [&["--kill", "1@0", "--policy", "restart"][..], &["--kill", "planner@0"][..]] {
+        let (s, got) = twice_the_same_bytes(ipc.path(), args);
+        for ((name, x), (_, y)) in got.iter().zip(&base) {
+            assert!(x == y, "{args:?}: {name} differs from the fault-free run");
+        }
+        let f = &s["faults"][0];
+        assert!(f["restart_ready_s"].as_f64().is_some_and(|x| x > 0.0), "{args:?}: restarted: {f:#}");
+        assert_eq!(f["recovered_at"].as_f64(), Some(0.0), "{args:?}: back for tick 0: {f:#}");
+        assert!(f["outcome"].as_str().is_some_and(|o| o.contains("before the clock started")), "{f:#}");
     }
 }
 

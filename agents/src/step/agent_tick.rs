@@ -1329,6 +1329,76 @@ mod tests {
         assert!(s.on_notices([(control::AGENT_DEAD, dead)]).is_empty());
     }
 
+    /// A follower under `policy` whose leader `ls[0]` dies before this agent received any
+    /// jet of it (killed at t = 0, a crash at start): its ghost starts from the leader's
+    /// reference jet of the notice's tick (`Reference`, eqs. 4 and 2), in lockstep and in
+    /// realtime, never from a zero jet, and the tick is not waited for.
+    fn dead_before_its_first_jet(policy: FaultPolicy, lockstep: bool, leader_primary: bool) {
+        let (sc, f) = mlcd_common::load::load(None).expect("embedded scenario");
+        // A follower with a leader of the wanted kind (primary leader or not) among several.
+        let (i, j) = (0..f.len())
+            .flat_map(|i| f.rows[i].leaders.iter().map(move |&j| (i, j)))
+            .find(|&(i, j)| f.rows[i].leaders.len() >= 2 && f.alpha_index[j].is_some() == leader_primary)
+            .expect("such a follower");
+        let (mut s, _) = step(f.ids[i], lockstep, policy);
+        let ls = leaders(&f, f.ids[i]);
+        let k0 = ls.iter().position(|&x| x == j).expect("its leader");
+        let req = s.on_notices([(control::AGENT_DEAD, f.ids[j])]);
+        assert_eq!(req.last(), Some(&Request::Rewire));
+        let mut r = Reference::new(&sc, &f).expect("reference");
+        let want_seed = r.jet(&f, j, 0).expect("tick 0");
+        let seed = s.leads[k0].seed.expect("seeded from its reference jet");
+        assert_eq!((seed.tick, seed.jet), (0, want_seed.d), "the reference jet of tick 0");
+        assert!(want_seed.pos().iter().any(|x| *x != 0.0), "not a jet at the origin");
+        // The live leaders bring ticks 0, 1, 2: each is composed without waiting for j.
+        let mut ghost = SourceState::default();
+        for k in 0..3u64 {
+            for &m in ls.iter().filter(|&&m| m != j) {
+                s.push_jet(m, jet(k, m)).expect("push");
+            }
+            let (out, _) = advance(&mut s, k * PERIOD + 1);
+            assert_eq!(out.emits.len(), 1, "tick {k} composed without the dead leader");
+            let e = &out.emits[0];
+            assert_eq!(e.msg.tick, k);
+            // The reference composition: its ghost (from the seed) in place of its jet.
+            let g = ghost.ghost_from(&seed, k, sc.planner.smoothing_bandwidth, 1.0 / sc.planner.rate_hz);
+            let live: Vec<bool> = ls.iter().map(|&m| m != j).collect();
+            let jets: Vec<Jet3> = ls.iter().map(|&m| if m == j { g } else { jet(k, m).jet3() }).collect();
+            let mut c = Composer::new(&f, i);
+            let rw = if policy == FaultPolicy::Reweight {
+                let mut dead = vec![false; f.len()];
+                dead[j] = true;
+                safe_reweight(&f, i, &dead)
+            } else {
+                None
+            };
+            let glide =
+                rw.as_ref().map(|_| (k as f64 * 0.1, REWEIGHT_GLIDE_BANDWIDTHS / sc.planner.smoothing_bandwidth));
+            let (want, _) = compose_row(&mut c, &f, rw.as_deref(), None, glide, &jets, &live);
+            assert_eq!(e.msg.jet, want.d, "{policy:?} lockstep {lockstep} tick {k}: composed with the seeded ghost");
+        }
+    }
+
+    #[test]
+    fn a_leader_dead_before_its_first_jet_is_ghosted_from_its_reference_jet() {
+        for policy in [FaultPolicy::Hold, FaultPolicy::Reweight, FaultPolicy::Restart] {
+            for lockstep in [true, false] {
+                for primary in [true, false] {
+                    dead_before_its_first_jet(policy, lockstep, primary);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn bypass_seeds_nothing_and_keeps_no_scenario() {
+        let (mut s, f) = step(23, true, FaultPolicy::Bypass);
+        assert!(s.sc.is_none());
+        s.on_notices([(control::AGENT_DEAD, f.ids[leaders(&f, 23)[0]])]);
+        assert!(s.leads.iter().all(|l| l.seed.is_none()));
+        assert!(s.reference.is_none());
+    }
+
     /// The first (follower, leader) edge whose leader itself has leaders (dense indices).
     fn follower_of_an_interior_leader(f: &Formation) -> (usize, usize) {
         (0..f.len())
