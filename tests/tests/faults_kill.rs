@@ -222,6 +222,31 @@ fn a_restart_or_planner_kill_at_t0_is_tick_exact_and_changes_nothing() {
 }
 
 #[test]
+fn a_realtime_leader_dead_before_its_first_jet_under_hold_neither_stalls_nor_flies_to_the_origin() {
+    // Session 9: a hold follower of a leader that never published once had no sample to ghost
+    // from (realtime: never all inputs present; the ghost code's fallback was a zero jet, an
+    // agent flying to the origin, ≈ 10 m from hex13's formation). Now it ghosts the leader
+    // from its reference jet: every tick is stepped and no one's desired position jumps.
+    let ipc = tempdir();
+    let out = tempdir();
+    let args = ["--clock", "realtime", "--kill", "1@0", "--policy", "hold"];
+    let (o, s) = run(ipc.path(), out.path(), "hex13.toml", "3", &args);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    assert_eq!(s["collisions"], 0, "min distance {}", s["min_distance"]);
+    let f = &s["faults"][0];
+    assert_eq!(f["injected_tick"], 0, "{f:#}");
+    let nodes: BTreeSet<&str> =
+        f["detected_at"].as_array().unwrap().iter().filter_map(|d| d["node"].as_str()).collect();
+    assert!(nodes.contains("agent-8") && nodes.contains("agent-13"), "the followers acted: {nodes:?}");
+    let text = std::fs::read_to_string(out.path().join("tracking.csv")).unwrap();
+    let errs: Vec<f64> = text.lines().skip(1).map(|l| l.split(',').nth(1).unwrap().parse().unwrap()).collect();
+    assert!(errs.len() as u64 >= s["ticks"].as_u64().unwrap() * 9 / 10, "physics kept up: {} ticks", errs.len());
+    let worst = errs.iter().cloned().fold(0.0, f64::max);
+    assert!(worst < 0.5, "a desired position jumped (a zero jet is ≈ 10 m off): max tracking error {worst} m");
+    assert_clean(ipc.path(), out.path());
+}
+
+#[test]
 fn hold_keeps_a_dead_primary_leaders_followers_smooth() {
     // Hold continues the dead leader's jet through the prefilter: its followers' tracking
     // error stays at the fault-free level, while reweight moves them (a step in p_des).
