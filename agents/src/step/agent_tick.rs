@@ -28,6 +28,7 @@
 use super::agent::{compose_row, hold_plan, Composer};
 use super::choice::{Choice, Event, Lag, PLAN_INPUT};
 use super::feed::Feed;
+use super::spare::Spares;
 use crate::fault::{Seen, SourceState};
 use crate::ipc::NodeError;
 use crate::spec::{Clock, RunSpec};
@@ -199,8 +200,9 @@ pub struct AgentStep {
     jets: Vec<Jet3>,
     live: Vec<bool>,
     picked: Vec<JetMsg>,
-    /// Replay: sources subscribed but not read now (dense), and the plan likewise.
-    spare: Vec<Option<Box<Feed<JetMsg>>>>,
+    /// Replay: sources subscribed but not read now (dense; only those the record names),
+    /// and the plan likewise.
+    spare: Spares<JetMsg>,
     spare_plan: Option<Feed<PlanMsg>>,
     /// Replay: the recorded decisions still to make.
     script: Option<VecDeque<Event>>,
@@ -274,7 +276,7 @@ impl AgentStep {
             jets: Vec::with_capacity(n),
             live: Vec::with_capacity(n),
             picked: Vec::with_capacity(n),
-            spare: (0..f.len()).map(|_| None).collect(),
+            spare: Spares::default(),
             spare_plan: None,
             script: None,
             rebirths: VecDeque::new(),
@@ -343,10 +345,10 @@ impl AgentStep {
             plan |= self.primary;
         }
         for (j, n) in need.iter().enumerate() {
-            if *n && !self.leads.iter().any(|l| l.dense == j) && self.spare[j].is_none() {
+            if *n && !self.leads.iter().any(|l| l.dense == j) && !self.spare.contains(j) {
                 let mut feed = Feed::new(format!("agent {}", f.ids[j]), true);
                 feed.lenient = true;
-                self.spare[j] = Some(Box::new(feed));
+                self.spare.insert(j, feed);
             }
         }
         if plan && self.plan.is_none() && self.spare_plan.is_none() {
@@ -373,20 +375,18 @@ impl AgentStep {
         // The messages received so far, by source.
         let mut old = std::mem::take(&mut self.spare);
         for l in self.leads.drain(..) {
-            old[l.dense] = Some(Box::new(l.feed));
+            old.insert(l.dense, l.feed);
         }
         for l in &mut fresh.leads {
-            if let Some(mut feed) = old[l.dense].take() {
+            if let Some(mut feed) = old.take(l.dense) {
                 feed.lenient = true;
                 feed.keep = true;
-                l.feed = *feed;
+                l.feed = feed;
             }
         }
-        for (j, feed) in old.into_iter().enumerate() {
-            if let Some(mut feed) = feed {
-                feed.lenient = true;
-                fresh.spare[j] = Some(feed);
-            }
+        for (j, mut feed) in old.drain() {
+            feed.lenient = true;
+            fresh.spare.insert(j, feed);
         }
         if let Some(mut feed) = self.plan.take().or(self.spare_plan.take()) {
             feed.lenient = true;
@@ -406,7 +406,7 @@ impl AgentStep {
     /// The subscriptions the step reads now (replay: ever): dense leaders (sources) and
     /// whether the plan.
     pub fn sources(&self) -> (Vec<usize>, bool) {
-        let spare = self.spare.iter().enumerate().filter(|(_, s)| s.is_some()).map(|(j, _)| j);
+        let spare = self.spare.sources();
         (self.leads.iter().map(|l| l.dense).chain(spare).collect(), self.plan.is_some() || self.spare_plan.is_some())
     }
 
@@ -444,7 +444,7 @@ impl AgentStep {
         let strict = self.p.lockstep && self.script.is_none();
         match self.leads.iter_mut().find(|l| l.dense == d) {
             Some(l) => l.feed.push(&self.me, m, strict),
-            None => match self.spare.get_mut(d).and_then(Option::as_mut) {
+            None => match self.spare.get_mut(d) {
                 Some(feed) => feed.push(&self.me, m, false),
                 None => Ok(()),
             },
@@ -546,15 +546,13 @@ impl AgentStep {
                     if nb.sources.contains(&l.dense) {
                         self.leads.push(l);
                     } else if replay {
-                        self.spare[l.dense] = Some(Box::new(l.feed)); // still subscribed: keeps receiving
+                        self.spare.insert(l.dense, l.feed); // still subscribed: keeps receiving
                     }
                 }
                 for &j in &nb.sources {
                     if !self.leads.iter().any(|l| l.dense == j) {
-                        let mut feed = self.spare[j]
-                            .take()
-                            .map(|b| *b)
-                            .unwrap_or_else(|| Feed::new(format!("agent {}", f.ids[j]), keep));
+                        let mut feed =
+                            self.spare.take(j).unwrap_or_else(|| Feed::new(format!("agent {}", f.ids[j]), keep));
                         feed.lenient = true;
                         feed.skip_to(next);
                         self.leads.push(Lead { feed, dense: j, state: SourceState::default() });
@@ -636,7 +634,7 @@ impl AgentStep {
     fn advance_replay(&mut self, out: &mut Emitted, req: &mut Vec<Request>) -> Result<(), NodeError> {
         // What a spare source brings before this agent reads it again is never used.
         let next = self.next;
-        for feed in self.spare.iter_mut().flatten() {
+        for feed in self.spare.feeds_mut() {
             feed.skip_to(next);
         }
         if let Some(p) = self.spare_plan.as_mut() {

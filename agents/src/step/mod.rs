@@ -6,7 +6,7 @@
 //! Here: the agent's decisions per clock — readiness, samples, hold, notices, bypass
 //! rewiring requests ([`agent_tick`]) — and its row composition, glides and held plan
 //! ([`agent`]); an input stream without its port ([`feed`]); the decisions of a realtime run
-//! as values and bytes, for replay ([`choice`]); the physics failsafe of dead vehicles
+//! as values and bytes, for replay ([`choice`]); replay's spare feeds, by source ([`spare`]); the physics failsafe of dead vehicles
 //! ([`physics`]); the planner's pacing, resume and plan message ([`planner`]). The `bypass`
 //! composition is `mlcd_common::faults::BypassPlan`.
 
@@ -16,3 +16,4 @@ pub mod choice;
 pub mod feed;
 pub mod physics;
 pub mod planner;
+pub mod spare;
