@@ -197,42 +197,96 @@ fn bench_scale_writes_its_table_json_and_figure_and_rejects_bad_sizes() {
     let o = run(&["bench", "scale", "--agents", "5", "--out", out.path().to_str().unwrap()]);
     assert_eq!(code(&o), 2, "{}", stderr(&o));
     assert!(stderr(&o).contains("--agents"), "{}", stderr(&o));
+    let o =
+        run(&["bench", "scale", "--agents", "13", "--modes", "process,fibre", "--out", out.path().to_str().unwrap()]);
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains("--modes") && stderr(&o).contains("fibre"), "{}", stderr(&o));
+    // Both modes by default (session 9: thread mode's rows were measured by hand before).
     let o = run(&[
         "bench",
         "scale",
         "--agents",
-        "13,30",
+        "20,40",
         "--duration",
-        "1",
+        "2",
         "--realtime-duration",
-        "1",
+        "2",
         "--out",
         out.path().to_str().unwrap(),
     ]);
     assert_eq!(code(&o), 0, "{}", stderr(&o));
     let r = json(out.path(), "bench-scale.json");
+    assert_eq!(r["modes"], serde_json::json!(["process", "thread"]));
     let rows = r["rows"].as_array().expect("rows");
     assert_eq!(rows.len(), 2);
-    for (row, n) in rows.iter().zip([13, 30]) {
+    for (row, n) in rows.iter().zip([20, 40]) {
         assert_eq!(row["agents"], n);
-        assert_eq!(row["csv_identical"], true, "{row:#}");
         assert!(row["sim"]["wall_s"].as_f64().unwrap() > 0.0, "{row:#}");
-        assert!(row["lockstep"]["wall_s"].as_f64().unwrap() > 0.0, "{row:#}");
+        for mode in ["process", "thread"] {
+            let m = &row[mode];
+            assert_eq!(m["lockstep"]["exit"], 0, "{mode}: {m:#}");
+            assert_eq!(m["csv_identical"], true, "{mode}: {m:#}");
+            assert!(m["lockstep"]["wall_s"].as_f64().unwrap() > 0.0, "{mode}: {m:#}");
+            assert!(m["startup_s"].as_f64().unwrap() > 0.0, "{mode}: {m:#}");
+            // The lockstep run's tick cost from its profile (issue 13): batched, counted.
+            assert_eq!(m["lockstep_batch"], 8, "{mode}: {m:#}");
+            let wakeups = m["lockstep_wakeups_per_agent_tick"].as_f64().unwrap();
+            let timers = m["lockstep_timer_wakeups_per_agent_tick"].as_f64().unwrap();
+            assert!(wakeups > 0.0 && (0.0..=wakeups).contains(&timers), "{mode}: {m:#}");
+            assert!(m["lockstep_agent_cpu_us_per_tick"].as_f64().unwrap() > 0.0, "{mode}: {m:#}");
+            assert!(m["fds_max"].as_u64().unwrap() >= 3, "{mode}: {m:#}");
+            assert!(m["rss_mib_max"].as_f64().unwrap() > 1.0, "{mode}: {m:#}");
+            // Realtime: 2 s at the scenario's rate, every tick's end-to-end sample counted.
+            assert_eq!(m["realtime"]["exit"], 0, "{mode}: {m:#}");
+            assert!(m["e2e_samples"].as_u64().unwrap() > 0, "{mode}: {m:#}");
+            let (p50, p99) = (m["e2e_p50_ms"].as_f64().unwrap(), m["e2e_p99_ms"].as_f64().unwrap());
+            assert!(0.0 < p50 && p50 <= p99, "{mode}: {m:#}");
+            assert!(m["stale_inputs"].as_u64().is_some(), "{mode}: {m:#}");
+            assert!(m["realtime_cpu_ms_per_tick"].as_f64().unwrap() > 0.0, "{mode}: {m:#}");
+            assert!(m["realtime_agent_cpu_us_per_tick"].as_f64().unwrap() > 0.0, "{mode}: {m:#}");
+        }
+        let (p, t) = (&row["process"], &row["thread"]);
         // A node inherits no descriptor of the broker (issue 13): what it holds is its own.
-        assert!(row["fds_per_node"].as_u64().unwrap() >= 3, "{row:#}");
-        assert!(row["rss_mib_per_node"].as_f64().unwrap() > 1.0, "{row:#}");
-        assert!(row["e2e_p99_ms"].as_f64().unwrap() > 0.0, "{row:#}");
-        // The lockstep run's tick cost from its profile (issue 13): batched, counted.
-        assert_eq!(row["lockstep_batch"], 8, "{row:#}");
-        let wakeups = row["lockstep_wakeups_per_agent_tick"].as_f64().unwrap();
-        let timers = row["lockstep_timer_wakeups_per_agent_tick"].as_f64().unwrap();
-        assert!(wakeups > 0.0 && (0.0..=wakeups).contains(&timers), "{row:#}");
-        assert!(row["lockstep_agent_cpu_us_per_tick"].as_f64().unwrap() > 0.0, "{row:#}");
+        assert!(p["fds_per_node"].as_u64().unwrap() >= 3, "{p:#}");
+        assert!(p["rss_mib_per_node"].as_f64().unwrap() > 1.0, "{p:#}");
+        assert!(p["before_launch_s"].as_f64().is_some() && p.get("realtime_fds_max").is_none(), "{p:#}");
+        // Thread mode: one process holds every node's ports, so more than any node process,
+        // and its nodes have no descriptors or RSS of their own.
+        // (The 2 s realtime run is sampled throughout; a lockstep run this small is over in
+        // a few samples.)
+        assert!(t["realtime_fds_max"].as_u64().unwrap() > p["fds_per_node"].as_u64().unwrap(), "{row:#}");
+        assert!(t["fds_per_node"].is_null() && t["rss_mib_per_node"].is_null(), "{t:#}");
+        assert!(t["realtime_rss_mib_max"].as_f64().unwrap() > 1.0, "{t:#}");
     }
     let svg = std::fs::read_to_string(out.path().join("bench-scale.svg")).expect("bench-scale.svg");
-    assert!(svg.contains("<svg") && svg.contains("descriptors per node"));
-    assert!(mlcd_tests::stdout(&o).contains("fd/node"), "{}", mlcd_tests::stdout(&o));
-    assert!(mlcd_tests::stdout(&o).contains("wake-ups per agent tick"), "{}", mlcd_tests::stdout(&o));
+    assert!(svg.contains("<svg") && svg.contains("descriptors, largest process, thread"), "{svg}");
+    assert!(svg.contains("lockstep run wall (s), process"), "{svg}");
+    let table = mlcd_tests::stdout(&o);
+    assert!(table.contains("fd/node") && table.contains("wake-ups per agent tick"), "{table}");
+    let mode_of = |l: &str| l.split_whitespace().nth(2).map(str::to_string);
+    assert_eq!(table.lines().filter(|l| mode_of(l).as_deref() == Some("thread")).count(), 2, "{table}");
+    assert_eq!(table.lines().filter(|l| mode_of(l).as_deref() == Some("process")).count(), 2, "{table}");
+    // One mode only: the other is absent from every row.
+    let one = out.path().join("one");
+    let o = run(&[
+        "bench",
+        "scale",
+        "--agents",
+        "13",
+        "--modes",
+        "thread",
+        "--duration",
+        "1",
+        "--realtime-duration",
+        "0",
+        "--out",
+        one.to_str().unwrap(),
+    ]);
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let r = json(&one, "bench-scale.json");
+    let row = &r["rows"][0];
+    assert!(row.get("process").is_none() && row["thread"]["csv_identical"] == true, "{row:#}");
+    assert!(row["thread"]["realtime"]["exit"].is_null(), "{row:#}");
 }
 
 /// The default namespace root (no `MLCD_IPC_DIR`) is on tmpfs (issue 13: iceoryx2 `fsync`s

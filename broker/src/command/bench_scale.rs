@@ -5,23 +5,36 @@
 //! `DIR/gen-N.toml`, and runs this very binary as a child, one run at a time:
 //!
 //! 1. `mlcd sim` for `--duration` simulated seconds: wall time;
-//! 2. `mlcd run` lockstep, process mode, same duration: wall time of the ticks, start-up
-//!    (launch → every node ready, `runtime.startup_s`), the whole command's wall time, and
-//!    whether its CSVs equal the sim's byte for byte; while it runs, the descriptors and RSS
-//!    of every node process are sampled from /proc every 200 ms (the maximum per process);
-//! 3. `mlcd run --clock realtime` for `--realtime-duration` s (with `--rt-priority BASE`:
-//!    under SCHED_FIFO): end-to-end p50/p99 and the stale inputs at physics.
 //!
-//! A size that does not fit this machine's limits ([`crate::limits`]) or whose run fails is
-//! a row that says why; the benchmark goes on. It prints a table and writes
-//! `DIR/bench-scale.json` and the log–log figure `DIR/bench-scale.svg` (and `.png`).
-//! Timing numbers are only meaningful on an otherwise idle machine: the load average at the
-//! start and the end is printed and recorded.
+//! then for each mode of `--modes` (default `process,thread`; session 9: thread mode's rows
+//! were measured by hand before), into `DIR/nN/MODE/`:
+//!
+//! 2. `mlcd run --mode MODE` lockstep, same duration: wall time of the ticks, start-up
+//!    (launch → every node ready, `runtime.startup_s`), the whole command's wall time, and
+//!    whether its CSVs equal the sim's byte for byte; while it runs, descriptors and RSS are
+//!    sampled from /proc (every 20 ms, 200 ms for a large run; the maximum over time): in
+//!    process mode of every node process (the median agent node and the largest process),
+//!    in thread mode of the one process;
+//! 3. `mlcd run --mode MODE --clock realtime` for `--realtime-duration` s (with
+//!    `--rt-priority BASE`: under SCHED_FIFO): end-to-end p50/p99 and their sample count,
+//!    the stale inputs at physics, the CPU per tick (Σ `runtime.profile.*.cpu_s` /
+//!    `runtime.ticks_planned`) and per agent tick; in thread mode the one process's
+//!    descriptors and RSS are sampled as well (not process mode's nodes: a /proc pass over
+//!    a thousand of them would load the measurement).
+//!
+//! A size that does not fit this machine's limits in a mode ([`crate::limits::refuse`],
+//! per mode: process mode's largest process needs ≈ 7.5 N descriptors, thread mode's one
+//! process ≈ 3.96 N and 64 MiB + 780 KiB·N + 32 B·N² of memory) or whose run fails is a
+//! row that says why; the benchmark goes on. It prints a table (a line per N and mode) and
+//! writes `DIR/bench-scale.json` and the log–log figure `DIR/bench-scale.svg` (and `.png`),
+//! both modes in it (process solid, thread dashed). Timing numbers are only meaningful on an
+//! otherwise idle machine: the load average at the start and the end is printed and recorded.
 
+use crate::cli::ModeArg;
 use crate::error::{CliError, CmdResult};
 use crate::exit_codes;
 use crate::figures::scale::Series;
-use crate::output::bench::{BenchScaleReport, Row};
+use crate::output::bench::{BenchScaleReport, ModeRow, Row};
 use crate::output::summary::{NodeProfile, Summary};
 use clap::Args;
 use mlcd_common::generate::{generate, GenerateSpec};
@@ -31,11 +44,15 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 /// `mlcd bench scale`.
-#[derive(Debug, Args)]
+#[derive(Debug, Clone, Args)]
 pub struct BenchScaleArgs {
     /// Team sizes, comma separated.
     #[arg(long, value_name = "N,N,…", value_delimiter = ',', default_value = "100,250,1000,5000")]
     pub agents: Vec<usize>,
+    /// The modes to run each size in, comma separated, in this order (process: one process
+    /// per node; thread: every node a thread of one process).
+    #[arg(long, value_name = "MODE,MODE", value_enum, value_delimiter = ',', default_value = "process,thread")]
+    pub modes: Vec<ModeArg>,
     /// Simulated seconds of the sim and lockstep runs.
     #[arg(long, value_name = "SECONDS", default_value_t = 20.0)]
     pub duration: f64,
@@ -98,7 +115,7 @@ fn sample(pid: u32) -> Option<(u64, u64, bool)> {
     Some((fds, rss, agent))
 }
 
-fn spawn(args: &[String], watch: bool) -> Result<Child, CliError> {
+fn spawn(args: &[String], watch: Watch) -> Result<Child, CliError> {
     let exe = std::env::current_exe()
         .map_err(|e| CliError::failed(anyhow::anyhow!("unable to find the mlcd binary itself: {e}")))?;
     let t0 = Instant::now();
@@ -119,12 +136,20 @@ fn spawn(args: &[String], watch: bool) -> Result<Child, CliError> {
         }
         s
     });
-    let mut seen = 0usize;
+    // Whether a /proc pass is long: many node processes, or one process with many descriptors.
+    let mut big = false;
     let status = loop {
         if let Some(st) = child.try_wait().map_err(|e| CliError::failed(anyhow::anyhow!("waiting for mlcd: {e}")))? {
             break st;
         }
-        if watch {
+        if watch == Watch::Itself {
+            if let Some((fds, rss, _)) = sample(child.id()) {
+                let e = procs.entry(child.id()).or_insert((0, 0, false));
+                e.0 = e.0.max(fds);
+                e.1 = e.1.max(rss);
+                big = fds >= 1000;
+            }
+        } else if watch == Watch::Children {
             let kids = children_of(child.id());
             let now = t0.elapsed().as_secs_f64();
             if kids.len() > 1 {
@@ -133,7 +158,7 @@ fn spawn(args: &[String], watch: bool) -> Result<Child, CliError> {
             if kids.len() > most {
                 (most, most_at) = (kids.len(), now);
             }
-            seen = kids.len();
+            big = kids.len() >= 300;
             for pid in kids {
                 if let Some((fds, rss, agent)) = sample(pid) {
                     let e = procs.entry(pid).or_insert((0, 0, agent));
@@ -144,8 +169,8 @@ fn spawn(args: &[String], watch: bool) -> Result<Child, CliError> {
             }
         }
         // A short run of a small team is over in a few hundred ms: sample it often; a /proc
-        // pass over a thousand nodes takes long enough on its own.
-        std::thread::sleep(Duration::from_millis(if seen < 300 { 20 } else { 200 }));
+        // pass over a thousand nodes (or thousands of descriptors) takes long enough on its own.
+        std::thread::sleep(Duration::from_millis(if big { 200 } else { 20 }));
     };
     let stderr = reader.join().unwrap_or_default();
     let spawn_s = first.map(|f| (f, most_at));
@@ -176,6 +201,25 @@ fn same_files(a: &Path, b: &Path) -> bool {
     })
 }
 
+/// What [`spawn`] samples from /proc while the child runs.
+#[derive(Clone, Copy, PartialEq)]
+enum Watch {
+    /// Nothing (process mode's realtime run: a /proc pass over its nodes would load it).
+    Nothing,
+    /// The child's children: process mode's node processes.
+    Children,
+    /// The child itself: thread mode's one process.
+    Itself,
+}
+
+/// Whether sizes are measured in process mode, thread mode.
+fn mode_name(m: ModeArg) -> &'static str {
+    match m {
+        ModeArg::Process => "process",
+        ModeArg::Thread => "thread",
+    }
+}
+
 fn measure(n: usize, args: &BenchScaleArgs) -> Result<Row, CliError> {
     let spec = GenerateSpec { agents: n, ..GenerateSpec::default() };
     let mut row = Row { agents: n, ..Row::default() };
@@ -190,84 +234,110 @@ fn measure(n: usize, args: &BenchScaleArgs) -> Result<Row, CliError> {
     let file = args.out.join(format!("gen-{n}.toml"));
     crate::output::write_atomic(&args.out, &format!("gen-{n}.toml"), &g.text).map_err(CliError::failed)?;
     let dir = args.out.join(format!("n{n}"));
-    let d = format!("{}", args.duration);
     let sc = file.display().to_string();
-    let base = |out: &Path| -> Vec<String> {
-        vec![
-            sc.clone(),
-            "--duration".into(),
-            d.clone(),
-            "--out".into(),
-            out.display().to_string(),
-            "--no-figures".into(),
-            "--no-mcap".into(),
-        ]
-    };
     // 1. sim
     let sim_dir = dir.join("sim");
     let mut a = vec!["sim".to_string()];
-    a.extend(base(&sim_dir));
-    let c = spawn(&a, false)?;
+    a.extend(run_args(&sc, args.duration, &sim_dir));
+    let c = spawn(&a, Watch::Nothing)?;
     row.sim.exit = Some(c.code);
     row.sim.command_s = Some(c.seconds);
     match summary(&sim_dir) {
         Some(s) if c.code == 0 || c.code == 1 => row.sim.wall_s = Some(s.wall_s),
         _ => row.sim.skipped = Some(why(&c)),
     }
-    // 2. lockstep, process mode
     let lim = crate::limits::read();
-    if let Some(w) = crate::limits::refuse(n, false, &lim) {
+    for &m in &args.modes {
+        let r = measure_mode(n, m, &sc, &sim_dir, &dir.join(mode_name(m)), &lim, args)?;
+        match m {
+            ModeArg::Process => row.process = Some(r),
+            ModeArg::Thread => row.thread = Some(r),
+        }
+    }
+    Ok(row)
+}
+
+/// `SCENARIO --duration D --out DIR --no-figures --no-mcap`.
+fn run_args(sc: &str, duration: f64, out: &Path) -> Vec<String> {
+    vec![
+        sc.to_string(),
+        "--duration".into(),
+        format!("{duration}"),
+        "--out".into(),
+        out.display().to_string(),
+        "--no-figures".into(),
+        "--no-mcap".into(),
+    ]
+}
+
+/// Σ `cpu_s` of every node kind / ticks planned (s per tick).
+fn cpu_s_per_tick(r: &crate::output::summary::SwarmRuntime) -> Option<f64> {
+    (r.ticks_planned > 0).then(|| r.profile.values().map(|p| p.cpu_s).sum::<f64>() / r.ticks_planned as f64)
+}
+
+/// One size in one mode: the limits check, then a lockstep and a realtime `mlcd run`.
+fn measure_mode(
+    n: usize,
+    m: ModeArg,
+    sc: &str,
+    sim_dir: &Path,
+    dir: &Path,
+    lim: &crate::limits::Limits,
+    args: &BenchScaleArgs,
+) -> Result<ModeRow, CliError> {
+    let thread = m == ModeArg::Thread;
+    let mut row = ModeRow::default();
+    if let Some(w) = crate::limits::refuse(n, thread, lim) {
         row.lockstep.skipped = Some(w.clone());
         row.realtime.skipped = Some(w);
         return Ok(row);
     }
+    let mode = ["--mode".to_string(), mode_name(m).to_string()];
+    // 2. lockstep
     let ls_dir = dir.join("lockstep");
     let mut a = vec!["run".to_string()];
-    a.extend(base(&ls_dir));
-    let c = spawn(&a, true)?;
+    a.extend(run_args(sc, args.duration, &ls_dir));
+    a.extend(mode.iter().cloned());
+    let c = spawn(&a, if thread { Watch::Itself } else { Watch::Children })?;
     row.lockstep.exit = Some(c.code);
     row.lockstep.command_s = Some(c.seconds);
     match summary(&ls_dir) {
         Some(s) if c.code == 0 || c.code == 1 => {
             row.lockstep.wall_s = Some(s.wall_s);
-            row.startup_s = s.runtime.as_ref().and_then(|r| r.swarm()).map(|r| r.startup_s);
-            row.csv_identical = Some(same_files(&sim_dir, &ls_dir));
+            row.csv_identical = Some(same_files(sim_dir, &ls_dir));
             if let Some(r) = s.runtime.as_ref().and_then(|r| r.swarm()) {
+                row.startup_s = Some(r.startup_s);
                 row.lockstep_batch = Some(r.lockstep_batch);
                 let agents = AgentTicks::of(&r.profile);
                 row.lockstep_wakeups_per_agent_tick = agents.per_tick(|p| p.wakeups as f64);
                 row.lockstep_timer_wakeups_per_agent_tick = agents.per_tick(|p| p.timer_wakeups as f64);
                 row.lockstep_agent_cpu_us_per_tick = agents.per_tick(|p| p.cpu_s * 1e6);
             }
-            row.before_launch_s = c.spawn_s.map(|s| s.0);
-            row.all_spawned_s = c.spawn_s.map(|s| s.1);
+            if !thread {
+                row.before_launch_s = c.spawn_s.map(|s| s.0);
+                row.all_spawned_s = c.spawn_s.map(|s| s.1);
+            }
         }
         _ => row.lockstep.skipped = Some(why(&c)),
     }
-    let agents: Vec<&(u64, u64, bool)> = c.procs.values().filter(|p| p.2).collect();
-    row.fds_per_node = median(agents.iter().map(|p| p.0).collect());
-    row.rss_mib_per_node = median(agents.iter().map(|p| p.1).collect()).map(|kb| kb as f64 / 1024.0);
+    if !thread {
+        let agents: Vec<&(u64, u64, bool)> = c.procs.values().filter(|p| p.2).collect();
+        row.fds_per_node = median(agents.iter().map(|p| p.0).collect());
+        row.rss_mib_per_node = median(agents.iter().map(|p| p.1).collect()).map(|kb| kb as f64 / 1024.0);
+    }
     row.fds_max = c.procs.values().map(|p| p.0).max();
     row.rss_mib_max = c.procs.values().map(|p| p.1).max().map(|kb| kb as f64 / 1024.0);
     // 3. realtime
     if args.realtime_duration > 0.0 {
         let rt_dir = dir.join("realtime");
-        let mut a = vec![
-            "run".to_string(),
-            sc.clone(),
-            "--clock".into(),
-            "realtime".into(),
-            "--duration".into(),
-            format!("{}", args.realtime_duration),
-            "--out".into(),
-            rt_dir.display().to_string(),
-            "--no-figures".into(),
-            "--no-mcap".into(),
-        ];
+        let mut a = vec!["run".to_string()];
+        a.extend(run_args(sc, args.realtime_duration, &rt_dir));
+        a.extend(mode.iter().cloned());
+        a.extend(["--clock".to_string(), "realtime".into()]);
         if let Some(p) = args.rt_priority {
             a.extend(["--rt-priority".to_string(), p.to_string()]);
         }
-        let c = spawn(&a, false)?;
+        let c = spawn(&a, if thread { Watch::Itself } else { Watch::Nothing })?;
         row.realtime.exit = Some(c.code);
         row.realtime.command_s = Some(c.seconds);
         match summary(&rt_dir) {
@@ -276,9 +346,19 @@ fn measure(n: usize, args: &BenchScaleArgs) -> Result<Row, CliError> {
                 let e2e = s.swarm.as_ref().map(|w| &w.latency_us.end_to_end);
                 row.e2e_p50_ms = e2e.and_then(|q| q.p50).map(|us| us / 1e3);
                 row.e2e_p99_ms = e2e.and_then(|q| q.p99).map(|us| us / 1e3);
-                row.stale_inputs = s.runtime.as_ref().and_then(|r| r.swarm()).map(|r| r.stale_inputs);
+                row.e2e_samples = e2e.map(|q| q.count);
+                if let Some(r) = s.runtime.as_ref().and_then(|r| r.swarm()) {
+                    row.stale_inputs = Some(r.stale_inputs);
+                    row.realtime_startup_s = Some(r.startup_s);
+                    row.realtime_cpu_ms_per_tick = cpu_s_per_tick(r).map(|s| s * 1e3);
+                    row.realtime_agent_cpu_us_per_tick = AgentTicks::of(&r.profile).per_tick(|p| p.cpu_s * 1e6);
+                }
             }
             _ => row.realtime.skipped = Some(why(&c)),
+        }
+        if thread {
+            row.realtime_fds_max = c.procs.values().map(|p| p.0).max();
+            row.realtime_rss_mib_max = c.procs.values().map(|p| p.1).max().map(|kb| kb as f64 / 1024.0);
         }
     }
     Ok(row)
@@ -303,26 +383,56 @@ fn opt(v: Option<f64>, digits: usize) -> String {
     v.map_or("—".into(), |x| format!("{x:.digits$}"))
 }
 
+const HEADER: [&str; 17] = [
+    "N", "P", "mode", "sim s", "lockst s", "cmd s", "start s", "=sim", "fd/node", "fd max", "RSS/node", "RSS max",
+    "rt start", "e2e p50", "p99 ms", "stale", "CPU/tick",
+];
+
+fn print_cells(c: &[String]) {
+    println!(
+        "  {:>6} {:>2} {:>7} {:>7} {:>8} {:>7} {:>7} {:>4} {:>7} {:>6} {:>8} {:>7} {:>8} {:>7} {:>7} {:>7} {:>8}",
+        c[0], c[1], c[2], c[3], c[4], c[5], c[6], c[7], c[8], c[9], c[10], c[11], c[12], c[13], c[14], c[15], c[16]
+    );
+}
+
 fn print_row(r: &Row, duration_s: f64) {
     let int = |v: Option<u64>| v.map_or("—".into(), |x| x.to_string());
-    println!(
-        "  {:>6} {:>3} {:>9} {:>9} {:>9} {:>9} {:>5} {:>7} {:>7} {:>8} {:>8} {:>8} {:>7}",
-        r.agents,
-        r.layers,
-        opt(r.sim.wall_s, 2),
-        opt(r.lockstep.wall_s, 2),
-        opt(r.lockstep.command_s, 2),
-        opt(r.startup_s, 2),
-        r.csv_identical.map_or("—", |b| if b { "yes" } else { "NO" }),
-        int(r.fds_per_node),
-        int(r.fds_max),
-        opt(r.rss_mib_per_node, 1),
-        opt(r.e2e_p50_ms, 1),
-        opt(r.e2e_p99_ms, 1),
-        int(r.stale_inputs),
-    );
+    let modes = [("process", &r.process), ("thread", &r.thread)];
+    let mut first = true;
+    for (name, m) in modes.iter().filter_map(|(n, m)| m.as_ref().map(|m| (*n, m))) {
+        print_cells(&[
+            r.agents.to_string(),
+            r.layers.to_string(),
+            name.to_string(),
+            if first { opt(r.sim.wall_s, 2) } else { "″".into() },
+            opt(m.lockstep.wall_s, 2),
+            opt(m.lockstep.command_s, 2),
+            opt(m.startup_s, 2),
+            m.csv_identical.map_or("—", |b| if b { "yes" } else { "NO" }).into(),
+            int(m.fds_per_node),
+            int(m.fds_max),
+            opt(m.rss_mib_per_node, 1),
+            opt(m.rss_mib_max, 1),
+            opt(m.realtime_startup_s, 2),
+            opt(m.e2e_p50_ms, 1),
+            opt(m.e2e_p99_ms, 1),
+            int(m.stale_inputs),
+            opt(m.realtime_cpu_ms_per_tick, 1),
+        ]);
+        first = false;
+        print_details(m, duration_s);
+    }
+    if first {
+        println!("  {:>6} {:>2} (no run)", r.agents, r.layers);
+    }
+    if let Some(s) = &r.sim.skipped {
+        println!("         sim: {s}");
+    }
+}
+
+fn print_details(m: &ModeRow, duration_s: f64) {
     if let (Some(b), Some(a), Some(st), Some(w), Some(c)) =
-        (r.before_launch_s, r.all_spawned_s, r.startup_s, r.lockstep.wall_s, r.lockstep.command_s)
+        (m.before_launch_s, m.all_spawned_s, m.startup_s, m.lockstep.wall_s, m.lockstep.command_s)
     {
         println!(
             "         lockstep command {c:.2} s = set-up before launch ≈ {b:.2} s, spawn → all alive ≈ {:.2} s, \
@@ -333,15 +443,25 @@ fn print_row(r: &Row, duration_s: f64) {
         );
     }
     if let (Some(w), Some(t), Some(c)) =
-        (r.lockstep_wakeups_per_agent_tick, r.lockstep_timer_wakeups_per_agent_tick, r.lockstep_agent_cpu_us_per_tick)
+        (m.lockstep_wakeups_per_agent_tick, m.lockstep_timer_wakeups_per_agent_tick, m.lockstep_agent_cpu_us_per_tick)
     {
         println!(
             "         lockstep agents: {w:.3} wake-ups per agent tick ({t:.3} of them timers), {c:.1} µs CPU per \
              agent tick, planner batch {}",
-            r.lockstep_batch.map_or("—".into(), |b| b.to_string())
+            m.lockstep_batch.map_or("—".into(), |b| b.to_string())
         );
     }
-    for (what, p) in [("sim", &r.sim), ("lockstep", &r.lockstep), ("realtime", &r.realtime)] {
+    if let (Some(c), Some(a)) = (m.realtime_cpu_ms_per_tick, m.realtime_agent_cpu_us_per_tick) {
+        println!(
+            "         realtime: {c:.1} ms CPU per tick (all nodes), {a:.1} µs per agent tick, {} end-to-end samples{}",
+            m.e2e_samples.map_or("—".into(), |n| n.to_string()),
+            match (m.realtime_fds_max, m.realtime_rss_mib_max) {
+                (Some(f), Some(r)) => format!(", the process at most {f} descriptors and {r:.1} MiB"),
+                _ => String::new(),
+            }
+        );
+    }
+    for (what, p) in [("lockstep", &m.lockstep), ("realtime", &m.realtime)] {
         if let Some(s) = &p.skipped {
             println!("         {what}: {s}");
         }
@@ -353,38 +473,35 @@ pub fn run(args: &BenchScaleArgs) -> CmdResult {
     if args.agents.is_empty() || args.agents.iter().any(|&n| n < 7) {
         return Err(CliError::bad(anyhow::anyhow!("--agents: every size must be at least 7, got {:?}", args.agents)));
     }
+    if args.modes.is_empty() {
+        return Err(CliError::bad(anyhow::anyhow!("--modes: name at least one of process, thread")));
+    }
     if !(args.duration.is_finite() && args.duration > 0.0) {
         return Err(CliError::bad(anyhow::anyhow!("--duration must be a positive number of seconds")));
     }
     if !(args.realtime_duration.is_finite() && args.realtime_duration >= 0.0) {
         return Err(CliError::bad(anyhow::anyhow!("--realtime-duration must be a number of seconds ≥ 0")));
     }
+    let mut modes = Vec::new();
+    for &m in &args.modes {
+        if !modes.contains(&m) {
+            modes.push(m);
+        }
+    }
+    let args = &BenchScaleArgs { modes, ..args.clone() };
     super::create_out_dir(&args.out)?;
     let cpus = std::thread::available_parallelism().map_or(1, |n| n.get());
     let load0 = loadavg();
+    let names: Vec<String> = args.modes.iter().map(|&m| mode_name(m).to_string()).collect();
     println!(
-        "mlcd bench scale: N = {:?}, sim and lockstep {} s simulated, realtime {} s{}; {cpus} CPUs, load average {load0:.2}",
+        "mlcd bench scale: N = {:?}, modes {}, sim and lockstep {} s simulated, realtime {} s{}; {cpus} CPUs, load average {load0:.2}",
         args.agents,
+        names.join(", "),
         args.duration,
         args.realtime_duration,
         args.rt_priority.map_or(String::new(), |p| format!(" under SCHED_FIFO {p} (--rt-priority)"))
     );
-    println!(
-        "  {:>6} {:>3} {:>9} {:>9} {:>9} {:>9} {:>5} {:>7} {:>7} {:>8} {:>8} {:>8} {:>7}",
-        "N",
-        "P",
-        "sim s",
-        "lockst s",
-        "cmd s",
-        "start s",
-        "=sim",
-        "fd/node",
-        "fd max",
-        "RSS MiB",
-        "e2e p50",
-        "p99 ms",
-        "stale"
-    );
+    print_cells(&HEADER.map(String::from));
     let mut rows = Vec::new();
     for &n in &args.agents {
         let r = measure(n, args)?;
@@ -392,10 +509,14 @@ pub fn run(args: &BenchScaleArgs) -> CmdResult {
         rows.push(r);
     }
     let load1 = loadavg();
+    println!(
+        "  (RSS in MiB; thread mode: fd max and RSS max are its one process; CPU/tick: realtime, ms of CPU per tick over every node)"
+    );
     println!("  load average at the end: {load1:.2}");
     let report = BenchScaleReport {
         duration_s: args.duration,
         realtime_duration_s: args.realtime_duration,
+        modes: names,
         loadavg: vec![load0, load1],
         cpus,
         rows,
@@ -403,23 +524,46 @@ pub fn run(args: &BenchScaleArgs) -> CmdResult {
     let text = serde_json::to_string_pretty(&report)
         .map_err(|e| CliError::failed(anyhow::anyhow!("unable to serialise bench-scale.json since {e}")))?;
     crate::output::write_atomic(&args.out, "bench-scale.json", &text).map_err(CliError::failed)?;
-    let pts = |f: &dyn Fn(&Row) -> Option<f64>| -> Vec<(f64, f64)> {
-        report.rows.iter().filter_map(|r| f(r).map(|v| (r.agents as f64, v))).collect()
-    };
-    let series = vec![
-        Series { label: format!("mlcd sim wall (s, {} s simulated)", args.duration), pts: pts(&|r| r.sim.wall_s) },
-        Series { label: "lockstep run wall (s)".into(), pts: pts(&|r| r.lockstep.wall_s) },
-        Series { label: "start-up to first tick (s)".into(), pts: pts(&|r| r.startup_s) },
-        Series { label: "realtime e2e p99 (ms)".into(), pts: pts(&|r| r.e2e_p99_ms) },
-        Series { label: "descriptors per node".into(), pts: pts(&|r| r.fds_per_node.map(|v| v as f64)) },
-        Series { label: "RSS per node (MiB)".into(), pts: pts(&|r| r.rss_mib_per_node) },
-    ];
     let title = format!("mlcd bench scale ({cpus} CPUs, load {load0:.1}–{load1:.1})");
-    let r = crate::figures::scale::render(&args.out, &title, &series).map_err(CliError::failed)?;
+    let r = crate::figures::scale::render(&args.out, &title, &series(&report)).map_err(CliError::failed)?;
     println!(
         "  → {}, {}",
         args.out.join("bench-scale.json").display(),
         r.written.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
     );
     Ok(exit_codes::SUCCESS)
+}
+
+/// The figure's curves: per quantity one colour, process mode solid, thread mode dashed.
+fn series(report: &BenchScaleReport) -> Vec<Series> {
+    let pts = |f: &dyn Fn(&Row) -> Option<f64>| -> Vec<(f64, f64)> {
+        report.rows.iter().filter_map(|r| f(r).map(|v| (r.agents as f64, v))).collect()
+    };
+    let mut out = vec![Series {
+        label: format!("mlcd sim wall (s, {} s simulated)", report.duration_s),
+        pts: pts(&|r| r.sim.wall_s),
+        colour: 0,
+        dashed: false,
+    }];
+    type Of = fn(&ModeRow) -> Option<f64>;
+    let quantities: [(&str, Of); 8] = [
+        ("lockstep run wall (s)", |m| m.lockstep.wall_s),
+        ("start-up to first tick (s)", |m| m.startup_s),
+        ("realtime e2e p99 (ms)", |m| m.e2e_p99_ms),
+        ("descriptors, largest process", |m| m.fds_max.map(|v| v as f64)),
+        ("RSS, largest process (MiB)", |m| m.rss_mib_max),
+        ("realtime CPU per tick (ms)", |m| m.realtime_cpu_ms_per_tick),
+        // Process mode only (thread mode's nodes have no process of their own).
+        ("descriptors per agent node", |m| m.fds_per_node.map(|v| v as f64)),
+        ("RSS per agent node (MiB)", |m| m.rss_mib_per_node),
+    ];
+    for (k, (label, of)) in quantities.iter().enumerate() {
+        for (mode, thread) in [("process", false), ("thread", true)] {
+            let p = pts(&|r| (if thread { r.thread.as_ref() } else { r.process.as_ref() }).and_then(of));
+            if !p.is_empty() {
+                out.push(Series { label: format!("{label}, {mode}"), pts: p, colour: k + 1, dashed: thread });
+            }
+        }
+    }
+    out
 }

@@ -1,10 +1,12 @@
 //! `bench-scale`: how the runtime's figures grow with the team size N (`mlcd bench scale`),
-//! on log–log axes: one curve per measured quantity, one marker per N that ran. A slope of
-//! 1 is linear growth.
+//! on log–log axes: one curve per measured quantity and mode (process mode solid with
+//! circles, thread mode dashed with triangles, the same colour for the same quantity), one
+//! marker per N that ran. A slope of 1 is linear growth.
 
 use super::draw::{self, DrawResult, Figure};
 use super::{FigureError, Rendered};
 use plotters::coord::Shift;
+use plotters::element::DashedPathElement;
 use plotters::prelude::*;
 use std::path::Path;
 
@@ -14,6 +16,20 @@ pub struct Series {
     pub label: String,
     /// (N, value).
     pub pts: Vec<(f64, f64)>,
+    /// Index into the palette (the quantity).
+    pub colour: usize,
+    /// Dashed with triangle markers (thread mode) rather than solid with circles.
+    pub dashed: bool,
+}
+
+/// The shared palette's 8 colours, then black and brown: the figure has more quantities.
+fn colour(i: usize) -> RGBColor {
+    const MORE: [RGBColor; 2] = [RGBColor(0, 0, 0), RGBColor(140, 70, 30)];
+    if i < 8 {
+        draw::palette(i)
+    } else {
+        MORE[(i - 8) % MORE.len()]
+    }
 }
 
 struct ScaleFigure<'a> {
@@ -31,7 +47,7 @@ pub fn render(dir: &Path, title: &str, series: &[Series]) -> Result<Rendered, Fi
 
 impl Figure for ScaleFigure<'_> {
     fn size(&self) -> (u32, u32) {
-        (1100, 720)
+        (1200, 800)
     }
 
     fn draw<DB: DrawingBackend>(&self, root: &DrawingArea<DB, Shift>) -> DrawResult<DB> {
@@ -72,16 +88,24 @@ impl Figure for ScaleFigure<'_> {
             .axis_desc_style(draw::font(draw::DESC))
             .label_style(draw::font(draw::LABEL))
             .draw()?;
-        for (i, (s, pts)) in self.series.iter().zip(&logs).enumerate() {
+        for (s, pts) in self.series.iter().zip(&logs) {
             if pts.is_empty() {
                 continue;
             }
-            let c = draw::palette(i);
-            chart
-                .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))?
-                .label(s.label.clone())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
-            chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))?;
+            let c = colour(s.colour);
+            if s.dashed {
+                chart
+                    .draw_series(DashedLineSeries::new(pts.iter().copied(), 8, 5, c.stroke_width(2)))?
+                    .label(s.label.clone())
+                    .legend(move |(x, y)| DashedPathElement::new(vec![(x, y), (x + 20, y)], 5, 3, c.stroke_width(2)));
+                chart.draw_series(pts.iter().map(|&p| TriangleMarker::new(p, 5, c.filled())))?;
+            } else {
+                chart
+                    .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))?
+                    .label(s.label.clone())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], c.stroke_width(2)));
+                chart.draw_series(pts.iter().map(|&p| Circle::new(p, 4, c.filled())))?;
+            }
         }
         chart
             .configure_series_labels()

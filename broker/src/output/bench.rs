@@ -228,16 +228,29 @@ pub struct Row {
     pub agents: usize,
     /// Layers of the generated team.
     pub layers: u32,
-    /// `mlcd sim`.
+    /// `mlcd sim` (the reference both modes' lockstep CSVs are compared with).
     pub sim: Part,
-    /// `mlcd run`, lockstep, process mode.
+    /// `mlcd run --mode process` (one process per node); absent when `--modes` leaves it out.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub process: Option<ModeRow>,
+    /// `mlcd run --mode thread` (every node a thread of one process); absent when `--modes`
+    /// leaves it out.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub thread: Option<ModeRow>,
+}
+
+/// One team size in one mode: a lockstep run and a realtime run. A size the limits check
+/// (`limits.rs`) refuses in this mode has both parts `skipped` with its message.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize, JsonSchema)]
+pub struct ModeRow {
+    /// `mlcd run`, lockstep.
     pub lockstep: Part,
-    /// Launch → every node ready (s, the summary's `runtime.startup_s`).
+    /// Lockstep: launch → every node ready (s, the summary's `runtime.startup_s`).
     pub startup_s: Option<f64>,
-    /// Command start → first node process seen (s): the broker's own set-up (namespace,
-    /// services, barrier, recorder) before it launches anything.
+    /// Process mode: command start → first node process seen (s): the broker's own set-up
+    /// (namespace, services, barrier, recorder) before it launches anything.
     pub before_launch_s: Option<f64>,
-    /// Command start → every node process alive (s).
+    /// Process mode: command start → every node process alive (s).
     pub all_spawned_s: Option<f64>,
     /// The lockstep CSVs equal the sim's byte for byte.
     pub csv_identical: Option<bool>,
@@ -253,22 +266,46 @@ pub struct Row {
     /// Lockstep: the planner's batch (`runtime.lockstep_batch`).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub lockstep_batch: Option<u64>,
-    /// Descriptors per agent node process (median over them, max over time).
+    /// Lockstep, process mode: descriptors per agent node process (median over them, max
+    /// over time; `null` in thread mode, whose nodes share the one process's).
     pub fds_per_node: Option<u64>,
-    /// The most descriptors of any process of the run.
+    /// Lockstep: the most descriptors of any process of the run (thread mode: the one
+    /// process), sampled from /proc.
     pub fds_max: Option<u64>,
-    /// RSS per agent node process (MiB, median).
+    /// Lockstep, process mode: RSS per agent node process (MiB, median; `null` in thread
+    /// mode).
     pub rss_mib_per_node: Option<f64>,
-    /// The largest RSS of any process (MiB).
+    /// Lockstep: the largest RSS of any process (MiB; thread mode: the one process), sampled
+    /// from /proc.
     pub rss_mib_max: Option<f64>,
     /// `mlcd run --clock realtime`.
     pub realtime: Part,
+    /// Realtime: launch → every node ready (s).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub realtime_startup_s: Option<f64>,
     /// End-to-end latency p50 (ms).
     pub e2e_p50_ms: Option<f64>,
     /// End-to-end latency p99 (ms).
     pub e2e_p99_ms: Option<f64>,
+    /// End-to-end latency samples behind the quantiles.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub e2e_samples: Option<u64>,
     /// Stale inputs at physics.
     pub stale_inputs: Option<u64>,
+    /// Realtime: CPU of every node per tick (ms: Σ `runtime.profile.*.cpu_s` /
+    /// `runtime.ticks_planned`; 100 ms per tick is one core at 10 Hz).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub realtime_cpu_ms_per_tick: Option<f64>,
+    /// Realtime: the agents' CPU per agent tick (µs, all layers).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub realtime_agent_cpu_us_per_tick: Option<f64>,
+    /// Realtime, thread mode: the one process's most descriptors (sampled; process mode's
+    /// realtime run is not sampled, a /proc pass over its nodes would load the measurement).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub realtime_fds_max: Option<u64>,
+    /// Realtime, thread mode: the one process's largest RSS (MiB, sampled).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub realtime_rss_mib_max: Option<f64>,
 }
 
 /// `bench-scale.json` (`mlcd bench scale`).
@@ -278,6 +315,8 @@ pub struct BenchScaleReport {
     pub duration_s: f64,
     /// Seconds of the realtime run.
     pub realtime_duration_s: f64,
+    /// The modes measured (`process`, `thread`), in order.
+    pub modes: Vec<String>,
     /// Load average (1 min) at the start and at the end (`null`: unreadable).
     #[serde(with = "super::real::reals")]
     #[schemars(with = "Vec<Option<f64>>")]
