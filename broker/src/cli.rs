@@ -184,9 +184,10 @@ pub enum BenchCommand {
     /// Fault detection latency in realtime mode: SIGKILL random agents during one run and
     /// measure how fast every affected node acts on it (p50/p99/max).
     Faults(crate::command::bench_faults::BenchFaultsArgs),
-    /// How the runtime grows with the team size (issue 13): generated teams of each N, sim
-    /// and lockstep wall time, start-up, descriptors and RSS per node, realtime latency;
-    /// prints a table, writes bench-scale.json and a log–log figure.
+    /// How the runtime grows with the team size (issue 13): generated teams of each N, sim,
+    /// and in process and thread mode lockstep wall time, start-up, descriptors and RSS,
+    /// realtime latency and CPU per tick; prints a table, writes bench-scale.json and a
+    /// log–log figure.
     Scale(crate::command::bench_scale::BenchScaleArgs),
     /// The raw zenoh round trip over a link (issue 15): `--role pong` echoes, `--role ping`
     /// measures p50/p99/max; prints a table, `--json FILE` writes the ping's report.

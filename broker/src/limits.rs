@@ -103,6 +103,24 @@
 //! slots (9 B · N) and its control connection's chunk list. [`thread_mode_memory`] now uses
 //! 64 MiB + 780 KiB · N + 32 B · N² (14–40 % over what was measured; 4 636 MiB at 5 000).
 //!
+//! Session 9: replay's spare feeds are a short list of the sources a record names
+//! (`mlcd_agents::step::spare`), not one 8-byte slot per dense agent in every agent, replay
+//! or not (8 B · N², 200 MB at 5 000). Peak RSS measured the same way (lockstep, 2 s
+//! simulated; 5 000: 10 s), the machine shared with other builds (RSS does not depend on it):
+//!
+//! | agents | session 8 binary | now      |
+//! |--------|------------------|----------|
+//! | 250    | —                | 187 MB   |
+//! | 1 000  | 747 MB (10 s)    | 735 MB   |
+//! | 2 000  | 1 535 MB         | 1 500 MB |
+//! | 5 000  | 4 265 MB         | 4 067 MB |
+//!
+//! The fit through 1 000/2 000/5 000 is 15.6 MiB + 680 KiB · N + 22.8 B · N² (through
+//! 250/2 000/5 000: 9.9 MiB + 684 KiB · N + 22.2 B · N²): the N² part fell by ≈ 6 B, what is
+//! left being each agent's dead flags (1 B · N) and its control connection's chunk list.
+//! [`thread_mode_memory`] now uses 64 MiB + 780 KiB · N + 24 B · N² (15–44 % over what was
+//! measured; 4 444 MiB at 5 000).
+//!
 //! The coefficients carry a margin of ≈ 5–10 % over the fit; the limits compared are the soft
 //! `RLIMIT_NOFILE` and `RLIMIT_NPROC` (not for root, whom the kernel exempts from it) and the
 //! free space `statvfs("/dev/shm")`.
@@ -163,8 +181,11 @@ pub fn need(agents: usize, thread_mode: bool) -> Need {
 /// Thread mode's peak resident memory for `n` agents (bytes), from the peak RSS measured
 /// (`/usr/bin/time -f %M`, lockstep; see the module docs): a constant, a per-agent part
 /// (each agent thread's stack, ports, feeds and iceoryx2 node) and an N² part (every
-/// agent's O(N) tables: its dead flags and spare-feed slots, its control connection's chunk
-/// list; no longer its `bypass` scratch, sized by its sources since session 8).
+/// agent's O(N) tables: its dead flags, its control connection's chunk list; no longer its
+/// `bypass` scratch, sized by its sources since session 8, nor replay's spare-feed slots,
+/// sized by the record since session 9):
+///
+/// `mem(N) = 64 MiB + 780 KiB · N + 24 B · N²`.
 pub fn thread_mode_memory(n: u64) -> u64 {
     THREAD_MEM_BASE + THREAD_MEM_PER_AGENT * n + THREAD_MEM_PER_AGENT_PAIR * n * n
 }
@@ -174,7 +195,7 @@ const THREAD_MEM_BASE: u64 = 64 << 20;
 /// [`thread_mode_memory`]'s per-agent bytes.
 const THREAD_MEM_PER_AGENT: u64 = 780 << 10;
 /// [`thread_mode_memory`]'s bytes per pair of agents.
-const THREAD_MEM_PER_AGENT_PAIR: u64 = 32;
+const THREAD_MEM_PER_AGENT_PAIR: u64 = 24;
 
 fn finite(v: u64) -> Option<u64> {
     (v != RLIM_INFINITY).then_some(v)
@@ -329,8 +350,10 @@ mod tests {
         assert!(need(5000, true).fds < 20_000);
         // Session 8, 5 000 agents: 19 809 lockstep, 19 942 realtime; 1 000 realtime 4 029.
         assert!(need(5000, true).fds >= 19_942 && need(1000, true).fds >= 4_029);
-        // Thread mode's peak RSS (kB, `/usr/bin/time -f %M`, session 8): covered, within 1.5×.
-        for (n, kb) in [(250, 187_436u64), (1000, 742_060), (2000, 1_517_256), (5000, 4_176_956)] {
+        // Thread mode's peak RSS (kB, `/usr/bin/time -f %M`, sessions 8 and 9): covered, within 1.5×.
+        let session_8 = [(250, 187_436u64), (1000, 742_060), (2000, 1_517_256), (5000, 4_176_956)];
+        let session_9 = [(250, 186_860u64), (1000, 735_344), (2000, 1_499_900), (5000, 4_066_852)];
+        for (n, kb) in session_8.into_iter().chain(session_9) {
             let m = need(n, true).mem_bytes;
             assert!(m >= kb * 1024 && m < kb * 1024 * 3 / 2, "{n} agents: {m} B estimated, {kb} kB measured");
         }

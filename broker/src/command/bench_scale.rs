@@ -24,7 +24,7 @@
 //!
 //! A size that does not fit this machine's limits in a mode ([`crate::limits::refuse`],
 //! per mode: process mode's largest process needs ≈ 7.5 N descriptors, thread mode's one
-//! process ≈ 3.96 N and 64 MiB + 780 KiB·N + 32 B·N² of memory) or whose run fails is a
+//! process ≈ 3.96 N and 64 MiB + 780 KiB·N + 24 B·N² of memory) or whose run fails is a
 //! row that says why; the benchmark goes on. It prints a table (a line per N and mode) and
 //! writes `DIR/bench-scale.json` and the log–log figure `DIR/bench-scale.svg` (and `.png`),
 //! both modes in it (process solid, thread dashed). Timing numbers are only meaningful on an
