@@ -287,6 +287,21 @@ fn bench_scale_writes_its_table_json_and_figure_and_rejects_bad_sizes() {
     let row = &r["rows"][0];
     assert!(row.get("process").is_none() && row["thread"]["csv_identical"] == true, "{row:#}");
     assert!(row["thread"]["realtime"]["exit"].is_null(), "{row:#}");
+    assert_eq!(row["loadavg"].as_array().map(Vec::len), Some(2), "{row:#}");
+    // --append: one size per run (one per hold of the machine lock), the rows add up.
+    let more = |n: &str, d: &str| {
+        let a = ["bench", "scale", "--agents", n, "--modes", "thread", "--duration", d, "--realtime-duration", "0"];
+        run(&[&a[..], &["--append", "--out", one.to_str().unwrap()]].concat())
+    };
+    let o = more("14", "1");
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    let r = json(&one, "bench-scale.json");
+    let sizes: Vec<u64> = r["rows"].as_array().unwrap().iter().map(|r| r["agents"].as_u64().unwrap()).collect();
+    assert_eq!(sizes, [13, 14], "{r:#}");
+    assert!(mlcd_tests::stdout(&o).contains("every row of"), "{}", mlcd_tests::stdout(&o));
+    let o = more("15", "2");
+    assert_eq!(code(&o), 2, "{}", stderr(&o));
+    assert!(stderr(&o).contains("--duration 1") && stderr(&o).contains("bench-scale.json"), "{}", stderr(&o));
 }
 
 /// The default namespace root (no `MLCD_IPC_DIR`) is on tmpfs (issue 13: iceoryx2 `fsync`s

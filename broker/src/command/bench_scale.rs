@@ -66,6 +66,11 @@ pub struct BenchScaleArgs {
     /// Where to write the teams, the runs, bench-scale.json and the figure.
     #[arg(long, value_name = "DIR", default_value = "mlcd-bench-scale")]
     pub out: PathBuf,
+    /// Add these sizes to the rows of DIR/bench-scale.json (a size measured again replaces
+    /// its row) and draw the table and figure from them all: one size per run, e.g. one per
+    /// hold of a machine lock. The durations, modes and --rt-priority must be the same.
+    #[arg(long)]
+    pub append: bool,
 }
 
 fn loadavg() -> f64 {
@@ -502,11 +507,22 @@ pub fn run(args: &BenchScaleArgs) -> CmdResult {
         args.rt_priority.map_or(String::new(), |p| format!(" under SCHED_FIFO {p} (--rt-priority)"))
     );
     print_cells(&HEADER.map(String::from));
-    let mut rows = Vec::new();
+    let mut rows = if args.append { earlier_rows(args, &names)? } else { Vec::new() };
     for &n in &args.agents {
-        let r = measure(n, args)?;
+        let l0 = loadavg();
+        let mut r = measure(n, args)?;
+        r.loadavg = vec![l0, loadavg()];
         print_row(&r, args.duration);
+        rows.retain(|o| o.agents != n);
         rows.push(r);
+    }
+    rows.sort_by_key(|r| r.agents);
+    if args.append && rows.len() > args.agents.len() {
+        println!("  every row of {} now:", args.out.join("bench-scale.json").display());
+        print_cells(&HEADER.map(String::from));
+        for r in &rows {
+            print_row(r, args.duration);
+        }
     }
     let load1 = loadavg();
     println!(
@@ -517,6 +533,7 @@ pub fn run(args: &BenchScaleArgs) -> CmdResult {
         duration_s: args.duration,
         realtime_duration_s: args.realtime_duration,
         modes: names,
+        rt_priority: args.rt_priority,
         loadavg: vec![load0, load1],
         cpus,
         rows,
@@ -524,7 +541,10 @@ pub fn run(args: &BenchScaleArgs) -> CmdResult {
     let text = serde_json::to_string_pretty(&report)
         .map_err(|e| CliError::failed(anyhow::anyhow!("unable to serialise bench-scale.json since {e}")))?;
     crate::output::write_atomic(&args.out, "bench-scale.json", &text).map_err(CliError::failed)?;
-    let title = format!("mlcd bench scale ({cpus} CPUs, load {load0:.1}–{load1:.1})");
+    let loads: Vec<f64> =
+        report.rows.iter().flat_map(|r| r.loadavg.iter().copied()).filter(|l| l.is_finite()).collect();
+    let (lo, hi) = loads.iter().fold((load0.min(load1), load0.max(load1)), |(a, b), &l| (a.min(l), b.max(l)));
+    let title = format!("mlcd bench scale ({cpus} CPUs, load {lo:.1}–{hi:.1})");
     let r = crate::figures::scale::render(&args.out, &title, &series(&report)).map_err(CliError::failed)?;
     println!(
         "  → {}, {}",
@@ -532,6 +552,43 @@ pub fn run(args: &BenchScaleArgs) -> CmdResult {
         r.written.iter().map(|p| p.display().to_string()).collect::<Vec<_>>().join(", ")
     );
     Ok(exit_codes::SUCCESS)
+}
+
+/// `--append`: the rows of `DIR/bench-scale.json`, if any, after checking that they were
+/// measured as this run measures (exit 2 naming the file and the flag otherwise).
+fn earlier_rows(args: &BenchScaleArgs, modes: &[String]) -> Result<Vec<Row>, CliError> {
+    let path = args.out.join("bench-scale.json");
+    let text = match std::fs::read_to_string(&path) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Vec::new()),
+        Err(e) => return Err(CliError::bad(anyhow::anyhow!("--append: unable to read {}: {e}", path.display()))),
+    };
+    let old: BenchScaleReport = serde_json::from_str(&text)
+        .map_err(|e| CliError::bad(anyhow::anyhow!("--append: {} is not a bench-scale.json: {e}", path.display())))?;
+    let differs = |what: &str, was: String, now: String| {
+        CliError::bad(anyhow::anyhow!(
+            "--append: {} was measured with {what} {was}, this run with {now}; use the same flags or another --out",
+            path.display()
+        ))
+    };
+    if old.duration_s != args.duration {
+        return Err(differs("--duration", old.duration_s.to_string(), args.duration.to_string()));
+    }
+    if old.realtime_duration_s != args.realtime_duration {
+        return Err(differs(
+            "--realtime-duration",
+            old.realtime_duration_s.to_string(),
+            args.realtime_duration.to_string(),
+        ));
+    }
+    if old.modes != modes {
+        return Err(differs("--modes", old.modes.join(","), modes.join(",")));
+    }
+    if old.rt_priority != args.rt_priority {
+        let p = |v: Option<u8>| v.map_or("none".to_string(), |p| p.to_string());
+        return Err(differs("--rt-priority", p(old.rt_priority), p(args.rt_priority)));
+    }
+    Ok(old.rows)
 }
 
 /// The figure's curves: per quantity one colour, process mode solid, thread mode dashed.

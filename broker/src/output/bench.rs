@@ -228,6 +228,10 @@ pub struct Row {
     pub agents: usize,
     /// Layers of the generated team.
     pub layers: u32,
+    /// Load average (1 min) before and after this size's runs (`null`: unreadable).
+    #[serde(default, with = "super::real::reals")]
+    #[schemars(with = "Vec<Option<f64>>")]
+    pub loadavg: Vec<f64>,
     /// `mlcd sim` (the reference both modes' lockstep CSVs are compared with).
     pub sim: Part,
     /// `mlcd run --mode process` (one process per node); absent when `--modes` leaves it out.
@@ -317,13 +321,18 @@ pub struct BenchScaleReport {
     pub realtime_duration_s: f64,
     /// The modes measured (`process`, `thread`), in order.
     pub modes: Vec<String>,
-    /// Load average (1 min) at the start and at the end (`null`: unreadable).
+    /// The realtime runs' SCHED_FIFO base priority (`--rt-priority`; `null`: the normal
+    /// scheduler).
+    #[serde(default)]
+    pub rt_priority: Option<u8>,
+    /// Load average (1 min) at the start and at the end of the last `mlcd bench scale`
+    /// (`--append`: each row has its own; `null`: unreadable).
     #[serde(with = "super::real::reals")]
     #[schemars(with = "Vec<Option<f64>>")]
     pub loadavg: Vec<f64>,
     /// CPUs of the machine.
     pub cpus: usize,
-    /// One per size.
+    /// One per size, by ascending N (`--append` adds to the rows of earlier runs).
     pub rows: Vec<Row>,
 }
 
