@@ -66,6 +66,8 @@ impl Figure for ScaleFigure<'_> {
             0.5,
             0.08,
         );
+        // Room on the right for the legend, clear of the largest N's markers.
+        let x1 = x1 + 0.45 * (x1 - x0);
         let (y0, y1) = draw::padded(
             all.iter().map(|p| p.1).fold(f64::INFINITY, f64::min),
             all.iter().map(|p| p.1).fold(f64::NEG_INFINITY, f64::max),
