@@ -32,7 +32,7 @@
 //!
 //! ```text
 //! process mode:  fds(largest process) ≈ 100 + 7.5 N      (the broker: 7.2 N measured)
-//! thread mode:   fds(the process)     ≈ 150 + 3.96 N     (local services, issue 13; see below)
+//! thread mode:   fds(the process)     ≈ 200, whatever N  (doorbells, issue 13 session 9; see below)
 //! tasks (RLIMIT_NPROC counts threads): N + 16 + 8 spawner threads, plus what the user already runs
 //! /dev/shm:      bytes ≈ N (80 KiB + 112 B · N)          (allocated pages, not apparent size;
 //!                                                         16 KiB of it the namespace root)
@@ -66,6 +66,14 @@
 //! let a run start that then failed. Now 150 + 3.96 N (19 950 at 5 000, 4 110 at 1 000),
 //! which covers every measurement; 5 000 agents is the largest thread-mode team under this
 //! machine's 20 000 (the measured peak is 58 below it).
+//!
+//! **Session 9: doorbells.** Thread mode's agents and physics now wake through in-process
+//! doorbells (`mlcd_agents::bell`) instead of the local services' socketpair events, so no
+//! descriptor is left per agent: the one process held 22–42 descriptors at the peak of
+//! 250-, 1 000- and 5 000-agent runs, lockstep and realtime (README, "Thread mode's
+//! doorbells"). The estimate is now a constant 200 (the broker's own files, the planner's and
+//! broker's WaitSets and events, log files opened per line); thread mode's limits are memory
+//! (below) and tasks, no longer open files.
 //!
 //! **Thread mode's memory** (issue 13, session 7). iceoryx2's process-local segments and
 //! every node's own tables share the one process, so thread mode is checked against the
@@ -163,7 +171,7 @@ pub struct Limits {
 pub fn need(agents: usize, thread_mode: bool) -> Need {
     let n = agents as u64;
     let (fds, fds_process) = if thread_mode {
-        (150 + 396 * n / 100, "the run's one process (thread mode)")
+        (200, "the run's one process (thread mode)")
     } else {
         (100 + 15 * n / 2, "physics or the broker")
     };
@@ -345,11 +353,9 @@ mod tests {
     fn the_estimates_cover_what_was_measured() {
         // Largest process: 1812 fds at 250 agents (process), 16 912 (thread), 4768 at 67.
         assert!(need(250, false).fds >= 1812 && need(250, false).fds < 2200);
-        // Thread mode on local services: 924 at 250 agents; 5 000 agents fit 20 000.
-        assert!(need(250, true).fds >= 924 && need(250, true).fds < 1200);
-        assert!(need(5000, true).fds < 20_000);
-        // Session 8, 5 000 agents: 19 809 lockstep, 19 942 realtime; 1 000 realtime 4 029.
-        assert!(need(5000, true).fds >= 19_942 && need(1000, true).fds >= 4_029);
+        // Thread mode with doorbells (session 9): 22–42 descriptors at 250, 1 000 and 5 000
+        // agents, whatever N.
+        assert!(need(250, true).fds >= 42 && need(5000, true).fds >= 42 && need(5000, true).fds < 1000);
         // Thread mode's peak RSS (kB, `/usr/bin/time -f %M`, sessions 8 and 9): covered, within 1.5×.
         let session_8 = [(250, 187_436u64), (1000, 742_060), (2000, 1_517_256), (5000, 4_176_956)];
         let session_9 = [(250, 186_860u64), (1000, 735_344), (2000, 1_499_900), (5000, 4_066_852)];
@@ -369,8 +375,10 @@ mod tests {
         assert_eq!(refuse(67, true, &l), None, "the paper run fits in thread mode");
         assert_eq!(refuse(1000, false, &l), None, "1000 processes fit");
         assert_eq!(refuse(5000, true, &l), None, "5 000 agents fit one process under 20 000 fds");
-        let m = refuse(6000, true, &l).expect("6 000 agents in one process do not fit 20 000 fds");
-        assert!(m.contains("RLIMIT_NOFILE") && m.contains("ulimit -n 32768") && m.contains("--mode process"), "{m}");
+        assert_eq!(refuse(6000, true, &l), None, "thread mode's descriptors do not grow with N");
+        let m = refuse(6000, true, &Limits { nofile: (Some(128), Some(128)), ..l })
+            .expect("thread mode needs 200 descriptors");
+        assert!(m.contains("RLIMIT_NOFILE") && m.contains("hard limit is 128"), "{m}");
         let low = Limits { nofile: (Some(256), Some(256)), ..l };
         let m = refuse(250, false, &low).expect("256 fds");
         assert!(m.contains("hard limit is 256") && m.contains("ulimit -n 2048"), "{m}");
