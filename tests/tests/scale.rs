@@ -170,16 +170,27 @@ fn a_run_beyond_the_open_file_limit_exits_2_before_launching() {
     assert!(!e.contains("panicked") && !e.contains("PerProcessFileHandleLimitReached"), "{e}");
     assert!(!out.exists(), "nothing written for a refused run");
     assert_eq!(entries(ipc.path()), Vec::<String>::new(), "nothing launched");
-    // Thread mode: one process holds every node's descriptors (≈ 1 000 for 250 agents).
+    // Thread mode: the one process needs ≈ 200 descriptors whatever N (in-process doorbells,
+    // session 9), so 128 is refused ...
     let o = under_ulimit(
         ipc.path(),
-        512,
+        128,
         &["run", &sc, "--mode", "thread", "--duration", "1", "--out", out.to_str().unwrap()],
     );
     let e = stderr(&o);
     assert_eq!(code(&o), 2, "{e}");
-    assert!(e.contains("thread mode") && e.contains("ulimit -n 2048") && e.contains("--mode process"), "{e}");
+    assert!(e.contains("thread mode") && e.contains("ulimit -n 1024") && e.contains("--mode process"), "{e}");
     assert!(!out.exists());
+    // ... and the same 250 agents fly under 512, where process mode needs ≈ 2 000 (before the
+    // doorbells thread mode needed ≈ 1 000 too).
+    let o = under_ulimit(
+        ipc.path(),
+        512,
+        &["run", &sc, "--mode", "thread", "--duration", "1", "--no-figures", "--out", out.to_str().unwrap()],
+    );
+    assert_eq!(code(&o), 0, "{}", stderr(&o));
+    assert_nothing_left(ipc.path(), &out);
+    std::fs::remove_dir_all(&out).expect("remove the thread run's output");
     // A small team fits the same lowered limit and flies.
     let hex13 = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/hex13.toml");
     let o = under_ulimit(
