@@ -261,11 +261,13 @@ fn bench_scale_writes_its_table_json_and_figure_and_rejects_bad_sizes() {
         assert!(p["fds_per_node"].as_u64().unwrap() >= 3, "{p:#}");
         assert!(p["rss_mib_per_node"].as_f64().unwrap() > 1.0, "{p:#}");
         assert!(p["before_launch_s"].as_f64().is_some() && p.get("realtime_fds_max").is_none(), "{p:#}");
-        // Thread mode: one process holds every node's ports, so more than any node process,
-        // and its nodes have no descriptors or RSS of their own.
+        // Thread mode: one process holds every node's ports, but its wake-ups are in-process
+        // doorbells (session 9), so its descriptors stay under `limits.rs`'s constant 200
+        // whatever N; its nodes have no descriptors or RSS of their own.
         // (The 2 s realtime run is sampled throughout; a lockstep run this small is over in
         // a few samples.)
-        assert!(t["realtime_fds_max"].as_u64().unwrap() > p["fds_per_node"].as_u64().unwrap(), "{row:#}");
+        let fds = t["realtime_fds_max"].as_u64().unwrap();
+        assert!(fds > 3 && fds < 200, "{row:#}");
         assert!(t["fds_per_node"].is_null() && t["rss_mib_per_node"].is_null(), "{t:#}");
         assert!(t["realtime_rss_mib_max"].as_f64().unwrap() > 1.0, "{t:#}");
     }
