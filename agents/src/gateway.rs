@@ -59,6 +59,8 @@ use std::time::{Duration, Instant};
 use zenoh::qos::CongestionControl;
 use zenoh::Wait;
 
+pub mod priority;
+
 /// The broker's site: it holds only the broker's ports.
 pub const BROKER_SITE: usize = 0;
 
@@ -458,6 +460,25 @@ pub struct Gateway {
     site: String,
 }
 
+/// Gives zenoh's runtime threads of this process the nice value `nice` ([`priority`]) and
+/// says so in one line; `Some(nice)` when allowed (gateway-out then takes it too), `None`
+/// (and a line saying why) when refused.
+fn raise(site: &str, nice: i32) -> Option<i32> {
+    match priority::zenoh_threads(nice) {
+        Ok(n) => {
+            eprintln!("mlcd gateway {site}: gateway-out and zenoh's {n} runtime threads at nice {nice}");
+            Some(nice)
+        }
+        Err(e) => {
+            eprintln!(
+                "mlcd gateway {site}: the gateway's threads stay at the default priority: nice {nice} ({}) refused: {e}",
+                priority::NICE_ENV
+            );
+            None
+        }
+    }
+}
+
 fn zerr<E: std::fmt::Display>(what: impl std::fmt::Display) -> impl FnOnce(E) -> NodeError {
     let what = what.to_string();
     move |e| NodeError::Setup { node: "gateway".into(), what: format!("{what}: {e}") }
@@ -507,6 +528,9 @@ impl Gateway {
         if let Some(cb) = on_subscribed {
             cb();
         }
+        // Session 9: the gateway's threads ahead of the agents, where the process may.
+        let nice = priority::wanted().map_err(|what| NodeError::Setup { node: "gateway".into(), what })?;
+        let nice = (nice != 0).then(|| raise(&site, nice));
         let (ready_tx, ready_rx) = mpsc::channel::<Result<(), NodeError>>();
         let mut gw = Gateway { stop: stop.clone(), threads: Vec::new(), inbound: Some(InSide { sub, state }), site };
         {
@@ -514,7 +538,13 @@ impl Gateway {
             gw.threads.push(
                 std::thread::Builder::new()
                     .name("gateway-out".into())
-                    .spawn(move || outbound(&g, &f, &topo, &stop, ready_tx))
+                    .spawn(move || {
+                        if let Some(Some(n)) = nice {
+                            // Allowed for zenoh's threads just now: allowed here.
+                            let _ = priority::this_thread(n);
+                        }
+                        outbound(&g, &f, &topo, &stop, ready_tx)
+                    })
                     .map_err(zerr("start the outbound gateway thread"))?,
             );
         }

@@ -15,19 +15,28 @@
 //!    ([`super::bench_zenoh::host_key`]); its one-way hop is the round trip / 2 (one clock).
 //!
 //! 3. *While* the run goes on, over the same daemon sessions, the same ping to every host
-//!    in turn, one every [`DURING_EVERY`] ([`DuringRun`]): the raw zenoh hop of the same
-//!    run, on a machine as busy as the swarm makes it. Only the pings of the clock's
-//!    period (after start-up, before shutdown) are kept.
+//!    in turn ([`DuringRun`]), of two kinds sent by one thread (one ping in flight):
+//!    - **burst-timed** (issue 15, session 9): back to back for the first [`BURST_SPAN`] of
+//!      every tick, from the moment the tick's plan is due. The tick's due time is
+//!      predicted from the last plan the broker drained ([`saw_plan`]: its tick and
+//!      `origin_ns`; tick k + n is due `n` periods after tick k's publish), so these pings
+//!      cross the links in the same burst as the tick's jets, on a machine as busy as
+//!      the crossing finds it;
+//!    - **evenly spread**: one every [`DURING_EVERY`] outside the bursts' spans, as session
+//!      8 measured (at 20 Hz most fall between ticks, when the swarm is quiet).
+//!
+//!    Only the pings of the clock's period (after start-up, before shutdown) are kept.
 //!
 //! Prints a table and writes `bench-latency-hosts.json` (`mlcd schema bench-latency-hosts`).
-//! The target: the cross-host hop p50 within 3× the raw zenoh one-way p50 of the same run
-//! (3.); the quiet floor (2.) is reported next to it.
+//! The target: the cross-host hop p50 within 3× the raw zenoh one-way p50 of the same run,
+//! against the **burst-timed** pings (`ratio_uses` in the JSON); the evenly spread pings
+//! and the quiet floor (2.) are reported next to it.
 
 use crate::cli::BenchLatencyArgs;
 use crate::error::{CliError, CmdResult};
 use crate::hosts::file::HostsFile;
 use crate::launch::nodes::Mode;
-use crate::output::bench::{BenchLatencyHostsReport, ZenohLink};
+use crate::output::bench::{BenchLatencyHostsReport, RatioUses, ZenohLink};
 use crate::output::summary::LatencyUs;
 use anyhow::anyhow;
 use mlcd_agents::Clock;
@@ -79,11 +88,11 @@ pub fn run(a: &BenchLatencyArgs, hosts: &Path) -> CmdResult {
         probe: true,
         rt: a.rt.sched(),
     };
-    let during = DuringRun::start(&file)?;
+    let during = DuringRun::start(&file, Duration::from_secs_f64(1.0 / a.rate))?;
     let o = super::run::run_swarm(&sc, &f, &opts);
     let during = during.finish();
     let o = o?;
-    let raw_during = during?;
+    let (raw_during, raw_burst) = during?;
     let (Some(swarm), Some(rt)) = (o.summary.swarm.as_ref(), o.summary.runtime.as_ref().and_then(|r| r.swarm())) else {
         return Err(CliError::failed(anyhow!("the run across hosts wrote no latency")));
     };
@@ -103,32 +112,11 @@ pub fn run(a: &BenchLatencyArgs, hosts: &Path) -> CmdResult {
         })
         .unwrap_or_default();
     let clock = (rt.startup_s, rt.startup_s + o.summary.wall_s);
-    let raw_during: Vec<ZenohLink> = file
-        .hosts
-        .iter()
-        .zip(raw_during)
-        .map(|(h, pings)| {
-            let mut hist = crate::latency::ns_histogram();
-            let mut lost = 0;
-            for (at, ns) in pings {
-                if at < clock.0 || at > clock.1 {
-                    continue;
-                }
-                match ns {
-                    Some(ns) => {
-                        let _ = hist.record(ns);
-                    }
-                    None => lost += 1,
-                }
-            }
-            ZenohLink {
-                host: h.name.clone(),
-                endpoint: h.endpoint.clone(),
-                round_trip_us: crate::latency::us_stats(&hist),
-                lost,
-            }
-        })
-        .collect();
+    let links_of = |pings: Pings| -> Vec<ZenohLink> {
+        file.hosts.iter().zip(pings).map(|(h, pings)| in_clock(h, &pings, clock)).collect()
+    };
+    let raw_during = links_of(raw_during);
+    let raw_burst = links_of(raw_burst);
     let one_way_of = |links: &[ZenohLink]| {
         links
             .iter()
@@ -139,12 +127,14 @@ pub fn run(a: &BenchLatencyArgs, hosts: &Path) -> CmdResult {
     };
     let one_way = one_way_of(&raw);
     let one_way_during = one_way_of(&raw_during);
+    let one_way_burst = one_way_of(&raw_burst);
     let over = |z: Option<f64>| match (cross.p50, z) {
         (Some(c), Some(z)) if z > 0.0 => Some(c / z),
         _ => None,
     };
     let ratio = over(one_way);
     let ratio_during = over(one_way_during);
+    let ratio_burst = over(one_way_burst);
     let report = BenchLatencyHostsReport {
         scenario: sc.scenario.name.clone(),
         agents: f.len(),
@@ -164,6 +154,11 @@ pub fn run(a: &BenchLatencyArgs, hosts: &Path) -> CmdResult {
         raw_zenoh_during_run: raw_during,
         raw_zenoh_during_run_one_way_p50_us: one_way_during,
         cross_p50_over_raw_zenoh_during_run_one_way_p50: ratio_during,
+        raw_zenoh_burst: raw_burst,
+        raw_zenoh_burst_one_way_p50_us: one_way_burst,
+        cross_p50_over_raw_zenoh_burst_one_way_p50: ratio_burst,
+        burst_span_us: BURST_SPAN.as_secs_f64() * 1e6,
+        ratio_uses: RatioUses::Burst,
         stale_inputs: rt.stale_inputs,
         ticks: o.ticks,
         clock: CLOCK_NOTE.into(),
@@ -209,8 +204,11 @@ fn print_table(r: &BenchLatencyHostsReport) {
     if let Some(p) = &r.raw_iceoryx2_hop {
         row("raw iceoryx2 hop (probe, one way)", p);
     }
+    for l in &r.raw_zenoh_burst {
+        row(&format!("raw zenoh round trip → {} (burst)", l.host), &l.round_trip_us);
+    }
     for l in &r.raw_zenoh_during_run {
-        row(&format!("raw zenoh round trip → {} (in run)", l.host), &l.round_trip_us);
+        row(&format!("raw zenoh round trip → {} (spread)", l.host), &l.round_trip_us);
     }
     for l in &r.raw_zenoh {
         row(&format!("raw zenoh round trip → {} (after)", l.host), &l.round_trip_us);
@@ -218,7 +216,12 @@ fn print_table(r: &BenchLatencyHostsReport) {
     row("end to end", &r.end_to_end);
     let x = |v: Option<f64>| v.map_or_else(|| "-".into(), |x| format!("{x:.2}"));
     println!(
-        "  cross-host hop p50 / raw zenoh one-way p50 in the run ({} µs) = {} (target ≤ 3); after the run ({} µs) = {}",
+        "  cross-host hop p50 / raw zenoh one-way p50 in the ticks' bursts ({} µs) = {} (target ≤ 3)",
+        g(r.raw_zenoh_burst_one_way_p50_us),
+        x(r.cross_p50_over_raw_zenoh_burst_one_way_p50),
+    );
+    println!(
+        "  … evenly spread in the run ({} µs) = {}; after the run ({} µs) = {}",
         g(r.raw_zenoh_during_run_one_way_p50_us),
         x(r.cross_p50_over_raw_zenoh_during_run_one_way_p50),
         g(r.raw_zenoh_one_way_p50_us),
@@ -228,23 +231,82 @@ fn print_table(r: &BenchLatencyHostsReport) {
     println!("  ({CLOCK_NOTE})");
 }
 
-/// How often the pinger during the run pings (one host per ping, round robin).
+/// How often the evenly spread pings go (one host per ping, round robin), outside the bursts.
 const DURING_EVERY: Duration = Duration::from_millis(5);
+
+/// How long after a tick's plan is due the burst-timed pings go back to back (one host per
+/// ping, round robin): the first milliseconds of the tick, while its jets cross.
+pub const BURST_SPAN: Duration = Duration::from_millis(3);
+
+/// The last plan the broker drained, `(tick, origin_ns)`, for the burst-timed pings
+/// ([`saw_plan`]). `None` until the first plan.
+static LAST_PLAN: std::sync::Mutex<Option<(u64, u64)>> = std::sync::Mutex::new(None);
+
+/// The broker drained the plan of `tick`, published at `origin_ns` (`CLOCK_MONOTONIC`): the
+/// phase of the planner's clock that the burst-timed pings follow (module doc, 3.). Cheap
+/// (one uncontended lock), called for every plan of every run.
+pub fn saw_plan(tick: u64, origin_ns: u64) {
+    if let Ok(mut last) = LAST_PLAN.lock() {
+        if last.is_none_or(|(t, _)| tick >= t) {
+            *last = Some((tick, origin_ns));
+        }
+    }
+}
+
+/// Where `now_ns` is in the planner's ticks, from the last plan `(tick, origin_ns)` and the
+/// period: `Ok(burst_end)` inside the first `span` of a tick (tick k + n is due at
+/// `origin_k + n · period`), else `Err(next_due)`.
+fn burst_phase(last: (u64, u64), period_ns: u64, span_ns: u64, now_ns: u64) -> Result<u64, u64> {
+    let (_, origin) = last;
+    if now_ns < origin {
+        return Err(origin);
+    }
+    let due = origin + (now_ns - origin) / period_ns * period_ns;
+    if now_ns - due < span_ns {
+        Ok(due + span_ns)
+    } else {
+        Err(due + period_ns)
+    }
+}
+
+/// The pings of one host that fell inside the clock's period, as a link's statistics.
+fn in_clock(h: &crate::hosts::file::HostEntry, pings: &[(f64, Option<u64>)], clock: (f64, f64)) -> ZenohLink {
+    let mut hist = crate::latency::ns_histogram();
+    let mut lost = 0;
+    for &(at, ns) in pings {
+        if at < clock.0 || at > clock.1 {
+            continue;
+        }
+        match ns {
+            Some(ns) => {
+                let _ = hist.record(ns);
+            }
+            None => lost += 1,
+        }
+    }
+    ZenohLink {
+        host: h.name.clone(),
+        endpoint: h.endpoint.clone(),
+        round_trip_us: crate::latency::us_stats(&hist),
+        lost,
+    }
+}
 
 /// Per host, in file order: each ping's send time (s since [`DuringRun::start`]) and its
 /// round trip (ns; `None`: lost).
 type Pings = Vec<Vec<(f64, Option<u64>)>>;
 
 /// The raw zenoh pings sent while the swarm runs (module doc, 3.): a thread of its own with a
-/// session connected to every host of the file, pinging each daemon's pong in turn.
+/// session connected to every host of the file, pinging each daemon's pong in turn, burst-timed
+/// at the start of every tick and evenly spread outside.
 struct DuringRun {
     stop: std::sync::Arc<std::sync::atomic::AtomicBool>,
-    thread: std::thread::JoinHandle<Result<Pings, CliError>>,
+    thread: std::thread::JoinHandle<Result<(Pings, Pings), CliError>>,
 }
 
 impl DuringRun {
-    /// Starts pinging (returns once every host answered once).
-    fn start(file: &HostsFile) -> Result<Self, CliError> {
+    /// Starts pinging (returns once every host answered once). `period` is the planner's.
+    fn start(file: &HostsFile, period: Duration) -> Result<Self, CliError> {
         use std::sync::atomic::{AtomicBool, Ordering};
         let endpoints: Vec<String> = file.hosts.iter().map(|h| h.endpoint.clone()).collect();
         let keys: Vec<(String, String)> =
@@ -254,9 +316,15 @@ impl DuringRun {
         let flag = stop.clone();
         let (ready_tx, ready_rx) = std::sync::mpsc::channel::<Result<(), String>>();
         let t0 = std::time::Instant::now();
+        // A run before this one (same process) left its last plan: not this run's clock.
+        if let Ok(mut last) = LAST_PLAN.lock() {
+            *last = None;
+        }
+        let period_ns = u64::try_from(period.as_nanos()).unwrap_or(u64::MAX).max(1);
+        let span_ns = u64::try_from(BURST_SPAN.as_nanos()).unwrap_or(0).min(period_ns / 2);
         let thread = std::thread::Builder::new()
             .name("raw-zenoh".into())
-            .spawn(move || -> Result<Pings, CliError> {
+            .spawn(move || -> Result<(Pings, Pings), CliError> {
                 let fail = |e: String| CliError::failed(anyhow!(e));
                 let session = match zenoh::open(cfg).wait() {
                     Ok(s) => s,
@@ -278,22 +346,42 @@ impl DuringRun {
                     }
                 }
                 let _ = ready_tx.send(Ok(()));
-                let mut pings: Pings = vec![Vec::new(); pingers.len()];
-                let mut next = std::time::Instant::now();
-                'run: loop {
-                    for (k, p) in pingers.iter_mut().enumerate() {
-                        if flag.load(Ordering::SeqCst) {
-                            break 'run;
-                        }
-                        std::thread::sleep(next.saturating_duration_since(std::time::Instant::now()));
-                        next += DURING_EVERY;
+                let n = pingers.len();
+                let (mut spread, mut burst): (Pings, Pings) = (vec![Vec::new(); n], vec![Vec::new(); n]);
+                let (mut next_spread, mut k_spread, mut k_burst) = (std::time::Instant::now(), 0usize, 0usize);
+                let timeout = Duration::from_secs(1);
+                while !flag.load(Ordering::SeqCst) {
+                    let now_ns = mlcd_common::wire::monotonic_ns();
+                    let last = LAST_PLAN.lock().ok().and_then(|l| *l);
+                    let phase = last.map(|l| burst_phase(l, period_ns, span_ns, now_ns));
+                    if let Some(Ok(_)) = phase {
                         let at = t0.elapsed().as_secs_f64();
-                        pings[k].push((at, p.once(Duration::from_secs(1))?));
+                        let k = k_burst % n;
+                        k_burst += 1;
+                        burst[k].push((at, pingers[k].once(timeout)?));
+                        continue;
+                    }
+                    // Outside a burst: the next spread ping, unless the next burst starts first.
+                    let now = std::time::Instant::now();
+                    let to_spread = next_spread.saturating_duration_since(now);
+                    let to_burst = match phase {
+                        Some(Err(due)) => Duration::from_nanos(due.saturating_sub(now_ns)),
+                        _ => Duration::MAX,
+                    };
+                    // Wake at least every 20 ms to see the stop flag and the first plan.
+                    let nap = to_spread.min(to_burst).min(Duration::from_millis(20));
+                    std::thread::sleep(nap);
+                    if nap == to_spread {
+                        next_spread += DURING_EVERY;
+                        let at = t0.elapsed().as_secs_f64();
+                        let k = k_spread % n;
+                        k_spread += 1;
+                        spread[k].push((at, pingers[k].once(timeout)?));
                     }
                 }
                 drop(pingers);
                 let _ = session.close().wait();
-                Ok(pings)
+                Ok((spread, burst))
             })
             .map_err(|e| CliError::failed(anyhow!("start the raw zenoh pinger: {e}")))?;
         match ready_rx.recv_timeout(Duration::from_secs(30)) {
@@ -303,9 +391,27 @@ impl DuringRun {
         }
     }
 
-    /// Stops pinging; every ping sent.
-    fn finish(self) -> Result<Pings, CliError> {
+    /// Stops pinging; every ping sent: `(evenly spread, burst-timed)`.
+    fn finish(self) -> Result<(Pings, Pings), CliError> {
         self.stop.store(true, std::sync::atomic::Ordering::SeqCst);
         self.thread.join().unwrap_or_else(|_| Err(CliError::failed(anyhow!("the raw zenoh pinger panicked"))))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::burst_phase;
+
+    #[test]
+    fn a_tick_s_burst_follows_the_last_plan_by_whole_periods() {
+        let (period, span) = (50_000_000, 3_000_000);
+        let last = (7, 1_000_000_000);
+        // Right at the plan, inside its span, just past it, and three ticks later.
+        assert_eq!(burst_phase(last, period, span, 1_000_000_000), Ok(1_003_000_000));
+        assert_eq!(burst_phase(last, period, span, 1_002_999_999), Ok(1_003_000_000));
+        assert_eq!(burst_phase(last, period, span, 1_003_000_000), Err(1_050_000_000));
+        assert_eq!(burst_phase(last, period, span, 1_151_000_000), Ok(1_153_000_000));
+        // Before the plan (a clock read older than the plan's stamp): wait for it.
+        assert_eq!(burst_phase(last, period, span, 999_000_000), Err(1_000_000_000));
     }
 }

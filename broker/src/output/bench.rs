@@ -364,16 +364,32 @@ pub struct BenchLatencyHostsReport {
     pub raw_zenoh_one_way_p50_us: Option<f64>,
     /// cross_host_hop p50 / raw_zenoh_one_way_p50_us (the quiet floor, after the run).
     pub cross_p50_over_raw_zenoh_one_way_p50: Option<f64>,
-    /// The raw zenoh round trip from the broker to each host *while the swarm ran* (one
-    /// ping to each host every 5 ms, round robin, kept from the clock's start to its end),
-    /// through the same daemon sessions the gateways receive on.
+    /// The raw zenoh round trip from the broker to each host *while the swarm ran*, evenly
+    /// spread (one ping every 5 ms, round robin over the hosts, outside the ticks' burst
+    /// spans since session 9; kept from the clock's start to its end), through the same
+    /// daemon sessions the gateways receive on.
     pub raw_zenoh_during_run: Vec<ZenohLink>,
     /// Round-trip p50 / 2 of `raw_zenoh_during_run` to the hosts that receive crossing edges
     /// (the smallest of them; µs).
     pub raw_zenoh_during_run_one_way_p50_us: Option<f64>,
-    /// cross_host_hop p50 / raw_zenoh_during_run_one_way_p50_us: the issue's target (≤ 3),
-    /// the hop against the raw zenoh hop of the same run over the same links.
+    /// cross_host_hop p50 / raw_zenoh_during_run_one_way_p50_us: the hop against the evenly
+    /// spread raw zenoh hop of the same run over the same links (session 8's target ratio).
     pub cross_p50_over_raw_zenoh_during_run_one_way_p50: Option<f64>,
+    /// The raw zenoh round trip from the broker to each host in the ticks' *bursts* (issue
+    /// 15, session 9): pings back to back for the first `burst_span_us` of every tick, from
+    /// the moment its plan is due (predicted from the last plan the broker drained), so they
+    /// cross the links while the tick's jets do.
+    pub raw_zenoh_burst: Vec<ZenohLink>,
+    /// Round-trip p50 / 2 of `raw_zenoh_burst` to the hosts that receive crossing edges (the
+    /// smallest of them; µs).
+    pub raw_zenoh_burst_one_way_p50_us: Option<f64>,
+    /// cross_host_hop p50 / raw_zenoh_burst_one_way_p50_us: the issue's target (≤ 3) since
+    /// session 9 (`ratio_uses`).
+    pub cross_p50_over_raw_zenoh_burst_one_way_p50: Option<f64>,
+    /// How long after each tick's due time the burst-timed pings went (µs).
+    pub burst_span_us: f64,
+    /// Which raw zenoh hop the target's ratio is against.
+    pub ratio_uses: RatioUses,
     /// cross_host_hop p50 − local_hop p50 (µs): what crossing a host costs a hop.
     pub crossing_cost_p50_us: Option<f64>,
     /// Agent inputs extrapolated because late.
@@ -384,6 +400,19 @@ pub struct BenchLatencyHostsReport {
     pub clock: String,
     /// CPUs of the machine.
     pub cpus: usize,
+}
+
+/// Which raw zenoh one-way hop `mlcd bench latency --hosts` holds the cross-host hop against
+/// for the issue's ≤ 3× target.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, JsonSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum RatioUses {
+    /// `raw_zenoh_burst`: the pings timed to the ticks' bursts.
+    Burst,
+    /// `raw_zenoh_during_run`: the evenly spread pings.
+    Spread,
+    /// `raw_zenoh`: the quiet pings after the run.
+    After,
 }
 
 /// The raw zenoh round trip from the broker to one host (`mlcd bench zenoh`'s ping against the
