@@ -240,6 +240,19 @@ fn bench_latency_hosts_reports_the_cross_host_hop_the_local_hop_and_the_raw_zeno
     let one_way = v["raw_zenoh_during_run_one_way_p50_us"].as_f64().expect("in-run one-way p50");
     let ratio = v["cross_p50_over_raw_zenoh_during_run_one_way_p50"].as_f64().expect("in-run ratio");
     assert!((ratio - p50(&v["cross_host_hop"]) / one_way).abs() < 1e-9);
+    // The pings timed to the ticks' bursts (issue 15, session 9): every host answered
+    // during the bursts (80 ticks, a few back-to-back pings each), the target's ratio is
+    // against them and the report says so.
+    let burst = v["raw_zenoh_burst"].as_array().expect("raw_zenoh_burst");
+    assert_eq!(burst.iter().map(|l| l["host"].as_str().unwrap()).collect::<Vec<_>>(), ["a", "b"]);
+    for l in burst {
+        assert!(l["round_trip_us"]["count"].as_u64().is_some_and(|n| n >= 40), "{l}");
+    }
+    assert_eq!(v["ratio_uses"], "burst");
+    let one_way = v["raw_zenoh_burst_one_way_p50_us"].as_f64().expect("burst one-way p50");
+    let ratio = v["cross_p50_over_raw_zenoh_burst_one_way_p50"].as_f64().expect("burst ratio");
+    assert!((ratio - p50(&v["cross_host_hop"]) / one_way).abs() < 1e-9);
+    assert!(table.contains("raw zenoh round trip → b (burst)"), "{table}");
     assert!(v["raw_iceoryx2_hop"]["count"].as_u64().is_some_and(|n| n > 0), "{v}");
     eprintln!("{table}");
 }
