@@ -1106,23 +1106,15 @@ fn outbound(
             return Err(NodeError::Setup { node: "gateway-out".into(), what: msg });
         }
     };
-    // Session 9: one `ppoll(2)` on every listener's descriptor, as realtime agents wait
-    // (`ipc::wait_descriptors`), instead of a WaitSet: no `fcntl` per fired descriptor, no
-    // deadline queue, no allocation per wait. The timeout (50 ms) is the safety net the
-    // WaitSet's interval was.
-    // SAFETY: `native_handle` only reads the number; the listeners own their descriptors
-    // for the whole loop (they are dropped after it).
-    let mut fds: Vec<libc::pollfd> = listeners
-        .iter()
-        .map(|l| libc::pollfd {
-            fd: unsafe { <Svc as ipc::Transport>::mux(l).file_descriptor().native_handle() },
-            events: libc::POLLIN,
-            revents: 0,
-        })
-        .collect();
-    let safety = libc::timespec { tv_sec: 0, tv_nsec: 50_000_000 };
+    let ws = ipc::wait_set::<Svc>("gateway-out", SignalHandlingMode::Disabled)?;
+    let mut guards = Vec::new();
+    for l in &listeners {
+        guards.push(ws.attach_notification(l).map_err(ipc_err("gateway-out", "attach a listener"))?);
+    }
     // The listeners whose descriptor woke the wait: only those are drained.
     let mut fired: Vec<usize> = Vec::with_capacity(listeners.len());
+    let _interval =
+        ws.attach_interval(Duration::from_millis(50)).map_err(ipc_err("gateway-out", "attach the interval"))?;
     let _ = ready.send(Ok(()));
     drop(ready);
     // One copy out of iceoryx2 per sample, moved into zenoh for its last destination.
@@ -1144,22 +1136,21 @@ fn outbound(
     let mut trace = Trace::from_env();
     while !stop.load(Ordering::SeqCst) {
         fired.clear();
-        for p in &mut fds {
-            p.revents = 0;
-        }
-        // SAFETY: `fds` is a valid array of initialised `pollfd`s and `safety` a valid
-        // timespec, both outliving the call; a null signal mask leaves the thread's mask.
-        let rc = unsafe { libc::ppoll(fds.as_mut_ptr(), fds.len() as libc::nfds_t, &safety, std::ptr::null()) };
-        if rc < 0 {
-            let e = std::io::Error::last_os_error();
-            if e.raw_os_error() != Some(libc::EINTR) {
-                return Err(ipc_err("gateway-out", "wait on the listeners (ppoll)")(e));
-            }
-            // A signal woke the wait (EINTR): the broker or daemon handles it and stops the
-            // gateway through its stop flag. Do not spin meanwhile.
+        let r = ws
+            .wait_and_process_once_with_timeout(
+                |id| {
+                    fired.extend(guards.iter().enumerate().filter(|(_, g)| id.has_event_from(g)).map(|(k, _)| k));
+                    CallbackProgression::Continue
+                },
+                Duration::from_millis(100),
+            )
+            .map_err(ipc_err("gateway-out", "wait"))?;
+        if matches!(r, ipc::WaitSetRunResult::TerminationRequest | ipc::WaitSetRunResult::Interrupt) {
+            // A signal woke the wait (EINTR): the broker or daemon handles it (the gateway's
+            // WaitSet does not: [`ipc::signal_mode`]) and stops the gateway through its stop
+            // flag. Do not spin meanwhile.
             std::thread::sleep(Duration::from_millis(5));
         }
-        fired.extend(fds.iter().enumerate().filter(|(_, p)| p.revents != 0).map(|(k, _)| k));
         for &k in &fired {
             let _ = listeners[k].try_wait(|_| {});
         }
@@ -1242,6 +1233,7 @@ fn outbound(
             trace.stamp(Stage::OutPut, ns);
         }
     }
+    drop(guards);
     trace.print(&g.sites.names[g.me], "out");
     Ok(())
 }

@@ -8,16 +8,20 @@
 //! thread, so the agents, other processes, keep theirs (`posix_spawn` children inherit the
 //! spawning thread's value, and no node is spawned from a zenoh thread or gateway-out).
 //!
-//! `MLCD_GATEWAY_NICE` in the environment of the `mlcd host` daemon (or of `mlcd run` /
-//! `mlcd bench` for the broker's site) sets the value: an integer −20 … 19, `0` leaves the
-//! threads as they are. Refused (`EPERM`, `EACCES`): one log line, the run goes on at the
-//! default priority.
+//! On by default at nice −10 ([`DEFAULT_NICE`]), with one log line per gateway (`mlcd
+//! gateway <site>: gateway-out and zenoh's N runtime threads at nice -10`): measured on two
+//! cores (README "Across hosts: latency and lockstep, session 9") it made the 2-host
+//! lockstep paper run ≈ 10 % shorter in both interleaved pairs. `MLCD_GATEWAY_NICE` in the
+//! environment of the `mlcd host` daemon (or of `mlcd run` / `mlcd bench` for the broker's
+//! site) sets another value: an integer −20 … 19, `0` leaves the threads as they are.
+//! Refused (`EPERM`, `EACCES`: neither root nor `CAP_SYS_NICE`): one log line, the run goes
+//! on at the default priority.
 
 /// The environment variable that sets the gateway's nice value.
 pub const NICE_ENV: &str = "MLCD_GATEWAY_NICE";
 
 /// The nice value used when [`NICE_ENV`] is not set.
-pub const DEFAULT_NICE: i32 = 0;
+pub const DEFAULT_NICE: i32 = -10;
 
 /// The nice value asked for: [`NICE_ENV`] or [`DEFAULT_NICE`]; a message naming the variable
 /// when it is not an integer −20 … 19.

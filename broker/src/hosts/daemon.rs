@@ -84,6 +84,8 @@ pub fn run(args: &HostArgs) -> CmdResult {
     // The heartbeat the broker times this host's link by (runtime.hosts.hosts[k].link).
     let _beat = super::link::Beat::start(&session, &name).map_err(CliError::failed)?;
     install_handlers();
+    // issue 15 session 9: a bad MLCD_GATEWAY_NICE is refused here, not at the first run.
+    mlcd_agents::gateway::priority::wanted().map_err(|e| CliError::bad(anyhow!(e)))?;
     // What a killed daemon (or its nodes) left here: dead runs' namespaces and /dev/shm.
     let cleaned = crate::launch::namespace::clean_stale(&RunNamespace::base_dir());
     if !cleaned.removed.is_empty() {
