@@ -568,7 +568,9 @@ impl PlanQueue {
         while let Some(p) = svc.plan_sub.receive().map_err(|e| CliError::failed(anyhow!("receive plan: {e:?}")))? {
             self.plans.push_back(*p.payload());
             self.last = Some(*p.payload());
-            super::bench_latency_hosts::saw_plan(p.payload().tick, p.payload().origin_ns); // issue 15: burst pings
+            // issue 15 session 9: the phase `bench latency --hosts` times its burst pings to.
+            #[cfg(feature = "hosts")]
+            super::bench_latency_hosts::saw_plan(p.payload().tick, p.payload().origin_ns);
             if self.gaps.iter().any(|g| g.0 == p.payload().tick) {
                 self.bases.push(*p.payload());
             }
