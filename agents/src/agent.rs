@@ -171,20 +171,13 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     let ws = if ctl_listener.is_some() && !direct { Some(ipc::wait_set(&me, ipc::signal_mode(stop))?) } else { None };
     let deadline = Duration::from_nanos(spec.deadline_ns());
     let guards = match &ws {
-        Some(ws) => Some((
-            if lockstep {
-                ws.attach_notification(S::mux(wake.iceoryx(&me)?))
-            } else {
-                ws.attach_deadline(S::mux(wake.iceoryx(&me)?), deadline)
-            }
-            .map_err(ipc::ipc_err(&me, "attach my wake-up listener"))?,
-            ctl_listener
-                .as_ref()
-                .map(|l| ws.attach_notification(S::mux(l)))
-                .transpose()
-                .map_err(ipc::ipc_err(&me, "attach the control listener"))?,
-            ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?,
-        )),
+        Some(ws) => Some(ipc::attach_wakers(
+            &me,
+            ws,
+            wake.iceoryx(&me)?,
+            ctl_listener.as_ref(),
+            (!lockstep).then_some(deadline),
+        )?),
         None => None,
     };
     let listener_timeout =
@@ -206,10 +199,8 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     let end = loop {
         let timeout = step.timeout();
         let (woke, control) = match (&ws, &guards) {
-            (Some(ws), Some((_, g_ctl, g_safety))) => {
-                ipc::wait_watching(&node, ws, spec.poll, timeout, stop, &mut prof, |id| {
-                    g_ctl.as_ref().is_none_or(|g| id.has_event_from(g)) || id.has_event_from(g_safety)
-                })?
+            (Some(ws), Some(g)) => {
+                ipc::wait_watching(&node, ws, spec.poll, timeout, stop, &mut prof, |id| g.watched(id))?
             }
             _ => match &ctl_listener {
                 Some(ctl_l) if direct => {

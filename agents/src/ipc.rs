@@ -765,26 +765,41 @@ pub fn wake_listener<S: Transport>(
 /// The attachments of a node's WaitSet made by [`attach_wakers`] (detached on drop).
 pub struct Wakers<'w, 'a, S: Transport = Svc> {
     _wake: WaitSetGuard<'w, 'a, S>,
-    _ctl: Option<WaitSetGuard<'w, 'a, S>>,
-    _interval: WaitSetGuard<'w, 'static, S>,
+    ctl: Option<WaitSetGuard<'w, 'a, S>>,
+    interval: WaitSetGuard<'w, 'static, S>,
 }
 
-/// The WaitSet of a node that wakes on its own listener `wake` (new data), the control
-/// listener `ctl` (if it has one: [`Control::open`]) and the [`SAFETY_INTERVAL`]: attaches
-/// them; they last as long as the returned guards.
+impl<S: Transport> Wakers<'_, '_, S> {
+    /// Whether attachment `id` is one [`wait_watching`] reports as watched: the control
+    /// listener (every wake-up when the node has none: control then rings `wake`) or the
+    /// safety interval — a wake-up on which control must be polled.
+    pub fn watched(&self, id: &WaitSetAttachmentId<S>) -> bool {
+        self.ctl.as_ref().is_none_or(|g| id.has_event_from(g)) || id.has_event_from(&self.interval)
+    }
+}
+
+/// The WaitSet of a node that wakes on its own listener `wake` (new data; with `deadline`,
+/// also when nothing arrived for that long: a realtime input deadline), the control listener
+/// `ctl` (if it has one: [`Control::open`]) and the [`SAFETY_INTERVAL`]: attaches them; they
+/// last as long as the returned guards.
 pub fn attach_wakers<'w, 'a, S: Transport>(
     node: &str,
     ws: &'w WaitSet<S>,
     wake: &'a Listener<S>,
     ctl: Option<&'a Listener<S>>,
+    deadline: Option<Duration>,
 ) -> Result<Wakers<'w, 'a, S>, NodeError> {
     Ok(Wakers {
-        _wake: ws.attach_notification(S::mux(wake)).map_err(ipc_err(node, "attach my listener"))?,
-        _ctl: ctl
+        _wake: match deadline {
+            Some(d) => ws.attach_deadline(S::mux(wake), d),
+            None => ws.attach_notification(S::mux(wake)),
+        }
+        .map_err(ipc_err(node, "attach my wake-up listener"))?,
+        ctl: ctl
             .map(|l| ws.attach_notification(S::mux(l)))
             .transpose()
             .map_err(ipc_err(node, "attach the control listener"))?,
-        _interval: ws.attach_interval(SAFETY_INTERVAL).map_err(ipc_err(node, "attach the safety interval"))?,
+        interval: ws.attach_interval(SAFETY_INTERVAL).map_err(ipc_err(node, "attach the safety interval"))?,
     })
 }
 

@@ -61,22 +61,15 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
         ipc::WakeListener::Ice(_) => Some(ipc::wait_set::<S>(&me, ipc::signal_mode(stop))?),
         ipc::WakeListener::Bell(_) => None,
     };
+    // No control listener (thread mode): every wake-up may bring control, polled at once.
     let guards = match &ws {
-        Some(ws) => Some((
-            if step.lockstep() {
-                ws.attach_notification(S::mux(wake.iceoryx(&me)?))
-            } else {
-                ws.attach_deadline(S::mux(wake.iceoryx(&me)?), deadline)
-            }
-            .map_err(ipc::ipc_err(&me, "attach my listener"))?,
-            // No control listener (thread mode): every wake-up may bring control, polled at once.
-            ctl_listener
-                .as_ref()
-                .map(|l| ws.attach_notification(S::mux(l)))
-                .transpose()
-                .map_err(ipc::ipc_err(&me, "attach the control listener"))?,
-            ws.attach_interval(ipc::SAFETY_INTERVAL).map_err(ipc::ipc_err(&me, "attach the safety interval"))?,
-        )),
+        Some(ws) => Some(ipc::attach_wakers(
+            &me,
+            ws,
+            wake.iceoryx(&me)?,
+            ctl_listener.as_ref(),
+            (!step.lockstep()).then_some(deadline),
+        )?),
         None => None,
     };
     let lockstep = step.lockstep();
@@ -103,10 +96,8 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
         let degraded = step.degraded();
         let timeout = if degraded || step.replaying() { Some(crate::agent::DEGRADED_WAIT) } else { None };
         let (woke, control) = match (&ws, &guards) {
-            (Some(ws), Some((_, g_ctl, g_safety))) => {
-                ipc::wait_watching(&node, ws, spec.poll, timeout, stop, &mut prof, |id| {
-                    g_ctl.as_ref().is_none_or(|g| id.has_event_from(g)) || id.has_event_from(g_safety)
-                })?
+            (Some(ws), Some(g)) => {
+                ipc::wait_watching(&node, ws, spec.poll, timeout, stop, &mut prof, |id| g.watched(id))?
             }
             _ => ipc::wait_listener(&node, &wake, spec.poll, bell_timeout(timeout), stop, &mut prof)?,
         };

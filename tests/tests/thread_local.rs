@@ -89,20 +89,25 @@ fn a_1000_agent_thread_run_equals_sim_with_no_descriptor_and_1_5_mb_an_agent() {
     assert_eq!(shm_files(&id), Vec::<PathBuf>::new(), "shared memory of run {id} left in /dev/shm");
 }
 
+/// Starts `scenarios/gen250.toml` in thread mode, realtime, into `out`, with its namespace
+/// under `ipc`.
+fn spawn_realtime_gen250(ipc: &Path, out: &Path) -> std::process::Child {
+    let sc = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/gen250.toml");
+    swarm::spawn(
+        ipc,
+        &outputs(vec!["run", sc.to_str().unwrap(), "--mode", "thread", "--clock", "realtime"], out.to_str().unwrap()),
+    )
+}
+
 /// Realtime thread mode: every node writes its choice log (issue 14.4) through a mapping and
 /// holds no descriptor for it while it runs, so a realtime team needs no more descriptors
 /// than a lockstep one (before: one more per node, ≈ 4.7 an agent, and a 5 000-agent realtime
 /// run reached this machine's 20 000). `replay.rs` replays such logs byte for byte.
 #[test]
 fn a_realtime_thread_run_holds_no_descriptor_per_choice_log() {
-    let sc = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/gen250.toml");
-    let sc = sc.to_str().unwrap();
     let (ipc, dir) = (tempdir(), tempdir());
     let out = dir.path().join("run");
-    let child = swarm::spawn(
-        ipc.path(),
-        &outputs(vec!["run", sc, "--mode", "thread", "--clock", "realtime"], out.to_str().unwrap()),
-    );
+    let child = spawn_realtime_gen250(ipc.path(), &out);
     let (peak, _) = sampled(child);
     let agents = 250;
     let logs = std::fs::read_dir(out.join("replay"))
@@ -123,14 +128,9 @@ fn a_realtime_thread_run_holds_no_descriptor_per_choice_log() {
 /// sampled on (nearly) every tick of a run that keeps up.
 #[test]
 fn a_realtime_thread_run_wakes_its_agents_and_physics_through_their_doorbells() {
-    let sc = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/gen250.toml");
-    let sc = sc.to_str().unwrap();
     let (ipc, dir) = (tempdir(), tempdir());
     let out = dir.path().join("run");
-    let child = swarm::spawn(
-        ipc.path(),
-        &outputs(vec!["run", sc, "--mode", "thread", "--clock", "realtime"], out.to_str().unwrap()),
-    );
+    let child = spawn_realtime_gen250(ipc.path(), &out);
     let _ = sampled(child);
     let s = mlcd_tests::json(&out, "summary.json");
     let profile = s["runtime"]["profile"].as_object().expect("runtime.profile");
