@@ -137,15 +137,10 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
         if ctl.stop {
             break if step.done() { "done" } else { "stopped" };
         }
-        if !ctl.started {
-            continue;
-        }
-        if !was_started {
-            step.start(monotonic_ns(), resume.as_ref()).map_err(|e| setup(e.to_string()))?;
-            if let (Some(l), Some(r)) = (log.as_mut(), resume.as_ref()) {
-                l.notice(step.next, choice::RESUMED, 0, Some(r.last));
-            }
-        }
+        // Fault notices are applied (and answered) before `START` too: the broker starts the
+        // clock of a run with a kill at t = 0 only once every live node has applied its
+        // notice (docs/faults.md, "Kills at t = 0"), and rewiring here makes tick 0's ring
+        // reach the new wakees (a bypassing orphan of a dead primary leader).
         let mut rewired = false;
         let noticed = !ctl.notices.is_empty();
         for n in std::mem::take(&mut ctl.notices) {
@@ -162,6 +157,15 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
         }
         if noticed {
             ctl.confirm(&me)?;
+        }
+        if !ctl.started {
+            continue;
+        }
+        if !was_started {
+            step.start(monotonic_ns(), resume.as_ref()).map_err(|e| setup(e.to_string()))?;
+            if let (Some(l), Some(r)) = (log.as_mut(), resume.as_ref()) {
+                l.notice(step.next, choice::RESUMED, 0, Some(r.last));
+            }
         }
         while let Some(a) = ack_sub.receive().map_err(ipc::ipc_err(&me, "receive acks"))? {
             step.on_ack(a.payload().tick);

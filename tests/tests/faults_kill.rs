@@ -181,25 +181,38 @@ fn twice_the_same_bytes(ipc: &Path, args: &[&str]) -> (Value, Vec<(&'static str,
 }
 
 #[test]
-fn a_leader_killed_at_t0_is_tick_exact_under_hold_and_reweight() {
+fn a_leader_killed_at_t0_is_tick_exact_under_bypass_hold_and_reweight() {
     // Session 9: the kill goes before the clock starts under every policy, so the same
     // command gives the same bytes. Primary leader 1 (followers 8 and 13): under hold and
-    // reweight its followers ghost it from its reference jet of tick 0 (it never published).
-    // Not under bypass, yet: there 1 run in 10–25 stalls at tick 0 (a known race since
-    // session 8, docs/faults.md "Known race: a bypass kill at t = 0"): the broker starts the
-    // clock once the notice is sent, not once it is applied, and a follower whose new plan
-    // subscription opens after the planner's first ticks never receives tick 0.
+    // reweight its followers ghost it from its reference jet of tick 0 (it never published);
+    // under bypass they subscribe to the plan instead. Session 10 (bypass0): the clock starts
+    // once every live node has *applied* the notice, not once it was sent; before, a bypassing
+    // follower that opened its plan subscription after the planner's first ticks never
+    // received tick 0 and the run stalled there (1 run in 10–100; docs/faults.md "Kills at
+    // t = 0"). Bypass also in thread mode, whose bytes are process mode's.
     let ipc = tempdir();
-    for policy in ["hold", "reweight"] {
-        let (s, _) = twice_the_same_bytes(ipc.path(), &["--kill", "1@0", "--policy", policy]);
+    let mut bypass = None;
+    for (policy, mode) in [("bypass", "process"), ("bypass", "thread"), ("hold", "process"), ("reweight", "process")] {
+        let args = ["--kill", "1@0", "--policy", policy, "--mode", mode];
+        let (s, got) = twice_the_same_bytes(ipc.path(), &args);
         let f = &s["faults"][0];
         assert_eq!((f["target"].as_u64(), f["injected_at"].as_f64()), (Some(1), Some(0.0)), "{f:#}");
         let nodes: BTreeSet<&str> =
             f["detected_at"].as_array().unwrap().iter().filter_map(|d| d["node"].as_str()).collect();
         for n in ["physics", "agent-8", "agent-13"] {
-            assert!(nodes.contains(n), "{policy}: {n} acted on the death at tick 0: {nodes:?}");
+            assert!(nodes.contains(n), "{policy} {mode}: {n} acted on the death at tick 0: {nodes:?}");
         }
         assert!(f["detected_at"].as_array().unwrap().iter().all(|d| d["tick"] == 0), "{f:#}");
+        if policy == "bypass" {
+            match &bypass {
+                None => bypass = Some(got),
+                Some(first) => {
+                    for ((name, x), (_, y)) in got.iter().zip(first) {
+                        assert!(x == y, "bypass: {name} differs between thread and process mode");
+                    }
+                }
+            }
+        }
     }
 }
 

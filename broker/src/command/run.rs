@@ -1036,14 +1036,18 @@ fn fly_ticks<S: Transport>(
         .inject_before_start(&cx, &mut crew.fleet)
         .map_err(|e| CliError::failed(anyhow!("fault injection: {e}")))?
     {
+        // The clock starts once every live node has applied the notices (bypass0, session 10:
+        // not once they were sent; `Supervisor::unsettled`, docs/faults.md "Kills at t = 0").
         let t0 = Instant::now();
-        while !crew.sup.settled() {
+        loop {
             if let Some(why) = check_crew(run, crew, svc, &flow.plans, monotonic_ns(), 0)? {
                 end.failure = Some(why);
                 return Ok(end);
             }
+            let waiting = crew.sup.unsettled(&cx).map_err(|e| CliError::failed(anyhow!("a kill at tick 0: {e}")))?;
+            let Some(what) = waiting else { break };
             if t0.elapsed() > Duration::from_secs(20) {
-                end.failure = Some("a kill at tick 0 was not confirmed within 20 s".into());
+                end.failure = Some(format!("a kill at tick 0: still waiting for {what} after 20 s"));
                 return Ok(end);
             }
             std::thread::sleep(Duration::from_millis(5));

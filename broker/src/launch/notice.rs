@@ -52,7 +52,7 @@ pub struct Applied {
 }
 
 /// A node's name from its [`node_code`].
-fn node_name(code: u32) -> String {
+pub fn node_name(code: u32) -> String {
     match code {
         0 => "planner".into(),
         1 => "physics".into(),

@@ -378,7 +378,8 @@ impl Supervisor {
     ///
     /// Physics at 0 keeps the old rule too: its death ends the world either way. Returns
     /// whether it killed anything: the caller then runs [`Supervisor::check`] until
-    /// [`Supervisor::settled`] and calls [`Supervisor::start_clock`] before it starts the clock.
+    /// [`Supervisor::unsettled`] is `None` and calls [`Supervisor::start_clock`] before it
+    /// starts the clock.
     pub fn inject_before_start<S: Transport>(
         &mut self,
         cx: &RunContext<S>,
@@ -406,11 +407,34 @@ impl Supervisor {
         self.before_start = false;
     }
 
-    /// Every injected death confirmed, its replacement (restart policy) ready and every
-    /// notice sent ([`Supervisor::inject_before_start`]): the clock may start, the deaths
-    /// and rejoins all at tick 0.
-    pub fn settled(&self) -> bool {
-        !self.busy() && !self.faults.iter().any(FaultRec::pending) && self.outbox.is_empty()
+    /// What the clock still waits for before it may start after
+    /// [`Supervisor::inject_before_start`], or `None`: every injected death confirmed, its
+    /// replacement (restart policy) ready, every notice sent *and applied* by every live node
+    /// (planner, physics, every agent not dead; remote ones answer through the gateway).
+    /// Applied means a node has switched to the notice's rule and opened its new
+    /// subscriptions (a bypassing orphan of a dead primary leader: the plan), so tick 0,
+    /// published after `START`, reaches them; the deaths and rejoins are then all at tick 0.
+    /// Starting the clock once the notice was merely *sent* let a bypassing follower open its
+    /// plan subscription after the planner's first ticks, 1 run in 10–100 (session 9's
+    /// "known race"; iceoryx2 delivers nothing published before a subscriber connected).
+    /// Errors when a live node has not answered within [`super::notice::APPLIED_TIMEOUT`].
+    pub fn unsettled<S: Transport>(&mut self, cx: &RunContext<S>) -> Result<Option<String>, FaultHandlingError> {
+        if self.busy() || self.faults.iter().any(FaultRec::pending) {
+            return Ok(Some("the death to be confirmed (and its replacement ready)".into()));
+        }
+        if !self.outbox.is_empty() {
+            return Ok(Some("its notice to be sent".into()));
+        }
+        if self.notice_seq == 0 {
+            return Ok(None);
+        }
+        self.applied.drain(cx.svc)?;
+        let live = super::notice::live_nodes(cx.f, self);
+        let seq = self.notice_seq;
+        Ok(self
+            .applied
+            .waiting_for(&live, seq)?
+            .map(|c| format!("{} to apply notice {seq}", super::notice::node_name(c))))
     }
 
     /// Kills `k`'s target now, recorded at tick `tick` (time `t`); false when it was dead already.
