@@ -217,6 +217,26 @@ fn a_leader_killed_at_t0_is_tick_exact_under_bypass_hold_and_reweight() {
 }
 
 #[test]
+fn more_kills_at_t0_than_notices_in_flight_all_go_before_the_clock() {
+    // Session 10 (bypass0): six agents killed at t = 0 send six notices before `START`, more
+    // than the four the outbox lets go beyond what every node applied (`notice::in_flight`
+    // of the default buffer of 9). The planner answered notices only after `START`, so the
+    // fifth waited for ever and every such run failed ("a kill at tick 0 was not confirmed
+    // within 20 s", exit 1). Now every node applies and answers before `START`.
+    let ipc = tempdir();
+    let kills = ["2@0", "3@0", "4@0", "5@0", "6@0", "8@0"];
+    let mut args = Vec::new();
+    for k in &kills {
+        args.extend(["--kill", k]);
+    }
+    let (s, _) = twice_the_same_bytes(ipc.path(), &args);
+    let faults = s["faults"].as_array().expect("faults");
+    let ticks: Vec<(u64, u64)> =
+        faults.iter().filter_map(|f| Some((f["target"].as_u64()?, f["injected_tick"].as_u64()?))).collect();
+    assert_eq!(ticks, [(2, 0), (3, 0), (4, 0), (5, 0), (6, 0), (8, 0)], "{faults:#?}");
+}
+
+#[test]
 fn a_restart_or_planner_kill_at_t0_is_tick_exact_and_changes_nothing() {
     // Session 9: a node killed before the clock and restarted (an agent under `restart`, the
     // planner under every policy) starts afresh before tick 0 and nobody is told: the run is
