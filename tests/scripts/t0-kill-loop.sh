@@ -4,7 +4,7 @@
 # mostly then). A run that has not finished within LIMIT seconds is a stall: it gets SIGINT
 # (the broker stops every node and cleans up) and is counted.
 #
-#   scripts/t0-kill-loop.sh [-b MLCD] [-n RUNS] [-l LIMIT] [-m process|thread] [-H] [-- extra run flags]
+#   tests/scripts/t0-kill-loop.sh [-b MLCD] [-n RUNS] [-l LIMIT] [-m process|thread] [-H] [-- extra run flags]
 #
 # -H runs across two `mlcd host` daemons on 127.0.0.1 (placement by layer: leaders and core
 # on host a, the layer-2 agents on b, so the bypassing followers 8 and 13 are remote and
@@ -34,7 +34,7 @@ while [ $# -gt 0 ]; do
         *) echo "usage: $0 [-b MLCD] [-n RUNS] [-l LIMIT] [-m process|thread] [-H] [-- extra run flags]" >&2; exit 2 ;;
     esac
 done
-scenario=$(dirname "$0")/../scenarios/hex13.toml
+scenario=$(dirname "$0")/../../scenarios/hex13.toml
 work=$(mktemp -d /tmp/t0k.XXXXXX) # short: iceoryx2's socket paths live under it
 ok=0 stall=0 fail=0
 pids=()
