@@ -155,6 +155,14 @@ fn wait_guarded(broker: Child, what: &str) -> std::process::Output {
     wait_within(broker, what, Duration::from_secs(120))
 }
 
+/// The simulated duration (s) of the lockstep runs whose node or host is killed "mid-run",
+/// 300 ms or 500 ms after `services.json`. It must outlast that sleep by far on any machine:
+/// session 9's 30 s (300 ticks) took 0.28 s across two daemons once the gateway ran at nice
+/// −10, so the kill came after the clock's end and the run rightly recorded no fault (the
+/// "0 faults instead of 54" of `a_host_daemon_killed_with_its_process_group_mid_run_…`);
+/// 60 s was as close. 300 s is 3 000 ticks, ≈ 2 s across two idle daemons.
+const MID_RUN: &str = "300";
+
 /// Waits for the broker at most `guard`: it fails (kills the broker) rather than hangs.
 fn wait_within(mut broker: Child, what: &str, guard: Duration) -> std::process::Output {
     let t0 = Instant::now();
@@ -175,7 +183,7 @@ fn a_killed_host_daemon_that_ran_physics_ends_the_run_naming_the_host() {
     let b = Host::start("b", &[]);
     let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
     let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let broker = start_run(&hf, out.path(), ipc.path(), "60");
+    let broker = start_run(&hf, out.path(), ipc.path(), MID_RUN);
     let run_id = mlcd_tests::swarm::run_id(out.path());
     std::thread::sleep(Duration::from_millis(300));
     a.kill();
@@ -201,7 +209,7 @@ fn a_remote_agent_crash_is_a_fault_confirmed_by_its_host_and_the_run_survives() 
     let b = Host::start("b", &[]);
     let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
     let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let broker = start_run(&hf, out.path(), ipc.path(), "60");
+    let broker = start_run(&hf, out.path(), ipc.path(), MID_RUN);
     let run_id = mlcd_tests::swarm::run_id(out.path());
     std::thread::sleep(Duration::from_millis(500));
     let victim = mlcd_tests::swarm::children_of(b.pid())
@@ -277,7 +285,7 @@ fn a_lost_host_that_ran_only_agents_becomes_their_crash_faults_and_the_run_goes_
     let mut b = Host::start("b", &[]);
     let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
     let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let broker = start_run(&hf, out.path(), ipc.path(), "60");
+    let broker = start_run(&hf, out.path(), ipc.path(), MID_RUN);
     let run_id = mlcd_tests::swarm::run_id(out.path());
     std::thread::sleep(Duration::from_millis(300));
     b.kill();
@@ -517,7 +525,7 @@ fn a_host_daemon_killed_with_its_process_group_mid_run_leaves_nothing_in_its_dev
     let mut b = Host::start_grouped("b");
     let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
     let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let broker = start_run(&hf, out.path(), ipc.path(), "30");
+    let broker = start_run(&hf, out.path(), ipc.path(), MID_RUN);
     let run_id = mlcd_tests::swarm::run_id(out.path());
     std::thread::sleep(Duration::from_millis(300));
     let part = format!("{run_id}s2");
@@ -529,7 +537,9 @@ fn a_host_daemon_killed_with_its_process_group_mid_run_leaves_nothing_in_its_dev
     let o = wait_within(broker, "an agents-only host lost", Duration::from_secs(50));
     let e = stderr(&o);
     assert_eq!(code(&o), 0, "{e}");
-    assert_eq!(json(out.path(), "summary.json")["faults"].as_array().map(Vec::len), Some(54));
+    let s = json(out.path(), "summary.json");
+    let lost = &s["runtime"]["hosts"]["hosts"][1]["lost"];
+    assert_eq!(s["faults"].as_array().map(Vec::len), Some(54), "host b lost mid-run ({lost}, clock {} s): {e}", s["wall_s"]);
     wait_until(Duration::from_secs(20), "host a's cleanup", || {
         entries(a.ipc.path()).iter().all(|e| e.ends_with(".out"))
     });
