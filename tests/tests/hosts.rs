@@ -306,3 +306,67 @@ fn the_gateway_trace_counts_every_jet_carried_each_way_at_every_stage() {
         assert!(d50 <= p50 && r50 <= g50, "{from} → {to}: a later stage before an earlier one: {out_line} / {in_line}");
     }
 }
+
+/// The nice value in a `/proc/…/stat` file: "pid (comm) S ppid …", after the last ')' field
+/// 3 (the state) is [0] and field 19 (nice) is [16].
+fn nice_in(stat: &str) -> Option<i64> {
+    let stat = std::fs::read_to_string(stat).ok()?;
+    stat.rsplit_once(')')?.1.split_whitespace().nth(16)?.parse().ok()
+}
+
+/// The nice value of every thread of `pid`: (thread name, nice).
+fn thread_nices(pid: u32) -> Vec<(String, i64)> {
+    let Ok(rd) = std::fs::read_dir(format!("/proc/{pid}/task")) else { return Vec::new() };
+    rd.flatten()
+        .filter_map(|t| {
+            let comm = std::fs::read_to_string(t.path().join("comm")).ok()?.trim_end().to_string();
+            Some((comm, nice_in(t.path().join("stat").to_str()?)?))
+        })
+        .collect()
+}
+
+#[test]
+fn by_default_the_gateway_s_threads_run_at_nice_minus_10_and_the_agents_keep_theirs() {
+    // issue 15, session 10: `MLCD_GATEWAY_NICE` defaults to −10 (the process may: CI runs as
+    // root). 1 s into a realtime run by layer (host b: the 54 followers), host b's daemon has
+    // gateway-out and zenoh's runtime threads at −10, and every agent process it spawned
+    // keeps the daemon's own value (0 unless the test runs under `nice`) in every thread
+    // (nodes are spawned from the run's own thread, not these).
+    let a = Host::start("a", &[]);
+    let b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let broker = Command::new(mlcd())
+        .args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--clock", "realtime", "--duration", "4"])
+        .arg("--out")
+        .arg(out.path())
+        .env("MLCD_IPC_DIR", ipc.path())
+        .env_remove("MLCD_GATEWAY_NICE")
+        .stdout(Stdio::null())
+        .stderr(Stdio::piped())
+        .spawn()
+        .expect("start mlcd run");
+    wait_until(Duration::from_secs(60), "the run to start", || out.path().join("services.json").exists());
+    std::thread::sleep(Duration::from_millis(1000));
+    let daemon = thread_nices(b.pid());
+    let agents: Vec<u32> = mlcd_tests::swarm::children_of(b.pid())
+        .into_iter()
+        .filter(|&p| mlcd_tests::swarm::cmdline(p).iter().any(|a| a == "agent"))
+        .collect();
+    let agent_threads: Vec<(u32, String, i64)> =
+        agents.iter().flat_map(|&p| thread_nices(p).into_iter().map(move |(c, n)| (p, c, n))).collect();
+    let o = broker.wait_with_output().expect("output");
+    let e = stderr(&o);
+    assert_eq!(code(&o), 0, "{e}");
+    let at = |pred: &dyn Fn(&str) -> bool| daemon.iter().filter(|(c, _)| pred(c)).map(|(_, n)| *n).collect::<Vec<_>>();
+    let out_thread = at(&|c| c == "gateway-out");
+    assert_eq!(out_thread, vec![-10], "host b's gateway-out: {daemon:?}");
+    let zenoh = at(&|c| ["app-", "acc-", "net-", "rx-", "tx-"].iter().any(|p| c.starts_with(p)));
+    assert!(!zenoh.is_empty() && zenoh.iter().all(|&n| n == -10), "host b's zenoh threads: {daemon:?}");
+    assert_eq!(agents.len(), 54, "host b's agent processes");
+    // The daemon's own nice value (its main thread: 0, or what the test runs under, e.g. `nice`).
+    let own = nice_in(&format!("/proc/{}/stat", b.pid())).expect("the daemon's nice value");
+    let moved: Vec<_> = agent_threads.iter().filter(|t| t.2 != own).collect();
+    assert!(moved.is_empty(), "agent threads not at the daemon's nice {own}: {moved:?}");
+    assert!(e.contains("mlcd gateway broker: gateway-out and zenoh's"), "the broker's gateway said nothing: {e}");
+}

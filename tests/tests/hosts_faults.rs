@@ -539,7 +539,12 @@ fn a_host_daemon_killed_with_its_process_group_mid_run_leaves_nothing_in_its_dev
     assert_eq!(code(&o), 0, "{e}");
     let s = json(out.path(), "summary.json");
     let lost = &s["runtime"]["hosts"]["hosts"][1]["lost"];
-    assert_eq!(s["faults"].as_array().map(Vec::len), Some(54), "host b lost mid-run ({lost}, clock {} s): {e}", s["wall_s"]);
+    assert_eq!(
+        s["faults"].as_array().map(Vec::len),
+        Some(54),
+        "host b lost mid-run ({lost}, clock {} s): {e}",
+        s["wall_s"]
+    );
     wait_until(Duration::from_secs(20), "host a's cleanup", || {
         entries(a.ipc.path()).iter().all(|e| e.ends_with(".out"))
     });

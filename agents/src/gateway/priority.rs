@@ -8,23 +8,27 @@
 //! thread, so the agents, other processes, keep theirs (`posix_spawn` children inherit the
 //! spawning thread's value, and no node is spawned from a zenoh thread or gateway-out).
 //!
-//! Off by default ([`DEFAULT_NICE`] = 0): `MLCD_GATEWAY_NICE=-10` in the environment of the
-//! `mlcd host` daemon (and of `mlcd run` / `mlcd bench` for the broker's site) turns it on,
-//! with one log line per gateway (`mlcd gateway <site>: gateway-out and zenoh's N runtime
-//! threads at nice -10`). Measured on two cores (README "Across hosts: latency and lockstep,
-//! session 9") it made the 2-host lockstep paper run ≈ 10 % shorter in both interleaved
-//! pairs; it is not the default because with it `hosts_faults`'
+//! On by default since session 10 ([`DEFAULT_NICE`] = −10): `MLCD_GATEWAY_NICE=N` in the
+//! environment of the `mlcd host` daemon (and of `mlcd run` / `mlcd bench` for the broker's
+//! site) chooses another value, `0` leaves the threads as they are. One log line per gateway
+//! (`mlcd gateway <site>: gateway-out and zenoh's N runtime threads at nice -10`). Measured on
+//! two cores (README "Across hosts", sessions 9 and 10) it makes the 2-host lockstep paper
+//! run ≈ 10 % shorter and the cross-host hop ≈ 15 % shorter (the local hop longer: the agents
+//! wait behind the gateway). Session 9 kept it opt-in because with it `hosts_faults`'
 //! `a_host_daemon_killed_with_its_process_group_mid_run_leaves_nothing_in_its_dev_shm`
-//! failed 2 times in 7 (0 faults recorded instead of 54), and passed 3 of 3 without it: not
-//! understood yet. The value is an integer −20 … 19 (`0`: leave the threads as they are; a
-//! daemon's threads keep a value once set). Refused (`EPERM`, `EACCES`: neither root nor
-//! `CAP_SYS_NICE`): one log line, the run goes on at the default priority.
+//! failed 2 times in 7 (0 faults recorded instead of 54). Session 10 found why: that test's
+//! 30 s lockstep run (300 ticks) took 0.28 s across two daemons with the faster gateway, so
+//! its "mid-run" kill, 300 ms after `services.json`, came after the clock's end, when a lost
+//! host is rightly no fault. A test bug, not a race: the mid-run tests now fly 300 s
+//! (`MID_RUN`). The value is an integer −20 … 19 (a daemon's threads keep a value once set).
+//! Refused (`EPERM`, `EACCES`: neither root, nor `CAP_SYS_NICE`, nor an `RLIMIT_NICE` that
+//! allows it): one log line, the run goes on at the default priority.
 
 /// The environment variable that sets the gateway's nice value.
 pub const NICE_ENV: &str = "MLCD_GATEWAY_NICE";
 
 /// The nice value used when [`NICE_ENV`] is not set.
-pub const DEFAULT_NICE: i32 = 0;
+pub const DEFAULT_NICE: i32 = -10;
 
 /// The nice value asked for: [`NICE_ENV`] or [`DEFAULT_NICE`]; a message naming the variable
 /// when it is not an integer −20 … 19.
