@@ -135,6 +135,8 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     };
     let rejoin = stop.rejoin();
     let node = ipc::create_node::<S>(spec, kind, stop)?;
+    // Thread mode, opt-in: this thread on its sector's CPU (issue 13, session 10).
+    let pinned = (S::SHARED_PROCESS && crate::affinity::requested()).then(|| crate::affinity::pin_agent(&f, i));
     let buffer = spec.limits.buffer;
     let lockstep = spec.clock == Clock::Lockstep;
 
@@ -213,7 +215,8 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
             break "terminated";
         }
         timer_wakeups += u64::from(control && (ws.is_some() || direct));
-        wake.drain(&me)?;
+        // Thread mode: a control ring that came after the wait's is among the drained ones.
+        let control = wake.drain(&me)? || control;
         // Control only when its listener or the safety interval fired (or every spin when
         // polling): it costs a syscall, and the hot path wakes once per tick.
         if control || spec.poll || timeout.is_some() {
@@ -279,6 +282,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
         "idle_wakeups": idle_wakeups,
         "choices_overflow": overflow,
         "doorbell": wake.stats_json(),
+        "cpu_pinned": pinned.flatten(),
     });
     Ok(prof)
 }

@@ -23,6 +23,18 @@
 //! bell, and a restarted node's new incarnation finds the same bell and re-registers itself
 //! as its listener ([`Doorbell::listen`]). Data still travels on iceoryx2's zero-copy
 //! publish/subscribe; only the wake-ups change.
+//!
+//! **The futex hash** (issue 13, session 10). A parked thread waits in the kernel on a futex
+//! queued in one bucket of a hash table, and every `futex(FUTEX_WAKE)` walks its bucket's
+//! chain comparing keys. Since Linux 6.16 a threaded process has its own (private) table,
+//! sized at thread creation to `4·min(threads, CPUs)` buckets, at least 16: on a 2-core
+//! machine 16 buckets for the ≈ 5 000 parked agent threads of thread mode, ≈ 310 waiters
+//! per chain, each a cache miss in another thread's kernel stack — `futex_wake`'s own time
+//! was 9.6 % of a 5 000-agent realtime run (`perf`, session 10). [`install`] therefore
+//! sizes the table to the run's listeners ([`size_futex_hash`]):
+//! `slots = 2^⌈log₂(4·listeners)⌉` (≈ 0.25 waiters per bucket, the kernel's own load factor
+//! for threads ≤ CPUs), never shrinking it; kernels without a private table (older than
+//! 6.16) keep their global one, sized by the CPUs.
 
 use std::cell::Cell;
 use std::collections::{BTreeMap, HashMap};
@@ -229,16 +241,88 @@ impl Drop for Installed {
     }
 }
 
-/// Creates and registers a doorbell for each of `services` under run id `run`.
+/// Creates and registers a doorbell for each of `services` under run id `run`, and sizes
+/// the process's futex hash for that many parked listeners ([`size_futex_hash`]).
 pub fn install<'a>(run: &str, services: impl IntoIterator<Item = &'a str>) -> Result<Installed, BellError> {
     let board =
         Arc::new(Board { bells: services.into_iter().map(|s| (s.to_string(), Arc::new(Doorbell::new()))).collect() });
+    let sized = size_futex_hash(board.bells.len());
+    tracing::debug!(?sized, listeners = board.bells.len(), "futex hash");
     let mut b = boards();
     if b.contains_key(run) {
         return Err(BellError::Installed(run.to_string()));
     }
     b.insert(run.to_string(), Arc::clone(&board));
     Ok(Installed { run: run.to_string(), board })
+}
+
+/// `prctl(2)`'s process-private futex hash (Linux ≥ 6.16: `PR_FUTEX_HASH` and its two
+/// commands, from `linux/prctl.h`; not all libc versions name them).
+const PR_FUTEX_HASH: libc::c_int = 78;
+const PR_FUTEX_HASH_SET_SLOTS: libc::c_ulong = 1;
+const PR_FUTEX_HASH_GET_SLOTS: libc::c_ulong = 2;
+/// The largest table [`size_futex_hash`] asks for: 2^16 buckets (4 MiB of kernel memory at
+/// 64 B a bucket), enough for 16 384 parked threads at its load factor.
+const MAX_FUTEX_SLOTS: usize = 1 << 16;
+
+/// The buckets of this process's private futex hash: `Some(0)` when it uses the kernel's
+/// global one, `None` when the kernel has no private hash (older than 6.16).
+pub fn futex_hash_slots() -> Option<usize> {
+    // SAFETY: PR_FUTEX_HASH_GET_SLOTS reads no pointer; the unused arguments are zero, as
+    // prctl(2) asks.
+    let rc = unsafe {
+        libc::prctl(PR_FUTEX_HASH, PR_FUTEX_HASH_GET_SLOTS, 0 as libc::c_ulong, 0 as libc::c_ulong, 0 as libc::c_ulong)
+    };
+    usize::try_from(rc).ok()
+}
+
+/// What [`size_futex_hash`] did.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FutexHash {
+    /// The table already had `slots` ≥ the wanted buckets.
+    Kept {
+        /// Its buckets.
+        slots: usize,
+    },
+    /// The table was resized from `from` to `to` buckets.
+    Grown {
+        /// Buckets before.
+        from: usize,
+        /// Buckets now.
+        to: usize,
+    },
+    /// No private futex hash in this kernel, or the kernel refused the size (out of
+    /// memory): nothing changed; rings still work, each wake walks longer chains.
+    Unsupported,
+}
+
+/// Sizes this process's private futex hash for `listeners` threads parked at once:
+/// `slots = 2^⌈log₂(4·listeners)⌉`, at most [`MAX_FUTEX_SLOTS`], only ever growing it (two
+/// runs in one process keep the larger). See the module's "The futex hash".
+pub fn size_futex_hash(listeners: usize) -> FutexHash {
+    let want = listeners.saturating_mul(4).next_power_of_two().min(MAX_FUTEX_SLOTS);
+    match futex_hash_slots() {
+        None => FutexHash::Unsupported,
+        Some(slots) if slots >= want => FutexHash::Kept { slots },
+        Some(from) => {
+            // SAFETY: PR_FUTEX_HASH_SET_SLOTS takes the bucket count (a power of two) and
+            // flags (0: the table stays resizable); it reads no pointer.
+            let rc = unsafe {
+                libc::prctl(
+                    PR_FUTEX_HASH,
+                    PR_FUTEX_HASH_SET_SLOTS,
+                    want as libc::c_ulong,
+                    0 as libc::c_ulong,
+                    0 as libc::c_ulong,
+                )
+            };
+            if rc == 0 {
+                FutexHash::Grown { from, to: want }
+            } else {
+                FutexHash::Unsupported
+            }
+        }
+    }
 }
 
 /// The doorbell of `service` in run `run` ([`install`]).
@@ -342,6 +426,28 @@ mod tests {
         drop(new);
         assert!(!bell.has_listener());
         assert!(!bell.ring(0), "no listener to unpark");
+    }
+
+    /// On a kernel with a private futex hash (Linux ≥ 6.16), installing a run's bells sizes
+    /// it to ≥ 4 buckets a listener (the kernel's own default is 16 on two cores).
+    #[test]
+    fn installing_bells_sizes_the_futex_hash_for_their_listeners() {
+        let names: Vec<String> = (0..3_000).map(|k| format!("svc-{k}")).collect();
+        let before = futex_hash_slots();
+        let run = install("bell-test-futex", names.iter().map(|s| s.as_str())).unwrap_or_else(|e| panic!("{e}"));
+        match (before, futex_hash_slots()) {
+            (None, after) => {
+                assert_eq!(after, None);
+                eprintln!("this kernel has no private futex hash: nothing to size");
+            }
+            (Some(_), after) => {
+                let after = after.unwrap_or(0);
+                assert!(after >= 4 * 3_000, "{after} buckets for 3 000 listeners");
+                assert!(after.is_power_of_two(), "{after}");
+                assert_eq!(size_futex_hash(10), FutexHash::Kept { slots: after }, "never shrunk");
+            }
+        }
+        drop(run);
     }
 
     #[test]

@@ -707,14 +707,17 @@ impl<S: Transport> WakeListener<S> {
         }
     }
 
-    /// Consumes every pending notification without waiting.
-    pub fn drain(&self, node: &str) -> Result<(), NodeError> {
+    /// Consumes every pending notification without waiting; returns whether one of them was
+    /// [`events::CONTROL`] (a control message is waiting: [`Control::poll`]).
+    pub fn drain(&self, node: &str) -> Result<bool, NodeError> {
         match self {
-            Self::Ice(l) => l.try_wait(|_| {}).map(|_| ()).map_err(ipc_err(node, "drain my wake-up listener")),
-            Self::Bell(b) => {
-                b.try_wait();
-                Ok(())
+            Self::Ice(l) => {
+                let mut control = false;
+                l.try_wait(|a| control |= a.id.as_value() == events::CONTROL)
+                    .map_err(ipc_err(node, "drain my wake-up listener"))?;
+                Ok(control)
             }
+            Self::Bell(b) => Ok(rang_control(b.try_wait())),
         }
     }
 
@@ -726,6 +729,11 @@ impl<S: Transport> WakeListener<S> {
             Self::Bell(b) => serde_json::to_value(b.stats()).unwrap_or_default(),
         }
     }
+}
+
+/// Whether a doorbell's drained set `bits` holds [`events::CONTROL`].
+fn rang_control(bits: u32) -> bool {
+    bits & (1 << events::CONTROL) != 0
 }
 
 fn open_bell(spec: &RunSpec, node: &str, service: &ServiceName) -> Result<Arc<crate::bell::Doorbell>, NodeError> {
@@ -882,12 +890,18 @@ pub fn wait_watching<S: Transport>(
 /// agents, [`Transport::SHARED_PROCESS`]: control arrives on the same listener, and a WaitSet
 /// would cost an epoll descriptor per agent thread in the one process). Blocks until a
 /// notification or `timeout`, at most [`SAFETY_INTERVAL`]; with `poll`, only checks. The
-/// notifications are consumed. Always reports "watched fired": the caller polls control at
-/// every wake-up (a process-local receive). An interrupted wait is a wake-up like any other:
+/// notifications are consumed. Reports whether control must be polled (below). An
+/// interrupted wait is a wake-up like any other:
 /// signals belong to the broker in thread mode ([`signal_mode`]).
 ///
 /// Thread mode's listener is the node's doorbell ([`WakeListener::Bell`], [`crate::bell`]):
-/// the wait is a `park_timeout` on the thread, and takes the rings.
+/// the wait is a `park_timeout` on the thread, and takes the rings. It reports "control
+/// fired" only when the rings held [`events::CONTROL`] or none came (the timeout): the
+/// broker publishes every control message before it rings [`events::CONTROL`] on every
+/// node's bell (`Services::send_control`), so a wake-up without that id has no control
+/// message to receive, and the agents' hot path skips the control subscriber's `receive`
+/// (≈ 2–4 % of a 5 000-agent realtime run; issue 13, session 10). Every other listener
+/// (iceoryx2's, and `poll`) reports it always.
 pub fn wait_listener<S: Transport>(
     node: &Node<S>,
     wake: &WakeListener<S>,
@@ -902,28 +916,27 @@ pub fn wait_listener<S: Transport>(
     }
     let t0 = mlcd_common::wire::monotonic_ns();
     let timeout = timeout.unwrap_or(SAFETY_INTERVAL).min(SAFETY_INTERVAL);
-    let r = match wake {
+    let control = match wake {
         WakeListener::Ice(_) | WakeListener::Bell(_) if poll => {
             std::thread::yield_now();
-            wake.drain(node.name().as_str()).map(|_| ())
+            wake.drain(node.name().as_str()).map(|_| true)
         }
         WakeListener::Ice(l) => match l.timed_wait(|_| {}, timeout) {
-            Ok(_) | Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(()),
+            Ok(_) | Err(iceoryx2::port::listener::ListenerWaitError::InterruptSignal) => Ok(true),
             Err(e) => Err(ipc_err(node.name().as_str(), "wait on my listener")(e)),
         },
         WakeListener::Bell(b) => {
-            b.timed_wait(timeout);
-            Ok(())
+            let bits = b.timed_wait(timeout);
+            Ok(bits == 0 || rang_control(bits))
         }
-    };
-    r?;
+    }?;
     prof.wait_ns += mlcd_common::wire::monotonic_ns() - t0;
     prof.wakeups += 1;
     crash_point(node, stop)?;
     if stop.is_set() {
         return Ok((Woke::Terminate, true));
     }
-    Ok((Woke::Look, true))
+    Ok((Woke::Look, control))
 }
 
 /// How a realtime process-mode agent waits (issue 13, session 8): one `ppoll(2)` on the

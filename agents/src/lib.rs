@@ -9,6 +9,7 @@
 #![allow(confusable_idents, mixed_script_confusables, uncommon_codepoints)]
 #![warn(missing_docs)]
 
+pub mod affinity;
 pub mod agent;
 pub mod barrier;
 pub mod bell;

@@ -105,7 +105,7 @@ pub fn run<S: Transport>(spec: &RunSpec, stop: &StopFlag) -> Result<Profile, Nod
             break "terminated";
         }
         wakeups_this_tick += 1;
-        wake.drain(&me)?;
+        let control = wake.drain(&me)? || control;
         // Control only when its listener or the safety interval fired (or every spin when
         // polling): it costs a syscall, and the hot path wakes once per tick.
         if control || spec.poll || degraded {
