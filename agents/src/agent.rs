@@ -195,6 +195,8 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     // Wake-ups that published nothing (waiting for the start, a realtime input deadline,
     // inputs not yet complete, the timers).
     let mut idle_wakeups = 0u64;
+    // Wake-ups on which control was received (thread mode: a CONTROL ring or a timeout).
+    let mut control_polls = 0u64;
     let mut emitted = Emitted::default();
     let mut requests: Vec<Request> = Vec::new();
     let mut connected = false;
@@ -220,6 +222,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
         // Control only when its listener or the safety interval fired (or every spin when
         // polling): it costs a syscall, and the hot path wakes once per tick.
         if control || spec.poll || timeout.is_some() {
+            control_polls += 1;
             ctl.poll(ctl_listener.as_ref(), &me)?;
         }
         // Realtime process mode: connect the ports when the clock starts, a period before
@@ -280,6 +283,7 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
         "notify_errors": notify_errors,
         "timer_wakeups": timer_wakeups,
         "idle_wakeups": idle_wakeups,
+        "control_polls": control_polls,
         "choices_overflow": overflow,
         "doorbell": wake.stats_json(),
         "cpu_pinned": pinned.flatten(),

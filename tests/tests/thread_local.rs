@@ -124,8 +124,9 @@ fn a_realtime_thread_run_holds_no_descriptor_per_choice_log() {
 /// Session 9: a realtime thread-mode run wakes its agents and physics through their doorbells
 /// (`mlcd_agents::bell`): every agent layer's wake-ups that published something found a ring
 /// (`doorbell_rings` ≥ wake-ups − idle ones, none stale), physics found one for every tick,
-/// the agents parked between ticks (they sleep, not spin), and end-to-end latency was
-/// sampled on (nearly) every tick of a run that keeps up.
+/// the agents parked between ticks (they sleep, not spin), received control only on its
+/// rings and timeouts (session 10), and end-to-end latency was sampled on (nearly) every
+/// tick of a run that keeps up.
 #[test]
 fn a_realtime_thread_run_wakes_its_agents_and_physics_through_their_doorbells() {
     let (ipc, dir) = (tempdir(), tempdir());
@@ -143,6 +144,14 @@ fn a_realtime_thread_run_wakes_its_agents_and_physics_through_their_doorbells() 
         assert_eq!(n(p, "stale"), 0, "{k}: no input deadline passed: {p}");
         assert!(productive > 0 && rings >= productive, "{k}: every publishing wake-up found a ring: {p}");
         assert!(parks >= n(p, "nodes") * 10, "{k}: the agents parked between ticks: {p}");
+        // Session 10: control is received only on a CONTROL ring (start, stop) or a wait
+        // that timed out (an idle wake-up), not on every input wake-up.
+        let polls = n(p, "control_polls");
+        assert!(polls >= 2 * n(p, "nodes"), "{k}: start and stop received by every agent: {p}");
+        assert!(
+            polls <= n(p, "idle_wakeups") + 3 * n(p, "nodes") && polls < n(p, "wakeups") / 2,
+            "{k}: control polled on input wake-ups: {p}"
+        );
     }
     assert!(layers >= 3, "agent layers in the profile: {layers}");
     let ticks = s["ticks"].as_u64().expect("ticks");

@@ -1240,7 +1240,7 @@ fn collect_profiles(out: &Path, fleet: &Fleet) -> Vec<Profile> {
 
 /// Where the time went, summed over node kinds.
 fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, NodeProfile> {
-    type Group = (usize, Profile, std::collections::BTreeSet<Option<u32>>, [u64; 2], Option<[u64; 2]>);
+    type Group = (usize, Profile, std::collections::BTreeSet<Option<u32>>, [u64; 2], Option<[u64; 3]>);
     let mut groups: BTreeMap<String, Group> = Default::default();
     for p in profiles {
         let key = if let Some(id) = p.node.strip_prefix("agent-").and_then(|s| s.parse::<u32>().ok()) {
@@ -1265,9 +1265,11 @@ fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, Node
         // Thread mode's doorbells (issue 13, session 9).
         if let Some(d) = p.extra.get("doorbell").filter(|d| d.is_object()) {
             let n = |k: &str| d.get(k).and_then(serde_json::Value::as_u64).unwrap_or(0);
-            let b = e.4.get_or_insert([0, 0]);
+            let b = e.4.get_or_insert([0, 0, 0]);
             b[0] += n("rung");
             b[1] += n("parks");
+            // Agents (session 10): the wake-ups that received control.
+            b[2] += p.extra.get("control_polls").and_then(serde_json::Value::as_u64).unwrap_or(0);
         }
         if p.node == "planner" {
             e.1.extra = p.extra.clone();
@@ -1287,6 +1289,7 @@ fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, Node
                 idle_wakeups: idle,
                 doorbell_rings: bell.map(|b| b[0]),
                 doorbell_parks: bell.map(|b| b[1]),
+                control_polls: bell.filter(|_| k.starts_with("agents_layer_")).map(|b| b[2]),
                 batches: p.extra.get("batches").and_then(serde_json::Value::as_u64),
                 min_batch: p.extra.get("min_batch").and_then(serde_json::Value::as_u64),
                 cpu_s: p.cpu_ns as f64 * 1e-9,

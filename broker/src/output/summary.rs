@@ -593,6 +593,11 @@ pub struct NodeProfile {
     /// wait that found a ring pending does not park).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub doorbell_parks: Option<u64>,
+    /// Thread mode's agents (issue 13, session 10): the wake-ups on which they received
+    /// control, summed — only those whose rings held `events::CONTROL` or that timed out
+    /// (`ipc::wait_listener`), not every wake-up.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub control_polls: Option<u64>,
     /// Planner: how many times it rang the primary leaders (once per batch of ticks).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub batches: Option<u64>,
