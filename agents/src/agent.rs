@@ -135,6 +135,8 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     };
     let rejoin = stop.rejoin();
     let node = ipc::create_node::<S>(spec, kind, stop)?;
+    // Thread mode, opt-in: this thread on its sector's CPU (issue 13, session 10).
+    let pinned = (S::SHARED_PROCESS && crate::affinity::requested()).then(|| crate::affinity::pin_agent(&f, i));
     let buffer = spec.limits.buffer;
     let lockstep = spec.clock == Clock::Lockstep;
 
@@ -193,6 +195,8 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
     // Wake-ups that published nothing (waiting for the start, a realtime input deadline,
     // inputs not yet complete, the timers).
     let mut idle_wakeups = 0u64;
+    // Wake-ups on which control was received (thread mode: a CONTROL ring or a timeout).
+    let mut control_polls = 0u64;
     let mut emitted = Emitted::default();
     let mut requests: Vec<Request> = Vec::new();
     let mut connected = false;
@@ -213,10 +217,12 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
             break "terminated";
         }
         timer_wakeups += u64::from(control && (ws.is_some() || direct));
-        wake.drain(&me)?;
+        // Thread mode: a control ring that came after the wait's is among the drained ones.
+        let control = wake.drain(&me)? || control;
         // Control only when its listener or the safety interval fired (or every spin when
         // polling): it costs a syscall, and the hot path wakes once per tick.
         if control || spec.poll || timeout.is_some() {
+            control_polls += 1;
             ctl.poll(ctl_listener.as_ref(), &me)?;
         }
         // Realtime process mode: connect the ports when the clock starts, a period before
@@ -277,8 +283,10 @@ pub fn run<S: Transport>(spec: &RunSpec, id: u32, stop: &StopFlag) -> Result<Pro
         "notify_errors": notify_errors,
         "timer_wakeups": timer_wakeups,
         "idle_wakeups": idle_wakeups,
+        "control_polls": control_polls,
         "choices_overflow": overflow,
         "doorbell": wake.stats_json(),
+        "cpu_pinned": pinned.flatten(),
     });
     Ok(prof)
 }
