@@ -17,7 +17,7 @@
 //! their ring is a local enqueue. Rings across a sector boundary stay remote. The planner,
 //! physics and the broker are not pinned. Off by default: it trades the scheduler's load
 //! balancing for locality, which only pays where the agents' threads outnumber the CPUs
-//! many times over (README "Thread mode, session 10").
+//! many times over (docs/scale.md, "Thread mode, session 10").
 
 use mlcd_common::formation::Formation;
 

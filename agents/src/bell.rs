@@ -3,7 +3,7 @@
 //! In thread mode every node is a thread of the broker's one process, and an iceoryx2 event
 //! of the process-local variant is a unix socketpair: a `send(2)` per notification and a
 //! `setsockopt`/`fcntl`/`recv` per wait, ≈ 30 µs per wake-up, which was most of the CPU of
-//! a 5 000-agent realtime run (README, "Large teams"). A [`Doorbell`] is the same wake-up
+//! a 5 000-agent realtime run (docs/scale.md). A [`Doorbell`] is the same wake-up
 //! without a descriptor:
 //!
 //! - the pending event ids are one atomic bit set, `pending ← pending | 2^id` per ring;

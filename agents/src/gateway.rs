@@ -349,7 +349,7 @@ impl Bundle {
 /// busy, after its batching back-off). Off by default: measured on this 2-core machine at
 /// load 9–100, express did not shorten the realtime cross-host hop, and it made the 2-host
 /// lockstep paper run ≈ 1.4× slower (a write and a receive per sample instead of per
-/// batch; README "Across hosts: latency").
+/// batch; docs/hosts-latency.md).
 pub const EXPRESS_ENV: &str = "MLCD_GATEWAY_EXPRESS";
 
 fn express() -> bool {

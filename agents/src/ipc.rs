@@ -382,7 +382,7 @@ pub fn create_node<S: Transport>(spec: &RunSpec, kind: NodeKind, stop: &StopFlag
 /// ends: iceoryx2 0.10's process-local `remove_node` lists every static storage of the
 /// process (every service's and node's) under the variant's global lock to find the node's
 /// own, O(N) per node and O(N²) per run — at 5 000 agents ≈ 4 nodes a second, a 20-minute
-/// end of a 3-second run (`perf record`, README's thread-mode section). Its ports are dropped
+/// end of a 3-second run (`perf record`, docs/scale.md). Its ports are dropped
 /// as usual (their connections close, the broker sees them go); what stays is the node's
 /// small record in the process's heap, freed when the process ends (the broker's, right
 /// after the run). In process mode the node is dropped as ever.
@@ -943,7 +943,7 @@ pub fn wait_listener<S: Transport>(
 /// descriptors of its wake-up listener `wake` and its control listener `ctl`, for at most
 /// `timeout`, instead of a [`WaitSet`].
 ///
-/// The profile of a 1 000-process realtime run (README, "Realtime at 1 000 processes") put
+/// The profile of a 1 000-process realtime run (docs/scale.md, "Realtime at 1 000 processes") put
 /// ≈ 15 % of an agent's CPU per wake-up in the WaitSet around its `epoll_wait`: a `fcntl`
 /// per fired descriptor, the deadline queue's bookkeeping, a `Vec` allocated per wait, and
 /// the 500 ms [`SAFETY_INTERVAL`]'s own wake-ups, 0.2 per agent tick at 10 Hz, none of which

@@ -6,7 +6,7 @@
 //! In process mode each node process derives its own copy, as it must. In thread mode the N
 //! agent threads of the one process did the same, and each held two copies (its own and its
 //! step's): 2 · N formations of O(N) bytes, the N² term that made a 5 000-agent thread-mode run
-//! reach 23 GB during start-up (profile in the README's thread-mode section). Here the first
+//! reach 23 GB during start-up (profile in docs/scale.md). Here the first
 //! node of a process derives it and the others share it, read-only, behind an [`Arc`]. The
 //! formation cache is a [`Weak`] reference; the topology cache ([`topology`]) holds its
 //! formation (and one topology) until the next run of the process replaces them. The same scenario gives the same formation (it is a pure function of the

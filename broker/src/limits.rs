@@ -57,7 +57,7 @@
 //! planner or physics: ≈ 1.4–1.7 an agent), no control listener (control rings the wake-up
 //! event), no WaitSet (the agent waits on its listener), no log descriptor (opened per line).
 //! Measured at the run's peak, lockstep, `ls /proc/PID/fd`: gen250 924 (3.7 an agent), gen1000
-//! see the README's thread-mode section. 150 + 3.9 N is above both and lets 5 000 agents
+//! see docs/scale.md. 150 + 3.9 N is above both and lets 5 000 agents
 //! (19 650) through this machine's 20 000.
 //!
 //! Session 8, 5 000 agents (`mlcd generate --agents 5000`, thread mode, the peak of
@@ -70,7 +70,7 @@
 //! **Session 9: doorbells.** Thread mode's agents and physics now wake through in-process
 //! doorbells (`mlcd_agents::bell`) instead of the local services' socketpair events, so no
 //! descriptor is left per agent: the one process held 22–42 descriptors at the peak of
-//! 250-, 1 000- and 5 000-agent runs, lockstep and realtime (README, "Thread mode's
+//! 250-, 1 000- and 5 000-agent runs, lockstep and realtime (docs/scale.md, "Thread mode's
 //! doorbells"). The estimate is now a constant 200 (the broker's own files, the planner's and
 //! broker's WaitSets and events, log files opened per line); thread mode's limits are memory
 //! (below) and tasks, no longer open files.

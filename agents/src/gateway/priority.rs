@@ -12,7 +12,7 @@
 //! environment of the `mlcd host` daemon (and of `mlcd run` / `mlcd bench` for the broker's
 //! site) chooses another value, `0` leaves the threads as they are. One log line per gateway
 //! (`mlcd gateway <site>: gateway-out and zenoh's N runtime threads at nice -10`). Measured on
-//! two cores (README "Across hosts", sessions 9 and 10) it makes the 2-host lockstep paper
+//! two cores (docs/hosts-latency.md, sessions 9 and 10) it makes the 2-host lockstep paper
 //! run ≈ 10 % shorter and the cross-host hop ≈ 15 % shorter (the local hop longer: the agents
 //! wait behind the gateway). Session 9 kept it opt-in because with it `hosts_faults`'
 //! `a_host_daemon_killed_with_its_process_group_mid_run_leaves_nothing_in_its_dev_shm`

@@ -55,7 +55,7 @@ pub const HOSTS_LOCKSTEP_WINDOW: u64 = 8;
 /// A node that finds several ticks ready when it is scheduled composes and publishes them all
 /// in one wake-up and rings each wakee once for them, so at 1 000 processes on two cores the
 /// wake-ups (context switches, the dominant cost) per agent tick fall from ≈ 1.13 to ≈ 0.73
-/// and the CPU per agent tick by about a third (README, "Lockstep and realtime tick cost").
+/// and the CPU per agent tick by about a third (docs/scale.md, "Lockstep and realtime tick cost").
 /// The data flow is the same, so the bytes are: lockstep stays equal to `mlcd sim`.
 pub const LOCKSTEP_BATCH_WINDOW: u64 = 16;
 

@@ -59,7 +59,7 @@ pub fn configure(c: &mut zenoh::Config) -> anyhow::Result<()> {
 /// The environment variable with extra zenoh settings for every session of the hosts
 /// protocol, applied after mlcd's own: `KEY=JSON5` pairs separated by `;`, e.g.
 /// `transport/link/tx/queue/batching/time_limit=1` (zenoh's config keys; for tuning a real
-/// network and for measuring alternatives, README "Across hosts: latency").
+/// network and for measuring alternatives, docs/hosts-latency.md).
 pub const CONFIG_ENV: &str = "MLCD_ZENOH_CONFIG";
 
 /// `KEY=JSON5;KEY=JSON5` → the pairs (empty items skipped); a clear error naming the item
