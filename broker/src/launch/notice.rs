@@ -52,7 +52,7 @@ pub struct Applied {
 }
 
 /// A node's name from its [`node_code`].
-pub fn node_name(code: u32) -> String {
+fn node_name(code: u32) -> String {
     match code {
         0 => "planner".into(),
         1 => "physics".into(),
@@ -179,6 +179,32 @@ impl Outbox {
     }
 }
 
+/// What the supervisor still waits for before ticks may go on, or `None` when it is settled:
+/// a death to be confirmed (and its replacement ready, under `restart`), a notice to be sent,
+/// or a live node ([`live_nodes`]) to apply the last notice. Both the lockstep ack bound
+/// ([`ack_bound`]) and the start of the clock after kills at t = 0
+/// ([`Supervisor::unsettled`]) wait on it. Errors when a live node has not answered within
+/// [`APPLIED_TIMEOUT`].
+pub fn unsettled<S: mlcd_agents::ipc::Transport>(
+    f: &Formation,
+    sup: &mut Supervisor,
+    svc: &Services<S>,
+) -> Result<Option<String>, NoticeError> {
+    if sup.busy() || sup.faults.iter().any(|r| r.pending()) {
+        return Ok(Some("the death to be confirmed (and its replacement ready)".into()));
+    }
+    if !sup.outbox.is_empty() {
+        return Ok(Some("its notice to be sent".into()));
+    }
+    sup.applied.drain(svc)?;
+    if sup.notice_seq == 0 {
+        return Ok(None);
+    }
+    let live = live_nodes(f, sup);
+    let seq = sup.notice_seq;
+    Ok(sup.applied.waiting_for(&live, seq)?.map(|c| format!("{} to apply notice {seq}", node_name(c))))
+}
+
 /// The highest tick the broker may acknowledge now (lockstep): `None` holds every ack —
 /// a death is being confirmed or a notice is not yet applied everywhere, or the next kill
 /// is so close that even the oldest unacknowledged tick would let the planner reach it.
@@ -192,12 +218,7 @@ pub fn ack_bound<S: mlcd_agents::ipc::Transport>(
     if sup.exact.is_none() {
         return Ok(Some(u64::MAX));
     }
-    if sup.busy() || sup.faults.iter().any(|r| r.pending()) || !sup.outbox.is_empty() {
-        return Ok(None);
-    }
-    sup.applied.drain(svc)?;
-    let live = live_nodes(f, sup);
-    if sup.notice_seq > 0 && sup.applied.waiting_for(&live, sup.notice_seq)?.is_some() {
+    if unsettled(f, sup, svc)?.is_some() {
         return Ok(None);
     }
     Ok(match sup.next_kill_tick() {

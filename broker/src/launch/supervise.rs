@@ -419,22 +419,7 @@ impl Supervisor {
     /// "known race"; iceoryx2 delivers nothing published before a subscriber connected).
     /// Errors when a live node has not answered within [`super::notice::APPLIED_TIMEOUT`].
     pub fn unsettled<S: Transport>(&mut self, cx: &RunContext<S>) -> Result<Option<String>, FaultHandlingError> {
-        if self.busy() || self.faults.iter().any(FaultRec::pending) {
-            return Ok(Some("the death to be confirmed (and its replacement ready)".into()));
-        }
-        if !self.outbox.is_empty() {
-            return Ok(Some("its notice to be sent".into()));
-        }
-        if self.notice_seq == 0 {
-            return Ok(None);
-        }
-        self.applied.drain(cx.svc)?;
-        let live = super::notice::live_nodes(cx.f, self);
-        let seq = self.notice_seq;
-        Ok(self
-            .applied
-            .waiting_for(&live, seq)?
-            .map(|c| format!("{} to apply notice {seq}", super::notice::node_name(c))))
+        Ok(super::notice::unsettled(cx.f, self, cx.svc)?)
     }
 
     /// Kills `k`'s target now, recorded at tick `tick` (time `t`); false when it was dead already.
