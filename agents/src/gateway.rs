@@ -458,6 +458,9 @@ pub struct Gateway {
     threads: Vec<JoinHandle<Result<(), NodeError>>>,
     inbound: Option<InSide>,
     site: String,
+    /// With `--rt-priority`: zenoh's threads under SCHED_FIFO until the gateway is dropped
+    /// ([`priority::FifoGuard`]).
+    _fifo: Option<priority::FifoGuard>,
 }
 
 /// Gives zenoh's runtime threads of this process the nice value `nice` ([`priority`]) and
@@ -474,6 +477,25 @@ fn raise(site: &str, nice: i32) -> Option<i32> {
                 "mlcd gateway {site}: the gateway's threads stay at the default priority: nice {nice} ({}) refused: {e}",
                 priority::NICE_ENV
             );
+            None
+        }
+    }
+}
+
+/// With `--rt-priority`: zenoh's runtime threads of this process under SCHED_FIFO at
+/// `priority` ([`priority::FifoGuard`]), said in one line; `None` (and a line saying why)
+/// when refused.
+fn raise_fifo(site: &str, priority: u32) -> Option<priority::FifoGuard> {
+    match priority::FifoGuard::zenoh_threads(priority) {
+        Ok(g) => {
+            eprintln!(
+                "mlcd gateway {site}: gateway-out and zenoh's {} runtime threads under SCHED_FIFO at {priority}, above every node (--rt-priority)",
+                g.len()
+            );
+            Some(g)
+        }
+        Err(e) => {
+            eprintln!("mlcd gateway {site}: the gateway's threads stay at the default priority: SCHED_FIFO {priority} refused: {e}");
             None
         }
     }
@@ -528,20 +550,36 @@ impl Gateway {
         if let Some(cb) = on_subscribed {
             cb();
         }
-        // Session 9: the gateway's threads ahead of the agents, where the process may.
+        // Session 9: the gateway's threads ahead of the agents, where the process may; with
+        // --rt-priority (session 11), under SCHED_FIFO above every node instead.
         let nice = priority::wanted().map_err(|what| NodeError::Setup { node: "gateway".into(), what })?;
-        let nice = (nice != 0).then(|| raise(&site, nice));
+        let layers = f.layer.iter().copied().max().unwrap_or(1);
+        let fifo = g.spec.rt.map(|rt| priority::fifo_priority(rt, layers));
+        let (nice, guard) = match fifo {
+            Some(p) => (None, raise_fifo(&site, p)),
+            None => ((nice != 0).then(|| raise(&site, nice)), None),
+        };
+        let fifo = fifo.filter(|_| guard.is_some());
         let (ready_tx, ready_rx) = mpsc::channel::<Result<(), NodeError>>();
-        let mut gw = Gateway { stop: stop.clone(), threads: Vec::new(), inbound: Some(InSide { sub, state }), site };
+        let mut gw = Gateway {
+            stop: stop.clone(),
+            threads: Vec::new(),
+            inbound: Some(InSide { sub, state }),
+            site,
+            _fifo: guard,
+        };
         {
             let (g, f, topo, stop) = (g.clone(), f.clone(), topo.clone(), stop.clone());
             gw.threads.push(
                 std::thread::Builder::new()
                     .name("gateway-out".into())
                     .spawn(move || {
+                        // Allowed for zenoh's threads just now: allowed here.
                         if let Some(Some(n)) = nice {
-                            // Allowed for zenoh's threads just now: allowed here.
                             let _ = priority::this_thread(n);
+                        }
+                        if let Some(p) = fifo {
+                            let _ = priority::fifo(0, p);
                         }
                         outbound(&g, &f, &topo, &stop, ready_tx)
                     })

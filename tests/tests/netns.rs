@@ -16,16 +16,16 @@ use std::time::{Duration, Instant};
 
 const GUARD: Duration = Duration::from_secs(120);
 
-/// The tests whose assertions are about delays (the relay's, the link's) take this lock, so
-/// that they do not run at once in this binary: the relay's threads and the pings share the
-/// same two cores, and a second delay test running meanwhile shows up as extra delay. The
-/// lockstep runs across hosts (69 processes each) take it too: one running beside the
-/// latency test once made its undelayed cross-host hop 3.9 ms at p50 and hid the 2 ms delay
-/// in that noise.
-static DELAY_TESTS: std::sync::Mutex<()> = std::sync::Mutex::new(());
-
-fn delay_test() -> std::sync::MutexGuard<'static, ()> {
-    DELAY_TESTS.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
+/// Every test here that starts a host, a daemon or traffic takes this lock, so that none
+/// runs beside another in this binary. The delay tests need it: the relay's threads, the
+/// pings and two hosts' 69 processes share the same two cores, and anything running
+/// meanwhile shows up as extra delay. A lockstep run across hosts beside the latency test
+/// once made its undelayed cross-host hop 3.9 ms at p50 and hid the 2 ms delay in that
+/// noise; CI later saw the undelayed end to end at 6.3 ms at p50 while the lighter tests,
+/// which did not take the lock then, set up their namespaces and pinged beside it.
+static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
+fn serial() -> std::sync::MutexGuard<'static, ()> {
+    SERIAL.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
 }
 const PORT: u16 = 7447;
 
@@ -87,6 +87,7 @@ fn f(v: &Value, path: &str) -> f64 {
 
 #[test]
 fn relay_delays_every_chunk_and_keeps_the_order() {
+    let _serial = serial();
     // An echo server on loopback, the relay in front of it with 2 ms ± 0.5 ms.
     let echo = TcpListener::bind("127.0.0.1:0").expect("bind the echo server");
     let target = echo.local_addr().expect("echo address");
@@ -147,6 +148,7 @@ fn relay_delays_every_chunk_and_keeps_the_order() {
 
 #[test]
 fn dev_shm_is_private_to_each_host() {
+    let _serial = serial();
     let (a, b) = (TestHost::new("a"), TestHost::new("b"));
     let name = format!("mlcd-netns-probe-{}", std::process::id());
     let o = a.run("sh", &["-c", &format!("echo a > /dev/shm/{name} && mkdir -p /tmp/mlcd-ipc/{name}")]);
@@ -166,6 +168,7 @@ fn dev_shm_is_private_to_each_host() {
 
 #[test]
 fn zenoh_round_trip_between_two_hosts_over_the_veth() {
+    let _serial = serial();
     let (a, b) = (TestHost::new("a"), TestHost::new("b"));
     let _pong = pong(&a, "veth");
     let v = ping(&b, &a.endpoint(PORT), "veth", &["--count", "300"]);
@@ -183,7 +186,7 @@ fn zenoh_round_trip_between_two_hosts_over_the_veth() {
 
 #[test]
 fn relay_delay_of_2ms_adds_about_4ms_to_the_round_trip() {
-    let _serial = delay_test();
+    let _serial = serial();
     let (a, b) = (TestHost::new("a"), TestHost::new("b"));
     let _pong = pong(&a, "delay");
     let direct = ping(&b, &a.endpoint(PORT), "delay", &["--count", "300"]);
@@ -219,7 +222,7 @@ fn relay_delay_of_2ms_adds_about_4ms_to_the_round_trip() {
 
 #[test]
 fn link_down_for_2s_then_up_the_ping_recovers() {
-    let _serial = delay_test();
+    let _serial = serial();
     let (a, b) = (TestHost::new("a"), TestHost::new("b"));
     let _pong = pong(&a, "cut");
     let dir = tempdir();
@@ -267,6 +270,7 @@ fn link_down_for_2s_then_up_the_ping_recovers() {
 
 #[test]
 fn a_panicking_test_leaves_no_namespace_veth_or_process() {
+    let _serial = serial();
     let mut names = None;
     let r = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
         let h = TestHost::new("doomed");
@@ -399,23 +403,28 @@ fn lockstep_in_separate_hosts(scenario: Option<&str>, placement: &str, names: &[
 
 #[test]
 fn lockstep_across_two_separate_hosts_by_layer_equals_the_reference_simulation() {
-    let _serial = delay_test();
+    let _serial = serial();
     lockstep_in_separate_hosts(None, "layer", &["a", "b"], "2");
 }
 
 #[test]
 fn lockstep_across_three_separate_hosts_auto_equals_the_reference_simulation() {
-    let _serial = delay_test();
+    let _serial = serial();
     let hex13 = concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/hex13.toml");
     lockstep_in_separate_hosts(Some(hex13), "auto", &["a", "b", "c"], "3");
 }
 
-/// `mlcd bench latency --hosts HF` from the root namespace: its `bench-latency-hosts.json`
+/// `mlcd bench latency --hosts HF scenarios/hex13.toml` from the root namespace: its `bench-latency-hosts.json`
 /// and the run's `summary.json`.
 fn bench_across(hf: &std::path::Path) -> (Value, Value) {
     let (out, ipc) = (tempdir(), tempdir());
     let mut c = std::process::Command::new(mlcd_tests::mlcd());
     c.args(["bench", "latency", "--hosts"]).arg(hf).args(["--rate", "50", "--duration", "3", "--samples", "200"]);
+    // hex13 (7 leaders on a, 6 followers on b), not the paper's 67: with 67 agents the two
+    // hosts' bursts overlap on the two cores when nothing delays them, and the delay lets a
+    // finish before b starts, so the end to end grew by only 0.4–0.9 × the delay (CI once
+    // failed at 807 µs); with 13 it grows by 0.9 × (1776–1821 µs in three runs).
+    c.arg(concat!(env!("CARGO_MANIFEST_DIR"), "/../scenarios/hex13.toml"));
     c.arg("--out").arg(out.path()).env("MLCD_IPC_DIR", ipc.path());
     let o = c.output().expect("run mlcd bench latency --hosts");
     assert_eq!(code(&o), 0, "mlcd bench latency --hosts: {}", stderr(&o));
@@ -452,23 +461,33 @@ fn crossings_on_the_path(summary: &Value, from: &str, to: &str) -> usize {
 
 #[test]
 fn a_relay_delay_of_2ms_grows_the_latency_by_about_the_delay_per_crossing_on_the_path() {
-    let _serial = delay_test();
+    let _serial = serial();
     let (a, b) = (TestHost::new("a"), TestHost::new("b"));
     let _daemons = (daemon(&a), daemon(&b));
     let dir = tempdir();
-    let write = |b_endpoint: &str| {
-        let p = dir.path().join(format!("hosts-{}.toml", b_endpoint.len()));
+    let write = |name: &str, b_endpoint: &str| {
+        let p = dir.path().join(format!("hosts-{name}.toml"));
         let a_ep = a.endpoint(PORT);
         std::fs::write(&p, hosts_file("layer", &[("a", &a_ep), ("b", b_endpoint)])).expect("write the hosts file");
         p
     };
-    let (direct, _) = bench_across(&write(&b.endpoint(PORT)));
     // Everything that goes to b's daemon (from the broker and from a) goes through the relay;
     // what b sends to a goes straight to a's daemon.
     let delay = Delay::new(Duration::from_millis(2), Duration::from_micros(500));
     let relay = Relay::start(SocketAddr::from((b.gateway(), 0)), SocketAddr::from((b.addr(), PORT)), delay)
         .expect("start the relay");
-    let (delayed, summary) = bench_across(&write(&relay.endpoint()));
+    let (straight, relayed) = (write("direct", &b.endpoint(PORT)), write("relay", &relay.endpoint()));
+    // Two runs of each, alternated, and the lesser p50 of each kind: both hosts, the relay and
+    // this harness share two cores, and one burst of load in a single run moves its p50 by
+    // hundreds of µs. The least of two runs is the run that load disturbed least.
+    let (mut direct, mut delayed) = (Vec::new(), Vec::new());
+    let mut summary = Value::Null;
+    for _ in 0..2 {
+        direct.push(bench_across(&straight).0);
+        let (d, s) = bench_across(&relayed);
+        delayed.push(d);
+        summary = s;
+    }
     assert_eq!(relay.stats().out_of_order, 0);
     // Layer placement: leaders and planner/physics on a, the followers on b, which lead nobody:
     // every crossing edge goes a → b, through the relay.
@@ -477,7 +496,7 @@ fn a_relay_delay_of_2ms_grows_the_latency_by_about_the_delay_per_crossing_on_the
     let crossings = crossings_on_the_path(&summary, "a", "b");
     assert!(crossings >= 1, "no delayed crossing on the path");
     let d = 2000.0; // µs
-    let g = |v: &Value, k: &str| f(v, &format!("/{k}/p50"));
+    let g = |runs: &[Value], k: &str| runs.iter().map(|v| f(v, &format!("/{k}/p50"))).fold(f64::INFINITY, f64::min);
     let (e0, e1) = (g(&direct, "end_to_end"), g(&delayed, "end_to_end"));
     let (c0, c1) = (g(&direct, "cross_host_hop"), g(&delayed, "cross_host_hop"));
     let (l0, l1) = (g(&direct, "local_hop"), g(&delayed, "local_hop"));
@@ -501,7 +520,7 @@ fn a_relay_delay_of_2ms_grows_the_latency_by_about_the_delay_per_crossing_on_the
         c1 - c0
     );
     // The raw zenoh round trip to b crosses the relay both ways; to a it does not.
-    let z = |v: &Value, k: usize| f(v, &format!("/raw_zenoh/{k}/round_trip_us/p50"));
+    let z = |runs: &[Value], k: usize| g(runs, &format!("raw_zenoh/{k}/round_trip_us"));
     assert!(z(&delayed, 1) - z(&direct, 1) >= 2.0 * 1500.0, "the relay did not delay b's round trip");
     drop(relay);
     drop(_daemons);

@@ -161,3 +161,74 @@ fn a_realtime_thread_run_wakes_its_agents_and_physics_through_their_doorbells() 
     let e2e = n(&s["latency_us"]["end_to_end"], "count");
     assert!(e2e + 2 >= ticks, "end-to-end sampled on {e2e} of {ticks} ticks");
 }
+
+/// `mlcd_agents::affinity::ENV`.
+const AFFINITY: &str = "MLCD_THREAD_AFFINITY";
+
+/// The CPUs this process may run on, from `/proc/self/status`'s `Cpus_allowed_list`
+/// (`0-1`, `0,2-3`); what `mlcd run`, started from here, inherits.
+fn allowed_cpus() -> Vec<usize> {
+    let status = std::fs::read_to_string("/proc/self/status").expect("/proc/self/status");
+    let list = status.lines().find_map(|l| l.strip_prefix("Cpus_allowed_list:")).expect("Cpus_allowed_list");
+    let mut cpus = Vec::new();
+    for part in list.trim().split(',').filter(|p| !p.is_empty()) {
+        let (a, b) = part.split_once('-').unwrap_or((part, part));
+        let (a, b): (usize, usize) = (a.parse().expect("a CPU index"), b.parse().expect("a CPU index"));
+        cpus.extend(a..=b);
+    }
+    cpus
+}
+
+/// Opt-in affinity (`MLCD_THREAD_AFFINITY=sectors`, issue 13 session 10): every agent thread
+/// pins itself to one CPU of its sector, the summary says how many ran on which CPU
+/// (`runtime.profile.agents_layer_*.cpu_pinned`), and the pinning changes where threads run,
+/// never what they compute: the CSVs equal the unpinned run's byte for byte. Unset, no agent
+/// is pinned and the field is absent.
+#[test]
+fn pinned_by_sector_the_summary_counts_every_agent_per_cpu_and_the_csvs_do_not_change() {
+    let sc = Path::new(env!("CARGO_MANIFEST_DIR")).join("../scenarios/gen250.toml");
+    let sc = sc.to_str().unwrap();
+    let (ipc, dir) = (tempdir(), tempdir());
+    let run = |name: &str, pinned: bool| -> (PathBuf, serde_json::Value) {
+        let out = dir.path().join(name);
+        let mut c = swarm::command(ipc.path(), &outputs(vec!["run", sc, "--mode", "thread"], out.to_str().unwrap()));
+        c.env_remove(AFFINITY);
+        if pinned {
+            c.env(AFFINITY, "sectors");
+        }
+        let o = c.output().expect("run mlcd");
+        assert_eq!(code(&o), 0, "{name}: {}", mlcd_tests::stderr(&o));
+        let s = mlcd_tests::json(&out, "summary.json");
+        (out, s)
+    };
+    let (free_out, free) = run("free", false);
+    let (pinned_out, pinned) = run("pinned", true);
+    assert_same_csvs(&free_out, &pinned_out, "the pinned run, the unpinned one");
+    let layers = |s: &serde_json::Value| -> Vec<serde_json::Value> {
+        let p = s["runtime"]["profile"].as_object().expect("runtime.profile");
+        p.iter().filter(|(k, _)| k.starts_with("agents_layer_")).map(|(_, v)| v.clone()).collect()
+    };
+    for l in layers(&free) {
+        assert!(l.get("cpu_pinned").is_none(), "unset, an agent was pinned: {l}");
+    }
+    let cpus = allowed_cpus();
+    let mut per_cpu = std::collections::BTreeMap::<String, u64>::new();
+    for l in layers(&pinned) {
+        if cpus.len() < 2 {
+            assert!(l.get("cpu_pinned").is_none(), "one allowed CPU: nothing to pin to: {l}");
+            continue;
+        }
+        let m = l["cpu_pinned"].as_object().unwrap_or_else(|| panic!("cpu_pinned missing: {l}"));
+        let sum: u64 = m.values().filter_map(serde_json::Value::as_u64).sum();
+        assert_eq!(Some(sum), l["nodes"].as_u64(), "every agent of the layer pinned: {l}");
+        for (cpu, n) in m {
+            assert!(cpus.iter().any(|c| c.to_string() == *cpu), "pinned to CPU {cpu}, not allowed ({cpus:?})");
+            *per_cpu.entry(cpu.clone()).or_default() += n.as_u64().unwrap_or(0);
+        }
+    }
+    if cpus.len() >= 2 {
+        assert_eq!(per_cpu.values().sum::<u64>(), 250, "{per_cpu:?}");
+        assert!(per_cpu.len() >= 2, "the sectors spread the team over the CPUs: {per_cpu:?}");
+    }
+    assert_eq!(entries(ipc.path()), Vec::<String>::new(), "namespace files left");
+}

@@ -67,19 +67,125 @@ fn is_zenoh_thread(comm: &str) -> bool {
     })
 }
 
-/// Sets the nice value of every zenoh runtime thread of this process; how many it set.
-pub fn zenoh_threads(nice: i32) -> std::io::Result<usize> {
-    let mut done = 0;
+/// The thread ids of zenoh's runtime threads in this process.
+fn zenoh_tids() -> std::io::Result<Vec<libc::id_t>> {
+    let mut tids = Vec::new();
     for e in std::fs::read_dir("/proc/self/task")? {
         let e = e?;
         let Some(tid) = e.file_name().to_str().and_then(|t| t.parse::<libc::id_t>().ok()) else { continue };
         let comm = std::fs::read_to_string(e.path().join("comm")).unwrap_or_default();
         if is_zenoh_thread(comm.trim_end()) {
-            set(tid, nice)?;
-            done += 1;
+            tids.push(tid);
         }
     }
-    Ok(done)
+    Ok(tids)
+}
+
+/// Sets the nice value of every zenoh runtime thread of this process; how many it set.
+pub fn zenoh_threads(nice: i32) -> std::io::Result<usize> {
+    let tids = zenoh_tids()?;
+    for &tid in &tids {
+        set(tid, nice)?;
+    }
+    Ok(tids.len())
+}
+
+/// The gateway's threads under `SCHED_FIFO` above every node of a run that has
+/// `--rt-priority` (issue 15, session 11).
+///
+/// With `--rt-priority` every node runs under `SCHED_FIFO`, which preempts any thread of the
+/// normal policy whatever its nice value: the gateway at nice −10 would wait for every agent
+/// the tick's burst woke, on both hosts, before it carries a sample. So a run with
+/// real-time priorities puts gateway-out and zenoh's runtime threads at
+/// [`fifo_priority`] `= top + 1` (`top` = [`crate::sched::top_priority`], the highest a node
+/// of the run uses): a crossing is carried as soon as it is published, ahead of the
+/// followers it wakes. Every gateway thread blocks between samples, so it cannot starve the
+/// nodes. zenoh's threads belong to the process (the `mlcd host` daemon outlives the run):
+/// [`FifoGuard`] puts them back under the normal policy, at the nice value they had, when
+/// the gateway stops.
+pub fn fifo_priority(rt: crate::sched::RtSched, layers: u32) -> u32 {
+    (crate::sched::top_priority(rt, layers) + 1).min(crate::sched::MAX_PRIORITY)
+}
+
+/// zenoh's runtime threads under `SCHED_FIFO` for as long as this lives ([`fifo_priority`]).
+pub struct FifoGuard {
+    /// (thread id, its nice value before).
+    threads: Vec<(libc::id_t, i32)>,
+}
+
+impl FifoGuard {
+    /// Puts every zenoh runtime thread of this process under `SCHED_FIFO` at `priority`.
+    /// On a refusal nothing stays changed (the threads already moved are put back).
+    pub fn zenoh_threads(priority: u32) -> std::io::Result<FifoGuard> {
+        let mut g = FifoGuard { threads: Vec::new() };
+        for tid in zenoh_tids()? {
+            let before = nice_of(tid);
+            fifo(tid, priority)?;
+            g.threads.push((tid, before));
+        }
+        Ok(g)
+    }
+
+    /// How many threads it moved.
+    pub fn len(&self) -> usize {
+        self.threads.len()
+    }
+
+    /// Whether it moved none.
+    pub fn is_empty(&self) -> bool {
+        self.threads.is_empty()
+    }
+}
+
+impl Drop for FifoGuard {
+    fn drop(&mut self) {
+        for &(tid, nice) in &self.threads {
+            // A thread that ended meanwhile fails with ESRCH: nothing to put back.
+            if normal(tid).is_ok() {
+                let _ = set(tid, nice);
+            }
+        }
+    }
+}
+
+/// `SCHED_FIFO` at `priority` for thread `tid` (0: the caller).
+pub fn fifo(tid: libc::id_t, priority: u32) -> std::io::Result<()> {
+    let param = libc::sched_param { sched_priority: priority as i32 };
+    // SAFETY: plain syscall with a valid, initialised parameter; on Linux the pid argument
+    // names one thread.
+    let rc = unsafe { libc::sched_setscheduler(tid as libc::pid_t, libc::SCHED_FIFO, &param) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
+
+/// The normal policy (`SCHED_OTHER`) for thread `tid`.
+fn normal(tid: libc::id_t) -> std::io::Result<()> {
+    let param = libc::sched_param { sched_priority: 0 };
+    // SAFETY: as in `fifo`.
+    let rc = unsafe { libc::sched_setscheduler(tid as libc::pid_t, libc::SCHED_OTHER, &param) };
+    if rc == 0 {
+        Ok(())
+    } else {
+        Err(std::io::Error::last_os_error())
+    }
+}
+
+/// Thread `tid`'s nice value (0 if the kernel does not say).
+fn nice_of(tid: libc::id_t) -> i32 {
+    // SAFETY: getpriority only reads its integer arguments. −1 is also a valid value, so
+    // errno tells an error apart.
+    unsafe {
+        *libc::__errno_location() = 0;
+        let n = libc::getpriority(libc::PRIO_PROCESS, tid);
+        if n == -1 && *libc::__errno_location() != 0 {
+            0
+        } else {
+            n
+        }
+    }
 }
 
 #[cfg(test)]

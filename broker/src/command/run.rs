@@ -1244,7 +1244,8 @@ fn collect_profiles(out: &Path, fleet: &Fleet) -> Vec<Profile> {
 
 /// Where the time went, summed over node kinds.
 fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, NodeProfile> {
-    type Group = (usize, Profile, std::collections::BTreeSet<Option<u32>>, [u64; 2], Option<[u64; 3]>);
+    type Group =
+        (usize, Profile, std::collections::BTreeSet<Option<u32>>, [u64; 2], Option<[u64; 3]>, BTreeMap<String, u64>);
     let mut groups: BTreeMap<String, Group> = Default::default();
     for p in profiles {
         let key = if let Some(id) = p.node.strip_prefix("agent-").and_then(|s| s.parse::<u32>().ok()) {
@@ -1275,13 +1276,17 @@ fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, Node
             // Agents (session 10): the wake-ups that received control.
             b[2] += p.extra.get("control_polls").and_then(serde_json::Value::as_u64).unwrap_or(0);
         }
+        // MLCD_THREAD_AFFINITY=sectors (session 10): the CPU each agent pinned itself to.
+        if let Some(cpu) = p.extra.get("cpu_pinned").and_then(serde_json::Value::as_u64) {
+            *e.5.entry(cpu.to_string()).or_default() += 1;
+        }
         if p.node == "planner" {
             e.1.extra = p.extra.clone();
         }
     }
     groups
         .into_iter()
-        .map(|(k, (n, p, prio, [timer, idle], bell))| {
+        .map(|(k, (n, p, prio, [timer, idle], bell, pinned))| {
             let ticks = p.ticks.max(1) as f64;
             let per = |x: u64, unit: f64| x as f64 * unit / ticks / n as f64;
             let profile = NodeProfile {
@@ -1303,6 +1308,7 @@ fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, Node
                 stale: p.stale,
                 skipped: p.skipped,
                 fifo_priority: prio.into_iter().collect(),
+                cpu_pinned: (!pinned.is_empty()).then_some(pinned),
             };
             (k, profile)
         })

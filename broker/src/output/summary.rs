@@ -619,6 +619,10 @@ pub struct NodeProfile {
     pub skipped: u64,
     /// The SCHED_FIFO priorities the nodes ran at (`null`: the default scheduler).
     pub fifo_priority: Vec<Option<u32>>,
+    /// Thread mode under `MLCD_THREAD_AFFINITY=sectors` (issue 13, session 10): how many of
+    /// these agents ran pinned to one CPU, per CPU index; absent when none was pinned.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub cpu_pinned: Option<BTreeMap<String, u64>>,
 }
 
 /// `runtime.recording`: what `run.mcap` and the live view recorded (`crate::recording`).
