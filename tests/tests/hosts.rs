@@ -370,3 +370,95 @@ fn by_default_the_gateway_s_threads_run_at_nice_minus_10_and_the_agents_keep_the
     assert!(moved.is_empty(), "agent threads not at the daemon's nice {own}: {moved:?}");
     assert!(e.contains("mlcd gateway broker: gateway-out and zenoh's"), "the broker's gateway said nothing: {e}");
 }
+
+/// (`SCHED_*` policy, real-time priority) in a `/proc/…/stat` file: fields 41 and 40, [38]
+/// and [37] after the last ')'.
+fn sched_in(stat: &Path) -> Option<(u32, u32)> {
+    let stat = std::fs::read_to_string(stat).ok()?;
+    let f: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    Some((f.get(38)?.parse().ok()?, f.get(37)?.parse().ok()?))
+}
+
+/// Every thread of `pid`: (thread name, policy, real-time priority, nice).
+fn thread_scheds(pid: u32) -> Vec<(String, u32, u32, i64)> {
+    let Ok(rd) = std::fs::read_dir(format!("/proc/{pid}/task")) else { return Vec::new() };
+    rd.flatten()
+        .filter_map(|t| {
+            let comm = std::fs::read_to_string(t.path().join("comm")).ok()?.trim_end().to_string();
+            let stat = t.path().join("stat");
+            let (policy, prio) = sched_in(&stat)?;
+            Some((comm, policy, prio, nice_in(stat.to_str()?)?))
+        })
+        .collect()
+}
+
+fn is_gateway_thread(comm: &str) -> bool {
+    comm == "gateway-out" || ["app-", "acc-", "net-", "rx-", "tx-"].iter().any(|p| comm.starts_with(p))
+}
+
+#[test]
+fn with_rt_priority_the_gateway_runs_under_sched_fifo_above_every_node_and_goes_back_after_the_run() {
+    // issue 15, session 11: under --rt-priority every node is SCHED_FIFO, which a gateway at
+    // nice −10 would wait behind. 1 s into a realtime run by layer with --rt-priority 10
+    // (flat: every node at 10), host b's gateway-out and zenoh's threads are SCHED_FIFO at
+    // 11, its agents at 10 and none above; after the run the daemon's zenoh threads are back
+    // under the normal policy at the nice value they had before it.
+    const SCHED_OTHER: u32 = 0;
+    const SCHED_FIFO: u32 = 1;
+    let a = Host::start("a", &[]);
+    let b = Host::start("b", &[]);
+    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
+    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
+    let mut c = Command::new(mlcd());
+    c.args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--clock", "realtime", "--duration", "4"])
+        .args(["--rt-priority", "10"])
+        .arg("--out")
+        .arg(out.path())
+        .env("MLCD_IPC_DIR", ipc.path())
+        .env_remove("MLCD_GATEWAY_NICE");
+    if !mlcd_tests::rt::fifo_allowed() {
+        let o = c.output().expect("run mlcd");
+        mlcd_tests::rt::assert_refused(&o, 10);
+        return;
+    }
+    let gateway_threads = |pid: u32| -> Vec<(String, u32, u32, i64)> {
+        thread_scheds(pid).into_iter().filter(|t| is_gateway_thread(&t.0)).collect()
+    };
+    let before = gateway_threads(b.pid());
+    assert!(!before.is_empty() && before.iter().all(|t| t.1 == SCHED_OTHER), "host b before the run: {before:?}");
+    let broker = c.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("start mlcd run");
+    wait_until(Duration::from_secs(60), "the run to start", || out.path().join("services.json").exists());
+    std::thread::sleep(Duration::from_millis(1000));
+    let during = thread_scheds(b.pid());
+    let agents: Vec<u32> = mlcd_tests::swarm::children_of(b.pid())
+        .into_iter()
+        .filter(|&p| mlcd_tests::swarm::cmdline(p).iter().any(|a| a == "agent"))
+        .collect();
+    let agent_threads: Vec<(String, u32, u32, i64)> = agents.iter().flat_map(|&p| thread_scheds(p)).collect();
+    let o = broker.wait_with_output().expect("output");
+    let e = stderr(&o);
+    assert_eq!(code(&o), 0, "{e}");
+    let gateway: Vec<_> = during.iter().filter(|t| is_gateway_thread(&t.0)).collect();
+    assert!(gateway.iter().any(|t| t.0 == "gateway-out"), "host b's gateway-out was running: {during:?}");
+    assert!(gateway.len() >= 3, "host b's gateway threads: {during:?}");
+    let wrong: Vec<_> = gateway.iter().filter(|t| (t.1, t.2) != (SCHED_FIFO, 11)).collect();
+    assert!(wrong.is_empty(), "host b's gateway threads not SCHED_FIFO 11: {wrong:?}");
+    assert_eq!(agents.len(), 54, "host b's agent processes");
+    assert!(
+        agent_threads.iter().any(|t| (t.1, t.2) == (SCHED_FIFO, 10)),
+        "no agent thread at SCHED_FIFO 10: {agent_threads:?}"
+    );
+    let above: Vec<_> = agent_threads.iter().filter(|t| t.1 == SCHED_FIFO && t.2 > 10).collect();
+    assert!(above.is_empty(), "agent threads above the base priority: {above:?}");
+    assert!(e.contains("mlcd gateway broker: gateway-out and zenoh's"), "the broker's gateway said nothing: {e}");
+    // The run is over: the daemon's threads are back (its gateway has stopped, the guard
+    // restored them), at the nice value they had.
+    wait_until(Duration::from_secs(10), "host b's zenoh threads to leave SCHED_FIFO", || {
+        gateway_threads(b.pid()).iter().all(|t| t.1 == SCHED_OTHER)
+    });
+    let after = gateway_threads(b.pid());
+    for t in &before {
+        let now = after.iter().find(|u| u.0 == t.0);
+        assert!(now.is_none_or(|u| (u.1, u.3) == (t.1, t.3)), "host b's {} before {t:?}, after {now:?}", t.0);
+    }
+}
