@@ -150,22 +150,19 @@ impl Drop for FifoGuard {
 
 /// `SCHED_FIFO` at `priority` for thread `tid` (0: the caller).
 pub fn fifo(tid: libc::id_t, priority: u32) -> std::io::Result<()> {
-    let param = libc::sched_param { sched_priority: priority as i32 };
-    // SAFETY: plain syscall with a valid, initialised parameter; on Linux the pid argument
-    // names one thread.
-    let rc = unsafe { libc::sched_setscheduler(tid as libc::pid_t, libc::SCHED_FIFO, &param) };
-    if rc == 0 {
-        Ok(())
-    } else {
-        Err(std::io::Error::last_os_error())
-    }
+    policy(tid, libc::SCHED_FIFO, priority)
 }
 
 /// The normal policy (`SCHED_OTHER`) for thread `tid`.
 fn normal(tid: libc::id_t) -> std::io::Result<()> {
-    let param = libc::sched_param { sched_priority: 0 };
-    // SAFETY: as in `fifo`.
-    let rc = unsafe { libc::sched_setscheduler(tid as libc::pid_t, libc::SCHED_OTHER, &param) };
+    policy(tid, libc::SCHED_OTHER, 0)
+}
+
+fn policy(tid: libc::id_t, policy: libc::c_int, priority: u32) -> std::io::Result<()> {
+    let param = libc::sched_param { sched_priority: priority as i32 };
+    // SAFETY: plain syscall with a valid, initialised parameter; on Linux the pid argument
+    // names one thread.
+    let rc = unsafe { libc::sched_setscheduler(tid as libc::pid_t, policy, &param) };
     if rc == 0 {
         Ok(())
     } else {
