@@ -21,8 +21,9 @@ const GUARD: Duration = Duration::from_secs(120);
 /// pings and two hosts' 69 processes share the same two cores, and anything running
 /// meanwhile shows up as extra delay. A lockstep run across hosts beside the latency test
 /// once made its undelayed cross-host hop 3.9 ms at p50 and hid the 2 ms delay in that
-/// noise; CI later saw the undelayed end to end at 6.3 ms at p50 while the lighter tests,
-/// which did not take the lock then, set up their namespaces and pinged beside it.
+/// noise. CI later saw the undelayed end to end at 6.3 ms at p50 with lighter tests, which
+/// did not take the lock then, free to set up namespaces and ping beside it (not shown to be
+/// the cause: the relay test itself changed too, see `bench_across`).
 static SERIAL: std::sync::Mutex<()> = std::sync::Mutex::new(());
 fn serial() -> std::sync::MutexGuard<'static, ()> {
     SERIAL.lock().unwrap_or_else(std::sync::PoisonError::into_inner)
@@ -414,8 +415,8 @@ fn lockstep_across_three_separate_hosts_auto_equals_the_reference_simulation() {
     lockstep_in_separate_hosts(Some(hex13), "auto", &["a", "b", "c"], "3");
 }
 
-/// `mlcd bench latency --hosts HF scenarios/hex13.toml` from the root namespace: its `bench-latency-hosts.json`
-/// and the run's `summary.json`.
+/// `mlcd bench latency --hosts HF scenarios/hex13.toml` from the root namespace: its
+/// `bench-latency-hosts.json` and the run's `summary.json`.
 fn bench_across(hf: &std::path::Path) -> (Value, Value) {
     let (out, ipc) = (tempdir(), tempdir());
     let mut c = std::process::Command::new(mlcd_tests::mlcd());
