@@ -307,22 +307,86 @@ fn the_gateway_trace_counts_every_jet_carried_each_way_at_every_stage() {
     }
 }
 
-/// The nice value in a `/proc/…/stat` file: "pid (comm) S ppid …", after the last ')' field
-/// 3 (the state) is [0] and field 19 (nice) is [16].
-fn nice_in(stat: &str) -> Option<i64> {
-    let stat = std::fs::read_to_string(stat).ok()?;
-    stat.rsplit_once(')')?.1.split_whitespace().nth(16)?.parse().ok()
+/// One thread's scheduling, from `/proc/PID/task/TID/stat` ("pid (comm) S ppid …": after the
+/// last ')' field 3, the state, is [0]; nice (19) is [16], rt_priority (40) [37], policy (41)
+/// [38]).
+#[derive(Debug)]
+struct Task {
+    name: String,
+    policy: u32,
+    priority: u32,
+    nice: i64,
 }
 
-/// The nice value of every thread of `pid`: (thread name, nice).
-fn thread_nices(pid: u32) -> Vec<(String, i64)> {
+const SCHED_OTHER: u32 = 0;
+const SCHED_FIFO: u32 = 1;
+
+fn task(stat: &Path, name: String) -> Option<Task> {
+    let stat = std::fs::read_to_string(stat).ok()?;
+    let f: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
+    Some(Task {
+        name,
+        nice: f.get(16)?.parse().ok()?,
+        priority: f.get(37)?.parse().ok()?,
+        policy: f.get(38)?.parse().ok()?,
+    })
+}
+
+/// Every thread of `pid`.
+fn tasks(pid: u32) -> Vec<Task> {
     let Ok(rd) = std::fs::read_dir(format!("/proc/{pid}/task")) else { return Vec::new() };
     rd.flatten()
         .filter_map(|t| {
-            let comm = std::fs::read_to_string(t.path().join("comm")).ok()?.trim_end().to_string();
-            Some((comm, nice_in(t.path().join("stat").to_str()?)?))
+            let name = std::fs::read_to_string(t.path().join("comm")).ok()?.trim_end().to_string();
+            task(&t.path().join("stat"), name)
         })
         .collect()
+}
+
+fn is_zenoh_thread(name: &str) -> bool {
+    ["app-", "acc-", "net-", "rx-", "tx-"].iter().any(|p| name.starts_with(p))
+}
+
+fn is_gateway_thread(name: &str) -> bool {
+    name == "gateway-out" || is_zenoh_thread(name)
+}
+
+/// A 4 s realtime run by layer across `a` and `b` (host b: the 54 followers) with `extra`
+/// flags and the gateway's nice value at its default.
+fn layer_run(
+    a: &Host,
+    b: &Host,
+    dirs: &(tempfile::TempDir, tempfile::TempDir, tempfile::TempDir),
+    extra: &[&str],
+) -> Command {
+    let (out, ipc, dir) = dirs;
+    let hf = hosts_file(dir.path(), "layer", &[a, b]);
+    let mut c = Command::new(mlcd());
+    c.args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--clock", "realtime", "--duration", "4"])
+        .args(extra)
+        .arg("--out")
+        .arg(out.path())
+        .env("MLCD_IPC_DIR", ipc.path())
+        .env_remove("MLCD_GATEWAY_NICE");
+    c
+}
+
+/// Starts the run `c` (writing into `out`) and, 1 s after its `services.json`, reads the
+/// threads of host `b`'s daemon and of every agent process it spawned; then waits for the
+/// run's end. (daemon threads, (agent pid, thread), the run's output.)
+fn sampled_run(mut c: Command, out: &Path, b: &Host) -> (Vec<Task>, Vec<(u32, Task)>, std::process::Output) {
+    let broker = c.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("start mlcd run");
+    wait_until(Duration::from_secs(60), "the run to start", || out.join("services.json").exists());
+    std::thread::sleep(Duration::from_millis(1000));
+    let daemon = tasks(b.pid());
+    let agents: Vec<u32> = mlcd_tests::swarm::children_of(b.pid())
+        .into_iter()
+        .filter(|&p| mlcd_tests::swarm::cmdline(p).iter().any(|a| a == "agent"))
+        .collect();
+    let agent_threads = agents.iter().flat_map(|&p| tasks(p).into_iter().map(move |t| (p, t))).collect();
+    let o = broker.wait_with_output().expect("output");
+    assert_eq!(agents.len(), 54, "host b's agent processes");
+    (daemon, agent_threads, o)
 }
 
 #[test]
@@ -334,66 +398,21 @@ fn by_default_the_gateway_s_threads_run_at_nice_minus_10_and_the_agents_keep_the
     // (nodes are spawned from the run's own thread, not these).
     let a = Host::start("a", &[]);
     let b = Host::start("b", &[]);
-    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
-    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let broker = Command::new(mlcd())
-        .args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--clock", "realtime", "--duration", "4"])
-        .arg("--out")
-        .arg(out.path())
-        .env("MLCD_IPC_DIR", ipc.path())
-        .env_remove("MLCD_GATEWAY_NICE")
-        .stdout(Stdio::null())
-        .stderr(Stdio::piped())
-        .spawn()
-        .expect("start mlcd run");
-    wait_until(Duration::from_secs(60), "the run to start", || out.path().join("services.json").exists());
-    std::thread::sleep(Duration::from_millis(1000));
-    let daemon = thread_nices(b.pid());
-    let agents: Vec<u32> = mlcd_tests::swarm::children_of(b.pid())
-        .into_iter()
-        .filter(|&p| mlcd_tests::swarm::cmdline(p).iter().any(|a| a == "agent"))
-        .collect();
-    let agent_threads: Vec<(u32, String, i64)> =
-        agents.iter().flat_map(|&p| thread_nices(p).into_iter().map(move |(c, n)| (p, c, n))).collect();
-    let o = broker.wait_with_output().expect("output");
+    let dirs = (tempdir(), tempdir(), tempdir());
+    let (daemon, agent_threads, o) = sampled_run(layer_run(&a, &b, &dirs, &[]), dirs.0.path(), &b);
     let e = stderr(&o);
     assert_eq!(code(&o), 0, "{e}");
-    let at = |pred: &dyn Fn(&str) -> bool| daemon.iter().filter(|(c, _)| pred(c)).map(|(_, n)| *n).collect::<Vec<_>>();
+    let at = |pred: &dyn Fn(&str) -> bool| daemon.iter().filter(|t| pred(&t.name)).map(|t| t.nice).collect::<Vec<_>>();
     let out_thread = at(&|c| c == "gateway-out");
     assert_eq!(out_thread, vec![-10], "host b's gateway-out: {daemon:?}");
-    let zenoh = at(&|c| ["app-", "acc-", "net-", "rx-", "tx-"].iter().any(|p| c.starts_with(p)));
+    let zenoh = at(&is_zenoh_thread);
     assert!(!zenoh.is_empty() && zenoh.iter().all(|&n| n == -10), "host b's zenoh threads: {daemon:?}");
-    assert_eq!(agents.len(), 54, "host b's agent processes");
     // The daemon's own nice value (its main thread: 0, or what the test runs under, e.g. `nice`).
-    let own = nice_in(&format!("/proc/{}/stat", b.pid())).expect("the daemon's nice value");
-    let moved: Vec<_> = agent_threads.iter().filter(|t| t.2 != own).collect();
+    let own =
+        task(Path::new(&format!("/proc/{}/stat", b.pid())), "daemon".into()).expect("the daemon's nice value").nice;
+    let moved: Vec<_> = agent_threads.iter().filter(|t| t.1.nice != own).collect();
     assert!(moved.is_empty(), "agent threads not at the daemon's nice {own}: {moved:?}");
     assert!(e.contains("mlcd gateway broker: gateway-out and zenoh's"), "the broker's gateway said nothing: {e}");
-}
-
-/// (`SCHED_*` policy, real-time priority) in a `/proc/…/stat` file: fields 41 and 40, [38]
-/// and [37] after the last ')'.
-fn sched_in(stat: &Path) -> Option<(u32, u32)> {
-    let stat = std::fs::read_to_string(stat).ok()?;
-    let f: Vec<&str> = stat.rsplit_once(')')?.1.split_whitespace().collect();
-    Some((f.get(38)?.parse().ok()?, f.get(37)?.parse().ok()?))
-}
-
-/// Every thread of `pid`: (thread name, policy, real-time priority, nice).
-fn thread_scheds(pid: u32) -> Vec<(String, u32, u32, i64)> {
-    let Ok(rd) = std::fs::read_dir(format!("/proc/{pid}/task")) else { return Vec::new() };
-    rd.flatten()
-        .filter_map(|t| {
-            let comm = std::fs::read_to_string(t.path().join("comm")).ok()?.trim_end().to_string();
-            let stat = t.path().join("stat");
-            let (policy, prio) = sched_in(&stat)?;
-            Some((comm, policy, prio, nice_in(stat.to_str()?)?))
-        })
-        .collect()
-}
-
-fn is_gateway_thread(comm: &str) -> bool {
-    comm == "gateway-out" || ["app-", "acc-", "net-", "rx-", "tx-"].iter().any(|p| comm.starts_with(p))
 }
 
 #[test]
@@ -403,62 +422,46 @@ fn with_rt_priority_the_gateway_runs_under_sched_fifo_above_every_node_and_goes_
     // (flat: every node at 10), host b's gateway-out and zenoh's threads are SCHED_FIFO at
     // 11, its agents at 10 and none above; after the run the daemon's zenoh threads are back
     // under the normal policy at the nice value they had before it.
-    const SCHED_OTHER: u32 = 0;
-    const SCHED_FIFO: u32 = 1;
     let a = Host::start("a", &[]);
     let b = Host::start("b", &[]);
-    let (out, ipc, dir) = (tempdir(), tempdir(), tempdir());
-    let hf = hosts_file(dir.path(), "layer", &[&a, &b]);
-    let mut c = Command::new(mlcd());
-    c.args(["run", "--hosts", hf.to_str().unwrap(), "--no-figures", "--clock", "realtime", "--duration", "4"])
-        .args(["--rt-priority", "10"])
-        .arg("--out")
-        .arg(out.path())
-        .env("MLCD_IPC_DIR", ipc.path())
-        .env_remove("MLCD_GATEWAY_NICE");
+    let dirs = (tempdir(), tempdir(), tempdir());
+    let mut c = layer_run(&a, &b, &dirs, &["--rt-priority", "10"]);
     if !mlcd_tests::rt::fifo_allowed() {
         let o = c.output().expect("run mlcd");
         mlcd_tests::rt::assert_refused(&o, 10);
         return;
     }
-    let gateway_threads = |pid: u32| -> Vec<(String, u32, u32, i64)> {
-        thread_scheds(pid).into_iter().filter(|t| is_gateway_thread(&t.0)).collect()
-    };
+    let gateway_threads =
+        |pid: u32| -> Vec<Task> { tasks(pid).into_iter().filter(|t| is_gateway_thread(&t.name)).collect() };
     let before = gateway_threads(b.pid());
-    assert!(!before.is_empty() && before.iter().all(|t| t.1 == SCHED_OTHER), "host b before the run: {before:?}");
-    let broker = c.stdout(Stdio::null()).stderr(Stdio::piped()).spawn().expect("start mlcd run");
-    wait_until(Duration::from_secs(60), "the run to start", || out.path().join("services.json").exists());
-    std::thread::sleep(Duration::from_millis(1000));
-    let during = thread_scheds(b.pid());
-    let agents: Vec<u32> = mlcd_tests::swarm::children_of(b.pid())
-        .into_iter()
-        .filter(|&p| mlcd_tests::swarm::cmdline(p).iter().any(|a| a == "agent"))
-        .collect();
-    let agent_threads: Vec<(String, u32, u32, i64)> = agents.iter().flat_map(|&p| thread_scheds(p)).collect();
-    let o = broker.wait_with_output().expect("output");
+    assert!(!before.is_empty() && before.iter().all(|t| t.policy == SCHED_OTHER), "host b before the run: {before:?}");
+    let (during, agent_threads, o) = sampled_run(c, dirs.0.path(), &b);
     let e = stderr(&o);
     assert_eq!(code(&o), 0, "{e}");
-    let gateway: Vec<_> = during.iter().filter(|t| is_gateway_thread(&t.0)).collect();
-    assert!(gateway.iter().any(|t| t.0 == "gateway-out"), "host b's gateway-out was running: {during:?}");
+    let gateway: Vec<_> = during.iter().filter(|t| is_gateway_thread(&t.name)).collect();
+    assert!(gateway.iter().any(|t| t.name == "gateway-out"), "host b's gateway-out was running: {during:?}");
     assert!(gateway.len() >= 3, "host b's gateway threads: {during:?}");
-    let wrong: Vec<_> = gateway.iter().filter(|t| (t.1, t.2) != (SCHED_FIFO, 11)).collect();
+    let wrong: Vec<_> = gateway.iter().filter(|t| (t.policy, t.priority) != (SCHED_FIFO, 11)).collect();
     assert!(wrong.is_empty(), "host b's gateway threads not SCHED_FIFO 11: {wrong:?}");
-    assert_eq!(agents.len(), 54, "host b's agent processes");
     assert!(
-        agent_threads.iter().any(|t| (t.1, t.2) == (SCHED_FIFO, 10)),
+        agent_threads.iter().any(|(_, t)| (t.policy, t.priority) == (SCHED_FIFO, 10)),
         "no agent thread at SCHED_FIFO 10: {agent_threads:?}"
     );
-    let above: Vec<_> = agent_threads.iter().filter(|t| t.1 == SCHED_FIFO && t.2 > 10).collect();
+    let above: Vec<_> = agent_threads.iter().filter(|(_, t)| t.policy == SCHED_FIFO && t.priority > 10).collect();
     assert!(above.is_empty(), "agent threads above the base priority: {above:?}");
     assert!(e.contains("mlcd gateway broker: gateway-out and zenoh's"), "the broker's gateway said nothing: {e}");
     // The run is over: the daemon's threads are back (its gateway has stopped, the guard
     // restored them), at the nice value they had.
     wait_until(Duration::from_secs(10), "host b's zenoh threads to leave SCHED_FIFO", || {
-        gateway_threads(b.pid()).iter().all(|t| t.1 == SCHED_OTHER)
+        gateway_threads(b.pid()).iter().all(|t| t.policy == SCHED_OTHER)
     });
     let after = gateway_threads(b.pid());
     for t in &before {
-        let now = after.iter().find(|u| u.0 == t.0);
-        assert!(now.is_none_or(|u| (u.1, u.3) == (t.1, t.3)), "host b's {} before {t:?}, after {now:?}", t.0);
+        let now = after.iter().find(|u| u.name == t.name);
+        assert!(
+            now.is_none_or(|u| (u.policy, u.nice) == (t.policy, t.nice)),
+            "host b's {} before {t:?}, after {now:?}",
+            t.name
+        );
     }
 }

@@ -1244,8 +1244,19 @@ fn collect_profiles(out: &Path, fleet: &Fleet) -> Vec<Profile> {
 
 /// Where the time went, summed over node kinds.
 fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, NodeProfile> {
-    type Group =
-        (usize, Profile, std::collections::BTreeSet<Option<u32>>, [u64; 2], Option<[u64; 3]>, BTreeMap<String, u64>);
+    /// One node kind's profiles, summed.
+    #[derive(Default)]
+    struct Group {
+        nodes: usize,
+        sum: Profile,
+        fifo: std::collections::BTreeSet<Option<u32>>,
+        timer_wakeups: u64,
+        idle_wakeups: u64,
+        /// Thread mode's doorbells: rings, parks, control polls.
+        bell: Option<[u64; 3]>,
+        /// MLCD_THREAD_AFFINITY=sectors: agents per CPU.
+        pinned: BTreeMap<String, u64>,
+    }
     let mut groups: BTreeMap<String, Group> = Default::default();
     for p in profiles {
         let key = if let Some(id) = p.node.strip_prefix("agent-").and_then(|s| s.parse::<u32>().ok()) {
@@ -1255,38 +1266,39 @@ fn profile_summary(f: &Formation, profiles: &[Profile]) -> BTreeMap<String, Node
             p.node.clone()
         };
         let e = groups.entry(key).or_default();
-        e.0 += 1;
-        e.1.wakeups += p.wakeups;
-        e.1.ticks = e.1.ticks.max(p.ticks);
-        e.1.wait_ns += p.wait_ns;
-        e.1.compute_ns += p.compute_ns;
-        e.1.cpu_ns += p.cpu_ns;
-        e.1.stale += p.stale;
-        e.1.skipped += p.skipped;
-        e.2.insert(p.fifo_priority);
-        for (sum, key) in e.3.iter_mut().zip(["timer_wakeups", "idle_wakeups"]) {
-            *sum += p.extra.get(key).and_then(serde_json::Value::as_u64).unwrap_or(0);
-        }
+        let extra = |key: &str| p.extra.get(key).and_then(serde_json::Value::as_u64).unwrap_or(0);
+        e.nodes += 1;
+        e.sum.wakeups += p.wakeups;
+        e.sum.ticks = e.sum.ticks.max(p.ticks);
+        e.sum.wait_ns += p.wait_ns;
+        e.sum.compute_ns += p.compute_ns;
+        e.sum.cpu_ns += p.cpu_ns;
+        e.sum.stale += p.stale;
+        e.sum.skipped += p.skipped;
+        e.fifo.insert(p.fifo_priority);
+        e.timer_wakeups += extra("timer_wakeups");
+        e.idle_wakeups += extra("idle_wakeups");
         // Thread mode's doorbells (issue 13, session 9).
         if let Some(d) = p.extra.get("doorbell").filter(|d| d.is_object()) {
             let n = |k: &str| d.get(k).and_then(serde_json::Value::as_u64).unwrap_or(0);
-            let b = e.4.get_or_insert([0, 0, 0]);
+            let b = e.bell.get_or_insert([0, 0, 0]);
             b[0] += n("rung");
             b[1] += n("parks");
             // Agents (session 10): the wake-ups that received control.
-            b[2] += p.extra.get("control_polls").and_then(serde_json::Value::as_u64).unwrap_or(0);
+            b[2] += extra("control_polls");
         }
         // MLCD_THREAD_AFFINITY=sectors (session 10): the CPU each agent pinned itself to.
         if let Some(cpu) = p.extra.get("cpu_pinned").and_then(serde_json::Value::as_u64) {
-            *e.5.entry(cpu.to_string()).or_default() += 1;
+            *e.pinned.entry(cpu.to_string()).or_default() += 1;
         }
         if p.node == "planner" {
-            e.1.extra = p.extra.clone();
+            e.sum.extra = p.extra.clone();
         }
     }
     groups
         .into_iter()
-        .map(|(k, (n, p, prio, [timer, idle], bell, pinned))| {
+        .map(|(k, g)| {
+            let Group { nodes: n, sum: p, fifo: prio, timer_wakeups: timer, idle_wakeups: idle, bell, pinned } = g;
             let ticks = p.ticks.max(1) as f64;
             let per = |x: u64, unit: f64| x as f64 * unit / ticks / n as f64;
             let profile = NodeProfile {
