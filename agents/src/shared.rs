@@ -85,6 +85,25 @@ pub fn topology(f: &Formation, dead: &[bool], policy: FaultPolicy) -> Arc<Topolo
     t
 }
 
+/// What [`formation`], [`topology`] (no agent dead) and [`scenario`] give for a run,
+/// derived now and shared while this value lives.
+pub struct Warm {
+    _formation: Arc<Formation>,
+    _topology: Arc<Topology>,
+    _scenario: Arc<Scenario>,
+}
+
+/// Derives a run's shared team data once, ahead of its nodes: the run's launcher calls this
+/// before it forks the node processes (issue 13), so each child finds the formation, its
+/// topology and the scenario in the memory it inherits — one derivation of O(N) work for N
+/// nodes rather than N of them (a sixth of a 1 000-process start-up's CPU, docs/scale.md,
+/// "Session 12"). Outputs do not change: a cached value is the one the node would derive.
+pub fn warm(sc: &Scenario, policy: FaultPolicy) -> Result<Warm, ScenarioError> {
+    let f = formation(sc)?;
+    let t = topology(&f, &vec![false; f.len()], policy);
+    Ok(Warm { _topology: t, _formation: f, _scenario: scenario(sc) })
+}
+
 #[cfg(test)]
 mod tests {
     use super::{formation, topology};

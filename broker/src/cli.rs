@@ -62,6 +62,10 @@ pub enum Command {
     /// Internal: run one node of a swarm (the broker re-executes itself with this).
     #[command(hide = true)]
     Node(NodeArgs),
+    /// Internal: the run's launcher, which forks every node process of a run
+    /// (`broker/src/launch/launcher.rs`).
+    #[command(hide = true)]
+    Launcher(LauncherArgs),
     /// Internal: the run's sentinel, which cleans up after a broker that died
     /// (`broker/src/launch/sentinel.rs`).
     #[command(hide = true)]
@@ -77,6 +81,17 @@ pub struct HostArgs {
     /// The host's name in hosts files (default: the hostname).
     #[arg(long, value_name = "NAME")]
     pub name: Option<String>,
+}
+
+/// `mlcd launcher` (hidden).
+#[derive(Debug, Args)]
+pub struct LauncherArgs {
+    /// The run spec written by the broker.
+    #[arg(long, value_name = "FILE")]
+    pub spec: PathBuf,
+    /// Where each node's stderr goes (`<DIR>/<node>.log`).
+    #[arg(long, value_name = "DIR")]
+    pub logs: PathBuf,
 }
 
 /// `mlcd sentinel` (hidden).

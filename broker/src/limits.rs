@@ -178,7 +178,8 @@ pub fn need(agents: usize, thread_mode: bool) -> Need {
     Need {
         fds,
         fds_process,
-        tasks: n + 16 + crate::launch::nodes::SPAWNERS as u64,
+        // The nodes, the launcher and the broker's threads (the launcher's reader among them).
+        tasks: n + 17,
         // Thread mode: iceoryx2's local services live on the heap; only the tick barrier
         // (8 KiB a ring) and the namespace root are in /dev/shm.
         shm_bytes: if thread_mode { (n + 1) * 8 * 1024 + 16 * 1024 } else { n * (80 * 1024 + 112 * n) },

@@ -37,6 +37,7 @@ fn main() {
         Command::Schema(a) => command::schema::run(a),
         Command::Host(a) => mlcd_broker::hosts::hook::host(a),
         Command::Node(a) => command::node::run(a),
+        Command::Launcher(a) => mlcd_broker::launch::launcher::serve(&a.spec, &a.logs),
         Command::Sentinel(a) => Ok(mlcd_broker::launch::sentinel::run(&a.run_id, &a.out, &a.mode, a.host.as_deref())),
     };
     match result {

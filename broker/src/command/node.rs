@@ -24,7 +24,7 @@ pub const BROKER_PID_ENV: &str = "MLCD_BROKER_PID";
 /// Arms `PR_SET_PDEATHSIG = SIGTERM` and checks that the parent is still the broker named by
 /// [`BROKER_PID_ENV`]. Without the variable (a node started by hand, or a probe of `mlcd bench`)
 /// there is no broker to follow and nothing is done.
-fn follow_broker() -> Result<(), CliError> {
+pub(crate) fn follow_broker() -> Result<(), CliError> {
     let Some(v) = std::env::var_os(BROKER_PID_ENV) else { return Ok(()) };
     let broker: i32 = v
         .to_str()
@@ -55,14 +55,18 @@ pub fn run(args: &NodeArgs) -> CmdResult {
         NodeKindArg::InRunProbe => NodeKind::Probe,
         NodeKindArg::Probe { role } => return super::bench::probe_node(&spec, role),
     };
-    let prof = run_node::<mlcd_agents::ipc::Svc>(
-        &spec,
-        kind,
-        &StopFlag::new().rejoining(std::env::var_os(mlcd_agents::spec::REJOIN_ENV).is_some()),
-    )
-    .map_err(CliError::failed)?;
-    let path =
-        args.profile.clone().unwrap_or_else(|| spec.out.join("profile").join(format!("{}.json", kind.node_name())));
+    fly(&spec, kind, std::env::var_os(mlcd_agents::spec::REJOIN_ENV).is_some(), args.profile.as_deref())
+}
+
+/// Flies node `kind` of the run `spec` in this process and writes its profile to `profile`
+/// (default `<out>/profile/<node>.json`): the body of `mlcd node`, and of every node process
+/// the run's launcher forks (`launch::launcher`).
+pub(crate) fn fly(spec: &RunSpec, kind: NodeKind, rejoin: bool, profile: Option<&std::path::Path>) -> CmdResult {
+    let prof = run_node::<mlcd_agents::ipc::Svc>(spec, kind, &StopFlag::new().rejoining(rejoin))
+        .map_err(CliError::failed)?;
+    let path = profile
+        .map(std::path::Path::to_path_buf)
+        .unwrap_or_else(|| spec.out.join("profile").join(format!("{}.json", kind.node_name())));
     if let Ok(text) = serde_json::to_string(&prof) {
         let _ = std::fs::write(path, text);
     }

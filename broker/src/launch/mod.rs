@@ -1,5 +1,5 @@
 //! Launching a run: its namespace ([`namespace`]), its services ([`services`]), its nodes as
-//! processes or threads ([`nodes`]), their supervision ([`supervise`]: kills, stops, deaths,
+//! processes (forked by the run's [`launcher`]) or threads ([`nodes`]), their supervision ([`supervise`]: kills, stops, deaths,
 //! restarts, the watchdog) and its [`sentinel`] (the output-directory lock, and the cleanup
 //! after a broker that died).
 //!
@@ -22,6 +22,7 @@
 //! - in realtime every input listener has a WaitSet deadline (`runtime.deadline_periods`), and
 //!   a late leader's last jet is extrapolated (`wire::flags::STALE_INPUT`).
 
+pub mod launcher;
 pub mod namespace;
 pub mod nodes;
 pub mod notice;

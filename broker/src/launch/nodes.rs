@@ -1,28 +1,23 @@
-//! Starting the nodes of a run as OS processes (the `mlcd` binary re-executed as the hidden
-//! `mlcd node …`) or as threads of the broker, and supervising them.
+//! Starting the nodes of a run as OS processes or as threads of the broker, and
+//! supervising them.
 //!
-//! Children are started with `posix_spawn` (std's fast path: no `pre_exec`), from a pool of
-//! [`SPAWNERS`] threads that overlap the spawns (issue 13), in their own process group, with the broker's pid in `MLCD_BROKER_PID`. Each arms
-//! `PR_SET_PDEATHSIG = SIGTERM` first thing (`command::node`): if the broker dies, even by
-//! SIGKILL, the kernel asks every child to terminate; iceoryx2 reports it in their wait loops
-//! and they drop their ports cleanly. A child whose parent is already gone when it arms the
-//! signal exits at once. No descriptor of the broker is inherited: std opens files and
-//! sockets close-on-exec, and so do iceoryx2 and the barrier (checked by
-//! `tests/tests/run_cleanup.rs`'s descriptor test).
+//! Process mode: every node process is forked by the run's [`Launcher`] (`launch::launcher`,
+//! issue 13), one small process the broker starts first, which reads the spec once and forks
+//! a child per node that runs `mlcd node`'s code at once: no node pays an `execve`, the
+//! dynamic loader or a parse of the spec. The orphan guard is `PR_SET_PDEATHSIG = SIGTERM`
+//! in two links (broker → launcher → node), each checked against its parent's pid; the
+//! sentinel is told every pid. No descriptor of the broker reaches a node: every one is
+//! close-on-exec when the launcher is started ([`close_on_exec_all`]: iceoryx2 opens its
+//! files and sockets without `O_CLOEXEC`), and the launcher's own pipes are closed in each
+//! child (checked by `tests/tests/run_cleanup.rs`'s descriptor test).
 
 use mlcd_agents::ipc::{KillState, KillSwitch};
 use mlcd_agents::{run_node, NodeKind, Profile, RunSpec, StopFlag};
 use nix::sys::signal::Signal;
-use nix::unistd::Pid;
-use std::fs::File;
-use std::os::unix::process::CommandExt;
+use super::launcher::{Forked, Launcher};
 use std::path::{Path, PathBuf};
-use std::process::{Child, Command, Stdio};
 use std::sync::Arc;
 use std::thread::JoinHandle;
-
-/// Threads that start node processes at once ([`Fleet::spawn_parallel`]).
-pub const SPAWNERS: usize = 8;
 
 /// How the nodes run.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -99,7 +94,7 @@ struct FarNode {
 }
 
 enum Handle {
-    Process(Child),
+    Process(Forked),
     /// The thread and its kill switch (thread mode's SIGKILL).
     Thread(Option<JoinHandle<Result<Profile, mlcd_agents::NodeError>>>, Arc<KillSwitch>),
 }
@@ -122,9 +117,7 @@ impl Started {
     fn hit(&mut self) {
         match &mut self.handle {
             // SIGKILL; an error only when it has already been reaped (then it is dead anyway).
-            Handle::Process(c) => {
-                let _ = c.kill();
-            }
+            Handle::Process(f) => f.signal(Signal::SIGKILL),
             Handle::Thread(_, switch) => switch.request(),
         }
         self.killed = true;
@@ -140,14 +133,6 @@ impl Started {
         if let Some(h) = h.take() {
             let _ = h.join(); // returns NodeError::Killed: the fault, already recorded
         }
-    }
-}
-
-/// Sends `sig` to a child we spawned and have not yet reaped (so its pid is still ours); a
-/// failure means it has just exited, which the next poll reaps.
-fn send(c: &Child, sig: Signal) {
-    if let Ok(pid) = i32::try_from(c.id()) {
-        let _ = nix::sys::signal::kill(Pid::from_raw(pid), sig);
     }
 }
 
@@ -176,130 +161,45 @@ fn close_on_exec_all() {
     }
 }
 
-/// How a node process is started: `exe node --spec FILE <kind>`, stderr to
-/// `<logs>/<node>.log`.
+/// Process mode: the run's [`Launcher`], and the sentinel to tell every pid.
 struct ProcessSpawner {
-    exe: PathBuf,
-    spec_file: PathBuf,
-    logs: PathBuf,
-    broker_pid: u32,
+    launcher: Launcher,
     reporter: Option<super::sentinel::PidReporter>,
 }
 
 impl ProcessSpawner {
-    fn spawn(&self, kind: NodeKind, rejoin: bool) -> Result<Started, LaunchError> {
-        let name = kind.node_name();
-        let suffix = if rejoin { ".restarted" } else { "" };
-        let log = self.logs.join(format!("{name}{suffix}.log"));
-        let err = File::create(&log).map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
-        let mut cmd = Command::new(&self.exe);
-        cmd.arg("node").arg("--spec").arg(&self.spec_file).args(node_args(kind));
-        if rejoin {
-            cmd.env(mlcd_agents::spec::REJOIN_ENV, "1");
-        }
-        cmd.stdin(Stdio::null()).stdout(Stdio::null()).stderr(err);
-        // No `pre_exec`: std then starts the child with posix_spawn (clone + exec sharing the
-        // broker's memory) instead of a fork copying the broker's thousands of descriptors and
-        // mappings (issue 13). The node arms PR_SET_PDEATHSIG itself and checks its parent
-        // against this pid (`command::node`). Its own process group: a terminal's Ctrl-C
-        // reaches the broker alone, which stops the nodes in order.
-        cmd.env(crate::command::node::BROKER_PID_ENV, self.broker_pid.to_string()).process_group(0);
-        close_on_exec_all();
-        let child = cmd.spawn().map_err(|source| LaunchError::Spawn { node: name.clone(), source })?;
-        if let Some(r) = &self.reporter {
-            r.node_started(child.id());
-        }
-        Ok(Started { kind, handle: Handle::Process(child), log: Some(log), exit: None, killed: false })
-    }
-}
-
-/// Process mode's start-up (issue 13): [`SPAWNERS`] threads that start node processes at
-/// once. One start is a `posix_spawn` whose parent waits until the child has exec'd, plus the
-/// creation of its log file; on a machine busy with the nodes started before, that wait is the
-/// child's time in the run queue (≈ 2–70 ms), so one spawning thread made a 1000-process
-/// start-up ≈ 20 s long. Several threads overlap those waits.
-///
-/// The threads live as long as the [`Fleet`]: `PR_SET_PDEATHSIG` fires when the *thread* that
-/// started a child ends, not the process, so a spawner thread that ended would SIGTERM every
-/// node it started. They block on their job queue until the fleet is dropped (after every
-/// node has ended).
-struct SpawnPool {
-    jobs: Option<std::sync::mpsc::Sender<(usize, NodeKind)>>,
-    done: std::sync::mpsc::Receiver<(usize, Result<Started, LaunchError>)>,
-    threads: Vec<JoinHandle<()>>,
-}
-
-impl SpawnPool {
-    fn new(procs: Arc<ProcessSpawner>, workers: usize) -> Result<Self, LaunchError> {
-        let (jobs, queue) = std::sync::mpsc::channel::<(usize, NodeKind)>();
-        let queue = Arc::new(std::sync::Mutex::new(queue));
-        let (done_tx, done) = std::sync::mpsc::channel();
-        let mut threads = Vec::with_capacity(workers);
-        for k in 0..workers {
-            let (procs, queue, done_tx) = (procs.clone(), queue.clone(), done_tx.clone());
-            let h = std::thread::Builder::new()
-                .name(format!("mlcd-spawn-{k}"))
-                .spawn(move || loop {
-                    // A poisoned queue only means another spawner panicked; the queue is intact.
-                    let job = queue.lock().unwrap_or_else(|e| e.into_inner()).recv();
-                    let Ok((i, kind)) = job else { break };
-                    if done_tx.send((i, procs.spawn(kind, false))).is_err() {
-                        break;
-                    }
-                })
-                .map_err(|source| LaunchError::Spawn { node: "(spawner thread)".into(), source })?;
-            threads.push(h);
-        }
-        Ok(Self { jobs: Some(jobs), done, threads })
-    }
-
-    /// Starts every node of `kinds`; returns them in the order of `kinds`. On a failure the
-    /// nodes started already are killed and reaped (they would wait for a run that never
-    /// comes) and the first error is returned.
-    fn start_all(&self, kinds: &[NodeKind]) -> Result<Vec<Started>, LaunchError> {
-        let gone = || LaunchError::Spawn {
-            node: "(spawner thread)".into(),
-            source: std::io::Error::other("a spawner thread ended early"),
-        };
-        let jobs = self.jobs.as_ref().ok_or_else(gone)?;
-        for (i, &kind) in kinds.iter().enumerate() {
-            jobs.send((i, kind)).map_err(|_| gone())?;
-        }
-        let mut slots: Vec<Option<Started>> = (0..kinds.len()).map(|_| None).collect();
+    /// Starts the nodes of `kinds` (each with whether it rejoins), in that order; on a
+    /// failure the nodes started already are killed and reaped (they would wait for a run
+    /// that never comes) and the first error is returned.
+    fn spawn(&mut self, kinds: &[(NodeKind, bool)], logs: &Path) -> Result<Vec<Started>, LaunchError> {
+        let mut nodes = Vec::with_capacity(kinds.len());
         let mut first_err = None;
-        for _ in 0..kinds.len() {
-            match self.done.recv() {
-                Ok((i, Ok(n))) => slots[i] = Some(n),
-                Ok((_, Err(e))) => {
-                    first_err.get_or_insert(e);
+        for (r, &(kind, rejoin)) in self.launcher.spawn_all(kinds).into_iter().zip(kinds) {
+            match r {
+                Ok(f) => {
+                    if let Some(rep) = &self.reporter {
+                        rep.node_started(f.id());
+                    }
+                    let suffix = if rejoin { ".restarted" } else { "" };
+                    let log = logs.join(format!("{}{suffix}.log", kind.node_name()));
+                    nodes.push(Started { kind, handle: Handle::Process(f), log: Some(log), exit: None, killed: false });
                 }
-                Err(_) => {
-                    first_err.get_or_insert(gone());
-                    break;
+                Err(e) => {
+                    first_err.get_or_insert(e);
                 }
             }
         }
-        let mut nodes: Vec<Started> = slots.into_iter().flatten().collect();
         match first_err {
             None => Ok(nodes),
             Some(e) => {
                 for n in &mut nodes {
                     n.hit();
-                    if let Handle::Process(c) = &mut n.handle {
-                        let _ = c.wait();
+                    if let Handle::Process(f) = &n.handle {
+                        f.wait_for(std::time::Duration::from_secs(5));
                     }
                 }
                 Err(e)
             }
-        }
-    }
-}
-
-impl Drop for SpawnPool {
-    fn drop(&mut self) {
-        self.jobs = None; // the threads' queue ends
-        for h in self.threads.drain(..) {
-            let _ = h.join();
         }
     }
 }
@@ -315,9 +215,10 @@ pub struct Fleet {
     /// The run's spec, one copy shared by every node thread (thread mode; issue 13: a copy
     /// per thread held N scenarios of N agents each).
     spec: Arc<RunSpec>,
-    /// Process mode: how a node process is started, and the threads that start them.
-    procs: Option<Arc<ProcessSpawner>>,
-    pool: Option<SpawnPool>,
+    /// Process mode: the launcher that forks the node processes.
+    procs: Option<ProcessSpawner>,
+    /// Process mode: where the nodes' stderr goes (`<logs>/<node>.log`).
+    logs: PathBuf,
     deaths: Vec<(NodeKind, bool)>,
     deferred: Vec<NodeKind>,
     /// Issue 15: the nodes on other hosts and how to reach them.
@@ -345,8 +246,8 @@ pub fn node_args(kind: NodeKind) -> Vec<String> {
 }
 
 impl Fleet {
-    /// Starts every node. Process mode: `exe node --spec FILE <kind>` with stderr to
-    /// `<logs>/<node>.log`.
+    /// Starts every node. Process mode: the run's launcher first (`exe launcher --spec FILE
+    /// --logs DIR`), which forks one process per node with stderr to `<logs>/<node>.log`.
     pub fn start(
         mode: Mode,
         spec: &RunSpec,
@@ -355,22 +256,23 @@ impl Fleet {
         kinds: &[NodeKind],
         reporter: Option<super::sentinel::PidReporter>,
     ) -> Result<Self, LaunchError> {
+        // The launcher inherits what the broker holds when it starts, and every node what
+        // the launcher holds: close-on-exec everything first. (A run whose nodes are all on
+        // other hosts starts none.)
         let procs = match mode {
-            Mode::Process => Some(Arc::new(ProcessSpawner {
-                exe: std::env::current_exe().map_err(LaunchError::Exe)?,
-                spec_file: spec_file.to_path_buf(),
-                logs: logs.to_path_buf(),
-                broker_pid: std::process::id(),
-                reporter,
-            })),
-            Mode::Thread => None,
-        };
-        let pool = match &procs {
-            Some(p) if kinds.len() > 1 => Some(SpawnPool::new(p.clone(), SPAWNERS.min(kinds.len()))?),
+            Mode::Process if !kinds.is_empty() => {
+                close_on_exec_all();
+                let exe = std::env::current_exe().map_err(LaunchError::Exe)?;
+                let launcher = Launcher::start(&exe, spec_file, logs, std::process::id())?;
+                if let Some(r) = &reporter {
+                    r.node_started(launcher.pid());
+                }
+                Some(ProcessSpawner { launcher, reporter })
+            }
             _ => None,
         };
         let mut fleet = Self {
-            nodes: Vec::with_capacity(kinds.len()),
+            nodes: Vec::new(),
             stop: StopFlag::new(),
             profiles: Vec::new(),
             deaths: Vec::new(),
@@ -381,22 +283,37 @@ impl Fleet {
             mode,
             spec: Arc::new(spec.clone()),
             procs,
-            pool,
+            logs: logs.to_path_buf(),
         };
-        if let Some(pool) = &fleet.pool {
-            fleet.nodes = pool.start_all(kinds)?;
-        } else {
-            for &kind in kinds {
-                let started = fleet.spawn(kind, false)?;
-                fleet.nodes.push(started);
+        match &mut fleet.procs {
+            Some(p) => {
+                let all: Vec<(NodeKind, bool)> = kinds.iter().map(|&k| (k, false)).collect();
+                fleet.nodes = p.spawn(&all, logs)?;
             }
+            None if mode == Mode::Thread => {
+                for &kind in kinds {
+                    let started = fleet.spawn(kind, false)?;
+                    fleet.nodes.push(started);
+                }
+            }
+            None => {}
         }
         Ok(fleet)
     }
 
-    fn spawn(&self, kind: NodeKind, rejoin: bool) -> Result<Started, LaunchError> {
-        if let Some(p) = &self.procs {
-            return p.spawn(kind, rejoin);
+    fn spawn(&mut self, kind: NodeKind, rejoin: bool) -> Result<Started, LaunchError> {
+        if self.mode == Mode::Process {
+            let Some(p) = &mut self.procs else {
+                return Err(LaunchError::Spawn {
+                    node: kind.node_name(),
+                    source: std::io::Error::other("no launcher: this run started no node process here"),
+                });
+            };
+            let mut v = p.spawn(&[(kind, rejoin)], &self.logs)?;
+            return v.pop().ok_or_else(|| LaunchError::Spawn {
+                node: kind.node_name(),
+                source: std::io::Error::other("the launcher answered nothing"),
+            });
         }
         let name = kind.node_name();
         let spec = self.spec.clone();
@@ -473,7 +390,7 @@ impl Fleet {
             return true;
         };
         match &n.handle {
-            Handle::Process(c) => send(c, Signal::SIGSTOP),
+            Handle::Process(f) => f.signal(Signal::SIGSTOP),
             Handle::Thread(_, switch) => switch.pause(until),
         }
         true
@@ -489,7 +406,7 @@ impl Fleet {
         }
         for n in self.nodes.iter_mut().filter(|n| n.kind == kind && n.exit.is_none()) {
             match &n.handle {
-                Handle::Process(c) => send(c, Signal::SIGCONT),
+                Handle::Process(f) => f.signal(Signal::SIGCONT),
                 Handle::Thread(_, switch) => switch.resume(),
             }
         }
@@ -686,8 +603,8 @@ impl Fleet {
     /// Process mode: sends `sig` to every child still running.
     pub fn signal(&self, sig: Signal) {
         for n in &self.nodes {
-            if let (Handle::Process(c), None) = (&n.handle, &n.exit) {
-                send(c, sig);
+            if let (Handle::Process(f), None) = (&n.handle, &n.exit) {
+                f.signal(sig);
             }
         }
     }
