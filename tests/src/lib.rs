@@ -227,6 +227,21 @@ pub mod swarm {
         out
     }
 
+    /// Every live process below `pid`: its children, theirs, and so on. Process mode's node
+    /// processes are the children of the run's launcher, itself a child of the broker (or of
+    /// an `mlcd host` daemon).
+    pub fn descendants_of(pid: u32) -> Vec<u32> {
+        let mut out = Vec::new();
+        let mut todo = vec![pid];
+        while let Some(p) = todo.pop() {
+            let kids = children_of(p);
+            todo.extend(&kids);
+            out.extend(kids);
+        }
+        out.sort();
+        out
+    }
+
     /// The command line of `pid`, split at NULs.
     pub fn cmdline(pid: u32) -> Vec<String> {
         std::fs::read(format!("/proc/{pid}/cmdline"))

@@ -379,7 +379,7 @@ fn sampled_run(mut c: Command, out: &Path, b: &Host) -> (Vec<Task>, Vec<(u32, Ta
     wait_until(Duration::from_secs(60), "the run to start", || out.join("services.json").exists());
     std::thread::sleep(Duration::from_millis(1000));
     let daemon = tasks(b.pid());
-    let agents: Vec<u32> = mlcd_tests::swarm::children_of(b.pid())
+    let agents: Vec<u32> = mlcd_tests::swarm::descendants_of(b.pid())
         .into_iter()
         .filter(|&p| mlcd_tests::swarm::cmdline(p).iter().any(|a| a == "agent"))
         .collect();

@@ -212,7 +212,7 @@ fn a_remote_agent_crash_is_a_fault_confirmed_by_its_host_and_the_run_survives() 
     let broker = start_run(&hf, out.path(), ipc.path(), MID_RUN);
     let run_id = mlcd_tests::swarm::run_id(out.path());
     std::thread::sleep(Duration::from_millis(500));
-    let victim = mlcd_tests::swarm::children_of(b.pid())
+    let victim = mlcd_tests::swarm::descendants_of(b.pid())
         .into_iter()
         .find(|&p| mlcd_tests::swarm::cmdline(p).iter().any(|a| a == "agent"))
         .expect("an agent process under host b's daemon");

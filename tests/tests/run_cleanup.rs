@@ -85,17 +85,42 @@ fn sigint_run(mode: &str, interrupt: impl FnOnce(u32)) {
     assert!(shm_files(&id).is_empty(), "{:?}", shm_files(&id));
 }
 
+/// A process's parent (`PPid:` of `/proc/<pid>/status`).
+fn parent_of(pid: u32) -> Option<u32> {
+    std::fs::read_to_string(format!("/proc/{pid}/status"))
+        .ok()?
+        .lines()
+        .find_map(|l| l.strip_prefix("PPid:").and_then(|p| p.trim().parse().ok()))
+}
+
+/// The run's launcher (process mode): its pid from services.json, and a check that it is the
+/// broker's child and every node process its child (issue 13: nodes are forked, not exec'd).
+fn launcher_of(out: &Path, broker: u32, pids: &[u32]) -> u32 {
+    let services = json(out, "services.json");
+    let launcher = services["launcher_pid"].as_u64().expect("process mode names its launcher") as u32;
+    assert_eq!(parent_of(launcher), Some(broker), "the launcher is the broker's child");
+    let strays: Vec<(u32, Option<u32>)> =
+        pids.iter().map(|&p| (p, parent_of(p))).filter(|&(_, pp)| pp != Some(launcher)).collect();
+    assert_eq!(strays, Vec::new(), "node processes whose parent is not the launcher {launcher}");
+    launcher
+}
+
 fn sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up(mode: &str, extra: &[&str]) {
     let ipc = tempdir();
     let out = tempdir();
     let mut child = start_long_run(ipc.path(), out.path(), mode, extra);
     wait_until(GUARD, "every node ready", || out.path().join("services.json").exists());
-    let pids = node_pids(out.path());
+    let mut pids = node_pids(out.path());
+    if mode == "process" {
+        pids.push(launcher_of(out.path(), child.id(), &pids));
+    } else {
+        assert!(json(out.path(), "services.json").get("launcher_pid").is_none(), "thread mode has no launcher");
+    }
     let id = swarm::run_id(out.path());
     swarm::signal(child.id(), libc::SIGKILL);
     let _ = child.wait();
-    // Children die with the broker (PR_SET_PDEATHSIG, and the run's sentinel); nobody is
-    // left running.
+    // Children die with the broker (PR_SET_PDEATHSIG, broker → launcher → node, and the
+    // run's sentinel); nobody is left running, the launcher included.
     wait_until(GUARD, "every node process to die with the broker", || pids.iter().all(|&p| !alive(p)));
     // The sentinel removed the killed run's namespace (tests/tests/harness_cleanup.rs checks
     // the 2 s bound) ...
@@ -138,6 +163,27 @@ fn sigkilled_broker_of_a_busy_polling_run_leaves_no_orphan() {
 #[test]
 fn sigkilled_broker_in_thread_mode_leaves_nothing_after_the_next_run() {
     sigkilled_broker_leaves_no_orphan_and_the_next_run_cleans_up("thread", &[]);
+}
+
+/// The launcher SIGKILLed mid-run takes every node with it (their guard follows it); the
+/// broker sees the nodes gone, ends the run with exit 1 naming the launcher, and cleans the
+/// namespace: no process and nothing in /dev/shm is left.
+#[test]
+fn a_sigkilled_launcher_ends_the_run_with_exit_1_and_leaves_nothing() {
+    let ipc = tempdir();
+    let out = tempdir();
+    let child = start_long_run(ipc.path(), out.path(), "process", &[]);
+    wait_until(GUARD, "every node ready", || out.path().join("services.json").exists());
+    let pids = node_pids(out.path());
+    let launcher = launcher_of(out.path(), child.id(), &pids);
+    let id = swarm::run_id(out.path());
+    swarm::signal(launcher, libc::SIGKILL);
+    let o = child.wait_with_output().expect("the broker ends");
+    assert_eq!(code(&o), 1, "{}", stderr(&o));
+    assert!(stderr(&o).contains("launcher"), "the failure names the launcher: {}", stderr(&o));
+    wait_until(Duration::from_secs(10), "every node process to end", || pids.iter().all(|&p| !alive(p)));
+    assert_eq!(entries(ipc.path()), Vec::<String>::new(), "the namespace is removed");
+    assert!(shm_files(&id).is_empty(), "{:?}", shm_files(&id));
 }
 
 /// The link targets of a process's descriptors 3 and up (`/proc/<pid>/fd`).

@@ -102,16 +102,23 @@ fn process_mode_spawns_one_os_process_per_node_and_follower_inputs_are_only_its_
     let claimed: BTreeSet<u32> =
         services["pids"].as_array().unwrap().iter().map(|p| p["pid"].as_u64().unwrap() as u32).collect();
     assert_eq!(claimed.len(), n + 2, "one process per agent plus planner and physics");
-    // The kernel agrees: these are live children of the broker, each running `mlcd node …`.
-    let children: BTreeSet<u32> = children_of(broker).into_iter().collect();
+    // The kernel agrees: these are live children of the run's launcher, the broker's child
+    // (issue 13), each named as `mlcd node …` would be.
+    let launcher = services["launcher_pid"].as_u64().expect("the launcher's pid") as u32;
+    assert!(children_of(broker).contains(&launcher), "the launcher {launcher} is not a child of the broker");
+    let children: BTreeSet<u32> = children_of(launcher).into_iter().collect();
     assert!(
         claimed.is_subset(&children),
-        "claimed pids that are not children of the broker: {:?}",
+        "claimed pids that are not children of the launcher: {:?}",
         claimed.difference(&children)
     );
     let mut kinds = BTreeSet::new();
     for p in services["pids"].as_array().unwrap() {
-        let cmd = cmdline(p["pid"].as_u64().unwrap() as u32);
+        let pid = p["pid"].as_u64().unwrap() as u32;
+        let comm = std::fs::read_to_string(format!("/proc/{pid}/comm")).unwrap_or_default();
+        let name = p["node"].as_str().unwrap();
+        assert_eq!(comm.trim_end(), &name[..name.len().min(15)], "the process of {name} is named after it");
+        let cmd = cmdline(pid);
         let pos = cmd.iter().position(|a| a == "node").unwrap_or_else(|| panic!("{p}: not an mlcd node: {cmd:?}"));
         kinds.insert(cmd[pos + 3..].join(" "));
     }

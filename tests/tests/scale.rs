@@ -345,7 +345,7 @@ fn without_mlcd_ipc_dir_the_namespace_lives_on_tmpfs_and_is_removed() {
         .expect("mlcd starts");
     let mut specs = Vec::new();
     swarm::wait_until(Duration::from_secs(120), "the run's 15 node processes", || {
-        let kids: Vec<Vec<String>> = swarm::children_of(child.id())
+        let kids: Vec<Vec<String>> = swarm::descendants_of(child.id())
             .into_iter()
             .map(swarm::cmdline)
             .filter(|c| c.iter().any(|a| a == "node"))

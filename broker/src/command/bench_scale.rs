@@ -92,18 +92,28 @@ struct Child {
     spawn_s: Option<(f64, f64)>,
 }
 
-fn children_of(ppid: u32) -> Vec<u32> {
+/// The processes below `root` (one pass over /proc): the broker's children, and the node
+/// processes its launcher forked (`launch::launcher`).
+fn descendants_of(root: u32) -> Vec<u32> {
     let Ok(dir) = std::fs::read_dir("/proc") else { return Vec::new() };
-    dir.flatten()
+    let parent: Vec<(u32, u32)> = dir
+        .flatten()
         .filter_map(|e| e.file_name().to_str().and_then(|s| s.parse::<u32>().ok()))
-        .filter(|pid| {
-            std::fs::read_to_string(format!("/proc/{pid}/stat")).ok().is_some_and(|s| {
-                // pid (comm) state ppid …: comm may hold spaces, so split after the last ')'.
-                s.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().nth(1)?.parse::<u32>().ok())
-                    == Some(ppid)
-            })
+        .filter_map(|pid| {
+            let s = std::fs::read_to_string(format!("/proc/{pid}/stat")).ok()?;
+            // pid (comm) state ppid …: comm may hold spaces, so split after the last ')'.
+            let ppid = s.rsplit_once(')').and_then(|(_, rest)| rest.split_whitespace().nth(1)?.parse::<u32>().ok())?;
+            Some((pid, ppid))
         })
-        .collect()
+        .collect();
+    let mut out = Vec::new();
+    let mut todo = vec![root];
+    while let Some(p) = todo.pop() {
+        let kids: Vec<u32> = parent.iter().filter(|&&(_, pp)| pp == p).map(|&(pid, _)| pid).collect();
+        todo.extend(&kids);
+        out.extend(kids);
+    }
+    out
 }
 
 fn sample(pid: u32) -> Option<(u64, u64, bool)> {
@@ -155,9 +165,10 @@ fn spawn(args: &[String], watch: Watch) -> Result<Child, CliError> {
                 big = fds >= 1000;
             }
         } else if watch == Watch::Children {
-            let kids = children_of(child.id());
+            let kids = descendants_of(child.id());
             let now = t0.elapsed().as_secs_f64();
-            if kids.len() > 1 {
+            // The sentinel and the launcher come first; a third process is a node.
+            if kids.len() > 2 {
                 first.get_or_insert(now);
             }
             if kids.len() > most {

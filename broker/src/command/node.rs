@@ -62,8 +62,8 @@ pub fn run(args: &NodeArgs) -> CmdResult {
 /// (default `<out>/profile/<node>.json`): the body of `mlcd node`, and of every node process
 /// the run's launcher forks (`launch::launcher`).
 pub(crate) fn fly(spec: &RunSpec, kind: NodeKind, rejoin: bool, profile: Option<&std::path::Path>) -> CmdResult {
-    let prof = run_node::<mlcd_agents::ipc::Svc>(spec, kind, &StopFlag::new().rejoining(rejoin))
-        .map_err(CliError::failed)?;
+    let prof =
+        run_node::<mlcd_agents::ipc::Svc>(spec, kind, &StopFlag::new().rejoining(rejoin)).map_err(CliError::failed)?;
     let path = profile
         .map(std::path::Path::to_path_buf)
         .unwrap_or_else(|| spec.out.join("profile").join(format!("{}.json", kind.node_name())));

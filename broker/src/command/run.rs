@@ -757,11 +757,18 @@ fn await_ready<S: Transport>(
 }
 
 /// Writes `services.json`: the run's pids and service graph (a warning if it cannot).
-fn write_services<S: Transport>(run: &Flight, svc: &Services<S>, kinds: &[mlcd_agents::NodeKind], pids: &[u32]) {
+fn write_services<S: Transport>(
+    run: &Flight,
+    svc: &Services<S>,
+    kinds: &[mlcd_agents::NodeKind],
+    pids: &[u32],
+    launcher_pid: Option<u32>,
+) {
     let services = ServicesFile {
         run_id: run.spec.namespace.run_id.clone(),
         mode: run.opts.mode.name().to_string(),
         broker_pid: std::process::id(),
+        launcher_pid,
         pids: kinds.iter().zip(pids.iter()).map(|(k, &pid)| NodePid { node: k.node_name(), pid }).collect(),
         graph: svc.graph(run.f),
     };
@@ -957,7 +964,7 @@ fn fly_on<S: Transport>(run: &Flight, reporter: Option<PidReporter>) -> Result<O
     let pids = crew.fleet.pids();
     // OS processes that run nodes: N + 2 children in process mode, the broker in thread mode.
     let processes = if opts.mode == Mode::Process { pids.len() } else { 1 } + crate::hosts::hook::nodes(&crew.remote);
-    write_services(run, &svc, &kinds, &pids);
+    write_services(run, &svc, &kinds, &pids, crew.fleet.launcher_pid());
 
     let bounds = mlcd_common::safety::AlphaBounds::new(sc, f)
         .map_err(|e| CliError::bad(anyhow!("{}: α bounds: {e}", sc.origin)))?;

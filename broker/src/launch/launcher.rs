@@ -288,7 +288,9 @@ pub fn serve(spec_file: &Path, logs: &Path) -> crate::error::CmdResult {
         .ok()
         .and_then(|s| s.lines().find_map(|l| l.strip_prefix("Threads:").and_then(|n| n.trim().parse::<u32>().ok())));
     if threads.is_some_and(|n| n != 1) {
-        return Err(CliError::failed(anyhow!("the launcher must be single-threaded to fork, it has {threads:?} threads")));
+        return Err(CliError::failed(anyhow!(
+            "the launcher must be single-threaded to fork, it has {threads:?} threads"
+        )));
     }
     let spec = RunSpec::read(spec_file).map_err(CliError::bad)?;
     // Held until the launcher ends: every child inherits it (`mlcd_agents::shared::warm`).
@@ -300,6 +302,12 @@ pub fn serve(spec_file: &Path, logs: &Path) -> crate::error::CmdResult {
     let sfd = SignalFd::with_flags(&chld, SfdFlags::SFD_NONBLOCK | SfdFlags::SFD_CLOEXEC)
         .map_err(|e| CliError::failed(anyhow!("signalfd: {e}")))?;
     let me = std::process::id();
+    let exe = std::env::args().next().unwrap_or_else(|| "mlcd".into());
+    let title = |kind: NodeKind| -> Vec<String> {
+        let mut w = vec![exe.clone(), "node".into(), "--spec".into(), spec_file.display().to_string()];
+        w.extend(node_args(kind));
+        w
+    };
     let stdin = std::io::stdin();
     let mut out = std::io::stdout();
     let mut buf: Vec<u8> = Vec::new();
@@ -362,7 +370,7 @@ pub fn serve(spec_file: &Path, logs: &Path) -> crate::error::CmdResult {
                     eprintln!("mlcd launcher: an order it cannot read: {line:?}");
                     continue;
                 };
-                match fork_node(&spec, logs, kind, rejoin, me, sfd.as_raw_fd()) {
+                match fork_node(&spec, logs, (kind, &title(kind)), rejoin, me, sfd.as_raw_fd()) {
                     Ok(pid) => {
                         children += 1;
                         say(&mut out, format!("started {seq} {pid}\n"));
@@ -376,8 +384,16 @@ pub fn serve(spec_file: &Path, logs: &Path) -> crate::error::CmdResult {
 }
 
 /// Forks the process of node `kind`: creates its log file, forks, and in the child sets up
-/// its descriptors, process group and orphan guard and flies the node; returns its pid.
-fn fork_node(spec: &RunSpec, logs: &Path, kind: NodeKind, rejoin: bool, me: u32, sfd: i32) -> Result<u32, String> {
+/// its descriptors, process group, orphan guard and name (`title`: the command line
+/// `mlcd node` would have) and flies the node; returns its pid.
+fn fork_node(
+    spec: &RunSpec,
+    logs: &Path,
+    (kind, title): (NodeKind, &[String]),
+    rejoin: bool,
+    me: u32,
+    sfd: i32,
+) -> Result<u32, String> {
     let name = kind.node_name();
     let log_path: PathBuf = logs.join(format!("{name}{}.log", if rejoin { ".restarted" } else { "" }));
     let log = File::create(&log_path).map_err(|e| format!("create {}: {e}", log_path.display()))?;
@@ -388,6 +404,7 @@ fn fork_node(spec: &RunSpec, logs: &Path, kind: NodeKind, rejoin: bool, me: u32,
     match unsafe { nix::unistd::fork() } {
         Ok(nix::unistd::ForkResult::Parent { child }) => u32::try_from(child.as_raw()).map_err(|e| e.to_string()),
         Ok(nix::unistd::ForkResult::Child) => {
+            set_title(&kind.node_name(), title);
             let code = node_child(spec, kind, rejoin, me, sfd, &log, &null);
             // `_exit`, not `exit`: the launcher's atexit handlers and stdio buffers are not
             // this process's to run or flush.
@@ -396,6 +413,34 @@ fn fork_node(spec: &RunSpec, logs: &Path, kind: NodeKind, rejoin: bool, me: u32,
         }
         Err(e) => Err(format!("fork: {e}")),
     }
+}
+
+/// Names the forked child as `ps`, `top` and `/proc` show it: its `comm` becomes `name` (at
+/// most 15 bytes kept), and its command line `words` — the `mlcd node --spec FILE KIND…` it
+/// would have been exec'd with — written over the launcher's own argument strings, within
+/// the bytes they span (`arg_start`–`arg_end`, fields 48–49 of `/proc/self/stat`), the rest
+/// zeroed; cut short if it is longer, which the launcher's longer arguments (`launcher` and
+/// `--logs DIR`) make unlikely. Best effort: a field it cannot read leaves the line as is.
+fn set_title(name: &str, words: &[String]) {
+    if let Ok(c) = std::ffi::CString::new(name) {
+        let _ = nix::sys::prctl::set_name(&c);
+    }
+    let Ok(stat) = std::fs::read_to_string("/proc/self/stat") else { return };
+    let Some((_, rest)) = stat.rsplit_once(')') else { return };
+    // `rest` starts at field 3 (state): fields 48 and 49 are its 46th and 47th words.
+    let mut f = rest.split_whitespace().skip(45).map(|w| w.parse::<usize>().ok());
+    let (Some(Some(start)), Some(Some(end))) = (f.next(), f.next()) else { return };
+    let Some(len) = end.checked_sub(start).filter(|&l| l > 0) else { return };
+    let mut bytes: Vec<u8> = words.join("\0").into_bytes();
+    bytes.resize(len, 0);
+    if let Some(last) = bytes.last_mut() {
+        *last = 0; // the kernel shows the whole area while its last byte is a NUL
+    }
+    // SAFETY: [start, end) is this process's own argument area (the kernel's record of it),
+    // mapped and writable on its stack; `bytes` is exactly its length. Only this child's
+    // copy is changed (the launcher's pages are copy-on-write). std's saved `argv` pointers
+    // still point into the area at NUL-terminated strings, and nothing reads them now.
+    unsafe { std::ptr::copy_nonoverlapping(bytes.as_ptr(), start as *mut u8, len) };
 }
 
 /// The forked child: its descriptors, group and guard, then the node (`command::node::fly`).

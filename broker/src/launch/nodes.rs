@@ -11,10 +11,10 @@
 //! files and sockets without `O_CLOEXEC`), and the launcher's own pipes are closed in each
 //! child (checked by `tests/tests/run_cleanup.rs`'s descriptor test).
 
+use super::launcher::{Forked, Launcher};
 use mlcd_agents::ipc::{KillState, KillSwitch};
 use mlcd_agents::{run_node, NodeKind, Profile, RunSpec, StopFlag};
 use nix::sys::signal::Signal;
-use super::launcher::{Forked, Launcher};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 use std::thread::JoinHandle;
@@ -530,6 +530,11 @@ impl Fleet {
                 Handle::Thread(..) => None,
             })
             .collect()
+    }
+
+    /// The pid of the launcher that forks the node processes (process mode, once started).
+    pub fn launcher_pid(&self) -> Option<u32> {
+        self.procs.as_ref().map(|p| p.launcher.pid())
     }
 
     /// Collects the nodes that have ended; returns the first failure among them (a node that

@@ -680,6 +680,10 @@ pub struct ServicesFile {
     pub mode: String,
     /// The broker's pid.
     pub broker_pid: u32,
+    /// Process mode: the pid of the run's launcher, the parent of every node process
+    /// (`launch::launcher`); absent in thread mode.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub launcher_pid: Option<u32>,
     /// Each node's pid.
     pub pids: Vec<NodePid>,
     /// The service graph (`crate::launch::services::Services::graph`).
