@@ -61,7 +61,7 @@ fn two_hosts() -> Two {
 }
 
 /// Starts `mlcd run --hosts HF --no-figures --out OUT ARGS…` in the root namespace (the
-/// broker reaches the hosts over the bridge), its stderr into `OUT/../broker.err`.
+/// broker reaches the hosts over the bridge), its stderr into `OUT.broker.err` (removed by [`wait_run`]).
 fn start_run(hf: &Path, ipc: &Path, out: &Path, args: &[&str]) -> (Child, std::path::PathBuf) {
     let err = out.with_extension("broker.err");
     let f = std::fs::File::create(&err).expect("the broker's stderr file");
@@ -89,11 +89,16 @@ fn wait_run(mut child: Child, err: &Path) -> (i32, String) {
         if t0.elapsed() > GUARD {
             let _ = child.kill();
             let _ = child.wait();
-            panic!("deadlock guard: mlcd run --hosts did not end within {GUARD:?}: {}", read(err));
+            let text = read(err);
+            let _ = std::fs::remove_file(err);
+            panic!("deadlock guard: mlcd run --hosts did not end within {GUARD:?}: {text}");
         }
         std::thread::sleep(Duration::from_millis(20));
     };
-    (status.code().unwrap_or(-1), read(err))
+    // The file sits beside the output tempdir, which removes only itself.
+    let text = read(err);
+    let _ = std::fs::remove_file(err);
+    (status.code().unwrap_or(-1), text)
 }
 
 fn read(p: &Path) -> String {
