@@ -33,7 +33,7 @@
 //! ```text
 //! process mode:  fds(largest process) ≈ 100 + 7.5 N      (the broker: 7.2 N measured)
 //! thread mode:   fds(the process)     ≈ 200, whatever N  (doorbells, issue 13 session 9; see below)
-//! tasks (RLIMIT_NPROC counts threads): N + 16 + 8 spawner threads, plus what the user already runs
+//! tasks (RLIMIT_NPROC counts threads): N + 17 (the nodes, the launcher, the broker's threads), plus what the user already runs
 //! /dev/shm:      bytes ≈ N (80 KiB + 112 B · N)          (allocated pages, not apparent size;
 //!                                                         16 KiB of it the namespace root)
 //! ```
