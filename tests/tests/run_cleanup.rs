@@ -197,7 +197,8 @@ fn fd_targets(pid: u32) -> Vec<String> {
 }
 
 /// issue 13: iceoryx2 opens its sockets and files without `O_CLOEXEC`; the broker marks every
-/// descriptor close-on-exec before it spawns a node, so no node holds one of the broker's
+/// descriptor close-on-exec before it execs the launcher (which forks every node, holding none
+/// of them), so no node holds one of the broker's
 /// sockets, pipes or its output-directory lock (an inherited descriptor is the same socket
 /// or pipe inode in both processes; the nodes' own ones are distinct).
 #[test]
