@@ -1,16 +1,16 @@
-//! `mlcd node` (hidden): runs one node of a swarm as an OS process. The broker re-executes
-//! its own binary with this subcommand, so there is one binary and the process and thread
+//! `mlcd node` (hidden): runs one node of a swarm in this process. Run by hand, by `mlcd
+//! bench`'s probes, and — through [`fly`], without an exec — by every node process the run's
+//! launcher forks (`launch::launcher`), so there is one binary and the process and thread
 //! modes run the same `mlcd_agents::run_node`.
 //!
 //! The process returns from `main` normally (never `process::exit` while iceoryx2 objects
 //! live): every port and the node are dropped and their files removed.
 //!
-//! Orphan guard (issue 13): the broker spawns nodes with `posix_spawn` (no `pre_exec`, so std
-//! need not fork the broker with its thousands of descriptors and mappings), and the node
-//! arms `PR_SET_PDEATHSIG = SIGTERM` itself, first thing, then checks that its parent is
-//! still the broker whose pid is in [`BROKER_PID_ENV`]. A broker that died between the spawn
-//! and the `prctl` is no longer the parent (the node was re-parented): the node exits at once
-//! instead of running as an orphan.
+//! Orphan guard (issue 13): [`follow_parent`] arms `PR_SET_PDEATHSIG = SIGTERM`, then checks
+//! that the parent is still the process that started this one. A parent that died between
+//! the start and the `prctl` is no longer the parent (this process was re-parented): it exits
+//! at once instead of running as an orphan. `mlcd node` and the launcher follow the broker
+//! named by [`BROKER_PID_ENV`]; each forked node follows the launcher.
 
 use crate::cli::{NodeArgs, NodeKindArg};
 use crate::error::{CliError, CmdResult};
@@ -26,20 +26,24 @@ pub const BROKER_PID_ENV: &str = "MLCD_BROKER_PID";
 /// there is no broker to follow and nothing is done.
 pub(crate) fn follow_broker() -> Result<(), CliError> {
     let Some(v) = std::env::var_os(BROKER_PID_ENV) else { return Ok(()) };
-    let broker: i32 = v
+    let broker: u32 = v
         .to_str()
         .and_then(|s| s.parse().ok())
         .filter(|&p| p > 0)
         .ok_or_else(|| CliError::bad(anyhow!("{BROKER_PID_ENV} = {v:?} is not a process id")))?;
-    nix::sys::prctl::set_pdeathsig(Signal::SIGTERM)
-        .map_err(|e| CliError::failed(anyhow!("unable to set PR_SET_PDEATHSIG: {e}")))?;
-    // After the prctl: a broker that dies from now on sends SIGTERM; one that died before is
-    // no longer our parent.
-    let parent = nix::unistd::getppid().as_raw();
-    if parent != broker {
-        return Err(CliError::failed(anyhow!(
-            "the broker (pid {broker}) that started this node is gone (parent is now pid {parent}); not starting"
-        )));
+    follow_parent(broker, "the broker").map_err(CliError::failed)
+}
+
+/// Arms `PR_SET_PDEATHSIG = SIGTERM` and checks that this process's parent is still `parent`
+/// (`who` names it in the error): after the prctl, a parent that dies sends SIGTERM; one that
+/// died before is no longer the parent.
+pub(crate) fn follow_parent(parent: u32, who: &str) -> anyhow::Result<()> {
+    nix::sys::prctl::set_pdeathsig(Signal::SIGTERM).map_err(|e| anyhow!("unable to set PR_SET_PDEATHSIG: {e}"))?;
+    let now = nix::unistd::getppid().as_raw();
+    if u32::try_from(now).ok() != Some(parent) {
+        return Err(anyhow!(
+            "{who} (pid {parent}) that started this node is gone (parent is now pid {now}); not starting"
+        ));
     }
     Ok(())
 }

@@ -383,6 +383,12 @@ pub fn serve(spec_file: &Path, logs: &Path) -> crate::error::CmdResult {
     Ok(crate::exit_codes::SUCCESS)
 }
 
+/// Where node `kind`'s stderr goes: `<logs>/<node>.log`, `<node>.restarted.log` for a node
+/// restarted to rejoin.
+pub(super) fn node_log(logs: &Path, kind: NodeKind, rejoin: bool) -> PathBuf {
+    logs.join(format!("{}{}.log", kind.node_name(), if rejoin { ".restarted" } else { "" }))
+}
+
 /// Forks the process of node `kind`: creates its log file, forks, and in the child sets up
 /// its descriptors, process group, orphan guard and name (`title`: the command line
 /// `mlcd node` would have) and flies the node; returns its pid.
@@ -394,8 +400,7 @@ fn fork_node(
     me: u32,
     sfd: i32,
 ) -> Result<u32, String> {
-    let name = kind.node_name();
-    let log_path: PathBuf = logs.join(format!("{name}{}.log", if rejoin { ".restarted" } else { "" }));
+    let log_path = node_log(logs, kind, rejoin);
     let log = File::create(&log_path).map_err(|e| format!("create {}: {e}", log_path.display()))?;
     let null = File::options().read(true).write(true).open("/dev/null").map_err(|e| format!("open /dev/null: {e}"))?;
     // Nothing buffered in stdout (every report is flushed), so the child cannot repeat one.
@@ -452,8 +457,7 @@ fn node_child(spec: &RunSpec, kind: NodeKind, rejoin: bool, launcher: u32, sfd: 
         .and_then(|()| nix::unistd::dup2_stdin(null))
         .and_then(|()| nix::unistd::dup2_stdout(null))
         .and_then(|()| nix::unistd::dup2_stderr(log))
-        .and_then(|()| nix::unistd::setpgid(nix::unistd::Pid::from_raw(0), nix::unistd::Pid::from_raw(0)))
-        .and_then(|()| nix::sys::prctl::set_pdeathsig(Signal::SIGTERM));
+        .and_then(|()| nix::unistd::setpgid(nix::unistd::Pid::from_raw(0), nix::unistd::Pid::from_raw(0)));
     // SAFETY: closes, in this child only, the launcher's signalfd and the two descriptors
     // just duplicated onto 0–2; the child never drops the `File`s that own the latter
     // (it ends in `_exit`), so nothing closes them twice.
@@ -466,10 +470,8 @@ fn node_child(spec: &RunSpec, kind: NodeKind, rejoin: bool, launcher: u32, sfd: 
         eprintln!("mlcd: node {}: unable to set up its process: {e}", kind.node_name());
         return crate::exit_codes::RUN_FAILED;
     }
-    // After the prctl: a launcher that dies from now on sends SIGTERM; one that died before
-    // is no longer the parent.
-    if u32::try_from(nix::unistd::getppid().as_raw()).ok() != Some(launcher) {
-        eprintln!("mlcd: node {}: its launcher (pid {launcher}) is gone; not starting", kind.node_name());
+    if let Err(e) = crate::command::node::follow_parent(launcher, "the launcher") {
+        eprintln!("mlcd: node {}: {e}", kind.node_name());
         return crate::exit_codes::RUN_FAILED;
     }
     match crate::command::node::fly(spec, kind, rejoin, None) {

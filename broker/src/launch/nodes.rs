@@ -11,7 +11,7 @@
 //! files and sockets without `O_CLOEXEC`), and the launcher's own pipes are closed in each
 //! child (checked by `tests/tests/run_cleanup.rs`'s descriptor test).
 
-use super::launcher::{Forked, Launcher};
+use super::launcher::{node_log, Forked, Launcher};
 use mlcd_agents::ipc::{KillState, KillSwitch};
 use mlcd_agents::{run_node, NodeKind, Profile, RunSpec, StopFlag};
 use nix::sys::signal::Signal;
@@ -161,9 +161,11 @@ fn close_on_exec_all() {
     }
 }
 
-/// Process mode: the run's [`Launcher`], and the sentinel to tell every pid.
+/// Process mode: the run's [`Launcher`], the directory of the nodes' logs (the one it was
+/// started with), and the sentinel to tell every pid.
 struct ProcessSpawner {
     launcher: Launcher,
+    logs: PathBuf,
     reporter: Option<super::sentinel::PidReporter>,
 }
 
@@ -171,7 +173,7 @@ impl ProcessSpawner {
     /// Starts the nodes of `kinds` (each with whether it rejoins), in that order; on a
     /// failure the nodes started already are killed and reaped (they would wait for a run
     /// that never comes) and the first error is returned.
-    fn spawn(&mut self, kinds: &[(NodeKind, bool)], logs: &Path) -> Result<Vec<Started>, LaunchError> {
+    fn spawn(&mut self, kinds: &[(NodeKind, bool)]) -> Result<Vec<Started>, LaunchError> {
         let mut nodes = Vec::with_capacity(kinds.len());
         let mut first_err = None;
         for (r, &(kind, rejoin)) in self.launcher.spawn_all(kinds).into_iter().zip(kinds) {
@@ -180,9 +182,8 @@ impl ProcessSpawner {
                     if let Some(rep) = &self.reporter {
                         rep.node_started(f.id());
                     }
-                    let suffix = if rejoin { ".restarted" } else { "" };
-                    let log = logs.join(format!("{}{suffix}.log", kind.node_name()));
-                    nodes.push(Started { kind, handle: Handle::Process(f), log: Some(log), exit: None, killed: false });
+                    let log = Some(node_log(&self.logs, kind, rejoin));
+                    nodes.push(Started { kind, handle: Handle::Process(f), log, exit: None, killed: false });
                 }
                 Err(e) => {
                     first_err.get_or_insert(e);
@@ -217,8 +218,6 @@ pub struct Fleet {
     spec: Arc<RunSpec>,
     /// Process mode: the launcher that forks the node processes.
     procs: Option<ProcessSpawner>,
-    /// Process mode: where the nodes' stderr goes (`<logs>/<node>.log`).
-    logs: PathBuf,
     deaths: Vec<(NodeKind, bool)>,
     deferred: Vec<NodeKind>,
     /// Issue 15: the nodes on other hosts and how to reach them.
@@ -267,7 +266,7 @@ impl Fleet {
                 if let Some(r) = &reporter {
                     r.node_started(launcher.pid());
                 }
-                Some(ProcessSpawner { launcher, reporter })
+                Some(ProcessSpawner { launcher, logs: logs.to_path_buf(), reporter })
             }
             _ => None,
         };
@@ -283,12 +282,11 @@ impl Fleet {
             mode,
             spec: Arc::new(spec.clone()),
             procs,
-            logs: logs.to_path_buf(),
         };
         match &mut fleet.procs {
             Some(p) => {
                 let all: Vec<(NodeKind, bool)> = kinds.iter().map(|&k| (k, false)).collect();
-                fleet.nodes = p.spawn(&all, logs)?;
+                fleet.nodes = p.spawn(&all)?;
             }
             None if mode == Mode::Thread => {
                 for &kind in kinds {
@@ -309,7 +307,7 @@ impl Fleet {
                     source: std::io::Error::other("no launcher: this run started no node process here"),
                 });
             };
-            let mut v = p.spawn(&[(kind, rejoin)], &self.logs)?;
+            let mut v = p.spawn(&[(kind, rejoin)])?;
             return v.pop().ok_or_else(|| LaunchError::Spawn {
                 node: kind.node_name(),
                 source: std::io::Error::other("the launcher answered nothing"),
